@@ -1,0 +1,583 @@
+"""Context-free graph grammars (N, T, R, S) over robot parts and joints.
+
+A grammar file (TOML) names a part library (the terminals), declares its nonterminal node and
+edge symbols, a start graph, and rules:
+
+- a *node rule* replaces a nonterminal node by a tree fragment ``{root, nodes, edges}``; the
+  replaced node's parent edge attaches to the fragment's root, and so do its child edges (after
+  the fragment's own edges, so the order of the tree never depends on the order of expansion);
+- an *edge rule* replaces a nonterminal edge symbol by one library joint.
+
+Edges carry a ``mount`` (a frame on the parent part) and may be ``mirror = true``: the child
+subtree then exists twice on the robot, the second copy reflected in the parent's x-z plane.
+The derivation holds it once, so mirrored legs always match and count as one choice.
+
+A grammar that can recurse declares ``[grammar] max_depth`` (the depth of the derivation tree);
+counting, sampling and the engine's padding then stay finite.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .errors import GrammarError
+from .library import Joint, Library, Part, _Reader, load_library, read_toml
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+NODE, EDGE, PART, JOINT = "node", "edge", "part", "joint"
+
+
+@dataclass(frozen=True)
+class FragmentNode:
+    id: str
+    symbol: str
+
+
+@dataclass(frozen=True)
+class FragmentEdge:
+    parent: str
+    child: str
+    symbol: str
+    mount: str
+    mirror: bool = False
+
+    @property
+    def id(self) -> str:
+        return f"{self.parent}>{self.child}"
+
+
+@dataclass(frozen=True)
+class Fragment:
+    """A tree of symbols: what a node rule produces, and the start graph."""
+
+    root: str
+    nodes: tuple[FragmentNode, ...]
+    edges: tuple[FragmentEdge, ...]
+
+    def node(self, node_id: str) -> FragmentNode:
+        return next(n for n in self.nodes if n.id == node_id)
+
+    def children(self, node_id: str) -> list[FragmentEdge]:
+        return [e for e in self.edges if e.parent == node_id]
+
+    def weights(self) -> dict[str, int]:
+        """How many physical copies of each node the fragment makes (x2 per mirror edge above it)."""
+        out = {self.root: 1}
+        stack = [self.root]
+        while stack:
+            nid = stack.pop()
+            for e in self.children(nid):
+                out[e.child] = out[nid] * (2 if e.mirror else 1)
+                stack.append(e.child)
+        return out
+
+
+@dataclass(frozen=True)
+class Rule:
+    """A production rule. ``id`` is its fixed integer id within the grammar."""
+
+    id: int
+    name: str
+    lhs: str
+    fragment: Fragment | None = None  # node rules
+    joint: str | None = None  # edge rules
+
+    @property
+    def is_edge_rule(self) -> bool:
+        return self.joint is not None
+
+    def child_symbols(self) -> list[str]:
+        if self.fragment is None:
+            return [self.joint]
+        return [n.symbol for n in self.fragment.nodes] + [e.symbol for e in self.fragment.edges]
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """Largest (or smallest) design sizes: rigid bodies, joints, hinge DOFs and capsule geoms."""
+
+    bodies: int
+    joints: int
+    dofs: int
+    geoms: int
+
+
+class Grammar:
+    """A validated graph grammar over a part library. Build with :func:`load_grammar`."""
+
+    def __init__(self, *, name, library: Library, node_symbols, edge_symbols, start: Fragment, rules, max_depth, path, text):
+        self.name = name
+        self.library = library
+        self.node_symbols: tuple[str, ...] = tuple(node_symbols)
+        self.edge_symbols: tuple[str, ...] = tuple(edge_symbols)
+        self.start: Fragment = start
+        self.rules: tuple[Rule, ...] = tuple(rules)
+        self.path = path
+        self.fingerprint = hashlib.sha256(text.encode()).hexdigest()[:16]
+        used = []
+        for frag in [start] + [r.fragment for r in self.rules if r.fragment]:
+            used += [n.symbol for n in frag.nodes] + [e.symbol for e in frag.edges]
+        used += [r.joint for r in self.rules if r.joint]
+        terminals = [s for s in dict.fromkeys(used) if s in library.parts or s in library.joints]
+        #: every symbol, with a fixed integer id: nonterminal nodes, nonterminal edges, terminals
+        self.symbols: tuple[str, ...] = self.node_symbols + self.edge_symbols + tuple(terminals)
+        self.symbol_id = {s: i for i, s in enumerate(self.symbols)}
+        self.rule_by_name = {r.name: r for r in self.rules}
+        self._rules_for = {s: tuple(r for r in self.rules if r.lhs == s) for s in self.nonterminals}
+        self._validate_semantics()
+        self.recursive = self._find_cycle() is not None
+        if self.recursive and max_depth is None:
+            self.max_depth = None
+        else:
+            self.max_depth = max_depth if max_depth is not None else self._natural_depth()
+
+    # ---- symbols --------------------------------------------------------------------------
+    @property
+    def nonterminals(self) -> tuple[str, ...]:
+        return self.node_symbols + self.edge_symbols
+
+    def kind(self, symbol: str) -> str | None:
+        if symbol in self.node_symbols:
+            return NODE
+        if symbol in self.edge_symbols:
+            return EDGE
+        if symbol in self.library.parts:
+            return PART
+        if symbol in self.library.joints:
+            return JOINT
+        return None
+
+    def is_terminal(self, symbol: str) -> bool:
+        return self.kind(symbol) in (PART, JOINT)
+
+    def rules_for(self, symbol: str) -> tuple[Rule, ...]:
+        return self._rules_for.get(symbol, ())
+
+    def part(self, name: str) -> Part:
+        return self.library.parts[name]
+
+    def joint(self, name: str) -> Joint:
+        return self.library.joints[name]
+
+    # ---- validation that needs the whole grammar ------------------------------------------
+    def _fail(self, message, where=None, field=None):
+        raise GrammarError(message, file=self.path, where=where, field=field)
+
+    def _validate_semantics(self):
+        for s in self.nonterminals:
+            if not self._rules_for[s]:
+                self._fail(f"nonterminal '{s}' has no rule", "[symbols]")
+        reachable = set()
+        stack = [n.symbol for n in self.start.nodes] + [e.symbol for e in self.start.edges]
+        while stack:
+            s = stack.pop()
+            if s in reachable or self.is_terminal(s):
+                continue
+            reachable.add(s)
+            for r in self.rules_for(s):
+                stack += r.child_symbols()
+        for s in self.nonterminals:
+            if s not in reachable:
+                self._fail(f"nonterminal '{s}' cannot be reached from the start graph", "[symbols]")
+        productive = set()
+        changed = True
+        while changed:
+            changed = False
+            for s in self.nonterminals:
+                if s not in productive and any(
+                    all(self.is_terminal(c) or c in productive for c in r.child_symbols()) for r in self.rules_for(s)
+                ):
+                    productive.add(s)
+                    changed = True
+        for s in self.nonterminals:
+            if s not in productive:
+                self._fail(f"nonterminal '{s}' has no finite derivation: every rule for it recurses forever", "[symbols]")
+        self._check_mounts()
+
+    def _root_parts(self) -> dict[str, set[str]]:
+        """For each node symbol, the library parts its expansion's root can end up as."""
+        roots = {s: set() for s in self.node_symbols}
+        roots.update({p: {p} for p in self.library.parts})
+        changed = True
+        while changed:
+            changed = False
+            for r in self.rules:
+                if r.fragment is None:
+                    continue
+                new = roots[r.fragment.node(r.fragment.root).symbol] - roots[r.lhs]
+                if new:
+                    roots[r.lhs] |= new
+                    changed = True
+        return roots
+
+    def _check_mounts(self):
+        roots = self._root_parts()
+        frags = [("start graph", self.start)] + [(f"rule '{r.name}'", r.fragment) for r in self.rules if r.fragment]
+        for where, frag in frags:
+            for e in frag.edges:
+                for p in sorted(roots[frag.node(e.parent).symbol]):
+                    if e.mount not in self.library.parts[p].mounts:
+                        known = ", ".join(sorted(self.library.parts[p].mounts)) or "none"
+                        self._fail(
+                            f"edge {e.id} uses mount '{e.mount}', but its parent can become part '{p}', "
+                            f"which has no such mount (its mounts: {known})",
+                            where,
+                            "mount",
+                        )
+
+    def _find_cycle(self) -> list[str] | None:
+        graph = {s: {c for r in self.rules_for(s) for c in r.child_symbols() if not self.is_terminal(c)} for s in self.nonterminals}
+        state = {}
+
+        def visit(s, trail):
+            state[s] = 1
+            for c in graph[s]:
+                if state.get(c) == 1:
+                    return trail + [c]
+                if c not in state:
+                    found = visit(c, trail + [c])
+                    if found:
+                        return found
+            state[s] = 2
+            return None
+
+        for s in self.nonterminals:
+            if s not in state:
+                found = visit(s, [s])
+                if found:
+                    return found
+        return None
+
+    def _natural_depth(self) -> int:
+        depth = {}
+
+        def d(s):
+            if self.is_terminal(s):
+                return 0
+            if s not in depth:
+                depth[s] = 1 + max(max((d(c) for c in r.child_symbols()), default=0) for r in self.rules_for(s))
+            return depth[s]
+
+        return max(d(s) for s in [n.symbol for n in self.start.nodes] + [e.symbol for e in self.start.edges])
+
+    # ---- counting -------------------------------------------------------------------------
+    @cached_property
+    def _counts(self) -> list[dict[str, int]]:
+        """_counts[b][s]: derivations of nonterminal s that fit in b levels (s itself uses one)."""
+        table = [{s: 0 for s in self.nonterminals}]
+        for b in range(1, (self.max_depth or 0) + 1):
+            prev = table[-1]
+            table.append({s: sum(self._rule_count(r, prev) for r in self.rules_for(s)) for s in self.nonterminals})
+        return table
+
+    def _rule_count(self, rule: Rule, child_counts: dict[str, int]) -> int:
+        n = 1
+        for c in rule.child_symbols():
+            if not self.is_terminal(c):
+                n *= child_counts[c]
+        return n
+
+    def count(self) -> int | float:
+        """Exact number of complete designs (derivation trees), by dynamic programming.
+
+        A recursive grammar without ``max_depth`` has infinitely many: ``math.inf``. With
+        ``max_depth`` the count is of designs whose derivation tree is at most that deep.
+        """
+        if self.max_depth is None:
+            return math.inf
+        top = self._counts[self.max_depth]
+        n = 1
+        for s in [n.symbol for n in self.start.nodes] + [e.symbol for e in self.start.edges]:
+            if not self.is_terminal(s):
+                n *= top[s]
+        return n
+
+    def rule_count(self, rule: Rule, budget: int) -> int:
+        """Completions of ``rule`` applied with ``budget`` levels left (the rule uses one)."""
+        if budget < 1:
+            return 0
+        return self._rule_count(rule, self._counts[budget - 1])
+
+    @cached_property
+    def _min_levels(self) -> dict[str, int]:
+        """Fewest derivation levels that complete each nonterminal."""
+        best = {s: math.inf for s in self.nonterminals}
+        changed = True
+        while changed:
+            changed = False
+            for s in self.nonterminals:
+                for r in self.rules_for(s):
+                    need = 1 + max((best[c] for c in r.child_symbols() if not self.is_terminal(c)), default=0)
+                    if need < best[s]:
+                        best[s] = need
+                        changed = True
+        return best
+
+    def rule_fits(self, rule: Rule, budget: int | None) -> bool:
+        """Whether ``rule`` can still be completed with ``budget`` levels left (None: unbounded)."""
+        if budget is None:
+            return True
+        need = 1 + max((self._min_levels[c] for c in rule.child_symbols() if not self.is_terminal(c)), default=0)
+        return need <= budget
+
+    # ---- sizes ----------------------------------------------------------------------------
+    def extreme_total(self, part_value: Callable[[Part], int], joint_value: Callable[[Joint], int], largest: bool = True) -> int:
+        """Largest (or smallest) sum over a design's physical parts and joints, mirrors counted twice."""
+        if self.max_depth is None:
+            raise GrammarError(
+                "the grammar can recurse, so its designs have no largest size; set [grammar] max_depth", file=self.path
+            )
+        pick = max if largest else min
+        value = {p: part_value(self.library.parts[p]) for p in self.library.parts}
+        value.update({j: joint_value(self.library.joints[j]) for j in self.library.joints})
+
+        def frag_total(frag: Fragment, table) -> float:
+            w = frag.weights()
+            total = sum(w[n.id] * table[n.symbol] for n in frag.nodes)
+            return total + sum(w[e.child] * table[e.symbol] for e in frag.edges)
+
+        table = {**value, **{s: -math.inf if largest else math.inf for s in self.nonterminals}}
+        for _ in range(self.max_depth):
+            new = dict(table)
+            for s in self.nonterminals:
+                options = [table[r.joint] if r.joint else frag_total(r.fragment, table) for r in self.rules_for(s)]
+                new[s] = pick(options)
+            table = new
+        return int(frag_total(self.start, table))
+
+    @cached_property
+    def max_sizes(self) -> Sizes:
+        """The largest design's rigid bodies, joints, DOFs and geoms: the engine pads to these."""
+        return self._sizes(True)
+
+    @cached_property
+    def min_sizes(self) -> Sizes:
+        return self._sizes(False)
+
+    def _sizes(self, largest: bool) -> Sizes:
+        return Sizes(
+            bodies=self.extreme_total(lambda p: 1, lambda j: 0, largest),
+            joints=self.extreme_total(lambda p: 0, lambda j: 1, largest),
+            dofs=self.extreme_total(lambda p: 0, lambda j: len(j.hinges), largest),
+            geoms=self.extreme_total(lambda p: len(p.geoms), lambda j: 0, largest),
+        )
+
+    # ---- derivations ----------------------------------------------------------------------
+    def start_design(self):
+        """A partial design holding only the start graph."""
+        from .derivation import PartialDesign
+
+        return PartialDesign(self)
+
+    def sample(self, seed: int | None = None, *, mode: str = "rules", rng: np.random.Generator | None = None):
+        """Sample a complete design, reproducibly from ``seed`` (or from ``rng``).
+
+        ``mode="rules"``: each nonterminal picks uniformly among its rules (the initial design
+        distribution). ``mode="uniform"``: uniform over complete designs, weighting each rule by
+        the number of designs it leads to.
+        """
+        if mode not in ("rules", "uniform"):
+            raise ValueError(f"unknown sampling mode '{mode}' (expected 'rules' or 'uniform')")
+        if mode == "uniform" and self.max_depth is None:
+            raise GrammarError("uniform sampling over designs needs a finite count; set [grammar] max_depth", file=self.path)
+        rng = rng if rng is not None else np.random.default_rng(seed)
+        pd = self.start_design()
+        while not pd.is_complete():
+            index, options = pd.expansions()[0]
+            if mode == "uniform":
+                budget = pd.budget(index)
+                weights = np.array([self.rule_count(self.rules[r], budget) for r in options], dtype=float)
+                choice = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+            else:
+                choice = options[int(rng.integers(len(options)))]
+            pd.apply(index, choice)
+        return pd.to_design()
+
+    def enumerate(self):
+        """Every complete design, depth first (for small grammars and tests)."""
+        def walk(pd):
+            if pd.is_complete():
+                yield pd.to_design()
+                return
+            index, options = pd.expansions()[0]
+            for r in options:
+                nxt = pd.copy()
+                nxt.apply(index, r)
+                yield from walk(nxt)
+
+        yield from walk(self.start_design())
+
+    def __repr__(self):
+        return f"Grammar({self.name!r}, {len(self.rules)} rules, {len(self.symbols)} symbols)"
+
+
+# ---- loading ------------------------------------------------------------------------------
+def _parse_fragment(rd: _Reader, data: dict, where: str, kinds: Callable[[str], str | None]) -> Fragment:
+    rd.unknown_keys(data, ("name", "lhs", "root", "nodes", "edges"), where)
+    nodes_raw = data.get("nodes")
+    if not isinstance(nodes_raw, list) or not nodes_raw:
+        rd.fail("must be a non-empty list of {id, symbol} tables", where, "nodes")
+    nodes = []
+    for k, n in enumerate(nodes_raw):
+        if not isinstance(n, dict):
+            rd.fail(f"entry {k} must be a table {{id, symbol}}", where, "nodes")
+        rd.unknown_keys(n, ("id", "symbol"), f"{where} node {k}")
+        node = FragmentNode(rd.string(n, "id", where), rd.string(n, "symbol", where))
+        kind = kinds(node.symbol)
+        if kind is None:
+            rd.fail(f"unknown symbol '{node.symbol}' (not a declared nonterminal or a library part)", where, "nodes")
+        if kind not in (NODE, PART):
+            rd.fail(f"'{node.symbol}' is a {kind} symbol and cannot be a node", where, "nodes")
+        nodes.append(node)
+    ids = [n.id for n in nodes]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        rd.fail(f"duplicate node id(s) {', '.join(dup)}", where, "nodes")
+    root = rd.string(data, "root", where, default=ids[0] if len(ids) == 1 else None)
+    if root not in ids:
+        rd.fail(f"root '{root}' is not one of the nodes ({', '.join(ids)})", where, "root")
+    edges = []
+    for k, e in enumerate(data.get("edges", [])):
+        ewhere = f"{where} edge {k}"
+        if not isinstance(e, dict):
+            rd.fail("must be a table {parent, child, symbol, mount}", ewhere)
+        rd.unknown_keys(e, ("parent", "child", "symbol", "mount", "mirror"), ewhere)
+        mirror = e.get("mirror", False)
+        if not isinstance(mirror, bool):
+            rd.fail("must be true or false", ewhere, "mirror")
+        edge = FragmentEdge(
+            rd.string(e, "parent", ewhere), rd.string(e, "child", ewhere), rd.string(e, "symbol", ewhere),
+            rd.string(e, "mount", ewhere), mirror,
+        )
+        for end in ("parent", "child"):
+            if getattr(edge, end) not in ids:
+                rd.fail(f"'{getattr(edge, end)}' is not one of the nodes ({', '.join(ids)})", ewhere, end)
+        kind = kinds(edge.symbol)
+        if kind is None:
+            rd.fail(f"unknown symbol '{edge.symbol}' (not a declared edge nonterminal or a library joint)", ewhere, "symbol")
+        if kind not in (EDGE, JOINT):
+            rd.fail(f"'{edge.symbol}' is a {kind} symbol and cannot be an edge", ewhere, "symbol")
+        edges.append(edge)
+    parents = {}
+    for e in edges:
+        if e.child == root:
+            rd.fail(f"edge {e.id} points into the root '{root}'; the fragment must be a tree hanging from its root", where, "edges")
+        if e.child in parents:
+            rd.fail(f"node '{e.child}' has two parent edges; the fragment must be a tree", where, "edges")
+        parents[e.child] = e.parent
+    for nid in ids:
+        seen, cur = set(), nid
+        while cur != root:
+            if cur not in parents:
+                rd.fail(f"node '{nid}' is not connected to the root '{root}'", where, "edges")
+            if cur in seen:
+                rd.fail(f"the edges around node '{nid}' form a cycle", where, "edges")
+            seen.add(cur)
+            cur = parents[cur]
+    return Fragment(root, tuple(nodes), tuple(edges))
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == "" and not p.exists():
+        builtin = ASSETS / f"{p.name}.toml"
+        if builtin.exists():
+            return builtin
+        known = sorted(f.stem for f in ASSETS.glob("*.toml") if f.stem != "parts")
+        raise GrammarError(f"no grammar named '{name_or_path}' (built in: {', '.join(known)}; or give a .toml path)")
+    return p
+
+
+def load_grammar(name_or_path: str | Path) -> Grammar:
+    """Load and validate a grammar: a built-in name (``"hexapod"``) or a path to a TOML file."""
+    path = _resolve(name_or_path)
+    data = read_toml(path)
+    rd = _Reader(str(path))
+    rd.unknown_keys(data, ("grammar", "symbols", "start", "rule"), "top level")
+    head = rd.table(data, "grammar")
+    rd.unknown_keys(head, ("name", "library", "start", "max_depth"), "[grammar]")
+    name = rd.string(head, "name", "[grammar]")
+    lib_ref = rd.string(head, "library", "[grammar]")
+    lib_path = (path.parent / lib_ref) if not Path(lib_ref).is_absolute() else Path(lib_ref)
+    if not lib_path.exists() and (ASSETS / lib_ref).exists():
+        lib_path = ASSETS / lib_ref
+    if not lib_path.exists():
+        rd.fail(f"library file '{lib_ref}' not found (looked in {path.parent})", "[grammar]", "library")
+    library = load_library(lib_path)
+    max_depth = head.get("max_depth")
+    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, int) or max_depth < 1):
+        rd.fail(f"must be a positive integer, got {max_depth!r}", "[grammar]", "max_depth")
+
+    syms = rd.table(data, "symbols")
+    rd.unknown_keys(syms, ("nodes", "edges"), "[symbols]")
+    declared = {}
+    for key, kind in (("nodes", NODE), ("edges", EDGE)):
+        values = syms.get(key, [])
+        if not isinstance(values, list) or not all(isinstance(v, str) and v for v in values):
+            rd.fail("must be a list of symbol names", "[symbols]", key)
+        for v in values:
+            if v in declared:
+                rd.fail(f"symbol '{v}' is declared twice", "[symbols]", key)
+            if v in library.parts or v in library.joints:
+                rd.fail(f"symbol '{v}' is also a library part or joint; nonterminals need their own names", "[symbols]", key)
+            declared[v] = kind
+    node_symbols = [s for s, k in declared.items() if k == NODE]
+    edge_symbols = [s for s, k in declared.items() if k == EDGE]
+
+    def kinds(s):
+        if s in declared:
+            return declared[s]
+        if s in library.parts:
+            return PART
+        if s in library.joints:
+            return JOINT
+        return None
+
+    if "start" in data:
+        start = _parse_fragment(rd, rd.table(data, "start"), "[start]", kinds)
+    else:
+        s = rd.string(head, "start", "[grammar]")
+        if kinds(s) is None:
+            rd.fail(f"unknown start symbol '{s}'", "[grammar]", "start")
+        if kinds(s) not in (NODE, PART):
+            rd.fail(f"start symbol '{s}' must be a node symbol", "[grammar]", "start")
+        start = Fragment(s, (FragmentNode(s, s),), ())
+
+    rules_raw = data.get("rule", [])
+    if not isinstance(rules_raw, list) or not rules_raw:
+        rd.fail("the grammar has no rules; add [[rule]] tables", "top level", "rule")
+    rules = []
+    for k, r in enumerate(rules_raw):
+        if not isinstance(r, dict):
+            rd.fail("must be a table", f"rule {k}")
+        rname = rd.string(r, "name", f"rule {k}")
+        where = f"rule '{rname}'"
+        if rname in (x.name for x in rules):
+            rd.fail("duplicate rule name", where, "name")
+        lhs = rd.string(r, "lhs", where)
+        kind = kinds(lhs)
+        if kind is None:
+            rd.fail(f"unknown symbol '{lhs}' (declare it under [symbols])", where, "lhs")
+        if kind in (PART, JOINT):
+            rd.fail(f"'{lhs}' is a terminal (a library {kind}); only nonterminals have rules", where, "lhs")
+        if kind == EDGE:
+            rd.unknown_keys(r, ("name", "lhs", "joint"), where)
+            joint = rd.string(r, "joint", where)
+            if kinds(joint) != JOINT:
+                rd.fail(f"'{joint}' is not a library joint", where, "joint")
+            rules.append(Rule(len(rules), rname, lhs, joint=joint))
+        else:
+            if "joint" in r:
+                rd.fail(f"'{lhs}' is a node symbol; only edge rules name a joint", where, "joint")
+            rules.append(Rule(len(rules), rname, lhs, fragment=_parse_fragment(rd, r, where, kinds)))
+    return Grammar(
+        name=name, library=library, node_symbols=node_symbols, edge_symbols=edge_symbols, start=start,
+        rules=rules, max_depth=max_depth, path=str(path), text=path.read_text(),
+    )
