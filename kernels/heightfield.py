@@ -1,0 +1,215 @@
+"""Heightfield queries shared by terrain sensing and contact (Warp device functions).
+
+A bank of terrains is one ``wp.array3d(dtype=float)`` of shape (N, nx, ny) [m]: sample
+``heights[k, i, j]`` of terrain k sits at world ``(x0 + i*cell, y0 + j*cell)`` [m].
+
+Two surfaces are defined over the same samples, equal at the samples and along cell edges:
+
+- :func:`height_at`: bilinear, for sensing.
+- :func:`surface_height` / :func:`sphere_heightfield_contact`: a triangle mesh, each cell
+  (i, j) split along the diagonal from sample (i, j) to (i+1, j+1) into triangles
+  [(i,j), (i+1,j), (i+1,j+1)] (where fx >= fy) and [(i,j), (i+1,j+1), (i,j+1)] (fx < fy).
+
+Outside the grid both extend the edge samples (indices are clamped), so the mesh continues
+as flat strips and every query is defined everywhere.
+"""
+
+import warp as wp
+
+# Contact searches at most this many cells per axis around a sphere: exact for radius <= 1.5 cell.
+CONTACT_MAX_CELLS = wp.constant(4)
+
+# below this distance [m] the closest-point direction is noise: use the face normal
+_EPS = wp.constant(1.0e-6)
+
+
+@wp.func
+def _sample(heights: wp.array3d(dtype=float), k: int, i: int, j: int) -> float:
+    # clamping the index is what makes the edge extend beyond the grid
+    ic = wp.clamp(i, 0, heights.shape[1] - 1)
+    jc = wp.clamp(j, 0, heights.shape[2] - 1)
+    return heights[k, ic, jc]
+
+
+@wp.func
+def height_at(
+    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, x: float, y: float
+) -> float:
+    """Bilinear height [m] of terrain k at world (x, y) [m]; outside the grid the edge value extends.
+
+    Needs nx, ny >= 2.
+    """
+    nx = heights.shape[1]
+    ny = heights.shape[2]
+    u = wp.clamp((x - x0) / cell, 0.0, float(nx - 1))
+    v = wp.clamp((y - y0) / cell, 0.0, float(ny - 1))
+    i = wp.min(int(wp.floor(u)), nx - 2)
+    j = wp.min(int(wp.floor(v)), ny - 2)
+    fu = u - float(i)
+    fv = v - float(j)
+    h00 = heights[k, i, j]
+    h10 = heights[k, i + 1, j]
+    h01 = heights[k, i, j + 1]
+    h11 = heights[k, i + 1, j + 1]
+    return (1.0 - fv) * ((1.0 - fu) * h00 + fu * h10) + fv * ((1.0 - fu) * h01 + fu * h11)
+
+
+@wp.func
+def _surface_height_uv(heights: wp.array3d(dtype=float), k: int, u: float, v: float) -> float:
+    # u, v: position in cell units from sample (0, 0)
+    fi = wp.floor(u)
+    fj = wp.floor(v)
+    i = int(fi)
+    j = int(fj)
+    fu = u - fi
+    fv = v - fj
+    h00 = _sample(heights, k, i, j)
+    h11 = _sample(heights, k, i + 1, j + 1)
+    if fu >= fv:
+        h10 = _sample(heights, k, i + 1, j)
+        return h00 + fu * (h10 - h00) + fv * (h11 - h10)
+    h01 = _sample(heights, k, i, j + 1)
+    return h00 + fv * (h01 - h00) + fu * (h11 - h01)
+
+
+@wp.func
+def surface_height(
+    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, x: float, y: float
+) -> float:
+    """Height [m] of terrain k's triangle mesh at world (x, y) [m] (the contact surface)."""
+    return _surface_height_uv(heights, k, (x - x0) / cell, (y - y0) / cell)
+
+
+@wp.func
+def closest_point_triangle(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3):
+    """Closest point to p on triangle abc (Voronoi-region walk, Ericson 5.1.5).
+
+    Returns ``(point, interior)``; ``interior`` is 1 when the point is inside the face (not on
+    an edge or vertex), where the face normal is the exact contact direction.
+    """
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return a, 0
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return b, 0
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        return a + ab * (d1 / (d1 - d3)), 0
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return c, 0
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        return a + ac * (d2 / (d2 - d6)), 0
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))), 0
+    denom = 1.0 / (va + vb + vc)
+    return a + ab * (vb * denom) + ac * (vc * denom), 1
+
+
+@wp.func
+def _cell_window(u: float, r: float):
+    # cells overlapping [u - r, u + r] (in cell units), capped to the CONTACT_MAX_CELLS nearest u
+    lo = int(wp.floor(u - r))
+    hi = int(wp.floor(u + r))
+    if hi - lo + 1 > CONTACT_MAX_CELLS:
+        fu = wp.floor(u)
+        lo = int(fu) - CONTACT_MAX_CELLS // 2
+        if u - fu >= 0.5:
+            lo = lo + 1
+        hi = lo + CONTACT_MAX_CELLS - 1
+    return lo, hi
+
+
+@wp.func
+def sphere_heightfield_contact(
+    heights: wp.array3d(dtype=float),
+    k: int,
+    cell: float,
+    x0: float,
+    y0: float,
+    center: wp.vec3,
+    radius: float,
+):
+    """Deepest contact of a sphere with terrain k's triangle mesh.
+
+    Args:
+        heights: (N, nx, ny) heights [m].
+        k: terrain index.
+        cell: grid spacing [m].
+        x0, y0: world position [m] of sample (0, 0).
+        center: sphere centre, world [m].
+        radius: sphere radius [m].
+
+    Returns:
+        ``(depth, normal, point)``: ``depth`` [m] is positive when penetrating (it is
+        ``radius + distance`` when the centre is below the surface, so it can exceed the radius)
+        and ``radius - distance`` (<= 0) when separated; ``normal`` is the unit normal pointing
+        out of the terrain towards the sphere; ``point`` is the closest point on the terrain
+        surface, world [m].
+
+    Only the cells under the sphere's xy footprint are searched (at most CONTACT_MAX_CELLS per
+    axis), so the answer is exact whenever the closest surface point is within ``radius``
+    (all shallow contacts). A centre buried deeper than ``radius`` gets the nearest surface
+    point in that window instead, still pointing out of the terrain.
+    """
+    u = (center[0] - x0) / cell
+    v = (center[1] - y0) / cell
+    rc = radius / cell
+    i_lo, i_hi = _cell_window(u, rc)
+    j_lo, j_hi = _cell_window(v, rc)
+
+    # work relative to the centre: world coordinates (tens of m) would cost float32 digits
+    best_d2 = float(1.0e30)
+    best_q = wp.vec3(0.0)
+    best_n = wp.vec3(0.0, 0.0, 1.0)
+    best_interior = int(0)
+    origin = wp.vec3(0.0)
+    for i in range(i_lo, i_hi + 1):
+        xa = (float(i) - u) * cell
+        xb = (float(i + 1) - u) * cell
+        for j in range(j_lo, j_hi + 1):
+            ya = (float(j) - v) * cell
+            yb = (float(j + 1) - v) * cell
+            p00 = wp.vec3(xa, ya, _sample(heights, k, i, j) - center[2])
+            p10 = wp.vec3(xb, ya, _sample(heights, k, i + 1, j) - center[2])
+            p01 = wp.vec3(xa, yb, _sample(heights, k, i, j + 1) - center[2])
+            p11 = wp.vec3(xb, yb, _sample(heights, k, i + 1, j + 1) - center[2])
+            # two triangles, both wound counter-clockwise seen from above (normal z > 0)
+            q, interior = closest_point_triangle(p00, p10, p11, origin)
+            d2 = wp.length_sq(q)
+            if d2 < best_d2:
+                best_d2 = d2
+                best_q = q
+                best_n = wp.normalize(wp.cross(p10 - p00, p11 - p00))
+                best_interior = interior
+            q, interior = closest_point_triangle(p00, p11, p01, origin)
+            d2 = wp.length_sq(q)
+            if d2 < best_d2:
+                best_d2 = d2
+                best_q = q
+                best_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
+                best_interior = interior
+
+    below = center[2] < _surface_height_uv(heights, k, u, v)
+    d = wp.sqrt(best_d2)
+    normal = best_n
+    # on a face the face normal is exact and cheaper to trust than -q / d
+    if best_interior == 0 and d > _EPS:
+        normal = -best_q / d
+        if below:
+            normal = -normal
+    depth = radius - d
+    if below:
+        depth = radius + d
+    return depth, normal, center + best_q
