@@ -1,0 +1,289 @@
+"""Design-conditioned actor-critic: one transformer that drives every body (paper IV-B).
+
+Data flow for E envs with B body slots, G geom slots, D dof slots (C = ``embed_dim``):
+
+    geom  (E,G,9)  -> geom MLP  -> scatter-add to its body -> LayerNorm -> (E,B,C)
+    dof   (E,D,12) -> joint MLP -> scatter-add to its body -> LayerNorm -> (E,B,C)
+    body  (E,B,17) -> body MLP  ----------------------------> LayerNorm -> (E,B,C)
+    global (E,14)  -> global MLP -> broadcast to bodies ----> LayerNorm -> (E,B,C)
+    concat -> (E,B,4C) + index embedding + parent embedding
+    -> TransformerEncoder (key padding from body_mask) -> (E,B,4C)
+    concat terrain MLP (E,140)->(E,T) to every token -> h (E,B,4C+T)
+    value  = masked mean over bodies of value_head(h)                          -> (E,)
+    mean_d = action_head(h[body of d] || LayerNorm(joint MLP(dof_d)))        -> (E,D)
+
+Padding never changes an output: padded inputs are replaced by zeros before any layer (so
+NaN/inf garbage cannot leak, not even into gradients), padded geom/dof embeddings are zeroed
+before the scatter-add, padded bodies are masked as attention keys, and every reduction is
+masked. Compile-friendly: no data-dependent Python control flow, no ``.item()``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .spaces import Obs, ObsSpec
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _zero_padded(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """x (..., F), mask (...) bool -> x with padded rows set to 0.
+
+    ``where`` rather than a multiply: 0 * NaN is NaN, and garbage in padded slots is allowed.
+    """
+    return torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+
+def mlp(sizes: list[int], activation: type[nn.Module] = nn.ELU) -> nn.Sequential:
+    """Linear layers with ``activation`` between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+# ---------------------------------------------------------------------------------------------
+# Masked diagonal Gaussian over dof slots. Written out (rather than torch.distributions) so it
+# is cheap, compile-friendly and in float32 even when the network ran in bf16.
+# ---------------------------------------------------------------------------------------------
+
+
+def masked_gaussian_log_prob(
+    actions: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """Sum over real dofs of log N(actions | mean, std). (E,D) x3, mask (E,D) bool -> (E,)."""
+    # Zero padded actions first: the engine ignores them, so they may be garbage, and NaN
+    # there would reach std's gradient through the where() below (0 * NaN).
+    actions = torch.where(mask, actions, 0.0)
+    z = (actions - mean) / std
+    logp = -0.5 * z.square() - torch.log(std) - 0.5 * LOG_2PI
+    return torch.where(mask, logp, 0.0).sum(-1)
+
+
+def masked_gaussian_entropy(std: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Sum over real dofs of the Gaussian entropy. std (E,D) (or broadcastable), mask (E,D) -> (E,)."""
+    ent = (0.5 + 0.5 * LOG_2PI + torch.log(std)).expand(mask.shape)
+    return torch.where(mask, ent, 0.0).sum(-1)
+
+
+def masked_gaussian_kl(
+    mean0: torch.Tensor,
+    std0: torch.Tensor,
+    mean1: torch.Tensor,
+    std1: torch.Tensor,
+    mask: torch.Tensor,
+) -> torch.Tensor:
+    """KL(N0 || N1) summed over real dofs. All (E,D), mask (E,D) bool -> (E,)."""
+    kl = (
+        torch.log(std1 / std0)
+        + (std0.square() + (mean0 - mean1).square()) / (2.0 * std1.square())
+        - 0.5
+    )
+    return torch.where(mask, kl, 0.0).sum(-1)
+
+
+class ActorCritic(nn.Module):
+    """Transformer actor-critic over per-body tokens of a padded design batch.
+
+    Args:
+        spec: feature widths and table sizes (see :class:`nlimb.learn.spaces.ObsSpec`).
+        embed_dim: width C of each of the four per-body embeddings; tokens are 4C wide
+            (reference: 64 -> d_model 256).
+        mlp_hidden: hidden width of the two-layer embedding MLPs (reference: 2C).
+        num_heads, ff_dim, num_layers: transformer encoder (reference: 4, 512, 1).
+        terrain_hidden: width of the three terrain-MLP layers (reference: 256).
+        head_hidden: hidden width of the action and value heads (reference: 256).
+        init_std: initial action std.
+        log_std_mode: ``"scalar"`` -- one state-independent log-std shared by every dof of
+            every design (reference); ``"per_dof"`` -- one per dof *slot* (``spec.max_dofs``
+            of them). Slots mean different joints in different designs, so per-slot only makes
+            sense if the engine orders dofs consistently; scalar is the default.
+        log_std_bounds: clamp for the log-std, keeps the ratio finite if it drifts.
+    """
+
+    def __init__(
+        self,
+        spec: ObsSpec = ObsSpec(),
+        embed_dim: int = 64,
+        mlp_hidden: int = 128,
+        num_heads: int = 4,
+        ff_dim: int = 512,
+        num_layers: int = 1,
+        terrain_hidden: int = 256,
+        head_hidden: int = 256,
+        init_std: float = 1.0,
+        log_std_mode: Literal["scalar", "per_dof"] = "scalar",
+        log_std_bounds: tuple[float, float] = (-5.0, 2.0),
+    ) -> None:
+        super().__init__()
+        if log_std_mode not in ("scalar", "per_dof"):
+            raise ValueError(f"log_std_mode must be 'scalar' or 'per_dof', got {log_std_mode!r}")
+        self.spec = spec
+        self.embed_dim = C = embed_dim
+        self.d_model = d = 4 * embed_dim
+        self.log_std_mode = log_std_mode
+        self.log_std_bounds = log_std_bounds
+
+        # Per-entity embeddings. LayerNorm after the sums: a body's geom/dof count varies, so the
+        # raw sums vary in scale across designs.
+        self.geom_mlp = mlp([spec.geom_dim, mlp_hidden, C])
+        self.joint_mlp = mlp([spec.dof_dim, mlp_hidden, C])
+        self.body_mlp = mlp([spec.body_dim, mlp_hidden, C])
+        self.global_mlp = mlp([spec.global_dim, mlp_hidden, C])
+        self.geom_norm = nn.LayerNorm(C)
+        self.joint_norm = nn.LayerNorm(C)
+        self.body_norm = nn.LayerNorm(C)
+        self.global_norm = nn.LayerNorm(C)
+        self.dof_norm = nn.LayerNorm(C)  # per-dof embedding fed to the action head
+
+        # Learned tree positional encoding: own slot + parent slot (slot 0 = "no parent").
+        self.index_embedding = nn.Embedding(spec.max_bodies, d)
+        self.parent_embedding = nn.Embedding(spec.max_bodies + 1, d)
+        # Each std 1/sqrt(2): their sum has unit variance, like the layer-normed features.
+        nn.init.normal_(self.index_embedding.weight, std=0.5**0.5)
+        nn.init.normal_(self.parent_embedding.weight, std=0.5**0.5)
+
+        # ELU (as in the reference) also keeps nn.TransformerEncoderLayer off its inference
+        # fast path, which only exists for relu/gelu, so train and eval run the same maths.
+        layer = nn.TransformerEncoderLayer(
+            d_model=d,
+            nhead=num_heads,
+            dim_feedforward=ff_dim,
+            dropout=0.0,
+            activation=F.elu,
+            batch_first=True,
+            norm_first=True,
+        )
+        # No nested tensors: they drop padded rows (shape changes, fast path, compile breaks).
+        self.encoder = nn.TransformerEncoder(layer, num_layers=num_layers, enable_nested_tensor=False)
+
+        self.terrain_mlp = mlp([spec.terrain_dim, terrain_hidden, terrain_hidden, terrain_hidden])
+        h = d + terrain_hidden
+        self.value_head = mlp([h, head_hidden, 1])
+        self.action_head = mlp([h + C, head_hidden, 1])
+        # Start with near-zero means so the first policy is the log-std noise around 0.
+        last = self.action_head[-1]
+        nn.init.orthogonal_(last.weight, gain=0.01)
+        nn.init.zeros_(last.bias)
+
+        n_std = 1 if log_std_mode == "scalar" else spec.max_dofs
+        self.log_std = nn.Parameter(torch.full((n_std,), math.log(init_std)))
+
+    # -----------------------------------------------------------------------------------------
+    def forward(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (contract in :mod:`nlimb.learn.spaces`) -> action mean (E,D) float32, 0 at padded
+        dofs, and value (E,) float32."""
+        body_mask = obs["body_mask"]
+        geom_mask = obs["geom_mask"]
+        dof_mask = obs["dof_mask"]
+        E, B = body_mask.shape
+        if B > self.spec.max_bodies:  # static shape check, not data-dependent
+            raise ValueError(f"{B} body slots exceed max_bodies={self.spec.max_bodies}")
+
+        # Padded geoms/dofs point at body 0 and carry an all-zero embedding there.
+        geom_body = torch.where(geom_mask, obs["geom_body"].long(), 0)
+        dof_body = torch.where(dof_mask, obs["dof_body"].long(), 0)
+
+        geom_e = _zero_padded(self.geom_mlp(_zero_padded(obs["geom"], geom_mask)), geom_mask)
+        dof_e = self.joint_mlp(_zero_padded(obs["dof"], dof_mask))  # (E,D,C), reused by the head
+        joint_e = _zero_padded(dof_e, dof_mask)
+        C = geom_e.shape[-1]
+        geom_sum = geom_e.new_zeros(E, B, C).scatter_add(
+            1, geom_body.unsqueeze(-1).expand(-1, -1, C), geom_e
+        )
+        joint_sum = joint_e.new_zeros(E, B, C).scatter_add(
+            1, dof_body.unsqueeze(-1).expand(-1, -1, C), joint_e
+        )
+        body_e = self.body_mlp(_zero_padded(obs["body"], body_mask))
+        global_e = self.global_norm(self.global_mlp(obs["global"]))
+        tokens = torch.cat(
+            [
+                self.geom_norm(geom_sum),
+                self.joint_norm(joint_sum),
+                self.body_norm(body_e),
+                global_e.unsqueeze(1).expand(-1, B, -1),
+            ],
+            dim=-1,
+        )
+
+        slot = torch.arange(B, device=body_mask.device)
+        parent = torch.where(body_mask, obs["body_parent"].long(), -1) + 1  # -1 -> "no parent" 0
+        tokens = tokens + self.index_embedding(slot).unsqueeze(0) + self.parent_embedding(parent)
+
+        # Keep slot 0 as a key even in an all-padding env: a query with every key masked gives
+        # NaN from the softmax. Real envs always have their root there, so this changes nothing.
+        key_padding = ~body_mask & (slot != 0).unsqueeze(0)
+        x = self.encoder(tokens, src_key_padding_mask=key_padding)
+
+        terrain_e = self.terrain_mlp(obs["terrain"])
+        h = torch.cat([x, terrain_e.unsqueeze(1).expand(-1, B, -1).to(x.dtype)], dim=-1)
+
+        # Value: masked mean over real bodies (float32 for the reduction).
+        v_tok = self.value_head(h).squeeze(-1).float()
+        n_bodies = body_mask.sum(-1).clamp(min=1)
+        value = torch.where(body_mask, v_tok, 0.0).sum(-1) / n_bodies
+
+        # Action mean per dof: its body's token with its own embedding.
+        h_dof = torch.gather(h, 1, dof_body.unsqueeze(-1).expand(-1, -1, h.shape[-1]))
+        head_in = torch.cat([h_dof, self.dof_norm(dof_e).to(h_dof.dtype)], dim=-1)
+        mean = self.action_head(head_in).squeeze(-1).float()
+        mean = torch.where(dof_mask, mean, 0.0)
+        return mean, value
+
+    def action_std(self, mean: torch.Tensor) -> torch.Tensor:
+        """State-independent std broadcast to ``mean``'s shape (E,D), float32."""
+        log_std = self.log_std.float().clamp(*self.log_std_bounds)
+        if self.log_std_mode == "per_dof":
+            D = mean.shape[-1]
+            if D > self.log_std.shape[0]:
+                raise ValueError(f"{D} dof slots exceed max_dofs={self.log_std.shape[0]}")
+            log_std = log_std[:D]
+        return log_std.exp().expand(mean.shape)
+
+    def value(self, obs: Obs) -> torch.Tensor:
+        """obs -> value (E,)."""
+        return self(obs)[1]
+
+    def act(
+        self, obs: Obs, deterministic: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample actions.
+
+        Returns ``actions`` (E,D) (raw Gaussian sample, not clipped; 0 at padded dofs),
+        ``log_prob`` (E,) over real dofs, ``value`` (E,), ``mean`` (E,D), ``std`` (E,D).
+        With ``deterministic`` the actions are the means.
+        """
+        mean, value = self(obs)
+        std = self.action_std(mean)
+        if deterministic:
+            actions = mean
+        else:
+            actions = torch.where(obs["dof_mask"], mean + std * torch.randn_like(mean), 0.0)
+        log_prob = masked_gaussian_log_prob(actions, mean, std, obs["dof_mask"])
+        return actions, log_prob, value, mean, std
+
+    def evaluate_with_dist(
+        self, obs: Obs, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """obs, actions (E,D) -> log_prob (E,), entropy (E,), value (E,), mean (E,D), std (E,D)."""
+        mean, value = self(obs)
+        std = self.action_std(mean)
+        mask = obs["dof_mask"]
+        log_prob = masked_gaussian_log_prob(actions.float(), mean, std, mask)
+        entropy = masked_gaussian_entropy(std, mask)
+        return log_prob, entropy, value, mean, std
+
+    def evaluate(
+        self, obs: Obs, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """obs, actions (E,D) -> log_prob (E,), entropy (E,), value (E,); padded dofs excluded."""
+        log_prob, entropy, value, _, _ = self.evaluate_with_dist(obs, actions)
+        return log_prob, entropy, value

@@ -1,0 +1,219 @@
+"""ActorCritic: shapes, masking, padding invariance, bf16 autocast, torch.compile (CPU)."""
+
+import math
+
+import pytest
+import torch
+
+from nlimb.learn.actor_critic import ActorCritic, masked_gaussian_entropy, masked_gaussian_log_prob
+from nlimb.learn.spaces import ObsSpec
+from nlimb.learn.synthetic import random_obs, random_structure
+
+ATOL = 1e-5
+
+
+def small_model(**kw) -> ActorCritic:
+    """The real architecture with narrower layers (fast on CPU)."""
+    torch.manual_seed(0)
+    args = dict(embed_dim=16, mlp_hidden=32, ff_dim=64, terrain_hidden=32, head_hidden=64)
+    args.update(kw)
+    return ActorCritic(**args)
+
+
+def make_obs(E=6, B=6, G=9, D=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return random_obs(random_structure(E, B, G, D, generator=g), generator=g)
+
+
+def garbage_like(x: torch.Tensor, seed: int) -> torch.Tensor:
+    """Large values, infs and NaNs: padded slots may hold anything."""
+    g = torch.Generator().manual_seed(seed)
+    out = torch.randn(x.shape, generator=g) * 1e4
+    flat = out.view(-1)
+    flat[::7] = float("nan")
+    flat[3::11] = float("inf")
+    return out
+
+
+def fill_padding_with_garbage(obs, seed=1):
+    obs = dict(obs)
+    for key, mask_key in (("body", "body_mask"), ("geom", "geom_mask"), ("dof", "dof_mask")):
+        m = obs[mask_key].unsqueeze(-1)
+        obs[key] = torch.where(m, obs[key], garbage_like(obs[key], seed))
+    g = torch.Generator().manual_seed(seed)
+    for key, mask_key in (("geom_body", "geom_mask"), ("dof_body", "dof_mask"), ("body_parent", "body_mask")):
+        junk = torch.randint(-1, 50, obs[key].shape, generator=g, dtype=obs[key].dtype)
+        obs[key] = torch.where(obs[mask_key], obs[key], junk)
+    return obs
+
+
+def insert_slots(x: torch.Tensor, positions: torch.Tensor, fill: torch.Tensor) -> torch.Tensor:
+    """Insert new slots along dim 1: the result has x's slots at ``positions`` (sorted, into a
+    longer axis) and ``fill`` everywhere else."""
+    out = fill.clone()
+    out[:, positions] = x
+    return out
+
+
+def pad_entities(obs, kind: str, extra: int, seed: int = 2):
+    """Add ``extra`` padding slots of ``kind`` ('body' at the end; 'geom'/'dof' interleaved
+    at random positions) filled with garbage. Returns new obs and the new slot of each old one."""
+    g = torch.Generator().manual_seed(seed)
+    feat, mask_key, idx_key = {"body": ("body", "body_mask", "body_parent"),
+                               "geom": ("geom", "geom_mask", "geom_body"),
+                               "dof": ("dof", "dof_mask", "dof_body")}[kind]
+    E, n = obs[mask_key].shape
+    n_new = n + extra
+    if kind == "body":  # real bodies keep their indices (other entities refer to them)
+        positions = torch.arange(n)
+    else:
+        positions = torch.sort(torch.randperm(n_new, generator=g)[:n]).values
+    new = dict(obs)
+    f = obs[feat]
+    new[feat] = insert_slots(f, positions, garbage_like(torch.empty(E, n_new, f.shape[-1]), seed))
+    new[mask_key] = insert_slots(obs[mask_key], positions, torch.zeros(E, n_new, dtype=torch.bool))
+    junk = torch.randint(-1, 50, (E, n_new), generator=g, dtype=obs[idx_key].dtype)
+    new[idx_key] = insert_slots(obs[idx_key], positions, junk)
+    return new, positions
+
+
+def test_shapes_and_padded_dofs_are_zero():
+    model = small_model()
+    obs = make_obs()
+    E, D = obs["dof_mask"].shape
+    actions, log_prob, value, mean, std = model.act(obs)
+    assert actions.shape == mean.shape == std.shape == (E, D)
+    assert log_prob.shape == value.shape == (E,)
+    pad = ~obs["dof_mask"]
+    assert pad.any()
+    assert torch.all(mean[pad] == 0) and torch.all(actions[pad] == 0)
+    assert torch.isfinite(log_prob).all() and torch.isfinite(value).all()
+
+
+def test_default_model_runs():
+    obs = make_obs(E=3, B=15, G=20, D=30)  # the hexapod grammar's largest design
+    torch.manual_seed(0)
+    mean, value = ActorCritic()(obs)
+    assert mean.shape == (3, 30) and value.shape == (3,)
+    assert torch.isfinite(mean).all() and torch.isfinite(value).all()
+
+
+@pytest.mark.parametrize("kind,extra", [("body", 3), ("geom", 5), ("dof", 4)])
+def test_padding_invariance(kind, extra):
+    model = small_model()
+    obs = make_obs()
+    actions = torch.randn(obs["dof_mask"].shape)
+    lp0, ent0, v0, mean0, _ = model.evaluate_with_dist(obs, actions)
+
+    padded, pos = pad_entities(fill_padding_with_garbage(obs), kind, extra)
+    act_p = actions
+    if kind == "dof":
+        act_p = insert_slots(actions, pos, garbage_like(torch.empty(padded["dof_mask"].shape), 5))
+    lp1, ent1, v1, mean1, _ = model.evaluate_with_dist(padded, act_p)
+    mean1 = mean1[:, pos] if kind == "dof" else mean1
+
+    m = obs["dof_mask"]
+    torch.testing.assert_close(v1, v0, atol=ATOL, rtol=0)
+    torch.testing.assert_close(torch.where(m, mean1, 0), mean0, atol=ATOL, rtol=0)
+    torch.testing.assert_close(lp1, lp0, atol=1e-4, rtol=0)
+    torch.testing.assert_close(ent1, ent0, atol=ATOL, rtol=0)
+    if kind == "dof":  # padded dofs: mean exactly 0
+        assert torch.all(model(padded)[0][~padded["dof_mask"]] == 0)
+
+    # Garbage (NaN/inf) in padded slots must not reach the gradients either.
+    model.zero_grad()
+    (lp1.sum() + v1.sum()).backward()
+    for name, p in model.named_parameters():
+        assert p.grad is None or torch.isfinite(p.grad).all(), name
+
+
+def test_log_prob_and_entropy_ignore_padded_dofs():
+    model = small_model(init_std=0.7)
+    obs = make_obs()
+    m = obs["dof_mask"]
+    actions = torch.randn(m.shape)
+    actions_junk = torch.where(m, actions, 1e6)
+    lp, ent, _ = model.evaluate(obs, actions_junk)
+    mean, _ = model(obs)
+    normal = torch.distributions.Normal(mean, torch.full_like(mean, 0.7))
+    ref_lp = torch.where(m, normal.log_prob(actions), 0).sum(-1)
+    ref_ent = m.sum(-1) * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(0.7))
+    torch.testing.assert_close(lp, ref_lp, atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(ent, ref_ent.float(), atol=1e-5, rtol=1e-5)
+    # act(): log_prob of its own sample, over real dofs only.
+    a, lp_a, _, mean_a, std_a = model.act(obs)
+    torch.testing.assert_close(lp_a, masked_gaussian_log_prob(a, mean_a, std_a, m))
+    torch.testing.assert_close(masked_gaussian_entropy(std_a, m), ent)
+
+
+def test_empty_env_is_finite_and_isolated():
+    model = small_model()
+    obs = make_obs(E=4)
+    empty = dict(obs)
+    for k in ("body_mask", "geom_mask", "dof_mask"):
+        empty[k] = obs[k].clone()
+        empty[k][0] = False  # env 0: no design at all (e.g. an unused env slot)
+    empty = fill_padding_with_garbage(empty)
+    actions = torch.randn(obs["dof_mask"].shape)
+    lp, ent, v = model.evaluate(empty, actions)
+    assert torch.isfinite(lp).all() and torch.isfinite(v).all() and torch.isfinite(ent).all()
+    assert lp[0] == 0 and ent[0] == 0
+    lp_ref, _, v_ref = model.evaluate(obs, actions)
+    torch.testing.assert_close(v[1:], v_ref[1:], atol=ATOL, rtol=0)
+    torch.testing.assert_close(lp[1:], lp_ref[1:], atol=1e-4, rtol=0)
+    (lp.sum() + v.sum()).backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+
+
+def test_eval_mode_and_no_grad_match_training_mode():
+    """nn.TransformerEncoderLayer has an inference fast path; ours must not change results."""
+    model = small_model()
+    obs = fill_padding_with_garbage(make_obs())
+    mean0, v0 = model(obs)
+    model.eval()
+    with torch.inference_mode():
+        mean1, v1 = model(obs)
+    torch.testing.assert_close(mean1, mean0, atol=ATOL, rtol=0)
+    torch.testing.assert_close(v1, v0, atol=ATOL, rtol=0)
+
+
+def test_per_dof_log_std():
+    spec = ObsSpec(max_dofs=10)
+    model = small_model(spec=spec, log_std_mode="per_dof", init_std=0.5)
+    obs = make_obs(D=8)
+    with torch.no_grad():
+        model.log_std[3] = 0.0
+    _, _, _, _, std = model.act(obs)
+    assert std.shape == (6, 8)
+    torch.testing.assert_close(std[:, 3], torch.ones(6))
+    torch.testing.assert_close(std[:, 0], torch.full((6,), 0.5))
+
+
+def test_autocast_bf16_cpu():
+    model = small_model()
+    obs = fill_padding_with_garbage(make_obs())
+    mean0, v0 = model(obs)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        actions, lp, v, mean, std = model.act(obs)
+        lp2, ent, v2 = model.evaluate(obs, actions)
+    for t in (actions, lp, v, mean, std, lp2, ent, v2):
+        assert t.dtype == torch.float32 and torch.isfinite(t).all()
+    assert torch.all(mean[~obs["dof_mask"]] == 0)
+    torch.testing.assert_close(v, v0, atol=0.1, rtol=0.1)
+    (lp2.sum() + v2.sum()).backward()
+
+
+def test_torch_compile_fullgraph():
+    """No graph breaks, forward and backward, dynamic batch size. The aot_eager backend checks
+    what dynamo/AOTAutograd need without inductor's CPU codegen (~45 s here); inductor was
+    checked by hand to match to 1e-7."""
+    model = small_model()
+    compiled = torch.compile(model, fullgraph=True, backend="aot_eager")
+    for E in (4, 7):
+        obs = fill_padding_with_garbage(make_obs(E=E, seed=E))
+        mean0, v0 = model(obs)
+        mean1, v1 = compiled(obs)
+        torch.testing.assert_close(mean1, mean0, atol=ATOL, rtol=0)
+        torch.testing.assert_close(v1, v0, atol=ATOL, rtol=0)
+        (mean1.sum() + v1.sum()).backward()
+    torch._dynamo.reset()
