@@ -8,7 +8,8 @@ Two surfaces are defined over the same samples, equal at the samples and along c
 - :func:`height_at`: bilinear, for sensing.
 - :func:`surface_height` / :func:`sphere_heightfield_contact`: a triangle mesh, each cell
   (i, j) split along the diagonal from sample (i, j) to (i+1, j+1) into triangles
-  [(i,j), (i+1,j), (i+1,j+1)] (where fx >= fy) and [(i,j), (i+1,j+1), (i,j+1)] (fx < fy).
+  [(i,j), (i+1,j), (i+1,j+1)] (where fu >= fv, the fractions of the cell along x and y)
+  and [(i,j), (i+1,j+1), (i,j+1)] (fu < fv).
 
 Outside the grid both extend the edge samples (indices are clamped), so the mesh continues
 as flat strips and every query is defined everywhere.
@@ -161,7 +162,8 @@ def sphere_heightfield_contact(
     Only the cells under the sphere's xy footprint are searched (at most CONTACT_MAX_CELLS per
     axis), so the answer is exact whenever the closest surface point is within ``radius``
     (all shallow contacts). A centre buried deeper than ``radius`` gets the nearest surface
-    point in that window instead, still pointing out of the terrain.
+    point in that window instead, still pointing out of the terrain. One contact per call: a
+    sphere in an inside corner (wall base) gets only the nearer of ground and face.
     """
     u = (center[0] - x0) / cell
     v = (center[1] - y0) / cell
