@@ -137,6 +137,13 @@ class Grammar:
             self.max_depth = None
         else:
             self.max_depth = max_depth if max_depth is not None else self._natural_depth()
+        # A depth below every derivation's would leave count 0 and sampling with no options.
+        if max_depth is not None and self._min_start_levels() > max_depth:
+            self._fail(
+                f"no design fits in max_depth {max_depth}: the shortest derivation needs {self._min_start_levels()} levels",
+                "[grammar]",
+                "max_depth",
+            )
 
     # ---- symbols --------------------------------------------------------------------------
     @property
@@ -170,10 +177,14 @@ class Grammar:
     def _fail(self, message, where=None, field=None):
         raise GrammarError(message, file=self.path, where=where, field=field)
 
+    def _declared_in(self, symbol: str) -> str:
+        """The [symbols] field that declares a nonterminal, for error messages."""
+        return "nodes" if symbol in self.node_symbols else "edges"
+
     def _validate_semantics(self):
         for s in self.nonterminals:
             if not self._rules_for[s]:
-                self._fail(f"nonterminal '{s}' has no rule", "[symbols]")
+                self._fail(f"nonterminal '{s}' has no rule", "[symbols]", self._declared_in(s))
         reachable = set()
         stack = [n.symbol for n in self.start.nodes] + [e.symbol for e in self.start.edges]
         while stack:
@@ -185,7 +196,7 @@ class Grammar:
                 stack += r.child_symbols()
         for s in self.nonterminals:
             if s not in reachable:
-                self._fail(f"nonterminal '{s}' cannot be reached from the start graph", "[symbols]")
+                self._fail(f"nonterminal '{s}' cannot be reached from the start graph", "[symbols]", self._declared_in(s))
         productive = set()
         changed = True
         while changed:
@@ -196,9 +207,15 @@ class Grammar:
                 ):
                     productive.add(s)
                     changed = True
-        for s in self.nonterminals:
-            if s not in productive:
-                self._fail(f"nonterminal '{s}' has no finite derivation: every rule for it recurses forever", "[symbols]")
+        # Name every unproductive symbol: the first one alone is often just a victim (START).
+        stuck = [s for s in self.nonterminals if s not in productive]
+        if stuck:
+            self._fail(
+                f"no finite derivation for {', '.join(repr(s) for s in stuck)}: every rule for them "
+                "leads to a symbol that never completes",
+                "[symbols]",
+                self._declared_in(stuck[0]),
+            )
         self._check_mounts()
 
     def _root_parts(self) -> dict[str, set[str]]:
@@ -320,6 +337,10 @@ class Grammar:
                         changed = True
         return best
 
+    def _min_start_levels(self) -> int:
+        symbols = [n.symbol for n in self.start.nodes] + [e.symbol for e in self.start.edges]
+        return max((self._min_levels[s] for s in symbols if not self.is_terminal(s)), default=0)
+
     def rule_fits(self, rule: Rule, budget: int | None) -> bool:
         """Whether ``rule`` can still be completed with ``budget`` levels left (None: unbounded)."""
         if budget is None:
@@ -402,6 +423,9 @@ class Grammar:
 
     def enumerate(self):
         """Every complete design, depth first (for small grammars and tests)."""
+        if self.max_depth is None:
+            raise GrammarError("a recursive grammar has infinitely many designs; set [grammar] max_depth", file=self.path)
+
         def walk(pd):
             if pd.is_complete():
                 yield pd.to_design()
@@ -430,6 +454,9 @@ def _parse_fragment(rd: _Reader, data: dict, where: str, kinds: Callable[[str], 
             rd.fail(f"entry {k} must be a table {{id, symbol}}", where, "nodes")
         rd.unknown_keys(n, ("id", "symbol"), f"{where} node {k}")
         node = FragmentNode(rd.string(n, "id", where), rd.string(n, "symbol", where))
+        # Element paths join ids with '/' (and edges as 'parent>child'): such ids could collide.
+        if any(c in node.id for c in "/>"):
+            rd.fail(f"node id '{node.id}' must not contain '/' or '>'", where, "id")
         kind = kinds(node.symbol)
         if kind is None:
             rd.fail(f"unknown symbol '{node.symbol}' (not a declared nonterminal or a library part)", where, "nodes")
