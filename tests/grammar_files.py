@@ -56,7 +56,7 @@ mounts = { end = { pos = [0, 0, -0.15] } }
 """
 
 # Mirror edges, a terminal edge, edge rules and a two-level choice (LEG -> SEG..., SEG -> part).
-# TORSO = 2, J = 3, SEG = 2, LEG = 2 + 2*3*2 = 8; single = 2*3*8 = 48, double = 2*2*3*8 = 96.
+# TORSO = 2, J = 3, SEG = 2, LEG = 2 + 2*3*2 = 14; single = 2*3*14 = 84, double = 2*2*3*14 = 168.
 SMALL_GRAMMAR = """
 [grammar]
 name = "small"
@@ -131,10 +131,10 @@ name = "j_ball"
 lhs = "J"
 joint = "ball"
 """
-SMALL_COUNT = 144
+SMALL_COUNT = 252
 
-# START -> a bare torso (1 design) | a torso with one LEG (3 * 8 = 24 designs): choosing rules
-# uniformly gives the bare torso probability 1/2, choosing designs uniformly gives it 1/25.
+# START -> a bare torso (1 design) | a torso with one LEG (3 * 14 = 42 designs): choosing rules
+# uniformly gives the bare torso probability 1/2, choosing designs uniformly gives it 1/43.
 LOPSIDED_GRAMMAR = """
 [grammar]
 name = "lopsided"
@@ -194,7 +194,7 @@ name = "j_ball"
 lhs = "J"
 joint = "ball"
 """
-LOPSIDED_COUNT = 25
+LOPSIDED_COUNT = 43
 
 
 def recursive_grammar(max_depth: int | None = None) -> str:
