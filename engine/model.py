@@ -1,0 +1,292 @@
+"""The packed model: every env's design in arrays padded to the grammar's largest design.
+
+Designs become *links*: link 0 is the floating root body, and every hinge is one link (a body
+whose joint has k hinges is k links in series at its mount, the first k-1 massless; the body's
+mass sits on its last link). Capsules become contact spheres along their axes.
+
+Kernel arrays are slot-major, ``[slot, env]``, so a warp of threads (consecutive envs) reads
+consecutive addresses; the learner's structure arrays are env-major, ``[env, slot]``.
+:meth:`PackedModel.set_designs` writes the rows of the given envs in place: the new designs'
+rows are copied to the device once and scattered there, so no other env's data moves and
+nothing is rebuilt or recompiled.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ..grammar import Design, Grammar, Morphology, Sizes
+from ..kernels.scatter import scatter_env_columns, scatter_env_rows, scatter_env_values
+
+#: Contact spheres along a capsule are at most this many radii apart.
+DEFAULT_SPHERE_SPACING = 2.0
+
+
+def capsule_sphere_count(length: float, radius: float, spacing: float = DEFAULT_SPHERE_SPACING) -> int:
+    """Spheres that cover a capsule of cylinder ``length`` [m]: both ends plus evenly spaced ones."""
+    return max(2, math.ceil(length / (spacing * radius) - 1e-9) + 1)
+
+
+@dataclass(frozen=True)
+class PaddedSizes:
+    """Slot counts every env is padded to."""
+
+    links: int
+    bodies: int
+    dofs: int
+    geoms: int
+    spheres: int
+
+    @classmethod
+    def for_grammar(cls, grammar: Grammar, sphere_spacing: float = DEFAULT_SPHERE_SPACING) -> "PaddedSizes":
+        s: Sizes = grammar.max_sizes
+        spheres = grammar.extreme_total(
+            lambda p: sum(capsule_sphere_count(g.length, g.radius, sphere_spacing) for g in p.geoms), lambda j: 0
+        )
+        return cls(links=s.dofs + 1, bodies=s.bodies, dofs=s.dofs, geoms=s.geoms, spheres=spheres)
+
+    @classmethod
+    def for_designs(cls, designs, sphere_spacing: float = DEFAULT_SPHERE_SPACING) -> "PaddedSizes":
+        packed = [pack_design(d.morphology if isinstance(d, Design) else d, None, sphere_spacing) for d in designs]
+        return cls(
+            links=max(p.num_links for p in packed), bodies=max(p.num_bodies for p in packed),
+            dofs=max(p.num_links - 1 for p in packed), geoms=max(p.num_geoms for p in packed),
+            spheres=max(p.num_spheres for p in packed),
+        )
+
+
+# Field name -> (slot kind, warp dtype, numpy per-slot shape, padding value)
+LINK_FIELDS = {
+    "link_parent": (wp.int32, (), -1),
+    "link_joint_pos": (wp.vec3, (3,), 0.0),
+    "link_joint_rot": (wp.quat, (4,), 0.0),
+    "link_axis": (wp.vec3, (3,), 0.0),
+    "link_mass": (wp.float32, (), 0.0),
+    "link_com": (wp.vec3, (3,), 0.0),
+    "link_inertia": (wp.mat33, (3, 3), 0.0),
+    "link_body": (wp.int32, (), -1),
+    "dof_lower": (wp.float32, (), 0.0),
+    "dof_upper": (wp.float32, (), 0.0),
+    "dof_gear": (wp.float32, (), 0.0),
+    "dof_damping": (wp.float32, (), 0.0),
+    "dof_armature": (wp.float32, (), 0.0),
+    "dof_stiffness": (wp.float32, (), 0.0),
+    "dof_velocity_limit": (wp.float32, (), 0.0),
+}
+BODY_FIELDS = {"body_link": (wp.int32, (), -1)}
+GEOM_FIELDS = {
+    "geom_link": (wp.int32, (), -1),
+    "geom_from": (wp.vec3, (3,), 0.0),
+    "geom_to": (wp.vec3, (3,), 0.0),
+    "geom_radius": (wp.float32, (), 0.0),
+    "geom_density": (wp.float32, (), 0.0),
+    "geom_friction": (wp.float32, (), 0.0),
+}
+SPHERE_FIELDS = {
+    "sphere_link": (wp.int32, (), -1),
+    "sphere_pos": (wp.vec3, (3,), 0.0),
+    "sphere_radius": (wp.float32, (), 0.0),
+    "sphere_friction": (wp.float32, (), 0.0),
+}
+ENV_FIELDS = {
+    "env_num_links": wp.int32,
+    "env_num_bodies": wp.int32,
+    "env_num_dofs": wp.int32,
+    "env_num_geoms": wp.int32,
+    "env_num_spheres": wp.int32,
+    "env_rest_height": wp.float32,
+    "env_total_mass": wp.float32,
+}
+# The learner's view of each design's structure, env-major: (dtype, slot kind, padding).
+STRUCTURE_FIELDS = {
+    "body_parent": (wp.int32, "bodies", -1),
+    "geom_body": (wp.int32, "geoms", -1),
+    "dof_body": (wp.int32, "dofs", -1),
+    "body_mask": (wp.bool, "bodies", False),
+    "geom_mask": (wp.bool, "geoms", False),
+    "dof_mask": (wp.bool, "dofs", False),
+}
+SLOT_KIND = {**{k: "links" for k in LINK_FIELDS}, **{k: "bodies" for k in BODY_FIELDS},
+             **{k: "geoms" for k in GEOM_FIELDS}, **{k: "spheres" for k in SPHERE_FIELDS}}
+SLOT_FIELDS = {**LINK_FIELDS, **BODY_FIELDS, **GEOM_FIELDS, **SPHERE_FIELDS}
+
+
+@dataclass
+class PackedDesign:
+    """One design as unpadded per-slot numpy arrays (see the module docstring)."""
+
+    arrays: dict[str, np.ndarray]
+    num_links: int
+    num_bodies: int
+    num_geoms: int
+    num_spheres: int
+    rest_height: float
+    total_mass: float
+
+
+def pack_design(m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing: float = DEFAULT_SPHERE_SPACING) -> PackedDesign:
+    """Turn a morphology into link, body, geom and sphere rows (padded when ``sizes`` is given)."""
+    B = m.num_bodies
+    body_link = np.zeros(B, np.int32)
+    link_rows = {k: [] for k in LINK_FIELDS}
+
+    def add_link(parent, pos, quat, axis, body, mass, com, inertia, dof):
+        link_rows["link_parent"].append(parent)
+        link_rows["link_joint_pos"].append(pos)
+        link_rows["link_joint_rot"].append(quat)
+        link_rows["link_axis"].append(axis)
+        link_rows["link_body"].append(body)
+        link_rows["link_mass"].append(mass)
+        link_rows["link_com"].append(com)
+        link_rows["link_inertia"].append(inertia)
+        for name in ("lower", "upper", "gear", "damping", "armature", "stiffness", "velocity_limit"):
+            link_rows[f"dof_{name}"].append(0.0 if dof is None else getattr(m, f"dof_{name}")[dof])
+        return len(link_rows["link_parent"]) - 1
+
+    identity = np.array([0.0, 0.0, 0.0, 1.0])
+    body_link[0] = add_link(-1, np.zeros(3), identity, np.zeros(3), 0, m.body_mass[0], m.body_com[0], m.body_inertia[0], None)
+    for b in range(1, B):
+        dofs = m.body_dofs(b)
+        parent = body_link[m.body_parent[b]]
+        for k, d in enumerate(dofs):
+            last = k == len(dofs) - 1
+            parent = add_link(
+                parent,
+                m.body_joint_pos[b] if k == 0 else np.zeros(3),
+                m.body_joint_quat[b] if k == 0 else identity,
+                m.dof_axis[d],
+                b,
+                m.body_mass[b] if last else 0.0,
+                m.body_com[b] if last else np.zeros(3),
+                m.body_inertia[b] if last else np.zeros((3, 3)),
+                d,
+            )
+        body_link[b] = parent
+
+    geom_link = body_link[m.geom_body]
+    sphere_rows = {k: [] for k in SPHERE_FIELDS}
+    for g in range(m.num_geoms):
+        a, b_, r = m.geom_from[g], m.geom_to[g], m.geom_radius[g]
+        count = capsule_sphere_count(float(np.linalg.norm(b_ - a)), r, sphere_spacing)
+        for t in np.linspace(0.0, 1.0, count):
+            sphere_rows["sphere_link"].append(geom_link[g])
+            sphere_rows["sphere_pos"].append(a + t * (b_ - a))
+            sphere_rows["sphere_radius"].append(r)
+            sphere_rows["sphere_friction"].append(m.geom_friction[g])
+
+    arrays = {k: np.asarray(v) for k, v in link_rows.items()}
+    arrays["body_link"] = body_link
+    arrays.update(geom_link=geom_link, geom_from=m.geom_from, geom_to=m.geom_to, geom_radius=m.geom_radius,
+                  geom_density=m.geom_density, geom_friction=m.geom_friction)
+    arrays.update({k: np.asarray(v) for k, v in sphere_rows.items()})
+    arrays.update(body_parent=m.body_parent, geom_body=m.geom_body, dof_body=m.dof_body,
+                  body_mask=np.ones(B, bool), geom_mask=np.ones(m.num_geoms, bool), dof_mask=np.ones(m.num_dofs, bool))
+    packed = PackedDesign(arrays, len(link_rows["link_parent"]), B, m.num_geoms, len(sphere_rows["sphere_link"]),
+                          m.rest_root_height, m.total_mass)
+    if sizes is not None:
+        packed.arrays = _pad(packed, sizes)
+    return packed
+
+
+def _pad(p: PackedDesign, sizes: PaddedSizes) -> dict[str, np.ndarray]:
+    count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres, "dofs": sizes.dofs}
+    out = {}
+    for name, arr in p.arrays.items():
+        if name in SLOT_FIELDS:
+            dtype, shape, fill = SLOT_FIELDS[name]
+            n = count[SLOT_KIND[name]]
+        else:
+            dtype, kind, fill = STRUCTURE_FIELDS[name]
+            shape, n = (), count[kind]
+        if len(arr) > n:
+            raise ValueError(f"design does not fit the padded model: {len(arr)} > {n} {name} slots")
+        np_dtype = np.int32 if dtype == wp.int32 else bool if dtype == wp.bool else np.float32
+        padded = np.full((n,) + shape, fill, np_dtype)
+        padded[: len(arr)] = np.asarray(arr).reshape((len(arr),) + shape)
+        out[name] = padded
+    return out
+
+
+class PackedModel:
+    """Per-env design arrays on one device, padded to ``sizes``.
+
+    ``cache_size`` packed designs are kept on the host by design id, so a design seen before
+    costs only its copy to the device when it is set again.
+    """
+
+    def __init__(self, sizes: PaddedSizes, num_envs: int, device=None, *, sphere_spacing: float = DEFAULT_SPHERE_SPACING,
+                 cache_size: int = 65536):
+        self.sizes = sizes
+        self.num_envs = num_envs
+        self.device = wp.get_device(device)
+        self.sphere_spacing = sphere_spacing
+        self._cache: OrderedDict[str, PackedDesign] = OrderedDict()
+        self._cache_size = cache_size
+        count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres, "dofs": sizes.dofs}
+        self.arrays: dict[str, wp.array] = {}
+        for name, (dtype, _, _) in SLOT_FIELDS.items():
+            self.arrays[name] = wp.zeros((count[SLOT_KIND[name]], num_envs), dtype=dtype, device=self.device)
+        for name, dtype in ENV_FIELDS.items():
+            self.arrays[name] = wp.zeros(num_envs, dtype=dtype, device=self.device)
+        for name, (dtype, kind, _) in STRUCTURE_FIELDS.items():
+            self.arrays[name] = wp.zeros((num_envs, count[kind]), dtype=dtype, device=self.device)
+        self.designs: list[Design | None] = [None] * num_envs
+
+    def __getattr__(self, name):
+        arrays = self.__dict__.get("arrays")
+        if arrays is not None and name in arrays:
+            return arrays[name]
+        raise AttributeError(name)
+
+    def pack(self, design: Design) -> PackedDesign:
+        packed = self._cache.get(design.id)
+        if packed is None:
+            packed = pack_design(design.morphology, self.sizes, self.sphere_spacing)
+            self._cache[design.id] = packed
+            if len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(design.id)
+        return packed
+
+    def set_designs(self, env_ids, designs) -> None:
+        """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device."""
+        env_ids = np.asarray(env_ids, dtype=np.int32).reshape(-1)
+        designs = list(designs)
+        if len(designs) != len(env_ids):
+            raise ValueError(f"{len(env_ids)} env ids but {len(designs)} designs")
+        if len(env_ids) == 0:
+            return
+        if env_ids.min() < 0 or env_ids.max() >= self.num_envs:
+            raise IndexError(f"env ids must be in 0..{self.num_envs - 1}")
+        if len(np.unique(env_ids)) != len(env_ids):
+            raise ValueError("env ids must be unique")
+        packed = [self.pack(d) for d in designs]
+        ids = wp.array(env_ids, dtype=wp.int32, device=self.device)
+        n = len(env_ids)
+        for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
+            host = np.stack([p.arrays[name] for p in packed])
+            dst = self.arrays[name]
+            src = wp.array(host.reshape(n, host.shape[1], -1).squeeze(-1) if host.ndim == 2 else host, dtype=dst.dtype, device=self.device)
+            kernel = scatter_env_rows if name in STRUCTURE_FIELDS else scatter_env_columns
+            wp.launch(kernel, dim=(n, host.shape[1]), inputs=[src, ids, dst], device=self.device)
+        per_env = {
+            "env_num_links": [p.num_links for p in packed],
+            "env_num_bodies": [p.num_bodies for p in packed],
+            "env_num_dofs": [p.num_links - 1 for p in packed],
+            "env_num_geoms": [p.num_geoms for p in packed],
+            "env_num_spheres": [p.num_spheres for p in packed],
+            "env_rest_height": [p.rest_height for p in packed],
+            "env_total_mass": [p.total_mass for p in packed],
+        }
+        for name, values in per_env.items():
+            dst = self.arrays[name]
+            src = wp.array(np.asarray(values), dtype=dst.dtype, device=self.device)
+            wp.launch(scatter_env_values, dim=n, inputs=[src, ids, dst], device=self.device)
+        for i, d in zip(env_ids, designs):
+            self.designs[int(i)] = d

@@ -1,0 +1,155 @@
+"""Batched simulation of different robots side by side on shared terrain.
+
+A :class:`Simulator` owns the packed model, the reduced-coordinate state of every env and the
+terrain bank, and advances all envs by one control step: ``substeps`` times contacts then
+articulated dynamics. It knows nothing of rewards or learning (see :mod:`.env`).
+
+State (SI units), per env ``e``:
+
+- ``root_pos[e]`` [m], ``root_rot[e]`` (quaternion x, y, z, w: root axes to world), and
+  ``root_vel[e]``: the root's twist in root coordinates, (omega [rad/s], v [m/s]) with v the
+  velocity of the root origin;
+- ``joint_q[l, e]`` [rad] and ``joint_qd[l, e]`` [rad/s] for hinge link l >= 1 (dof l - 1);
+- ``link_pos/link_rot/link_vel[l, e]``: world poses and world twists from forward kinematics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ..kernels.contact import terrain_contacts
+from ..kernels.dynamics import forward_kinematics, step_articulations
+from .model import DEFAULT_SPHERE_SPACING, PackedModel, PaddedSizes
+from .terrain import TerrainBank
+
+
+@dataclass
+class SimConfig:
+    """Physics settings. Defaults come from the stability study in docs/STABILITY.md."""
+
+    control_dt: float = 1.0 / 60.0  # s
+    substeps: int = 4
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2
+    contact_stiffness: float = 2.0e4  # N/m per contact sphere
+    contact_damping: float = 150.0  # N s/m per contact sphere
+    slip_velocity: float = 0.05  # m/s: friction is viscous below it
+    terrain_friction: float = 1.0  # multiplies each part's friction coefficient
+    limit_stiffness: float = 500.0  # N m/rad past a joint limit
+    limit_damping: float = 5.0  # N m s/rad past a joint limit
+    implicit_joints: bool = True  # joint damping, stiffness and limits linearly implicit
+    conserve_momentum: bool = True  # project each substep onto momentum + external impulse
+    sphere_spacing: float = DEFAULT_SPHERE_SPACING  # contact spheres per capsule, in radii
+
+    @property
+    def dt(self) -> float:
+        return self.control_dt / self.substeps
+
+    def validate(self):
+        problems = []
+        if not self.control_dt > 0:
+            problems.append(f"control_dt must be positive, got {self.control_dt}")
+        if int(self.substeps) != self.substeps or self.substeps < 1:
+            problems.append(f"substeps must be a positive integer, got {self.substeps}")
+        for name in ("contact_stiffness", "contact_damping", "slip_velocity", "limit_stiffness", "limit_damping",
+                     "terrain_friction", "sphere_spacing"):
+            v = getattr(self, name)
+            if not (v >= 0) or (name in ("slip_velocity", "sphere_spacing") and v == 0):
+                problems.append(f"{name} must be {'positive' if name in ('slip_velocity', 'sphere_spacing') else 'non-negative'}, got {v}")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+
+class Simulator:
+    """Envs of padded designs on a bank of terrains; ``step`` advances them by ``control_dt``."""
+
+    def __init__(self, sizes: PaddedSizes, num_envs: int, terrain: TerrainBank, *, config: SimConfig | None = None, device=None):
+        self.config = config or SimConfig()
+        self.config.validate()
+        self.device = wp.get_device(device)
+        self.num_envs = num_envs
+        self.sizes = sizes
+        self.model = PackedModel(sizes, num_envs, self.device, sphere_spacing=self.config.sphere_spacing)
+        self.terrain = terrain
+        dev = self.device
+        L, S, E = sizes.links, sizes.spheres, num_envs
+        zeros = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
+        self.terrain_heights = wp.array(terrain.heights, dtype=float, device=dev)
+        self.terrain_origin = wp.vec2(*terrain.origin)
+        self.env_terrain = zeros(E, wp.int32)
+        self.env_fixed_base = zeros(E, wp.int32)
+        # state
+        self.root_pos = zeros(E, wp.vec3)
+        self.root_rot = wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (E, 1)), dtype=wp.quat, device=dev)
+        self.root_vel = zeros(E, wp.spatial_vector)
+        self.joint_q = zeros((L, E), float)
+        self.joint_qd = zeros((L, E), float)
+        self.env_status = zeros(E, wp.int32)
+        self.actions = zeros((E, max(sizes.dofs, 1)), float)
+        self.link_pos = zeros((L, E), wp.vec3)
+        self.link_rot = zeros((L, E), wp.quat)
+        self.link_vel = zeros((L, E), wp.spatial_vector)
+        self.contact_force = zeros((S, E), wp.vec3)
+        self.contact_point = zeros((S, E), wp.vec3)
+        self.contact_depth = zeros((S, E), float)
+        self._scratch = dict(
+            R=zeros((L, E), wp.mat33), Rw=zeros((L, E), wp.mat33), xw=zeros((L, E), wp.vec3),
+            v=zeros((L, E), wp.spatial_vector), c=zeros((L, E), wp.spatial_vector), IA=zeros((L, E), wp.spatial_matrix),
+            pA=zeros((L, E), wp.spatial_vector), U=zeros((L, E), wp.spatial_vector), D=zeros((L, E), float),
+            u=zeros((L, E), float), a=zeros((L, E), wp.spatial_vector),
+        )
+
+    # ---- designs and state ----------------------------------------------------------------
+    def set_designs(self, env_ids, designs):
+        """Swap the designs of ``env_ids`` in place (their state must be reset afterwards)."""
+        self.model.set_designs(env_ids, designs)
+
+    def forward_kinematics(self):
+        """Recompute world link poses and twists from the reduced state."""
+        m = self.model
+        wp.launch(
+            forward_kinematics, dim=self.num_envs,
+            inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.env_num_links,
+                    self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd,
+                    self._scratch["v"], self._scratch["Rw"]],
+            outputs=[self.link_pos, self.link_rot, self.link_vel],
+            device=self.device,
+        )
+
+    # ---- stepping -------------------------------------------------------------------------
+    def contacts(self):
+        m, c = self.model, self.config
+        wp.launch(
+            terrain_contacts, dim=(self.sizes.spheres, self.num_envs),
+            inputs=[m.sphere_link, m.sphere_pos, m.sphere_radius, m.sphere_friction, m.env_num_spheres,
+                    self.terrain_heights, float(self.terrain.cell), self.terrain_origin, self.env_terrain,
+                    c.contact_stiffness, c.contact_damping, c.slip_velocity, c.terrain_friction,
+                    self.link_pos, self.link_rot, self.link_vel],
+            outputs=[self.contact_force, self.contact_point, self.contact_depth],
+            device=self.device,
+        )
+
+    def dynamics(self, dt: float):
+        m, c, s = self.model, self.config, self._scratch
+        wp.launch(
+            step_articulations, dim=self.num_envs,
+            inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.link_mass, m.link_com, m.link_inertia,
+                    m.dof_lower, m.dof_upper, m.dof_gear, m.dof_damping, m.dof_armature, m.dof_stiffness,
+                    m.dof_velocity_limit, m.env_num_links, m.sphere_link, m.env_num_spheres,
+                    wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
+                    int(c.conserve_momentum), self.env_fixed_base,
+                    self.actions, self.contact_force, self.contact_point,
+                    self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd, self.env_status,
+                    s["R"], s["Rw"], s["xw"], s["v"], s["c"], s["IA"], s["pA"], s["U"], s["D"], s["u"], s["a"]],
+            outputs=[self.link_pos, self.link_rot, self.link_vel],
+            device=self.device,
+        )
+
+    def step(self):
+        """Advance every env by one control step, holding ``self.actions`` for all substeps."""
+        dt = self.config.dt
+        for _ in range(self.config.substeps):
+            self.contacts()
+            self.dynamics(dt)

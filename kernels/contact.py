@@ -1,0 +1,90 @@
+"""Contacts between robot capsules and the terrain: penalty normal force and regularised Coulomb friction.
+
+Each capsule is covered by contact spheres (see the packed model). Every sphere that touches
+terrain k's triangle-mesh heightfield gets
+
+- a normal force ``max(0, k_n * depth - c_n * v_n)`` [N] along the terrain normal, where
+  ``v_n`` is the separating speed of the sphere's lowest point: no adhesion;
+- a friction force opposing the sliding velocity ``v_t``, ``-mu * f_n * v_t / max(|v_t|, v_slip)``:
+  Coulomb's law above ``v_slip`` [m/s], viscous below it. A resting body therefore creeps at
+  under ``v_slip`` on a slope steeper than zero but within the friction cone.
+
+Robots never touch each other (self-collision is off, as in the reference implementation, and
+envs share the terrain), so contacts are independent per sphere: one thread each. Forces go
+out per sphere and the dynamics kernel sums them per link, so no atomics are needed.
+"""
+
+import warp as wp
+
+from .heightfield import _cell_window, _sample, sphere_heightfield_contact
+
+
+@wp.func
+def terrain_top(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, radius: float):
+    """Highest sample under a sphere's footprint: the mesh there is never higher."""
+    i_lo, i_hi = _cell_window((center[0] - x0) / cell, radius / cell)
+    j_lo, j_hi = _cell_window((center[1] - y0) / cell, radius / cell)
+    top = float(-1.0e30)
+    for i in range(i_lo, i_hi + 2):
+        for j in range(j_lo, j_hi + 2):
+            top = wp.max(top, _sample(heights, k, i, j))
+    return top
+
+
+@wp.kernel
+def terrain_contacts(
+    # model
+    sphere_link: wp.array2d(dtype=wp.int32),
+    sphere_pos: wp.array2d(dtype=wp.vec3),
+    sphere_radius: wp.array2d(dtype=float),
+    sphere_friction: wp.array2d(dtype=float),
+    env_num_spheres: wp.array(dtype=wp.int32),
+    terrain_heights: wp.array3d(dtype=float),
+    terrain_cell: float,
+    terrain_origin: wp.vec2,
+    env_terrain: wp.array(dtype=wp.int32),
+    # options
+    stiffness: float,
+    damping: float,
+    slip_velocity: float,
+    terrain_friction: float,
+    # state
+    link_pos_in: wp.array2d(dtype=wp.vec3),
+    link_rot_in: wp.array2d(dtype=wp.quat),
+    link_vel_in: wp.array2d(dtype=wp.spatial_vector),
+    # outputs
+    contact_force_out: wp.array2d(dtype=wp.vec3),
+    contact_point_out: wp.array2d(dtype=wp.vec3),
+    contact_depth_out: wp.array2d(dtype=float),
+):
+    """Launch over (spheres, envs): world force [N] and its world application point [m] per sphere."""
+    s, e = wp.tid()
+    if s >= env_num_spheres[e]:
+        return
+    l = int(sphere_link[s, e])
+    x = link_pos_in[l, e]
+    rot = link_rot_in[l, e]
+    center = x + wp.quat_rotate(rot, sphere_pos[s, e])
+    r = sphere_radius[s, e]
+    k = env_terrain[e]
+    x0 = terrain_origin[0]
+    y0 = terrain_origin[1]
+    force = wp.vec3()
+    point = center
+    depth = float(0.0)
+    # Most spheres are well clear of the ground: skip the triangle search for them.
+    if center[2] - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, center, r):
+        depth, normal, surface = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, center, r)
+        if depth > 0.0:
+            point = surface
+            twist = link_vel_in[l, e]
+            lowest = center - normal * r
+            v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
+            vn = wp.dot(v, normal)
+            fn = wp.max(stiffness * depth - damping * vn, 0.0)
+            vt = v - normal * vn
+            mu = sphere_friction[s, e] * terrain_friction
+            force = normal * fn - vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
+    contact_force_out[s, e] = force
+    contact_point_out[s, e] = point
+    contact_depth_out[s, e] = wp.max(depth, 0.0)

@@ -1,0 +1,370 @@
+"""Forward dynamics of floating-base trees: Featherstone's articulated-body algorithm, one thread per env.
+
+Why the articulated-body algorithm (ABA) and not mass matrix + Cholesky: a reference design has
+up to 31 links (a floating root and 30 hinges). ABA costs O(n): three passes over the links with
+6x6 work each, about 31 * ~1.5k flops per env, and it keeps only per-link 6-vectors and one 6x6
+per link. The mass-matrix route (CRBA + dense Cholesky) is O(n^2) to build and O(n^3) to factor
+a 36x36 matrix (~8k flops for the factor alone, plus 36x36 = 1296 floats of scratch per env),
+and it needs the padded matrix even for small designs. On the GPU each env is one thread, so
+ABA's smaller scratch (which lives in L1/L2) and lower flop count win; padded links past a
+design's own count cost nothing because each thread loops only over its own links.
+
+Every link carries one hinge (a sphere joint is three links, the first two massless); link 0 is
+the floating root. Arrays are link-major, indexed [link, env], so that the threads of a warp
+(consecutive envs) read consecutive addresses.
+
+Joint damping, passive stiffness and limit springs are integrated linearly-implicitly by adding
+``dt * kd + dt^2 * ke`` to the joint's articulated inertia D (MuJoCo's implicit damping, in ABA
+form): it is stable for any gain and, being internal, keeps momentum. ``implicit_joints = 0``
+switches that off for comparisons with explicit integrators.
+
+Integration is semi-implicit Euler: velocities first, then positions with the new velocities.
+The root's twist is in root-body coordinates, whose time derivative equals the spatial
+acceleration in those coordinates, so it integrates directly.
+"""
+
+import warp as wp
+
+from .spatial import (
+    force_cross,
+    force_to_parent,
+    inertia_to_parent,
+    motion_cross,
+    motion_to_child,
+    quat_integrate_body,
+    rigid_body_inertia,
+    solve_spatial,
+)
+
+#: env_status bits
+STATUS_EXPLODED = 1
+
+#: An env whose speeds pass these is reported as exploded and reset.
+MAX_ROOT_SPEED = 50.0  # m/s
+MAX_JOINT_SPEED = 500.0  # rad/s
+
+
+@wp.func
+def link_placement(joint_pos: wp.vec3, joint_rot: wp.quat, axis: wp.vec3, q: float):
+    """Rotation of a link in its parent and the link origin in the parent [m]."""
+    R = wp.quat_to_matrix(joint_rot * wp.quat_from_axis_angle(axis, q))
+    return R, joint_pos
+
+
+@wp.func
+def joint_torque(
+    action: float, q: float, qd: float, lower: float, upper: float, gear: float, damping: float,
+    stiffness: float, velocity_limit: float, limit_ke: float, limit_kd: float,
+):
+    """Generalised joint force [N m] and its implicit gains (kd, ke) for one hinge.
+
+    Drive: clamp(action, -1, 1) * gear, so the torque never exceeds the effort limit; at or past
+    its velocity limit a drive gives no torque in the direction of motion. Passive: damping and a
+    spring to q = 0. Limits: a spring-damper past either limit.
+    """
+    a = wp.clamp(action, -1.0, 1.0)
+    drive = a * gear
+    if wp.abs(qd) >= velocity_limit and drive * qd > 0.0:
+        drive = 0.0
+    tau = drive - damping * qd - stiffness * q
+    kd = damping
+    ke = stiffness
+    if q > upper:
+        tau += -limit_ke * (q - upper) - limit_kd * qd
+        kd += limit_kd
+        ke += limit_ke
+    elif q < lower:
+        tau += -limit_ke * (q - lower) - limit_kd * qd
+        kd += limit_kd
+        ke += limit_ke
+    return tau, kd, ke
+
+
+@wp.func
+def write_link_world(
+    l: int, e: int, R_w: wp.mat33, x_w: wp.vec3, v_local: wp.spatial_vector,
+    link_pos_out: wp.array2d(dtype=wp.vec3), link_rot_out: wp.array2d(dtype=wp.quat),
+    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+):
+    link_pos_out[l, e] = x_w
+    link_rot_out[l, e] = wp.quat_from_matrix(R_w)
+    # World-frame twist: (omega, velocity of the link origin), both in world axes.
+    link_vel_out[l, e] = wp.spatial_vector(R_w * wp.spatial_top(v_local), R_w * wp.spatial_bottom(v_local))
+
+
+@wp.func
+def propagate_kinematics(
+    e: int,
+    n: int,
+    link_parent: wp.array2d(dtype=wp.int32),
+    link_joint_pos: wp.array2d(dtype=wp.vec3),
+    link_joint_rot: wp.array2d(dtype=wp.quat),
+    link_axis: wp.array2d(dtype=wp.vec3),
+    root_pos: wp.vec3,
+    root_rot: wp.quat,
+    root_vel: wp.spatial_vector,
+    joint_q: wp.array2d(dtype=float),
+    joint_qd: wp.array2d(dtype=float),
+    scratch_v: wp.array2d(dtype=wp.spatial_vector),
+    scratch_Rw: wp.array2d(dtype=wp.mat33),
+    link_pos_out: wp.array2d(dtype=wp.vec3),
+    link_rot_out: wp.array2d(dtype=wp.quat),
+    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+):
+    """World poses [m] and world twists of env e's links, root to leaves."""
+    R0 = wp.quat_to_matrix(root_rot)
+    scratch_v[0, e] = root_vel
+    scratch_Rw[0, e] = R0
+    write_link_world(0, e, R0, root_pos, root_vel, link_pos_out, link_rot_out, link_vel_out)
+    for l in range(1, n):
+        p = int(link_parent[l, e])
+        R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q[l, e])
+        v = motion_to_child(R, r, scratch_v[p, e]) + wp.spatial_vector(link_axis[l, e] * joint_qd[l, e], wp.vec3())
+        Rw_p = scratch_Rw[p, e]
+        Rw = Rw_p * R
+        scratch_v[l, e] = v
+        scratch_Rw[l, e] = Rw
+        write_link_world(l, e, Rw, link_pos_out[p, e] + Rw_p * r, v, link_pos_out, link_rot_out, link_vel_out)
+
+
+@wp.kernel
+def forward_kinematics(
+    # model
+    link_parent: wp.array2d(dtype=wp.int32),
+    link_joint_pos: wp.array2d(dtype=wp.vec3),
+    link_joint_rot: wp.array2d(dtype=wp.quat),
+    link_axis: wp.array2d(dtype=wp.vec3),
+    env_num_links: wp.array(dtype=wp.int32),
+    # state
+    root_pos_in: wp.array(dtype=wp.vec3),
+    root_rot_in: wp.array(dtype=wp.quat),
+    root_vel_in: wp.array(dtype=wp.spatial_vector),
+    joint_q_in: wp.array2d(dtype=float),
+    joint_qd_in: wp.array2d(dtype=float),
+    # scratch
+    scratch_v: wp.array2d(dtype=wp.spatial_vector),
+    scratch_Rw: wp.array2d(dtype=wp.mat33),
+    # outputs
+    link_pos_out: wp.array2d(dtype=wp.vec3),
+    link_rot_out: wp.array2d(dtype=wp.quat),
+    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+):
+    """World poses [m] and twists of every link from the reduced state."""
+    e = wp.tid()
+    propagate_kinematics(
+        e, env_num_links[e], link_parent, link_joint_pos, link_joint_rot, link_axis,
+        root_pos_in[e], wp.normalize(root_rot_in[e]), root_vel_in[e], joint_q_in, joint_qd_in,
+        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+    )
+
+
+@wp.func
+def link_momentum(m: float, com: wp.vec3, inertia: wp.mat33, Rw: wp.mat33, xw: wp.vec3, w_world: wp.vec3, v_origin_world: wp.vec3, point: wp.vec3):
+    """Spatial momentum (angular about ``point``, linear) [kg m^2/s, kg m/s] of one link, world axes."""
+    r = Rw * com
+    v_com = v_origin_world + wp.cross(w_world, r)
+    lin = m * v_com
+    ang = Rw * inertia * wp.transpose(Rw) * w_world + wp.cross(xw + r - point, lin)
+    return wp.spatial_vector(ang, lin)
+
+
+@wp.func
+def link_world_inertia(m: float, com: wp.vec3, inertia: wp.mat33, Rw: wp.mat33, xw: wp.vec3, point: wp.vec3):
+    """Spatial inertia of one link about ``point`` in world axes."""
+    return rigid_body_inertia(m, xw + Rw * com - point, Rw * inertia * wp.transpose(Rw))
+
+
+@wp.kernel
+def step_articulations(
+    # model
+    link_parent: wp.array2d(dtype=wp.int32),
+    link_joint_pos: wp.array2d(dtype=wp.vec3),
+    link_joint_rot: wp.array2d(dtype=wp.quat),
+    link_axis: wp.array2d(dtype=wp.vec3),
+    link_mass: wp.array2d(dtype=float),
+    link_com: wp.array2d(dtype=wp.vec3),
+    link_inertia: wp.array2d(dtype=wp.mat33),
+    dof_lower: wp.array2d(dtype=float),
+    dof_upper: wp.array2d(dtype=float),
+    dof_gear: wp.array2d(dtype=float),
+    dof_damping: wp.array2d(dtype=float),
+    dof_armature: wp.array2d(dtype=float),
+    dof_stiffness: wp.array2d(dtype=float),
+    dof_velocity_limit: wp.array2d(dtype=float),
+    env_num_links: wp.array(dtype=wp.int32),
+    sphere_link: wp.array2d(dtype=wp.int32),
+    env_num_spheres: wp.array(dtype=wp.int32),
+    # options
+    gravity: wp.vec3,
+    dt: float,
+    limit_ke: float,
+    limit_kd: float,
+    implicit_joints: int,
+    conserve_momentum: int,
+    env_fixed_base: wp.array(dtype=wp.int32),
+    # state inputs
+    actions_in: wp.array2d(dtype=float),
+    contact_force_in: wp.array2d(dtype=wp.vec3),
+    contact_point_in: wp.array2d(dtype=wp.vec3),
+    # state, advanced in place by dt [s]
+    root_pos: wp.array(dtype=wp.vec3),
+    root_rot: wp.array(dtype=wp.quat),
+    root_vel: wp.array(dtype=wp.spatial_vector),
+    joint_q: wp.array2d(dtype=float),
+    joint_qd: wp.array2d(dtype=float),
+    env_status: wp.array(dtype=wp.int32),
+    # scratch, [link, env]
+    scratch_R: wp.array2d(dtype=wp.mat33),
+    scratch_Rw: wp.array2d(dtype=wp.mat33),
+    scratch_xw: wp.array2d(dtype=wp.vec3),
+    scratch_v: wp.array2d(dtype=wp.spatial_vector),
+    scratch_c: wp.array2d(dtype=wp.spatial_vector),
+    scratch_IA: wp.array2d(dtype=wp.spatial_matrix),
+    scratch_pA: wp.array2d(dtype=wp.spatial_vector),
+    scratch_U: wp.array2d(dtype=wp.spatial_vector),
+    scratch_D: wp.array2d(dtype=float),
+    scratch_u: wp.array2d(dtype=float),
+    scratch_a: wp.array2d(dtype=wp.spatial_vector),
+    # outputs: world poses and twists of the links after the step
+    link_pos_out: wp.array2d(dtype=wp.vec3),
+    link_rot_out: wp.array2d(dtype=wp.quat),
+    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+):
+    """One substep of every env: contact and gravity forces in, ABA, semi-implicit Euler, FK out."""
+    e = wp.tid()
+    if env_status[e] != 0:
+        return
+    n = env_num_links[e]
+
+    # Pass 1, root to leaves: placements, velocities, velocity-product terms, bias forces.
+    # Also the momentum and the external impulse about the root's start point, for the projection.
+    x_ref = root_pos[e]
+    momentum_target = wp.spatial_vector()
+    R0 = wp.quat_to_matrix(root_rot[e])
+    for l in range(n):
+        R = R0
+        r = root_pos[e]
+        v = root_vel[e]
+        c = wp.spatial_vector()
+        Rw = R0
+        xw = r
+        if l > 0:
+            p = int(link_parent[l, e])
+            R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q[l, e])
+            vj = wp.spatial_vector(link_axis[l, e] * joint_qd[l, e], wp.vec3())
+            v = motion_to_child(R, r, scratch_v[p, e]) + vj
+            c = motion_cross(v, vj)
+            Rw = scratch_Rw[p, e] * R
+            xw = scratch_xw[p, e] + scratch_Rw[p, e] * r
+        scratch_R[l, e] = R
+        scratch_Rw[l, e] = Rw
+        scratch_xw[l, e] = xw
+        scratch_v[l, e] = v
+        scratch_c[l, e] = c
+        m = link_mass[l, e]
+        com = link_com[l, e]
+        I = rigid_body_inertia(m, com, link_inertia[l, e])
+        g_local = wp.transpose(Rw) * gravity * m
+        scratch_IA[l, e] = I
+        scratch_pA[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
+        g_world = gravity * m
+        momentum_target += link_momentum(m, com, link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
+        momentum_target += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
+
+    # External contact forces (world force at a world point) into link coordinates.
+    for s in range(env_num_spheres[e]):
+        l = int(sphere_link[s, e])
+        f = contact_force_in[s, e]
+        RwT = wp.transpose(scratch_Rw[l, e])
+        moment = wp.cross(contact_point_in[s, e] - scratch_xw[l, e], f)
+        scratch_pA[l, e] = scratch_pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
+        momentum_target += dt * wp.spatial_vector(wp.cross(contact_point_in[s, e] - x_ref, f), f)
+
+    # Pass 2, leaves to root: articulated inertias and bias forces.
+    for k in range(n - 1):
+        l = n - 1 - k
+        p = int(link_parent[l, e])
+        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
+        IA = scratch_IA[l, e]
+        pA = scratch_pA[l, e]
+        U = IA * S
+        tau, kd, ke = joint_torque(
+            actions_in[e, l - 1], joint_q[l, e], joint_qd[l, e], dof_lower[l, e], dof_upper[l, e], dof_gear[l, e],
+            dof_damping[l, e], dof_stiffness[l, e], dof_velocity_limit[l, e], limit_ke, limit_kd,
+        )
+        D = wp.dot(S, U) + dof_armature[l, e]
+        if implicit_joints != 0:
+            D += dt * kd + dt * dt * ke
+        u = tau - wp.dot(S, pA)
+        scratch_U[l, e] = U
+        scratch_D[l, e] = D
+        scratch_u[l, e] = u
+        Ia = IA - wp.outer(U, U) / D
+        pa = pA + Ia * scratch_c[l, e] + U * (u / D)
+        R = scratch_R[l, e]
+        r = link_joint_pos[l, e]
+        scratch_IA[p, e] = scratch_IA[p, e] + inertia_to_parent(R, r, Ia)
+        scratch_pA[p, e] = scratch_pA[p, e] + force_to_parent(R, r, pa)
+
+    # Pass 3, root to leaves: accelerations; then integrate velocities and positions.
+    fixed = env_fixed_base[e] != 0
+    a0 = wp.spatial_vector()
+    if not fixed:
+        a0 = -solve_spatial(scratch_IA[0, e], scratch_pA[0, e])
+    scratch_a[0, e] = a0
+    ok = int(1)
+    for l in range(1, n):
+        p = int(link_parent[l, e])
+        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
+        a = motion_to_child(scratch_R[l, e], link_joint_pos[l, e], scratch_a[p, e]) + scratch_c[l, e]
+        qdd = (scratch_u[l, e] - wp.dot(scratch_U[l, e], a)) / scratch_D[l, e]
+        scratch_a[l, e] = a + S * qdd
+        qd = joint_qd[l, e] + qdd * dt
+        joint_qd[l, e] = qd
+        joint_q[l, e] = joint_q[l, e] + qd * dt
+        if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
+            ok = 0
+
+    v0 = root_vel[e] + a0 * dt
+    x0 = root_pos[e] + R0 * wp.spatial_bottom(v0) * dt
+    q0 = quat_integrate_body(root_rot[e], wp.spatial_top(v0), dt)
+    root_vel[e] = v0
+    root_pos[e] = x0
+    root_rot[e] = q0
+    if not (wp.length(wp.spatial_bottom(v0)) < MAX_ROOT_SPEED and wp.length(wp.spatial_top(v0)) < MAX_JOINT_SPEED):
+        ok = 0
+    if not (wp.isfinite(x0) and wp.isfinite(q0)):
+        ok = 0
+    if ok == 0:
+        env_status[e] = STATUS_EXPLODED
+        return
+
+    # Forward kinematics at the new state, for contacts, sensing and observations.
+    propagate_kinematics(
+        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q, joint_qd,
+        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+    )
+    if conserve_momentum == 0 or fixed:
+        return
+
+    # Momentum projection: semi-implicit Euler changes a free tree's momentum by O(dt^2) per
+    # step. Correct the root's twist by the rigid motion that makes the new momentum equal the
+    # old one plus the external impulse, so momentum changes only by what forces put in.
+    h = wp.spatial_vector()
+    I_sys = wp.spatial_matrix()
+    for l in range(n):
+        Rw = wp.quat_to_matrix(link_rot_out[l, e])
+        xw = link_pos_out[l, e]
+        vw = link_vel_out[l, e]
+        m = link_mass[l, e]
+        h += link_momentum(m, link_com[l, e], link_inertia[l, e], Rw, xw, wp.spatial_top(vw), wp.spatial_bottom(vw), x_ref)
+        I_sys += link_world_inertia(m, link_com[l, e], link_inertia[l, e], Rw, xw, x_ref)
+    dv = solve_spatial(I_sys, momentum_target - h)  # (omega, velocity at x_ref), world axes
+    dw = wp.spatial_top(dv)
+    dvp = wp.spatial_bottom(dv)
+    R0 = wp.quat_to_matrix(q0)
+    R0T = wp.transpose(R0)
+    root_vel[e] = v0 + wp.spatial_vector(R0T * dw, R0T * (dvp + wp.cross(dw, x0 - x_ref)))
+    for l in range(n):
+        vw = link_vel_out[l, e]
+        link_vel_out[l, e] = vw + wp.spatial_vector(dw, dvp + wp.cross(dw, link_pos_out[l, e] - x_ref))
