@@ -72,8 +72,9 @@ class RunningMeanStd(nn.Module):
 
     @property
     def var(self) -> torch.Tensor:
-        """Population variance (F,), float64; 0 before any data."""
-        return self.m2 / self.count.clamp(min=1.0)
+        """Population variance (F,), float64; 1 before any data, so an unfitted normaliser
+        only clips instead of dividing by sqrt(eps)."""
+        return torch.where(self.count > 0, self.m2 / self.count.clamp(min=1.0), 1.0)
 
     def stats(self) -> Stats:
         return self.count.clone(), self.mean.clone(), self.m2.clone()

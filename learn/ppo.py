@@ -1,0 +1,307 @@
+"""PPO for the universal controller: one algorithm, readable top to bottom.
+
+Use, per iteration (E envs, T = ``config.num_steps``)::
+
+    for _ in range(T):
+        actions = ppo.act(obs)                  # (E,D), clipped to [-1, 1] for the engine
+        obs, rewards, dones, timeouts = env.step(actions)
+        ppo.process_env_step(rewards, dones, timeouts)
+    ppo.compute_returns(obs)
+    stats = ppo.update()                        # dict of python floats
+
+``act`` and ``process_env_step`` stay on the device (no host syncs); ``update`` syncs once
+per minibatch for the adaptive learning rate and once at the end for the stats.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, Mapping
+
+import torch
+import torch.nn as nn
+
+from .actor_critic import ActorCritic, masked_gaussian_kl
+from .normalizer import ObsNormalizer
+from .spaces import Obs
+from .storage import RolloutStorage
+
+
+@dataclass
+class PPOConfig:
+    """PPO settings; defaults are the reference's (NLIMB-REFERENCE.md, "Training")."""
+
+    num_steps: int = 128  # rollout length per iteration
+    num_epochs: int = 4
+    minibatch_size: int = 8192  # used when num_minibatches is None
+    num_minibatches: int | None = None  # set this for small env counts (overrides the size)
+    learning_rate: float = 3e-4
+    schedule: str = "adaptive"  # "adaptive" (KL-driven) or "fixed"
+    desired_kl: float = 0.04
+    lr_factor: float = 1.5  # lr /= factor if kl > 2 desired, *= factor if kl < desired / 2
+    min_lr: float = 1e-5
+    max_lr: float = 1e-2
+    weight_decay: float = 0.018  # reference AdamW
+    adam_eps: float = 1e-5  # reference AdamW
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip_param: float = 0.2
+    use_clipped_value_loss: bool = True
+    # Value loss is 0.5 * squared error, as in the reference code, so its 3.7 means the same.
+    value_loss_coef: float = 3.7
+    entropy_coef: float = 0.0
+    # Penalty on action means beyond +-bounds_limit (the engine clips actions to [-1, 1], where
+    # a mean outside gets no gradient from the surrogate). The reference used 100 with 1.1.
+    bounds_loss_coef: float = 0.0
+    bounds_limit: float = 1.1
+    max_grad_norm: float = 1.0
+    reward_scale: float = 0.01
+    normalize_advantages: bool = True
+    normalize_obs: bool = True
+    obs_clip: float = 5.0
+    clip_actions: bool = True  # act() returns actions clipped to [-1, 1]; the raw sample is stored
+    freeze_structure: bool = False  # store design structure once per rollout (see storage.py)
+
+    def minibatches_for(self, num_samples: int) -> int:
+        """Number of minibatches for a rollout of ``num_samples`` = T * E samples."""
+        if self.num_minibatches is not None:
+            return self.num_minibatches
+        return max(1, num_samples // self.minibatch_size)
+
+
+class PPO:
+    """Proximal policy optimisation of an :class:`ActorCritic` over a batch of designs.
+
+    Args:
+        actor_critic: the model (already on ``device``).
+        num_envs: E, the number of envs stepped together.
+        config: :class:`PPOConfig`.
+        normalizer: observation normaliser; by default a fresh :class:`ObsNormalizer` if
+            ``config.normalize_obs`` (on the model's device), else none.
+        device: where storage lives; default the model's device.
+    """
+
+    def __init__(
+        self,
+        actor_critic: ActorCritic,
+        num_envs: int,
+        config: PPOConfig | None = None,
+        normalizer: ObsNormalizer | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        self.config = cfg = config if config is not None else PPOConfig()
+        self.model = actor_critic
+        if device is None:
+            device = next(actor_critic.parameters()).device
+        self.device = torch.device(device)
+        if normalizer is None and cfg.normalize_obs:
+            normalizer = ObsNormalizer(actor_critic.spec, clip=cfg.obs_clip).to(self.device)
+        self.normalizer = normalizer
+        self.num_envs = num_envs
+        self.learning_rate = cfg.learning_rate
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(),
+            lr=cfg.learning_rate,
+            eps=cfg.adam_eps,
+            weight_decay=cfg.weight_decay,
+        )
+        self.storage = RolloutStorage(
+            cfg.num_steps, num_envs, self.device, freeze_structure=cfg.freeze_structure
+        )
+        self.training = True
+        self._pending: dict[str, torch.Tensor] | None = None
+
+    # -- modes ----------------------------------------------------------------------------------
+    def train_mode(self) -> None:
+        """Rollouts update the normaliser statistics (default)."""
+        self.training = True
+        self.model.train()
+
+    def eval_mode(self) -> None:
+        """Freeze the normaliser (for evaluation / recording)."""
+        self.training = False
+        self.model.eval()
+
+    def normalize(self, obs: Mapping[str, torch.Tensor], update: bool = False) -> Obs:
+        """Normalise ``obs`` (optionally adding it to the statistics first)."""
+        if self.normalizer is None:
+            return dict(obs)
+        if update:
+            self.normalizer.update(obs)
+        return self.normalizer.normalize(obs)
+
+    # -- rollout --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Choose actions for ``obs`` and record the pending transition.
+
+        Returns (E,D) actions for the engine (clipped to [-1, 1] if ``config.clip_actions``;
+        0 at padded dofs). The unclipped sample is what is stored and trained on.
+        """
+        obs_n = self.normalize(obs, update=self.training)
+        self.storage.add_obs(obs_n)  # copy now: the engine may overwrite obs while stepping
+        actions, log_prob, value, mean, std = self.model.act(obs_n)
+        self._pending = {
+            "actions": actions,
+            "log_prob": log_prob,
+            "value": value,
+            "mean": mean,
+            "std": std,
+        }
+        return actions.clamp(-1.0, 1.0) if self.config.clip_actions else actions
+
+    @torch.no_grad()
+    def act_inference(self, obs: Mapping[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
+        """Actions for evaluation: nothing recorded, statistics untouched. (E,D), clipped like
+        :meth:`act`."""
+        actions = self.model.act(self.normalize(obs, update=False), deterministic=deterministic)[0]
+        return actions.clamp(-1.0, 1.0) if self.config.clip_actions else actions
+
+    @torch.no_grad()
+    def process_env_step(
+        self,
+        rewards: torch.Tensor,
+        dones: torch.Tensor,
+        timeouts: torch.Tensor | None = None,
+    ) -> None:
+        """Record the step's outcome. rewards (E,); dones (E,) bool/0-1, true where an episode
+        ended (terminated or timed out); timeouts (E,) bool/0-1, true where it ended by the
+        time limit only.
+
+        Rewards are scaled by ``reward_scale``. A timeout is not a real terminal state, so its
+        return is bootstrapped: gamma * V(s_t) is added to the reward (the value of the
+        observation the action was chosen from -- the true next state was already replaced by
+        the reset; rsl_rl makes the same approximation).
+        """
+        if self._pending is None:
+            raise RuntimeError("process_env_step() without a preceding act()")
+        p = self._pending
+        cfg = self.config
+        r = rewards.to(torch.float32) * cfg.reward_scale
+        if timeouts is not None:
+            r = r + cfg.gamma * p["value"] * timeouts.to(torch.float32)
+        self.storage.add_step(
+            p["actions"], p["log_prob"], p["value"], p["mean"], p["std"], r, dones.to(torch.float32)
+        )
+        self._pending = None
+
+    @torch.no_grad()
+    def compute_returns(self, last_obs: Mapping[str, torch.Tensor]) -> None:
+        """GAE with the value of the observation after the last step (not added to the stats)."""
+        last_value = self.model.value(self.normalize(last_obs, update=False))
+        cfg = self.config
+        self.storage.compute_returns(last_value, cfg.gamma, cfg.lam, cfg.normalize_advantages)
+
+    # -- update ---------------------------------------------------------------------------------
+    def _adapt_learning_rate(self, kl: torch.Tensor) -> None:
+        """rsl_rl-style adaptive schedule: one host sync per minibatch."""
+        cfg = self.config
+        kl_value = kl.item()
+        if kl_value > 2.0 * cfg.desired_kl:
+            self.learning_rate = max(self.learning_rate / cfg.lr_factor, cfg.min_lr)
+        elif 0.0 < kl_value < 0.5 * cfg.desired_kl:
+            self.learning_rate = min(self.learning_rate * cfg.lr_factor, cfg.max_lr)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate
+
+    def update(self) -> dict[str, float]:
+        """Run ``num_epochs`` passes of minibatch PPO over the stored rollout, then clear it.
+
+        Returns means over minibatches of: policy_loss, value_loss, entropy, bounds_loss,
+        kl (analytic KL(old || new), drives the schedule), approx_kl (Schulman's k3 estimate),
+        clip_fraction, grad_norm; and learning_rate (its value after the update).
+        """
+        cfg = self.config
+        self.storage.check_structure()
+        num_mb = cfg.minibatches_for(self.storage.num_steps * self.storage.num_envs)
+        sums: dict[str, torch.Tensor] = {}
+        n = 0
+
+        for batch in self.storage.minibatches(num_mb, cfg.num_epochs):
+            obs = batch["obs"]
+            mask = obs["dof_mask"]
+            log_prob, entropy, value, mean, std = self.model.evaluate_with_dist(obs, batch["actions"])
+
+            with torch.no_grad():
+                kl = masked_gaussian_kl(batch["means"], batch["stds"], mean, std, mask).mean()
+            if cfg.schedule == "adaptive":
+                self._adapt_learning_rate(kl)
+
+            # Clipped surrogate.
+            log_ratio = log_prob - batch["log_probs"]
+            ratio = torch.exp(log_ratio)
+            adv = batch["advantages"]
+            surrogate = -adv * ratio
+            surrogate_clipped = -adv * ratio.clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)
+            policy_loss = torch.max(surrogate, surrogate_clipped).mean()
+
+            # Value loss, optionally clipped around the rollout's prediction.
+            returns = batch["returns"]
+            if cfg.use_clipped_value_loss:
+                old = batch["values"]
+                value_clipped = old + (value - old).clamp(-cfg.clip_param, cfg.clip_param)
+                value_loss = 0.5 * torch.max(
+                    (value - returns).square(), (value_clipped - returns).square()
+                ).mean()
+            else:
+                value_loss = 0.5 * (value - returns).square().mean()
+
+            # Mean of each design's summed entropy (padded dofs excluded in the model).
+            entropy_mean = entropy.mean()
+
+            excess = (mean.abs() - cfg.bounds_limit).clamp(min=0.0).square()
+            bounds_loss = torch.where(mask, excess, 0.0).sum(-1).mean()
+
+            loss = (
+                policy_loss
+                + cfg.value_loss_coef * value_loss
+                - cfg.entropy_coef * entropy_mean
+                + cfg.bounds_loss_coef * bounds_loss
+            )
+
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm)
+            self.optimizer.step()
+
+            with torch.no_grad():
+                step_stats = {
+                    "policy_loss": policy_loss,
+                    "value_loss": value_loss,
+                    "entropy": entropy_mean,
+                    "bounds_loss": bounds_loss,
+                    "kl": kl,
+                    "approx_kl": ((ratio - 1.0) - log_ratio).mean(),
+                    "clip_fraction": ((ratio - 1.0).abs() > cfg.clip_param).float().mean(),
+                    "grad_norm": grad_norm,
+                }
+                for k, v in step_stats.items():
+                    sums[k] = sums[k] + v.detach().float() if k in sums else v.detach().float()
+            n += 1
+
+        self.storage.clear()
+        # One transfer for all stats.
+        keys = list(sums)
+        values = torch.stack([sums[k] for k in keys]).div(max(n, 1)).tolist()
+        stats = dict(zip(keys, values))
+        stats["learning_rate"] = self.learning_rate
+        return stats
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "normalizer": self.normalizer.state_dict() if self.normalizer is not None else None,
+            "optimizer": self.optimizer.state_dict(),
+            "learning_rate": self.learning_rate,
+            "config": asdict(self.config),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        if self.normalizer is not None and state.get("normalizer") is not None:
+            self.normalizer.load_state_dict(state["normalizer"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.learning_rate = state["learning_rate"]
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate

@@ -1,0 +1,199 @@
+"""PPO: GAE against numpy (dones, timeouts), storage, checkpoints, and learning a tiny task."""
+
+import numpy as np
+import pytest
+import torch
+
+from nlimb.learn.actor_critic import ActorCritic
+from nlimb.learn.ppo import PPO, PPOConfig
+from nlimb.learn.spaces import STRUCTURE_KEYS
+from nlimb.learn.storage import RolloutStorage, compute_gae
+from nlimb.learn.synthetic import DofTargetBandit, random_obs, random_structure
+
+
+def small_model(**kw) -> ActorCritic:
+    args = dict(embed_dim=16, mlp_hidden=32, ff_dim=64, terrain_hidden=32, head_hidden=64)
+    args.update(kw)
+    return ActorCritic(**args)
+
+
+def numpy_gae(rewards, values, dones, last_value, gamma, lam):
+    """The textbook recursion, one env and one step at a time."""
+    T, E = rewards.shape
+    adv = np.zeros((T, E))
+    for e in range(E):
+        running = 0.0
+        for t in reversed(range(T)):
+            next_value = last_value[e] if t == T - 1 else values[t + 1, e]
+            not_done = 1.0 - dones[t, e]
+            delta = rewards[t, e] + gamma * next_value * not_done - values[t, e]
+            running = delta + gamma * lam * not_done * running
+            adv[t, e] = running
+    return adv, adv + values
+
+
+def test_gae_matches_numpy():
+    rng = np.random.default_rng(0)
+    T, E = 11, 5
+    r, v = rng.normal(size=(T, E)), rng.normal(size=(T, E))
+    d = (rng.random((T, E)) < 0.25).astype(np.float64)
+    last = rng.normal(size=E)
+    adv, ret = compute_gae(*(torch.tensor(x) for x in (r, v, d, last)), gamma=0.97, lam=0.9)
+    adv_np, ret_np = numpy_gae(r, v, d, last, 0.97, 0.9)
+    np.testing.assert_allclose(adv.numpy(), adv_np, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ret.numpy(), ret_np, rtol=1e-12, atol=1e-12)
+
+
+class ScriptedEnv:
+    """Random designs, random rewards, random terminations and timeouts."""
+
+    def __init__(self, E, seed=0):
+        self.E = E
+        self.g = torch.Generator().manual_seed(seed)
+        self.structure = random_structure(E, 5, 7, 6, generator=self.g)
+
+    def obs(self):
+        return random_obs(self.structure, generator=self.g)
+
+    def step(self):
+        reward = torch.randn(self.E, generator=self.g) * 10
+        timeout = torch.rand(self.E, generator=self.g) < 0.2
+        done = timeout | (torch.rand(self.E, generator=self.g) < 0.2)
+        return self.obs(), reward, done, timeout
+
+
+def test_process_env_step_and_returns_match_numpy_with_timeouts():
+    torch.manual_seed(0)
+    T, E = 9, 6
+    cfg = PPOConfig(num_steps=T, num_minibatches=2, normalize_advantages=False, reward_scale=0.01)
+    ppo = PPO(small_model(), E, cfg)
+    env = ScriptedEnv(E)
+    obs = env.obs()
+    raw_r, dones, timeouts = [], [], []
+    for _ in range(T):
+        actions = ppo.act(obs)
+        assert actions.abs().max() <= 1.0
+        assert torch.all(actions[~obs["dof_mask"]] == 0)
+        obs, r, d, to = env.step()
+        ppo.process_env_step(r, d, to)
+        raw_r.append(r)
+        dones.append(d)
+        timeouts.append(to)
+    assert dones[0].dtype == torch.bool  # bool dones/timeouts are accepted
+    ppo.compute_returns(obs)
+
+    st = ppo.storage
+    values = st.values.double().numpy()
+    with torch.no_grad():
+        last_value = ppo.model.value(ppo.normalize(obs)).double().numpy()
+    d = torch.stack(dones).double().numpy()
+    to = torch.stack(timeouts).double().numpy()
+    # Timeouts bootstrap with the value of the state the action was taken in (rsl_rl style).
+    rewards = torch.stack(raw_r).double().numpy() * 0.01 + cfg.gamma * values * to
+    adv_np, ret_np = numpy_gae(rewards, values, d, last_value, cfg.gamma, cfg.lam)
+    np.testing.assert_allclose(st.rewards.numpy(), rewards, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(st.advantages.numpy(), adv_np, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(st.returns.numpy(), ret_np, rtol=1e-4, atol=1e-5)
+
+    stats = ppo.update()
+    assert set(stats) >= {"policy_loss", "value_loss", "entropy", "approx_kl", "kl",
+                          "clip_fraction", "learning_rate", "grad_norm"}
+    assert all(isinstance(v, float) and np.isfinite(v) for v in stats.values())
+    assert ppo.storage.step == 0  # cleared for the next rollout
+
+
+def fill(storage, env, steps, change_at=None):
+    for t in range(steps):
+        obs = env.obs()
+        if t == change_at:
+            obs["dof_mask"] = ~obs["dof_mask"]
+        storage.add_obs(obs)
+        D = obs["dof_mask"].shape[1]
+        z = torch.full((env.E, D), float(t))
+        storage.add_step(z, z[:, 0], z[:, 0], z, z, z[:, 0], z[:, 0])
+
+
+def test_frozen_structure_storage_matches_per_step():
+    T, E = 4, 5
+    per_step, frozen = RolloutStorage(T, E), RolloutStorage(T, E, freeze_structure=True)
+    fill(per_step, ScriptedEnv(E, seed=3), T)
+    fill(frozen, ScriptedEnv(E, seed=3), T)
+    assert frozen.obs["dof_mask"].shape == (E, 6) and per_step.obs["dof_mask"].shape == (T, E, 6)
+    idx = torch.randperm(T * E)
+    a, b = per_step.flat_obs(idx), frozen.flat_obs(idx)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    frozen.check_structure()  # nothing changed
+
+    changed = RolloutStorage(T, E, freeze_structure=True)
+    fill(changed, ScriptedEnv(E, seed=3), T, change_at=2)
+    with pytest.raises(RuntimeError, match="structure changed"):
+        changed.check_structure()
+
+
+def test_minibatches_cover_the_rollout():
+    T, E = 4, 6
+    st = RolloutStorage(T, E)
+    fill(st, ScriptedEnv(E), T)
+    st.compute_returns(torch.zeros(E), 0.99, 0.95, normalize_advantages=False)
+    batches = list(st.minibatches(num_minibatches=3, num_epochs=2))
+    assert len(batches) == 6 and all(b["actions"].shape[0] == 8 for b in batches)
+    # Each epoch is a permutation: every step value t appears E times.
+    seen = torch.cat([b["log_probs"] for b in batches[:3]])
+    assert torch.equal(torch.bincount(seen.long()), torch.full((T,), E))
+    for b in batches:
+        assert set(b["obs"]) >= set(STRUCTURE_KEYS)
+
+
+def test_state_dict_roundtrip():
+    torch.manual_seed(0)
+    env = ScriptedEnv(4)
+    ppo = PPO(small_model(), 4, PPOConfig(num_steps=2, num_minibatches=1))
+    obs = env.obs()
+    for _ in range(2):
+        ppo.act(obs)
+        _, r, d, to = env.step()
+        ppo.process_env_step(r, d, to)
+    ppo.compute_returns(obs)
+    ppo.update()
+    other = PPO(small_model(), 4, PPOConfig(num_steps=2, num_minibatches=1))
+    other.load_state_dict(ppo.state_dict())
+    assert other.learning_rate == ppo.learning_rate
+    torch.testing.assert_close(other.act_inference(obs), ppo.act_inference(obs))
+
+
+def test_ppo_learns_dof_target_bandit():
+    """A one-step task on random designs whose best action per dof depends on that dof's
+    and its body's features: the trained policy must clearly beat the untrained one."""
+    torch.manual_seed(0)
+    E = 64
+    env = DofTargetBandit(E, seed=1)
+    cfg = PPOConfig(num_steps=8, num_minibatches=4, num_epochs=4, learning_rate=1e-3,
+                    reward_scale=1.0)
+    ppo = PPO(small_model(init_std=0.5), E, cfg)
+
+    def greedy_reward(agent, n=4):
+        """Mean reward of the policy's mean action over n fresh batches of designs."""
+        total = 0.0
+        for _ in range(n):
+            total += env.step(agent.act_inference(env.obs))[1].mean().item()
+        return total / n
+
+    obs = env.reset()
+    untrained = greedy_reward(ppo)
+    sampled = []
+    for _ in range(12):
+        rewards = []
+        for _ in range(cfg.num_steps):
+            obs, r, d, to = env.step(ppo.act(obs))
+            ppo.process_env_step(r, d, to)
+            rewards.append(r.mean())
+        ppo.compute_returns(obs)
+        stats = ppo.update()
+        sampled.append(torch.stack(rewards).mean().item())
+        obs = env.obs
+    trained = greedy_reward(ppo)
+    assert np.isfinite(list(stats.values())).all()
+    assert trained > untrained + 0.15, (untrained, trained)
+    assert trained > 0.3 * untrained, (untrained, trained)  # >= 70% of the squared error gone
+    assert sampled[-1] > sampled[0] + 0.15, sampled
