@@ -91,12 +91,18 @@ class Design:
             raise GrammarError(f"not an nlimb design file (expected \"format\": \"{FORMAT}\")", file=source)
         if data.get("version") != VERSION:
             raise GrammarError(f"unsupported design format version {data.get('version')!r} (this nlimb reads {VERSION})", file=source)
-        derivation = data.get("derivation", [])
+        for key in ("id", "derivation", "morphology"):
+            if key not in data:
+                raise GrammarError("missing field", file=source, field=key)
+        for key in ("grammar", "grammar_fingerprint"):
+            if not isinstance(data.get(key), (str, type(None))):
+                raise GrammarError("must be a string or null", file=source, field=key)
+        derivation = data["derivation"]
         if not isinstance(derivation, list) or not all(
             isinstance(p, list) and len(p) == 2 and all(isinstance(s, str) for s in p) for p in derivation
         ):
             raise GrammarError("must be a list of [path, rule] string pairs", file=source, field="derivation")
-        design = cls(Morphology.from_dict(data.get("morphology"), source), [tuple(p) for p in derivation], data.get("grammar"), data.get("grammar_fingerprint"))
+        design = cls(Morphology.from_dict(data["morphology"], source), [tuple(p) for p in derivation], data.get("grammar"), data.get("grammar_fingerprint"))
         if data.get("id") != design.id:
             raise GrammarError(f"id {data.get('id')!r} does not match the morphology (expected {design.id}); the file was edited or is corrupt", file=source, field="id")
         if grammar is not None:

@@ -161,7 +161,9 @@ class Morphology:
         if missing:
             raise GrammarError(f"morphology is missing {', '.join(missing)}", file=source)
         kw = {}
-        shapes = {"body_joint_pos": 3, "body_joint_quat": 4, "body_com": 3, "geom_from": 3, "geom_to": 3, "dof_axis": 3}
+        # Per-row shape of each array field; the first axis counts bodies, geoms or dofs.
+        row_shapes = {"body_joint_pos": (3,), "body_joint_quat": (4,), "body_com": (3,), "body_inertia": (3, 3),
+                      "geom_from": (3,), "geom_to": (3,), "dof_axis": (3,)}
         for n in names:
             v = data[n]
             if n in ("body_part", "body_mount", "body_joint"):
@@ -169,21 +171,30 @@ class Morphology:
                     raise GrammarError("must be a list of strings", file=source, field=f"morphology.{n}")
                 kw[n] = list(v)
             elif n == "rest_root_height":
-                if not isinstance(v, (int, float)) or not np.isfinite(v):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
                     raise GrammarError("must be a number", file=source, field=f"morphology.{n}")
                 kw[n] = float(v)
             else:
-                dtype = int if n in ("body_parent", "geom_body", "dof_body") else bool if n == "body_mirrored" else float
+                # Check the JSON value's kind before converting: a dtype cast would silently turn
+                # 1.5 into a body index 1, and a lone number into a 0-d array that breaks len().
+                dtype, kinds, what = (
+                    (int, "iu", "integers") if n in ("body_parent", "geom_body", "dof_body")
+                    else (bool, "b", "booleans") if n == "body_mirrored"
+                    else (float, "iuf", "numbers")
+                )
+                row = row_shapes.get(n, ())
                 try:
-                    arr = np.asarray(v, dtype=dtype)
-                except (TypeError, ValueError):
-                    raise GrammarError("must be a numeric array", file=source, field=f"morphology.{n}") from None
+                    arr = np.asarray(v)
+                except ValueError:  # ragged nested lists
+                    arr = None
+                if arr is None or (arr.size and arr.dtype.kind not in kinds):
+                    raise GrammarError(f"must be an array of {what}", file=source, field=f"morphology.{n}")
+                arr = arr.astype(dtype).reshape((0,) + row) if not arr.size else arr.astype(dtype)
+                if arr.ndim != 1 + len(row) or arr.shape[1:] != row:
+                    shape = ", ".join(["N"] + [str(k) for k in row])
+                    raise GrammarError(f"must have shape ({shape})", file=source, field=f"morphology.{n}")
                 if dtype is float and not np.all(np.isfinite(arr)):
                     raise GrammarError("has non-finite values", file=source, field=f"morphology.{n}")
-                if n in shapes and (arr.ndim != 2 or arr.shape[1] != shapes[n]) and arr.size:
-                    raise GrammarError(f"must have shape (N, {shapes[n]})", file=source, field=f"morphology.{n}")
-                if n in shapes and not arr.size:
-                    arr = arr.reshape(0, shapes[n])
                 kw[n] = arr
         m = cls(**kw)
         m.check(source)
