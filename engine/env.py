@@ -1,0 +1,288 @@
+"""A vectorised locomotion environment over torch tensors, every env holding its own design.
+
+``step(actions)`` runs the whole control step on the device: the substeps (contacts and
+articulated dynamics), reward and termination, resets of finished envs, observations and
+terrain sensing. On CUDA the sequence is captured once in a CUDA graph and replayed. Everything
+the learner reads (observations, rewards, dones, timeouts, info) is a torch view of a Warp
+array: zero-copy, and overwritten by the next step, so copy what you keep.
+
+Finished envs are reset inside the step; the observation returned for them is the first of
+their next episode, and ``info["episode_return"]`` etc. hold the finished episode's totals
+where ``done`` is set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from ..grammar import Design, Grammar
+from ..kernels.observation import (
+    BODY_FEATURES, DOF_FEATURES, GEOM_FEATURES, GLOBAL_FEATURES, body_observations, dof_observations,
+    geom_observations, global_observations,
+)
+from ..kernels.reset import advance_counter, reset_envs
+from ..kernels.scatter import scatter_env_values
+from ..kernels.reward import NUM_TERMS, TERM_NAMES, RewardWeights, reward_and_termination
+from ..kernels.sensing import SENSE_COUNT, terrain_sensing
+from .model import PaddedSizes
+from .simulator import SimConfig, Simulator
+from .terrain import TerrainBank, make_bank
+
+
+@dataclass
+class RewardConfig:
+    """Reward weights (the reference's) and the termination rule."""
+
+    progress: float = 3.8
+    alive: float = 0.5
+    upright: float = 0.1
+    heading: float = 0.5
+    action: float = 0.035
+    energy: float = 0.01
+    joint_limits: float = 0.2
+    death: float = -2.0
+    limit_fraction: float = 0.99  # |q scaled to [-1, 1] by its limits| above this counts as at the limit
+    termination_height: float = 0.08  # m above the terrain under the root
+
+
+@dataclass
+class EnvConfig:
+    """Task settings. ``terrain`` is "flat", "gaps", "walls" or a path to a .npy/.png heightfield."""
+
+    num_envs: int = 64
+    terrain: str = "flat"
+    terrain_count: int = 4  # seeded terrains in the bank; env e uses terrain e % count
+    terrain_seed: int = 0
+    terrain_params: dict = field(default_factory=dict)
+    max_episode_steps: int = 1000
+    joint_position_noise: float = 0.2  # rad
+    joint_velocity_noise: float = 0.1  # rad/s
+    target_distance: float = 1000.0  # m along +x from the spawn point
+    seed: int = 0
+    cuda_graph: bool = True
+    sim: SimConfig = field(default_factory=SimConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def validate(self):
+        if int(self.num_envs) != self.num_envs or self.num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {self.num_envs}")
+        if self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be positive, got {self.max_episode_steps}")
+        if self.terrain_count < 1:
+            raise ValueError(f"terrain_count must be positive, got {self.terrain_count}")
+        self.sim.validate()
+
+
+def torch_device(device: wp.context.Device) -> torch.device:
+    return torch.device("cpu" if device.is_cpu else f"cuda:{device.ordinal}")
+
+
+class VecEnv:
+    """Locomotion envs of different designs. Build from a grammar (padding to its largest design)."""
+
+    def __init__(self, grammar: Grammar, config: EnvConfig | None = None, *, device=None, designs=None,
+                 sizes: PaddedSizes | None = None, terrain: TerrainBank | None = None):
+        self.config = config or EnvConfig()
+        self.config.validate()
+        self.grammar = grammar
+        self.device = wp.get_device(device)
+        self.torch_device = torch_device(self.device)
+        cfg = self.config
+        E = self.num_envs = int(cfg.num_envs)
+        self.terrain = terrain or make_bank(cfg.terrain, cfg.terrain_count, seed=cfg.terrain_seed, **cfg.terrain_params)
+        self.sizes = sizes or PaddedSizes.for_grammar(grammar, cfg.sim.sphere_spacing)
+        self.sim = Simulator(self.sizes, E, self.terrain, config=cfg.sim, device=self.device)
+        dev = self.device
+        zeros = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
+        B, G, D = self.sizes.bodies, self.sizes.geoms, max(self.sizes.dofs, 1)
+        self.sim.env_terrain.assign(np.arange(E, dtype=np.int32) % self.terrain.count)
+        spawn = self.terrain.spawn_xy
+        self.spawn_xy = wp.vec2(*spawn)
+        self.target_xy = wp.vec2(spawn[0] + cfg.target_distance, spawn[1])
+        w = RewardWeights()
+        for name in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death",
+                     "limit_fraction", "termination_height"):
+            setattr(w, name, float(getattr(cfg.reward, name)))
+        self._weights = w
+
+        # episode state and outputs
+        self.prev_root_pos = zeros(E, wp.vec3)
+        self.episode_step = zeros(E, wp.int32)
+        self.episode_return = zeros(E, float)
+        self.episode_terms = zeros((E, NUM_TERMS), float)
+        self.force_reset = wp.array(np.ones(E, np.int32), dtype=wp.int32, device=dev)
+        self.counter = zeros(1, wp.int32)
+        self.reward = zeros(E, float)
+        self.reward_terms = zeros((E, NUM_TERMS), float)
+        self.done = zeros(E, wp.bool)
+        self.timeout = zeros(E, wp.bool)
+        self.finished_return = zeros(E, float)
+        self.finished_length = zeros(E, wp.int32)
+        self.finished_terms = zeros((E, NUM_TERMS), float)
+        self.counters = zeros(4, wp.int32)  # episodes, falls, timeouts, explosions
+        self.obs_body = zeros((E, B, BODY_FEATURES), float)
+        self.obs_geom = zeros((E, G, GEOM_FEATURES), float)
+        self.obs_dof = zeros((E, D, DOF_FEATURES), float)
+        self.obs_global = zeros((E, GLOBAL_FEATURES), float)
+        self.obs_terrain = zeros((E, SENSE_COUNT), float)
+
+        m = self.sim.model
+        t = lambda a: wp.to_torch(a)
+        #: observation dict (see nlimb.learn.spaces): zero-copy torch views
+        self.obs = {
+            "body": t(self.obs_body), "geom": t(self.obs_geom), "dof": t(self.obs_dof),
+            "global": t(self.obs_global), "terrain": t(self.obs_terrain),
+            "geom_body": t(m.geom_body), "dof_body": t(m.dof_body), "body_parent": t(m.body_parent),
+            "body_mask": t(m.body_mask), "geom_mask": t(m.geom_mask), "dof_mask": t(m.dof_mask),
+        }
+        self.actions = t(self.sim.actions)
+        self.info = {
+            "reward_terms": t(self.reward_terms), "episode_return": t(self.finished_return),
+            "episode_length": t(self.finished_length), "episode_terms": t(self.finished_terms),
+            "counters": t(self.counters),
+        }
+        self.term_names = TERM_NAMES
+        self._graph = None
+        self._stream = wp.get_stream(dev) if dev.is_cuda else None
+
+        if designs is None:
+            rng = np.random.default_rng(cfg.seed)
+            designs = [grammar.sample(rng=rng) for _ in range(E)]
+        self.set_designs(np.arange(E), designs)
+
+    # ---- designs ---------------------------------------------------------------------------
+    @property
+    def designs(self) -> list[Design]:
+        return list(self.sim.model.designs)
+
+    def set_designs(self, env_ids, designs):
+        """Swap the designs of ``env_ids`` in place; those envs restart their episodes."""
+        env_ids = np.asarray(env_ids, dtype=np.int32).reshape(-1)
+        with self._on_stream():
+            self.sim.set_designs(env_ids, designs)
+            flags = wp.array(np.ones(len(env_ids), np.int32), dtype=wp.int32, device=self.device)
+            ids = wp.array(env_ids, dtype=wp.int32, device=self.device)
+            wp.launch(scatter_env_values, dim=len(env_ids), inputs=[flags, ids, self.force_reset], device=self.device)
+            self._reset_and_observe(use_done=False)
+        self._sync_torch()
+
+    # ---- stepping --------------------------------------------------------------------------
+    def reset(self) -> dict[str, torch.Tensor]:
+        """Restart every env's episode; returns the observation dict."""
+        with self._on_stream():
+            self.force_reset.fill_(1)
+            self._reset_and_observe(use_done=False)
+        self._sync_torch()
+        return self.obs
+
+    def step(self, actions: torch.Tensor):
+        """Apply ``actions`` (E, D) in [-1, 1] for one control step.
+
+        Returns ``(obs, reward, done, timeout, info)``, all torch views on the env's device.
+        """
+        if actions is not self.actions:
+            self.actions.copy_(actions)
+        if self._stream is not None:
+            self._stream.wait_stream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
+            if self.config.cuda_graph:
+                if self._graph is None:
+                    with wp.ScopedCapture(device=self.device, stream=self._stream) as capture:
+                        self._control_step()
+                    self._graph = capture.graph
+                wp.capture_launch(self._graph, stream=self._stream)
+            else:
+                with wp.ScopedStream(self._stream):
+                    self._control_step()
+            self._sync_torch()
+        else:
+            self._control_step()
+        return self.obs, self.reward_t, self.done_t, self.timeout_t, self.info
+
+    @property
+    def reward_t(self) -> torch.Tensor:
+        return wp.to_torch(self.reward)
+
+    @property
+    def done_t(self) -> torch.Tensor:
+        return wp.to_torch(self.done)
+
+    @property
+    def timeout_t(self) -> torch.Tensor:
+        return wp.to_torch(self.timeout)
+
+    def _sync_torch(self):
+        if self._stream is not None:
+            wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)).wait_stream(self._stream)
+
+    def _on_stream(self):
+        return wp.ScopedStream(self._stream) if self._stream is not None else _NullContext()
+
+    def _control_step(self):
+        self.sim.step()
+        self._reward_and_termination()
+        self._reset_and_observe()
+
+    def _reward_and_termination(self):
+        sim, m = self.sim, self.sim.model
+        wp.launch(
+            reward_and_termination, dim=self.num_envs,
+            inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, sim.terrain_heights, float(self.terrain.cell),
+                    sim.terrain_origin, sim.env_terrain, self._weights, self.target_xy, float(self.config.sim.control_dt),
+                    int(self.config.max_episode_steps), sim.root_pos, sim.root_rot, sim.actions, sim.joint_q,
+                    sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step, self.episode_return,
+                    self.episode_terms],
+            outputs=[self.reward, self.reward_terms, self.done, self.timeout, self.finished_return,
+                     self.finished_length, self.finished_terms, self.counters],
+            device=self.device,
+        )
+
+    def _reset_and_observe(self, use_done: bool = True):
+        sim, m, cfg = self.sim, self.sim.model, self.config
+        dev = self.device
+        wp.launch(advance_counter, dim=1, inputs=[self.counter], device=dev)
+        wp.launch(
+            reset_envs, dim=self.num_envs,
+            inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.dof_lower, m.dof_upper,
+                    m.env_num_links, m.env_rest_height, sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin,
+                    sim.env_terrain, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
+                    int(cfg.seed), self.counter, int(use_done), self.done, self.force_reset, sim.root_pos, sim.root_rot, sim.root_vel,
+                    sim.joint_q, sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step,
+                    self.episode_return, self.episode_terms, sim._scratch["v"], sim._scratch["Rw"]],
+            outputs=[sim.link_pos, sim.link_rot, sim.link_vel],
+            device=dev,
+        )
+        self.observe()
+
+    def observe(self):
+        """Write the observation arrays from the current state."""
+        sim, m, s = self.sim, self.sim.model, self.sizes
+        dev, E = self.device, self.num_envs
+        wp.launch(body_observations, dim=(s.bodies, E),
+                  inputs=[m.body_link, m.link_mass, m.link_com, m.link_inertia, m.env_num_bodies,
+                          sim.link_pos, sim.link_rot, sim.link_vel], outputs=[self.obs_body], device=dev)
+        wp.launch(geom_observations, dim=(s.geoms, E),
+                  inputs=[m.geom_link, m.geom_from, m.geom_to, m.geom_radius, m.geom_density, m.geom_friction,
+                          m.env_num_geoms, sim.link_pos, sim.link_rot], outputs=[self.obs_geom], device=dev)
+        if s.dofs > 0:
+            wp.launch(dof_observations, dim=(s.dofs, E),
+                      inputs=[m.link_axis, m.dof_lower, m.dof_upper, m.dof_gear, m.dof_armature, m.dof_stiffness,
+                              m.dof_damping, m.env_num_dofs, sim.joint_q, sim.joint_qd, sim.link_rot],
+                      outputs=[self.obs_dof], device=dev)
+        wp.launch(global_observations, dim=E,
+                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, sim.env_terrain,
+                          self.target_xy, sim.root_pos, sim.root_rot, sim.root_vel], outputs=[self.obs_global], device=dev)
+        wp.launch(terrain_sensing, dim=(E, SENSE_COUNT),
+                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, sim.env_terrain,
+                          sim.root_pos, sim.root_rot], outputs=[self.obs_terrain], device=dev)
+
+
+class _NullContext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False

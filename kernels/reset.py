@@ -1,0 +1,85 @@
+"""Episode resets: done (or flagged) envs restart at the spawn point with the reference's noise."""
+
+import warp as wp
+
+from .dynamics import propagate_kinematics
+from .heightfield import height_at
+
+
+@wp.kernel
+def advance_counter(counter: wp.array(dtype=wp.int32)):
+    """Bump the step counter that seeds reset noise, so graph replays draw fresh noise."""
+    counter[0] = counter[0] + 1
+
+
+@wp.kernel
+def reset_envs(
+    # model
+    link_parent: wp.array2d(dtype=wp.int32),
+    link_joint_pos: wp.array2d(dtype=wp.vec3),
+    link_joint_rot: wp.array2d(dtype=wp.quat),
+    link_axis: wp.array2d(dtype=wp.vec3),
+    dof_lower: wp.array2d(dtype=float),
+    dof_upper: wp.array2d(dtype=float),
+    env_num_links: wp.array(dtype=wp.int32),
+    env_rest_height: wp.array(dtype=float),
+    terrain_heights: wp.array3d(dtype=float),
+    terrain_cell: float,
+    terrain_origin: wp.vec2,
+    env_terrain: wp.array(dtype=wp.int32),
+    # options
+    spawn_xy: wp.vec2,
+    joint_position_noise: float,
+    joint_velocity_noise: float,
+    seed: int,
+    counter: wp.array(dtype=wp.int32),
+    # which envs: force_reset ones, and done ones if use_done (inside the control step)
+    use_done: int,
+    done_in: wp.array(dtype=wp.bool),
+    force_reset: wp.array(dtype=wp.int32),
+    # state, rewritten for reset envs
+    root_pos: wp.array(dtype=wp.vec3),
+    root_rot: wp.array(dtype=wp.quat),
+    root_vel: wp.array(dtype=wp.spatial_vector),
+    joint_q: wp.array2d(dtype=float),
+    joint_qd: wp.array2d(dtype=float),
+    env_status: wp.array(dtype=wp.int32),
+    prev_root_pos: wp.array(dtype=wp.vec3),
+    episode_step: wp.array(dtype=wp.int32),
+    episode_return: wp.array(dtype=float),
+    episode_terms: wp.array2d(dtype=float),
+    # scratch and kinematics outputs
+    scratch_v: wp.array2d(dtype=wp.spatial_vector),
+    scratch_Rw: wp.array2d(dtype=wp.mat33),
+    link_pos_out: wp.array2d(dtype=wp.vec3),
+    link_rot_out: wp.array2d(dtype=wp.quat),
+    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+):
+    """Launch over envs. Joint angles get U(-noise, noise) [rad], clipped to the limits; speeds U(-noise, noise) [rad/s]."""
+    e = wp.tid()
+    if not ((use_done != 0 and done_in[e]) or force_reset[e] != 0):
+        return
+    force_reset[e] = 0
+    rng = wp.rand_init(seed, counter[0] * root_pos.shape[0] + e)
+    n = env_num_links[e]
+    for l in range(1, n):
+        q = wp.randf(rng, -joint_position_noise, joint_position_noise)
+        joint_q[l, e] = wp.clamp(q, dof_lower[l, e], dof_upper[l, e])
+        joint_qd[l, e] = wp.randf(rng, -joint_velocity_noise, joint_velocity_noise)
+    ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], spawn_xy[0], spawn_xy[1])
+    x = wp.vec3(spawn_xy[0], spawn_xy[1], ground + env_rest_height[e])
+    rot = wp.quat_identity()
+    vel = wp.spatial_vector()
+    root_pos[e] = x
+    root_rot[e] = rot
+    root_vel[e] = vel
+    env_status[e] = 0
+    prev_root_pos[e] = x
+    episode_step[e] = 0
+    episode_return[e] = 0.0
+    for k in range(episode_terms.shape[1]):
+        episode_terms[e, k] = 0.0
+    propagate_kinematics(
+        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q, joint_qd,
+        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+    )

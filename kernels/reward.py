@@ -1,0 +1,142 @@
+"""Reward, termination and episode bookkeeping for locomotion toward a far target along +x.
+
+Terms (the reference's, per control step; weights are arguments):
+
+- progress: ``w * (d_prev - d) / dt``, the speed [m/s] toward the target;
+- alive ``w``, upright ``max(0, w * up_z)``, heading ``max(0, w * heading . target_dir)``: on a fall
+  these three are replaced by the death term;
+- action ``-w * sum(a^2)``, energy ``-w * sum(|a * qd|)``;
+- joint limits ``-w * (number of joints past limit_fraction of their own range)``. The reference
+  compared raw |q| > 0.99 rad, which ignores each joint's limits; here q is scaled by its limits.
+
+An env is done when its root is less than ``termination_height`` [m] above the terrain under
+it (a fall), when it reaches ``max_episode_steps`` (a timeout), or when its dynamics exploded
+(counted, and reported as a timeout so the learner bootstraps rather than learning from it).
+"""
+
+import warp as wp
+
+from .heightfield import height_at
+from .observation import scaled_position
+
+NUM_TERMS = wp.constant(8)
+TERM_NAMES = ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death")
+
+
+@wp.struct
+class RewardWeights:
+    progress: float
+    alive: float
+    upright: float
+    heading: float
+    action: float
+    energy: float
+    joint_limits: float
+    death: float
+    limit_fraction: float
+    termination_height: float
+
+
+@wp.kernel
+def reward_and_termination(
+    # model
+    dof_lower: wp.array2d(dtype=float),
+    dof_upper: wp.array2d(dtype=float),
+    env_num_dofs: wp.array(dtype=wp.int32),
+    terrain_heights: wp.array3d(dtype=float),
+    terrain_cell: float,
+    terrain_origin: wp.vec2,
+    env_terrain: wp.array(dtype=wp.int32),
+    # options
+    weights: RewardWeights,
+    target_xy: wp.vec2,
+    control_dt: float,
+    max_episode_steps: int,
+    # state inputs
+    root_pos_in: wp.array(dtype=wp.vec3),
+    root_rot_in: wp.array(dtype=wp.quat),
+    actions_in: wp.array2d(dtype=float),
+    joint_q_in: wp.array2d(dtype=float),
+    joint_qd_in: wp.array2d(dtype=float),
+    env_status_in: wp.array(dtype=wp.int32),
+    # episode state, updated in place
+    prev_root_pos: wp.array(dtype=wp.vec3),
+    episode_step: wp.array(dtype=wp.int32),
+    episode_return: wp.array(dtype=float),
+    episode_terms: wp.array2d(dtype=float),
+    # outputs
+    reward_out: wp.array(dtype=float),
+    reward_terms_out: wp.array2d(dtype=float),
+    done_out: wp.array(dtype=wp.bool),
+    timeout_out: wp.array(dtype=wp.bool),
+    finished_return_out: wp.array(dtype=float),
+    finished_length_out: wp.array(dtype=wp.int32),
+    finished_terms_out: wp.array2d(dtype=float),
+    counters_out: wp.array(dtype=wp.int32),
+):
+    """Launch over envs. ``counters_out``: [episodes finished, falls, timeouts, explosions] (cumulative)."""
+    e = wp.tid()
+    x = root_pos_in[e]
+    q = root_rot_in[e]
+    exploded = env_status_in[e] != 0
+    terms = wp.vector(dtype=float, length=8)
+    if not exploded:
+        xp = prev_root_pos[e]
+        d_prev = wp.length(wp.vec2(target_xy[0] - xp[0], target_xy[1] - xp[1]))
+        d_now = wp.length(wp.vec2(target_xy[0] - x[0], target_xy[1] - x[1]))
+        terms[0] = weights.progress * (d_prev - d_now) / control_dt
+        up_z = wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))[2]
+        forward = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+        heading = wp.vec2(forward[0], forward[1])
+        to_target = wp.vec2(target_xy[0] - x[0], target_xy[1] - x[1])
+        alignment = float(0.0)
+        if wp.length(heading) > 1.0e-6:
+            alignment = wp.dot(wp.normalize(heading), wp.normalize(to_target))
+        terms[1] = weights.alive
+        terms[2] = wp.max(0.0, weights.upright * up_z)
+        terms[3] = wp.max(0.0, weights.heading * alignment)
+        action_sq = float(0.0)
+        energy = float(0.0)
+        at_limit = float(0.0)
+        for d in range(env_num_dofs[e]):
+            a = wp.clamp(actions_in[e, d], -1.0, 1.0)
+            action_sq += a * a
+            energy += wp.abs(a * joint_qd_in[d + 1, e])
+            if wp.abs(scaled_position(joint_q_in[d + 1, e], dof_lower[d + 1, e], dof_upper[d + 1, e])) > weights.limit_fraction:
+                at_limit += 1.0
+        terms[4] = -weights.action * action_sq
+        terms[5] = -weights.energy * energy
+        terms[6] = -weights.joint_limits * at_limit
+    ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], x[0], x[1])
+    fell = (not exploded) and (x[2] - ground < weights.termination_height)
+    if fell:
+        terms[1] = 0.0
+        terms[2] = 0.0
+        terms[3] = 0.0
+        terms[7] = weights.death
+    step = episode_step[e] + 1
+    timeout = exploded or step >= max_episode_steps
+    done = fell or timeout
+    total = float(0.0)
+    for k in range(NUM_TERMS):
+        total += terms[k]
+        reward_terms_out[e, k] = terms[k]
+        episode_terms[e, k] = episode_terms[e, k] + terms[k]
+    reward_out[e] = total
+    episode_return[e] = episode_return[e] + total
+    episode_step[e] = step
+    prev_root_pos[e] = x
+    done_out[e] = done
+    timeout_out[e] = timeout and not fell
+    if done:
+        finished_return_out[e] = episode_return[e]
+        finished_length_out[e] = step
+        for k in range(NUM_TERMS):
+            finished_terms_out[e, k] = episode_terms[e, k]
+        wp.atomic_add(counters_out, 0, 1)
+        if fell:
+            wp.atomic_add(counters_out, 1, 1)
+        elif exploded:
+            wp.atomic_add(counters_out, 3, 1)
+        else:
+            wp.atomic_add(counters_out, 2, 1)
