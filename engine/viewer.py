@@ -1,0 +1,315 @@
+"""View designs in meshcat: live in a meshcat server, or as a self-contained HTML file.
+
+Units are SI (m); quaternions are (x, y, z, w); the scene is Z-up like meshcat's.
+
+Scene layout (meshcat paths)::
+
+    /meshcat/robot/b03_big_limb_link          one node per body (named like the USD prims),
+        geom_05/cylinder, cap_from, cap_to    posed in the world; each capsule is a cylinder
+                                              plus two spheres, fixed in its body's frame
+    /meshcat/ground                           a flat plane, or a terrain heightfield mesh
+
+A trajectory (T, B, 7) of body world poses becomes one meshcat animation (a position and a
+quaternion track per body) that plays in the browser with meshcat's own controls.
+
+:func:`write_html` needs no server: meshcat's :meth:`~meshcat.Visualizer.static_html` asks its
+window for the scene, and here the window is an in-process recorder that keeps the scene tree
+exactly as meshcat's server does and renders the same page (meshcat's JavaScript inlined, every
+drawing command a ``data:`` URL), so the file works offline.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import zlib
+from pathlib import Path
+
+import meshcat
+import meshcat.animation as ma
+import meshcat.geometry as mg
+import numpy as np
+import umsgpack
+from meshcat.servers.tree import SceneTree, find_node, walk
+
+from ..files import write_atomic
+from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix
+from .usd import _rotation_between
+
+__all__ = [
+    "show", "write_html", "offline_visualizer", "draw_design", "draw_ground", "close", "body_node", "part_color",
+]
+
+# One colour per body kind (part); unknown parts get a stable colour from their name.
+PART_COLORS = {
+    "big_body_link": 0x2E5C8A,
+    "small_body_link": 0x5B8FC7,
+    "big_limb_link": 0xC8642B,
+    "small_limb_link": 0xEBA150,
+}
+_FALLBACK_COLORS = (0x6A9A48, 0x9C5BB5, 0xC2464B, 0x3C9D9B, 0x8C7A3E, 0x5F6B7A)
+GROUND_COLOR = 0xB8B8B0
+GROUND_MARGIN = 2.0  # m of flat ground around everything drawn
+_CAPSULE_SEGMENTS = 24  # cylinder facets: meshcat's 50 make large animations heavy to render
+
+
+def part_color(part: str) -> int:
+    """The 0xRRGGBB colour of a body kind."""
+    if part in PART_COLORS:
+        return PART_COLORS[part]
+    return _FALLBACK_COLORS[zlib.crc32(part.encode()) % len(_FALLBACK_COLORS)]
+
+
+def body_node(morphology: Morphology, b: int) -> str:
+    """The meshcat path of body b under the visualizer root."""
+    return f"robot/b{b:02d}_{morphology.body_part[b]}"
+
+
+def _morphology(design) -> Morphology:
+    return design if isinstance(design, Morphology) else design.morphology
+
+
+def _matrix(pos, rot) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rot, pos
+    return out
+
+
+def _rest_poses(m: Morphology) -> np.ndarray:
+    """(B, 7) body world poses at rest, the root at its rest height."""
+    pos, rot = m.rest_transforms()
+    pos = pos + np.array([0.0, 0.0, m.rest_root_height])
+    return np.array([[*pos[b], *matrix_to_quat(rot[b])] for b in range(m.num_bodies)])
+
+
+def _check_trajectory(m: Morphology, trajectory) -> np.ndarray:
+    traj = np.asarray(trajectory, dtype=float)
+    if traj.ndim != 3 or traj.shape[1:] != (m.num_bodies, 7) or len(traj) == 0:
+        raise ValueError(f"trajectory must have shape (T, {m.num_bodies}, 7) with T >= 1, got {traj.shape}")
+    if not np.all(np.isfinite(traj)):
+        raise ValueError("trajectory has non-finite values")
+    norms = np.linalg.norm(traj[..., 3:], axis=-1, keepdims=True)
+    if np.any(norms < 1e-9):
+        raise ValueError("trajectory has zero quaternions")
+    traj[..., 3:] /= norms
+    return traj
+
+
+# ---- drawing ---------------------------------------------------------------------------------
+def draw_design(vis, design, poses=None):
+    """Draw the design's capsules under ``vis["robot"]``, bodies at ``poses`` (B, 7) or at rest."""
+    m = _morphology(design)
+    poses = _rest_poses(m) if poses is None else np.asarray(poses, float)
+    y_axis = np.array([0.0, 1.0, 0.0])
+    for b in range(m.num_bodies):
+        node = vis[body_node(m, b)]
+        material = mg.MeshLambertMaterial(color=part_color(m.body_part[b]))
+        for g in np.flatnonzero(m.geom_body == b):
+            a, c, r = m.geom_from[g], m.geom_to[g], float(m.geom_radius[g])
+            geom = node[f"geom_{g:02d}"]
+            length = float(np.linalg.norm(c - a))
+            if length > 1e-9:
+                cylinder = mg.Cylinder(length, r)
+                cylinder.radialSegments = _CAPSULE_SEGMENTS
+                geom["cylinder"].set_object(cylinder, material)
+                # three.js cylinders run along their local y axis
+                geom["cylinder"].set_transform(_matrix(0.5 * (a + c), _rotation_between(y_axis, (c - a) / length)))
+            for name, end in (("cap_from", a), ("cap_to", c)):
+                geom[name].set_object(mg.Sphere(r), material)
+                geom[name].set_transform(_matrix(end, np.eye(3)))
+        node.set_transform(_matrix(poses[b, :3], quat_to_matrix(poses[b, 3:])))
+
+
+def _terrain_parts(terrain):
+    if hasattr(terrain, "heights"):
+        return np.asarray(terrain.heights, float), float(terrain.cell), tuple(map(float, terrain.origin))
+    heights, cell, origin = terrain
+    return np.asarray(heights, float), float(cell), tuple(map(float, origin))
+
+
+def draw_ground(vis, terrain=None, *, around=None):
+    """Draw the ground under ``vis["ground"]``.
+
+    Args:
+        terrain: ``None`` for a flat plane at z = 0, or a heightfield as ``(heights, cell,
+            origin)`` or a :class:`nlimb.engine.terrain.Heightfield`: ``heights[i, j]`` [m] at
+            world ``(origin[0] + i*cell, origin[1] + j*cell)``, meshed like the contact surface
+            (each cell split along its (i, j)-(i+1, j+1) diagonal).
+        around: (N, 3) world points [m] the flat plane must cover (with a margin).
+    """
+    material = mg.MeshLambertMaterial(color=GROUND_COLOR)
+    if terrain is None:
+        pts = np.zeros((1, 3)) if around is None else np.asarray(around, float).reshape(-1, 3)
+        (x0, y0), (x1, y1) = pts[:, :2].min(0) - GROUND_MARGIN, pts[:, :2].max(0) + GROUND_MARGIN
+        # just below z = 0, so meshcat's grid stays visible on it instead of z-fighting
+        z = -1e-3
+        vertices = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
+        faces = np.array([[0, 1, 2], [0, 2, 3]])
+    else:
+        heights, cell, (ox, oy) = _terrain_parts(terrain)
+        if heights.ndim != 2 or min(heights.shape) < 2:
+            raise ValueError(f"terrain heights must be a 2-D grid of at least 2 x 2 samples, got {heights.shape}")
+        nx, ny = heights.shape
+        i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+        vertices = np.stack([ox + i * cell, oy + j * cell, heights], axis=-1).reshape(-1, 3)
+        idx = (i[:-1, :-1] * ny + j[:-1, :-1]).ravel()  # sample (i, j) of each cell
+        faces = np.concatenate(
+            [
+                np.stack([idx, idx + ny, idx + ny + 1], axis=1),  # (i,j), (i+1,j), (i+1,j+1)
+                np.stack([idx, idx + ny + 1, idx + 1], axis=1),  # (i,j), (i+1,j+1), (i,j+1)
+            ]
+        )
+    vis["ground"].set_object(mg.TriangularMeshGeometry(vertices, faces), material)
+
+
+def _add_animation(vis, m: Morphology, traj: np.ndarray, fps: float, repetitions: int):
+    anim = ma.Animation(default_framerate=fps)
+    for t in range(len(traj)):
+        with anim.at_frame(vis, t) as frame:
+            for b in range(m.num_bodies):
+                # meshcat's own tracks, set directly: three.js quaternions are (x, y, z, w) too
+                frame[body_node(m, b)].set_property("position", "vector3", traj[t, b, :3].tolist())
+                frame[body_node(m, b)].set_property("quaternion", "quaternion", traj[t, b, 3:].tolist())
+    vis.set_animation(anim, play=True, repetitions=repetitions)
+
+
+def _draw_all(vis, m: Morphology, trajectory, terrain, fps, repetitions):
+    traj = None if trajectory is None else _check_trajectory(m, trajectory)
+    poses = _rest_poses(m) if traj is None else traj[0]
+    draw_ground(vis, terrain, around=poses[:, :3] if traj is None else traj[:, :, :3])
+    draw_design(vis, m, poses)
+    if traj is not None:
+        _add_animation(vis, m, traj, fps, repetitions)
+
+
+# ---- live viewing ----------------------------------------------------------------------------
+def show(design, *, zmq_url=None, open_browser=False, trajectory=None, terrain=None, fps=60, repetitions=1):
+    """Draw the design in a meshcat server and return the ``meshcat.Visualizer``.
+
+    With ``zmq_url=None`` meshcat starts its own server subprocess (stop it with :func:`close`);
+    otherwise the design is sent to the running server at that address. ``trajectory`` and
+    ``terrain`` are as in :func:`write_html`.
+    """
+    m = _morphology(design)
+    vis = meshcat.Visualizer(zmq_url=zmq_url)
+    vis["robot"].delete()
+    vis["ground"].delete()
+    _draw_all(vis, m, trajectory, terrain, fps, repetitions)
+    if open_browser:
+        vis.open()
+    return vis
+
+
+def close(vis):
+    """Stop the meshcat server that :func:`show` started (meshcat 0.3's ``Visualizer.close`` cannot)."""
+    window = vis.window
+    proc = getattr(window, "server_proc", None)
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    socket = getattr(window, "zmq_socket", None)
+    if socket is not None:
+        socket.close(linger=0)
+
+
+# ---- static HTML -----------------------------------------------------------------------------
+class _OfflineWindow:
+    """A meshcat window with no server: records commands into the scene tree as meshcat's server
+    does (``meshcat.servers.zmqserver``) and renders the same static page."""
+
+    def __init__(self):
+        self.tree = SceneTree()
+
+    def send(self, command):
+        data = command.lower()
+        packed = umsgpack.packb(data)  # the bytes the real window sends
+        path = [p for p in data["path"].split("/") if p]
+        node = find_node(self.tree, path)
+        kind = data["type"]
+        if kind == "set_object":
+            node.object, node.properties = packed, []
+        elif kind == "set_transform":
+            node.transform = packed
+        elif kind == "set_property":
+            node.properties.append(packed)
+        elif kind == "set_animation":
+            node.animation = packed
+        elif kind == "delete":
+            if path:
+                find_node(self.tree, path[:-1]).pop(path[-1], None)
+            else:
+                self.tree = SceneTree()
+        else:
+            raise ValueError(f"meshcat command {kind!r} needs a live server")
+
+    def get_scene(self) -> str:
+        commands = []
+        for node in walk(self.tree):
+            blobs = [node.object, *node.properties, node.transform, node.animation]
+            commands.extend(_fetch_command(blob) for blob in blobs if blob is not None)
+        return _STATIC_PAGE.format(mainminjs=_viewer_js(), commands="".join(commands))
+
+
+def _fetch_command(data: bytes) -> str:
+    # as meshcat's server: each command is a data: URL the page decodes itself, nothing fetched
+    return """
+fetch("data:application/octet-binary;base64,{}")
+    .then(res => res.arrayBuffer())
+    .then(buffer => viewer.handle_command_bytearray(new Uint8Array(buffer)));
+    """.format(base64.b64encode(data).decode("utf-8"))
+
+
+def _viewer_js() -> str:
+    return (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text(encoding="utf-8")
+
+
+# meshcat 0.3.2's static page (meshcat/servers/zmqserver.py, "get_scene"), verbatim.
+_STATIC_PAGE = """
+                <!DOCTYPE html>
+                <html>
+                    <head> <meta charset=utf-8> <title>MeshCat</title> </head>
+                    <body>
+                        <div id="meshcat-pane">
+                        </div>
+                        <script>
+                            {mainminjs}
+                        </script>
+                        <script>
+                            var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
+                            {commands}
+                        </script>
+                         <style>
+                            body {{margin: 0; }}
+                            #meshcat-pane {{
+                                width: 100vw;
+                                height: 100vh;
+                                overflow: hidden;
+                            }}
+                        </style>
+                        <script id="embedded-json"></script>
+                    </body>
+                </html>
+            """
+
+
+def offline_visualizer():
+    """A ``meshcat.Visualizer`` backed by no server; its ``static_html()`` renders the scene."""
+    return meshcat.Visualizer(window=_OfflineWindow())
+
+
+def write_html(design, path: str | os.PathLike, *, trajectory=None, fps=60, terrain=None, repetitions=1) -> Path:
+    """Write a self-contained HTML viewer of the design, atomically; returns the path.
+
+    Args:
+        trajectory: optional (T, B, 7) body world poses over time, position [m] then quaternion
+            (x, y, z, w), bodies in morphology order; embedded as a meshcat animation.
+        fps: animation frame rate [frames/s]: frame t plays at t / fps seconds.
+        terrain: ground under the robot (see :func:`draw_ground`); flat when ``None``.
+        repetitions: how many times the animation plays.
+    """
+    m = _morphology(design)
+    vis = offline_visualizer()
+    _draw_all(vis, m, trajectory, terrain, fps, repetitions)
+    path = Path(path)
+    write_atomic(path, vis.static_html())
+    return path
