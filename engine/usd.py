@@ -37,6 +37,10 @@ How Newton 1.8 reads it (``newton/_src/usd/_joints.py`` and ``sim/articulation.p
   (maximal-coordinate solvers, ``eval_ik``), which is ambiguous past +-90 deg on the middle axis
   (gimbal lock); our hinges are plain serial coordinates with no such branch. Newton also puts a
   D6 joint's linear DOFs first (none here). A 1-hinge joint is Newton's REVOLUTE type, not a D6.
+- The root gets Newton's FREE joint: q = root body origin [m] + quaternion (x, y, z, w), but
+  qd = (linear velocity of the root's COM, angular velocity), both in the world frame.
+- Newton names bodies and joints by prim path (``model.body_label``/``joint_label``); its order
+  follows its own DFS over joints, so match by path (``nlimb:bodyIndex``), not by position.
 
 Drives and passive parameters. Each hinge gets an angular ``PhysicsDriveAPI`` (``angular`` on a
 revolute joint, ``rotX``/``rotY``/``rotZ`` on a D6) with ``maxForce`` = gear [N m] (the torque at

@@ -253,6 +253,10 @@ def test_newton_fk_matches_serial_hinges(exported):
         np.testing.assert_allclose(body_q[:, :3], pos[body_map], atol=1e-5)
         for i, b in enumerate(body_map):
             np.testing.assert_allclose(tf_rot(body_q[i]), rots[b], atol=1e-5)
+        # And back: Newton's IK (Euler decomposition for D6) recovers our angles within the limits.
+        q_back = wp.zeros_like(model.joint_q)
+        newton.eval_ik(model, state, q_back, wp.zeros_like(model.joint_qd))
+        np.testing.assert_allclose(q_back.numpy(), joint_q, atol=1e-4)
 
 
 def test_newton_rest_pose_and_colliders(exported):
