@@ -265,3 +265,14 @@ def write_files(tmp_path: Path, grammar_text: str, library_text: str = LIBRARY, 
 
 def load_text(tmp_path: Path, grammar_text: str, library_text: str = LIBRARY):
     return load_grammar(write_files(tmp_path, grammar_text, library_text))
+
+
+def start_graph_grammar() -> str:
+    """SMALL_GRAMMAR's 'single' rule as a [start] graph (with a mirror edge) instead of a START symbol."""
+    head, node_rules = SMALL_GRAMMAR.split('[[rule]]\nname = "big_torso"')
+    head = head[: head.index("[[rule]]")].replace('start = "START"\n', "").replace('nodes = ["START", ', "nodes = [")
+    start = (
+        '[start]\nroot = "t"\nnodes = [{ id = "t", symbol = "TORSO" }, { id = "l", symbol = "LEG" }]\n'
+        'edges = [{ parent = "t", child = "l", symbol = "J", mount = "side", mirror = true }]\n\n'
+    )
+    return head.replace("[symbols]", start + "[symbols]") + '[[rule]]\nname = "big_torso"' + node_rules

@@ -11,7 +11,9 @@ from scipy.stats import chisquare
 
 from grammar_files import (
     LOPSIDED_COUNT, LOPSIDED_GRAMMAR, SMALL_COUNT, SMALL_GRAMMAR, chain_count, load_text, recursive_grammar,
+    start_graph_grammar,
 )
+from nlimb.grammar import Design
 from nlimb.grammar import Sizes, load_grammar
 from nlimb.grammar.grammar import ASSETS
 
@@ -32,6 +34,14 @@ def enumerate_checked(grammar):
 def test_count_matches_enumeration(tmp_path):
     g = load_text(tmp_path, SMALL_GRAMMAR)
     assert g.count() == SMALL_COUNT == len(enumerate_checked(g))
+
+
+def test_start_graph_instead_of_start_symbol(tmp_path):
+    g = load_text(tmp_path, start_graph_grammar())
+    designs = enumerate_checked(g)
+    assert g.count() == 2 * 3 * 14 == len(designs)
+    assert g.max_sizes.bodies == 5  # torso + two mirrored two-link legs
+    assert all(Design.from_json(d.to_json(), grammar=g).id == d.id for d in designs[::7])
 
 
 def test_reference_count(hexapod):

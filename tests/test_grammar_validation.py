@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from grammar_files import LIBRARY, SMALL_GRAMMAR, load_text, recursive_grammar, write_files
 from nlimb.grammar import GrammarError, load_grammar, load_library
+from nlimb.grammar.morphology import quat_to_matrix
 
 
 def replaced(text: str, old: str, new: str) -> str:
@@ -253,6 +255,15 @@ def test_library_loads_in_si_units(tmp_path):
     assert lib.joints["ball"].gear == 20.0  # the joint's own value overrides its class
     assert lib.joints["hinge_y"].velocity_limit == pytest.approx(2 * math.pi)  # default 360 deg/s
     assert lib.parts["limb_b"].friction == 1.0  # default
+
+
+def test_mount_rpy_is_yaw_pitch_roll(tmp_path):
+    (tmp_path / "parts.toml").write_text(LIBRARY)
+    quat = load_library(tmp_path / "parts.toml").parts["torso_big"].mounts["side"].quat  # rpy = [10, 0, 20]
+    roll, yaw = math.radians(10), math.radians(20)
+    rx = np.array([[1, 0, 0], [0, math.cos(roll), -math.sin(roll)], [0, math.sin(roll), math.cos(roll)]])
+    rz = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+    assert quat_to_matrix(quat) == pytest.approx(rz @ rx)
 
 
 # ---- files ------------------------------------------------------------------------------
