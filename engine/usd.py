@@ -107,7 +107,7 @@ def _principal_axes(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return d, r
 
 
-def _hinge_frame(axes: np.ndarray) -> tuple[np.ndarray, list[str], list[int]]:
+def _hinge_frame(axes: np.ndarray, path: str) -> tuple[np.ndarray, list[str], list[int]]:
     """Joint-frame rotation (in the body frame) putting hinge k on a frame axis.
 
     Returns (R, axis tokens or D6 DOF names per hinge, sign per hinge): a hinge's coordinate
@@ -119,10 +119,10 @@ def _hinge_frame(axes: np.ndarray) -> tuple[np.ndarray, list[str], list[int]]:
         k = int(np.argmax(np.abs(axes[0])))
         return _rotation_between(np.eye(3)[k], axes[0]), [_AXIS_TOKENS[k]], [1]
     if n > 3:
-        raise ValueError(f"a joint of {n} hinges cannot be one USD joint (at most 3 rotations)")
+        raise ValueError(f"{path}: a joint of {n} hinges cannot be one USD joint (at most 3 rotations)")
     gram = axes @ axes.T
     if np.max(np.abs(gram - np.eye(n))) > _ORTHO_TOL:
-        raise ValueError("a multi-hinge joint needs mutually orthogonal hinge axes to become a USD D6 joint")
+        raise ValueError(f"{path}: a multi-hinge joint needs mutually orthogonal hinge axes to become a USD D6 joint")
     x, y = axes[0], axes[1]
     z = np.cross(x, y)
     signs = [1, 1]
@@ -246,7 +246,7 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
             joint = UsdPhysics.FixedJoint.Define(stage, path)
             frame, names, signs = np.eye(3), [], []
         else:
-            frame, names, signs = _hinge_frame(m.dof_axis[dofs])
+            frame, names, signs = _hinge_frame(m.dof_axis[dofs], path)
             joint = (UsdPhysics.RevoluteJoint if len(dofs) == 1 else UsdPhysics.Joint).Define(stage, path)
         prim = joint.GetPrim()
         joint.CreateBody0Rel().SetTargets([body_paths[m.body_parent[b]]])
