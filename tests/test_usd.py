@@ -4,7 +4,6 @@ Newton is matched to our morphology by path (body prims carry ``nlimb:bodyIndex`
 ``nlimb:dofIndex``), never by relying on both orders coinciding.
 """
 
-from pathlib import Path
 
 import numpy as np
 import pytest
