@@ -1,0 +1,279 @@
+"""The ``nlimb`` command line: count, sample, inspect, export and view robot designs.
+
+Bad input (a missing or corrupt file, an invalid grammar, an unknown grammar name) is reported as
+one line, ``nlimb: error: <message>``, with exit status 2; a feature whose optional dependency is
+missing exits with status 1. Usage mistakes get argparse's usage message, also with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import os
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .files import write_atomic
+from .grammar import Design, GrammarError, load_grammar
+
+BAD_INPUT, MISSING_FEATURE = 2, 1
+USD_SUFFIXES = (".usda", ".usd", ".usdc")
+
+
+class CommandError(Exception):
+    """A problem this command line reports as one line, with its exit status."""
+
+    def __init__(self, message: str, status: int = BAD_INPUT):
+        super().__init__(message)
+        self.status = status
+
+
+# ---- subcommands ------------------------------------------------------------------------
+def cmd_count(args) -> int:
+    grammar = load_grammar(args.grammar)
+    print(f"grammar  {grammar.name} ({grammar.path})")
+    count = grammar.count()
+    if count == math.inf:
+        print("designs  infinitely many (the grammar recurses and sets no [grammar] max_depth)")
+        return 0
+    print(f"designs  {count}")
+    for label, sizes in (("largest", grammar.max_sizes), ("smallest", grammar.min_sizes)):
+        print(f"{label:<8} {sizes.bodies} bodies, {sizes.joints} joints, {sizes.dofs} dofs, {sizes.geoms} geoms")
+    return 0
+
+
+def cmd_sample(args) -> int:
+    grammar = load_grammar(args.grammar)
+    # One generator for the whole run, so --n 10 starts with the same designs as --n 5.
+    rng = np.random.default_rng(args.seed)
+    for _ in range(args.n):
+        design = grammar.sample(rng=rng, mode=args.mode)
+        if args.out is not None:
+            write_atomic(args.out / f"{design.id}.json", design.to_json())
+        print(f"{design.id}  {design.describe()}")
+    return 0
+
+
+def load_design(args) -> Design:
+    grammar = load_grammar(args.grammar) if args.grammar else None
+    return Design.load(args.design, grammar=grammar)
+
+
+def cmd_show(args) -> int:
+    print(summary(load_design(args)))
+    return 0
+
+
+def summary(design: Design) -> str:
+    """A readable description of a design: totals, then one row per body and per hinge."""
+    m = design.morphology
+    grammar = f"grammar {design.grammar_name}" if design.grammar_name else "no grammar recorded"
+    lines = [
+        f"design {design.id} ({grammar})",
+        f"{m.num_bodies} bodies, {m.num_joints} joints, {m.num_dofs} dofs, {m.num_geoms} capsules; "
+        f"total mass {m.total_mass:.3f} kg; rest root height {m.rest_root_height:.3f} m",
+        "",
+        f"{'body':>4}  {'parent':>6}  {'part':<18} {'mass kg':>8}  {'joint to parent':<18} {'mount':<14} {'dofs':>4}",
+    ]
+    for b in range(m.num_bodies):
+        parent = "-" if m.body_parent[b] < 0 else str(m.body_parent[b])
+        mount = (m.body_mount[b] + (" (mirror)" if m.body_mirrored[b] else "")) or "-"
+        lines.append(
+            f"{b:>4}  {parent:>6}  {m.body_part[b]:<18} {m.body_mass[b]:>8.3f}  {m.body_joint[b] or '-':<18} {mount:<14} "
+            f"{len(m.body_dofs(b)):>4}"
+        )
+    if m.num_dofs:
+        lines += ["", f"{'dof':>4}  {'body':>4}  {'axis (body frame)':<22} {'limits deg':<16} {'gear N m':>8}"]
+        for d in range(m.num_dofs):
+            axis = "(" + ", ".join(f"{a:+.2f}" for a in m.dof_axis[d]) + ")"
+            limits = f"{math.degrees(m.dof_lower[d]):.0f} .. {math.degrees(m.dof_upper[d]):.0f}"
+            lines.append(f"{d:>4}  {m.dof_body[d]:>4}  {axis:<22} {limits:<16} {m.dof_gear[d]:>8.1f}")
+    return "\n".join(lines)
+
+
+def import_engine(what: str, module: str, names: tuple[str, ...]):
+    """Import engine functions only when a command needs them: they pull in USD and meshcat."""
+    try:
+        mod = importlib.import_module(module)
+        return [getattr(mod, n) for n in names]
+    except (ImportError, AttributeError) as e:
+        raise CommandError(f"{what} is not available in this installation: {e}", MISSING_FEATURE) from None
+
+
+def cmd_export(args) -> int:
+    if args.usd is None and args.html is None:
+        raise CommandError("nothing to export: give --usd OUT.usda and/or --html OUT.html")
+    if args.usd is not None and args.usd.suffix.lower() not in USD_SUFFIXES:
+        raise CommandError(f"{args.usd}: a USD file must end in {', '.join(USD_SUFFIXES)}")
+    design = load_design(args)
+    if args.usd is not None:
+        (export_usd,) = import_engine("USD export", "nlimb.engine", ("export_usd",))
+        print(f"wrote {export_usd(design, args.usd)}")
+    if args.html is not None:
+        (write_html,) = import_engine("the HTML viewer", "nlimb.engine.viewer", ("write_html",))
+        print(f"wrote {write_html(design, args.html)}")
+    return 0
+
+
+def cmd_view(args) -> int:
+    design = load_design(args)
+    show, close = import_engine("the meshcat viewer", "nlimb.engine.viewer", ("show", "close"))
+    vis = show(design, zmq_url=args.zmq_url, open_browser=args.open)
+    print(f"showing {design.id} at {vis.url()}")
+    if args.zmq_url is not None:
+        return 0  # the scene lives on in that server
+    # Our meshcat server dies with this process: keep it up until the user is done.
+    print("press Ctrl-C to stop the viewer")
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        close(vis)
+    return 0
+
+
+# ---- argument parsing -------------------------------------------------------------------
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def seed_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {value}")
+    return value
+
+
+GRAMMAR_HELP = "a built-in grammar name or a grammar .toml file (default: %(default)s)"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="nlimb",
+        description="Robot designs from N-LIMB graph grammars: count, sample, inspect, export and view them.",
+        epilog="Run 'nlimb COMMAND --help' for a command's options. Bad input exits with status 2.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def command(name, help, description, examples, run):
+        # The raw formatter keeps the examples one per line; so wrap the description here.
+        sub = commands.add_parser(
+            name, help=help, description=textwrap.fill(description, 80),
+            epilog="examples:\n" + "\n".join(f"  {e}" for e in examples),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        sub.set_defaults(run=run)
+        return sub
+
+    count = command(
+        "count", "count a grammar's designs and give its size bounds",
+        "Print the exact number of complete designs a grammar derives, and the largest and smallest "
+        "design sizes (bodies, joints, hinge dofs, capsules); the engine pads batches to the largest.",
+        ["nlimb count", "nlimb count --grammar my_grammar.toml"], cmd_count,
+    )
+    count.add_argument("--grammar", default="hexapod", metavar="NAME_OR_FILE", help=GRAMMAR_HELP)
+
+    sample = command(
+        "sample", "sample random designs",
+        "Sample designs from a grammar and print one line per design: its canonical id and a "
+        "description. The same seed always gives the same designs.",
+        ["nlimb sample --n 5", "nlimb sample --n 100 --mode uniform --seed 3 --out designs/"], cmd_sample,
+    )
+    sample.add_argument("--grammar", default="hexapod", metavar="NAME_OR_FILE", help=GRAMMAR_HELP)
+    sample.add_argument("--seed", type=seed_int, default=0, metavar="N", help="random seed, 0 or more (default: %(default)s)")
+    sample.add_argument("--n", type=positive_int, default=1, metavar="K", help="how many designs (default: %(default)s)")
+    sample.add_argument(
+        "--mode", choices=("rules", "uniform"), default="rules",
+        help="'rules': every nonterminal picks one of its rules uniformly (the initial design "
+        "distribution of N-LIMB); 'uniform': every complete design is equally likely (default: %(default)s)",
+    )
+    sample.add_argument(
+        "--out", type=Path, metavar="DIR",
+        help="also write each design to DIR/<id>.json (created if needed; files are written atomically)",
+    )
+
+    def design_argument(sub):
+        sub.add_argument("design", type=Path, metavar="DESIGN.json", help="a design file, e.g. from 'nlimb sample --out'")
+        sub.add_argument(
+            "--grammar", metavar="NAME_OR_FILE",
+            help="also replay the file's derivation in this grammar and check it gives the same robot",
+        )
+
+    show = command(
+        "show", "print a readable summary of a design",
+        "Print a design's totals, one row per rigid body (parent, part, mass, joint, mount, dofs) "
+        "and one row per hinge (body, axis, limits, gear).",
+        ["nlimb show designs/0123456789abcdef.json"], cmd_show,
+    )
+    design_argument(show)
+
+    export = command(
+        "export", "write a design as USD and/or a self-contained HTML viewer",
+        "Write a design as a USD stage with UsdPhysics schemas (.usda text, .usd/.usdc binary) "
+        "and/or as a single HTML file that shows it in a browser without a server.",
+        ["nlimb export d.json --usd d.usda", "nlimb export d.json --html d.html --usd d.usdc"], cmd_export,
+    )
+    design_argument(export)
+    export.add_argument("--usd", type=Path, metavar="OUT.usda", help="write a USD file (.usda, .usd or .usdc)")
+    export.add_argument("--html", type=Path, metavar="OUT.html", help="write an HTML viewer")
+
+    view = command(
+        "view", "show a design in a meshcat viewer",
+        "Draw a design in meshcat. Without --zmq-url this starts a meshcat server, prints the page "
+        "to open in a browser and serves it until Ctrl-C; with --zmq-url it draws into that "
+        "running server and exits.",
+        ["nlimb view d.json --open", "nlimb view d.json --zmq-url tcp://127.0.0.1:6000"], cmd_view,
+    )
+    design_argument(view)
+    view.add_argument("--zmq-url", metavar="URL", help="a running meshcat server's ZMQ address")
+    view.add_argument("--open", action="store_true", help="open the viewer page in a web browser")
+    return parser
+
+
+def os_error_message(e: OSError) -> str:
+    if e.filename is not None and e.strerror:
+        return f"{e.filename}: {e.strerror}"
+    return str(e)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (the console script exits with it)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version and usage errors: keep argparse's output and status
+        return e.code if isinstance(e.code, int) else BAD_INPUT
+    try:
+        return args.run(args)
+    except CommandError as e:
+        return report(str(e), e.status)
+    except GrammarError as e:
+        return report(str(e), BAD_INPUT)
+    except BrokenPipeError:
+        # The reader went away (nlimb sample --n 1000 | head): stop quietly, and keep Python from
+        # failing again while flushing stdout at exit.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except OSError as e:
+        return report(os_error_message(e), BAD_INPUT)
+
+
+def report(message: str, status: int) -> int:
+    print(f"nlimb: error: {message}", file=sys.stderr)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
