@@ -6,9 +6,9 @@ mass sits on its last link). Capsules become contact spheres along their axes.
 
 Kernel arrays are slot-major, ``[slot, env]``, so a warp of threads (consecutive envs) reads
 consecutive addresses; the learner's structure arrays are env-major, ``[env, slot]``.
-:meth:`PackedModel.set_designs` writes the rows of the given envs in place: the new designs'
-rows are copied to the device once and scattered there, so no other env's data moves and
-nothing is rebuilt or recompiled.
+:meth:`PackedModel.set_designs` writes the rows of the given envs in place: designs are
+uploaded once into a device design table and gathered from there, so no other env's data
+moves and nothing is rebuilt or recompiled.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 import warp as wp
 
 from ..grammar import Design, Grammar, Morphology, Sizes
-from ..kernels.scatter import scatter_env_columns, scatter_env_rows, scatter_env_values
+from ..kernels.scatter import gather_env_columns, gather_env_rows, gather_env_values, scatter_env_rows, scatter_env_values
 
 #: Contact spheres along a capsule are at most this many radii apart.
 DEFAULT_SPHERE_SPACING = 2.0
@@ -215,26 +215,35 @@ def _pad(p: PackedDesign, sizes: PaddedSizes) -> dict[str, np.ndarray]:
 class PackedModel:
     """Per-env design arrays on one device, padded to ``sizes``.
 
-    ``cache_size`` packed designs are kept on the host by design id, so a design seen before
-    costs only its copy to the device when it is set again.
+    Packed designs live in a device-resident design table of ``table_size`` rows, indexed by
+    design id (least recently used rows are recycled). :meth:`set_designs` uploads only the
+    designs the table lacks, then gathers table rows into the envs' slots on the device.
     """
 
     def __init__(self, sizes: PaddedSizes, num_envs: int, device=None, *, sphere_spacing: float = DEFAULT_SPHERE_SPACING,
-                 cache_size: int = 65536):
+                 table_size: int | None = None):
         self.sizes = sizes
         self.num_envs = num_envs
         self.device = wp.get_device(device)
         self.sphere_spacing = sphere_spacing
-        self._cache: OrderedDict[str, PackedDesign] = OrderedDict()
-        self._cache_size = cache_size
-        count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres, "dofs": sizes.dofs}
+        self.table_size = int(table_size or min(max(2 * num_envs, 1024), 65536))
+        self._slot_of: OrderedDict[str, int] = OrderedDict()  # design id -> table row, LRU order
+        self._free = list(range(self.table_size - 1, -1, -1))
+        self._count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres,
+                       "dofs": sizes.dofs}
+        dev, C = self.device, self.table_size
         self.arrays: dict[str, wp.array] = {}
+        self._table: dict[str, wp.array] = {}
         for name, (dtype, _, _) in SLOT_FIELDS.items():
-            self.arrays[name] = wp.zeros((count[SLOT_KIND[name]], num_envs), dtype=dtype, device=self.device)
+            n = self._count[SLOT_KIND[name]]
+            self.arrays[name] = wp.zeros((n, num_envs), dtype=dtype, device=dev)
+            self._table[name] = wp.zeros((C, n), dtype=dtype, device=dev)
         for name, dtype in ENV_FIELDS.items():
-            self.arrays[name] = wp.zeros(num_envs, dtype=dtype, device=self.device)
+            self.arrays[name] = wp.zeros(num_envs, dtype=dtype, device=dev)
+            self._table[name] = wp.zeros(C, dtype=dtype, device=dev)
         for name, (dtype, kind, _) in STRUCTURE_FIELDS.items():
-            self.arrays[name] = wp.zeros((num_envs, count[kind]), dtype=dtype, device=self.device)
+            self.arrays[name] = wp.zeros((num_envs, self._count[kind]), dtype=dtype, device=dev)
+            self._table[name] = wp.zeros((C, self._count[kind]), dtype=dtype, device=dev)
         self.designs: list[Design | None] = [None] * num_envs
 
     def __getattr__(self, name):
@@ -244,15 +253,49 @@ class PackedModel:
         raise AttributeError(name)
 
     def pack(self, design: Design) -> PackedDesign:
-        packed = self._cache.get(design.id)
-        if packed is None:
-            packed = pack_design(design.morphology, self.sizes, self.sphere_spacing)
-            self._cache[design.id] = packed
-            if len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
-        else:
-            self._cache.move_to_end(design.id)
-        return packed
+        """The padded rows of one design (host side)."""
+        return pack_design(design.morphology, self.sizes, self.sphere_spacing)
+
+    def _table_slots(self, designs: list[Design]) -> np.ndarray:
+        """Table rows holding ``designs``, uploading the ones not there yet."""
+        wanted = {d.id: d for d in designs}
+        if len(wanted) > self.table_size:
+            raise ValueError(f"{len(wanted)} distinct designs in one call exceed the design table ({self.table_size} rows)")
+        for design_id in wanted:
+            if design_id in self._slot_of:
+                self._slot_of.move_to_end(design_id)
+        missing = [d for i, d in wanted.items() if i not in self._slot_of]
+        if missing:
+            while len(self._free) < len(missing):
+                victim = next(i for i in self._slot_of if i not in wanted)
+                self._free.append(self._slot_of.pop(victim))
+            slots = [self._free.pop() for _ in missing]
+            for d, s in zip(missing, slots):
+                self._slot_of[d.id] = s
+            self._upload([self.pack(d) for d in missing], np.asarray(slots, np.int32))
+        return np.fromiter((self._slot_of[d.id] for d in designs), np.int32, len(designs))
+
+    def _upload(self, packed: list[PackedDesign], slots: np.ndarray):
+        dev, n = self.device, len(packed)
+        ids = wp.array(slots, dtype=wp.int32, device=dev)
+        for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
+            host = np.stack([p.arrays[name] for p in packed])
+            table = self._table[name]
+            src = wp.array(host, dtype=table.dtype, device=dev)
+            wp.launch(scatter_env_rows, dim=(n, table.shape[1]), inputs=[src, ids, table], device=dev)
+        per_design = {
+            "env_num_links": [p.num_links for p in packed],
+            "env_num_bodies": [p.num_bodies for p in packed],
+            "env_num_dofs": [p.num_links - 1 for p in packed],
+            "env_num_geoms": [p.num_geoms for p in packed],
+            "env_num_spheres": [p.num_spheres for p in packed],
+            "env_rest_height": [p.rest_height for p in packed],
+            "env_total_mass": [p.total_mass for p in packed],
+        }
+        for name, values in per_design.items():
+            table = self._table[name]
+            src = wp.array(np.asarray(values), dtype=table.dtype, device=dev)
+            wp.launch(scatter_env_values, dim=n, inputs=[src, ids, table], device=dev)
 
     def set_designs(self, env_ids, designs) -> None:
         """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device."""
@@ -266,27 +309,15 @@ class PackedModel:
             raise IndexError(f"env ids must be in 0..{self.num_envs - 1}")
         if len(np.unique(env_ids)) != len(env_ids):
             raise ValueError("env ids must be unique")
-        packed = [self.pack(d) for d in designs]
-        ids = wp.array(env_ids, dtype=wp.int32, device=self.device)
-        n = len(env_ids)
-        for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
-            host = np.stack([p.arrays[name] for p in packed])
+        dev, n = self.device, len(env_ids)
+        slots = wp.array(self._table_slots(designs), dtype=wp.int32, device=dev)
+        ids = wp.array(env_ids, dtype=wp.int32, device=dev)
+        for name, table in self._table.items():
             dst = self.arrays[name]
-            src = wp.array(host.reshape(n, host.shape[1], -1).squeeze(-1) if host.ndim == 2 else host, dtype=dst.dtype, device=self.device)
-            kernel = scatter_env_rows if name in STRUCTURE_FIELDS else scatter_env_columns
-            wp.launch(kernel, dim=(n, host.shape[1]), inputs=[src, ids, dst], device=self.device)
-        per_env = {
-            "env_num_links": [p.num_links for p in packed],
-            "env_num_bodies": [p.num_bodies for p in packed],
-            "env_num_dofs": [p.num_links - 1 for p in packed],
-            "env_num_geoms": [p.num_geoms for p in packed],
-            "env_num_spheres": [p.num_spheres for p in packed],
-            "env_rest_height": [p.rest_height for p in packed],
-            "env_total_mass": [p.total_mass for p in packed],
-        }
-        for name, values in per_env.items():
-            dst = self.arrays[name]
-            src = wp.array(np.asarray(values), dtype=dst.dtype, device=self.device)
-            wp.launch(scatter_env_values, dim=n, inputs=[src, ids, dst], device=self.device)
-        for i, d in zip(env_ids, designs):
-            self.designs[int(i)] = d
+            if name in ENV_FIELDS:
+                wp.launch(gather_env_values, dim=n, inputs=[table, slots, ids, dst], device=dev)
+            else:
+                kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
+                wp.launch(kernel, dim=(n, table.shape[1]), inputs=[table, slots, ids, dst], device=dev)
+        for i, d in zip(env_ids.tolist(), designs):
+            self.designs[i] = d
