@@ -99,7 +99,8 @@ class PartialDesign:
         return out
 
     def is_complete(self) -> bool:
-        return all(self.grammar.is_terminal(e.symbol) for e in self.elements())
+        is_terminal = self.grammar.is_terminal
+        return all(is_terminal(e.symbol) for e in self.elements())
 
     # ---- moves ----------------------------------------------------------------------------
     def apply(self, index: int, rule_id: int) -> "PartialDesign":

@@ -130,6 +130,9 @@ class Grammar:
         self.symbols: tuple[str, ...] = self.node_symbols + self.edge_symbols + tuple(terminals)
         self.symbol_id = {s: i for i, s in enumerate(self.symbols)}
         self.rule_by_name = {r.name: r for r in self.rules}
+        self._kind = {**{p: PART for p in library.parts}, **{j: JOINT for j in library.joints},
+                      **{s: NODE for s in self.node_symbols}, **{s: EDGE for s in self.edge_symbols}}
+        self._terminals = frozenset(library.parts) | frozenset(library.joints)
         self._rules_for = {s: tuple(r for r in self.rules if r.lhs == s) for s in self.nonterminals}
         self._validate_semantics()
         self.recursive = self._find_cycle() is not None
@@ -151,18 +154,10 @@ class Grammar:
         return self.node_symbols + self.edge_symbols
 
     def kind(self, symbol: str) -> str | None:
-        if symbol in self.node_symbols:
-            return NODE
-        if symbol in self.edge_symbols:
-            return EDGE
-        if symbol in self.library.parts:
-            return PART
-        if symbol in self.library.joints:
-            return JOINT
-        return None
+        return self._kind.get(symbol)
 
     def is_terminal(self, symbol: str) -> bool:
-        return self.kind(symbol) in (PART, JOINT)
+        return symbol in self._terminals
 
     def rules_for(self, symbol: str) -> tuple[Rule, ...]:
         return self._rules_for.get(symbol, ())
@@ -343,10 +338,12 @@ class Grammar:
 
     def rule_fits(self, rule: Rule, budget: int | None) -> bool:
         """Whether ``rule`` can still be completed with ``budget`` levels left (None: unbounded)."""
-        if budget is None:
-            return True
-        need = 1 + max((self._min_levels[c] for c in rule.child_symbols() if not self.is_terminal(c)), default=0)
-        return need <= budget
+        return budget is None or self._rule_need[rule.id] <= budget
+
+    @cached_property
+    def _rule_need(self) -> list[int]:
+        """Fewest levels each rule needs to complete, itself included."""
+        return [1 + max((self._min_levels[c] for c in r.child_symbols() if not self.is_terminal(c)), default=0) for r in self.rules]
 
     # ---- sizes ----------------------------------------------------------------------------
     def extreme_total(self, part_value: Callable[[Part], int], joint_value: Callable[[Joint], int], largest: bool = True) -> int:

@@ -63,7 +63,16 @@ class Part:
         """Mass [kg], centre of mass [m] and inertia about the COM [kg m^2], in the part frame.
 
         Each capsule counts whole, caps included; overlaps between capsules are not removed.
+        Computed once per part (parts are immutable); callers get copies.
         """
+        cached = self.__dict__.get("_mass_properties")
+        if cached is None:
+            cached = self._compute_mass_properties()
+            object.__setattr__(self, "_mass_properties", cached)
+        mass, com, inertia = cached
+        return mass, com.copy(), inertia.copy()
+
+    def _compute_mass_properties(self) -> tuple[float, np.ndarray, np.ndarray]:
         masses, coms, inertias = zip(*(capsule_mass_properties(g, self.density) for g in self.geoms))
         mass = float(sum(masses))
         com = sum(m * c for m, c in zip(masses, coms)) / mass
