@@ -170,6 +170,40 @@ class VecEnv:
             self._reset_and_observe(use_done=False)
         self._sync_torch()
 
+    # ---- checkpoints -----------------------------------------------------------------------
+    # Link poses, contacts and observations are functions of these, recomputed on load.
+    _STATE_ARRAYS = ("prev_root_pos", "episode_step", "episode_return", "episode_terms", "counter", "counters",
+                     "force_reset", "done", "timeout", "reward", "reward_terms", "finished_return", "finished_length",
+                     "finished_terms")
+    _SIM_ARRAYS = ("root_pos", "root_rot", "root_vel", "joint_q", "joint_qd", "env_status", "actions", "env_terrain")
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue bit-for-bit: designs, physics state, episode state (numpy)."""
+        unique = {d.id: d for d in self.designs}
+        return {
+            "designs": {i: d.to_json() for i, d in unique.items()},
+            "env_design": [d.id for d in self.designs],
+            # .numpy() is a live view on the CPU device: copy, so the snapshot stays put.
+            "sim": {k: getattr(self.sim, k).numpy().copy() for k in self._SIM_ARRAYS},
+            "env": {k: getattr(self, k).numpy().copy() for k in self._STATE_ARRAYS},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` taken from an env of the same size and grammar."""
+        table = {i: Design.from_json(text) for i, text in state["designs"].items()}
+        designs = [table[i] for i in state["env_design"]]
+        if len(designs) != self.num_envs:
+            raise ValueError(f"checkpoint has {len(designs)} envs, this env has {self.num_envs}")
+        self.set_designs(np.arange(self.num_envs), designs)
+        with self._on_stream():
+            for k, v in state["sim"].items():
+                getattr(self.sim, k).assign(v)
+            for k, v in state["env"].items():
+                getattr(self, k).assign(v)
+            self.sim.forward_kinematics()
+            self.observe()
+        self._sync_torch()
+
     # ---- stepping --------------------------------------------------------------------------
     def reset(self) -> dict[str, torch.Tensor]:
         """Restart every env's episode; returns the observation dict."""

@@ -153,7 +153,7 @@ def forward_kinematics(
     e = wp.tid()
     propagate_kinematics(
         e, env_num_links[e], link_parent, link_joint_pos, link_joint_rot, link_axis,
-        root_pos_in[e], wp.normalize(root_rot_in[e]), root_vel_in[e], joint_q_in, joint_qd_in,
+        root_pos_in[e], root_rot_in[e], root_vel_in[e], joint_q_in, joint_qd_in,
         scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
     )
 
@@ -362,9 +362,12 @@ def step_articulations(
     dv = solve_spatial(I_sys, momentum_target - h)  # (omega, velocity at x_ref), world axes
     dw = wp.spatial_top(dv)
     dvp = wp.spatial_bottom(dv)
-    R0 = wp.quat_to_matrix(q0)
-    R0T = wp.transpose(R0)
-    root_vel[e] = v0 + wp.spatial_vector(R0T * dw, R0T * (dvp + wp.cross(dw, x0 - x_ref)))
-    for l in range(n):
-        vw = link_vel_out[l, e]
-        link_vel_out[l, e] = vw + wp.spatial_vector(dw, dvp + wp.cross(dw, link_pos_out[l, e] - x_ref))
+    R0T = wp.transpose(wp.quat_to_matrix(q0))
+    v0 = v0 + wp.spatial_vector(R0T * dw, R0T * (dvp + wp.cross(dw, x0 - x_ref)))
+    root_vel[e] = v0
+    # Kinematics again from the corrected state, so link arrays are always exactly FK(state):
+    # a checkpoint then needs only the reduced state.
+    propagate_kinematics(
+        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q, joint_qd,
+        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+    )
