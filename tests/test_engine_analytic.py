@@ -1,0 +1,220 @@
+"""The engine against closed-form mechanics: a physical pendulum's period, free fall, a body
+resting on a plane, and sliding versus sticking on a slope (all on the CPU, at SimConfig's
+defaults unless a test says otherwise)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from engine_helpers import body_morphology, make_sim, quat_xyzw_to_matrix, set_state, slope_bank
+from nlimb.engine.simulator import SimConfig
+from nlimb.grammar import load_grammar
+
+G = 9.81
+
+
+def capsule_inertia_about_end(r: float, L: float, rho: float) -> tuple[float, float]:
+    """Mass [kg] and moment of inertia [kg m^2] of a solid capsule (cylinder of length L, two
+    hemispherical caps of radius r) about a transverse axis through one cylinder end centre.
+
+    Written from textbook pieces, independently of the library: a cylinder about its end
+    (m (L^2/3 + r^2/4)); a solid hemisphere about a transverse axis through its centroid
+    (83/320 m r^2), whose centroid lies 3r/8 from the flat face.
+    """
+    m_cyl = rho * math.pi * r * r * L
+    m_hemi = rho * 2.0 / 3.0 * math.pi * r**3
+    I = m_cyl * (L * L / 3.0 + r * r / 4.0)
+    for centroid in (L + 3.0 * r / 8.0, -3.0 * r / 8.0):  # far cap, near cap (behind the pivot)
+        I += 83.0 / 320.0 * m_hemi * r * r + m_hemi * centroid**2
+    return m_cyl + 2.0 * m_hemi, I
+
+
+# ---- 1a: pendulum period ---------------------------------------------------------------------
+def test_pendulum_period():
+    """Fixed base, one hinge about y, a capsule hanging from the pivot: small swings have period
+    2 pi sqrt(I_pivot / (m g d)), I_pivot including the hinge's armature, d = L/2.
+
+    Tolerance 0.5% (the brief). Semi-implicit Euler is symplectic: its frequency error is
+    O((omega dt)^2) ~ 1e-4 here, and the finite-amplitude correction (theta0^2/16 = 2.5e-5) is
+    below that, so the measured error must be far smaller than the tolerance.
+    """
+    L, r, rho, armature, q0 = 0.3, 0.03, 1000.0, 0.01, 0.02
+    pendulum = body_morphology([
+        dict(geoms=[((0, 0, 0), (0.1, 0, 0), 0.03)]),
+        dict(geoms=[((0, 0, 0), (0, 0, -L), r)], density=rho, hinges=[((0, 1, 0), -3.0, 3.0)], armature=armature),
+    ])
+    dt = 1.0 / 240.0
+    sim = make_sim([pendulum], SimConfig(control_dt=dt, substeps=1))
+    sim.env_fixed_base.assign(np.array([1], np.int32))
+    q = np.zeros((2, 1))
+    q[1, 0] = q0
+    set_state(sim, root_pos=[[0.0, 0.0, 2.0]], joint_q=q)  # 1.6 m above the ground: no contact
+
+    mass, I_end = capsule_inertia_about_end(r, L, rho)
+    period = 2 * math.pi * math.sqrt((I_end + armature) / (mass * G * L / 2))
+    n = int(8.5 * period / dt)
+    qs = np.empty(n)
+    for i in range(n):
+        sim.step()
+        qs[i] = sim.joint_q.numpy()[1, 0]
+    # upward zero crossings, linearly interpolated between substeps
+    k = np.flatnonzero((qs[:-1] < 0) & (qs[1:] >= 0))
+    t_cross = (k + 1 + qs[k] / (qs[k] - qs[k + 1])) * dt
+    measured = float(np.mean(np.diff(t_cross)))
+    assert len(t_cross) >= 7
+    assert abs(measured / period - 1) < 5e-3, (measured, period)
+    # no damping, no stiffness: the amplitude stays (within 1% over 8 periods)
+    assert abs(np.abs(qs[-int(period / dt):]).max() / q0 - 1) < 1e-2
+    # the fixed root stays where it was put
+    np.testing.assert_allclose(sim.root_pos.numpy()[0], [0.0, 0.0, 2.0], atol=1e-6)
+
+
+# ---- 1b: free fall ---------------------------------------------------------------------------
+def sled(friction: float = 1.0, density: float = 3000.0, r: float = 0.04):
+    """A rigid "sled": two parallel capsules along x (0.3 m, y = +-0.1), no hinges.
+
+    Density 3000 keeps ~1.07 kg per contact sphere, so the per-sphere contact damping is well
+    inside explicit stability at the default dt (c dt / m = 150 / 240 / 1.07 = 0.59 < 2).
+    """
+    return body_morphology([dict(geoms=[((0.15, 0.1, 0), (-0.15, 0.1, 0), r), ((0.15, -0.1, 0), (-0.15, -0.1, 0), r)],
+                                 friction=friction, density=density)])
+
+
+@pytest.mark.parametrize("conserve_momentum", [True, False])
+def test_free_fall(conserve_momentum):
+    """A floating body without hinges dropped from rest at z0 = 10 m with a horizontal speed.
+
+    Semi-implicit Euler gives v_n = -g n dt and z_n = z0 - g dt^2 n(n+1)/2 exactly, i.e.
+    z0 - g t^2/2 - g t dt/2: an O(dt) lag of g t dt / 2 = 20 mm after 1 s at dt = 1/240 s.
+    Asserted: the exact discrete values within float32 round-off (1e-4 m, 1e-4 m/s), hence the
+    continuous law within g t dt / 2 + 1e-4 m; x = vx t.
+
+    Rotation: none without the momentum projection. With it, float32 positions near z = 10 m
+    (ulp 1e-6 m) give the lever arms about the step's start point a rounding error of m v ulp,
+    which the projection answers with a spurious spin of ~1e-4 rad/s; bounded here by 1e-3.
+    """
+    cfg = SimConfig(conserve_momentum=conserve_momentum)
+    sim = make_sim([sled()], cfg)
+    z0, vx = 10.0, 1.0
+    set_state(sim, root_pos=[[0.0, 0.0, z0]], root_vel=[[0, 0, 0, vx, 0, 0]])
+    steps = 60
+    for _ in range(steps):
+        sim.step()
+    n = steps * cfg.substeps
+    dt, t = cfg.dt, steps * cfg.control_dt
+    x, y, z = sim.root_pos.numpy()[0]
+    quat = sim.root_rot.numpy()[0].astype(np.float64)
+    twist = sim.root_vel.numpy()[0].astype(np.float64)
+    v = quat_xyzw_to_matrix(quat) @ twist[3:]  # root twist is in root axes
+    assert abs(z - (z0 - G * dt * dt * n * (n + 1) / 2)) < 1e-4
+    assert abs(z - (z0 - G * t * t / 2)) < G * t * dt / 2 + 1e-4
+    assert abs(v[2] + G * t) < 1e-4 and abs(v[0] - vx) < 1e-4 and abs(v[1]) < 1e-6
+    assert abs(x - vx * t) < 1e-4 and abs(y) < 1e-6
+    spin_bound = 1e-3 if conserve_momentum else 1e-7
+    assert np.linalg.norm(twist[:3]) < spin_bound
+    assert 2 * np.arcsin(min(1.0, np.linalg.norm(quat[:3]))) < spin_bound
+    assert sim.contact_depth.numpy().max() == 0.0
+
+
+# ---- 1c: resting on a plane ------------------------------------------------------------------
+def reference_part(name: str):
+    """A reference library part as a free body, lying flat (limbs are turned to lie along x)."""
+    part = load_grammar("hexapod").library.parts[name]
+    geoms = [(g.start, g.end, g.radius) for g in part.geoms]
+    m = body_morphology([dict(geoms=geoms, density=part.density, friction=part.friction)])
+    lying = "limb" in name
+    rot = [0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)] if lying else [0.0, 0.0, 0.0, 1.0]
+    return m, max(g.radius for g in part.geoms), rot
+
+
+# At the default dt = 1/240 s the per-sphere contact damping (150 N s/m) is past explicit
+# stability (c dt / m_eff > 2) for light parts lying flat: a limb has 0.19-0.24 kg per sphere
+# (c dt/m = 2.6-3.3) and explodes; the small body link rocks in pitch (its end spheres see a small
+# effective mass) in a period-2 limit cycle that leaves the force sum 7% off. At 8 substeps all
+# settle. Reported for the stability study of SimConfig's defaults; these marks should go when
+# the defaults change.
+UNSTABLE_AT_DEFAULTS = pytest.mark.xfail(
+    reason="contact damping past explicit stability for light parts lying flat at the default dt", strict=False)
+
+
+@pytest.mark.parametrize("body,substeps", [
+    ("sled", 4),
+    ("big_body_link", 4),
+    pytest.param("small_body_link", 4, marks=UNSTABLE_AT_DEFAULTS),
+    pytest.param("big_limb_link", 4, marks=UNSTABLE_AT_DEFAULTS),
+    pytest.param("small_limb_link", 4, marks=UNSTABLE_AT_DEFAULTS),
+    ("small_body_link", 8),
+    ("big_limb_link", 8),
+    ("small_limb_link", 8),
+])
+def test_resting_on_plane(body, substeps):
+    """Dropped from 2 mm and settled for 1 s on flat ground: penetration under 5 mm and the
+    contact forces sum to m g within 1% (and horizontally to under 1% of m g), at each of the
+    last 10 control steps."""
+    if body == "sled":
+        m, radius, rot = sled(), 0.04, [0.0, 0.0, 0.0, 1.0]
+    else:
+        m, radius, rot = reference_part(body)
+    sim = make_sim([m], SimConfig(substeps=substeps))
+    set_state(sim, root_pos=[[0.0, 0.0, radius + 0.002]], root_rot=[rot])
+    weight = m.total_mass * G
+    for step in range(60):
+        sim.step()
+        if step >= 50:
+            f = sim.contact_force.numpy()[:, 0].astype(np.float64).sum(0)
+            assert sim.env_status.numpy()[0] == 0
+            assert sim.contact_depth.numpy().max() < 5e-3
+            assert abs(f[2] / weight - 1) < 1e-2, (step, f, weight)
+            assert np.hypot(f[0], f[1]) < 1e-2 * weight
+
+
+# ---- 1d: sliding versus sticking on a slope --------------------------------------------------
+THETA = math.radians(20.0)  # tan = 0.364
+
+
+def slide(mu: float, seconds: float = 2.0):
+    """The sled on a plane tilted by THETA about y (falling along +x), lying along the fall line;
+    returns (times [s], displacement along the fall line [m]) per control step, and the config."""
+    cfg = SimConfig()
+    sim = make_sim([sled(friction=mu)], cfg, terrain=slope_bank(THETA))
+    normal = np.array([math.sin(THETA), 0.0, math.cos(THETA)])
+    down = np.array([math.cos(THETA), 0.0, -math.sin(THETA)])
+    start = (0.04 + 0.001) * normal  # capsule axes 1 mm clear of the plane
+    set_state(sim, root_pos=[start], root_rot=[[0.0, math.sin(THETA / 2), 0.0, math.cos(THETA / 2)]])
+    steps = int(round(seconds / cfg.control_dt))
+    s = np.empty(steps)
+    for i in range(steps):
+        sim.step()
+        s[i] = (sim.root_pos.numpy()[0].astype(np.float64) - start) @ down
+    assert sim.env_status.numpy()[0] == 0
+    return (np.arange(steps) + 1) * cfg.control_dt, s, cfg
+
+
+def test_slope_sliding():
+    """mu = 0.2 < tan(20 deg): a = g (sin - mu cos) = 1.512 m/s^2 within 5%, fitted over 0.3-2 s
+    (after the start, once sliding is well above the slip velocity)."""
+    mu = 0.2
+    t, s, _ = slide(mu)
+    late = t > 0.3
+    a = 2 * np.polyfit(t[late], s[late], 2)[0]
+    expected = G * (math.sin(THETA) - mu * math.cos(THETA))
+    assert abs(a / expected - 1) < 0.05, (a, expected)
+
+
+def test_slope_sticking():
+    """mu = 0.8 > tan(20 deg): the body holds. The regularised friction is viscous below
+    slip_velocity, so it creeps at v = slip_velocity tan(theta) / mu = 0.023 m/s (the force
+    balance mu f_n v / v_slip = m g sin): asserted within 5%, and the displacement over 2 s below
+    slip_velocity * 2 s = 0.1 m, which is under 1/20 of the mu = 0.2 slide (3 m)."""
+    mu = 0.8
+    t, s, cfg = slide(mu)
+    creep = np.polyfit(t[t > 0.5], s[t > 0.5], 1)[0]
+    expected = cfg.slip_velocity * math.tan(THETA) / mu
+    assert abs(creep / expected - 1) < 0.05, (creep, expected)
+    bound = cfg.slip_velocity * 2.0
+    assert abs(s[-1]) < bound
+    slide_distance = 0.5 * G * (math.sin(THETA) - 0.2 * math.cos(THETA)) * 2.0**2
+    assert bound < slide_distance / 20
