@@ -24,7 +24,7 @@ from ..kernels.observation import (
     BODY_FEATURES, DOF_FEATURES, GEOM_FEATURES, GLOBAL_FEATURES, body_observations, dof_observations,
     geom_observations, global_observations,
 )
-from ..kernels.reset import advance_counter, lift_clear_of_terrain, reset_envs
+from ..kernels.reset import advance_counter, reset_envs
 from ..kernels.scatter import scatter_env_values
 from ..kernels.reward import NUM_TERMS, TERM_NAMES, RewardWeights, reward_and_termination
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
@@ -281,19 +281,13 @@ class VecEnv:
         wp.launch(
             reset_envs, dim=self.num_envs,
             inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.dof_lower, m.dof_upper,
-                    m.env_num_links, m.env_rest_height, sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin,
+                    m.env_num_links, m.env_rest_height, m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres,
+                    sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin,
                     sim.env_terrain, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
                     int(cfg.seed), self.counter, int(use_done), self.done, self.force_reset, sim.root_pos, sim.root_rot, sim.root_vel,
                     sim.joint_q, sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step,
                     self.episode_return, self.episode_terms, sim._scratch["v"], sim._scratch["Rw"]],
             outputs=[sim.link_pos, sim.link_rot, sim.link_vel],
-            device=dev,
-        )
-        wp.launch(
-            lift_clear_of_terrain, dim=self.num_envs,
-            inputs=[m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres, m.env_num_links, sim.terrain_heights,
-                    float(self.terrain.cell), sim.terrain_origin, sim.env_terrain, self.episode_step],
-            outputs=[sim.root_pos, self.prev_root_pos, sim.link_pos, sim.link_rot],
             device=dev,
         )
         self.observe()

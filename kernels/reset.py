@@ -25,6 +25,10 @@ def reset_envs(
     dof_upper: wp.array2d(dtype=float),
     env_num_links: wp.array(dtype=wp.int32),
     env_rest_height: wp.array(dtype=float),
+    sphere_link: wp.array2d(dtype=wp.int32),
+    sphere_pos: wp.array2d(dtype=wp.vec3),
+    sphere_radius: wp.array2d(dtype=float),
+    env_num_spheres: wp.array(dtype=wp.int32),
     terrain_heights: wp.array3d(dtype=float),
     terrain_cell: float,
     terrain_origin: wp.vec2,
@@ -85,52 +89,24 @@ def reset_envs(
         e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q, joint_qd,
         scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
     )
-
-
-@wp.kernel
-def lift_clear_of_terrain(
-    # model
-    sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_pos: wp.array2d(dtype=wp.vec3),
-    sphere_radius: wp.array2d(dtype=float),
-    env_num_spheres: wp.array(dtype=wp.int32),
-    env_num_links: wp.array(dtype=wp.int32),
-    terrain_heights: wp.array3d(dtype=float),
-    terrain_cell: float,
-    terrain_origin: wp.vec2,
-    env_terrain: wp.array(dtype=wp.int32),
-    # which envs: those that just restarted
-    episode_step: wp.array(dtype=wp.int32),
-    # state, raised in place
-    root_pos: wp.array(dtype=wp.vec3),
-    prev_root_pos: wp.array(dtype=wp.vec3),
-    link_pos: wp.array2d(dtype=wp.vec3),
-    link_rot: wp.array2d(dtype=wp.quat),
-):
-    """Launch over envs after :func:`reset_envs`: raise each restarted env so that no contact sphere starts in the terrain.
-
-    The root spawns at the design's rest height, which holds for the straight rest pose only:
-    the joint noise (+-0.2 rad) on body joints tilts later segments, whose legs then start up
-    to ~0.19 m below ground (the 3-segment pitch chain). The penalty contact turns that into a
-    launch at several m/s on the first substep. Each sphere must clear the highest terrain
-    sample under its footprint (the contact kernel's broad-phase bound, exact on flat ground);
-    the whole robot is lifted by the largest shortfall, so the pose and the noise are kept.
-    Envs mid-episode (``episode_step > 0``) are untouched; a second call lifts by zero.
-    """
-    e = wp.tid()
-    if episode_step[e] != 0:
-        return
+    # The rest height holds for the straight rest pose only: the joint noise on body joints
+    # tilts later segments, whose legs can then start up to ~0.19 m inside the ground, and the
+    # penalty contact would launch them. Lift the whole robot by the largest shortfall of any
+    # sphere below the highest terrain sample under it (the contact broad phase's bound).
     k = env_terrain[e]
     lift = float(0.0)
     for s in range(env_num_spheres[e]):
         l = int(sphere_link[s, e])
-        c = link_pos[l, e] + wp.quat_rotate(link_rot[l, e], sphere_pos[s, e])
+        c = link_pos_out[l, e] + wp.quat_rotate(link_rot_out[l, e], sphere_pos[s, e])
         r = sphere_radius[s, e]
         top = terrain_top(terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1], c, r)
         lift = wp.max(lift, top + r - c[2])
     if lift > 0.0:
-        up = wp.vec3(0.0, 0.0, lift)
-        root_pos[e] = root_pos[e] + up
-        prev_root_pos[e] = prev_root_pos[e] + up
-        for l in range(env_num_links[e]):
-            link_pos[l, e] = link_pos[l, e] + up
+        x = x + wp.vec3(0.0, 0.0, lift)
+        root_pos[e] = x
+        prev_root_pos[e] = x
+        # FK again rather than shifting links, so link arrays stay exactly FK(state).
+        propagate_kinematics(
+            e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q, joint_qd,
+            scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+        )
