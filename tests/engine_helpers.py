@@ -157,41 +157,37 @@ def random_quat(rng) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
-def numpy_fk(m: Morphology, root_pos, root_R, q, omega0=None, v0=None):
-    """Forward kinematics of a morphology in float64, from the Morphology conventions only.
+def numpy_kinematics(m: Morphology, root_pos, root_R, q, qd=None, omega0=None, v0=None) -> dict:
+    """Forward kinematics of a morphology in float64, from the Morphology conventions only
+    (body tree, mounts, hinges in series), not from the packed model.
 
-    ``q``/``qd`` are per DOF. ``omega0``/``v0`` are the root's angular velocity and origin
-    velocity in world axes (omit for poses only). Returns a dict with per-body world origin
-    ``pos`` (B, 3), rotation ``R`` (B, 3, 3), angular velocity ``w`` and origin velocity ``v``
-    (B, 3); per-DOF frame ``dof_R`` (D, 3, 3) (after the hinge; its axis is the same before and
-    after), ``dof_pos`` (D, 3) and ``dof_axis_world`` (D, 3); velocities only when given.
+    ``q``/``qd`` are per DOF; ``omega0``/``v0`` the root's angular velocity and origin velocity
+    in world axes. Per body: world origin ``pos`` (B, 3), rotation ``R`` (B, 3, 3), angular
+    velocity ``w`` and origin velocity ``v`` (B, 3). Per DOF, the frame after its hinge (the
+    packed model's link for that DOF): ``dof_pos``, ``dof_R``, ``dof_w``, ``dof_v``, and the hinge
+    axis in world axes ``dof_axis`` (the same before and after the hinge's own rotation).
     """
     B, D = m.num_bodies, m.num_dofs
-    pos, R = np.zeros((B, 3)), np.zeros((B, 3, 3))
-    dof_R, dof_pos, dof_axis = np.zeros((D, 3, 3)), np.zeros((D, 3)), np.zeros((D, 3))
-    pos[0], R[0] = root_pos, root_R
+    qd = np.zeros(D) if qd is None else qd
+    out = {k: np.zeros((B, 3)) for k in ("pos", "w", "v")}
+    out.update({k: np.zeros((D, 3)) for k in ("dof_pos", "dof_w", "dof_v", "dof_axis")})
+    out["R"], out["dof_R"] = np.zeros((B, 3, 3)), np.zeros((D, 3, 3))
+    out["pos"][0], out["R"][0] = root_pos, root_R
+    out["w"][0] = np.zeros(3) if omega0 is None else omega0
+    out["v"][0] = np.zeros(3) if v0 is None else v0
     for b in range(1, B):
         p = m.body_parent[b]
-        pos[b] = pos[p] + R[p] @ m.body_joint_pos[b]
-        frame = R[p] @ quat_to_matrix(m.body_joint_quat[b])
+        pos = out["pos"][p] + out["R"][p] @ m.body_joint_pos[b]
+        v = out["v"][p] + np.cross(out["w"][p], pos - out["pos"][p])  # hinges sit at the mount
+        frame = out["R"][p] @ quat_to_matrix(m.body_joint_quat[b])
+        w = out["w"][p].copy()
         for d in m.body_dofs(b):
-            dof_axis[d] = frame @ m.dof_axis[d]
+            axis = frame @ m.dof_axis[d]
             frame = frame @ axis_angle(m.dof_axis[d], q[d])
-            dof_R[d], dof_pos[d] = frame, pos[b]
-        R[b] = frame
-    return dict(pos=pos, R=R, dof_R=dof_R, dof_pos=dof_pos, dof_axis_world=dof_axis)
-
-
-def numpy_velocities(m: Morphology, fk: dict, qd, omega0, v0):
-    """Per-body world angular velocity and origin velocity (hinges sit at the body origin)."""
-    B = m.num_bodies
-    w, v = np.zeros((B, 3)), np.zeros((B, 3))
-    w[0], v[0] = omega0, v0
-    for b in range(1, B):
-        p = m.body_parent[b]
-        v[b] = v[p] + np.cross(w[p], fk["pos"][b] - fk["pos"][p])
-        w[b] = w[p] + sum((fk["dof_axis_world"][d] * qd[d] for d in m.body_dofs(b)), np.zeros(3))
-    return w, v
+            w = w + axis * qd[d]
+            out["dof_axis"][d], out["dof_R"][d], out["dof_pos"][d], out["dof_w"][d], out["dof_v"][d] = axis, frame, pos, w, v
+        out["pos"][b], out["R"][b], out["w"][b], out["v"][b] = pos, frame, w, v
+    return out
 
 
 def mirror_pairs(m: Morphology) -> list[tuple[int, int]]:
