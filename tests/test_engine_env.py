@@ -1,0 +1,221 @@
+"""VecEnv's contract: zero-copy torch views, in-place design swaps that touch only their envs
+and match a fresh env, padding and masks, episode timeouts and fall terminations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from engine_helpers import DEVICE, largest_hexapod, smallest_quadruped
+from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv
+from nlimb.engine.model import ENV_FIELDS, SLOT_FIELDS, STRUCTURE_FIELDS, pack_design
+from nlimb.grammar import load_grammar
+
+NO_NOISE = dict(joint_position_noise=0.0, joint_velocity_noise=0.0)
+
+
+@pytest.fixture(scope="module")
+def grammar():
+    return load_grammar("hexapod")
+
+
+@pytest.fixture(scope="module")
+def designs(grammar):
+    """The largest and smallest designs and two sampled ones (all different)."""
+    ds = [largest_hexapod(grammar), smallest_quadruped(grammar), grammar.sample(seed=1), grammar.sample(seed=2)]
+    assert len({d.id for d in ds}) == 4
+    return ds
+
+
+def make_env(grammar, designs, **config):
+    return VecEnv(grammar, EnvConfig(num_envs=len(designs), **config), device=DEVICE, designs=list(designs))
+
+
+def random_actions(env, rng):
+    return torch.from_numpy(rng.uniform(-1, 1, (env.num_envs, env.sizes.dofs)).astype(np.float32))
+
+
+def state_arrays(env):
+    """Every per-env array of the sim and env, as numpy, with the axis that indexes envs."""
+    sim, out = env.sim, {}
+    for name in ("root_pos", "root_rot", "root_vel", "env_status", "env_terrain"):
+        out[name] = (getattr(sim, name).numpy().copy(), 0)
+    for name in ("joint_q", "joint_qd", "link_pos", "link_rot", "link_vel", "contact_force"):
+        out[name] = (getattr(sim, name).numpy().copy(), 1)
+    for name in ("prev_root_pos", "episode_step", "episode_return", "episode_terms", "reward", "done", "timeout",
+                 "obs_body", "obs_geom", "obs_dof", "obs_global", "obs_terrain"):
+        out[name] = (getattr(env, name).numpy().copy(), 0)
+    return out
+
+
+def model_arrays(env):
+    m = env.sim.model
+    out = {name: (m.arrays[name].numpy().copy(), 1) for name in SLOT_FIELDS}
+    out.update({name: (m.arrays[name].numpy().copy(), 0) for name in list(ENV_FIELDS) + list(STRUCTURE_FIELDS)})
+    return out
+
+
+def take(arrays, e):
+    return {k: np.take(a, e, axis=axis) for k, (a, axis) in arrays.items()}
+
+
+def assert_same(a: dict, b: dict, what=""):
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=f"{what}{k}")
+
+
+# ---- zero-copy views ---------------------------------------------------------------------------
+def test_torch_views_are_zero_copy(grammar, designs):
+    """Observations, rewards, dones, timeouts, info and actions are torch views of the Warp
+    arrays (same data pointer), returned again by every step, and see every step's values."""
+    env = make_env(grammar, designs[:2])
+    m = env.sim.model
+    obs = env.reset()
+    views = {
+        "body": env.obs_body, "geom": env.obs_geom, "dof": env.obs_dof, "global": env.obs_global,
+        "terrain": env.obs_terrain, "geom_body": m.geom_body, "dof_body": m.dof_body, "body_parent": m.body_parent,
+        "body_mask": m.body_mask, "geom_mask": m.geom_mask, "dof_mask": m.dof_mask,
+    }
+    assert set(obs) == set(views)
+    for k, arr in views.items():
+        assert obs[k].data_ptr() == arr.ptr, k
+    global_before = obs["global"]
+    actions = torch.full((2, env.sizes.dofs), 0.3)
+    o, r, d, t, info = env.step(actions)
+    assert o is obs and o["global"] is global_before
+    for tensor, arr in ((r, env.reward), (d, env.done), (t, env.timeout), (env.actions, env.sim.actions),
+                        (info["reward_terms"], env.reward_terms), (info["episode_return"], env.finished_return),
+                        (info["episode_length"], env.finished_length), (info["episode_terms"], env.finished_terms),
+                        (info["counters"], env.counters)):
+        assert tensor.data_ptr() == arr.ptr
+    # the view held from before the step shows the step's values
+    np.testing.assert_array_equal(global_before.numpy(), env.obs_global.numpy())
+    assert np.any(global_before.numpy()[:, 5:8] != 0)  # the robots move
+    np.testing.assert_array_equal(env.sim.actions.numpy(), np.float32(0.3))
+    env.actions[1, 0] = -0.7  # and writing through the actions view writes the Warp array
+    assert env.sim.actions.numpy()[1, 0] == np.float32(-0.7)
+
+
+# ---- in-place design swaps -----------------------------------------------------------------------
+def test_set_designs_touches_only_its_envs(grammar, designs):
+    """Swapping env 1's design leaves every other env's model rows and state bit-for-bit; env 1
+    gets exactly the packed design and a fresh episode."""
+    env = make_env(grammar, designs[:3])
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        env.step(random_actions(env, rng))
+    model_before, state_before = model_arrays(env), state_arrays(env)
+    env.set_designs([1], [designs[3]])
+    model_after, state_after = model_arrays(env), state_arrays(env)
+    for e in (0, 2):
+        assert_same(take(model_before, e), take(model_after, e), f"env {e} model ")
+        assert_same(take(state_before, e), take(state_after, e), f"env {e} state ")
+    packed = pack_design(designs[3].morphology, env.sizes)
+    for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
+        np.testing.assert_array_equal(take(model_after, 1)[name], packed.arrays[name], err_msg=name)
+    assert env.designs[1] is designs[3]
+    assert env.episode_step.numpy()[1] == 0 and env.episode_step.numpy()[0] == 5
+
+
+def test_swapped_env_matches_fresh_env(grammar, designs):
+    """With reset noise off, an env given a design by set_designs (after others have run) steps
+    bit-identically to env 1 of a fresh VecEnv built with that design, under the same actions."""
+    a = make_env(grammar, [designs[0], designs[1], designs[2]], **NO_NOISE)
+    b = make_env(grammar, [designs[0], designs[3], designs[2]], **NO_NOISE)
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        a.step(random_actions(a, rng))
+    a.set_designs([1], [designs[3]])
+    assert_same(take(model_arrays(a), 1), take(model_arrays(b), 1), "model ")
+    for step in range(20):
+        actions = random_actions(a, rng)
+        a.step(actions)
+        b.step(actions)
+        assert_same(take(state_arrays(a), 1), take(state_arrays(b), 1), f"step {step} ")
+
+
+# ---- padding -----------------------------------------------------------------------------------
+def check_padding(env):
+    obs = {k: v.numpy() for k, v in env.obs.items()}
+    for e, d in enumerate(env.designs):
+        m = d.morphology
+        B, G, D = m.num_bodies, m.num_geoms, m.num_dofs
+        for key, n, size in (("body_mask", B, env.sizes.bodies), ("geom_mask", G, env.sizes.geoms),
+                             ("dof_mask", D, env.sizes.dofs)):
+            np.testing.assert_array_equal(obs[key][e], np.arange(size) < n, err_msg=key)
+        for key, values, size in (("body_parent", m.body_parent, env.sizes.bodies), ("geom_body", m.geom_body, env.sizes.geoms),
+                                  ("dof_body", m.dof_body, env.sizes.dofs)):
+            np.testing.assert_array_equal(obs[key][e], np.concatenate([values, -np.ones(size - len(values))]), err_msg=key)
+        for key, n in (("body", B), ("geom", G), ("dof", D)):
+            assert not obs[key][e, n:].any(), (e, key)
+            assert np.abs(obs[key][e, :n]).sum(-1).min() > 0, (e, key)  # real slots are not empty
+
+
+def test_padding_and_masks(grammar, designs):
+    """Masks and structure arrays match each design's sizes (padding -1 / False); observations of
+    padded slots are exactly zero after reset, after steps, and after shrinking an env's design
+    (no stale values from the larger one)."""
+    env = make_env(grammar, designs[:3])
+    assert (env.sizes.bodies, env.sizes.dofs) == (15, 30)
+    check_padding(env)
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        env.step(random_actions(env, rng))
+    check_padding(env)
+    env.set_designs([0, 2], [designs[1], designs[0]])  # largest -> smallest, sampled -> largest
+    check_padding(env)
+    env.step(random_actions(env, rng))
+    check_padding(env)
+
+
+# ---- episode ends --------------------------------------------------------------------------------
+def test_timeout_at_max_episode_steps(grammar, designs):
+    """Zero actions, max_episode_steps = 5: steps 1-4 are not done; step 5 is done and a timeout
+    for every env with episode length 5; the envs restart at the spawn point (twice over 10
+    steps; without reset noise, exactly at the rest height on flat ground)."""
+    env = make_env(grammar, designs[:3], max_episode_steps=5, **NO_NOISE)
+    E = env.num_envs
+    zero = torch.zeros(E, env.sizes.dofs)
+    for cycle in range(2):
+        for step in range(1, 6):
+            _, _, done, timeout, info = env.step(zero)
+            assert bool(done.all()) == bool(timeout.all()) == (step == 5), (cycle, step)
+            assert not done.any() or step == 5
+        np.testing.assert_array_equal(info["episode_length"].numpy(), 5)
+        np.testing.assert_array_equal(env.episode_step.numpy(), 0)
+        np.testing.assert_array_equal(info["counters"].numpy(), [E * (cycle + 1), 0, E * (cycle + 1), 0])
+        rest = env.sim.model.env_rest_height.numpy()
+        spawn = np.column_stack([np.tile(env.terrain.spawn_xy, (E, 1)), rest])
+        np.testing.assert_array_equal(env.sim.root_pos.numpy(), spawn.astype(np.float32))
+        assert not env.sim.joint_q.numpy().any() and not env.sim.root_vel.numpy().any()
+
+
+def test_fall_termination_above_the_terrain_under_the_root(grammar, designs):
+    """termination_height = 0.5 m on the gaps terrain: a robot at its rest height (< 0.5 m) falls;
+    one 3 m up does not; one 0.3 m above the rim of a 3 m deep gap does not (the height counts
+    from the terrain under the root). A fall is done, not a timeout, and scores the death term."""
+    env = make_env(grammar, designs[:3], terrain="gaps", terrain_count=1,
+                   reward=RewardConfig(termination_height=0.5), **NO_NOISE)
+    bank = env.terrain
+    gap_x = bank.origin[0] + bank.cell * np.flatnonzero(bank.heights[0, :, 0] < -1.0)
+    gap_x = gap_x[np.flatnonzero(np.diff(gap_x) < 1.5 * bank.cell)[2]]  # a sample inside a gap
+    pos = env.sim.root_pos.numpy()
+    pos[0, 2] = 3.0  # high above flat ground
+    pos[2, :2], pos[2, 2] = (gap_x, 0.0), 0.3  # over the gap, below 0.5 m from the rim
+    assert pos[1, 2] < 0.5  # env 1 at its rest height
+    env.sim.root_pos.assign(pos)
+    env.sim.forward_kinematics()
+    _, reward, done, timeout, info = env.step(torch.zeros(3, env.sizes.dofs))
+    np.testing.assert_array_equal(done.numpy(), [False, True, False])
+    assert not timeout.any()
+    terms = info["reward_terms"].numpy()
+    names = list(env.term_names)
+    assert terms[1, names.index("death")] == -2.0
+    for k in ("alive", "upright", "heading"):
+        assert terms[1, names.index(k)] == 0.0
+    assert terms[0, names.index("death")] == terms[2, names.index("death")] == 0.0
+    assert terms[0, names.index("alive")] == 0.5
+    np.testing.assert_array_equal(info["counters"].numpy(), [1, 1, 0, 0])
+    assert info["episode_length"].numpy()[1] == 1
+    np.testing.assert_allclose(info["episode_return"].numpy()[1], reward.numpy()[1], rtol=1e-6)
