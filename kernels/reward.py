@@ -2,7 +2,8 @@
 
 Terms (the reference's, per control step; weights are arguments):
 
-- progress: ``w * (d_prev - d) / dt``, the speed [m/s] toward the target;
+- progress: ``w * (d_prev - d) / dt``, the speed [m/s] toward the target (computed without
+  cancelling the two large distances);
 - alive ``w``, upright ``max(0, w * up_z)``, heading ``max(0, w * heading . target_dir)``: on a fall
   these three are replaced by the death term;
 - action ``-w * sum(a^2)``, energy ``-w * sum(|a * qd|)``;
@@ -82,9 +83,13 @@ def reward_and_termination(
     terms = wp.vector(dtype=float, length=8)
     if not exploded:
         xp = prev_root_pos[e]
-        d_prev = wp.length(wp.vec2(target_xy[0] - xp[0], target_xy[1] - xp[1]))
-        d_now = wp.length(wp.vec2(target_xy[0] - x[0], target_xy[1] - x[1]))
-        terms[0] = weights.progress * (d_prev - d_now) / control_dt
+        to_prev = wp.vec2(target_xy[0] - xp[0], target_xy[1] - xp[1])
+        to_now = wp.vec2(target_xy[0] - x[0], target_xy[1] - x[1])
+        # d_prev - d_now as (|a|^2 - |b|^2) / (|a| + |b|) with a - b = x - xp: subtracting two
+        # float32 distances of ~1000 m would quantise the speed to 6e-5 m / dt = 3.7 mm/s.
+        moved = wp.vec2(x[0] - xp[0], x[1] - xp[1])
+        closer = wp.dot(moved, to_prev + to_now) / wp.max(wp.length(to_prev) + wp.length(to_now), 1.0e-6)
+        terms[0] = weights.progress * closer / control_dt
         up_z = wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))[2]
         forward = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
         heading = wp.vec2(forward[0], forward[1])
