@@ -111,13 +111,13 @@ def flat_bank() -> TerrainBank:
     return make_bank("flat", 1, seed=0)
 
 
-def slope_bank(theta: float, mu_x=(-2.0, 8.0), width=2.0, cell=0.1) -> TerrainBank:
-    """A plane falling along +x at angle ``theta`` [rad]: h = -x tan(theta)."""
-    nx = int(round((mu_x[1] - mu_x[0]) / cell)) + 1
+def slope_bank(theta: float, x_range=(-2.0, 8.0), width=2.0, cell=0.1) -> TerrainBank:
+    """A plane falling along +x at angle ``theta`` [rad]: h = -x tan(theta) (exact on the mesh)."""
+    nx = int(round((x_range[1] - x_range[0]) / cell)) + 1
     ny = int(round(width / cell)) + 1
-    xs = mu_x[0] + cell * np.arange(nx)
+    xs = x_range[0] + cell * np.arange(nx)
     h = np.repeat((-xs * np.tan(theta))[:, None], ny, axis=1)
-    field = heightfield_from_array(h, cell=cell, origin=(mu_x[0], -width / 2), name="slope")
+    field = heightfield_from_array(h, cell=cell, origin=(x_range[0], -width / 2), name="slope")
     return TerrainBank.from_heightfields([field])
 
 
