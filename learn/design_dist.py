@@ -243,6 +243,16 @@ def splice(tables: dict, tok, dep, par, length, pos, rule, pad: int):
     return new_tok, new_dep, new_par, new_len
 
 
+def _sample_rows(probs: torch.Tensor, generator=None) -> torch.Tensor:
+    """One index per row with the rows' probabilities, by inverse CDF with one uniform per row
+    (cheaper than torch.multinomial's one exponential per entry; never picks a zero entry)."""
+    c = probs.cumsum(-1)
+    total = c[:, -1:]
+    u = torch.rand((probs.shape[0], 1), generator=generator, device=probs.device, dtype=probs.dtype)
+    v = torch.minimum(u * total, total * (1 - 1e-6))
+    return torch.searchsorted(c, v, right=True)[:, 0].clamp_(max=probs.shape[1] - 1)
+
+
 # ---- recorded derivations ----------------------------------------------------------------
 @dataclass
 class DerivationBatch:
@@ -500,7 +510,7 @@ class DesignDistribution(nn.Module):
             elif greedy:
                 choice = logp.argmax(-1)
             else:
-                choice = torch.multinomial(logp.exp(), 1, generator=generator)[:, 0]
+                choice = _sample_rows(logp.exp(), generator)
             ent, ent_pos = self._entropies(logp, L)
             pos, rule = choice // R, choice % R
             full = lambda x, dtype: torch.zeros(num, dtype=dtype, device=dev).index_copy_(0, idx, x)  # noqa: E731

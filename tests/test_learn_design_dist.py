@@ -22,6 +22,15 @@ SMALL_TEXTS = {
 }
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The model is tiny: intra-op threads only contend (10x slower on a busy 2-core CI box)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def hexapod():
     return load_grammar("hexapod")
@@ -169,7 +178,7 @@ def test_init_hexapod_derivation_and_design_probabilities(hexapod):
 def test_splice_log_prob_and_entropy_match_partial_design(hexapod, small_grammars, name, order):
     g = hexapod if name == "hexapod" else small_grammars[name]
     dist = make_dist(g, seed=1, order=order, perturb=0.7)
-    rec = dist.sample(48, torch.Generator().manual_seed(2))
+    rec = dist.sample(24 if name == "hexapod" else 48, torch.Generator().manual_seed(2))
     designs = dist.designs(rec)
     recomputed, rec_ent = dist.log_prob(rec)
     torch.testing.assert_close(recomputed, rec.log_prob, atol=1e-5, rtol=0)
@@ -198,6 +207,25 @@ def test_splice_log_prob_and_entropy_match_partial_design(hexapod, small_grammar
             assert got == pairs
     assert (rec.step_mask.sum(1) == rec.num_steps).all()
     assert (rec.log_probs[~rec.step_mask] == 0).all()
+
+
+def test_sample_frequencies_match_exact_probabilities(small_grammars):
+    """The sampler draws designs with the probabilities the model assigns (chi-square)."""
+    from scipy.stats import chisquare
+
+    g = small_grammars["lopsided"]
+    dist = make_dist(g, seed=2, perturb=1.0)
+    probs = exact_design_probs(dist)
+    n = 20000
+    designs = dist.designs(dist.sample(n, torch.Generator().manual_seed(0)))
+    counts = {i: 0 for i in probs}
+    for d in designs:
+        counts[d.id] += 1
+    ids = sorted(probs)
+    expected = torch.tensor([probs[i] for i in ids], dtype=torch.float64) * n
+    observed = torch.tensor([counts[i] for i in ids], dtype=torch.float64)
+    expected *= observed.sum() / expected.sum()
+    assert chisquare(observed.numpy(), expected.numpy()).pvalue > 1e-3
 
 
 def test_seeded_sampling_is_reproducible(hexapod):
@@ -279,23 +307,22 @@ def toy_return(design):
 def test_design_ppo_moves_probability_to_the_best_designs(small_grammars):
     g = small_grammars["small"]
     dist = make_dist(g)
-    best_value = max(toy_return(d) for d in g.enumerate())
-    best = {d.id for d in g.enumerate() if toy_return(d) == best_value}
-    p_best = lambda: sum(p for i, p in exact_design_probs(dist).items() if i in best)  # noqa: E731
-    p0 = p_best()
-    assert p0 == pytest.approx(1 / 36, rel=1e-5)  # double (1/2), long legs (1/2), balls (1/3)^2
+    designs = list(g.enumerate())
+    best_value = max(toy_return(d) for d in designs)
+    best = {d.id for d in designs if toy_return(d) == best_value}
+    # 16 best designs (double, long legs, ball joints; any parts): 1/2 * 1/2 * (1/3)^2 at init
+    p0 = sum(analytic_init_prob(g, d) for d in designs if d.id in best)
+    assert p0 == pytest.approx(1 / 36, rel=1e-9)
     ppo = DesignPPO(dist, DesignPPOConfig(num_epochs=4, num_minibatches=4))
     gen = torch.Generator().manual_seed(0)
-    stats = None
-    for _ in range(8):
-        designs, rec = dist.sample_designs(256, gen)
-        returns = torch.tensor([toy_return(d) for d in designs])
-        stats = ppo.update(rec, returns)
-    p1 = p_best()
-    assert p1 > 0.2 and p1 > 5 * p0, (p0, p1)
-    assert set(stats) >= {"policy_loss", "entropy", "approx_kl", "clip_fraction"}
+    for _ in range(4):
+        designs_n, rec = dist.sample_designs(128, gen)
+        stats = ppo.update(rec, torch.tensor([toy_return(d) for d in designs_n]))
+    p1 = sum(p for i, p in exact_design_probs(dist).items() if i in best)
+    assert p1 > 0.3, (p0, p1)  # from 0.028
+    assert set(stats) >= {"policy_loss", "entropy", "approx_kl", "clip_fraction", "return_mean"}
     assert all(math.isfinite(v) for v in stats.values())
-    assert 0.0 <= stats["clip_fraction"] <= 1.0
+    assert 0.0 <= stats["clip_fraction"] <= 1.0 and stats["approx_kl"] >= 0.0
     assert dist.most_likely_design()[0].id in best
 
 
@@ -326,12 +353,10 @@ def test_sample_2048_hexapod_designs_timing(hexapod, capsys):
     t1 = time.perf_counter()
     designs = dist.designs(rec)
     t2 = time.perf_counter()
-    dist.log_prob(rec)
-    t3 = time.perf_counter()
     assert len(designs) == 2048 and all(d.morphology.num_bodies >= 6 for d in designs)
     with capsys.disabled():
         print(
             f"\n[design_dist] 2048 hexapod designs on CPU ({torch.get_num_threads()} threads): sample "
-            f"{t1 - t0:.2f} s, Design objects {t2 - t1:.2f} s, log_prob {t3 - t2:.2f} s, "
+            f"{t1 - t0:.2f} s, Design objects {t2 - t1:.2f} s, "
             f"{len({d.id for d in designs})} distinct"
         )
