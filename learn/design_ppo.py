@@ -75,7 +75,7 @@ class DesignPPO:
     def update(self, records: DerivationBatch, returns: torch.Tensor, generator: torch.Generator | None = None) -> dict:
         """One design update from N derivations and their N returns; returns float stats.
 
-        ``generator`` (a CPU ``torch.Generator``) drives the minibatch shuffle; without one, a
+        ``generator`` (a ``torch.Generator``, any device) drives the minibatch shuffle; without one, a
         generator seeded from ``config.seed`` and the update count is used, so the update is
         deterministic (and identical on every rank given identical inputs).
         """
@@ -105,7 +105,7 @@ class DesignPPO:
         count = 0
         mb = max(1, -(-num // cfg.num_minibatches))
         for _ in range(cfg.num_epochs):
-            perm = torch.randperm(num, generator=generator).to(dev)
+            perm = torch.randperm(num, generator=generator, device=generator.device).to(dev)
             for s in range(0, num, mb):
                 i = perm[s : s + mb]
                 logp, ent = dist.evaluate(tok[i], dep[i], par[i], lens[i], pos[i], rule[i])

@@ -165,10 +165,10 @@ def test_init_hexapod_derivation_and_design_probabilities(hexapod):
             expect -= math.log(sum(len(rs) for _, rs in pd.expansions()))  # uniform over all pairs
             pd.apply(p, r)
         assert lp == pytest.approx(expect, abs=1e-4)
-    # The marginal over orders equals the per-rule-uniform product on real hexapod designs:
-    # the smallest (two segments, one-link legs) and a three-segment one with mixed legs.
+    # The marginal over orders equals the per-rule-uniform product on real hexapod designs: two
+    # segments with one-link legs (6 bodies) and three segments with one-link legs (9 bodies).
     designs = {d.morphology.num_bodies: d for d in dist.designs(rec)}
-    for d in (designs[min(designs)], designs.get(9) or designs[sorted(designs)[1]]):
+    for d in (designs[6], designs[9]):
         assert math.exp(dist.design_log_prob(d)) == pytest.approx(analytic_init_prob(hexapod, d), rel=1e-4)
 
 
