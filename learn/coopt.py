@@ -1,0 +1,246 @@
+"""N-LIMB's co-optimisation loop (paper Algorithm 1): one universal controller, one design distribution.
+
+Each iteration rolls out every env for ``ppo.num_steps`` control steps and updates the
+controller θ with PPO. Every ``coopt.resample_every`` control steps per env the envs get fresh
+designs from the distribution p_φ, written into the envs in place. Once ``coopt.t0`` env steps
+have passed, the designs that were just retired feed the distribution's update: each design's
+return is the mean return of the episodes it finished, and every ``coopt.design_batch``
+designs p_φ takes a PPO step toward the better ones. The run stops at the step budget, or
+when p_φ has converged (its most likely design is ``coopt.convergence_prob`` probable).
+
+Each design's return comes from the training rollouts themselves (the reference ran extra
+evaluation episodes for fresh designs; here the freshly resampled training designs are those
+designs, so no env steps are spent twice). All env steps count toward the budget.
+
+Nothing in the rollout loop synchronises with the host: episode statistics accumulate in
+device tensors and are read once per iteration.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..engine.env import VecEnv
+from ..grammar import load_grammar
+from .actor_critic import ActorCritic
+from .config import TrainConfig
+from .design_dist import DerivationBatch, DesignDistribution
+from .design_ppo import DesignPPO
+from .ppo import PPO
+from .spaces import ObsSpec
+
+
+@dataclass
+class History:
+    """What the plots and the summary need, appended as the run goes."""
+
+    design_rewards: list = field(default_factory=list)  # (env_steps, mean, std, count) per resample
+    iterations: list = field(default_factory=list)  # (env_steps, mean episode return) per iteration
+    entropies: list = field(default_factory=list)  # (env_steps, entropy dict) per design update
+
+
+def resolve_devices(name: str) -> tuple[str, torch.device]:
+    """("cpu" | "cuda:N" warp device, torch device) for a run.device value."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise RuntimeError("run.device is cuda, but torch sees no CUDA device")
+        index = int(name.split(":")[1]) if ":" in name else torch.cuda.current_device()
+        return f"cuda:{index}", torch.device("cuda", index)
+    return "cpu", torch.device("cpu")
+
+
+class CoOptimizer:
+    """Holds the env, controller, design distribution and counters of one N-LIMB run."""
+
+    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False):
+        self.cfg = cfg
+        self.frozen_distribution = frozen_distribution  # the ablation: p_φ stays uniform
+        self.wp_device, self.device = resolve_devices(cfg.run.device)
+        torch.manual_seed(cfg.run.seed)
+        self.grammar = load_grammar(cfg.grammar)
+        self.dist = DesignDistribution(self.grammar).to(self.device)
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
+        E = cfg.env.num_envs
+        designs, self.records = self.dist.sample_designs(E, self.generator)
+        self.env = VecEnv(self.grammar, cfg.env, device=self.wp_device, designs=designs)
+        sizes = self.env.sizes
+        spec = ObsSpec(max_bodies=max(sizes.bodies, 1), max_dofs=max(sizes.dofs, 1))
+        m = cfg.model
+        self.model = ActorCritic(
+            spec, embed_dim=m.embed_dim, num_heads=m.num_heads, ff_dim=m.ff_dim, num_layers=m.num_layers,
+            terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
+        ).to(self.device)
+        self.ppo = PPO(self.model, E, cfg.ppo)
+        self.design_ppo = DesignPPO(self.dist, cfg.design)
+        self.history = History()
+        self.env_steps = 0
+        self.iteration = 0
+        self.steps_since_resample = 0
+        self.design_updates = 0
+        self.converged = False
+        self.buffer: list[tuple[DerivationBatch, torch.Tensor]] = []
+        self._zero_accumulators()
+        self.obs = self.env.reset()
+
+    # ---- the loop ----------------------------------------------------------------------------
+    def _zero_accumulators(self):
+        E, dev = self.env.num_envs, self.device
+        self.design_return_sum = torch.zeros(E, device=dev)
+        self.design_episodes = torch.zeros(E, device=dev)
+
+    @property
+    def design_updates_active(self) -> bool:
+        return not self.frozen_distribution and self.env_steps >= self.cfg.coopt.t0
+
+    def done(self) -> bool:
+        return self.env_steps >= self.cfg.run.steps or self.converged
+
+    def run_iteration(self) -> dict:
+        """One rollout, one controller update, and a design resample when one is due."""
+        cfg, env, ppo = self.cfg, self.env, self.ppo
+        T, E, dev = cfg.ppo.num_steps, env.num_envs, self.device
+        t0 = time.perf_counter()
+        ep_return = torch.zeros((), device=dev)
+        ep_length = torch.zeros((), device=dev)
+        ep_count = torch.zeros((), device=dev)
+        terms = torch.zeros(len(env.term_names), device=dev)
+        ppo.train_mode()
+        obs = self.obs
+        for _ in range(T):
+            actions = ppo.act(obs)
+            obs, reward, done, timeout, info = env.step(actions)
+            ppo.process_env_step(reward, done, timeout)
+            finished = done.float()
+            self.design_return_sum += info["episode_return"] * finished
+            self.design_episodes += finished
+            ep_return += (info["episode_return"] * finished).sum()
+            ep_length += (info["episode_length"].float() * finished).sum()
+            ep_count += finished.sum()
+            terms += info["reward_terms"].sum(0)
+        self.obs = obs
+        t1 = time.perf_counter()
+        ppo.compute_returns(obs)
+        stats = {f"ppo/{k}": v for k, v in ppo.update().items()}
+        t2 = time.perf_counter()
+        self.iteration += 1
+        self.env_steps += T * E
+        self.steps_since_resample += T
+
+        count = float(ep_count)
+        metrics = {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "episodes": count,
+            "episode_return": float(ep_return) / count if count else float("nan"),
+            "episode_length": float(ep_length) / count if count else float("nan"),
+            **{f"reward/{n}": v / (T * E) for n, v in zip(env.term_names, terms.tolist())},
+            **stats,
+        }
+        if self.steps_since_resample >= cfg.coopt.resample_every:
+            metrics.update(self.resample())
+        t3 = time.perf_counter()
+        counters = env.info["counters"].tolist()
+        metrics.update({
+            "time/rollout_s": t1 - t0, "time/update_s": t2 - t1, "time/resample_s": t3 - t2,
+            "time/iteration_s": t3 - t0, "fps/rollout": T * E / (t1 - t0), "fps/total": T * E / (t3 - t0),
+            "env/falls": counters[1], "env/timeouts": counters[2], "env/explosions": counters[3],
+        })
+        if count:
+            self.history.iterations.append((self.env_steps, metrics["episode_return"]))
+        return metrics
+
+    def resample(self) -> dict:
+        """Retire the envs' designs (feeding p_φ's update) and set fresh samples in place."""
+        cfg = self.cfg
+        out = {}
+        finished = self.design_episodes > 0
+        returns = self.design_return_sum / self.design_episodes.clamp(min=1)
+        valid = finished.nonzero().squeeze(-1)
+        if valid.numel():
+            r = returns[valid]
+            self.history.design_rewards.append(
+                (self.env_steps, float(r.mean()), float(r.std()) if r.numel() > 1 else 0.0, int(r.numel()))
+            )
+            out["design/return_mean"] = self.history.design_rewards[-1][1]
+            out["design/return_std"] = self.history.design_rewards[-1][2]
+        if self.design_updates_active and valid.numel():
+            self.buffer.append((self.records.select(valid), returns[valid]))
+            if sum(len(rec) for rec, _ in self.buffer) >= cfg.coopt.design_batch:
+                out.update(self.update_distribution())
+        designs, self.records = self.dist.sample_designs(self.env.num_envs, self.generator)
+        self.env.set_designs(np.arange(self.env.num_envs), designs)
+        self.obs = self.env.obs
+        self._zero_accumulators()
+        self.steps_since_resample = 0
+        return out
+
+    def update_distribution(self) -> dict:
+        records = DerivationBatch.cat([rec for rec, _ in self.buffer], self.dist.pad)
+        returns = torch.cat([ret for _, ret in self.buffer])
+        self.buffer.clear()
+        stats = {f"design/{k}": v for k, v in self.design_ppo.update(records, returns).items()}
+        self.design_updates += 1
+        entropy = self.dist.entropy(num_samples=min(2048, 4 * self.env.num_envs), generator=self.generator)
+        self.history.entropies.append((self.env_steps, entropy))
+        _, log_prob = self.dist.most_likely_design()
+        top_prob = self.top_probability()
+        self.converged = top_prob >= self.cfg.coopt.convergence_prob
+        stats.update({f"design/entropy_{k}": v for k, v in entropy.items()})
+        stats.update({"design/updates": self.design_updates, "design/top_probability": top_prob,
+                      "design/greedy_log_prob": log_prob})
+        return stats
+
+    def top_probability(self) -> float:
+        """Estimated probability of the most likely design."""
+        top = self.dist.top_designs(1, num_samples=min(2048, 4 * self.env.num_envs), generator=self.generator)
+        return float(top[0][1]) if top else 0.0
+
+    # ---- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
+        return {
+            "ppo": self.ppo.state_dict(),
+            "dist": self.dist.state_dict(),
+            "design_ppo": self.design_ppo.state_dict(),
+            "env": self.env.state_dict(),
+            "records": _to_cpu(self.records),
+            "buffer": [(_to_cpu(rec), ret.cpu()) for rec, ret in self.buffer],
+            "design_return_sum": self.design_return_sum.cpu(),
+            "design_episodes": self.design_episodes.cpu(),
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": cuda_rng,
+            "counters": {"env_steps": self.env_steps, "iteration": self.iteration, "design_updates": self.design_updates,
+                         "steps_since_resample": self.steps_since_resample, "converged": self.converged},
+            "history": self.history,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ppo.load_state_dict(state["ppo"])
+        self.dist.load_state_dict(state["dist"])
+        self.design_ppo.load_state_dict(state["design_ppo"])
+        self.env.load_state_dict(state["env"])
+        dev = self.device
+        self.records = state["records"].to(dev)
+        self.buffer = [(rec.to(dev), ret.to(dev)) for rec, ret in state["buffer"]]
+        self.design_return_sum = state["design_return_sum"].to(dev)
+        self.design_episodes = state["design_episodes"].to(dev)
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        if state.get("cuda_rng") is not None and dev.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"], dev)
+        c = state["counters"]
+        self.env_steps, self.iteration, self.design_updates = c["env_steps"], c["iteration"], c["design_updates"]
+        self.steps_since_resample, self.converged = c["steps_since_resample"], c["converged"]
+        self.history = state["history"]
+        self.obs = self.env.obs
+
+
+def _to_cpu(records: DerivationBatch) -> DerivationBatch:
+    return records.to("cpu")
