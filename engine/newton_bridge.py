@@ -41,7 +41,9 @@ from ..grammar.morphology import Morphology, quat_to_matrix
 
 __all__ = [
     "add_design",
+    "add_terrain",
     "design_builder",
+    "replicated_model",
     "dof_maps",
     "root_qd_to_newton",
     "root_qd_from_newton",
@@ -184,6 +186,57 @@ def design_builder(m: Morphology, **kwargs):
     builder = newton.ModelBuilder(up_axis=newton.Axis.Z)
     add_design(builder, m, **kwargs)
     return builder
+
+
+def add_terrain(builder, field, *, contact_ke: float = 2.0e4, contact_kd: float = 150.0, friction: float = 1.0) -> int:
+    """Add one of our terrains (:class:`nlimb.engine.terrain.Heightfield`) as a static Newton heightfield.
+
+    Our ``heights[i, j]`` is at (x0 + i cell, y0 + j cell); Newton's data[row, col] spans
+    [-hx, hx] along x by column and [-hy, hy] along y by row, so the data is our grid transposed,
+    centred by the shape transform. Collision group 1: robots (group -1) touch it, not each other.
+    Newton averages the two shapes' contact materials, so the terrain gets the robots' ke/kd.
+    """
+    newton = _newton()
+    import warp as wp
+
+    h = np.asarray(field.heights, np.float32)
+    nx, ny = h.shape
+    hx, hy = 0.5 * (nx - 1) * field.cell, 0.5 * (ny - 1) * field.cell
+    hf = newton.Heightfield(data=h.T, nrow=ny, ncol=nx, hx=hx, hy=hy)
+    cfg = newton.ModelBuilder.ShapeConfig(ke=float(contact_ke), kd=float(contact_kd), mu=float(friction), collision_group=1)
+    xform = wp.transform(wp.vec3(field.origin[0] + hx, field.origin[1] + hy, 0.0), wp.quat_identity())
+    return builder.add_shape_heightfield(xform=xform, heightfield=hf, cfg=cfg, label="terrain")
+
+
+def replicated_model(morphologies, counts, field=None, *, config=None, device=None):
+    """A Newton model of ``counts[k]`` copies of ``morphologies[k]``, one world each, on one terrain.
+
+    Each distinct design is built once (:func:`design_builder`) and copied with
+    ``ModelBuilder.replicate``, so building stays fast for thousands of envs. Envs are grouped by
+    design: the copies of design 0 first, then design 1, ... Robots start at the terrain's spawn
+    point, ``rest_root_height`` above the ground, at rest. ``config`` is a
+    :class:`nlimb.engine.simulator.SimConfig` (gravity, limit and contact gains, friction).
+    """
+    newton = _newton()
+    import warp as wp
+
+    from .simulator import SimConfig
+
+    cfg = config or SimConfig()
+    main = newton.ModelBuilder(up_axis=newton.Axis.Z, gravity=tuple(cfg.gravity))
+    spawn, ground = (0.0, 0.0), 0.0
+    if field is not None:
+        add_terrain(main, field, contact_ke=cfg.contact_stiffness, contact_kd=cfg.contact_damping, friction=cfg.terrain_friction)
+        spawn = field.spawn_xy
+        ground = float(field.height_at(*spawn))
+    for m, count in zip(morphologies, counts):
+        if count <= 0:
+            continue
+        xform = wp.transform(wp.vec3(spawn[0], spawn[1], ground + float(m.rest_root_height)), wp.quat_identity())
+        b = design_builder(m, root_xform=xform, limit_ke=cfg.limit_stiffness, limit_kd=cfg.limit_damping,
+                           contact_ke=cfg.contact_stiffness, contact_kd=cfg.contact_damping)
+        main.replicate(b, int(count))
+    return main.finalize(device=device)
 
 
 def dof_maps(model, num_dofs_per_articulation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
