@@ -17,7 +17,8 @@ once by :func:`nlimb.engine.newton_bridge.design_builder` and copied with
 ``ModelBuilder.replicate``, one world per env, robots do not touch each other), the terrain as a
 static Newton heightfield, ``SolverFeatherstone`` with ``--newton-substeps`` and the
 ``CollisionPipeline`` run before every substep (Featherstone uses penalty contacts: their
-points must follow the bodies, as our contacts do every substep); fresh random torques
+points must follow the bodies, as our contacts do every substep; ``--newton-collide step`` runs
+it once per control step instead); fresh random torques
 U(-1, 1) * gear as ``control.joint_f`` every control step. A control step is timed as one CUDA
 graph replay on GPU, as Newton's examples capture ``simulate()``. Envs above
 ``--newton-max-envs`` are not built (a Newton model of 8192 envs takes ~12 s to build on the
@@ -85,6 +86,8 @@ def parse_args(argv=None):
                    help="repeats per measurement, the median is reported (default: 5 on CUDA, 3 on CPU)")
     p.add_argument("--warmup", type=int, default=30, help="our control steps before timing (compile, capture, settle)")
     p.add_argument("--newton-warmup", type=int, default=10, help="Newton control steps before timing")
+    p.add_argument("--newton-collide", choices=("substep", "step"), default="substep",
+                   help="run Newton's collision pipeline before every substep (as our contacts) or once per control step")
     p.add_argument("--swap-envs", type=int, default=2048, help="envs whose designs one set_designs call swaps")
     p.add_argument("--skip-newton", action="store_true")
     p.add_argument("--newton-max-envs", type=int, default=16384, help="build Newton only up to this many envs")
@@ -319,7 +322,8 @@ def bench_newton(args, pool, field, E, device, log):
         wp.launch(bump, dim=1, inputs=[counter], device=device)
         a, b = states
         for k in range(sub):
-            pipeline.collide(a, contacts)
+            if k == 0 or args.newton_collide == "substep":
+                pipeline.collide(a, contacts)
             a.clear_forces()
             solver.step(a, b, control, contacts, dt)
             if sub % 2 == 1 and k == sub - 1:
@@ -341,7 +345,7 @@ def bench_newton(args, pool, field, E, device, log):
         "rigid_contact_max": contact_max, "rigid_contacts_last_step": peak,
         "contact_overflow": peak >= contact_max, "finite": bool(np.all(np.isfinite(q))),
         "control_step_ms": sec * 1e3, "control_step_repeats_ms": [r * 1e3 for r in reps], "env_steps_per_s": E / sec,
-        "terrain": "terrain 0 of our bank as a Newton heightfield",
+        "terrain": "terrain 0 of our bank as a Newton heightfield", "collide": f"once per {args.newton_collide}",
     }
     log(f"  newton {E:6d} envs control step     {sec * 1e3:9.3f} ms  ({E / sec:,.0f} env-steps/s; build {build_s:.1f} s, "
         f"{peak}/{contact_max} contacts{', NOT FINITE' if not out['finite'] else ''})")
@@ -425,7 +429,7 @@ def main(argv=None):
     # The final lines: a short table (remote tools return only the tail).
     sub = report["results"][str(args.envs[0])]["ours"]["substeps"]
     log(f"\nwrote {out}")
-    log(f"{report['card']} | ours {sub} substeps, Newton Featherstone {args.newton_substeps} substeps + collide each | "
+    log(f"{report['card']} | ours {sub} substeps, Newton Featherstone {args.newton_substeps} substeps, collide per {args.newton_collide} | "
         f"terrain {args.terrain} | {len(pool)} designs | 60 Hz env-steps/s (median of {args.repeats})")
     log(f"{'envs':>6} {'ours ms':>9} {'ours steps/s':>13} {'newton ms':>10} {'newton steps/s':>15} {'ratio':>7} "
         f"{'swap cached/fresh ms':>21}")
