@@ -155,8 +155,9 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> int:
     coopt = CoOptimizer(cfg)
     if state is not None:
         coopt.load_state_dict(state)
+        drop_metrics_after(run_dir / "metrics.jsonl", coopt.iteration)
         print(f"nlimb-train: resumed {run_dir} at iteration {coopt.iteration} ({coopt.env_steps:,} env steps)")
-    logger = RunLogger(run_dir, cfg, start_steps=coopt.env_steps)
+    logger = RunLogger(run_dir, cfg, start_steps=coopt.env_steps, resumed=state is not None)
     stop = {"now": False}
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("now", True))
     try:
@@ -186,14 +187,29 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> int:
     return 0
 
 
+def drop_metrics_after(path: Path, iteration: int) -> None:
+    """Forget metrics of iterations past the checkpoint: a resumed run logs them again."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines(keepends=True):
+        try:
+            if json.loads(line).get("iteration", 0) <= iteration:
+                kept.append(line if line.endswith("\n") else line + "\n")
+        except json.JSONDecodeError:  # the line a kill cut short
+            pass
+    write_atomic(path, "".join(kept))
+
+
 class RunLogger:
     """metrics.jsonl, TensorBoard and the progress bar."""
 
-    def __init__(self, run_dir: Path, cfg: TrainConfig, start_steps: int = 0):
+    def __init__(self, run_dir: Path, cfg: TrainConfig, start_steps: int = 0, resumed: bool = False):
         from torch.utils.tensorboard import SummaryWriter
 
         self.jsonl = open(run_dir / "metrics.jsonl", "a")
-        self.tb = SummaryWriter(str(run_dir / "tb"))
+        # purge_step: TensorBoard drops events past the checkpoint, which the resumed run rewrites.
+        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start_steps if resumed else None)
         self.bar = None
         self.entropy = float("nan")
         if cfg.run.progress and sys.stderr.isatty():

@@ -1,0 +1,79 @@
+"""nlimb-train end to end on the CPU: learning, outputs, bad input, and kill -9 then --resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from nlimb.learn.train import main
+
+# A tiny network and short rollouts: the point is the loop, not the final gait.
+TINY = [
+    "--set", "model.embed_dim=8", "--set", "model.ff_dim=32", "--set", "model.terrain_hidden=16",
+    "--set", "model.head_hidden=16", "--set", "ppo.num_steps=16", "--set", "env.max_episode_steps=200",
+    "--set", "run.eval_episodes=1", "--set", "env.terrain_count=1",
+]
+
+
+def read_metrics(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    for argv in (["--terrain", "hills"], ["--envs", "0"], ["--set", "nope.x=1"], ["--grammar", str(tmp_path / "missing.toml")],
+                 ["--resume", str(tmp_path)], ["--steps", "1e2"]):
+        assert main(argv + ["--out", str(tmp_path / "run"), "--device", "cpu"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("nlimb-train: error: "), err
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["--out", str(run), "--device", "cpu", "--envs", "4", "--steps", "64", *TINY, "--no-progress"]) == 0
+    ckpt = sorted((run / "checkpoints").glob("*.pt"))[-1]
+    ckpt.write_bytes(b"not a checkpoint")
+    capsys.readouterr()
+    assert main(["--resume", str(run), "--set", "run.steps=128"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "corrupt" in err[0]
+    assert (run / "best_design.json").exists()  # nothing already written was lost
+
+
+def test_kill_and_resume_matches_uninterrupted(tmp_path):
+    """A run killed with SIGKILL and resumed logs the same metrics as one that never stopped."""
+    args = ["--device", "cpu", "--envs", "6", "--steps", str(6 * 16 * 8), "--t0", "96", "--seed", "3",
+            "--set", "coopt.resample_every=32", "--set", "coopt.design_batch=6", *TINY, "--no-progress"]
+    straight = tmp_path / "straight"
+    assert main(["--out", str(straight), *args]) == 0
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", "--out", str(killed), *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if (killed / "metrics.jsonl").exists() and len((killed / "metrics.jsonl").read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    checkpoints = sorted((killed / "checkpoints").glob("*.pt"))
+    assert checkpoints, "no checkpoint survived the kill"
+    logged = len(read_metrics(killed))
+    assert int(checkpoints[-1].stem.split("_")[1]) >= logged - 1  # at most one iteration lost
+    assert main(["--resume", str(killed)]) == 0
+    a, b = read_metrics(straight), read_metrics(killed)
+    assert [m["iteration"] for m in b] == [m["iteration"] for m in a]
+    for x, y in zip(a, b):
+        for key in ("env_steps", "episode_return", "ppo/policy_loss", "ppo/value_loss", "design/return_mean"):
+            if key in x:
+                assert x[key] == y[key] or (x[key] != x[key] and y[key] != y[key]), (x["iteration"], key)
+    assert json.loads((straight / "summary.json").read_text())["best_design"]["id"] == \
+        json.loads((killed / "summary.json").read_text())["best_design"]["id"]
