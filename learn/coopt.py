@@ -55,6 +55,20 @@ def resolve_devices(name: str) -> tuple[str, torch.device]:
     return "cpu", torch.device("cpu")
 
 
+def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.device) -> PPO:
+    """The universal controller (actor-critic and its PPO) for envs padded to ``sizes``.
+
+    Everything that loads a run's controller builds it here, so its checkpoint always fits.
+    """
+    spec = ObsSpec(max_bodies=max(sizes.bodies, 1), max_dofs=max(sizes.dofs, 1))
+    m = cfg.model
+    model = ActorCritic(
+        spec, embed_dim=m.embed_dim, num_heads=m.num_heads, ff_dim=m.ff_dim, num_layers=m.num_layers,
+        terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
+    ).to(device)
+    return PPO(model, num_envs, cfg.ppo)
+
+
 class CoOptimizer:
     """Holds the env, controller, design distribution and counters of one N-LIMB run."""
 
@@ -69,14 +83,8 @@ class CoOptimizer:
         E = cfg.env.num_envs
         designs, self.records = self.dist.sample_designs(E, self.generator)
         self.env = VecEnv(self.grammar, cfg.env, device=self.wp_device, designs=designs)
-        sizes = self.env.sizes
-        spec = ObsSpec(max_bodies=max(sizes.bodies, 1), max_dofs=max(sizes.dofs, 1))
-        m = cfg.model
-        self.model = ActorCritic(
-            spec, embed_dim=m.embed_dim, num_heads=m.num_heads, ff_dim=m.ff_dim, num_layers=m.num_layers,
-            terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
-        ).to(self.device)
-        self.ppo = PPO(self.model, E, cfg.ppo)
+        self.ppo = build_controller(cfg, self.env.sizes, E, self.device)
+        self.model = self.ppo.model
         self.design_ppo = DesignPPO(self.dist, cfg.design)
         self.history = History()
         self.env_steps = 0
