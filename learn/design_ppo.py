@@ -50,6 +50,7 @@ class DesignPPOConfig:
     # recorded at sampling (use when records were replayed or parameters changed since).
     recompute_old_log_probs: bool = False
     seed: int = 0  # shuffling seed when update() gets no generator (with the update count)
+    length_buckets: int = 4  # forward passes per minibatch, by state length (a speed knob only)
 
 
 class DesignPPO:
@@ -108,27 +109,33 @@ class DesignPPO:
             perm = torch.randperm(num, generator=generator, device=generator.device).to(dev)
             for s in range(0, num, mb):
                 i = perm[s : s + mb]
-                logp, ent = dist.evaluate(tok[i], dep[i], par[i], lens[i], pos[i], rule[i])
-                log_ratio = logp - old[i]
-                ratio = log_ratio.exp()
-                a = adv[i]
-                surrogate = torch.min(ratio * a, ratio.clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param) * a)
-                policy_loss = -surrogate.mean()
-                entropy = ent.mean()
-                loss = policy_loss - cfg.entropy_coef * entropy
+                # Sorted by state length and cut into buckets, each cropped to its own longest
+                # state: the same loss and gradient (summed over buckets), about half the work.
+                i = i[torch.argsort(lens[i], stable=True)]
                 self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                acc = torch.zeros(4, device=dev, dtype=torch.float64)
+                for j in i.tensor_split(min(cfg.length_buckets, i.numel())):
+                    logp, ent = dist.evaluate(tok[j], dep[j], par[j], lens[j], pos[j], rule[j])
+                    log_ratio = logp - old[j]
+                    ratio = log_ratio.exp()
+                    a = adv[j]
+                    surrogate = torch.min(ratio * a, ratio.clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param) * a)
+                    loss = (-surrogate.sum() - cfg.entropy_coef * ent.sum()) / i.numel()
+                    loss.backward()
+                    with torch.no_grad():
+                        acc += torch.stack([
+                            -surrogate.sum(), ent.sum(), ((ratio - 1.0) - log_ratio).sum(),
+                            ((ratio - 1.0).abs() > cfg.clip_param).float().sum(),
+                        ]).double()
                 if cfg.max_grad_norm is not None:
                     gn = nn.utils.clip_grad_norm_(dist.parameters(), cfg.max_grad_norm)
                 else:
                     gn = torch.sqrt(sum((p.grad.detach() ** 2).sum() for p in dist.parameters() if p.grad is not None))
                 self.optimizer.step()
-                with torch.no_grad():
-                    sums["policy_loss"] += float(policy_loss)
-                    sums["entropy"] += float(entropy)
-                    sums["approx_kl"] += float(((ratio - 1.0) - log_ratio).mean())
-                    sums["clip_fraction"] += float(((ratio - 1.0).abs() > cfg.clip_param).float().mean())
-                    sums["grad_norm"] += float(gn)
+                acc = (acc / i.numel()).tolist()
+                for k, v in zip(("policy_loss", "entropy", "approx_kl", "clip_fraction"), acc):
+                    sums[k] += v
+                sums["grad_norm"] += float(gn)
                 count += 1
         dist.train(was_training)
         self.num_updates += 1
