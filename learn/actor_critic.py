@@ -11,6 +11,7 @@ Data flow for E envs with B body slots, G geom slots, D dof slots (C = ``embed_d
     concat terrain MLP (E,140)->(E,T) to every token -> h (E,B,4C+T)
     value  = masked mean over bodies of value_head(h)                          -> (E,)
     mean_d = action_head(h[body of d] || LayerNorm(joint MLP(dof_d)))        -> (E,D)
+    (the heads' output layers run in float32, also under autocast)
 
 Padding never changes an output: padded inputs are replaced by zeros before any layer (so
 NaN/inf garbage cannot leak, not even into gradients), padded geom/dof embeddings are zeroed
@@ -167,12 +168,16 @@ class ActorCritic(nn.Module):
 
         self.terrain_mlp = mlp([spec.terrain_dim, terrain_hidden, terrain_hidden, terrain_hidden])
         h = d + terrain_hidden
-        self.value_head = mlp([h, head_hidden, 1])
-        self.action_head = mlp([h + C, head_hidden, 1])
+        # Heads: hidden layer, then an output layer run in float32 even under autocast -- in
+        # bf16 a value near -10 has a resolution of 0.06, enough noise to destabilise the value
+        # regression (seen on a synthetic task), and the action mean feeds the log-ratio.
+        self.value_head = nn.Sequential(nn.Linear(h, head_hidden), nn.ELU())
+        self.value_out = nn.Linear(head_hidden, 1)
+        self.action_head = nn.Sequential(nn.Linear(h + C, head_hidden), nn.ELU())
+        self.action_out = nn.Linear(head_hidden, 1)
         # Start with near-zero means so the first policy is the log-std noise around 0.
-        last = self.action_head[-1]
-        nn.init.orthogonal_(last.weight, gain=0.01)
-        nn.init.zeros_(last.bias)
+        nn.init.orthogonal_(self.action_out.weight, gain=0.01)
+        nn.init.zeros_(self.action_out.bias)
 
         n_std = 1 if log_std_mode == "scalar" else spec.max_dofs
         self.log_std = nn.Parameter(torch.full((n_std,), math.log(init_std)))
@@ -226,16 +231,19 @@ class ActorCritic(nn.Module):
         terrain_e = self.terrain_mlp(obs["terrain"])
         h = torch.cat([x, terrain_e.unsqueeze(1).expand(-1, B, -1).to(x.dtype)], dim=-1)
 
-        # Value: masked mean over real bodies (float32 for the reduction).
-        v_tok = self.value_head(h).squeeze(-1).float()
-        n_bodies = body_mask.sum(-1).clamp(min=1)
-        value = torch.where(body_mask, v_tok, 0.0).sum(-1) / n_bodies
-
         # Action mean per dof: its body's token with its own embedding.
         h_dof = torch.gather(h, 1, dof_body.unsqueeze(-1).expand(-1, -1, h.shape[-1]))
         head_in = torch.cat([h_dof, self.dof_norm(dof_e).to(h_dof.dtype)], dim=-1)
-        mean = self.action_head(head_in).squeeze(-1).float()
+        a_hidden = self.action_head(head_in)
+        v_hidden = self.value_head(h)
+        with torch.autocast(device_type=h.device.type, enabled=False):
+            mean = self.action_out(a_hidden.float()).squeeze(-1)
+            v_tok = self.value_out(v_hidden.float()).squeeze(-1)
         mean = torch.where(dof_mask, mean, 0.0)
+
+        # Value: masked mean over real bodies.
+        n_bodies = body_mask.sum(-1).clamp(min=1)
+        value = torch.where(body_mask, v_tok, 0.0).sum(-1) / n_bodies
         return mean, value
 
     def action_std(self, mean: torch.Tensor) -> torch.Tensor:

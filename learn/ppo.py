@@ -36,11 +36,18 @@ class PPOConfig:
     minibatch_size: int = 8192  # used when num_minibatches is None
     num_minibatches: int | None = None  # set this for small env counts (overrides the size)
     learning_rate: float = 3e-4
-    schedule: str = "adaptive"  # "adaptive" (KL-driven) or "fixed"
+    # "adaptive": rsl_rl-style, lr adapted before every minibatch step from the KL between the
+    # rollout policy and the current one; "adaptive_update": once per update, from the mean
+    # KL of the last epoch's minibatches (closer to the reference code, which adapted once per
+    # iteration); "fixed".
+    schedule: str = "adaptive"
     desired_kl: float = 0.04
     lr_factor: float = 1.5  # lr /= factor if kl > 2 desired, *= factor if kl < desired / 2
     min_lr: float = 1e-5
-    max_lr: float = 1e-2
+    # The reference code capped at 1e-3. With 1e-2 the value function (absent from the KL, so
+    # the schedule keeps raising lr while the policy is slow to move) diverged in bf16 on a
+    # synthetic task, on CPU and on an H100.
+    max_lr: float = 1e-3
     weight_decay: float = 0.018  # reference AdamW
     adam_eps: float = 1e-5  # reference AdamW
     gamma: float = 0.99
@@ -194,7 +201,7 @@ class PPO:
 
     # -- update ---------------------------------------------------------------------------------
     def _adapt_learning_rate(self, kl: torch.Tensor) -> None:
-        """rsl_rl-style adaptive schedule: one host sync per minibatch."""
+        """Adaptive-KL schedule step (one host sync)."""
         cfg = self.config
         kl_value = kl.item()
         if kl_value > 2.0 * cfg.desired_kl:
@@ -214,10 +221,13 @@ class PPO:
         cfg = self.config
         self.storage.check_structure()
         num_mb = cfg.minibatches_for(self.storage.num_steps * self.storage.num_envs)
+        if cfg.schedule not in ("adaptive", "adaptive_update", "fixed"):
+            raise ValueError(f"unknown schedule {cfg.schedule!r}")
         sums: dict[str, torch.Tensor] = {}
         n = 0
+        last_epoch_kl = torch.zeros((), device=self.device)
 
-        for batch in self.storage.minibatches(num_mb, cfg.num_epochs):
+        for i, batch in enumerate(self.storage.minibatches(num_mb, cfg.num_epochs)):
             obs = batch["obs"]
             mask = obs["dof_mask"]
             log_prob, entropy, value, mean, std = self.model.evaluate_with_dist(obs, batch["actions"])
@@ -226,6 +236,8 @@ class PPO:
                 kl = masked_gaussian_kl(batch["means"], batch["stds"], mean, std, mask).mean()
             if cfg.schedule == "adaptive":
                 self._adapt_learning_rate(kl)
+            if i >= (cfg.num_epochs - 1) * num_mb:
+                last_epoch_kl = last_epoch_kl + kl / num_mb
 
             # Clipped surrogate.
             log_ratio = log_prob - batch["log_probs"]
@@ -279,6 +291,8 @@ class PPO:
                     sums[k] = sums[k] + v.detach().float() if k in sums else v.detach().float()
             n += 1
 
+        if cfg.schedule == "adaptive_update":
+            self._adapt_learning_rate(last_epoch_kl)
         self.storage.clear()
         # One transfer for all stats.
         keys = list(sums)

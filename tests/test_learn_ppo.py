@@ -11,6 +11,16 @@ from nlimb.learn.storage import RolloutStorage, compute_gae
 from nlimb.learn.synthetic import DofTargetBandit, random_obs, random_structure
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models: intra-op threads only contend, and on a busy 2-core box they made the
+    PPO test 40x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def small_model(**kw) -> ActorCritic:
     args = dict(embed_dim=16, mlp_hidden=32, ff_dim=64, terrain_hidden=32, head_hidden=64)
     args.update(kw)
@@ -197,3 +207,28 @@ def test_ppo_learns_dof_target_bandit():
     assert trained > untrained + 0.15, (untrained, trained)
     assert trained > 0.3 * untrained, (untrained, trained)  # >= 70% of the squared error gone
     assert sampled[-1] > sampled[0] + 0.15, sampled
+
+
+@pytest.mark.parametrize("schedule", ["adaptive", "adaptive_update", "fixed"])
+def test_learning_rate_schedules(schedule):
+    """KL far below target: 'adaptive' raises lr before (nearly) every minibatch step,
+    'adaptive_update' once per update, 'fixed' never; always within [min_lr, max_lr]."""
+    torch.manual_seed(0)
+    env = ScriptedEnv(8)
+    cfg = PPOConfig(num_steps=4, num_minibatches=2, num_epochs=2, schedule=schedule,
+                    desired_kl=1e3, learning_rate=1e-4, max_lr=1e-3)
+    ppo = PPO(small_model(), 8, cfg)
+    obs = env.obs()
+    for _ in range(cfg.num_steps):
+        ppo.act(obs)
+        obs, r, d, to = env.step()
+        ppo.process_env_step(r, d, to)
+    ppo.compute_returns(obs)
+    lr = ppo.update()["learning_rate"]
+    assert ppo.optimizer.param_groups[0]["lr"] == lr
+    if schedule == "fixed":
+        assert lr == 1e-4
+    elif schedule == "adaptive_update":
+        assert lr == pytest.approx(1.5e-4)
+    else:  # the first minibatch sees KL exactly 0 (no step yet) and leaves lr alone
+        assert lr == pytest.approx(1e-4 * 1.5**3)
