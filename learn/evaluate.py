@@ -11,6 +11,47 @@ from ..engine.env import EnvConfig, VecEnv
 from .ppo import PPO
 
 
+def load_controller(cfg, ppo_state: dict, device: torch.device) -> PPO:
+    """A run's controller, rebuilt from its config the way its trainer built it, with a
+    checkpoint's ``ppo_state`` loaded. Raises CheckpointError if the two do not fit."""
+    from ..engine.model import PaddedSizes
+    from ..grammar import load_grammar
+    from .checkpoint import CheckpointError
+    from .coopt import build_controller
+
+    sizes = PaddedSizes.for_grammar(load_grammar(cfg.grammar), cfg.env.sim.sphere_spacing)
+    ppo = build_controller(cfg, sizes, 1, device)
+    try:
+        ppo.load_state_dict(ppo_state)
+    except (RuntimeError, KeyError, TypeError, ValueError) as e:
+        detail = " ".join(str(e).split())[:300] or type(e).__name__  # one line
+        raise CheckpointError(f"the checkpoint's controller does not fit the run's config (another nlimb version?): "
+                              f"{detail}") from None
+    return ppo
+
+
+def load_run(run_dir, device: str = "auto"):
+    """``(config, controller, checkpoint, warp device)`` of a run folder, the controller from
+    its last checkpoint. Raises CheckpointError / ConfigError for a folder that cannot be used."""
+    from pathlib import Path
+
+    from .checkpoint import CheckpointError, load_checkpoint
+    from .config import build_config
+    from .coopt import resolve_devices
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"{run_dir}: no such run folder")
+    if not (run_dir / "config.toml").exists():
+        raise CheckpointError(f"{run_dir}: no config.toml there (not an nlimb run folder?)")
+    cfg = build_config(files=[run_dir / "config.toml"])
+    wp_device, torch_device = resolve_devices(device)
+    state = load_checkpoint(run_dir)
+    if state.get("ppo") is None:  # a baseline run before its first candidate finished
+        raise CheckpointError(f"{state['path']} holds no trained controller yet")
+    return cfg, load_controller(cfg, state["ppo"], torch_device), state, wp_device
+
+
 @torch.no_grad()
 def evaluate_designs(ppo: PPO, grammar, designs, env_config: EnvConfig, *, device: str, episodes: int = 1,
                      deterministic: bool = True, record: int | None = None, sizes=None, seed: int = 12345):

@@ -54,14 +54,17 @@ def plot_generalization(study: dict, path: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     steps = [p["env_steps"] for p in points]
-    frac = [p["fraction"] for p in points]
+    # None: no design had a positive separately trained return to compare with; no bar.
+    frac = [np.nan if p["fraction"] is None else p["fraction"] for p in points]
+    if np.isnan(frac).all():
+        return None
     fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
     ax.bar([str(s) for s in steps], frac, color="C0")
     if study.get("t0"):
         ax.set_title(f"design updates start at {study['t0']:,} steps", fontsize=8)
     ax.set_xlabel("environment steps of the universal controller")
     ax.set_ylabel("fraction of separately trained return")
-    ax.set_ylim(0, max(1.0, max(frac) * 1.1))
+    ax.set_ylim(min(0.0, np.nanmin(frac) * 1.1), max(1.0, np.nanmax(frac) * 1.1))
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     return _save_figure(fig, path)
@@ -77,6 +80,73 @@ def _save_figure(fig, path: Path) -> Path:
     plt.close(fig)
     write_atomic(path, buf.getvalue())
     return path
+
+
+def write_design_outputs(ppo, grammar, design, env_config, run_dir: Path, *, device, sizes, terrain,
+                         log=print) -> dict:
+    """best_design.json, .usda and gait.html (one deterministic episode under ``ppo``) of ``design``.
+
+    Returns the files written, by kind, relative to ``run_dir``.
+    """
+    _, trajectory = evaluate_designs(ppo, grammar, [design], env_config, device=device, episodes=1, record=0,
+                                     sizes=sizes)
+    files = {}
+    design.save(run_dir / "best_design.json")
+    files["design"] = "best_design.json"
+    try:
+        from ..engine import export_usd
+
+        export_usd(design, run_dir / "best_design.usda")
+        files["usd"] = "best_design.usda"
+    except ImportError as e:  # usd-core missing (e.g. a bare GPU image)
+        log(f"skipping USD export: {e}")
+    try:
+        from ..engine.viewer import write_html
+
+        write_html(design, run_dir / "gait.html", trajectory=trajectory, terrain=terrain)
+        files["gait"] = "gait.html"
+    except ImportError as e:
+        log(f"skipping the gait animation: {e}")
+    return files
+
+
+def baseline_lines(run_dir: Path) -> dict:
+    """{name: best return} of the baselines recorded in the run folder's baselines.json."""
+    path = Path(run_dir) / "baselines.json"
+    baselines = json.loads(path.read_text()) if path.exists() else {}
+    return {name: b["best_return"] for name, b in baselines.items() if isinstance(b, dict) and "best_return" in b}
+
+
+def merge_baseline(run_dir: str | Path, name: str, result: dict) -> dict:
+    """Record a baseline's result in an N-LIMB run folder and redraw what shows it.
+
+    ``run_dir/baselines.json`` gets ``result`` under ``name`` (read, update and atomic rewrite
+    under a lock, so baselines finishing together both land); then the reward plot gets its
+    dashed line and summary.json/.md their baselines entry. Returns the merged baselines.json.
+    """
+    import fcntl
+
+    from .checkpoint import list_checkpoints, load_checkpoint
+    from .config import load_toml
+
+    run_dir = Path(run_dir)
+    path = run_dir / "baselines.json"
+    with open(run_dir / ".baselines.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        merged = json.loads(path.read_text()) if path.exists() else {}
+        merged[name] = result
+        write_atomic(path, json.dumps(merged, indent=1))
+    lines = baseline_lines(run_dir)
+    if list_checkpoints(run_dir):  # the run's reward history is in its checkpoints
+        t0 = load_toml(run_dir / "config.toml").get("coopt", {}).get("t0")
+        plot_design_rewards(load_checkpoint(run_dir)["history"], run_dir / "design_rewards.png", lines, t0)
+    summary_path = run_dir / "summary.json"
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+        summary["baselines"] = lines
+        write_atomic(summary_path, json.dumps(summary, indent=1))
+        write_atomic(run_dir / "summary.md", summary_markdown(summary))
+    return merged
 
 
 def write_run_outputs(coopt, run_dir: str | Path, log=print) -> dict:
@@ -95,30 +165,9 @@ def write_run_outputs(coopt, run_dir: str | Path, log=print) -> dict:
     mean_returns = returns.mean(axis=1)
     best_index = int(np.nanargmax(mean_returns)) if np.isfinite(mean_returns).any() else 0
     best = candidates[best_index]
-    _, trajectory = evaluate_designs(coopt.ppo, coopt.grammar, [best], cfg.env, device=coopt.wp_device, episodes=1,
-                                     record=0, sizes=coopt.env.sizes)
-    files = {}
-    best.save(run_dir / "best_design.json")
-    files["design"] = "best_design.json"
-    try:
-        from ..engine import export_usd
-
-        export_usd(best, run_dir / "best_design.usda")
-        files["usd"] = "best_design.usda"
-    except ImportError as e:  # usd-core missing (e.g. a bare GPU image)
-        log(f"skipping USD export: {e}")
-    try:
-        from ..engine.viewer import write_html
-
-        terrain = coopt.env.terrain[0]
-        write_html(best, run_dir / "gait.html", trajectory=trajectory, terrain=terrain)
-        files["gait"] = "gait.html"
-    except ImportError as e:
-        log(f"skipping the gait animation: {e}")
-
-    baselines_path = run_dir / "baselines.json"
-    baselines = json.loads(baselines_path.read_text()) if baselines_path.exists() else {}
-    lines = {name: b["best_return"] for name, b in baselines.items() if isinstance(b, dict) and "best_return" in b}
+    files = write_design_outputs(coopt.ppo, coopt.grammar, best, cfg.env, run_dir, device=coopt.wp_device,
+                                 sizes=coopt.env.sizes, terrain=coopt.env.terrain[0], log=log)
+    lines = baseline_lines(run_dir)
     if plot_design_rewards(coopt.history, run_dir / "design_rewards.png", lines, cfg.coopt.t0 if not coopt.frozen_distribution else None):
         files["design_rewards_plot"] = "design_rewards.png"
     study_path = run_dir / "generalization.json"
