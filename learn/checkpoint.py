@@ -30,17 +30,31 @@ def checkpoint_path(run_dir: str | Path, iteration: int) -> Path:
 
 def save_checkpoint(run_dir: str | Path, iteration: int, state: dict, keep: int = 2) -> Path:
     """Write ``state`` for ``iteration`` atomically and prune all but the newest ``keep``."""
-    path = checkpoint_path(run_dir, iteration)
-    buffer = io.BytesIO()
-    torch.save({"format": FORMAT, "version": VERSION, "iteration": iteration, **state}, buffer)
-    write_atomic(path, buffer.getvalue())
+    path = _write(checkpoint_path(run_dir, iteration), iteration, state)
     for old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return path
 
 
+def save_milestone(run_dir: str | Path, iteration: int, state: dict) -> Path:
+    """A checkpoint kept for good (the generalisation study's), in checkpoints/milestones/."""
+    return _write(Path(run_dir) / "checkpoints" / "milestones" / f"ckpt_{iteration:07d}.pt", iteration, state)
+
+
+def _write(path: Path, iteration: int, state: dict) -> Path:
+    buffer = io.BytesIO()
+    torch.save({"format": FORMAT, "version": VERSION, "iteration": iteration, **state}, buffer)
+    write_atomic(path, buffer.getvalue())
+    return path
+
+
 def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """The rolling checkpoints, oldest first (milestones are not among them)."""
     return sorted((Path(run_dir) / "checkpoints").glob("ckpt_*.pt"))
+
+
+def list_milestones(run_dir: str | Path) -> list[Path]:
+    return sorted((Path(run_dir) / "checkpoints" / "milestones").glob("ckpt_*.pt"))
 
 
 def load_checkpoint(path_or_run: str | Path, map_location="cpu") -> dict:

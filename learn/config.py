@@ -49,6 +49,7 @@ class RunConfig:
     bf16: str = "auto"  # bf16 autocast for the policy: auto (CUDA only), on, off
     progress: bool = True
     eval_episodes: int = 4  # episodes of the best design for the final gait and summary
+    algorithm: str = "nlimb"  # nlimb, or a baseline of the paper: random-search, ablation
 
 
 @dataclass
@@ -78,6 +79,30 @@ class CoOptConfig:
 
 
 @dataclass
+class BaselineConfig:
+    """The paper's comparisons (V-B), with the same budget run.steps as N-LIMB (learn/baselines.py)."""
+
+    candidates: int = 8  # random search: designs from the initial distribution, each trained separately
+    ablation_fraction: float = 0.5  # ablation: share of the budget for the universal controller
+    ablation_screen: int = 256  # ablation: random designs it then evaluates, one episode each
+    ablation_top: int = 4  # ablation: best screened designs, fine-tuned separately with the rest
+
+
+@dataclass
+class GeneralizationConfig:
+    """The generalisation study (paper V-D): the universal controller against separate ones."""
+
+    # Fractions of run.steps where nlimb-train keeps a checkpoint for the study (and one at T0);
+    # they live beside the rolling checkpoints and are never pruned.
+    milestones: tuple[float, ...] = (0.05, 0.25, 0.5, 1.0)
+    designs: int = 8  # designs from the initial distribution, each given its own controller
+    budget_fraction: float = 0.1  # env steps of each separate controller, as a fraction of run.steps
+
+
+ALGORITHMS = ("nlimb", "random-search", "ablation")
+
+
+@dataclass
 class TrainConfig:
     grammar: str = "hexapod"
     run: RunConfig = field(default_factory=RunConfig)
@@ -86,6 +111,8 @@ class TrainConfig:
     design: DesignPPOConfig = field(default_factory=DesignPPOConfig)
     coopt: CoOptConfig = field(default_factory=CoOptConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
+    generalization: GeneralizationConfig = field(default_factory=GeneralizationConfig)
 
     def validate(self) -> None:
         problems = []
@@ -96,6 +123,22 @@ class TrainConfig:
         for name in ("compile", "bf16"):
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
+        if self.run.algorithm not in ALGORITHMS:
+            problems.append(f"run.algorithm must be one of {', '.join(ALGORITHMS)}, got {self.run.algorithm!r}")
+        b, g = self.baselines, self.generalization
+        for name, value in (("baselines.candidates", b.candidates), ("baselines.ablation_screen", b.ablation_screen),
+                            ("baselines.ablation_top", b.ablation_top), ("generalization.designs", g.designs)):
+            if value < 1:
+                problems.append(f"{name} must be positive, got {value}")
+        if b.ablation_top > b.ablation_screen:
+            problems.append(f"baselines.ablation_top ({b.ablation_top}) is more than the screened designs "
+                            f"(baselines.ablation_screen = {b.ablation_screen})")
+        if not 0 < b.ablation_fraction < 1:
+            problems.append(f"baselines.ablation_fraction must be in (0, 1), got {b.ablation_fraction}")
+        if not all(0 < f <= 1 for f in g.milestones):
+            problems.append(f"generalization.milestones must be fractions in (0, 1], got {list(g.milestones)}")
+        if g.budget_fraction <= 0:
+            problems.append(f"generalization.budget_fraction must be positive, got {g.budget_fraction}")
         if self.coopt.t0 < 0:
             problems.append(f"coopt.t0 must not be negative, got {self.coopt.t0}")
         if self.coopt.resample_every < 1:
@@ -181,6 +224,10 @@ def _coerce(value, annotation, where: str):
     if origin is tuple:
         if isinstance(value, str):
             value = [v for v in value.split(",") if v]
+        if len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]: any length
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{where} must be a list, got {value!r}")
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if not isinstance(value, (list, tuple)) or len(value) != len(args):
             raise ConfigError(f"{where} must be a list of {len(args)} values, got {value!r}")
         return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))

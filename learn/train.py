@@ -6,11 +6,18 @@ run. Presets cover the paper's three experiments. Everything goes into the run f
     config.toml         the resolved configuration
     metrics.jsonl       one line of metrics per iteration
     tb/                 TensorBoard logs (every loss, return, reward term, timing)
-    checkpoints/        written atomically every run.checkpoint_every iterations
+    checkpoints/        written atomically every run.checkpoint_every iterations; milestones/
+                        keeps those at T0 and at generalization.milestones for good
     best_design.json    the best design found, and .usda of it
     gait.html           its gait, a self-contained meshcat animation
     design_rewards.png  reward of sampled designs over training
     summary.json / .md  top designs with probabilities and returns
+
+``--algorithm random-search | ablation`` runs the paper's baselines on the same budget instead
+(learn/baselines.py): their run folder gets baseline.json and the best pair's design and gait,
+and ``--compare-with RUN`` adds the result to RUN's baselines.json and reward plot.
+``--algorithm generalization --from RUN`` runs the generalisation study of an N-LIMB run and
+writes RUN/generalization.json and .png.
 """
 
 from __future__ import annotations
@@ -36,8 +43,21 @@ def parser() -> argparse.ArgumentParser:
         "plots and a summary into the run folder.",
         epilog="Precedence: defaults < --preset < --config < the options above < --set. "
         "Examples: nlimb-train  (small CPU run) | nlimb-train --preset paper-gaps --out runs/gaps | "
-        "nlimb-train --resume runs/gaps",
+        "nlimb-train --resume runs/gaps | nlimb-train --algorithm random-search --compare-with runs/gaps | "
+        "nlimb-train --algorithm generalization --from runs/gaps --set generalization.designs=16",
     )
+    p.add_argument("--algorithm", choices=["nlimb", "random-search", "ablation", "generalization"],
+                   help="nlimb (default): co-optimise designs and the universal controller; random-search, "
+                   "ablation: the paper's baselines on the same budget run.steps (training, screening and scoring "
+                   "episodes all count, an evaluation episode at its full length), settings in [baselines]; generalization: "
+                   "the universal controller of the run given with --from against controllers trained separately, "
+                   "settings in [generalization]")
+    p.add_argument("--compare-with", metavar="RUN_DIR",
+                   help="for a baseline: add its best return to this N-LIMB run's baselines.json, plot and summary. "
+                   "Unless --preset or --config is given, the baseline starts from that run's config.toml "
+                   "(same terrain, budget, network), in RUN_DIR-<algorithm> unless --out is given")
+    p.add_argument("--from", dest="study_run", metavar="RUN_DIR",
+                   help="for --algorithm generalization: the N-LIMB run to study (its config.toml, with --set changes)")
     p.add_argument("--config", metavar="FILE", action="append", default=[], help="TOML config file (may repeat)")
     p.add_argument("--preset", choices=preset_names(), help="a shipped configuration (default: cpu without a GPU, gpu with one)")
     p.add_argument("--terrain", metavar="KIND", help="flat, gaps, walls, or a .npy/.png heightfield path")
@@ -72,6 +92,8 @@ def overrides_from_args(args) -> dict:
             set_dotted(over, key, int(value))
     if args.seed is not None:
         set_dotted(over, "env.seed", args.seed)
+    if args.algorithm not in (None, "generalization"):
+        set_dotted(over, "run.algorithm", args.algorithm)
     if args.no_progress:
         set_dotted(over, "run.progress", False)
     for item in args.set:
@@ -101,6 +123,12 @@ def resolve_config(args) -> tuple[TrainConfig, Path, bool]:
         cfg = build_config(files=[saved], overrides=over)
         cfg.run.out = str(run_dir)
         return cfg, run_dir, True
+    if args.compare_with and not (args.preset or args.config):
+        # A fair comparison: the N-LIMB run's own terrain, budget, network and PPO settings.
+        cfg = build_config(files=[nlimb_run_config(args.compare_with, "--compare-with")], overrides=over)
+        if "out" not in over.get("run", {}):
+            cfg.run.out = f"{Path(args.compare_with)}-{cfg.run.algorithm}"
+        return cfg, Path(cfg.run.out), False
     preset = args.preset or (None if args.config else default_preset())
     cfg = build_config(preset=preset, files=args.config, overrides=over)
     if "out" not in over.get("run", {}) and not any("out" in load_toml(f).get("run", {}) for f in args.config):
@@ -108,14 +136,52 @@ def resolve_config(args) -> tuple[TrainConfig, Path, bool]:
     return cfg, Path(cfg.run.out), False
 
 
+def nlimb_run_config(run_dir: str, option: str) -> Path:
+    """config.toml of the N-LIMB run folder given with ``option``."""
+    saved = Path(run_dir) / "config.toml"
+    if not saved.exists():
+        raise ConfigError(f"{option} {run_dir}: no config.toml there (not an nlimb run folder?)")
+    algorithm = load_toml(saved).get("run", {}).get("algorithm", "nlimb")
+    if algorithm != "nlimb":
+        raise ConfigError(f"{option} {run_dir}: that is a {algorithm} run, not an N-LIMB one")
+    return saved
+
+
+def study(args) -> int:
+    """--algorithm generalization --from RUN."""
+    if not args.study_run:
+        raise ConfigError("--algorithm generalization needs --from RUN_DIR, the N-LIMB run to study")
+    extra = [name for name, given in (("--resume", args.resume), ("--preset", args.preset), ("--config", args.config),
+                                      ("--compare-with", args.compare_with), ("--out", args.out)) if given]
+    if extra:
+        raise ConfigError(f"--algorithm generalization studies the --from run with its own config.toml and writes "
+                          f"into it; {', '.join(extra)} cannot be used with it (give changes with --set)")
+    run_dir = Path(args.study_run)
+    cfg = build_config(files=[nlimb_run_config(args.study_run, "--from")], overrides=overrides_from_args(args))
+    if args.dry_run:
+        sys.stdout.write(to_toml(cfg))
+        return 0
+    from .baselines import generalization_study
+
+    return generalization_study(cfg, run_dir)
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
+        if args.algorithm == "generalization":
+            return study(args)
+        if args.study_run:
+            raise ConfigError("--from is for --algorithm generalization")
         cfg, run_dir, resuming = resolve_config(args)
+        if args.compare_with:
+            nlimb_run_config(args.compare_with, "--compare-with")
+            if cfg.run.algorithm == "nlimb":
+                raise ConfigError("--compare-with is for a baseline run (--algorithm random-search or ablation)")
         if args.dry_run:
             sys.stdout.write(to_toml(cfg))
             return 0
-        return train(cfg, run_dir, resuming)
+        return train(cfg, run_dir, resuming, Path(args.compare_with) if args.compare_with else None)
     except KeyboardInterrupt:
         print("nlimb-train: interrupted", file=sys.stderr)
         return 130
@@ -139,8 +205,8 @@ def _bad_input_message(e: Exception) -> str | None:
     return None
 
 
-def train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> int:
-    from .checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
+def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | None = None) -> int:
+    from .checkpoint import list_checkpoints, load_checkpoint, save_checkpoint, save_milestone
     from .coopt import CoOptimizer
 
     state = None
@@ -149,6 +215,10 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> int:
     elif list_checkpoints(run_dir):
         raise ConfigError(f"run folder {run_dir} already has checkpoints; resume it with --resume {run_dir} "
                           "or choose another --out")
+    if cfg.run.algorithm != "nlimb":
+        from .baselines import run_baseline
+
+        return run_baseline(cfg, run_dir, state, compare_with)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(run_dir / "config.toml", to_toml(cfg))
 
@@ -161,9 +231,13 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> int:
     stop = {"now": False}
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("now", True))
     try:
+        milestones = milestone_steps(cfg)
         while not coopt.done() and not stop["now"]:
+            before = coopt.env_steps
             metrics = coopt.run_iteration()
             logger.log(metrics)
+            if any(before < m <= coopt.env_steps for m in milestones):
+                save_milestone(run_dir, coopt.iteration, coopt.state_dict())
             if coopt.iteration % cfg.run.checkpoint_every == 0 or coopt.done():
                 save_checkpoint(run_dir, coopt.iteration, coopt.state_dict(), keep=cfg.run.keep_checkpoints)
     except KeyboardInterrupt:
@@ -185,6 +259,15 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> int:
     print(f"nlimb-train: done, {coopt.env_steps:,} env steps. Best design {best['id']} "
           f"(return {best['return']}): {best['description']}. Results in {run_dir}/")
     return 0
+
+
+def milestone_steps(cfg: TrainConfig) -> list[int]:
+    """Env steps where the generalisation study wants the universal controller: T0, where the
+    design distribution starts to move, and the fractions generalization.milestones of the budget."""
+    steps = {math.ceil(f * cfg.run.steps) for f in cfg.generalization.milestones}
+    if 0 < cfg.coopt.t0 < cfg.run.steps:
+        steps.add(cfg.coopt.t0)
+    return sorted(steps)
 
 
 def drop_metrics_after(path: Path, iteration: int) -> None:

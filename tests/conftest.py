@@ -1,0 +1,29 @@
+"""Fixtures shared by test files: a tiny N-LIMB run, trained once per session."""
+
+from __future__ import annotations
+
+import pytest
+
+from grammar_files import SMALL_GRAMMAR, write_files
+from learn_runs import EPISODE, ITERATION, TINY
+
+
+@pytest.fixture(scope="session")
+def small_grammar(tmp_path_factory):
+    """A grammar of at most 6 bodies: every env step costs a fraction of a hexapod's."""
+    return write_files(tmp_path_factory.mktemp("grammar"), SMALL_GRAMMAR)
+
+
+@pytest.fixture(scope="session")
+def nlimb_run(tmp_path_factory, small_grammar):
+    """A finished 4-iteration N-LIMB run: design updates after 2, milestones at 1, 2 and 4."""
+    from nlimb.learn.train import main
+
+    run = tmp_path_factory.mktemp("runs") / "nlimb"
+    # Designs resampled every 3 iterations (24 steps per env, longer than an episode), so
+    # every design finishes an episode and feeds the one update of p_phi.
+    assert main(["--out", str(run), "--grammar", str(small_grammar), "--steps", str(4 * ITERATION),
+                 "--t0", str(2 * ITERATION), "--set", f"coopt.resample_every={3 * 8}", "--set", "coopt.design_batch=4",
+                 *TINY]) == 0
+    assert EPISODE < 3 * 8
+    return run
