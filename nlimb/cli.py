@@ -1,4 +1,4 @@
-"""The ``nlimb`` command line: count, sample, inspect, export and view robot designs.
+"""The ``nlimb`` command line: count, sample, inspect, export, view and evaluate robot designs.
 
 Bad input (a missing or corrupt file, an invalid grammar, an unknown grammar name) is reported as
 one line, ``nlimb: error: <message>``, with exit status 2; a feature whose optional dependency is
@@ -140,6 +140,64 @@ def cmd_view(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    load_run, evaluate_designs = import_engine("evaluation", "nlimb.learn.evaluate", ("load_run", "evaluate_designs"))
+    import warp
+
+    warp.config.log_level = warp.LOG_WARNING  # no banner or kernel-cache lines among the results on stdout
+    from .engine.model import PaddedSizes
+    from .engine.terrain import TerrainError, make_bank
+    from .learn.checkpoint import CheckpointError
+    from .learn.config import ConfigError
+
+    try:
+        cfg, ppo, state, device = load_run(args.run_dir, args.device)
+        env = cfg.env
+        if args.terrain is not None:
+            env.terrain = args.terrain
+        terrain = make_bank(env.terrain, env.terrain_count, seed=env.terrain_seed, **env.terrain_params)[0]
+    except (CheckpointError, ConfigError, TerrainError) as e:
+        raise CommandError(str(e)) from None
+    except RuntimeError as e:
+        if "CUDA" not in str(e):
+            raise
+        raise CommandError(f"--device cuda: {e}") from None  # no CUDA device here
+    grammar = load_grammar(cfg.grammar)
+    if args.design is not None:
+        designs = [Design.load(args.design)]
+    else:
+        rng = np.random.default_rng(args.seed)
+        designs = [grammar.sample(rng=rng, mode="rules") for _ in range(args.sample)]
+    # The controller's network is padded to the run grammar's largest design.
+    sizes = PaddedSizes.for_grammar(grammar, env.sim.sphere_spacing)
+    for design in designs:
+        need = PaddedSizes.for_designs([design], env.sim.sphere_spacing)
+        too_big = [f"{getattr(need, k)} {k}" for k in ("bodies", "dofs", "geoms", "spheres") if getattr(need, k) > getattr(sizes, k)]
+        if too_big:
+            raise CommandError(f"design {design.id} has {', '.join(too_big)}: more than the largest design of the run's "
+                               f"grammar '{cfg.grammar}', which its controller is built for")
+    episodes = args.episodes or cfg.run.eval_episodes
+    if "ledger" in state:  # a baseline run: its controller is the best candidate's
+        trained = f"controller of its best candidate, {state['ledger']['best']}"
+    else:
+        trained = f"controller after {state['counters']['env_steps']:,} env steps"
+    print(f"run {args.run_dir} ({Path(state['path']).name}): {trained}; terrain {env.terrain}; "
+          f"{episodes} deterministic episode{'s' * (episodes > 1)} per design")
+    returns, _ = evaluate_designs(ppo, grammar, designs, env, device=device, episodes=episodes, sizes=sizes)
+    for design, r in zip(designs, returns):
+        print(f"{design.id}  return {r.mean():.3f} ± {r.std():.3f}  {design.describe()}")
+    best = int(np.argmax(returns.mean(axis=1)))
+    if len(designs) > 1:
+        print(f"best: {designs[best].id}  return {returns[best].mean():.3f}")
+    if args.html is not None:
+        (write_html,) = import_engine("the HTML viewer", "nlimb.engine.viewer", ("write_html",))
+        _, trajectory = evaluate_designs(ppo, grammar, [designs[best]], env, device=device, episodes=1, record=0,
+                                         sizes=sizes)
+        print(f"wrote {write_html(designs[best], args.html, trajectory=trajectory, terrain=terrain)} "
+              f"(gait of {designs[best].id})")
+    return 0
+
+
 # ---- argument parsing -------------------------------------------------------------------
 def positive_int(text: str) -> int:
     value = int(text)
@@ -239,6 +297,28 @@ def build_parser() -> argparse.ArgumentParser:
     design_argument(view)
     view.add_argument("--zmq-url", metavar="URL", help="a running meshcat server's ZMQ address")
     view.add_argument("--open", action="store_true", help="open the viewer page in a web browser")
+
+    evaluate = command(
+        "evaluate", "evaluate designs with a trained controller",
+        "Load the controller of a run folder of nlimb-train from its last checkpoint (for a baseline run, "
+        "the best candidate's) and run deterministic episodes of a design file, or of designs sampled from "
+        "the run's grammar, on the run's terrain or another. Prints each design's return, mean ± standard "
+        "deviation over the episodes, and with --html writes the gait of the best design.",
+        ["nlimb evaluate runs/flat --design d.json", "nlimb evaluate runs/flat --sample 8 --seed 1 --episodes 2",
+         "nlimb evaluate runs/flat --design d.json --terrain gaps --html gait.html"], cmd_evaluate,
+    )
+    evaluate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder of nlimb-train")
+    which = evaluate.add_mutually_exclusive_group(required=True)
+    which.add_argument("--design", type=Path, metavar="FILE.json", help="a design file, e.g. from 'nlimb sample --out'")
+    which.add_argument("--sample", type=positive_int, metavar="N",
+                       help="N designs from the run grammar's initial distribution (every rule uniform)")
+    evaluate.add_argument("--seed", type=seed_int, default=0, metavar="S", help="seed of --sample (default: %(default)s)")
+    evaluate.add_argument("--episodes", type=positive_int, metavar="K",
+                          help="episodes per design (default: the run's run.eval_episodes)")
+    evaluate.add_argument("--terrain", metavar="KIND", help="flat, gaps, walls or a .npy/.png heightfield (default: the run's)")
+    evaluate.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                          help="auto: CUDA if present, else CPU (default: %(default)s)")
+    evaluate.add_argument("--html", type=Path, metavar="OUT.html", help="write the best design's gait as an HTML viewer")
     return parser
 
 
