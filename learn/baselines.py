@@ -106,7 +106,8 @@ class Search:
 
     The ledger (plain data, checkpointed) holds each finished stage's result by name, the env
     steps spent by finished stages, their PPO iterations, and the best pair's name. ``total``
-    is the env steps the plan spends, for progress reports.
+    is the env steps the plan spends, for progress reports. ``state`` is the checkpoint to
+    continue from; it must be of the same algorithm and plan.
     """
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, algorithm: str, plan: dict, total: int,
@@ -116,15 +117,18 @@ class Search:
         self.grammar = load_grammar(cfg.grammar)
         self.sizes = PaddedSizes.for_grammar(self.grammar, cfg.env.sim.sphere_spacing)
         self.iteration_steps = cfg.ppo.num_steps * cfg.env.num_envs
+        if state is not None:  # checked before anything in the folder is touched
+            if state.get("algorithm", "nlimb") != algorithm:
+                raise CheckpointError(f"{state['path']} is from a {state.get('algorithm', 'nlimb')} run, not {algorithm}")
+            if state["ledger"]["plan"] != plan:
+                raise ConfigError(f"{run_dir} was planned as {state['ledger']['plan']}, its settings now give {plan}; "
+                                  "resume it with its own budget settings, or start a new run")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(self.run_dir / "config.toml", to_toml(cfg))
         if state is None:
             self.ledger = {"plan": plan, "results": {}, "spent": 0, "iterations": 0, "best": None}
             self.best = self.universal = self.stage = None
         else:
-            if state.get("algorithm") != algorithm:
-                raise CheckpointError(f"{state['path']} is from a {state.get('algorithm', 'nlimb')!r} run, not {algorithm!r}")
-            if state["ledger"]["plan"] != plan:
-                raise ConfigError(f"{run_dir} was planned as {state['ledger']['plan']}, its settings now give {plan}; "
-                                  "resume it with its own budget settings, or start a new run")
             self.ledger = state["ledger"]
             self.best, self.universal, self.stage = state["ppo"], state["universal"], state["stage"]
             drop_metrics_after(self.run_dir / "metrics.jsonl", state["iteration"])
@@ -185,7 +189,8 @@ class Search:
         trainer.env.set_designs(np.arange(trainer.env.num_envs), [design] * trainer.env.num_envs)
         trainer.obs = trainer.env.obs
         if init is not None:
-            trainer.ppo.load_state_dict(init)
+            # A copy: the optimiser would otherwise step the universal controller's moments in place.
+            trainer.ppo.load_state_dict(copy.deepcopy(init))
         self.train(name, trainer, iterations, {"candidate": index})
         episodes = self.cfg.run.eval_episodes
         returns, _ = evaluate_designs(trainer.ppo, self.grammar, [design], self.cfg.env, device=self.wp_device,
@@ -256,8 +261,6 @@ def run_baseline(cfg: TrainConfig, run_dir: Path, state: dict | None, compare_wi
     checkpoint ``state`` if given), then its outputs."""
     algorithm = cfg.run.algorithm
     plan = plan_budget(cfg, algorithm)  # a bad budget fails before anything is written
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(run_dir / "config.toml", to_toml(cfg))
     search = Search(cfg, run_dir, algorithm, plan, cfg.run.steps, state)
     if state is not None:
         print(f"nlimb-train: resumed {run_dir}: {', '.join(search.results) or 'no stage'} done, "
@@ -323,8 +326,6 @@ def generalization_study(cfg: TrainConfig, run_dir: Path) -> int:
     iteration_steps = cfg.ppo.num_steps * cfg.env.num_envs
     plan = {"designs": g.designs, "iterations": max(1, int(g.budget_fraction * cfg.run.steps) // iteration_steps)}
     state = load_checkpoint(work) if list_checkpoints(work) else None
-    work.mkdir(parents=True, exist_ok=True)
-    write_atomic(work / "config.toml", to_toml(cfg))
     total = g.designs * (plan["iterations"] * iteration_steps + cfg.run.eval_episodes * cfg.env.max_episode_steps)
     search = Search(cfg, work, "generalization", plan, total, state)
     designs = initial_designs(search.grammar, g.designs, cfg.run.seed)

@@ -215,6 +215,8 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
     elif list_checkpoints(run_dir):
         raise ConfigError(f"run folder {run_dir} already has checkpoints; resume it with --resume {run_dir} "
                           "or choose another --out")
+    if state is not None and state.get("algorithm", "nlimb") != cfg.run.algorithm:
+        raise ConfigError(f"{run_dir} is a {state.get('algorithm', 'nlimb')} run; resume it without --algorithm")
     if cfg.run.algorithm != "nlimb":
         from .baselines import run_baseline
 

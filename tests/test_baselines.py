@@ -3,6 +3,7 @@ outputs, resume after kill -9, and the results landing in the N-LIMB run's folde
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -11,6 +12,7 @@ import sys
 import time
 
 import pytest
+import torch
 
 from learn_runs import EPISODE, ITERATION, TINY
 from nlimb import cli
@@ -93,14 +95,16 @@ def test_random_search_spends_the_budget_and_joins_the_nlimb_plot(nlimb_run, tmp
 
 def test_baseline_bad_input_is_one_line(nlimb_run, tmp_path, capsys):
     run = tmp_path / "run"
+    config = (nlimb_run / "config.toml").read_text()
     for argv in (["--algorithm", "random-search", "--compare-with", str(tmp_path)],  # no run there
+                 ["--algorithm", "ablation", "--resume", str(nlimb_run)],  # an N-LIMB run
                  ["--algorithm", "random-search", "--compare-with", str(nlimb_run), "--steps", "100"],  # budget too small
                  ["--compare-with", str(nlimb_run)],  # not a baseline
                  ["--algorithm", "generalization"],  # no --from
                  ["--from", str(nlimb_run)]):  # --from without the study
         assert main(argv + ["--out", str(run)]) == 2, argv
         one_error_line(capsys)
-    assert not run.exists()
+    assert not run.exists() and (nlimb_run / "config.toml").read_text() == config
 
 
 def test_killed_random_search_resumes_without_redoing_candidates(small_grammar, tmp_path, monkeypatch, capsys):
@@ -140,8 +144,25 @@ def test_killed_random_search_resumes_without_redoing_candidates(small_grammar, 
 
 
 # ---- the ablation -----------------------------------------------------------------------
-def test_ablation_spends_the_budget(small_grammar, tmp_path):
+def same_tensors(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same_tensors(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(same_tensors(x, y) for x, y in zip(a, b))
+    return torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
+
+
+def test_ablation_spends_the_budget(small_grammar, tmp_path, monkeypatch):
     out = tmp_path / "ablation"
+    universal = {}
+    finish = baselines.Search.finish
+
+    def keep_universal(self, name, *args):
+        finish(self, name, *args)
+        if name == "universal":
+            universal["state"] = copy.deepcopy(self.universal)
+
+    monkeypatch.setattr(baselines.Search, "finish", keep_universal)
     # Universal controller 2 iterations (0.3 of the budget, rounded down to iterations),
     # 4 screening episodes, then 2 designs fine-tuned for 1 iteration and scored with 1 episode.
     steps = 2 * ITERATION + 4 * EPISODE + 2 * (ITERATION + EPISODE)
@@ -159,6 +180,8 @@ def test_ablation_spends_the_budget(small_grammar, tmp_path):
     assert all(c["init"] == "universal" and c["train_steps"] == ITERATION for c in result["candidates"])
     assert result["best_return"] == max(c["return"] for c in result["candidates"])
     assert (out / "gait.html").exists() and read_json(out / "best_design.json")["id"] == result["best_design"]
+    # Fine-tuning trained copies: the universal controller (and its optimiser) did not move.
+    assert same_tensors(load_checkpoint(out)["universal"], universal["state"])
 
 
 # ---- the generalisation study -----------------------------------------------------------
