@@ -29,7 +29,8 @@ Method: warm-up steps first (kernels compiled, graphs captured, robots on the gr
 simulation state is snapshotted and restored before every repeat, so each repeat of each stage
 starts from the same realistic state. A repeat runs ``--steps`` calls (graph replays on CUDA)
 between two device synchronisations; the reported time per call is the median over
-``--repeats``. env-steps/s = envs x control steps / s at 60 Hz control, all substeps included.
+``--repeats`` (Newton: ``--newton-steps`` x ``--newton-repeats``, its control steps being
+~100x slower). env-steps/s = envs x control steps / s at 60 Hz control, all substeps included.
 
 Writes ``--out`` (JSON: card, date, command line, versions, settings, every number) and ends
 with a short table. Needs only numpy, torch, warp and newton (no usd-core): e.g.
@@ -86,6 +87,9 @@ def parse_args(argv=None):
                    help="repeats per measurement, the median is reported (default: 5 on CUDA, 3 on CPU)")
     p.add_argument("--warmup", type=int, default=30, help="our control steps before timing (compile, capture, settle)")
     p.add_argument("--newton-warmup", type=int, default=10, help="Newton control steps before timing")
+    p.add_argument("--newton-steps", type=int, default=10,
+                   help="timed Newton control steps per repeat (its steps take ~0.5-2 s on an H100 and vary <1%%)")
+    p.add_argument("--newton-repeats", type=int, default=3, help="repeats of the Newton timing (median)")
     p.add_argument("--newton-collide", choices=("substep", "step"), default="substep",
                    help="run Newton's collision pipeline before every substep (as our contacts) or once per control step")
     p.add_argument("--swap-envs", type=int, default=2048, help="envs whose designs one set_designs call swaps")
@@ -335,7 +339,7 @@ def bench_newton(args, pool, field, E, device, log):
         control_step()
     wp.synchronize_device(device)
     snap = Snapshot(s0, s1, control)
-    timer = Timer(device, args.steps, args.repeats, restore=snap.restore)
+    timer = Timer(device, args.newton_steps, args.newton_repeats, restore=snap.restore)
     sec, reps = timer(control_step, graph=True)
     q = s0.joint_q.numpy()
     peak = int(contacts.rigid_contact_count.numpy()[0])
@@ -430,7 +434,7 @@ def main(argv=None):
     sub = report["results"][str(args.envs[0])]["ours"]["substeps"]
     log(f"\nwrote {out}")
     log(f"{report['card']} | ours {sub} substeps, Newton Featherstone {args.newton_substeps} substeps, collide per {args.newton_collide} | "
-        f"terrain {args.terrain} | {len(pool)} designs | 60 Hz env-steps/s (median of {args.repeats})")
+        f"terrain {args.terrain} | {len(pool)} designs | 60 Hz env-steps/s (median of {args.repeats}, Newton {args.newton_repeats})")
     log(f"{'envs':>6} {'ours ms':>9} {'ours steps/s':>13} {'newton ms':>10} {'newton steps/s':>15} {'ratio':>7} "
         f"{'swap cached/fresh ms':>21}")
     for E in args.envs:
