@@ -145,6 +145,8 @@ class PPO:
         Returns (E,D) actions for the engine (clipped to [-1, 1] if ``config.clip_actions``;
         0 at padded dofs). The unclipped sample is what is stored and trained on.
         """
+        if self.storage.step == 0:  # shapes/dtypes only: no device sync
+            self.model.spec.validate(obs)
         obs_n = self.normalize(obs, update=self.training)
         self.storage.add_obs(obs_n)  # copy now: the engine may overwrite obs while stepping
         actions, log_prob, value, mean, std = self.model.act(obs_n)
