@@ -66,7 +66,20 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         spec, embed_dim=m.embed_dim, num_heads=m.num_heads, ff_dim=m.ff_dim, num_layers=m.num_layers,
         terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
     ).to(device)
+    if _enabled(cfg.run.compile, device):
+        model.compile()  # in place: state_dict keys and checkpoints stay those of the plain model
     return PPO(model, num_envs, cfg.ppo)
+
+
+def _enabled(setting: str, device: torch.device) -> bool:
+    """run.compile / run.bf16: "auto" pays off on CUDA only (measured on an H100, docs/PERFORMANCE.md)."""
+    return setting == "on" or (setting == "auto" and device.type == "cuda")
+
+
+def autocast(cfg: TrainConfig, device: torch.device):
+    """bf16 autocast for the controller's forward and backward passes where enabled."""
+    enabled = _enabled(cfg.run.bf16, device)
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
 class CoOptimizer:
@@ -121,7 +134,8 @@ class CoOptimizer:
         ppo.train_mode()
         obs = self.obs
         for _ in range(T):
-            actions = ppo.act(obs)
+            with autocast(cfg, dev):
+                actions = ppo.act(obs)
             obs, reward, done, timeout, info = env.step(actions)
             ppo.process_env_step(reward, done, timeout)
             finished = done.float()
@@ -133,8 +147,9 @@ class CoOptimizer:
             terms += info["reward_terms"].sum(0)
         self.obs = obs
         t1 = time.perf_counter()
-        ppo.compute_returns(obs)
-        stats = {f"ppo/{k}": v for k, v in ppo.update().items()}
+        with autocast(cfg, dev):
+            ppo.compute_returns(obs)
+            stats = {f"ppo/{k}": v for k, v in ppo.update().items()}
         t2 = time.perf_counter()
         self.iteration += 1
         self.env_steps += T * E
