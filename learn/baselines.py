@@ -57,18 +57,19 @@ from .train import RunLogger, drop_metrics_after
 
 
 # ---- the budget plan -------------------------------------------------------------------------
-def split_budget(steps: int, parts: int, iteration_steps: int, eval_steps: int, what: str) -> list[int]:
+def split_budget(steps: int, parts: int, iteration_steps: int, eval_steps: int, knob: str) -> list[int]:
     """Training iterations of ``parts`` candidates sharing ``steps``, each paying ``eval_steps``
-    for its score; a share's remainder after whole iterations goes to the next candidate."""
+    for its score; a share's remainder after whole iterations goes to the next candidate.
+    ``knob`` names the setting to lower when a share is too small."""
     plan = []
     for i in range(parts):
         share = steps // (parts - i)
         iterations = (share - eval_steps) // iteration_steps
         if iterations < 1:
             raise ConfigError(
-                f"{what}: a share of {share:,} env steps per candidate does not fit one PPO iteration "
+                f"a share of {share:,} env steps per candidate does not fit one PPO iteration "
                 f"({iteration_steps:,} = ppo.num_steps x env.num_envs) plus the candidate's evaluation "
-                f"({eval_steps:,} = run.eval_episodes x env.max_episode_steps); raise run.steps or give fewer candidates")
+                f"({eval_steps:,} = run.eval_episodes x env.max_episode_steps); raise run.steps or lower {knob}")
         plan.append(iterations)
         steps -= iterations * iteration_steps + eval_steps
     return plan
@@ -81,7 +82,7 @@ def plan_budget(cfg: TrainConfig, algorithm: str) -> dict:
     iteration_steps = cfg.ppo.num_steps * cfg.env.num_envs
     eval_steps = cfg.run.eval_episodes * cfg.env.max_episode_steps
     if algorithm == "random-search":
-        return {"candidates": split_budget(total, b.candidates, iteration_steps, eval_steps, "random search")}
+        return {"candidates": split_budget(total, b.candidates, iteration_steps, eval_steps, "baselines.candidates")}
     universal = int(b.ablation_fraction * total) // iteration_steps
     screen_steps = b.ablation_screen * cfg.env.max_episode_steps
     rest = total - universal * iteration_steps - screen_steps
@@ -91,7 +92,8 @@ def plan_budget(cfg: TrainConfig, algorithm: str) -> dict:
             f"iterations and leaves {rest:,} env steps after screening {b.ablation_screen} designs "
             f"({screen_steps:,} steps at env.max_episode_steps each); raise run.steps or lower baselines.ablation_screen")
     return {"universal": universal, "screen_steps": screen_steps,
-            "candidates": split_budget(rest, b.ablation_top, iteration_steps, eval_steps, "ablation fine-tuning")}
+            "candidates": split_budget(rest, b.ablation_top, iteration_steps, eval_steps,
+                                       "baselines.ablation_top or baselines.ablation_fraction")}
 
 
 def initial_designs(grammar, n: int, seed: int) -> list[Design]:

@@ -179,6 +179,10 @@ def main(argv=None) -> int:
             if cfg.run.algorithm == "nlimb":
                 raise ConfigError("--compare-with is for a baseline run (--algorithm random-search or ablation)")
         if args.dry_run:
+            if cfg.run.algorithm != "nlimb":
+                from .baselines import plan_budget
+
+                plan_budget(cfg, cfg.run.algorithm)  # a budget the baseline cannot split is bad input too
             sys.stdout.write(to_toml(cfg))
             return 0
         return train(cfg, run_dir, resuming, Path(args.compare_with) if args.compare_with else None)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from grammar_files import SMALL_GRAMMAR, write_files
-from learn_runs import EPISODE, ITERATION, TINY
+from learn_runs import EPISODE, ITERATION, ROLLOUT, TINY
 
 
 @pytest.fixture(scope="session")
@@ -16,14 +16,14 @@ def small_grammar(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def nlimb_run(tmp_path_factory, small_grammar):
-    """A finished 4-iteration N-LIMB run: design updates after 2, milestones at 1, 2 and 4."""
+    """A finished 3-iteration N-LIMB run: T0 after 2, milestones at iterations 1, 2 and 3."""
     from nlimb.learn.train import main
 
     run = tmp_path_factory.mktemp("runs") / "nlimb"
-    # Designs resampled every 3 iterations (24 steps per env, longer than an episode), so
-    # every design finishes an episode and feeds the one update of p_phi.
-    assert main(["--out", str(run), "--grammar", str(small_grammar), "--steps", str(4 * ITERATION),
-                 "--t0", str(2 * ITERATION), "--set", f"coopt.resample_every={3 * 8}", "--set", "coopt.design_batch=4",
-                 *TINY]) == 0
-    assert EPISODE < 3 * 8
+    # Designs are resampled after 3 iterations (24 steps per env, more than an episode), so
+    # every design has finished an episode and feeds the one update of p_phi.
+    assert EPISODE < 3 * ROLLOUT
+    assert main(["--out", str(run), "--grammar", str(small_grammar), "--steps", str(3 * ITERATION),
+                 "--t0", str(2 * ITERATION), "--set", f"coopt.resample_every={3 * ROLLOUT}",
+                 "--set", "coopt.design_batch=4", "--set", "coopt.top_designs=1", *TINY]) == 0
     return run

@@ -44,8 +44,8 @@ def test_split_budget_is_exact_or_leaves_less_than_an_iteration():
         plan = split_budget(steps, 3, 32, 20, "x")
         spent = sum(i * 32 + 20 for i in plan)
         assert steps - 32 < spent <= steps
-    with pytest.raises(ConfigError, match="does not fit one PPO iteration"):
-        split_budget(3 * 51, 3, 32, 20, "random search")
+    with pytest.raises(ConfigError, match="does not fit one PPO iteration.*lower baselines.candidates"):
+        split_budget(3 * 51, 3, 32, 20, "baselines.candidates")
 
 
 def test_ablation_plan():
@@ -187,9 +187,9 @@ def test_ablation_spends_the_budget(small_grammar, tmp_path, monkeypatch):
 # ---- the generalisation study -----------------------------------------------------------
 def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsys):
     milestones = sorted(load_checkpoint(p)["counters"]["env_steps"] for p in list_milestones(nlimb_run))
-    assert milestones == [ITERATION, 2 * ITERATION, 4 * ITERATION]  # 0.05 and 0.25 of the budget, T0, the end
+    assert milestones == [ITERATION, 2 * ITERATION, 3 * ITERATION]  # 0.05 and 0.25 of the budget; 0.5 and T0; the end
     argv = ["--algorithm", "generalization", "--from", str(nlimb_run), "--set", "generalization.designs=2",
-            "--set", "generalization.budget_fraction=0.25"]
+            "--set", "generalization.budget_fraction=0.34"]
     assert main(argv) == 0
     study = read_json(nlimb_run / "generalization.json")
     assert study["t0"] == 2 * ITERATION and study["separate_steps"] == ITERATION and len(study["designs"]) == 2

@@ -35,7 +35,7 @@ def test_evaluate_design_file_with_gait(nlimb_run, small_grammar, tmp_path, caps
                          "--html", tmp_path / "gait.html")
     assert status == 0, out
     lines = out.splitlines()
-    assert "controller after 128 env steps" in lines[0] and "2 deterministic episodes" in lines[0]
+    assert "controller after 96 env steps" in lines[0] and "2 deterministic episodes" in lines[0]
     match = RESULT.match(lines[1])
     assert match and match.group(1) == design.id and np.isfinite(float(match.group(2)))
     assert lines[2] == f"wrote {tmp_path / 'gait.html'} (gait of {design.id})"
