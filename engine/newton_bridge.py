@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..grammar.morphology import Morphology, quat_to_matrix
+from ..grammar.morphology import Morphology, quat_to_matrix, rotation_between
 
 __all__ = [
     "add_design",
@@ -56,19 +56,6 @@ def _newton():
     import newton  # lazy: nlimb never needs Newton at import time
 
     return newton
-
-
-def _rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """The smallest rotation matrix taking unit vector u onto unit vector v."""
-    c = float(np.dot(u, v))
-    if c < -1.0 + 1e-12:
-        perp = np.eye(3)[int(np.argmin(np.abs(u)))]
-        k = np.cross(u, perp)
-        k /= np.linalg.norm(k)
-        return 2.0 * np.outer(k, k) - np.eye(3)
-    w = np.cross(u, v)
-    wx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    return np.eye(3) + wx + wx @ wx / (1.0 + c)
 
 
 def _matrix_to_quat(m: np.ndarray) -> tuple[float, float, float, float]:
@@ -170,7 +157,7 @@ def add_design(
             )
             centre = wp.vec3(*(0.5 * (a + c)))
             if length > 1e-9:
-                q = _matrix_to_quat(_rotation_between(np.array([0.0, 0.0, 1.0]), (c - a) / length))
+                q = _matrix_to_quat(rotation_between(np.array([0.0, 0.0, 1.0]), (c - a) / length))
                 builder.add_shape_capsule(bodies[b], xform=wp.transform(centre, wp.quat(*q)),
                                           radius=float(m.geom_radius[g]), half_height=0.5 * length, cfg=cfg,
                                           label=f"{label}/g{g:02d}")

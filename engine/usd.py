@@ -70,7 +70,7 @@ from typing import Literal
 import numpy as np
 
 from ..files import write_atomic
-from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix
+from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix, rotation_between
 
 __all__ = ["export_usd", "build_stage", "ROBOT_PATH", "JOINTS_PATH"]
 
@@ -86,19 +86,6 @@ _ORTHO_TOL = 1e-6
 
 
 # ---- small rotation helpers (numpy; quaternions (x, y, z, w)) --------------------------------
-def _rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """The smallest rotation matrix taking unit vector u onto unit vector v."""
-    c = float(np.dot(u, v))
-    if c < -1.0 + 1e-12:  # opposite: half a turn about any axis perpendicular to u
-        perp = np.eye(3)[int(np.argmin(np.abs(u)))]
-        k = np.cross(u, perp)
-        k /= np.linalg.norm(k)
-        return 2.0 * np.outer(k, k) - np.eye(3)
-    w = np.cross(u, v)
-    wx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    return np.eye(3) + wx + wx @ wx / (1.0 + c)
-
-
 def _principal_axes(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues and a *proper* rotation R (columns = principal axes) with I = R diag(d) R^T."""
     d, r = np.linalg.eigh(0.5 * (inertia + inertia.T))
@@ -117,7 +104,7 @@ def _hinge_frame(axes: np.ndarray, path: str) -> tuple[np.ndarray, list[str], li
     if n == 1:
         # Keep the nearest principal axis, so an axis-aligned hinge reads naturally ("Y").
         k = int(np.argmax(np.abs(axes[0])))
-        return _rotation_between(np.eye(3)[k], axes[0]), [_AXIS_TOKENS[k]], [1]
+        return rotation_between(np.eye(3)[k], axes[0]), [_AXIS_TOKENS[k]], [1]
     if n > 3:
         raise ValueError(f"{path}: a joint of {n} hinges cannot be one USD joint (at most 3 rotations)")
     gram = axes @ axes.T
@@ -225,7 +212,7 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
             geom.CreateAxisAttr(UsdGeom.Tokens.z)
             geom.CreateHeightAttr(length)  # the cylinder part; the caps add the radius at each end
             geom.CreateRadiusAttr(float(m.geom_radius[g]))
-            q = matrix_to_quat(_rotation_between(np.array([0.0, 0.0, 1.0]), (c - a) / length))
+            q = matrix_to_quat(rotation_between(np.array([0.0, 0.0, 1.0]), (c - a) / length))
         else:
             geom = UsdGeom.Sphere.Define(stage, path)
             geom.CreateRadiusAttr(float(m.geom_radius[g]))

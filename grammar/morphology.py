@@ -59,6 +59,19 @@ def matrix_to_quat(m) -> np.ndarray:
     return q / np.linalg.norm(q) * (1 if q[3] >= 0 else -1)
 
 
+def rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The smallest rotation matrix taking unit vector u onto unit vector v."""
+    c = float(np.dot(u, v))
+    if c < -1.0 + 1e-12:  # opposite: half a turn about any axis perpendicular to u
+        perp = np.eye(3)[int(np.argmin(np.abs(u)))]
+        k = np.cross(u, perp)
+        k /= np.linalg.norm(k)
+        return 2.0 * np.outer(k, k) - np.eye(3)
+    w = np.cross(u, v)
+    wx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    return np.eye(3) + wx + wx @ wx / (1.0 + c)
+
+
 @dataclass
 class Morphology:
     """A compiled robot. Arrays are indexed by body (B), geom (G) or hinge DOF (D)."""

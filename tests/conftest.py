@@ -3,9 +3,20 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from grammar_files import SMALL_GRAMMAR, write_files
 from learn_runs import EPISODE, ITERATION, ROLLOUT, TINY
+
+
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread():
+    """Test models are tiny: intra-op threads only contend (on a busy 2-core box they made the
+    PPO test 40x slower), and Warp's CPU kernels run on one thread anyway."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="session")

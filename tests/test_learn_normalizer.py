@@ -1,7 +1,6 @@
 """ObsNormalizer: masked statistics, exact merges, normalisation, state dicts."""
 
 import numpy as np
-import pytest
 import torch
 
 from nlimb.learn.normalizer import ObsNormalizer, RunningMeanStd, masked_moments
@@ -9,14 +8,6 @@ from nlimb.learn.spaces import ENTITY_MASKS, FEATURE_KEYS, STRUCTURE_KEYS
 from nlimb.learn.synthetic import random_obs, random_structure
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models: intra-op threads only contend, and on a busy 2-core box they made the
-    PPO test 40x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def make_obs(E=16, seed=0, padding_value=float("nan")):

@@ -11,14 +11,6 @@ from nlimb.learn.storage import RolloutStorage, compute_gae
 from nlimb.learn.synthetic import DofTargetBandit, random_obs, random_structure
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models: intra-op threads only contend, and on a busy 2-core box they made the
-    PPO test 40x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def small_model(**kw) -> ActorCritic:
