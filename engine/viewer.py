@@ -34,7 +34,7 @@ from meshcat.servers.tree import SceneTree, find_node, walk
 
 from ..files import write_atomic
 from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix
-from .usd import _rotation_between
+from ..grammar.morphology import rotation_between
 
 __all__ = [
     "show", "write_html", "offline_visualizer", "draw_design", "draw_ground", "close", "body_node", "part_color",
@@ -113,7 +113,7 @@ def draw_design(vis, design, poses=None):
                 cylinder.radialSegments = _CAPSULE_SEGMENTS
                 geom["cylinder"].set_object(cylinder, material)
                 # three.js cylinders run along their local y axis
-                geom["cylinder"].set_transform(_matrix(0.5 * (a + c), _rotation_between(y_axis, (c - a) / length)))
+                geom["cylinder"].set_transform(_matrix(0.5 * (a + c), rotation_between(y_axis, (c - a) / length)))
             for name, end in (("cap_from", a), ("cap_to", c)):
                 geom[name].set_object(mg.Sphere(r), material)
                 geom[name].set_transform(_matrix(end, np.eye(3)))

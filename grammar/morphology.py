@@ -141,16 +141,38 @@ class Morphology:
         return pos, rot
 
     def canonical_string(self) -> str:
-        """The robot as a string independent of derivation order and of child order."""
+        """The robot as a string independent of derivation order and of child order.
+
+        Names alone are not enough: two libraries may reuse a part name with other dimensions,
+        so each body and joint also carries a digest of its physical values.
+        """
         kids = [[] for _ in range(self.num_bodies)]
         for b in range(1, self.num_bodies):
             kids[self.body_parent[b]].append(b)
+        geoms = [np.flatnonzero(self.geom_body == b) for b in range(self.num_bodies)]
+
+        def digest(*arrays) -> str:
+            # %.6g absorbs last-bit differences; + 0.0 folds -0.0 into 0.0.
+            text = ",".join("%.6g" % (float(x) + 0.0) for a in arrays for x in np.ravel(a))
+            return hashlib.sha256(text.encode()).hexdigest()[:8]
+
+        def body_digest(b):
+            g = geoms[b]
+            return digest(self.body_mass[b], self.body_com[b], self.body_inertia[b], self.geom_from[g], self.geom_to[g],
+                          self.geom_radius[g], self.geom_density[g], self.geom_friction[g])
+
+        def joint_digest(b):
+            d = self.body_dofs(b)
+            return digest(self.body_joint_pos[b], self.body_joint_quat[b], self.dof_axis[d], self.dof_lower[d],
+                          self.dof_upper[d], self.dof_gear[d], self.dof_damping[d], self.dof_armature[d],
+                          self.dof_stiffness[d], self.dof_velocity_limit[d])
 
         def canon(b):
             edges = sorted(
-                f"{self.body_mount[c]}{'~' if self.body_mirrored[c] else ''}:{self.body_joint[c]}>{canon(c)}" for c in kids[b]
+                f"{self.body_mount[c]}{'~' if self.body_mirrored[c] else ''}:{self.body_joint[c]}[{joint_digest(c)}]>{canon(c)}"
+                for c in kids[b]
             )
-            return f"{self.body_part[b]}({','.join(edges)})"
+            return f"{self.body_part[b]}[{body_digest(b)}]({','.join(edges)})"
 
         return canon(0)
 
