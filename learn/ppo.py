@@ -117,6 +117,9 @@ class PPO:
         )
         self.training = True
         self._pending: dict[str, torch.Tensor] | None = None
+        # The training forward: obs, actions -> log_prob, entropy, value, mean, std. Under
+        # torch.distributed, DistributedPPO routes it through a DDP module (learn/distributed.py).
+        self.train_forward = self.model.evaluate_with_dist
 
     # -- modes ----------------------------------------------------------------------------------
     def train_mode(self) -> None:
@@ -232,7 +235,7 @@ class PPO:
         for i, batch in enumerate(self.storage.minibatches(num_mb, cfg.num_epochs)):
             obs = batch["obs"]
             mask = obs["dof_mask"]
-            log_prob, entropy, value, mean, std = self.model.evaluate_with_dist(obs, batch["actions"])
+            log_prob, entropy, value, mean, std = self.train_forward(obs, batch["actions"])
 
             with torch.no_grad():
                 kl = masked_gaussian_kl(batch["means"], batch["stds"], mean, std, mask).mean()
