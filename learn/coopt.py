@@ -14,12 +14,17 @@ designs, so no env steps are spent twice). All env steps count toward the budget
 
 Nothing in the rollout loop synchronises with the host: episode statistics accumulate in
 device tensors and are read once per iteration.
+
+Under torchrun (``dist_ctx``, learn/distributed.py) each rank runs this loop on its own
+``env.num_envs`` envs with its own designs and seeds; the controller, the normaliser, the design
+distribution and the counters stay identical on every rank, env steps count over all ranks
+(for the budget and T0), and ``coopt.design_batch`` counts the designs of all ranks.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -55,10 +60,12 @@ def resolve_devices(name: str) -> tuple[str, torch.device]:
     return "cpu", torch.device("cpu")
 
 
-def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.device) -> PPO:
+def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.device, dist_ctx=None) -> PPO:
     """The universal controller (actor-critic and its PPO) for envs padded to ``sizes``.
 
     Everything that loads a run's controller builds it here, so its checkpoint always fits.
+    With ``dist_ctx`` (a DistContext of several ranks) it is a DistributedPPO: the same
+    network and state dict, its update that of every rank's combined batch.
     """
     spec = ObsSpec(max_bodies=max(sizes.bodies, 1), max_dofs=max(sizes.dofs, 1))
     m = cfg.model
@@ -68,6 +75,10 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     ).to(device)
     if _enabled(cfg.run.compile, device):
         model.compile()  # in place: state_dict keys and checkpoints stay those of the plain model
+    if dist_ctx is not None:
+        from .distributed import DistributedPPO
+
+        return DistributedPPO(model, num_envs, cfg.ppo, dist_ctx)
     return PPO(model, num_envs, cfg.ppo)
 
 
@@ -85,19 +96,29 @@ def autocast(cfg: TrainConfig, device: torch.device):
 class CoOptimizer:
     """Holds the env, controller, design distribution and counters of one N-LIMB run."""
 
-    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False):
+    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False, dist_ctx=None):
         self.cfg = cfg
         self.frozen_distribution = frozen_distribution  # the ablation: p_φ stays uniform
-        self.wp_device, self.device = resolve_devices(cfg.run.device)
-        torch.manual_seed(cfg.run.seed)
+        # Several ranks (torchrun): learn/distributed.py. None for one process.
+        self.ctx = ctx = dist_ctx if dist_ctx is not None and dist_ctx.world_size > 1 else None
+        self.rank, self.world_size = (ctx.rank, ctx.world_size) if ctx else (0, 1)
+        self.wp_device, self.device = ctx.devices(cfg.run.device) if ctx else resolve_devices(cfg.run.device)
+        torch.manual_seed(cfg.run.seed)  # the same on every rank: shared networks start identical
         self.grammar = load_grammar(cfg.grammar)
         self.dist = DesignDistribution(self.grammar).to(self.device)
-        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
-        E = cfg.env.num_envs
+        self.generator = torch.Generator(device=self.device).manual_seed(self._rank_seed(cfg.run.seed))
+        E = cfg.env.num_envs  # per rank
         designs, self.records = self.dist.sample_designs(E, self.generator)
-        self.env = VecEnv(self.grammar, cfg.env, device=self.wp_device, designs=designs)
-        self.ppo = build_controller(cfg, self.env.sizes, E, self.device)
+        env_cfg = cfg.env if self.rank == 0 else replace(cfg.env, seed=self._rank_seed(cfg.env.seed))
+        self.env = VecEnv(self.grammar, env_cfg, device=self.wp_device, designs=designs)
+        self.ppo = build_controller(cfg, self.env.sizes, E, self.device, dist_ctx=ctx)
         self.model = self.ppo.model
+        if ctx is not None:
+            from .distributed import broadcast_module_state
+
+            broadcast_module_state(ctx, self.dist)  # identical anyway (same seed); now guaranteed
+            if self.rank:
+                torch.manual_seed(self._rank_seed(cfg.run.seed))  # own action noise and minibatches
         self.design_ppo = DesignPPO(self.dist, cfg.design)
         self.history = History()
         self.env_steps = 0
@@ -108,6 +129,16 @@ class CoOptimizer:
         self.buffer: list[tuple[DerivationBatch, torch.Tensor]] = []
         self._zero_accumulators()
         self.obs = self.env.reset()
+
+    def _rank_seed(self, seed: int, salt: int = 0) -> int:
+        from .distributed import rank_seed
+
+        return rank_seed(seed, self.rank, salt)
+
+    @property
+    def envs_total(self) -> int:
+        """Envs of all ranks (each rank has ``env.num_envs``)."""
+        return self.env.num_envs * self.world_size
 
     # ---- the loop ----------------------------------------------------------------------------
     def _zero_accumulators(self):
@@ -152,9 +183,14 @@ class CoOptimizer:
             stats = {f"ppo/{k}": v for k, v in ppo.update().items()}
         t2 = time.perf_counter()
         self.iteration += 1
-        self.env_steps += T * E
+        self.env_steps += T * self.envs_total
         self.steps_since_resample += T
 
+        if self.ctx is not None:  # episodes of every rank
+            sums = torch.cat([torch.stack([ep_return, ep_length, ep_count]), terms]).double()
+            with self.ctx.waiting("episode stats all_reduce"):
+                sums = self.ctx.all_reduce(sums).tolist()
+            ep_return, ep_length, ep_count, terms = sums[0], sums[1], sums[2], torch.tensor(sums[3:])
         count = float(ep_count)
         metrics = {
             "iteration": self.iteration,
@@ -162,16 +198,23 @@ class CoOptimizer:
             "episodes": count,
             "episode_return": float(ep_return) / count if count else float("nan"),
             "episode_length": float(ep_length) / count if count else float("nan"),
-            **{f"reward/{n}": v / (T * E) for n, v in zip(env.term_names, terms.tolist())},
+            **{f"reward/{n}": v / (T * self.envs_total) for n, v in zip(env.term_names, terms.tolist())},
             **stats,
         }
         if self.steps_since_resample >= cfg.coopt.resample_every:
             metrics.update(self.resample())
         t3 = time.perf_counter()
         counters = env.info["counters"].tolist()
+        times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
+        fps = [T * E / (t1 - t0), T * E / (t3 - t0)]
+        if self.ctx is not None:  # throughput and env counters summed over ranks, times of the slowest
+            with self.ctx.waiting("iteration stats all_reduce"):
+                added = self.ctx.all_reduce(torch.tensor(fps + counters, dtype=torch.float64, device=dev)).tolist()
+                times = self.ctx.all_reduce(torch.tensor(times, dtype=torch.float64, device=dev), "max").tolist()
+            fps, counters = added[:2], [int(c) for c in added[2:]]
         metrics.update({
-            "time/rollout_s": t1 - t0, "time/update_s": t2 - t1, "time/resample_s": t3 - t2,
-            "time/iteration_s": t3 - t0, "fps/rollout": T * E / (t1 - t0), "fps/total": T * E / (t3 - t0),
+            "time/rollout_s": times[0], "time/update_s": times[1], "time/resample_s": times[2],
+            "time/iteration_s": times[3], "fps/rollout": fps[0], "fps/total": fps[1],
             "env/falls": counters[1], "env/timeouts": counters[2], "env/explosions": counters[3],
         })
         if count:
@@ -185,16 +228,19 @@ class CoOptimizer:
         finished = self.design_episodes > 0
         returns = self.design_return_sum / self.design_episodes.clamp(min=1)
         valid = finished.nonzero().squeeze(-1)
-        if valid.numel():
-            r = returns[valid]
+        r = returns[valid]
+        r_all = r if self.ctx is None else torch.cat(self.ctx.all_gather_padded(r))  # every rank's designs
+        if r_all.numel():
             self.history.design_rewards.append(
-                (self.env_steps, float(r.mean()), float(r.std()) if r.numel() > 1 else 0.0, int(r.numel()))
+                (self.env_steps, float(r_all.mean()), float(r_all.std()) if r_all.numel() > 1 else 0.0,
+                 int(r_all.numel()))
             )
             out["design/return_mean"] = self.history.design_rewards[-1][1]
             out["design/return_std"] = self.history.design_rewards[-1][2]
-        if self.design_updates_active and valid.numel():
-            self.buffer.append((self.records.select(valid), returns[valid]))
-            if sum(len(rec) for rec, _ in self.buffer) >= cfg.coopt.design_batch:
+        if self.design_updates_active and r_all.numel():
+            if valid.numel():
+                self.buffer.append((self.records.select(valid), r))
+            if self.buffered_designs() >= cfg.coopt.design_batch:
                 out.update(self.update_distribution())
         designs, self.records = self.dist.sample_designs(self.env.num_envs, self.generator)
         self.env.set_designs(np.arange(self.env.num_envs), designs)
@@ -203,16 +249,41 @@ class CoOptimizer:
         self.steps_since_resample = 0
         return out
 
+    def buffered_designs(self) -> int:
+        """Retired designs waiting for p_φ's update, on all ranks."""
+        n = sum(len(rec) for rec, _ in self.buffer)
+        if self.ctx is None:
+            return n
+        with self.ctx.waiting("buffer count all_reduce"):
+            return int(self.ctx.all_reduce(torch.tensor([n], dtype=torch.long, device=self.device)).item())
+
     def update_distribution(self) -> dict:
-        records = DerivationBatch.cat([rec for rec, _ in self.buffer], self.dist.pad)
-        returns = torch.cat([ret for _, ret in self.buffer])
+        records = returns = None
+        if self.buffer:
+            records = DerivationBatch.cat([rec for rec, _ in self.buffer], self.dist.pad)
+            returns = torch.cat([ret for _, ret in self.buffer])
         self.buffer.clear()
+        if self.ctx is not None:
+            from .distributed import broadcast_module_state, gather_derivations
+
+            # Every rank's retired designs, in rank order, on every rank; then the same update.
+            records, returns = gather_derivations(self.ctx, self.dist, records, returns)
         stats = {f"design/{k}": v for k, v in self.design_ppo.update(records, returns).items()}
+        if self.ctx is not None:
+            broadcast_module_state(self.ctx, self.dist, self.design_ppo.optimizer)
         self.design_updates += 1
-        entropy = self.dist.entropy(num_samples=min(2048, 4 * self.env.num_envs), generator=self.generator)
-        self.history.entropies.append((self.env_steps, entropy))
+        n = min(2048, 4 * self.envs_total)
+        entropy = self.dist.entropy(num_samples=n, generator=self.generator)
         _, log_prob = self.dist.most_likely_design()
         top_prob = self.top_probability()
+        if self.ctx is not None:  # sampled estimates: rank 0's, so every rank stops at the same update
+            keys = list(entropy)
+            v = torch.tensor([top_prob, log_prob, *entropy.values()], dtype=torch.float64, device=self.device)
+            with self.ctx.waiting("design estimates broadcast"):
+                self.ctx.broadcast_([v])
+                v = v.tolist()
+            top_prob, log_prob, entropy = v[0], v[1], dict(zip(keys, v[2:]))
+        self.history.entropies.append((self.env_steps, entropy))
         self.converged = top_prob >= self.cfg.coopt.convergence_prob
         stats.update({f"design/entropy_{k}": v for k, v in entropy.items()})
         stats.update({"design/updates": self.design_updates, "design/top_probability": top_prob,
@@ -221,16 +292,28 @@ class CoOptimizer:
 
     def top_probability(self) -> float:
         """Estimated probability of the most likely design."""
-        top = self.dist.top_designs(1, num_samples=min(2048, 4 * self.env.num_envs), generator=self.generator)
+        top = self.dist.top_designs(1, num_samples=min(2048, 4 * self.envs_total), generator=self.generator)
         return float(top[0][1]) if top else 0.0
 
     # ---- checkpoints -------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
+    # Shared by every rank (identical there) / each rank's own (its envs, designs and generators).
+    SHARED_KEYS = ("ppo", "dist", "design_ppo", "counters", "history")
+    RANK_KEYS = ("env", "records", "buffer", "design_return_sum", "design_episodes", "generator", "torch_rng",
+                 "cuda_rng")
+
+    def shared_state(self) -> dict:
         return {
             "ppo": self.ppo.state_dict(),
             "dist": self.dist.state_dict(),
             "design_ppo": self.design_ppo.state_dict(),
+            "counters": {"env_steps": self.env_steps, "iteration": self.iteration, "design_updates": self.design_updates,
+                         "steps_since_resample": self.steps_since_resample, "converged": self.converged},
+            "history": self.history,
+        }
+
+    def rank_state(self) -> dict:
+        cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
+        return {
             "env": self.env.state_dict(),
             "records": _to_cpu(self.records),
             "buffer": [(_to_cpu(rec), ret.cpu()) for rec, ret in self.buffer],
@@ -239,30 +322,79 @@ class CoOptimizer:
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": cuda_rng,
-            "counters": {"env_steps": self.env_steps, "iteration": self.iteration, "design_updates": self.design_updates,
-                         "steps_since_resample": self.steps_since_resample, "converged": self.converged},
-            "history": self.history,
         }
 
+    def state_dict(self) -> dict:
+        """This process's whole state (one process: exactly what a checkpoint holds)."""
+        return {**self.shared_state(), **self.rank_state()}
+
+    def checkpoint_state(self) -> dict | None:
+        """What a checkpoint holds. Under torchrun a collective (every rank calls it) that returns
+        the state on rank 0 and None elsewhere: the shared state and rank 0's own at the top
+        level, as a one-process checkpoint (so every tool reads it the same), and
+        ``rank_states[r]`` the own state of rank r >= 1."""
+        if self.ctx is None:
+            return self.state_dict()
+        ranks = self.ctx.gather_objects(self.rank_state())
+        if not self.ctx.is_main:
+            return None
+        return {**self.shared_state(), **ranks[0], "world_size": self.world_size, "rank_states": [None, *ranks[1:]]}
+
+    @classmethod
+    def split_checkpoint(cls, state: dict, world_size: int) -> tuple[dict, list]:
+        """(shared state, one (own state or None, extra buffers) per rank of a run of
+        ``world_size`` ranks) from a checkpoint written by any number of ranks. Rank r gets
+        the saved rank r's own state if there was one; the retired designs (and returns) of
+        saved ranks beyond ``world_size`` go to rank 0, so p_φ's next update still sees them."""
+        shared = {k: state[k] for k in cls.SHARED_KEYS}
+        saved = [{k: state[k] for k in cls.RANK_KEYS}, *(state.get("rank_states") or [None])[1:]]
+        parts = [(saved[r] if r < len(saved) else None, []) for r in range(world_size)]
+        parts[0] = (parts[0][0], [b for rs in saved[world_size:] if rs for b in rs["buffer"]])
+        return shared, parts
+
     def load_state_dict(self, state: dict) -> None:
+        """Restore a checkpoint in one process (written by any number of ranks: see
+        :meth:`split_checkpoint`)."""
+        shared, parts = self.split_checkpoint(state, 1)
+        self.load_shared_state(shared)
+        self.load_rank_state(*parts[0])
+
+    def load_shared_state(self, state: dict) -> None:
         self.ppo.load_state_dict(state["ppo"])
         self.dist.load_state_dict(state["dist"])
         self.design_ppo.load_state_dict(state["design_ppo"])
-        self.env.load_state_dict(state["env"])
-        dev = self.device
-        self.records = state["records"].to(dev)
-        self.buffer = [(rec.to(dev), ret.to(dev)) for rec, ret in state["buffer"]]
-        self.design_return_sum = state["design_return_sum"].to(dev)
-        self.design_episodes = state["design_episodes"].to(dev)
-        self.generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        if state.get("cuda_rng") is not None and dev.type == "cuda":
-            torch.cuda.set_rng_state(state["cuda_rng"], dev)
         c = state["counters"]
         self.env_steps, self.iteration, self.design_updates = c["env_steps"], c["iteration"], c["design_updates"]
         self.steps_since_resample, self.converged = c["steps_since_resample"], c["converged"]
         self.history = state["history"]
+
+    def load_rank_state(self, state: dict | None, extra_buffers=()) -> bool:
+        """Restore this rank's own state if ``state`` has envs of this layout (as many envs);
+        else keep what can be kept (its retired designs) and start fresh envs with designs
+        sampled from the restored p_φ and generators seeded from (seed, rank, iteration).
+        Call after :meth:`load_shared_state`. Returns whether the envs were restored."""
+        dev = self.device
+        self.buffer = [(rec.to(dev), ret.to(dev)) for rec, ret in (state["buffer"] if state else [])]
+        self.buffer += [(rec.to(dev), ret.to(dev)) for rec, ret in extra_buffers]
+        restored = state is not None and len(state["env"]["env_design"]) == self.env.num_envs
+        if restored:
+            self.env.load_state_dict(state["env"])
+            self.records = state["records"].to(dev)
+            self.design_return_sum = state["design_return_sum"].to(dev)
+            self.design_episodes = state["design_episodes"].to(dev)
+            self.generator.set_state(state["generator"])
+            torch.set_rng_state(state["torch_rng"])
+            if state.get("cuda_rng") is not None and dev.type == "cuda":
+                torch.cuda.set_rng_state(state["cuda_rng"], dev)
+        else:
+            seed = self._rank_seed(self.cfg.run.seed, salt=self.iteration + 1)
+            self.generator.manual_seed(seed)
+            torch.manual_seed(seed)
+            designs, self.records = self.dist.sample_designs(self.env.num_envs, self.generator)
+            self.env.set_designs(np.arange(self.env.num_envs), designs)
+            self._zero_accumulators()
         self.obs = self.env.obs
+        return restored
 
 
 def _to_cpu(records: DerivationBatch) -> DerivationBatch:
