@@ -18,6 +18,11 @@ run. Presets cover the paper's three experiments. Everything goes into the run f
 and ``--compare-with RUN`` adds the result to RUN's baselines.json and reward plot.
 ``--algorithm generalization --from RUN`` runs the generalisation study of an N-LIMB run and
 writes RUN/generalization.json and .png.
+
+Several GPUs or machines: launch the same command with torchrun (``torchrun --nproc-per-node 4
+-m nlimb.learn.train ...``). Every rank steps its own ``env.num_envs`` envs (the setting is per
+rank: 4 ranks x 1024 envs roll out 4096), the budget ``run.steps`` and T0 count the env steps of
+all ranks, and only rank 0 logs and writes the run folder (learn/distributed.py has the rest).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 from pathlib import Path
@@ -62,7 +68,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=preset_names(), help="a shipped configuration (default: cpu without a GPU, gpu with one)")
     p.add_argument("--terrain", metavar="KIND", help="flat, gaps, walls, or a .npy/.png heightfield path")
     p.add_argument("--grammar", metavar="NAME_OR_FILE", help="grammar name (hexapod) or a grammar TOML file")
-    p.add_argument("--envs", type=int, metavar="N", help="parallel environments")
+    p.add_argument("--envs", type=int, metavar="N", help="parallel environments (per process under torchrun)")
     p.add_argument("--steps", type=float, metavar="N", help="budget in environment steps, e.g. 5e7")
     p.add_argument("--t0", type=float, metavar="N", help="env steps before the design distribution starts to update")
     p.add_argument("--seed", type=int, metavar="N", help="random seed")
@@ -73,6 +79,9 @@ def parser() -> argparse.ArgumentParser:
                    help="override any config field, e.g. --set ppo.learning_rate=1e-4 --set env.sim.substeps=6")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
     p.add_argument("--dry-run", action="store_true", help="validate the configuration, print it and exit")
+    p.add_argument("--dist-timeout", type=float, default=600.0, metavar="SECONDS",
+                   help="under torchrun: how long a rank waits for the others in a collective before the job "
+                   "stops with an error (a rank that died is noticed at once)")
     return p
 
 
@@ -168,6 +177,10 @@ def study(args) -> int:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    from .distributed import env_world_size
+
+    if env_world_size() > 1:
+        return main_distributed(args)
     try:
         if args.algorithm == "generalization":
             return study(args)
@@ -197,6 +210,77 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
 
 
+def main_distributed(args) -> int:
+    """main() of one rank of a torchrun launch: rank 0 resolves the config (and reads any
+    checkpoint) and hands it to the others, so the ranks need no shared filesystem."""
+    from .distributed import (EXIT_PEER_LOST, DistributedError, PeerBadInput, init_from_env, is_peer_failure,
+                              peer_failure_message)
+
+    if args.dist_timeout <= 0:
+        print("nlimb-train: error: --dist-timeout must be positive", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        ctx = init_from_env(args.dist_timeout)
+    except DistributedError as e:
+        print(f"nlimb-train: error: {e}", file=sys.stderr, flush=True)
+        return EXIT_PEER_LOST
+    run_dir = None
+    try:
+        def setup():
+            if args.algorithm == "generalization" or args.study_run or args.compare_with:
+                raise ConfigError("the baselines and the generalisation study run in one process; "
+                                  "launch them without torchrun")
+            resolved = resolve_config(args)
+            if resolved[0].run.algorithm != "nlimb":
+                raise ConfigError(f"--algorithm {resolved[0].run.algorithm} runs in one process; launch it without torchrun")
+            return resolved
+
+        cfg, run_dir, resuming = agree(ctx, setup)
+        if args.dry_run:
+            if ctx.is_main:
+                sys.stdout.write(to_toml(cfg))
+            return 0
+        return train(cfg, run_dir, resuming, dist_ctx=ctx)
+    except PeerBadInput as e:  # rank 0 printed why
+        return e.code
+    except KeyboardInterrupt:
+        print(f"nlimb-train: {ctx.where}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line for a lost rank or bad input
+        if is_peer_failure(e):
+            print(peer_failure_message(ctx, e, run_dir), file=sys.stderr, flush=True)
+            sys.stdout.flush()
+            os._exit(EXIT_PEER_LOST)  # no teardown: it could wait on the rank that is gone
+        message = _bad_input_message(e)
+        if message is None:
+            raise
+        print(f"nlimb-train: error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    finally:
+        ctx.close()
+
+
+def agree(ctx, fn, share: bool = True):
+    """``fn()`` on rank 0 only, and its result on every rank (``share``; else None elsewhere).
+    If it fails on rank 0 the other ranks raise PeerBadInput, and exit without a word."""
+    from .distributed import PeerBadInput
+
+    if ctx is None:
+        return fn()
+    if ctx.is_main:
+        try:
+            value = fn()
+        except Exception as e:
+            ctx.broadcast_object(("error", EXIT_BAD_INPUT if _bad_input_message(e) is not None else 1))
+            raise
+        ctx.broadcast_object(("ok", value if share else None))
+        return value
+    kind, value = ctx.broadcast_object()
+    if kind == "error":
+        raise PeerBadInput(value)
+    return value
+
+
 def _bad_input_message(e: Exception) -> str | None:
     from ..engine.terrain import TerrainError
     from ..grammar import GrammarError
@@ -209,55 +293,102 @@ def _bad_input_message(e: Exception) -> str | None:
     return None
 
 
-def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | None = None) -> int:
+def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | None = None, dist_ctx=None) -> int:
+    """One N-LIMB (or baseline) run. With ``dist_ctx`` this is one rank of a torchrun job: every
+    rank trains, rank 0 alone reads and writes the run folder (checkpoints gather every rank's
+    envs to it) and logs."""
     from .checkpoint import list_checkpoints, load_checkpoint, save_checkpoint, save_milestone
     from .coopt import CoOptimizer
 
-    state = None
-    if resuming:
-        state = load_checkpoint(run_dir)
-    elif list_checkpoints(run_dir):
-        raise ConfigError(f"run folder {run_dir} already has checkpoints; resume it with --resume {run_dir} "
-                          "or choose another --out")
-    if state is not None and state.get("algorithm", "nlimb") != cfg.run.algorithm:
-        raise ConfigError(f"{run_dir} is a {state.get('algorithm', 'nlimb')} run; resume it without --algorithm")
+    ctx = dist_ctx
+    main_rank = ctx is None or ctx.is_main
+
+    def prepare():
+        state = None
+        if resuming:
+            state = load_checkpoint(run_dir)
+        elif list_checkpoints(run_dir):
+            raise ConfigError(f"run folder {run_dir} already has checkpoints; resume it with --resume {run_dir} "
+                              "or choose another --out")
+        if state is not None and state.get("algorithm", "nlimb") != cfg.run.algorithm:
+            raise ConfigError(f"{run_dir} is a {state.get('algorithm', 'nlimb')} run; resume it without --algorithm")
+        if cfg.run.algorithm == "nlimb":
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_atomic(run_dir / "config.toml", to_toml(cfg))
+        return state
+
+    state = agree(ctx, prepare, share=False)  # the checkpoint stays on rank 0; split below
     if cfg.run.algorithm != "nlimb":
         from .baselines import run_baseline
 
         return run_baseline(cfg, run_dir, state, compare_with)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(run_dir / "config.toml", to_toml(cfg))
 
-    coopt = CoOptimizer(cfg)
-    if state is not None:
-        coopt.load_state_dict(state)
+    coopt = CoOptimizer(cfg, dist_ctx=ctx)
+    if ctx is None:
+        if state is not None:
+            coopt.load_state_dict(state)
+    elif resuming:
+        # Shared learner state to every rank; each rank its own envs where the layout fits.
+        shared, parts = CoOptimizer.split_checkpoint(state, ctx.world_size) if main_rank else (None, None)
+        state = None
+        coopt.load_shared_state(ctx.broadcast_object(shared))
+        restored = ctx.gather_objects(coopt.load_rank_state(*ctx.scatter_objects(parts)))
+        if main_rank and not all(restored):
+            fresh = [r for r, ok in enumerate(restored) if not ok]
+            print(f"nlimb-train: ranks {fresh} start fresh envs and designs (the checkpoint has no envs of theirs "
+                  f"with {cfg.env.num_envs} envs); the learner state is restored on every rank")
+    if resuming and main_rank:
         drop_metrics_after(run_dir / "metrics.jsonl", coopt.iteration)
         print(f"nlimb-train: resumed {run_dir} at iteration {coopt.iteration} ({coopt.env_steps:,} env steps)")
-    logger = RunLogger(run_dir, cfg, start_steps=coopt.env_steps, resumed=state is not None)
+    logger = RunLogger(run_dir, cfg, start_steps=coopt.env_steps, resumed=resuming) if main_rank else None
+
+    def save(write, **kw):
+        """A checkpoint: under torchrun every rank takes part, rank 0 writes."""
+        snapshot = coopt.checkpoint_state()
+        if snapshot is not None:
+            write(run_dir, coopt.iteration, snapshot, **kw)
+
     stop = {"now": False}
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("now", True))
+    handler = lambda *_: stop.__setitem__("now", True)  # noqa: E731
+    previous = {signal.SIGTERM: signal.signal(signal.SIGTERM, handler)}
+    if ctx is not None:  # every rank gets Ctrl-C; all stop together at the end of an iteration
+        previous[signal.SIGINT] = signal.signal(signal.SIGINT, handler)
+
+    def stopping() -> bool:
+        return ctx.any(stop["now"]) if ctx is not None else stop["now"]
+
     try:
         milestones = milestone_steps(cfg)
-        while not coopt.done() and not stop["now"]:
+        while not coopt.done() and not stopping():
             before = coopt.env_steps
             metrics = coopt.run_iteration()
-            logger.log(metrics)
+            if logger is not None:
+                logger.log(metrics)
             if any(before < m <= coopt.env_steps for m in milestones):
-                save_milestone(run_dir, coopt.iteration, coopt.state_dict())
+                save(save_milestone)
             if coopt.iteration % cfg.run.checkpoint_every == 0 or coopt.done():
-                save_checkpoint(run_dir, coopt.iteration, coopt.state_dict(), keep=cfg.run.keep_checkpoints)
+                save(save_checkpoint, keep=cfg.run.keep_checkpoints)
     except KeyboardInterrupt:
+        if ctx is not None:  # ranks may be anywhere: no collective checkpoint
+            raise
         save_checkpoint(run_dir, coopt.iteration, coopt.state_dict(), keep=cfg.run.keep_checkpoints)
         logger.close()
         print(f"nlimb-train: interrupted; checkpoint saved, continue with --resume {run_dir}", file=sys.stderr)
         return 130
     finally:
-        signal.signal(signal.SIGTERM, previous)
-    logger.close()
-    if stop["now"]:
-        save_checkpoint(run_dir, coopt.iteration, coopt.state_dict(), keep=cfg.run.keep_checkpoints)
-        print(f"nlimb-train: stopped by SIGTERM; continue with --resume {run_dir}", file=sys.stderr)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+    if logger is not None:
+        logger.close()
+    # Under torchrun the loop ends early on every rank when any rank got the signal.
+    if stop["now"] if ctx is None else not coopt.done():
+        save(save_checkpoint, keep=cfg.run.keep_checkpoints)
+        if main_rank:
+            print(f"nlimb-train: stopped by {'SIGTERM' if ctx is None else 'a signal'}; continue with --resume {run_dir}",
+                  file=sys.stderr)
         return 143
+    if not main_rank:
+        return 0
     from .report import write_run_outputs
 
     summary = write_run_outputs(coopt, run_dir)
