@@ -16,13 +16,16 @@
 #
 # Each run is `torchrun --standalone --nproc-per-node N -m nlimb.learn.train ...`; only rank 0
 # writes the run folder. Across machines use torchrun's rendezvous instead of --standalone
-# (see the README). Dry run on a 2-core CPU box, with a small grammar file:
+# (see the README). Dry run with 2 CPU processes (gloo), tiny network, about a minute on 2 cores:
 #
-#   tools/launch_multi_gpu.sh -c -g "1 2" -e 2 -s 64 -o /tmp/scaling -- --grammar tests-small.toml \
-#       --no-progress --set model.embed_dim=8 --set model.ff_dim=32 --set model.terrain_hidden=16 \
+#   tools/launch_multi_gpu.sh -c -g "1 2" -e 2 -s 64 -o /tmp/scaling -- --no-progress --t0 16 \
+#       --set model.embed_dim=8 --set model.ff_dim=32 --set model.terrain_hidden=16 \
 #       --set model.head_hidden=16 --set ppo.num_steps=8 --set env.max_episode_steps=6 \
 #       --set env.terrain_count=1 --set run.eval_episodes=1 --set coopt.resample_every=8 \
-#       --set coopt.design_batch=4 --t0 16
+#       --set coopt.design_batch=4
+#
+# It runs 1 then 2 ranks of 2 envs each (16 and 32 env steps an iteration, 64 and 128 steps in
+# all) and leaves /tmp/scaling/{1gpu,2gpu}/ run folders, *.log, *.time and summary.tsv.
 set -euo pipefail
 
 gpus="1 2 4"
@@ -39,8 +42,8 @@ while getopts "g:e:s:o:cnh" opt; do
         o) out="$OPTARG" ;;
         c) cpu=1 ;;
         n) dry=1 ;;
-        h) sed -n '2,28p' "$0"; exit 0 ;;
-        *) sed -n '2,28p' "$0" >&2; exit 2 ;;
+        h) sed -n "2,29p" "$0"; exit 0 ;;
+        *) sed -n "2,29p" "$0" >&2; exit 2 ;;
     esac
 done
 shift $((OPTIND - 1))
@@ -88,6 +91,6 @@ for n in $gpus; do
         echo "launch_multi_gpu: the $n-GPU run failed (exit $rc); see $out/${n}gpu.log" >&2
         exit "$rc"
     fi
-    echo "launch_multi_gpu: $n GPU(s): ${seconds}s, fps/total $fps; log $out/${n}gpu.log"
+    echo "launch_multi_gpu: $n rank(s): ${seconds}s, fps/total $fps; log $out/${n}gpu.log"
 done
 (( dry )) || cat "$out/summary.tsv"
