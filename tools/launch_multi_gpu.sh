@@ -42,8 +42,8 @@ while getopts "g:e:s:o:cnh" opt; do
         o) out="$OPTARG" ;;
         c) cpu=1 ;;
         n) dry=1 ;;
-        h) sed -n "2,29p" "$0"; exit 0 ;;
-        *) sed -n "2,29p" "$0" >&2; exit 2 ;;
+        h) sed -n "2,28p" "$0"; exit 0 ;;
+        *) sed -n "2,28p" "$0" >&2; exit 2 ;;
     esac
 done
 shift $((OPTIND - 1))
