@@ -9,6 +9,9 @@ terrain k's triangle-mesh heightfield gets
   Coulomb's law above ``v_slip`` [m/s], viscous below it. A resting body therefore creeps at
   under ``v_slip`` on a slope steeper than zero but within the friction cone.
 
+Where a sphere sits in an inside corner of the terrain (the foot of a wall, the floor of a gap)
+it gets a second such force from the other face: see :func:`terrain_contacts`.
+
 Robots never touch each other (self-collision is off, as in the reference implementation, and
 envs share the terrain), so contacts are independent per sphere: one thread each. Forces go
 out per sphere and the dynamics kernel sums them per link, so no atomics are needed.
@@ -29,6 +32,26 @@ def terrain_top(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float
         for j in range(j_lo, j_hi + 2):
             top = wp.max(top, _sample(heights, k, i, j))
     return top
+
+
+# A second contact counts only if it penetrates by more than this [m] along a normal this far
+# from the first (cos): a sphere moved out of a single face is left exactly touching it.
+CORNER_MIN_DEPTH = wp.constant(1.0e-5)
+CORNER_MAX_COS = wp.constant(0.99)
+
+
+@wp.func
+def penalty_force(
+    depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
+    stiffness: float, damping: float, slip_velocity: float,
+):
+    """Normal spring-damper plus regularised Coulomb friction [N] for one sphere and one face."""
+    lowest = center - normal * r
+    v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
+    vn = wp.dot(v, normal)
+    fn = wp.max(stiffness * depth - damping * vn, 0.0)
+    vt = v - normal * vn
+    return normal * fn - vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
 
 
 @wp.kernel
@@ -76,15 +99,25 @@ def terrain_contacts(
     if center[2] - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, center, r):
         depth, normal, surface = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, center, r)
         if depth > 0.0:
-            point = surface
             twist = link_vel_in[l, e]
-            lowest = center - normal * r
-            v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
-            vn = wp.dot(v, normal)
-            fn = wp.max(stiffness * depth - damping * vn, 0.0)
-            vt = v - normal * vn
             mu = sphere_friction[s, e] * terrain_friction
-            force = normal * fn - vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
+            force = penalty_force(depth, normal, center, r, x, twist, mu, stiffness, damping, slip_velocity)
+            point = surface
+            # An inside corner (a wall's foot, a gap's floor) touches two faces, but the query
+            # reports the nearer one only: alone, the sphere is pushed out of one face into the
+            # other, next substep back, gaining energy each time. Query again from the centre
+            # moved out of the first face; what is still penetrated is the second face.
+            moved = center + normal * depth
+            depth2, normal2, surface2 = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, moved, r)
+            if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
+                force2 = penalty_force(depth2, normal2, center, r, x, twist, mu, stiffness, damping, slip_velocity)
+                point2 = surface2 - normal * depth
+                # one force and point per sphere: apply the sum at the force-weighted mean point
+                w1 = wp.length(force)
+                w2 = wp.length(force2)
+                if w1 + w2 > 0.0:
+                    point = (surface * w1 + point2 * w2) / (w1 + w2)
+                force = force + force2
     contact_force_out[s, e] = force
     contact_point_out[s, e] = point
     contact_depth_out[s, e] = wp.max(depth, 0.0)
