@@ -230,7 +230,7 @@ def main_distributed(args) -> int:
             if args.algorithm == "generalization" or args.study_run or args.compare_with:
                 raise ConfigError("the baselines and the generalisation study run in one process; "
                                   "launch them without torchrun")
-            resolved = resolve_config(args)
+            resolved = restarted_config(args) or resolve_config(args)
             if resolved[0].run.algorithm != "nlimb":
                 raise ConfigError(f"--algorithm {resolved[0].run.algorithm} runs in one process; launch it without torchrun")
             return resolved
@@ -258,6 +258,26 @@ def main_distributed(args) -> int:
         return EXIT_BAD_INPUT
     finally:
         ctx.close()
+
+
+def restarted_config(args) -> tuple[TrainConfig, Path, bool] | None:
+    """After torchrun restarted the workers (``--max-restarts``, TORCHELASTIC_RESTART_COUNT > 0),
+    the same command resumes its run folder from the last checkpoint instead of refusing it."""
+    from .checkpoint import list_checkpoints
+
+    try:
+        restarts = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") or 0)
+    except ValueError:
+        restarts = 0
+    if restarts <= 0 or args.resume:
+        return None
+    cfg, run_dir, _ = resolve_config(args)
+    if not list_checkpoints(run_dir) or not (run_dir / "config.toml").exists():
+        return None
+    cfg = build_config(files=[run_dir / "config.toml"], overrides=overrides_from_args(args))
+    cfg.run.out = str(run_dir)
+    print(f"nlimb-train: torchrun restart {restarts}: resuming {run_dir} from its last checkpoint", flush=True)
+    return cfg, run_dir, True
 
 
 def agree(ctx, fn, share: bool = True):

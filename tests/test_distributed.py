@@ -215,11 +215,10 @@ def _coopt_worker(ctx, grammar, out_dir):
     from nlimb.learn.coopt import CoOptimizer
 
     coopt = CoOptimizer(_coopt_config(grammar), dist_ctx=ctx)
-    for _ in range(4):
-        coopt.run_iteration()
+    metrics = [coopt.run_iteration() for _ in range(4)]
     torch.save({"fingerprint": _fingerprint(coopt), "designs": [d.id for d in coopt.env.designs],
-                "env_steps": coopt.env_steps, "design_updates": coopt.design_updates},
-               Path(out_dir) / f"rank{ctx.rank}.pt")
+                "env_steps": coopt.env_steps, "design_updates": coopt.design_updates, "metrics": metrics,
+                "counters": coopt.env.info["counters"].tolist()}, Path(out_dir) / f"rank{ctx.rank}.pt")
 
 
 def test_coopt_ranks_stay_identical(tmp_path, small_grammar):
@@ -228,6 +227,10 @@ def test_coopt_ranks_stay_identical(tmp_path, small_grammar):
     assert a["design_updates"] >= 2 and a["env_steps"] == 4 * 8 * 2 * 2  # steps of both ranks
     assert torch.equal(a["fingerprint"], b["fingerprint"])
     assert a["designs"] != b["designs"]  # each rank samples its own
+    # Every metric is reduced over ranks (sums, means, the slowest rank's times): rank 0 logs all.
+    assert a["metrics"] == b["metrics"]
+    assert a["metrics"][-1]["env/falls"] == a["counters"][1] + b["counters"][1]
+    assert a["metrics"][-1]["design/updates"] == a["design_updates"]
 
 
 # ---- nlimb-train under torchrun -----------------------------------------------------------------
@@ -346,3 +349,31 @@ def test_sigterm_to_one_rank_stops_every_rank_with_a_checkpoint(tmp_path, small_
     state = load_checkpoint(run)
     assert state["iteration"] == len(_metrics(run)) and state["world_size"] == 2
     assert "continue with --resume" in (tmp_path / "rank0.err").read_text()
+
+
+def test_torchrun_restart_resumes_the_run(tmp_path, small_grammar):
+    """torchrun --max-restarts 1: a worker killed mid-run, the job restarted, the same command resumes.
+    TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1: without it torch's restarted workers read the old ranks'
+    addresses from the shared rendezvous store and cannot connect (pytorch/pytorch#135712)."""
+    run = tmp_path / "run"
+    per_iteration = 2 * 8 * 2
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "--max-restarts=1",
+           "-m", "nlimb.learn.train", *_args(small_grammar, run, 12 * per_iteration)]
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
+    env["TORCH_DISABLE_SHARE_RDZV_TCP_STORE"] = "1"
+    with open(tmp_path / "torchrun.log", "w") as log:
+        agent = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            _wait_for_metrics(run, [agent], lines=3)
+            workers = subprocess.run(["pgrep", "-P", str(agent.pid)], capture_output=True, text=True).stdout.split()
+            assert len(workers) == 2, workers
+            os.kill(int(workers[-1]), signal.SIGKILL)
+            assert agent.wait(timeout=240) == 0, (tmp_path / "torchrun.log").read_text()[-3000:]
+        finally:
+            if agent.poll() is None:
+                agent.kill()
+                agent.wait()
+    text = (tmp_path / "torchrun.log").read_text()
+    assert "torchrun restart 1: resuming" in text
+    m = _metrics(run)
+    assert [x["iteration"] for x in m] == list(range(1, 13)) and m[-1]["env_steps"] == 12 * per_iteration
