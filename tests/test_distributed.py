@@ -377,3 +377,14 @@ def test_torchrun_restart_resumes_the_run(tmp_path, small_grammar):
     assert "torchrun restart 1: resuming" in text
     m = _metrics(run)
     assert [x["iteration"] for x in m] == list(range(1, 13)) and m[-1]["env_steps"] == 12 * per_iteration
+
+
+def test_watchdog_ends_a_wait_that_outlasts_its_limit():
+    """The backstop for host waits no backend timeout covers: one line, exit 3."""
+    code = ("import time; from nlimb.learn.distributed import Watchdog; "
+            "w = Watchdog(1.0, 'rank 1 of 2'); w.enter('all_gather shapes'); time.sleep(30)")
+    t = time.time()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 3 and time.time() - t < 20
+    assert done.stderr.strip().splitlines()[-1].startswith("nlimb-train: rank 1 of 2: waited 1 s for the other ranks in "
+                                                           "all_gather shapes")
