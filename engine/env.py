@@ -53,7 +53,7 @@ class RewardConfig:
 class EnvConfig:
     """Task settings. ``terrain`` is "flat", "gaps", "walls" or a path to a .npy/.png heightfield."""
 
-    num_envs: int = 64
+    num_envs: int = 64  # per process: under torchrun each rank steps this many (N ranks: N x num_envs)
     terrain: str = "flat"
     terrain_count: int = 4  # seeded terrains in the bank; env e uses terrain e % count
     terrain_seed: int = 0
