@@ -7,7 +7,8 @@
 - a design update from every rank's derivations (gathered, replayed) equals the one-process
   update on ``DerivationBatch.cat`` to 1e-6, bit-identical across ranks;
 - the co-optimisation loop keeps controller, normaliser and p_φ bit-identical across ranks;
-- nlimb-train under torchrun: bad input, a finished run, resumes with 1 and 2 ranks;
+- nlimb-train under torchrun: bad input; a resume on the same 2 ranks logs what the run that never
+  stopped logged; resumes with 1 rank and back to 2 (fresh envs on rank 1); torchrun restarts;
 - a rank killed (or stopped) makes the other exit 3 with one line, within the timeout.
 """
 
@@ -260,8 +261,10 @@ def test_torchrun_train_and_resume_with_other_rank_counts(tmp_path, small_gramma
               if line.startswith("nlimb-train:")]
     assert len(errors) == 1 and "terrain" in errors[0], errors
 
-    run = tmp_path / "run"
+    run, straight = tmp_path / "run", tmp_path / "straight"
     per_iteration = 2 * 8 * 2  # ranks x steps x envs
+    done = torchrun(2, _args(small_grammar, straight, 4 * per_iteration))
+    assert done.returncode == 0, done.stderr[-3000:]
     first = torchrun(2, _args(small_grammar, run, 2 * per_iteration))
     assert first.returncode == 0, first.stderr[-3000:]
     assert (run / "summary.json").exists()
@@ -269,19 +272,25 @@ def test_torchrun_train_and_resume_with_other_rank_counts(tmp_path, small_gramma
     assert state["world_size"] == 2 and len(state["rank_states"]) == 2 and state["counters"]["env_steps"] == 64
     assert [m["env_steps"] for m in _metrics(run)] == [32, 64]
 
+    # The same ranks and envs: every rank continues its own envs, as if the run had never stopped.
+    same = torchrun(2, ["--resume", str(run), "--set", "run.steps=128"])
+    assert same.returncode == 0, same.stderr[-3000:]
+    untimed = lambda ms: [{k: v for k, v in m.items() if not k.startswith(("time/", "fps/"))} for m in ms]  # noqa: E731
+    assert untimed(_metrics(run)) == untimed(_metrics(straight))
+
     # One process: rank 0's envs come back, rank 1's retired designs join rank 0's buffer.
     from nlimb.learn.train import main
 
-    assert main(["--resume", str(run), "--set", "run.steps=96"]) == 0
-    assert [m["env_steps"] for m in _metrics(run)] == [32, 64, 80, 96]  # 16 steps an iteration now
+    assert main(["--resume", str(run), "--set", "run.steps=160"]) == 0
+    assert [m["env_steps"] for m in _metrics(run)][-3:] == [128, 144, 160]  # 16 steps an iteration now
     assert load_checkpoint(run).get("world_size") is None
 
     # Two ranks again from the one-process checkpoint: rank 1 starts fresh envs.
-    again = torchrun(2, ["--resume", str(run), "--set", "run.steps=160"])
+    again = torchrun(2, ["--resume", str(run), "--set", "run.steps=224"])
     assert again.returncode == 0, again.stderr[-3000:]
     assert "ranks [1] start fresh envs" in again.stdout
     m = _metrics(run)
-    assert [x["iteration"] for x in m] == [1, 2, 3, 4, 5, 6] and [x["env_steps"] for x in m][-2:] == [128, 160]
+    assert [x["iteration"] for x in m] == list(range(1, 9)) and [x["env_steps"] for x in m][-2:] == [192, 224]
 
 
 def _launch_ranks(args, timeout_s: int, logs: Path):
