@@ -54,8 +54,10 @@ def test_kill_and_resume_matches_uninterrupted(tmp_path):
     straight = tmp_path / "straight"
     assert main(["--out", str(straight), *args]) == 0
     killed = tmp_path / "killed"
+    # The same intra-op thread count as this process (conftest pins it to one), so float sums agree.
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", "--out", str(killed), *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
         if (killed / "metrics.jsonl").exists() and len((killed / "metrics.jsonl").read_text().splitlines()) >= 4:
