@@ -1,19 +1,19 @@
 """Contact and integration stability study: the grid behind SimConfig's defaults (docs/STABILITY.md).
 
-For every (substeps, contact stiffness, contact damping) setting of the grid, VecEnvs of a fixed
-design set run ``--steps`` control steps of random actions on Flat, Gaps and Walls with
-auto-reset, and a resting test settles the same designs on Flat. Measured per run:
+For every (substeps, contact stiffness, contact damping, slip velocity) setting of the grid,
+VecEnvs of a fixed design set run ``--steps`` control steps of random actions on Flat, Gaps and
+Walls with auto-reset, and rest tests settle the same designs on Flat. Measured per run:
 
 - explosions (``info["counters"][3]``: envs whose speeds or state went out of bounds) and falls;
 - contact penetration (``sim.contact_depth``): the maximum and the 99.9th percentile over
   (env, step) of each env's deepest sphere;
-- energy blow-ups: the maximum root speed, and the fraction of env-steps where the root is
-  "sane" (above the termination height and less than 0.5 m above the design's rest height,
-  slower than 5 m/s);
-- at rest (Flat, settled for 3 s; ``zero``: zero action, the robot sags onto its body;
-  ``hold``: a joint-space PD hold, the robot stands on its feet): the deepest penetration and
-  the fastest contact-sphere speed (jitter) over the last second;
-- throughput: env-steps per second of ``VecEnv.step``.
+- energy blow-ups: the maximum root speed, and the fraction of env-steps with the whole robot
+  launched (airborne more than 0.3 m above the terrain around it);
+- at rest (Flat, from the rest pose, settled for 5 s; ``zero``: zero action, the robot sags onto
+  its body; ``hold``: a joint-space PD hold, it stands on its feet), over the last second: the
+  deepest penetration, the friction chatter (tangential force reversing every substep), the
+  speed of touching links (jitter) and the root's drift (creep, from ``hold``);
+- throughput: env-steps per second of ``VecEnv.step`` per substep count (best of 3, run alone).
 
 Designs span the grammar: named extremes (smallest and largest, sphere-joint-heavy, 1-link and
 2-link legs, light and heavy), then equal parts ``mode="uniform"`` and ``mode="rules"`` samples.
@@ -22,21 +22,20 @@ generated terrains keep a 4 m flat start that random actions would never leave).
 Policies: ``uniform`` (U(-1, 1) per dof, a new draw per control step) and ``bang`` (random
 +-1 per dof and step, the harshest).
 
-Run ``python tools/stability.py`` for the full grid (writes ``--out``, prints the table) or
-``--quick`` for a smoke-sized one. ``--jobs`` runs settings in parallel processes (CPU);
-``--device cuda`` runs on a GPU.
+Run ``python tools/stability.py --jobs 2`` for the full grid (writes ``--out``, prints the table
+and the recommended setting, see :func:`recommend`) or ``--quick`` for a smoke-sized one.
+``--jobs`` runs settings in parallel processes (CPU); ``--device cuda`` runs on a GPU.
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import math
 import os
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -201,7 +200,7 @@ def run_episodes(env, policy, steps, seed):
 
 
 def run_rest(env, policy, settle, measure):
-    """Settle on flat ground without resets, then measure over ``measure`` control steps.
+    """Start in the rest pose (no reset noise), settle without resets, then measure over ``measure`` control steps.
 
     Returns the deepest penetration, the fastest touching link (jitter, sampled per control
     step), the root's drift speed (creep), and the friction chatter: the fraction of touching
@@ -210,7 +209,10 @@ def run_rest(env, policy, settle, measure):
     ground: tangential = xy).
     """
     E, D = env.num_envs, env.sizes.dofs
+    noise = env.config.joint_position_noise, env.config.joint_velocity_noise
+    env.config.joint_position_noise = env.config.joint_velocity_noise = 0.0  # start in the rest pose
     env.reset()
+    env.config.joint_position_noise, env.config.joint_velocity_noise = noise
     sim, m = env.sim, env.sim.model
     links = m.sphere_link.numpy()
     mu = m.sphere_friction.numpy() * sim.config.terrain_friction
@@ -291,7 +293,7 @@ def run_setting(args_tuple):
 
 
 def run_timing(substeps, opts, steps=200):
-    """Env-steps per second of VecEnv.step on Flat with uniform random actions, per substep count (run alone)."""
+    """Env-steps per second of VecEnv.step on Flat with uniform random actions, per substep count (best of 3)."""
     import torch
     import warp as wp
 
@@ -307,12 +309,15 @@ def run_timing(substeps, opts, steps=200):
         actions = [policy_actions("uniform", gen, env.num_envs, env.sizes.dofs).to(env.torch_device) for _ in range(steps)]
         for a in actions[:20]:  # warm up (CUDA graph capture)
             env.step(a)
-        wp.synchronize_device(env.device)
-        t0 = time.perf_counter()
-        for a in actions:
-            env.step(a)
-        wp.synchronize_device(env.device)
-        out[s] = steps * env.num_envs / (time.perf_counter() - t0)
+        best = 0.0
+        for _ in range(3):  # best of three: other processes on the machine only slow a run down
+            wp.synchronize_device(env.device)
+            t0 = time.perf_counter()
+            for a in actions:
+                env.step(a)
+            wp.synchronize_device(env.device)
+            best = max(best, steps * env.num_envs / (time.perf_counter() - t0))
+        out[s] = best
         del env
     return out
 
@@ -337,7 +342,7 @@ def summarize(res):
         rest_depth=max(r["rest_depth_max"] for r in rest.values()) if rest else float("nan"),
         rest_chatter=max(r["rest_chatter"] for r in rest.values()) if rest else float("nan"),
         rest_jitter=max(r["rest_jitter_mean"] for r in rest.values()) if rest else float("nan"),
-        rest_creep=max(r["rest_creep_max"] for r in rest.values()) if rest else float("nan"),
+        rest_creep=rest["hold"]["rest_creep_max"] if "hold" in rest else float("nan"),  # zero-action robots still sag
         rest_exploded=sum(r["rest_exploded"] for r in rest.values()),
     )
     return row
@@ -363,20 +368,32 @@ def failures(row, bounds=BOUNDS):
 
 
 def recommend(rows, bounds=BOUNDS):
-    """The cheapest passing setting whose 1.5x-stiffness twin (same substeps, damping, slip) passes too."""
-    key = lambda r: (r["substeps"], r["contact_damping"], r["slip_velocity"])
-    ok = [r for r in rows if not failures(r, bounds)]
-    with_margin = [r for r in ok if any(key(o) == key(r) and math.isclose(o["contact_stiffness"], 1.5 * r["contact_stiffness"])
-                                        for o in ok)]
-    if not with_margin:
-        return None
-    return min(with_margin, key=lambda r: (r["substeps"], r["depth_p999"]))
+    """The defaults: the fewest substeps with a setting that passes every bound and has margin.
+
+    Margin: every grid setting at that substep count whose stiffness lies between the setting's
+    and 1.5 times it (any damping, any slip velocity; at least one at 1.5x) has zero explosions.
+    Among those, the softest contact, then the most damping, then the lowest slip velocity.
+    """
+    for s in sorted({r["substeps"] for r in rows}):
+        same = [r for r in rows if r["substeps"] == s]
+
+        def robust(r):
+            k = r["contact_stiffness"]
+            near = [o for o in same if k <= o["contact_stiffness"] <= 1.5 * k * (1 + 1e-9)]
+            return (any(math.isclose(o["contact_stiffness"], 1.5 * k) for o in near)
+                    and all(o["explosions"] == 0 and o["rest_exploded"] == 0 for o in near))
+
+        ok = [r for r in same if not failures(r, bounds) and robust(r)]
+        if ok:
+            return min(ok, key=lambda r: (r["contact_stiffness"], -r["contact_damping"], r["slip_velocity"]))
+    return None
 
 
 def table(rows, timing, ref_substeps, bounds=BOUNDS):
     ref = timing.get(ref_substeps) if timing else None
     head = ("| substeps | k [N/m] | c [N s/m] | v_slip [m/s] | explosions (bang) | depth p99.9 flat+gaps / walls [mm] | "
-            "depth max [mm] | rest depth [mm] | rest chatter | rest jitter [m/s] | max root speed flat [m/s] | launched | "
+            "depth max [mm] | rest depth [mm] | rest chatter | rest jitter [m/s] | rest creep [mm/s] | max root speed flat [m/s] | "
+            "launched | "
             "cost | fails |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -385,15 +402,16 @@ def table(rows, timing, ref_substeps, bounds=BOUNDS):
             f"| {r['substeps']} | {r['contact_stiffness']:.0f} | {r['contact_damping']:.0f} | {r['slip_velocity']:.2f} | "
             f"{r['explosions']} ({r['explosions_bang']}) | {1e3 * r['depth_p999']:.1f} / {1e3 * r['depth_p999_walls']:.1f} | "
             f"{1e3 * r['depth_max']:.0f} | {1e3 * r['rest_depth']:.1f} | {r['rest_chatter']:.3f} | {r['rest_jitter']:.3f} | "
+            f"{1e3 * r['rest_creep']:.1f} | "
             f"{r['speed_max_flat']:.1f} | {r['launched']:.4f} | {cost} | {', '.join(failures(r, bounds)) or 'pass'} |"
         )
     return "\n".join(lines)
 
 
 # The default grid: substeps x (stiffness, damping) pairs at v_slip 0.4, then a slip-velocity sweep.
-CONTACT_PAIRS = ["1e4:25", "2e4:50", "3e4:50", "4e4:50", "4e4:100", "6e4:50"]
+CONTACT_PAIRS = ["1e4:25", "2e4:50", "3e4:50", "4e4:25", "4e4:50", "6e4:25", "6e4:50"]
 MAIN_SLIP = [0.4]
-SLIP_SWEEP = dict(substeps=[3, 4, 6, 8], contact=["4e4:50"], slip_velocity=[0.05, 0.1, 0.2, 0.6])
+SLIP_SWEEP = dict(substeps=[4, 6, 8], contact=["4e4:50"], slip_velocity=[0.05, 0.1, 0.2, 0.3, 0.6])
 
 
 def grid(substeps, contact, slip_velocity):
@@ -429,7 +447,17 @@ def main(argv=None):
     p.add_argument("--ref-substeps", type=int, default=4, help="the cost column is relative to this substep count")
     p.add_argument("--out", default="stability_results.json", help="JSON: per-run metrics, summary rows, timing")
     p.add_argument("--table", default=None, help="also write the markdown table here")
+    p.add_argument("--from-json", default=None, metavar="FILE", help="only re-render the table of an earlier --out file")
     args = p.parse_args(argv)
+    if args.from_json:
+        saved = json.loads(Path(args.from_json).read_text())
+        rows = [summarize(r) for r in saved["results"]]
+        timing = {int(k): v for k, v in saved["timing"].items()}
+        text = table(rows, timing, saved["args"]["ref_substeps"]) + f"\nrecommended: {recommend(rows)}"
+        if args.table:
+            Path(args.table).write_text(text + "\n")
+        print(text)
+        return
     custom = args.substeps is not None or args.contact is not None or args.slip_velocity is not None
     if args.quick:
         args.envs, args.steps, args.settle, args.measure = min(args.envs, 12), min(args.steps, 200), 120, 20
