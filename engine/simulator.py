@@ -31,14 +31,14 @@ class SimConfig:
     """Physics settings. Defaults come from the stability study in docs/STABILITY.md."""
 
     control_dt: float = 1.0 / 60.0  # s
-    substeps: int = 4
+    substeps: int = 8  # dt = 1/480 s: the fewest with no explosions at 1.5x the contact stiffness
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2
-    contact_stiffness: float = 2.0e4  # N/m per contact sphere
-    contact_damping: float = 150.0  # N s/m per contact sphere
-    slip_velocity: float = 0.05  # m/s: friction is viscous below it
+    contact_stiffness: float = 4.0e4  # N/m per contact sphere: ~3 mm resting, ~27 mm p99.9 in impacts
+    contact_damping: float = 50.0  # N s/m per contact sphere: explicit, so bounded by the lightest spheres
+    slip_velocity: float = 0.4  # m/s: friction is viscous below it; lower values chatter at this dt
     terrain_friction: float = 1.0  # multiplies each part's friction coefficient
-    limit_stiffness: float = 500.0  # N m/rad past a joint limit
-    limit_damping: float = 5.0  # N m s/rad past a joint limit
+    limit_stiffness: float = 500.0  # N m/rad past a joint limit (implicit: stable at any value)
+    limit_damping: float = 5.0  # N m s/rad past a joint limit (implicit)
     implicit_joints: bool = True  # joint damping, stiffness and limits linearly implicit
     conserve_momentum: bool = True  # project each substep onto momentum + external impulse
     sphere_spacing: float = DEFAULT_SPHERE_SPACING  # contact spheres per capsule, in radii

@@ -206,9 +206,10 @@ def test_slope_sliding():
 
 def test_slope_sticking():
     """mu = 0.8 > tan(20 deg): the body holds. The regularised friction is viscous below
-    slip_velocity, so it creeps at v = slip_velocity tan(theta) / mu = 0.023 m/s (the force
-    balance mu f_n v / v_slip = m g sin): asserted within 5%, and the displacement over 2 s below
-    slip_velocity * 2 s = 0.1 m, which is under 1/20 of the mu = 0.2 slide (3 m)."""
+    slip_velocity, so it creeps at v = slip_velocity tan(theta) / mu = 0.18 m/s at the default
+    0.4 m/s (the force balance mu f_n v / v_slip = m g sin): asserted within 5%, and the
+    displacement over 2 s below slip_velocity * 2 s = 0.8 m and under 1/5 of the mu = 0.2 slide
+    (3 m). docs/STABILITY.md says why the default slip velocity is that high (lower ones chatter)."""
     mu = 0.8
     t, s, cfg = slide(mu)
     creep = np.polyfit(t[t > 0.5], s[t > 0.5], 1)[0]
@@ -217,4 +218,4 @@ def test_slope_sticking():
     bound = cfg.slip_velocity * 2.0
     assert abs(s[-1]) < bound
     slide_distance = 0.5 * G * (math.sin(THETA) - 0.2 * math.cos(THETA)) * 2.0**2
-    assert bound < slide_distance / 20
+    assert abs(s[-1]) < slide_distance / 5

@@ -16,7 +16,7 @@ from nlimb.engine.terrain import height_at_np
 from nlimb.grammar import load_grammar
 
 E = 4
-STEPS = 40
+STEPS = 60
 TERMINATION = 0.3  # m: the smallest design's rest height (0.195 m) is below it, the largest's is above
 
 
@@ -53,7 +53,7 @@ def recompute(rec, designs, w: RewardConfig, target, dt, bank, env_terrain):
 
 @pytest.fixture(scope="module")
 def run():
-    """40 steps of actions U(-1.5, 1.5) (clipped to [-1, 1] by the kernels), starting with joints
+    """60 steps of actions U(-1.5, 1.5) (clipped to [-1, 1] by the kernels), starting with joints
     pressed against their limits so the joint-limit term fires."""
     g = load_grammar("hexapod")
     designs = [largest_hexapod(g), smallest_quadruped(g), g.sample(seed=7), g.sample(seed=8)]
