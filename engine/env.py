@@ -47,6 +47,7 @@ class RewardConfig:
     death: float = -2.0
     limit_fraction: float = 0.99  # |q scaled to [-1, 1] by its limits| above this counts as at the limit
     termination_height: float = 0.08  # m above the terrain under the root
+    fall_depth: float = 1.0  # m below the start's ground (a fall into a gap) also ends the episode
 
 
 @dataclass
@@ -105,7 +106,7 @@ class VecEnv:
         self.target_xy = wp.vec2(spawn[0] + cfg.target_distance, spawn[1])
         w = RewardWeights()
         for name in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death",
-                     "limit_fraction", "termination_height"):
+                     "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
         self._weights = w
 
@@ -175,7 +176,8 @@ class VecEnv:
     _STATE_ARRAYS = ("prev_root_pos", "episode_step", "episode_return", "episode_terms", "counter", "counters",
                      "force_reset", "done", "timeout", "reward", "reward_terms", "finished_return", "finished_length",
                      "finished_terms")
-    _SIM_ARRAYS = ("root_pos", "root_rot", "root_vel", "joint_q", "joint_qd", "env_status", "actions", "env_terrain")
+    _SIM_ARRAYS = ("root_pos", "root_rot", "root_vel", "joint_q", "joint_qd", "env_status", "actions", "env_terrain",
+                   "contact_anchor", "contact_anchored")
 
     def state_dict(self) -> dict:
         """Everything needed to continue bit-for-bit: designs, physics state, episode state (numpy)."""
@@ -265,7 +267,8 @@ class VecEnv:
         wp.launch(
             reward_and_termination, dim=self.num_envs,
             inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, sim.terrain_heights, float(self.terrain.cell),
-                    sim.terrain_origin, sim.env_terrain, self._weights, self.target_xy, float(self.config.sim.control_dt),
+                    sim.terrain_origin, sim.env_terrain, self._weights, self.target_xy, self.spawn_xy,
+                    float(self.config.sim.control_dt),
                     int(self.config.max_episode_steps), sim.root_pos, sim.root_rot, sim.actions, sim.joint_q,
                     sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step, self.episode_return,
                     self.episode_terms],
@@ -286,7 +289,7 @@ class VecEnv:
                     sim.env_terrain, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
                     int(cfg.seed), self.counter, int(use_done), self.done, self.force_reset, sim.root_pos, sim.root_rot, sim.root_vel,
                     sim.joint_q, sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step,
-                    self.episode_return, self.episode_terms, sim._scratch["v"], sim._scratch["Rw"]],
+                    self.episode_return, self.episode_terms, sim.contact_anchored, sim._scratch["v"], sim._scratch["Rw"]],
             outputs=[sim.link_pos, sim.link_rot, sim.link_vel],
             device=dev,
         )

@@ -35,7 +35,9 @@ class SimConfig:
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2
     contact_stiffness: float = 4.0e4  # N/m per contact sphere: ~3 mm resting, ~27 mm p99.9 in impacts
     contact_damping: float = 50.0  # N s/m per contact sphere: explicit, so bounded by the lightest spheres
-    slip_velocity: float = 0.4  # m/s: friction is viscous below it; lower values chatter at this dt
+    friction_stiffness: float = 2.0e4  # N/m per sphere: the stick-slip anchor spring (0: viscous friction)
+    friction_damping: float = 25.0  # N s/m per sphere, on the tangential velocity while sticking
+    slip_velocity: float = 0.4  # m/s: viscous-friction regularisation (second corner face, or no anchors)
     terrain_friction: float = 1.0  # multiplies each part's friction coefficient
     limit_stiffness: float = 500.0  # N m/rad past a joint limit (implicit: stable at any value)
     limit_damping: float = 5.0  # N m s/rad past a joint limit (implicit)
@@ -54,7 +56,7 @@ class SimConfig:
         if int(self.substeps) != self.substeps or self.substeps < 1:
             problems.append(f"substeps must be a positive integer, got {self.substeps}")
         for name in ("contact_stiffness", "contact_damping", "slip_velocity", "limit_stiffness", "limit_damping",
-                     "terrain_friction", "sphere_spacing"):
+                     "terrain_friction", "sphere_spacing", "friction_stiffness", "friction_damping"):
             v = getattr(self, name)
             if not (v >= 0) or (name in ("slip_velocity", "sphere_spacing") and v == 0):
                 problems.append(f"{name} must be {'positive' if name in ('slip_velocity', 'sphere_spacing') else 'non-negative'}, got {v}")
@@ -94,6 +96,8 @@ class Simulator:
         self.contact_force = zeros((S, E), wp.vec3)
         self.contact_point = zeros((S, E), wp.vec3)
         self.contact_depth = zeros((S, E), float)
+        self.contact_anchor = zeros((S, E), wp.vec3)  # stick-slip friction anchors (state)
+        self.contact_anchored = zeros((S, E), wp.int32)
         self._scratch = dict(
             R=zeros((L, E), wp.mat33), Rw=zeros((L, E), wp.mat33), xw=zeros((L, E), wp.vec3),
             v=zeros((L, E), wp.spatial_vector), c=zeros((L, E), wp.spatial_vector), IA=zeros((L, E), wp.spatial_matrix),
@@ -126,7 +130,8 @@ class Simulator:
             inputs=[m.sphere_link, m.sphere_pos, m.sphere_radius, m.sphere_friction, m.env_num_spheres,
                     self.terrain_heights, float(self.terrain.cell), self.terrain_origin, self.env_terrain,
                     c.contact_stiffness, c.contact_damping, c.slip_velocity, c.terrain_friction,
-                    self.link_pos, self.link_rot, self.link_vel],
+                    c.friction_stiffness, c.friction_damping, self.link_pos, self.link_rot, self.link_vel,
+                    self.contact_anchor, self.contact_anchored],
             outputs=[self.contact_force, self.contact_point, self.contact_depth],
             device=self.device,
         )

@@ -1,16 +1,20 @@
-"""Contacts between robot capsules and the terrain: penalty normal force and regularised Coulomb friction.
+"""Contacts between robot capsules and the terrain: penalty normal force and stick-slip Coulomb friction.
 
 Each capsule is covered by contact spheres (see the packed model). Every sphere that touches
 terrain k's triangle-mesh heightfield gets
 
 - a normal force ``max(0, k_n * depth - c_n * v_n)`` [N] along the terrain normal, where
   ``v_n`` is the separating speed of the sphere's lowest point: no adhesion;
-- a friction force opposing the sliding velocity ``v_t``, ``-mu * f_n * v_t / max(|v_t|, v_slip)``:
-  Coulomb's law above ``v_slip`` [m/s], viscous below it. A resting body therefore creeps at
-  under ``v_slip`` on a slope steeper than zero but within the friction cone.
+- a friction force from a tangential spring-damper anchored where the contact began
+  (``-k_t * d_t - c_t * v_t``), capped at ``mu * f_n``; past the cap the sphere slides and the
+  anchor follows it, so the force is Coulomb's. A body within the friction cone truly sticks:
+  no creep, whatever the load, which a velocity-regularised friction cannot give at a usable
+  time step (its viscous slope mu f_n / v_slip grows with the load and chatters on light links).
+  The anchors are per-sphere state, kept across substeps and cleared when contact ends.
 
 Where a sphere sits in an inside corner of the terrain (the foot of a wall, the floor of a gap)
-it gets a second such force from the other face: see :func:`terrain_contacts`.
+it gets a second normal force from the other face, with velocity-regularised friction (below
+``v_slip`` viscous): see :func:`terrain_contacts`.
 
 Robots never touch each other (self-collision is off, as in the reference implementation, and
 envs share the terrain), so contacts are independent per sphere: one thread each. Forces go
@@ -54,6 +58,33 @@ def penalty_force(
     return normal * fn - vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
 
 
+@wp.func
+def stick_slip_force(
+    depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
+    stiffness: float, damping: float, friction_stiffness: float, friction_damping: float,
+    anchor: wp.vec3, anchored: int,
+):
+    """Normal spring-damper plus anchored tangential spring-damper capped by Coulomb [N]; the new anchor."""
+    lowest = center - normal * r
+    v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
+    vn = wp.dot(v, normal)
+    fn = wp.max(stiffness * depth - damping * vn, 0.0)
+    vt = v - normal * vn
+    a = anchor
+    if anchored == 0:
+        a = lowest
+    d = lowest - a
+    dt = d - normal * wp.dot(d, normal)
+    ft = -friction_stiffness * dt - friction_damping * vt
+    limit = mu * fn
+    magnitude = wp.length(ft)
+    if magnitude > limit:
+        ft = ft * (limit / wp.max(magnitude, 1.0e-12))
+        # Sliding: move the anchor so that the spring alone carries the Coulomb force.
+        a = lowest + ft / friction_stiffness
+    return normal * fn + ft, a
+
+
 @wp.kernel
 def terrain_contacts(
     # model
@@ -71,10 +102,15 @@ def terrain_contacts(
     damping: float,
     slip_velocity: float,
     terrain_friction: float,
+    friction_stiffness: float,
+    friction_damping: float,
     # state
     link_pos_in: wp.array2d(dtype=wp.vec3),
     link_rot_in: wp.array2d(dtype=wp.quat),
     link_vel_in: wp.array2d(dtype=wp.spatial_vector),
+    # friction anchors, updated in place: world point [m] and whether it is set
+    contact_anchor: wp.array2d(dtype=wp.vec3),
+    contact_anchored: wp.array2d(dtype=wp.int32),
     # outputs
     contact_force_out: wp.array2d(dtype=wp.vec3),
     contact_point_out: wp.array2d(dtype=wp.vec3),
@@ -95,13 +131,21 @@ def terrain_contacts(
     force = wp.vec3()
     point = center
     depth = float(0.0)
+    anchored = int(0)
     # Most spheres are well clear of the ground: skip the triangle search for them.
     if center[2] - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, center, r):
         depth, normal, surface = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, center, r)
         if depth > 0.0:
             twist = link_vel_in[l, e]
             mu = sphere_friction[s, e] * terrain_friction
-            force = penalty_force(depth, normal, center, r, x, twist, mu, stiffness, damping, slip_velocity)
+            if friction_stiffness > 0.0:
+                force, anchor = stick_slip_force(depth, normal, center, r, x, twist, mu, stiffness, damping,
+                                                 friction_stiffness, friction_damping, contact_anchor[s, e],
+                                                 contact_anchored[s, e])
+                contact_anchor[s, e] = anchor
+                anchored = 1
+            else:
+                force = penalty_force(depth, normal, center, r, x, twist, mu, stiffness, damping, slip_velocity)
             point = surface
             # An inside corner (a wall's foot, a gap's floor) touches two faces, but the query
             # reports the nearer one only: alone, the sphere is pushed out of one face into the
@@ -118,6 +162,7 @@ def terrain_contacts(
                 if w1 + w2 > 0.0:
                     point = (surface * w1 + point2 * w2) / (w1 + w2)
                 force = force + force2
+    contact_anchored[s, e] = anchored
     contact_force_out[s, e] = force
     contact_point_out[s, e] = point
     contact_depth_out[s, e] = wp.max(depth, 0.0)

@@ -54,6 +54,7 @@ def reset_envs(
     episode_step: wp.array(dtype=wp.int32),
     episode_return: wp.array(dtype=float),
     episode_terms: wp.array2d(dtype=float),
+    contact_anchored: wp.array2d(dtype=wp.int32),
     # scratch and kinematics outputs
     scratch_v: wp.array2d(dtype=wp.spatial_vector),
     scratch_Rw: wp.array2d(dtype=wp.mat33),
@@ -85,6 +86,8 @@ def reset_envs(
     episode_return[e] = 0.0
     for k in range(episode_terms.shape[1]):
         episode_terms[e, k] = 0.0
+    for s in range(env_num_spheres[e]):
+        contact_anchored[s, e] = 0  # friction anchors belong to the last episode's contacts
     propagate_kinematics(
         e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q, joint_qd,
         scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,

@@ -11,7 +11,7 @@ Terms (the reference's, per control step; weights are arguments):
   compared raw |q| > 0.99 rad, which ignores each joint's limits; here q is scaled by its limits.
 
 An env is done when its root is less than ``termination_height`` [m] above the terrain under
-it (a fall), when it reaches ``max_episode_steps`` (a timeout), or when its dynamics exploded
+it or ``fall_depth`` [m] below the ground at the spawn point (a fall, e.g. into a gap), when it reaches ``max_episode_steps`` (a timeout), or when its dynamics exploded
 (counted, and reported as a timeout so the learner bootstraps rather than learning from it).
 """
 
@@ -36,6 +36,7 @@ class RewardWeights:
     death: float
     limit_fraction: float
     termination_height: float
+    fall_depth: float
 
 
 @wp.kernel
@@ -51,6 +52,7 @@ def reward_and_termination(
     # options
     weights: RewardWeights,
     target_xy: wp.vec2,
+    spawn_xy: wp.vec2,
     control_dt: float,
     max_episode_steps: int,
     # state inputs
@@ -113,7 +115,11 @@ def reward_and_termination(
         terms[5] = -weights.energy * energy
         terms[6] = -weights.joint_limits * at_limit
     ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], x[0], x[1])
-    fell = (not exploded) and (x[2] - ground < weights.termination_height)
+    # Falling into a gap leaves the root high above the gap's floor: count a drop of fall_depth
+    # below the start's ground as a fall too.
+    start_ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1],
+                             spawn_xy[0], spawn_xy[1])
+    fell = (not exploded) and (x[2] - ground < weights.termination_height or x[2] < start_ground - weights.fall_depth)
     if fell:
         terms[1] = 0.0
         terms[2] = 0.0

@@ -130,35 +130,17 @@ def reference_part(name: str):
     return m, max(g.radius for g in part.geoms), rot
 
 
-# At the default dt = 1/240 s the per-sphere contact damping (150 N s/m) is past explicit
-# stability (c dt / m_eff > 2) for light parts lying flat: a limb has 0.19-0.24 kg per sphere
-# (c dt/m = 2.6-3.3) and explodes; the small body link rocks in pitch (its end spheres see a small
-# effective mass) in a period-2 limit cycle that leaves the force sum 7% off. At 8 substeps all
-# settle. Reported for the stability study of SimConfig's defaults; these marks should go when
-# the defaults change.
-UNSTABLE_AT_DEFAULTS = pytest.mark.xfail(
-    reason="contact damping past explicit stability for light parts lying flat at the default dt", strict=False)
-
-
-@pytest.mark.parametrize("body,substeps", [
-    ("sled", 4),
-    ("big_body_link", 4),
-    pytest.param("small_body_link", 4, marks=UNSTABLE_AT_DEFAULTS),
-    pytest.param("big_limb_link", 4, marks=UNSTABLE_AT_DEFAULTS),
-    pytest.param("small_limb_link", 4, marks=UNSTABLE_AT_DEFAULTS),
-    ("small_body_link", 8),
-    ("big_limb_link", 8),
-    ("small_limb_link", 8),
-])
-def test_resting_on_plane(body, substeps):
-    """Dropped from 2 mm and settled for 1 s on flat ground: penetration under 5 mm and the
-    contact forces sum to m g within 1% (and horizontally to under 1% of m g), at each of the
-    last 10 control steps."""
+@pytest.mark.parametrize("body", ["sled", "big_body_link", "small_body_link", "big_limb_link", "small_limb_link"])
+def test_resting_on_plane(body):
+    """Dropped from 2 mm and settled for 1 s on flat ground at the default settings: penetration
+    under 5 mm and the contact forces sum to m g within 1% (and horizontally to under 1% of m g),
+    at each of the last 10 control steps. (The lightest parts, 0.19 kg per sphere, are what bound
+    the substep count: docs/STABILITY.md.)"""
     if body == "sled":
         m, radius, rot = sled(), 0.04, [0.0, 0.0, 0.0, 1.0]
     else:
         m, radius, rot = reference_part(body)
-    sim = make_sim([m], SimConfig(substeps=substeps))
+    sim = make_sim([m], SimConfig())
     set_state(sim, root_pos=[[0.0, 0.0, radius + 0.002]], root_rot=[rot])
     weight = m.total_mass * G
     for step in range(60):
@@ -175,10 +157,10 @@ def test_resting_on_plane(body, substeps):
 THETA = math.radians(20.0)  # tan = 0.364
 
 
-def slide(mu: float, seconds: float = 2.0):
+def slide(mu: float, seconds: float = 2.0, config: SimConfig | None = None):
     """The sled on a plane tilted by THETA about y (falling along +x), lying along the fall line;
     returns (times [s], displacement along the fall line [m]) per control step, and the config."""
-    cfg = SimConfig()
+    cfg = config or SimConfig()
     sim = make_sim([sled(friction=mu)], cfg, terrain=slope_bank(THETA))
     normal = np.array([math.sin(THETA), 0.0, math.cos(THETA)])
     down = np.array([math.cos(THETA), 0.0, -math.sin(THETA)])
@@ -205,17 +187,25 @@ def test_slope_sliding():
 
 
 def test_slope_sticking():
-    """mu = 0.8 > tan(20 deg): the body holds. The regularised friction is viscous below
-    slip_velocity, so it creeps at v = slip_velocity tan(theta) / mu = 0.18 m/s at the default
-    0.4 m/s (the force balance mu f_n v / v_slip = m g sin): asserted within 5%, and the
-    displacement over 2 s below slip_velocity * 2 s = 0.8 m and under 1/5 of the mu = 0.2 slide
-    (3 m). docs/STABILITY.md says why the default slip velocity is that high (lower ones chatter)."""
+    """mu = 0.8 > tan(20 deg): the body holds. Friction is a stick-slip anchor spring, so once the
+    spring has taken the load (within 0.2 s) the body does not move: under 0.1 mm over the last
+    1.5 s, and its sag on the spring is m g sin / (n k_t) (sub-millimetre), far below the 3 m of
+    the mu = 0.2 slide."""
     mu = 0.8
     t, s, cfg = slide(mu)
+    late = t > 0.5
+    assert np.ptp(s[late]) < 1e-4, np.ptp(s[late])
+    assert abs(s[-1]) < 5e-3
+    slide_distance = 0.5 * G * (math.sin(THETA) - 0.2 * math.cos(THETA)) * 2.0**2
+    assert abs(s[-1]) < slide_distance / 500
+
+
+def test_slope_creep_with_viscous_friction():
+    """The velocity-regularised friction (friction_stiffness = 0) creeps at
+    v = slip_velocity tan(theta) / mu on the same slope (force balance mu f_n v / v_slip =
+    m g sin): within 5%. This is why the engine uses anchors."""
+    mu = 0.8
+    t, s, cfg = slide(mu, config=SimConfig(friction_stiffness=0.0))
     creep = np.polyfit(t[t > 0.5], s[t > 0.5], 1)[0]
     expected = cfg.slip_velocity * math.tan(THETA) / mu
     assert abs(creep / expected - 1) < 0.05, (creep, expected)
-    bound = cfg.slip_velocity * 2.0
-    assert abs(s[-1]) < bound
-    slide_distance = 0.5 * G * (math.sin(THETA) - 0.2 * math.cos(THETA)) * 2.0**2
-    assert abs(s[-1]) < slide_distance / 5

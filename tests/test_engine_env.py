@@ -219,3 +219,21 @@ def test_fall_termination_above_the_terrain_under_the_root(grammar, designs):
     np.testing.assert_array_equal(info["counters"].numpy(), [1, 1, 0, 0])
     assert info["episode_length"].numpy()[1] == 1
     np.testing.assert_allclose(info["episode_return"].numpy()[1], reward.numpy()[1], rtol=1e-6)
+
+
+def test_fall_into_a_gap_ends_the_episode(tmp_path, grammar, designs):
+    """Over a pit 3 m deep, a robot 1.5 m down stands far above the pit's floor, but it is more
+    than fall_depth (1 m) below the start's ground: a fall. One 0.5 m down is not (yet)."""
+    heights = np.full((200, 81), -3.0, np.float32)
+    heights[:30] = 0.0  # flat start, the pit from x = 1 m on
+    np.save(tmp_path / "pit.npy", heights)
+    env = make_env(grammar, designs[:2], terrain=str(tmp_path / "pit.npy"), terrain_count=1, **NO_NOISE)
+    pos = env.sim.root_pos.numpy()
+    pos[:, 0] += 8.0  # well inside the pit: nothing to touch
+    pos[0, 2], pos[1, 2] = -1.5, -0.5
+    env.sim.root_pos.assign(pos)
+    env.sim.forward_kinematics()
+    _, _, done, timeout, info = env.step(torch.zeros(2, env.sizes.dofs))
+    np.testing.assert_array_equal(done.numpy(), [True, False])
+    assert not timeout.any()
+    assert info["reward_terms"].numpy()[0, list(env.term_names).index("death")] == -2.0

@@ -44,7 +44,8 @@ def recompute(rec, designs, w: RewardConfig, target, dt, bank, env_terrain):
         scaled = (q - (m.dof_upper + m.dof_lower) / 2) / ((m.dof_upper - m.dof_lower) / 2)
         terms[e, 6] = -w.joint_limits * np.count_nonzero(np.abs(scaled) > w.limit_fraction)
         ground = height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, x[0], x[1])
-        fell[e] = x[2] - ground < w.termination_height
+        start_ground = height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, *bank.spawn_xy)
+        fell[e] = x[2] - ground < w.termination_height or x[2] < start_ground - w.fall_depth
         if fell[e]:
             terms[e, 1:4] = 0.0
             terms[e, 7] = w.death
