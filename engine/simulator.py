@@ -31,7 +31,7 @@ class SimConfig:
     """Physics settings. Defaults come from the stability study in docs/STABILITY.md."""
 
     control_dt: float = 1.0 / 60.0  # s
-    substeps: int = 8  # dt = 1/480 s: the fewest with no explosions at 1.5x the contact stiffness
+    substeps: int = 6  # dt = 1/360 s: the fewest with no explosions at 1.5x the contact stiffness
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2
     contact_stiffness: float = 4.0e4  # N/m per contact sphere: ~3 mm resting, ~27 mm p99.9 in impacts
     contact_damping: float = 50.0  # N s/m per contact sphere: explicit, so bounded by the lightest spheres
