@@ -60,6 +60,7 @@ from nlimb.engine.simulator import SimConfig, Simulator  # noqa: E402
 from nlimb.engine.terrain import make_bank  # noqa: E402
 from nlimb.grammar import Design, Morphology, load_grammar  # noqa: E402
 from nlimb.grammar.morphology import quat_to_matrix  # noqa: E402
+from engine_helpers import largest_hexapod
 
 wp.config.quiet = True
 
@@ -68,21 +69,9 @@ CONTROL_STEPS = 30  # 0.5 s
 FINE_SUBSTEPS = 128  # dt = 1/7680 s: where first-order integrator differences are < 1e-3
 TOLERANCE = 1e-3
 GRAVITY = (0.0, 0.0, -9.81)
-# The largest reference robot (see test_usd.py): 15 bodies, 30 DOFs, sphere body and shoulder joints.
-LARGEST = ("three_segments", "big_body", "two_link_leg", "second_limb", "big_limb", "body_sphere", "shoulder_sphere", "limb_knee")
 
 
 # ---- designs --------------------------------------------------------------------------------
-def largest_design(grammar):
-    pd = grammar.start_design()
-    while not pd.is_complete():
-        index, options = pd.expansions()[0]
-        names = [grammar.rules[r].name for r in options]
-        pick = min(range(len(options)), key=lambda i: LARGEST.index(names[i]) if names[i] in LARGEST else len(LARGEST))
-        pd.apply(index, options[pick])
-    return pd.to_design()
-
-
 def _drop_dof(m: Morphology, d: int) -> Morphology:
     keep = np.arange(m.num_dofs) != d
     kw = {f: getattr(m, f) for f in m.__dataclass_fields__}
@@ -117,7 +106,7 @@ def morphologies():
         "seed4_hinges_only": sampled[4],
         "seed10_sphere_heavy": sampled[10],  # 7 sphere joints: 21 of its 26 DOFs
         "seed27_2hinge_lefthanded": two_hinge_and_left_handed(sampled[27]),
-        "largest_15b_30dof": largest_design(g).morphology,
+        "largest_15b_30dof": largest_hexapod(g).morphology,
     }
     big = out["largest_15b_30dof"]
     assert (big.num_bodies, big.num_dofs) == (15, 30)

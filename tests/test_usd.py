@@ -18,10 +18,9 @@ from nlimb.engine import export_usd  # noqa: E402
 from nlimb.engine.usd import ROBOT_PATH, build_stage  # noqa: E402
 from nlimb.grammar import load_grammar  # noqa: E402
 from nlimb.grammar.morphology import quat_to_matrix  # noqa: E402
+from engine_helpers import largest_hexapod
 
 SEEDS = (0, 1, 2, 3, 4, 5)
-# The largest reference robot: three segments, sphere body and shoulder joints, two-link legs.
-LARGEST = ("three_segments", "big_body", "two_link_leg", "second_limb", "big_limb", "body_sphere", "shoulder_sphere", "limb_knee")
 
 
 @pytest.fixture(scope="module")
@@ -29,19 +28,9 @@ def grammar():
     return load_grammar("hexapod")
 
 
-def largest_design(grammar):
-    pd = grammar.start_design()
-    while not pd.is_complete():
-        index, options = pd.expansions()[0]
-        names = [grammar.rules[r].name for r in options]
-        pick = min(range(len(options)), key=lambda i: LARGEST.index(names[i]) if names[i] in LARGEST else len(LARGEST))
-        pd.apply(index, options[pick])
-    return pd.to_design()
-
-
 @pytest.fixture(scope="module")
 def designs(grammar):
-    out = [grammar.sample(seed=s) for s in SEEDS] + [largest_design(grammar)]
+    out = [grammar.sample(seed=s) for s in SEEDS] + [largest_hexapod(grammar)]
     big = out[-1].morphology
     assert (big.num_bodies, big.num_dofs) == (15, 30)
     return out
