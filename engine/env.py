@@ -141,6 +141,7 @@ class VecEnv:
             "body_mask": t(m.body_mask), "geom_mask": t(m.geom_mask), "dof_mask": t(m.dof_mask),
         }
         self.actions = t(self.sim.actions)
+        self.reward_t, self.done_t, self.timeout_t = t(self.reward), t(self.done), t(self.timeout)
         self.info = {
             "reward_terms": t(self.reward_terms), "episode_return": t(self.finished_return),
             "episode_length": t(self.finished_length), "episode_terms": t(self.finished_terms),
@@ -237,18 +238,6 @@ class VecEnv:
         else:
             self._control_step()
         return self.obs, self.reward_t, self.done_t, self.timeout_t, self.info
-
-    @property
-    def reward_t(self) -> torch.Tensor:
-        return wp.to_torch(self.reward)
-
-    @property
-    def done_t(self) -> torch.Tensor:
-        return wp.to_torch(self.done)
-
-    @property
-    def timeout_t(self) -> torch.Tensor:
-        return wp.to_torch(self.timeout)
 
     def _sync_torch(self):
         if self._stream is not None:
