@@ -373,6 +373,10 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
     previous = {signal.SIGTERM: signal.signal(signal.SIGTERM, handler)}
     if ctx is not None:  # every rank gets Ctrl-C; all stop together at the end of an iteration
         previous[signal.SIGINT] = signal.signal(signal.SIGINT, handler)
+    for sig in previous:
+        # The signal may land on a gloo or c10d thread in a blocking call; restart that call
+        # rather than fail it with EINTR, which those threads treat as fatal (SIGABRT).
+        signal.siginterrupt(sig, False)
 
     def stopping() -> bool:
         return ctx.any(stop["now"]) if ctx is not None else stop["now"]

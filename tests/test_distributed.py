@@ -354,7 +354,7 @@ def test_sigterm_to_one_rank_stops_every_rank_with_a_checkpoint(tmp_path, small_
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    assert codes == [143, 143], (tmp_path / "rank0.err").read_text()[-2000:]
+    assert codes == [143, 143], "\n".join((tmp_path / f"rank{r}.err").read_text()[-2000:] for r in range(2))
     state = load_checkpoint(run)
     assert state["iteration"] == len(_metrics(run)) and state["world_size"] == 2
     assert "continue with --resume" in (tmp_path / "rank0.err").read_text()
