@@ -211,7 +211,7 @@ def summary_markdown(s: dict) -> str:
         "",
         f"- env steps: {s['env_steps']:,} in {s['iterations']} iterations; design updates: {s['design_updates']}"
         f"{' (converged)' if s['converged'] else ''}",
-        f"- design distribution entropy (nats): " + ", ".join(f"{k} {v:.3g}" for k, v in s["entropy"].items()),
+        "- design distribution entropy (nats): " + ", ".join(f"{k} {v:.3g}" for k, v in s["entropy"].items()),
         f"- best design: `{s['best_design']['id']}`, return {fmt(s['best_design']['return'])}: {s['best_design']['description']}",
         f"- most likely design: `{s['most_likely_design']['id']}`: {s['most_likely_design']['description']}",
         "",

@@ -11,7 +11,7 @@ from nlimb.engine.model import PaddedSizes
 from nlimb.engine.simulator import SimConfig, Simulator
 from nlimb.engine.terrain import TerrainBank, heightfield_from_array, make_bank
 from nlimb.grammar import Capsule, Design, Morphology, Part
-from nlimb.grammar.morphology import MIRROR, quat_to_matrix
+from nlimb.grammar.morphology import quat_to_matrix
 
 wp.config.quiet = True
 DEVICE = "cpu"
