@@ -10,8 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 from nlimb.learn.train import main
 
 # A tiny network and short rollouts: the point is the loop, not the final gait.
