@@ -41,7 +41,8 @@ first-order scheme from Newton's fully explicit one. With the reference joints' 
 dt = 1/240 s (joint angles ~0.4 rad apart after 0.5 s of random torques); the third test checks
 that it too vanishes as O(dt).
 
-SolverMuJoCo is compared only where ``mujoco_warp`` is installed (it is not by default).
+SolverMuJoCo (mujoco_warp, from the test extra's ``newton[sim]``) is compared with the position
+limits lifted; see that test.
 """
 
 from __future__ import annotations
@@ -379,12 +380,34 @@ def test_default_settings_converge_to_newton(scenario, newton_runs):
         assert max(errs[64][e][k] for k in ("pos", "rot", "q")) < 2e-2, (name, errs[64][e])
 
 
-def test_mujoco_solver(scenario):
-    pytest.importorskip("mujoco_warp", reason="mujoco_warp is not installed: SolverMuJoCo comparison skipped")
-    names, morphs, init, actions = scenario
-    # MuJoCo's integrator (implicit damping, its own free-joint convention) is another first-order scheme.
-    theirs = run_newton(morphs, init, actions, FINE_SUBSTEPS, solver_cls=newton.solvers.SolverMuJoCo)
-    rows = compare(run_ours(morphs, init, actions, FINE_SUBSTEPS, implicit_joints=True, conserve_momentum=False), theirs)
-    report("ours (implicit joints) vs SolverMuJoCo", names, rows)
-    for n, r in zip(names, rows):
-        assert r["pos"] < 1e-2 and r["rot"] < 1e-2 and r["q"] < 1e-2, (n, r)
+def lift_position_limits(m: Morphology) -> Morphology:
+    m = copy.deepcopy(m)
+    m.dof_lower[:], m.dof_upper[:] = -50.0, 50.0  # never reached in 0.5 s
+    return m
+
+
+def test_mujoco_solver(morphologies):
+    """Ours against Newton's SolverMuJoCo (mujoco_warp), with the hinges' position limits lifted:
+    MuJoCo's limits are soft constraints (solref/solimp), another model than our spring-damper,
+    and would differ by ~0.2 rad once a limit is hit. Everything else is in play: the free root,
+    gravity, torques, passive damping and spring, armature.
+
+    MuJoCo's implicitfast integrator treats joint damping implicitly, as our default does, so
+    joint angles and orientations agree closely at every dt (their small gap grows with the step
+    count rather than shrinking with dt: a float32-level difference per step). Body positions
+    differ at first order in dt, as against Featherstone (module docstring): halving dt halves it.
+    """
+    pytest.importorskip("mujoco_warp", reason="mujoco_warp is not installed (pip install 'newton[sim]')")
+    names = list(morphologies)
+    morphs = [lift_position_limits(morphologies[k]) for k in names]
+    rng = np.random.default_rng(2024)
+    init, actions = initial_state(morphs, rng), random_actions(morphs, rng)
+    rows = {}
+    for n in (16, 64):
+        theirs = run_newton(morphs, init, actions, n, solver_cls=newton.solvers.SolverMuJoCo)
+        rows[n] = compare(run_ours(morphs, init, actions, n, implicit_joints=True, conserve_momentum=False), theirs)
+        report(f"ours (implicit joints) vs SolverMuJoCo, both at {n} substeps, position limits lifted", names, rows[n])
+    for e, name in enumerate(names):
+        for n in rows:
+            assert rows[n][e]["q"] < 1e-3 and rows[n][e]["rot"] < 3e-3, (name, n, rows[n][e])
+        assert rows[16][e]["pos"] / rows[64][e]["pos"] > 2.5 and rows[64][e]["pos"] < 4e-2, (name, rows[16][e], rows[64][e])
