@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import datetime
 import os
+import signal
 import sys
 import threading
 import time
@@ -210,11 +211,17 @@ def init_from_env(timeout_s: float = DEFAULT_TIMEOUT_S) -> DistContext | None:
                                    "visible GPUs (lower --nproc-per-node or set CUDA_VISIBLE_DEVICES)")
         torch.cuda.set_device(local_rank)
     backend = "cpu:gloo,cuda:nccl" if cuda else "gloo"
+    # The backend's threads start here and inherit this mask: SIGTERM and SIGINT then reach only
+    # the main thread (whose Python handler stops the run), never a gloo or c10d thread mid-call.
+    stop_signals = {signal.SIGTERM, signal.SIGINT}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     try:
         dist.init_process_group(backend=backend, timeout=datetime.timedelta(seconds=timeout_s))
     except Exception as e:  # noqa: BLE001 - one line for any rendezvous failure
         raise DistributedError(f"rank {rank} of {world}: could not join the process group "
                                f"({_one_line(e)})") from None
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
     watchdog = Watchdog(timeout_s + 30.0, f"rank {rank} of {world}")
     return DistContext(rank=rank, world_size=world, local_rank=local_rank, timeout_s=timeout_s, cuda=cuda,
                        watchdog=watchdog)
