@@ -207,12 +207,15 @@ class CoOptimizer:
         counters = env.info["counters"].tolist()
         times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
         fps = [T * E / (t1 - t0), T * E / (t3 - t0)]
+        entropy = self.sampled_entropy()
         if self.ctx is not None:  # throughput and env counters summed over ranks, times of the slowest
             with self.ctx.waiting("iteration stats all_reduce"):
-                added = self.ctx.all_reduce(torch.tensor(fps + counters, dtype=torch.float64, device=dev)).tolist()
+                added = self.ctx.all_reduce(torch.tensor(fps + counters + [entropy], dtype=torch.float64,
+                                                         device=dev)).tolist()
                 times = self.ctx.all_reduce(torch.tensor(times, dtype=torch.float64, device=dev), "max").tolist()
-            fps, counters = added[:2], [int(c) for c in added[2:]]
+            fps, counters, entropy = added[:2], [int(c) for c in added[2:-1]], added[-1] / self.world_size
         metrics.update({
+            "design/entropy": entropy,
             "time/rollout_s": times[0], "time/update_s": times[1], "time/resample_s": times[2],
             "time/iteration_s": times[3], "fps/rollout": fps[0], "fps/total": fps[1],
             "env/falls": counters[1], "env/timeouts": counters[2], "env/explosions": counters[3],
@@ -248,6 +251,13 @@ class CoOptimizer:
         self._zero_accumulators()
         self.steps_since_resample = 0
         return out
+
+    def sampled_entropy(self) -> float:
+        """Mean derivation entropy [nats] of this rank's designs now in the envs: an estimate of
+        p_φ's entropy from fresh samples, free at every iteration (one host read per resample)."""
+        if getattr(self, "_entropy_records", None) is not self.records:
+            self._entropy_records, self._entropy = self.records, float(self.records.entropy.mean())
+        return self._entropy
 
     def buffered_designs(self) -> int:
         """Retired designs waiting for p_φ's update, on all ranks."""

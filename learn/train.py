@@ -418,7 +418,8 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
     summary = write_run_outputs(coopt, run_dir)
     best = summary["best_design"]
     print(f"nlimb-train: done, {coopt.env_steps:,} env steps. Best design {best['id']} "
-          f"(return {best['return']}): {best['description']}. Results in {run_dir}/")
+          f"(return {'n/a' if best['return'] is None else format(best['return'], '.1f')}): {best['description']}. "
+          f"Results in {run_dir}/")
     return 0
 
 
@@ -455,7 +456,6 @@ class RunLogger:
         # purge_step: TensorBoard drops events past the checkpoint, which the resumed run rewrites.
         self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start_steps if resumed else None)
         self.bar = None
-        self.entropy = float("nan")
         if cfg.run.progress and sys.stderr.isatty():
             from tqdm import tqdm
 
@@ -469,8 +469,8 @@ class RunLogger:
         for k, v in m.items():
             if k not in ("iteration", "env_steps") and _is_number(v) and math.isfinite(v):
                 self.tb.add_scalar(k, v, step)
-        self.entropy = m.get("design/entropy_derivation", self.entropy)
-        text = {"fps": f"{m['fps/total']:,.0f}", "return": f"{m['episode_return']:.2f}", "entropy": f"{self.entropy:.2f}"}
+        entropy = m.get("design/entropy", float("nan"))
+        text = {"fps": f"{m['fps/total']:,.0f}", "return": f"{m['episode_return']:.2f}", "entropy": f"{entropy:.2f}"}
         if self.bar is not None:
             self.bar.update(step - self.last)
             self.bar.set_postfix(text)

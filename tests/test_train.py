@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -43,6 +44,16 @@ def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "corrupt" in err[0]
     assert (run / "best_design.json").exists()  # nothing already written was lost
+
+
+def test_progress_shows_the_design_entropy_from_the_first_iteration(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["--out", str(run), "--device", "cpu", "--envs", "4", "--steps", "64", *TINY, "--no-progress"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iter ")]
+    entropies = [float(line.split("entropy ")[1]) for line in lines]
+    assert lines and all(math.isfinite(h) and h > 0 for h in entropies), lines
+    logged = [m["design/entropy"] for m in read_metrics(run)]
+    assert len(logged) == len(entropies) and all(abs(a - b) <= 0.005 for a, b in zip(logged, entropies))
 
 
 def test_kill_and_resume_matches_uninterrupted(tmp_path):
