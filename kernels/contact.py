@@ -45,16 +45,25 @@ CORNER_MAX_COS = wp.constant(0.99)
 
 
 @wp.func
+def normal_force(
+    depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector,
+    stiffness: float, damping: float,
+):
+    """The sphere's lowest point [m], its normal spring-damper force magnitude [N] (no adhesion)
+    and its sliding velocity [m/s], for one face; ``x`` is the link origin moving with ``twist``."""
+    lowest = center - normal * r
+    v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
+    vn = wp.dot(v, normal)
+    return lowest, wp.max(stiffness * depth - damping * vn, 0.0), v - normal * vn
+
+
+@wp.func
 def penalty_force(
     depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
     stiffness: float, damping: float, slip_velocity: float,
 ):
     """Normal spring-damper plus regularised Coulomb friction [N] for one sphere and one face."""
-    lowest = center - normal * r
-    v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
-    vn = wp.dot(v, normal)
-    fn = wp.max(stiffness * depth - damping * vn, 0.0)
-    vt = v - normal * vn
+    lowest, fn, vt = normal_force(depth, normal, center, r, x, twist, stiffness, damping)
     return normal * fn - vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
 
 
@@ -65,11 +74,7 @@ def stick_slip_force(
     anchor: wp.vec3, anchored: int,
 ):
     """Normal spring-damper plus anchored tangential spring-damper capped by Coulomb [N]; the new anchor."""
-    lowest = center - normal * r
-    v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
-    vn = wp.dot(v, normal)
-    fn = wp.max(stiffness * depth - damping * vn, 0.0)
-    vt = v - normal * vn
+    lowest, fn, vt = normal_force(depth, normal, center, r, x, twist, stiffness, damping)
     a = anchor
     if anchored == 0:
         a = lowest
