@@ -103,6 +103,9 @@ class VecEnv:
         self.sim.env_terrain.assign(np.arange(E, dtype=np.int32) % self.terrain.count)
         spawn = self.terrain.spawn_xy
         self.spawn_xy = wp.vec2(*spawn)
+        # Each terrain's height [m] at the spawn point, for resets and the fall-depth rule.
+        self.spawn_ground = wp.array(self.terrain.height_at(np.arange(self.terrain.count), *spawn).astype(np.float32),
+                                     dtype=float, device=dev)
         self.target_xy = wp.vec2(spawn[0] + cfg.target_distance, spawn[1])
         w = RewardWeights()
         for name in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death",
@@ -256,7 +259,7 @@ class VecEnv:
         wp.launch(
             reward_and_termination, dim=self.num_envs,
             inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, sim.terrain_heights, float(self.terrain.cell),
-                    sim.terrain_origin, sim.env_terrain, self._weights, self.target_xy, self.spawn_xy,
+                    sim.terrain_origin, sim.env_terrain, self.spawn_ground, self._weights, self.target_xy,
                     float(self.config.sim.control_dt),
                     int(self.config.max_episode_steps), sim.root_pos, sim.root_rot, sim.actions, sim.joint_q,
                     sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step, self.episode_return,
@@ -275,7 +278,7 @@ class VecEnv:
             inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.dof_lower, m.dof_upper,
                     m.env_num_links, m.env_rest_height, m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres,
                     sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin,
-                    sim.env_terrain, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
+                    sim.env_terrain, self.spawn_ground, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
                     int(cfg.seed), self.counter, int(use_done), self.done, self.force_reset, sim.root_pos, sim.root_rot, sim.root_vel,
                     sim.joint_q, sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step,
                     self.episode_return, self.episode_terms, sim.contact_anchored, sim._scratch["v"], sim._scratch["Rw"]],

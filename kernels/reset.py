@@ -5,7 +5,6 @@ import warp as wp
 
 from .contact import terrain_top
 from .dynamics import propagate_kinematics
-from .heightfield import height_at
 
 
 @wp.kernel
@@ -33,6 +32,7 @@ def reset_envs(
     terrain_cell: float,
     terrain_origin: wp.vec2,
     env_terrain: wp.array(dtype=wp.int32),
+    spawn_ground: wp.array(dtype=float),
     # options
     spawn_xy: wp.vec2,
     joint_position_noise: float,
@@ -73,8 +73,7 @@ def reset_envs(
         q = wp.randf(rng, -joint_position_noise, joint_position_noise)
         joint_q[l, e] = wp.clamp(q, dof_lower[l, e], dof_upper[l, e])
         joint_qd[l, e] = wp.randf(rng, -joint_velocity_noise, joint_velocity_noise)
-    ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], spawn_xy[0], spawn_xy[1])
-    x = wp.vec3(spawn_xy[0], spawn_xy[1], ground + env_rest_height[e])
+    x = wp.vec3(spawn_xy[0], spawn_xy[1], spawn_ground[env_terrain[e]] + env_rest_height[e])
     rot = wp.quat_identity()
     vel = wp.spatial_vector()
     root_pos[e] = x

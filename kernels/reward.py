@@ -11,8 +11,10 @@ Terms (the reference's, per control step; weights are arguments):
   compared raw |q| > 0.99 rad, which ignores each joint's limits; here q is scaled by its limits.
 
 An env is done when its root is less than ``termination_height`` [m] above the terrain under
-it or ``fall_depth`` [m] below the ground at the spawn point (a fall, e.g. into a gap), when it reaches ``max_episode_steps`` (a timeout), or when its dynamics exploded
-(counted, and reported as a timeout so the learner bootstraps rather than learning from it).
+it or ``fall_depth`` [m] below the ground at the spawn point (a fall, e.g. into a gap), when it
+reaches ``max_episode_steps`` (a timeout), or when its dynamics exploded (counted, and reported
+as a timeout so the learner bootstraps rather than learning from it). ``spawn_ground[k]`` [m] is
+terrain k's height at the spawn point.
 """
 
 import warp as wp
@@ -49,10 +51,10 @@ def reward_and_termination(
     terrain_cell: float,
     terrain_origin: wp.vec2,
     env_terrain: wp.array(dtype=wp.int32),
+    spawn_ground: wp.array(dtype=float),
     # options
     weights: RewardWeights,
     target_xy: wp.vec2,
-    spawn_xy: wp.vec2,
     control_dt: float,
     max_episode_steps: int,
     # state inputs
@@ -117,8 +119,7 @@ def reward_and_termination(
     ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], x[0], x[1])
     # Falling into a gap leaves the root high above the gap's floor: count a drop of fall_depth
     # below the start's ground as a fall too.
-    start_ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1],
-                             spawn_xy[0], spawn_xy[1])
+    start_ground = spawn_ground[env_terrain[e]]
     fell = (not exploded) and (x[2] - ground < weights.termination_height or x[2] < start_ground - weights.fall_depth)
     if fell:
         terms[1] = 0.0
