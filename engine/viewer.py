@@ -33,8 +33,7 @@ import umsgpack
 from meshcat.servers.tree import SceneTree, find_node, walk
 
 from ..files import write_atomic
-from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix
-from ..grammar.morphology import rotation_between
+from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix, rotation_between
 
 __all__ = [
     "show", "write_html", "offline_visualizer", "draw_design", "draw_ground", "close", "body_node", "part_color",

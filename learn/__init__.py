@@ -1,7 +1,8 @@
-"""learn: the torch side of N-LIMB -- universal controller, observation normalisation, PPO.
+"""learn: the torch side of N-LIMB -- universal controller, design distribution, PPO.
 
-Sees only torch tensors in the observation contract of :mod:`nlimb.learn.spaces`; no warp,
-no other nlimb subpackage.
+The models and PPO see only torch tensors in the observation contract of
+:mod:`nlimb.learn.spaces`; the training driver (coopt, train, baselines) wires them to
+:mod:`nlimb.engine` and :mod:`nlimb.grammar`.
 """
 
 from .actor_critic import ActorCritic
