@@ -153,10 +153,11 @@ class TrainConfig:
         if self.run.steps < per_iteration:
             problems.append(f"run.steps ({self.run.steps}) is less than one iteration "
                             f"(ppo.num_steps x env.num_envs = {per_iteration})")
-        try:
-            self.env.validate()
-        except ValueError as e:
-            problems.append(f"env: {e}")
+        for name in ("env", "ppo"):
+            try:
+                getattr(self, name).validate()
+            except ValueError as e:
+                problems.append(f"{name}: {e}")
         from ..engine.terrain import TERRAIN_KINDS
 
         terrain = self.env.terrain

@@ -69,6 +69,13 @@ class PPOConfig:
     clip_actions: bool = True  # act() returns actions clipped to [-1, 1]; the raw sample is stored
     freeze_structure: bool = False  # store design structure once per rollout (see storage.py)
 
+    SCHEDULES = ("adaptive", "adaptive_update", "fixed")
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first setting PPO cannot run with."""
+        if self.schedule not in self.SCHEDULES:
+            raise ValueError(f"schedule must be one of {', '.join(self.SCHEDULES)}, got {self.schedule!r}")
+
     def minibatches_for(self, num_samples: int) -> int:
         """Number of minibatches for a rollout of ``num_samples`` = T * E samples."""
         if self.num_minibatches is not None:
@@ -97,6 +104,7 @@ class PPO:
         device: torch.device | str | None = None,
     ) -> None:
         self.config = cfg = config if config is not None else PPOConfig()
+        cfg.validate()
         self.model = actor_critic
         if device is None:
             device = next(actor_critic.parameters()).device
@@ -226,8 +234,6 @@ class PPO:
         cfg = self.config
         self.storage.check_structure()
         num_mb = cfg.minibatches_for(self.storage.num_steps * self.storage.num_envs)
-        if cfg.schedule not in ("adaptive", "adaptive_update", "fixed"):
-            raise ValueError(f"unknown schedule {cfg.schedule!r}")
         sums: dict[str, torch.Tensor] = {}
         n = 0
         last_epoch_kl = torch.zeros((), device=self.device)
