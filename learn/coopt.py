@@ -32,7 +32,7 @@ import torch
 from ..engine.env import VecEnv
 from ..grammar import load_grammar
 from .actor_critic import ActorCritic
-from .config import TrainConfig
+from .config import ConfigError, TrainConfig
 from .design_dist import DerivationBatch, DesignDistribution
 from .design_ppo import DesignPPO
 from .ppo import PPO
@@ -49,12 +49,13 @@ class History:
 
 
 def resolve_devices(name: str) -> tuple[str, torch.device]:
-    """("cpu" | "cuda:N" warp device, torch device) for a run.device value."""
+    """("cpu" | "cuda:N" warp device, torch device) for a run.device value. Asking for CUDA
+    where torch sees none is bad input (ConfigError)."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise RuntimeError("run.device is cuda, but torch sees no CUDA device")
+            raise ConfigError(f"device {name}: torch sees no CUDA device here")
         index = int(name.split(":")[1]) if ":" in name else torch.cuda.current_device()
         return f"cuda:{index}", torch.device("cuda", index)
     return "cpu", torch.device("cpu")
@@ -170,9 +171,10 @@ class CoOptimizer:
             obs, reward, done, timeout, info = env.step(actions)
             ppo.process_env_step(reward, done, timeout)
             finished = done.float()
-            self.design_return_sum += info["episode_return"] * finished
+            returned = info["episode_return"] * finished
+            self.design_return_sum += returned
             self.design_episodes += finished
-            ep_return += (info["episode_return"] * finished).sum()
+            ep_return += returned.sum()
             ep_length += (info["episode_length"].float() * finished).sum()
             ep_count += finished.sum()
             terms += info["reward_terms"].sum(0)
@@ -207,7 +209,8 @@ class CoOptimizer:
         counters = env.info["counters"].tolist()
         times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
         fps = [T * E / (t1 - t0), T * E / (t3 - t0)]
-        entropy = self.sampled_entropy()
+        # p_φ's entropy [nats], estimated by the mean derivation entropy of the envs' designs.
+        entropy = float(self.records.entropy.mean())
         if self.ctx is not None:  # throughput and env counters summed over ranks, times of the slowest
             with self.ctx.waiting("iteration stats all_reduce"):
                 added = self.ctx.all_reduce(torch.tensor(fps + counters + [entropy], dtype=torch.float64,
@@ -251,13 +254,6 @@ class CoOptimizer:
         self._zero_accumulators()
         self.steps_since_resample = 0
         return out
-
-    def sampled_entropy(self) -> float:
-        """Mean derivation entropy [nats] of this rank's designs now in the envs: an estimate of
-        p_φ's entropy from fresh samples, free at every iteration (one host read per resample)."""
-        if getattr(self, "_entropy_records", None) is not self.records:
-            self._entropy_records, self._entropy = self.records, float(self.records.entropy.mean())
-        return self._entropy
 
     def buffered_designs(self) -> int:
         """Retired designs waiting for p_φ's update, on all ranks."""
@@ -325,8 +321,8 @@ class CoOptimizer:
         cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
         return {
             "env": self.env.state_dict(),
-            "records": _to_cpu(self.records),
-            "buffer": [(_to_cpu(rec), ret.cpu()) for rec, ret in self.buffer],
+            "records": self.records.to("cpu"),
+            "buffer": [(rec.to("cpu"), ret.cpu()) for rec, ret in self.buffer],
             "design_return_sum": self.design_return_sum.cpu(),
             "design_episodes": self.design_episodes.cpu(),
             "generator": self.generator.get_state(),
@@ -405,7 +401,3 @@ class CoOptimizer:
             self._zero_accumulators()
         self.obs = self.env.obs
         return restored
-
-
-def _to_cpu(records: DerivationBatch) -> DerivationBatch:
-    return records.to("cpu")

@@ -104,13 +104,12 @@ class DistContext:
     def devices(self, name: str) -> tuple[str, torch.device]:
         """(warp device, torch device) of this rank for run.device ``name``: the GPU LOCAL_RANK
         (a ``cuda:N`` setting is overridden: torchrun hands out the GPUs), or the CPU."""
-        if name == "auto":
-            name = "cuda" if torch.cuda.is_available() else "cpu"
-        if name.startswith("cuda"):
-            if not torch.cuda.is_available():
-                raise RuntimeError("run.device is cuda, but torch sees no CUDA device")
+        from .coopt import resolve_devices
+
+        devices = resolve_devices(name)
+        if devices[1].type == "cuda":
             return f"cuda:{self.local_rank}", torch.device("cuda", self.local_rank)
-        return "cpu", torch.device("cpu")
+        return devices
 
     # -- collectives ------------------------------------------------------------------------------
     @contextmanager

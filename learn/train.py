@@ -308,8 +308,6 @@ def _bad_input_message(e: Exception) -> str | None:
 
     if isinstance(e, (ConfigError, GrammarError, TerrainError, CheckpointError)):
         return str(e)
-    if isinstance(e, RuntimeError) and "run.device" in str(e):
-        return str(e)
     return None
 
 

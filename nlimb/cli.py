@@ -158,10 +158,6 @@ def cmd_evaluate(args) -> int:
         terrain = make_bank(env.terrain, env.terrain_count, seed=env.terrain_seed, **env.terrain_params)[0]
     except (CheckpointError, ConfigError, TerrainError) as e:
         raise CommandError(str(e)) from None
-    except RuntimeError as e:
-        if "CUDA" not in str(e):
-            raise
-        raise CommandError(f"--device cuda: {e}") from None  # no CUDA device here
     grammar = load_grammar(cfg.grammar)
     if args.design is not None:
         designs = [Design.load(args.design)]
