@@ -187,9 +187,7 @@ class Search:
         cfg = self.stage_config(iterations)
         # Every env keeps this one design: the frozen distribution's resample is never due.
         cfg.coopt.resample_every = iterations * cfg.ppo.num_steps + 1
-        trainer = CoOptimizer(cfg, frozen_distribution=True)
-        trainer.env.set_designs(np.arange(trainer.env.num_envs), [design] * trainer.env.num_envs)
-        trainer.obs = trainer.env.obs
+        trainer = CoOptimizer(cfg, frozen_distribution=True, designs=[design] * cfg.env.num_envs)
         if init is not None:
             # A copy: the optimiser would otherwise step the universal controller's moments in place.
             trainer.ppo.load_state_dict(copy.deepcopy(init))

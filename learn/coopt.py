@@ -97,7 +97,9 @@ def autocast(cfg: TrainConfig, device: torch.device):
 class CoOptimizer:
     """Holds the env, controller, design distribution and counters of one N-LIMB run."""
 
-    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False, dist_ctx=None):
+    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False, designs=None, dist_ctx=None):
+        """``designs``: the envs' first designs (one per env) instead of samples of p_φ, e.g. the
+        baselines' single design; ``records`` is then None until the first resample."""
         self.cfg = cfg
         self.frozen_distribution = frozen_distribution  # the ablation: p_φ stays uniform
         # Several ranks (torchrun): learn/distributed.py. None for one process.
@@ -109,7 +111,10 @@ class CoOptimizer:
         self.dist = DesignDistribution(self.grammar).to(self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(self._rank_seed(cfg.run.seed))
         E = cfg.env.num_envs  # per rank
-        designs, self.records = self.dist.sample_designs(E, self.generator)
+        if designs is None:
+            designs, self.records = self.dist.sample_designs(E, self.generator)
+        else:
+            self.records = None
         env_cfg = cfg.env if self.rank == 0 else replace(cfg.env, seed=self._rank_seed(cfg.env.seed))
         self.env = VecEnv(self.grammar, env_cfg, device=self.wp_device, designs=designs)
         self.ppo = build_controller(cfg, self.env.sizes, E, self.device, dist_ctx=ctx)
@@ -210,7 +215,7 @@ class CoOptimizer:
         times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
         fps = [T * E / (t1 - t0), T * E / (t3 - t0)]
         # p_φ's entropy [nats], estimated by the mean derivation entropy of the envs' designs.
-        entropy = float(self.records.entropy.mean())
+        entropy = float(self.records.entropy.mean()) if self.records is not None else float("nan")
         if self.ctx is not None:  # throughput and env counters summed over ranks, times of the slowest
             with self.ctx.waiting("iteration stats all_reduce"):
                 added = self.ctx.all_reduce(torch.tensor(fps + counters + [entropy], dtype=torch.float64,
@@ -244,7 +249,7 @@ class CoOptimizer:
             out["design/return_mean"] = self.history.design_rewards[-1][1]
             out["design/return_std"] = self.history.design_rewards[-1][2]
         if self.design_updates_active and r_all.numel():
-            if valid.numel():
+            if valid.numel() and self.records is not None:  # designs not drawn from p_φ teach it nothing
                 self.buffer.append((self.records.select(valid), r))
             if self.buffered_designs() >= cfg.coopt.design_batch:
                 out.update(self.update_distribution())
@@ -321,7 +326,7 @@ class CoOptimizer:
         cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
         return {
             "env": self.env.state_dict(),
-            "records": self.records.to("cpu"),
+            "records": None if self.records is None else self.records.to("cpu"),
             "buffer": [(rec.to("cpu"), ret.cpu()) for rec, ret in self.buffer],
             "design_return_sum": self.design_return_sum.cpu(),
             "design_episodes": self.design_episodes.cpu(),
@@ -385,7 +390,7 @@ class CoOptimizer:
         restored = state is not None and len(state["env"]["env_design"]) == self.env.num_envs
         if restored:
             self.env.load_state_dict(state["env"])
-            self.records = state["records"].to(dev)
+            self.records = None if state["records"] is None else state["records"].to(dev)
             self.design_return_sum = state["design_return_sum"].to(dev)
             self.design_episodes = state["design_episodes"].to(dev)
             self.generator.set_state(state["generator"])
