@@ -119,6 +119,7 @@ class VecEnv:
         self.episode_return = zeros(E, float)
         self.episode_terms = zeros((E, NUM_TERMS), float)
         self.force_reset = wp.array(np.ones(E, np.int32), dtype=wp.int32, device=dev)
+        self._ones = wp.full(E, 1, dtype=wp.int32, device=dev)  # set_designs' reset flags
         self.counter = zeros(1, wp.int32)
         self.reward = zeros(E, float)
         self.reward_terms = zeros((E, NUM_TERMS), float)
@@ -169,9 +170,9 @@ class VecEnv:
         env_ids = np.asarray(env_ids, dtype=np.int32).reshape(-1)
         with self._on_stream():
             self.sim.set_designs(env_ids, designs)
-            flags = wp.array(np.ones(len(env_ids), np.int32), dtype=wp.int32, device=self.device)
-            ids = wp.array(env_ids, dtype=wp.int32, device=self.device)
-            wp.launch(scatter_env_values, dim=len(env_ids), inputs=[flags, ids, self.force_reset], device=self.device)
+            n = len(env_ids)  # the model holds env_ids in the first n entries of swap_ids
+            wp.launch(scatter_env_values, dim=n, inputs=[self._ones[:n], self.sim.model.swap_ids[:n], self.force_reset],
+                      device=self.device)
             self._reset_and_observe(use_done=False)
         self._sync_torch()
 
@@ -184,11 +185,19 @@ class VecEnv:
                    "contact_anchor", "contact_anchored")
 
     def state_dict(self) -> dict:
-        """Everything needed to continue bit-for-bit: designs, physics state, episode state (numpy)."""
-        unique = {d.id: d for d in self.designs}
+        """Everything needed to continue bit-for-bit: designs, physics state, episode state (numpy).
+
+        A design of this grammar is stored as its derivation, replayed on load: a training run
+        checkpoints every iteration, and serialising thousands of morphologies each time cost
+        seconds. Others (e.g. loaded from a file) are stored as design JSON."""
+        designs = self.designs
+        unique = {d.id: d for d in designs}
+        replayable = {i: d for i, d in unique.items() if d.derivation and d.grammar_fingerprint == self.grammar.fingerprint}
         return {
-            "designs": {i: d.to_json() for i, d in unique.items()},
-            "env_design": [d.id for d in self.designs],
+            # One "path<TAB>rule" line per step: strings pickle ~15x faster than tuples.
+            "derivations": {i: "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()},
+            "designs": {i: d.to_json() for i, d in unique.items() if i not in replayable},
+            "env_design": [d.id for d in designs],
             # .numpy() is a live view on the CPU device: copy, so the snapshot stays put.
             "sim": {k: getattr(self.sim, k).numpy().copy() for k in self._SIM_ARRAYS},
             "env": {k: getattr(self, k).numpy().copy() for k in self._STATE_ARRAYS},
@@ -197,6 +206,7 @@ class VecEnv:
     def load_state_dict(self, state: dict) -> None:
         """Restore a :meth:`state_dict` taken from an env of the same size and grammar."""
         table = {i: Design.from_json(text) for i, text in state["designs"].items()}
+        table |= {i: self._replay(i, text) for i, text in state.get("derivations", {}).items()}
         designs = [table[i] for i in state["env_design"]]
         if len(designs) != self.num_envs:
             raise ValueError(f"checkpoint has {len(designs)} envs, this env has {self.num_envs}")
@@ -209,6 +219,13 @@ class VecEnv:
             self.sim.forward_kinematics()
             self.observe()
         self._sync_torch()
+
+    def _replay(self, design_id: str, derivation: str) -> Design:
+        design = Design.from_derivation(self.grammar, [tuple(line.split("\t")) for line in derivation.splitlines()])
+        if design.id != design_id:
+            raise ValueError(f"design {design_id} of the checkpoint does not replay in grammar "
+                             f"{self.grammar.name!r} (did the grammar or its parts change?)")
+        return design
 
     # ---- stepping --------------------------------------------------------------------------
     def reset(self) -> dict[str, torch.Tensor]:

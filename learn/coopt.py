@@ -326,8 +326,8 @@ class CoOptimizer:
         cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
         return {
             "env": self.env.state_dict(),
-            "records": None if self.records is None else self.records.to("cpu"),
-            "buffer": [(rec.to("cpu"), ret.cpu()) for rec, ret in self.buffer],
+            "records": None if self.records is None else self.records.checkpoint_state(),
+            "buffer": [(rec.checkpoint_state(), ret.cpu()) for rec, ret in self.buffer],
             "design_return_sum": self.design_return_sum.cpu(),
             "design_episodes": self.design_episodes.cpu(),
             "generator": self.generator.get_state(),
@@ -379,18 +379,23 @@ class CoOptimizer:
         self.steps_since_resample, self.converged = c["steps_since_resample"], c["converged"]
         self.history = state["history"]
 
+    def _restore_records(self, saved) -> DerivationBatch:
+        if isinstance(saved, DerivationBatch):  # checkpoints before the compact form
+            return saved.to(self.device)
+        return self.dist.restore(saved)
+
     def load_rank_state(self, state: dict | None, extra_buffers=()) -> bool:
         """Restore this rank's own state if ``state`` has envs of this layout (as many envs);
         else keep what can be kept (its retired designs) and start fresh envs with designs
         sampled from the restored p_φ and generators seeded from (seed, rank, iteration).
         Call after :meth:`load_shared_state`. Returns whether the envs were restored."""
         dev = self.device
-        self.buffer = [(rec.to(dev), ret.to(dev)) for rec, ret in (state["buffer"] if state else [])]
-        self.buffer += [(rec.to(dev), ret.to(dev)) for rec, ret in extra_buffers]
+        buffers = [*(state["buffer"] if state else []), *extra_buffers]
+        self.buffer = [(self._restore_records(rec), ret.to(dev)) for rec, ret in buffers]
         restored = state is not None and len(state["env"]["env_design"]) == self.env.num_envs
         if restored:
             self.env.load_state_dict(state["env"])
-            self.records = None if state["records"] is None else state["records"].to(dev)
+            self.records = None if state["records"] is None else self._restore_records(state["records"])
             self.design_return_sum = state["design_return_sum"].to(dev)
             self.design_episodes = state["design_episodes"].to(dev)
             self.generator.set_state(state["generator"])

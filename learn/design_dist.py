@@ -69,7 +69,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Iterable, Sequence
 
 import torch
@@ -311,6 +311,15 @@ class DerivationBatch:
     def to(self, device) -> "DerivationBatch":
         return DerivationBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
+    _SAMPLED = ("log_probs", "entropies", "position_entropies")
+
+    def checkpoint_state(self) -> dict:
+        """The choices and the sampler's log-probs and entropies, on the CPU: the token states
+        are a function of the choices (:meth:`DesignDistribution.restore` replays them), and
+        they are 90% of the bytes of a checkpoint, which a run writes every iteration."""
+        state = {name: getattr(self, name).to("cpu", torch.int16) for name in ("positions", "rules", "num_steps")}
+        return state | {name: getattr(self, name).to("cpu", copy=True) for name in self._SAMPLED}
+
     @staticmethod
     def cat(batches: Sequence["DerivationBatch"], pad: int) -> "DerivationBatch":
         """Concatenate (e.g. gathered from several ranks), padding steps and tokens. ``pad`` is
@@ -548,6 +557,12 @@ class DesignDistribution(nn.Module):
         if num_steps is not None and not torch.equal(rec.num_steps.cpu(), num_steps.cpu()):
             raise ValueError("replayed derivations have a different number of steps than recorded")
         return rec
+
+    def restore(self, state: dict) -> DerivationBatch:
+        """Records from :meth:`DerivationBatch.checkpoint_state`: replayed, with the log-probs and
+        entropies of the original sampling (not the current parameters')."""
+        rec = self.replay(state["positions"].long(), state["rules"].long(), state["num_steps"].long())
+        return replace(rec, **{name: state[name].to(self.device) for name in DerivationBatch._SAMPLED})
 
     # ---- re-evaluation -------------------------------------------------------------------------
     def step_log_probs(self, records: DerivationBatch, chunk: int = 8192):

@@ -10,7 +10,7 @@ import torch
 from engine_helpers import DEVICE, largest_hexapod, smallest_quadruped
 from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv
 from nlimb.engine.model import ENV_FIELDS, SLOT_FIELDS, STRUCTURE_FIELDS, pack_design
-from nlimb.grammar import load_grammar
+from nlimb.grammar import Design, load_grammar
 
 NO_NOISE = dict(joint_position_noise=0.0, joint_velocity_noise=0.0)
 
@@ -63,6 +63,33 @@ def take(arrays, e):
 def assert_same(a: dict, b: dict, what=""):
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=f"{what}{k}")
+
+
+# ---- checkpoints -------------------------------------------------------------------------------
+def test_state_dict_round_trip(grammar, designs):
+    """Grammar designs are stored as derivations and replayed, others as design JSON; a restored
+    env continues exactly as the original."""
+    foreign = Design(designs[2].morphology)  # no derivation, as if loaded from a file
+    env = make_env(grammar, [designs[0], designs[1], foreign, designs[3]])
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        env.step(random_actions(env, rng))
+    state = env.state_dict()
+    assert set(state["derivations"]) == {designs[0].id, designs[1].id, designs[3].id}
+    assert set(state["designs"]) == {foreign.id}
+    restored = make_env(grammar, [designs[3]] * 4)
+    restored.load_state_dict(state)
+    assert [d.id for d in restored.designs] == [d.id for d in env.designs]
+    actions = random_actions(env, rng)
+    env.step(actions)
+    restored.step(actions)
+    # Link slots past a design's bodies hold whatever the env's earlier designs left there.
+    real = lambda e: {k: a for k, (a, _) in state_arrays(e).items() if not k.startswith(("link_", "contact_"))}  # noqa: E731
+    assert_same(real(env), real(restored))
+
+    state["derivations"][designs[0].id] = state["derivations"][designs[1].id]
+    with pytest.raises(ValueError, match="does not replay"):
+        restored.load_state_dict(state)
 
 
 # ---- zero-copy views ---------------------------------------------------------------------------

@@ -4,6 +4,7 @@ PartialDesign, log-prob/entropy against a slow reference, and design PPO on a to
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 import time
 
 import pytest
@@ -353,3 +354,19 @@ def test_sample_2048_hexapod_designs_timing(hexapod, capsys):
             f"{t1 - t0:.2f} s, Design objects {t2 - t1:.2f} s, "
             f"{len({d.id for d in designs})} distinct"
         )
+
+
+def test_records_checkpoint_state_restores_every_field(hexapod):
+    """Checkpoints keep the choices and the sampler's log-probs; restore replays the rest."""
+    dist = make_dist(hexapod, perturb=0.3)
+    rec = dist.sample(32, torch.Generator().manual_seed(0))
+    saved = rec.checkpoint_state()
+    with torch.no_grad():  # restore must give the sampling-time log-probs, not the current ones
+        for p in dist.parameters():
+            p.add_(0.1)
+    back = dist.restore(saved)
+    for f in fields(DerivationBatch):
+        x, y = getattr(back, f.name), getattr(rec, f.name)
+        assert x.dtype == y.dtype and torch.equal(x, y), f.name
+    full = sum(getattr(rec, f.name).numel() * getattr(rec, f.name).element_size() for f in fields(DerivationBatch))
+    assert sum(v.numel() * v.element_size() for v in saved.values()) < full / 10
