@@ -245,6 +245,24 @@ class PackedModel:
             self.arrays[name] = wp.zeros((num_envs, self._count[kind]), dtype=dtype, device=dev)
             self._table[name] = wp.zeros((C, self._count[kind]), dtype=dtype, device=dev)
         self.designs: list[Design | None] = [None] * num_envs
+        # set_designs' index buffers and its gathers, recorded once: replaying a recorded launch
+        # skips Warp's argument packing, most of a swap's host time with ~40 launches.
+        self.swap_ids = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        self._swap_slots = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        # (Fields with no slots, e.g. dofs of a grammar of rigid bodies, have nothing to gather.)
+        self._gathers = [self._record_gather(name, table) for name, table in self._table.items() if table.size]
+
+    def _record_gather(self, name: str, table: wp.array) -> tuple[wp.Launch, int | None]:
+        """A recorded gather of table rows into the envs' slots, and its column count."""
+        if name in ENV_FIELDS:
+            kernel, dim, columns = gather_env_values, (self.num_envs,), None
+        else:
+            kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
+            columns = table.shape[1]
+            dim = (self.num_envs, columns)
+        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self.swap_ids, self.arrays[name]],
+                           device=self.device, record_cmd=True)
+        return launch, columns
 
     def __getattr__(self, name):
         arrays = self.__dict__.get("arrays")
@@ -309,15 +327,12 @@ class PackedModel:
             raise IndexError(f"env ids must be in 0..{self.num_envs - 1}")
         if len(np.unique(env_ids)) != len(env_ids):
             raise ValueError("env ids must be unique")
-        dev, n = self.device, len(env_ids)
-        slots = wp.array(self._table_slots(designs), dtype=wp.int32, device=dev)
-        ids = wp.array(env_ids, dtype=wp.int32, device=dev)
-        for name, table in self._table.items():
-            dst = self.arrays[name]
-            if name in ENV_FIELDS:
-                wp.launch(gather_env_values, dim=n, inputs=[table, slots, ids, dst], device=dev)
-            else:
-                kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
-                wp.launch(kernel, dim=(n, table.shape[1]), inputs=[table, slots, ids, dst], device=dev)
+        n = len(env_ids)
+        # The first n entries of the index buffers; the gathers run over those only.
+        self._swap_slots[:n].assign(self._table_slots(designs))
+        self.swap_ids[:n].assign(env_ids)
+        for launch, columns in self._gathers:
+            launch.set_dim(n if columns is None else (n, columns))
+            launch.launch()
         for i, d in zip(env_ids.tolist(), designs):
             self.designs[i] = d
