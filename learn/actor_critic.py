@@ -27,6 +27,7 @@ from typing import Literal
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from .spaces import Obs, ObsSpec
 
@@ -221,12 +222,21 @@ class ActorCritic(nn.Module):
 
         slot = torch.arange(B, device=body_mask.device)
         parent = torch.where(body_mask, obs["body_parent"].long(), -1) + 1  # -1 -> "no parent" 0
-        tokens = tokens + self.index_embedding(slot).unsqueeze(0) + self.parent_embedding(parent)
+        # Positional tables as a slice and a one-hot product, not lookups: every env indexes the
+        # same 13 rows, and a lookup's backward is a scatter-add that serialises on them
+        # (2 ms a minibatch on an H200); these backwards are a reduction and a matmul.
+        with torch.autocast(device_type=tokens.device.type, enabled=False):
+            parent_table = self.parent_embedding.weight
+            parent_e = F.one_hot(parent, parent_table.shape[0]).to(parent_table.dtype) @ parent_table
+        tokens = tokens + self.index_embedding.weight[:B].unsqueeze(0) + parent_e
 
         # Keep slot 0 as a key even in an all-padding env: a query with every key masked gives
         # NaN from the softmax. Real envs always have their root there, so this changes nothing.
         key_padding = ~body_mask & (slot != 0).unsqueeze(0)
-        x = self.encoder(tokens, src_key_padding_mask=key_padding)
+        # Plain-maths attention: with a dozen tokens, the fused kernels' 64-wide tiles are mostly
+        # padding (cuDNN's took 4.3 ms a call on an H200, 29% of an iteration, docs/PERFORMANCE.md).
+        with sdpa_kernel(SDPBackend.MATH):
+            x = self.encoder(tokens, src_key_padding_mask=key_padding)
 
         terrain_e = self.terrain_mlp(obs["terrain"])
         h = torch.cat([x, terrain_e.unsqueeze(1).expand(-1, B, -1).to(x.dtype)], dim=-1)

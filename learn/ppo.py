@@ -119,6 +119,7 @@ class PPO:
             lr=cfg.learning_rate,
             eps=cfg.adam_eps,
             weight_decay=cfg.weight_decay,
+            fused=self.device.type == "cuda",  # one kernel per step instead of one per tensor group
         )
         self.storage = RolloutStorage(
             cfg.num_steps, num_envs, self.device, freeze_structure=cfg.freeze_structure
