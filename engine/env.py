@@ -86,7 +86,7 @@ class VecEnv:
     """Locomotion envs of different designs. Build from a grammar (padding to its largest design)."""
 
     def __init__(self, grammar: Grammar, config: EnvConfig | None = None, *, device=None, designs=None,
-                 sizes: PaddedSizes | None = None, terrain: TerrainBank | None = None):
+                 sizes: PaddedSizes | None = None, terrain: TerrainBank | None = None, host_pool=None):
         self.config = config or EnvConfig()
         self.config.validate()
         self.grammar = grammar
@@ -96,7 +96,7 @@ class VecEnv:
         E = self.num_envs = int(cfg.num_envs)
         self.terrain = terrain or make_bank(cfg.terrain, cfg.terrain_count, seed=cfg.terrain_seed, **cfg.terrain_params)
         self.sizes = sizes or PaddedSizes.for_grammar(grammar, cfg.sim.sphere_spacing)
-        self.sim = Simulator(self.sizes, E, self.terrain, config=cfg.sim, device=self.device)
+        self.sim = Simulator(self.sizes, E, self.terrain, config=cfg.sim, device=self.device, host_pool=host_pool)
         dev = self.device
         zeros = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
         B, G, D = self.sizes.bodies, self.sizes.geoms, max(self.sizes.dofs, 1)

@@ -21,6 +21,7 @@ import numpy as np
 import warp as wp
 
 from ..grammar import Design, Grammar, Morphology, Sizes
+from ..workers import HostPool
 from ..kernels.scatter import gather_env_columns, gather_env_rows, gather_env_values, scatter_env_rows, scatter_env_values
 
 #: Contact spheres along a capsule are at most this many radii apart.
@@ -193,6 +194,11 @@ def pack_design(m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing:
     return packed
 
 
+def pack_designs(morphologies: list[Morphology], sizes: PaddedSizes, sphere_spacing: float) -> list[PackedDesign]:
+    """:func:`pack_design` of each, padded (module level, for :class:`nlimb.workers.HostPool`)."""
+    return [pack_design(m, sizes, sphere_spacing) for m in morphologies]
+
+
 def _pad(p: PackedDesign, sizes: PaddedSizes) -> dict[str, np.ndarray]:
     count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres, "dofs": sizes.dofs}
     out = {}
@@ -221,7 +227,7 @@ class PackedModel:
     """
 
     def __init__(self, sizes: PaddedSizes, num_envs: int, device=None, *, sphere_spacing: float = DEFAULT_SPHERE_SPACING,
-                 table_size: int | None = None):
+                 table_size: int | None = None, host_pool: HostPool | None = None):
         self.sizes = sizes
         self.num_envs = num_envs
         self.device = wp.get_device(device)
@@ -245,6 +251,7 @@ class PackedModel:
             self.arrays[name] = wp.zeros((num_envs, self._count[kind]), dtype=dtype, device=dev)
             self._table[name] = wp.zeros((C, self._count[kind]), dtype=dtype, device=dev)
         self.designs: list[Design | None] = [None] * num_envs
+        self.host_pool = host_pool or HostPool(0)  # packs designs off the main process where given workers
         # set_designs' index buffers and its gathers, recorded once: replaying a recorded launch
         # skips Warp's argument packing, most of a swap's host time with ~40 launches.
         self.swap_ids = wp.zeros(num_envs, dtype=wp.int32, device=dev)
@@ -290,7 +297,9 @@ class PackedModel:
             slots = [self._free.pop() for _ in missing]
             for d, s in zip(missing, slots):
                 self._slot_of[d.id] = s
-            self._upload([self.pack(d) for d in missing], np.asarray(slots, np.int32))
+            packed = self.host_pool.map_chunks(pack_designs, [d.morphology for d in missing], self.sizes,
+                                               self.sphere_spacing)
+            self._upload(packed, np.asarray(slots, np.int32))
         return np.fromiter((self._slot_of[d.id] for d in designs), np.int32, len(designs))
 
     def _upload(self, packed: list[PackedDesign], slots: np.ndarray):

@@ -67,13 +67,14 @@ class SimConfig:
 class Simulator:
     """Envs of padded designs on a bank of terrains; ``step`` advances them by ``control_dt``."""
 
-    def __init__(self, sizes: PaddedSizes, num_envs: int, terrain: TerrainBank, *, config: SimConfig | None = None, device=None):
+    def __init__(self, sizes: PaddedSizes, num_envs: int, terrain: TerrainBank, *, config: SimConfig | None = None, device=None,
+                 host_pool=None):
         self.config = config or SimConfig()
         self.config.validate()
         self.device = wp.get_device(device)
         self.num_envs = num_envs
         self.sizes = sizes
-        self.model = PackedModel(sizes, num_envs, self.device, sphere_spacing=self.config.sphere_spacing)
+        self.model = PackedModel(sizes, num_envs, self.device, sphere_spacing=self.config.sphere_spacing, host_pool=host_pool)
         self.terrain = terrain
         dev = self.device
         L, S, E = sizes.links, sizes.spheres, num_envs

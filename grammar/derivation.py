@@ -152,3 +152,18 @@ class PartialDesign:
             left = sorted({e.symbol for e in self.elements() if not self.grammar.is_terminal(e.symbol)})
             raise GrammarError(f"design is not complete: nonterminals {', '.join(left)} remain")
         return Design.from_partial(self)
+
+
+def designs_from_choices(choices, grammar) -> list:
+    """The designs of (token index, rule id) sequences in ``grammar``, each replayed from the
+    start symbol.
+
+    At module level so that :class:`nlimb.workers.HostPool` can run it in worker processes.
+    """
+    out = []
+    for key in choices:
+        pd = grammar.start_design()
+        for position, rule in key:
+            pd.apply(position, rule)
+        out.append(pd.to_design())
+    return out

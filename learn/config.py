@@ -50,6 +50,9 @@ class RunConfig:
     progress: bool = True
     eval_episodes: int = 4  # episodes of the best design for the final gait and summary
     algorithm: str = "nlimb"  # nlimb, or a baseline of the paper: random-search, ablation
+    # Processes that build and pack resampled designs (nlimb/workers.py); -1: one per spare CPU
+    # core, at most 8, with 1024 envs or more; 0: none.
+    host_workers: int = -1
 
 
 @dataclass
@@ -123,6 +126,8 @@ class TrainConfig:
         for name in ("compile", "bf16"):
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
+        if self.run.host_workers < -1:
+            problems.append(f"run.host_workers must be -1 (auto), 0 or a number of processes, got {self.run.host_workers}")
         if self.run.algorithm not in ALGORITHMS:
             problems.append(f"run.algorithm must be one of {', '.join(ALGORITHMS)}, got {self.run.algorithm!r}")
         b, g = self.baselines, self.generalization

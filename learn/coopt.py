@@ -31,6 +31,7 @@ import torch
 
 from ..engine.env import VecEnv
 from ..grammar import load_grammar
+from ..workers import default_workers, shared_pool
 from .actor_critic import ActorCritic
 from .config import ConfigError, TrainConfig
 from .design_dist import DerivationBatch, DesignDistribution
@@ -109,6 +110,8 @@ class CoOptimizer:
         torch.manual_seed(cfg.run.seed)  # the same on every rank: shared networks start identical
         self.grammar = load_grammar(cfg.grammar)
         self.dist = DesignDistribution(self.grammar).to(self.device)
+        workers = cfg.run.host_workers if cfg.run.host_workers >= 0 else default_workers(cfg.env.num_envs)
+        self.dist.host_pool = host_pool = shared_pool(workers)
         self.generator = torch.Generator(device=self.device).manual_seed(self._rank_seed(cfg.run.seed))
         E = cfg.env.num_envs  # per rank
         if designs is None:
@@ -116,7 +119,7 @@ class CoOptimizer:
         else:
             self.records = None
         env_cfg = cfg.env if self.rank == 0 else replace(cfg.env, seed=self._rank_seed(cfg.env.seed))
-        self.env = VecEnv(self.grammar, env_cfg, device=self.wp_device, designs=designs)
+        self.env = VecEnv(self.grammar, env_cfg, device=self.wp_device, designs=designs, host_pool=host_pool)
         self.ppo = build_controller(cfg, self.env.sizes, E, self.device, dist_ctx=ctx)
         self.model = self.ppo.model
         if ctx is not None:

@@ -76,6 +76,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..grammar.derivation import designs_from_choices
+from ..workers import HostPool
+
 __all__ = [
     "DerivationBatch",
     "DesignDistConfig",
@@ -410,6 +413,7 @@ class DesignDistribution(nn.Module):
         nn.init.zeros_(self.rule_embed.weight)  # zero logits: the first distribution is uniform
         self._by_choices = _LRU(cfg.cache_size)
         self._by_tree = _LRU(cfg.cache_size)
+        self.host_pool = HostPool(0)  # builds designs off the main process where given workers
 
     @property
     def device(self) -> torch.device:
@@ -606,21 +610,18 @@ class DesignDistribution(nn.Module):
         the same Design object.
         """
         choices = records.choices() if isinstance(records, DerivationBatch) else list(records)
-        out = []
-        for key in choices:
-            d = self._by_choices.get(key)
-            if d is None:
-                pd = self.grammar.start_design()
-                for p, r in key:
-                    pd.apply(p, r)
-                tree = tuple(sorted(pd.derivation))
-                d = self._by_tree.get(tree)
-                if d is None:
-                    d = pd.to_design()
-                    self._by_tree.put(tree, d)
-                self._by_choices.put(key, d)
-            out.append(d)
-        return out
+        found = {key: self._by_choices.get(key) for key in choices}
+        missing = [key for key, d in found.items() if d is None]
+        built = self.host_pool.map_chunks(designs_from_choices, missing, self.grammar) if missing else []
+        for key, d in zip(missing, built):
+            tree = tuple(sorted(d.derivation))
+            cached = self._by_tree.get(tree)
+            if cached is None:
+                self._by_tree.put(tree, d)
+                cached = d
+            self._by_choices.put(key, cached)
+            found[key] = cached
+        return [found[key] for key in choices]
 
     def sample_designs(self, num: int, generator: torch.Generator | None = None):
         """``(designs, records)``: ``num`` sampled designs and their derivation records."""

@@ -36,6 +36,7 @@ import sys
 from pathlib import Path
 
 from ..files import write_atomic
+from ..workers import close_shared_pools
 from .config import ConfigError, TrainConfig, build_config, load_toml, preset_names, set_dotted, to_toml
 
 EXIT_BAD_INPUT = 2
@@ -208,6 +209,8 @@ def main(argv=None) -> int:
             raise
         print(f"nlimb-train: error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    finally:
+        close_shared_pools()
 
 
 def main_distributed(args) -> int:
@@ -257,6 +260,7 @@ def main_distributed(args) -> int:
         print(f"nlimb-train: error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
     finally:
+        close_shared_pools()
         ctx.close()
 
 

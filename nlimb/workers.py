@@ -1,0 +1,98 @@
+"""Worker processes for the host-side bursts of a training run.
+
+Resampling thousands of designs is pure Python and numpy: replaying each derivation into a
+Design (about 0.8 ms) and packing it for the engine (about 0.4 ms). At 8192 envs one resample
+took 21 s on an H200 machine's host, between iterations of 1.7 s (docs/PERFORMANCE.md). A
+:class:`HostPool` spreads such a batch over spawned processes. The functions it maps are pure,
+so results do not depend on the number of workers.
+
+Workers ignore SIGINT and SIGTERM: the training process owns those and stops at the end of an
+iteration. A worker also exits on its own once its parent is gone, for example after a kill -9.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Callable, Sequence
+
+
+def default_workers(num_items: int) -> int:
+    """One worker per spare CPU core, at most 8, for batches of at least 1024 items; else 0."""
+    if num_items < 1024:
+        return 0
+    return max(0, min(8, (os.cpu_count() or 1) - 1))
+
+
+class HostPool:
+    """Maps a function over chunks of a list in ``workers`` processes. It starts them on first
+    use, and runs serially for batches under ``min_batch`` or when ``workers`` is 0."""
+
+    def __init__(self, workers: int, min_batch: int = 256):
+        if workers < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}")
+        self.workers = workers
+        self.min_batch = min_batch
+        self._executor: ProcessPoolExecutor | None = None
+
+    def map_chunks(self, fn: Callable[..., list], items: Sequence, *args) -> list:
+        """``fn(chunk, *args)`` over consecutive chunks of ``items``, concatenated in order. ``fn``
+        must be a module-level function (it is pickled by name) that returns one result per
+        item."""
+        items = list(items)
+        if self.workers == 0 or len(items) < self.min_batch:
+            return fn(items, *args)
+        if self._executor is None:
+            # spawn: the parent holds CUDA contexts and library threads that a fork would copy.
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_worker_init, initargs=(os.getpid(),))
+        n = -(-len(items) // (2 * self.workers))  # two chunks per worker evens out their lengths
+        futures = [self._executor.submit(fn, items[i : i + n], *args) for i in range(0, len(items), n)]
+        out = []
+        for future in futures:
+            out.extend(future.result())
+        return out
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+
+    def __enter__(self) -> "HostPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+_SHARED: dict[int, HostPool] = {}
+
+
+def shared_pool(workers: int) -> HostPool:
+    """This process's pool of ``workers`` workers: the trainers a baseline builds one after
+    another share it instead of each spawning its own."""
+    if workers not in _SHARED:
+        _SHARED[workers] = HostPool(workers)
+    return _SHARED[workers]
+
+
+def close_shared_pools() -> None:
+    for pool in _SHARED.values():
+        pool.close()
+    _SHARED.clear()
+
+
+def _worker_init(parent_pid: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+    def exit_when_orphaned():
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=exit_when_orphaned, daemon=True).start()
