@@ -151,10 +151,7 @@ class Morphology:
             kids[self.body_parent[b]].append(b)
         geoms = [np.flatnonzero(self.geom_body == b) for b in range(self.num_bodies)]
 
-        def digest(*arrays) -> str:
-            # %.6g absorbs last-bit differences; + 0.0 folds -0.0 into 0.0.
-            text = ",".join("%.6g" % (float(x) + 0.0) for a in arrays for x in np.ravel(a))
-            return hashlib.sha256(text.encode()).hexdigest()[:8]
+        digest = _value_digest
 
         def body_digest(b):
             g = geoms[b]
@@ -271,6 +268,24 @@ class Morphology:
             bad("a lower limit is above its upper limit", "dof_lower")
         if D and np.any(np.abs(np.linalg.norm(self.dof_axis, axis=1) - 1) > 1e-6):
             bad("axes must be unit vectors", "dof_axis")
+
+
+_DIGESTS: dict[bytes, str] = {}  # values -> digest: a library's parts repeat in every design
+_MAX_DIGESTS = 1 << 16
+
+
+def _value_digest(*arrays) -> str:
+    """8 hex digits of the values of ``arrays``, flattened, at 6 significant digits."""
+    values = np.concatenate([np.ravel(np.asarray(a, dtype=np.float64)) for a in arrays])
+    key = values.tobytes()
+    found = _DIGESTS.get(key)
+    if found is None:
+        # %.6g absorbs last-bit differences; + 0.0 folds -0.0 into 0.0.
+        text = ",".join("%.6g" % (x + 0.0) for x in values.tolist())
+        found = hashlib.sha256(text.encode()).hexdigest()[:8]
+        if len(_DIGESTS) < _MAX_DIGESTS:
+            _DIGESTS[key] = found
+    return found
 
 
 def compile_tree(root, library) -> Morphology:
