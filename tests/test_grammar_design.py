@@ -106,6 +106,12 @@ def test_copy_is_independent(hexapod):
 
 
 # ---- canonical ids ----------------------------------------------------------------------
+def test_ids_are_stable(hexapod):
+    """Design files, checkpoints and USD exports name designs by id: it must not drift between
+    versions (these are the ids before the digests were memoised)."""
+    assert [hexapod.sample(seed=s).id for s in (0, 1, 2)] == ["2c2fb72d877ca39e", "f0456f81fb368b2d", "8bc3fbceb2465d66"]
+
+
 ORDERS = {
     "first": lambda exps: exps[0],
     "last": lambda exps: exps[-1],
