@@ -75,6 +75,7 @@ from typing import Iterable, Sequence
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from ..grammar.derivation import designs_from_choices
 from ..workers import HostPool
@@ -447,7 +448,8 @@ class DesignDistribution(nn.Module):
         x = self.symbol_embed(tok) + self.pos_embed.weight[:L][None]
         if self.parent_embed is not None:
             x = x + self.parent_embed(par + 1)
-        h = self.encoder(x, src_key_padding_mask=pad_mask)
+        with sdpa_kernel(SDPBackend.MATH):  # a few dozen tokens: see ActorCritic.forward
+            h = self.encoder(x, src_key_padding_mask=pad_mask)
         logits = h @ self.rule_embed.weight.t()  # (B, L, R)
         valid = self.valid[tok, dep.clamp(0, self.valid.shape[1] - 1)] & ~pad_mask[..., None]
         if self.config.order == "first":
