@@ -50,8 +50,9 @@ class RunConfig:
     progress: bool = True
     eval_episodes: int = 4  # episodes of the best design for the final gait and summary
     algorithm: str = "nlimb"  # nlimb, or a baseline of the paper: random-search, ablation
-    # Processes that build and pack resampled designs (nlimb/workers.py); -1: one per spare CPU
-    # core, at most 8, with 1024 envs or more; 0: none.
+    # Processes that build and pack resampled designs (nlimb/workers.py); -1: under nlimb-train,
+    # one per spare CPU core, at most 8, with 1024 envs or more; 0: none. A script that sets it
+    # needs an `if __name__ == "__main__":` guard (workers are spawned).
     host_workers: int = -1
 
 

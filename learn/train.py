@@ -36,7 +36,7 @@ import sys
 from pathlib import Path
 
 from ..files import write_atomic
-from ..workers import close_shared_pools
+from ..workers import close_shared_pools, enable_auto_workers
 from .config import ConfigError, TrainConfig, build_config, load_toml, preset_names, set_dotted, to_toml
 
 EXIT_BAD_INPUT = 2
@@ -178,6 +178,7 @@ def study(args) -> int:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    enable_auto_workers()  # our entry points are safe for spawned workers to re-import
     from .distributed import env_world_size
 
     if env_world_size() > 1:

@@ -11,6 +11,7 @@ from nlimb.engine.env import EnvConfig, VecEnv
 from nlimb.engine.model import pack_designs
 from nlimb.grammar import load_grammar
 from nlimb.learn.design_dist import DesignDistribution
+from nlimb import workers
 from nlimb.workers import HostPool, default_workers
 
 
@@ -57,8 +58,11 @@ def test_envs_swapped_through_a_pool_match(pool):
         np.testing.assert_array_equal(arr.numpy(), pooled.sim.model.arrays[name].numpy(), err_msg=name)
 
 
-def test_small_batches_and_zero_workers_stay_in_process():
-    assert default_workers(1023) == 0
+def test_small_batches_and_zero_workers_stay_in_process(monkeypatch):
+    monkeypatch.setitem(workers._AUTO, "enabled", False)  # as in a user's script
+    assert default_workers(4096) == 0  # only on request: a script may lack a main guard
+    monkeypatch.setitem(workers._AUTO, "enabled", True)  # as under nlimb-train
+    assert default_workers(1023) == 0 and default_workers(4096) >= 0
     with HostPool(0) as p:
         assert p.map_chunks(sorted, [3, 1, 2]) == [1, 2, 3] and p._executor is None
     with HostPool(4, min_batch=100) as p:
