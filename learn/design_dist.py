@@ -613,17 +613,32 @@ class DesignDistribution(nn.Module):
         """
         choices = records.choices() if isinstance(records, DerivationBatch) else list(records)
         found = {key: self._by_choices.get(key) for key in choices}
-        missing = [key for key, d in found.items() if d is None]
-        built = self.host_pool.map_chunks(designs_from_choices, missing, self.grammar) if missing else []
-        for key, d in zip(missing, built):
-            tree = tuple(sorted(d.derivation))
-            cached = self._by_tree.get(tree)
-            if cached is None:
+        # Replaying choices is cheap (~0.07 ms), building their Design is not (~0.8 ms): replay
+        # here to find trees already built under another expansion order, build only new ones.
+        pending = {key: self._tree(key) for key, d in found.items() if d is None}
+        by_tree = {}
+        for tree in pending.values():
+            if tree not in by_tree and (cached := self._by_tree.get(tree)) is not None:
+                by_tree[tree] = cached
+        new = {}
+        for key, tree in pending.items():
+            if tree not in by_tree:
+                new.setdefault(tree, key)
+        if new:
+            for tree, d in zip(new, self.host_pool.map_chunks(designs_from_choices, list(new.values()), self.grammar)):
+                by_tree[tree] = d
                 self._by_tree.put(tree, d)
-                cached = d
-            self._by_choices.put(key, cached)
-            found[key] = cached
+        for key, tree in pending.items():
+            found[key] = by_tree[tree]
+            self._by_choices.put(key, found[key])
         return [found[key] for key in choices]
+
+    def _tree(self, choices) -> tuple:
+        """The derivation tree of a choice sequence, as sorted (path, rule) pairs."""
+        pd = self.grammar.start_design()
+        for position, rule in choices:
+            pd.apply(position, rule)
+        return tuple(sorted(pd.derivation))
 
     def sample_designs(self, num: int, generator: torch.Generator | None = None):
         """``(designs, records)``: ``num`` sampled designs and their derivation records."""
