@@ -169,10 +169,9 @@ class VecEnv:
         """Swap the designs of ``env_ids`` in place; those envs restart their episodes."""
         env_ids = np.asarray(env_ids, dtype=np.int32).reshape(-1)
         with self._on_stream():
-            self.sim.set_designs(env_ids, designs)
-            n = len(env_ids)  # the model holds env_ids in the first n entries of swap_ids
-            wp.launch(scatter_env_values, dim=n, inputs=[self._ones[:n], self.sim.model.swap_ids[:n], self.force_reset],
-                      device=self.device)
+            ids = self.sim.set_designs(env_ids, designs)
+            n = len(env_ids)
+            wp.launch(scatter_env_values, dim=n, inputs=[self._ones[:n], ids, self.force_reset], device=self.device)
             self._reset_and_observe(use_done=False)
         self._sync_torch()
 

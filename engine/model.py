@@ -254,7 +254,7 @@ class PackedModel:
         self.host_pool = host_pool or HostPool(0)  # packs designs off the main process where given workers
         # set_designs' index buffers and its gathers, recorded once: replaying a recorded launch
         # skips Warp's argument packing, most of a swap's host time with ~40 launches.
-        self.swap_ids = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        self._swap_ids = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         self._swap_slots = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         # (Fields with no slots, e.g. dofs of a grammar of rigid bodies, have nothing to gather.)
         self._gathers = [self._record_gather(name, table) for name, table in self._table.items() if table.size]
@@ -267,7 +267,7 @@ class PackedModel:
             kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
             columns = table.shape[1]
             dim = (self.num_envs, columns)
-        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self.swap_ids, self.arrays[name]],
+        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, self.arrays[name]],
                            device=self.device, record_cmd=True)
         return launch, columns
 
@@ -276,10 +276,6 @@ class PackedModel:
         if arrays is not None and name in arrays:
             return arrays[name]
         raise AttributeError(name)
-
-    def pack(self, design: Design) -> PackedDesign:
-        """The padded rows of one design (host side)."""
-        return pack_design(design.morphology, self.sizes, self.sphere_spacing)
 
     def _table_slots(self, designs: list[Design]) -> np.ndarray:
         """Table rows holding ``designs``, uploading the ones not there yet."""
@@ -324,14 +320,15 @@ class PackedModel:
             src = wp.array(np.asarray(values), dtype=table.dtype, device=dev)
             wp.launch(scatter_env_values, dim=n, inputs=[src, ids, table], device=dev)
 
-    def set_designs(self, env_ids, designs) -> None:
-        """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device."""
+    def set_designs(self, env_ids, designs) -> wp.array:
+        """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device. Returns the
+        env ids as a device array, valid until the next call."""
         env_ids = np.asarray(env_ids, dtype=np.int32).reshape(-1)
         designs = list(designs)
         if len(designs) != len(env_ids):
             raise ValueError(f"{len(env_ids)} env ids but {len(designs)} designs")
         if len(env_ids) == 0:
-            return
+            return self._swap_ids[:0]
         if env_ids.min() < 0 or env_ids.max() >= self.num_envs:
             raise IndexError(f"env ids must be in 0..{self.num_envs - 1}")
         if len(np.unique(env_ids)) != len(env_ids):
@@ -339,9 +336,10 @@ class PackedModel:
         n = len(env_ids)
         # The first n entries of the index buffers; the gathers run over those only.
         self._swap_slots[:n].assign(self._table_slots(designs))
-        self.swap_ids[:n].assign(env_ids)
+        self._swap_ids[:n].assign(env_ids)
         for launch, columns in self._gathers:
             launch.set_dim(n if columns is None else (n, columns))
             launch.launch()
         for i, d in zip(env_ids.tolist(), designs):
             self.designs[i] = d
+        return self._swap_ids[:n]
