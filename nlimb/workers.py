@@ -21,20 +21,21 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Sequence
 
 
-_AUTO = {"enabled": False}
+_auto_enabled = False
 
 
 def enable_auto_workers() -> None:
     """Let :func:`default_workers` choose workers. nlimb-train calls this: spawned workers
     re-import the main module, which is safe for our entry points but not for a user's script
     without an ``if __name__ == "__main__":`` guard, so library use gets workers only on request."""
-    _AUTO["enabled"] = True
+    global _auto_enabled
+    _auto_enabled = True
 
 
 def default_workers(num_items: int) -> int:
     """Once enabled: one worker per spare CPU core, at most 8, for batches of at least 1024
     items; else 0."""
-    if not _AUTO["enabled"] or num_items < 1024:
+    if not _auto_enabled or num_items < 1024:
         return 0
     return max(0, min(8, (os.cpu_count() or 1) - 1))
 

@@ -59,9 +59,9 @@ def test_envs_swapped_through_a_pool_match(pool):
 
 
 def test_small_batches_and_zero_workers_stay_in_process(monkeypatch):
-    monkeypatch.setitem(workers._AUTO, "enabled", False)  # as in a user's script
+    monkeypatch.setattr(workers, "_auto_enabled", False)  # as in a user's script
     assert default_workers(4096) == 0  # only on request: a script may lack a main guard
-    monkeypatch.setitem(workers._AUTO, "enabled", True)  # as under nlimb-train
+    monkeypatch.setattr(workers, "_auto_enabled", True)  # as under nlimb-train
     assert default_workers(1023) == 0 and default_workers(4096) >= 0
     with HostPool(0) as p:
         assert p.map_chunks(sorted, [3, 1, 2]) == [1, 2, 3] and p._executor is None
