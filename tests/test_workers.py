@@ -8,7 +8,8 @@ import torch
 
 from engine_helpers import DEVICE
 from nlimb.engine.env import EnvConfig, VecEnv
-from nlimb.engine.model import pack_designs
+from nlimb.engine.model import PaddedSizes, pack_designs
+from nlimb.engine.simulator import SimConfig
 from nlimb.grammar import load_grammar
 from nlimb.learn.design_dist import DesignDistribution
 from nlimb import workers
@@ -34,8 +35,8 @@ def test_designs_and_packing_match_the_main_process(pool):
     again = parallel.designs(rec_b)
     assert all(x is y for x, y in zip(again, b))
 
-    env = VecEnv(grammar, EnvConfig(num_envs=8), device=DEVICE, designs=a[:8])
-    sizes, spacing = env.sizes, env.config.sim.sphere_spacing
+    spacing = SimConfig().sphere_spacing
+    sizes = PaddedSizes.for_grammar(grammar, spacing)
     mine = pack_designs([d.morphology for d in a], sizes, spacing)
     theirs = pool.map_chunks(pack_designs, [d.morphology for d in a], sizes, spacing)
     assert len(mine) == len(theirs) == len(a)
