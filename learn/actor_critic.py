@@ -12,7 +12,7 @@ Data flow for E envs with B body slots, G geom slots, D dof slots (C = ``embed_d
     value  = masked mean over bodies of value_head(h)                          -> (E,)
     mean_d = action_head(h[body of d] || LayerNorm(joint MLP(dof_d)))        -> (E,D)
     (h and the joins are never built: the heads' first layers apply their weights in blocks)
-    (the heads' output layers run in float32, also under autocast)
+    (the heads' output layers are float32 reductions, also under autocast)
 
 Padding never changes an output: padded inputs are replaced by zeros before any layer (so
 NaN/inf garbage cannot leak, not even into gradients), padded geom/dof embeddings are zeroed
@@ -50,6 +50,37 @@ def _linear_blocks(layer: nn.Linear, d: int, tokens: torch.Tensor, per_env: torc
     T = per_env.shape[-1]
     env_part = F.linear(per_env, layer.weight[:, d : d + T], layer.bias)
     return F.linear(tokens, layer.weight[:, :d]) + env_part.unsqueeze(1)
+
+
+class _ScalarLinearFP32(torch.autograd.Function):
+    """A one-output linear layer on x (..., H) in float32, whatever x's dtype -> (...).
+
+    Forward: a product and a sum, which compiles to one reduction that reads x in its own
+    dtype (F.linear would need a float32 copy of x: 1 GB a minibatch for the action head's
+    (32768, 30, 256) bf16 input, and again in the backward). Backward: the weight gradient is
+    a matmul in x's dtype with float32 accumulation; as a reduction over a million rows it
+    compiled to one slow kernel (3.3 ms a minibatch on an H100).
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        acc = torch.promote_types(x.dtype, torch.float32)
+        return (x.to(acc) * weight[0].to(acc)).sum(-1) + bias[0].to(acc)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        grad_x = (grad.unsqueeze(-1) * weight[0].to(grad.dtype)).to(x.dtype)
+        rows = grad.reshape(1, -1).to(x.dtype)
+        grad_weight = (rows @ x.reshape(-1, x.shape[-1])).to(weight.dtype)
+        grad_bias = grad.sum().reshape(1).to(weight.dtype)
+        return grad_x, grad_weight, grad_bias
+
+
+def _linear_to_scalar_fp32(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``layer`` (one output) on x (..., H) in float32, also under autocast -> (...)."""
+    return _ScalarLinearFP32.apply(x, layer.weight, layer.bias)
 
 
 def mlp(sizes: list[int], activation: type[nn.Module] = nn.ELU) -> nn.Sequential:
@@ -260,9 +291,8 @@ class ActorCritic(nn.Module):
         a_pre = torch.gather(a_body, 1, dof_body.unsqueeze(-1).expand(-1, -1, a_body.shape[-1]))
         a_pre = a_pre + F.linear(self.dof_norm(dof_e), self.action_head[0].weight[:, d + terrain_e.shape[-1]:])
         a_hidden = self.action_head[1](a_pre)
-        with torch.autocast(device_type=x.device.type, enabled=False):
-            mean = self.action_out(a_hidden.float()).squeeze(-1)
-            v_tok = self.value_out(v_hidden.float()).squeeze(-1)
+        mean = _linear_to_scalar_fp32(self.action_out, a_hidden)
+        v_tok = _linear_to_scalar_fp32(self.value_out, v_hidden)
         mean = torch.where(dof_mask, mean, 0.0)
 
         # Value: masked mean over real bodies.

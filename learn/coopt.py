@@ -76,7 +76,10 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
     ).to(device)
     if _enabled(cfg.run.compile, device):
-        model.compile()  # in place: state_dict keys and checkpoints stay those of the plain model
+        # In place: state_dict keys and checkpoints stay those of the plain model. Static shapes:
+        # the rollout's and the update's batch sizes each get their own kernels; dynamic ones
+        # made the update 7% slower (H100, docs/PERFORMANCE.md).
+        model.compile(dynamic=False)
     if dist_ctx is not None:
         from .distributed import DistributedPPO
 

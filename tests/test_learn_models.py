@@ -219,3 +219,23 @@ def test_torch_compile_fullgraph():
         torch.testing.assert_close(v1, v0, atol=ATOL, rtol=0)
         (mean1.sum() + v1.sum()).backward()
     torch._dynamo.reset()
+
+
+def test_scalar_output_layer_matches_linear_with_exact_gradients():
+    """The heads' float32 output layer: F.linear's value, and gradients that pass gradcheck; with a
+    bf16 input it still returns float32 (what the bf16 value regression needs)."""
+    from nlimb.learn.actor_critic import _ScalarLinearFP32
+
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(7, 1).double()
+    x = torch.randn(3, 5, 7, dtype=torch.float64, requires_grad=True)
+    torch.testing.assert_close(_ScalarLinearFP32.apply(x, layer.weight, layer.bias), layer(x).squeeze(-1))
+    assert torch.autograd.gradcheck(_ScalarLinearFP32.apply, (x, layer.weight, layer.bias))
+
+    layer = torch.nn.Linear(16, 1)
+    x16 = torch.randn(4, 6, 16).bfloat16().requires_grad_()
+    out = _ScalarLinearFP32.apply(x16, layer.weight, layer.bias)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, layer(x16.float()).squeeze(-1), atol=1e-6, rtol=1e-6)
+    out.sum().backward()
+    assert x16.grad.dtype == torch.bfloat16 and layer.weight.grad.dtype == torch.float32
