@@ -1,0 +1,43 @@
+"""The benchmark tools run on the CPU and write what they say (timings are not checked)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+TOOLS = Path(__file__).resolve().parent.parent / "tools"
+
+
+def load_tool(name: str):
+    spec = importlib.util.spec_from_file_location(f"nlimb_tool_{name}", TOOLS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_learner_writes_its_numbers(tmp_path, capsys):
+    tool = load_tool("bench_learner")
+    out, table = tmp_path / "learner.json", tmp_path / "profile.txt"
+    argv = ["--device", "cpu", "--envs", "8", "--steps", "4", "--minibatch", "16", "--epochs", "2",
+            "--bodies", "4", "--geoms", "6", "--dofs", "5", "--compile", "off", "--repeats", "1",
+            "--out", str(out), "--profile", str(table)]
+    assert tool.main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["settings"]["envs"] == 8 and result["bf16"] is False
+    assert result["update_s"] > 0 and result["rollout_act_s"] > 0 and result["learner_env_steps_per_s"] > 0
+    assert "aten::" in table.read_text()
+    assert "update" in capsys.readouterr().out
+
+
+def test_bench_times_ours_and_newton_on_the_same_designs(tmp_path, capsys):
+    tool = load_tool("bench")
+    out = tmp_path / "bench.json"
+    argv = ["--device", "cpu", "--envs", "4", "--steps", "2", "--repeats", "1", "--warmup", "2", "--designs", "2",
+            "--newton-steps", "1", "--newton-repeats", "1", "--newton-warmup", "1", "--out", str(out)]
+    tool.main(argv)
+    result = json.loads(out.read_text())["results"]["4"]
+    assert set(result["ours"]["stages"]) >= {"contacts", "articulation", "reward_termination", "sensing"}
+    assert result["ours"]["env_steps_per_s"] > 0 and result["newton"]["env_steps_per_s"] > 0
+    assert result["newton"]["finite"] and result["ours_over_newton"] > 0
+    assert "ratio" in capsys.readouterr().out

@@ -1,0 +1,117 @@
+"""Benchmark of the controller's side of one training iteration, without the engine.
+
+One iteration is what ``nlimb-train`` asks of the learner: ``--steps`` calls of ``PPO.act`` on
+``--envs`` envs (with ``process_env_step``), then ``compute_returns`` and ``PPO.update``. The
+observations are synthetic designs padded to ``--bodies``/``--geoms``/``--dofs`` slots (the
+hexapod grammar's maxima by default), so only torch is needed. The first iteration (compiles)
+is reported on its own; then the median of ``--repeats`` iterations, each between two device
+synchronisations.
+
+    python tools/bench_learner.py --device cuda                    # the gpu preset's shapes
+    python tools/bench_learner.py --device cuda --compile dynamic  # compare compile modes
+    python tools/bench_learner.py --device cpu --envs 64 --minibatch 256 --compile off
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import torch
+
+from nlimb.files import write_atomic
+from nlimb.learn import PPO, ActorCritic, ObsSpec, PPOConfig
+from nlimb.learn.synthetic import random_obs, random_structure
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--envs", type=int, default=8192)
+    p.add_argument("--steps", type=int, default=32, help="rollout length (act calls) per iteration")
+    p.add_argument("--minibatch", type=int, default=32768)
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--bodies", type=int, default=15)
+    p.add_argument("--geoms", type=int, default=18)
+    p.add_argument("--dofs", type=int, default=30)
+    p.add_argument("--compile", choices=("static", "dynamic", "off"), default="static",
+                   help="torch.compile of the controller (nlimb-train uses static on CUDA)")
+    p.add_argument("--bf16", choices=("on", "off"), default=None, help="default: on for CUDA")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
+    p.add_argument("--out", default=None, help="JSON file for the numbers")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    dev = torch.device(args.device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    bf16 = (args.bf16 or ("on" if dev.type == "cuda" else "off")) == "on"
+    E, T = args.envs, args.steps
+    g = torch.Generator().manual_seed(0)
+    structure = random_structure(E, args.bodies, args.geoms, args.dofs, generator=g)
+    # A few distinct observations, so the normaliser and the rollout see changing inputs.
+    bank = [{k: v.to(dev) for k, v in random_obs(structure, generator=g).items()} for _ in range(4)]
+
+    torch.manual_seed(0)
+    model = ActorCritic(ObsSpec(max_bodies=args.bodies, max_dofs=args.dofs)).to(dev)
+    if args.compile != "off":
+        model.compile(dynamic=args.compile == "dynamic")
+    ppo = PPO(model, E, PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs))
+    autocast = lambda: torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16)  # noqa: E731
+
+    def iteration() -> tuple[float, float]:
+        sync()
+        t0 = time.perf_counter()
+        for t in range(T):
+            with autocast():
+                ppo.act(bank[t % len(bank)])
+            done = torch.rand(E, device=dev) < 1e-3
+            ppo.process_env_step(torch.randn(E, device=dev), done, done & (torch.rand(E, device=dev) < 0.5))
+        sync()
+        t1 = time.perf_counter()
+        with autocast():
+            ppo.compute_returns(bank[0])
+            ppo.update()
+        sync()
+        return t1 - t0, time.perf_counter() - t1
+
+    first = sum(iteration())
+    times = [iteration() for _ in range(args.repeats)]
+    rollout = statistics.median(t[0] for t in times)
+    update = statistics.median(t[1] for t in times)
+    minibatches = ppo.config.minibatches_for(T * E) * args.epochs
+    card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"
+    result = {
+        "card": card, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join(sys.argv), "torch": torch.__version__, "settings": vars(args), "bf16": bf16,
+        "first_iteration_s": first, "rollout_act_s": rollout, "update_s": update,
+        "update_minibatch_ms": update / minibatches * 1e3,
+        "learner_env_steps_per_s": T * E / (rollout + update),
+    }
+    print(f"{card}, torch {torch.__version__}, compile {args.compile}, bf16 {bf16}: "
+          f"{T} x act at {E} envs {rollout * 1e3:.0f} ms, update {update * 1e3:.0f} ms "
+          f"({minibatches} minibatches, {result['update_minibatch_ms']:.1f} ms each), first iteration {first:.1f} s, "
+          f"learner alone {result['learner_env_steps_per_s']:,.0f} env-steps/s")
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+        with profile(activities=activities) as prof:
+            iteration()
+        key = "self_cuda_time_total" if dev.type == "cuda" else "self_cpu_time_total"
+        write_atomic(Path(args.profile), prof.key_averages().table(sort_by=key, row_limit=40, max_name_column_width=90))
+    if args.out:
+        write_atomic(Path(args.out), json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
