@@ -15,6 +15,7 @@ synchronisations.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
 import statistics
@@ -65,7 +66,7 @@ def main(argv=None) -> int:
     if args.compile != "off":
         model.compile(dynamic=args.compile == "dynamic")
     ppo = PPO(model, E, PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs))
-    autocast = lambda: torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16)  # noqa: E731
+    autocast = functools.partial(torch.autocast, dev.type, dtype=torch.bfloat16, enabled=bf16)
 
     def iteration() -> tuple[float, float]:
         sync()
