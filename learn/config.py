@@ -47,6 +47,10 @@ class RunConfig:
     keep_checkpoints: int = 2
     compile: str = "auto"  # torch.compile the policy: auto (CUDA only), on, off
     bf16: str = "auto"  # bf16 autocast for the policy: auto (CUDA only), on, off
+    tf32: str = "auto"  # TF32 tensor cores for the float32 matmuls autocast leaves: auto (CUDA only), on, off
+    # torch.compile: tiny batched matmuls (attention over a dozen bodies) as fused reductions
+    # rather than cuBLAS calls: auto (CUDA only), on, off
+    small_matmuls: str = "off"
     progress: bool = True
     eval_episodes: int = 4  # episodes of the best design for the final gait and summary
     algorithm: str = "nlimb"  # nlimb, or a baseline of the paper: random-search, ablation
@@ -124,7 +128,7 @@ class TrainConfig:
             problems.append(f"run.steps must be positive, got {self.run.steps}")
         if self.run.device not in ("auto", "cpu", "cuda") and not self.run.device.startswith("cuda:"):
             problems.append(f"run.device must be auto, cpu or cuda, got {self.run.device!r}")
-        for name in ("compile", "bf16"):
+        for name in ("compile", "bf16", "tf32", "small_matmuls"):
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
         if self.run.host_workers < -1:

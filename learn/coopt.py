@@ -75,11 +75,20 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         spec, embed_dim=m.embed_dim, num_heads=m.num_heads, ff_dim=m.ff_dim, num_layers=m.num_layers,
         terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
     ).to(device)
-    if _enabled(cfg.run.compile, device):
+    if setting_on(cfg.run.tf32, device) and device.type == "cuda":
+        # Process-wide. Under bf16 autocast the float32 matmuls left are the positional table's
+        # one-hot product (73 ms an iteration on an H100 without TF32, docs/PERFORMANCE.md).
+        torch.backends.cuda.matmul.allow_tf32 = True
+    if setting_on(cfg.run.compile, device):
         # In place: state_dict keys and checkpoints stay those of the plain model. Static shapes:
         # the rollout's and the update's batch sizes each get their own kernels; dynamic ones
         # made the update 7% slower (H100, docs/PERFORMANCE.md).
-        model.compile(dynamic=False)
+        options = {}
+        if setting_on(cfg.run.small_matmuls, device):
+            # Inductor's pass for memory-bound matmuls: a bmm with two of m, n, k under 32 (the
+            # attention's 15x64 @ 64x15 per env and head) becomes a fused product-and-sum.
+            options["post_grad_fusion_options"] = {"decompose_mm_pass": {}}
+        model.compile(dynamic=False, options=options or None)
     if dist_ctx is not None:
         from .distributed import DistributedPPO
 
@@ -87,14 +96,14 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     return PPO(model, num_envs, cfg.ppo)
 
 
-def _enabled(setting: str, device: torch.device) -> bool:
-    """run.compile / run.bf16: "auto" pays off on CUDA only (measured on an H100, docs/PERFORMANCE.md)."""
+def setting_on(setting: str, device: torch.device) -> bool:
+    """run.compile / bf16 / tf32 / small_matmuls: "auto" pays off on CUDA only (measured on an H100, docs/PERFORMANCE.md)."""
     return setting == "on" or (setting == "auto" and device.type == "cuda")
 
 
 def autocast(cfg: TrainConfig, device: torch.device):
     """bf16 autocast for the controller's forward and backward passes where enabled."""
-    enabled = _enabled(cfg.run.bf16, device)
+    enabled = setting_on(cfg.run.bf16, device)
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled)
 
 

@@ -27,7 +27,7 @@ def read_metrics(run: Path) -> list[dict]:
 
 def test_bad_input_is_one_line(tmp_path, capsys):
     for argv in (["--terrain", "hills"], ["--envs", "0"], ["--set", "nope.x=1"], ["--grammar", str(tmp_path / "missing.toml")],
-                 ["--resume", str(tmp_path)], ["--steps", "1e2"]):
+                 ["--resume", str(tmp_path)], ["--steps", "1e2"], ["--set", "run.tf32=maybe"]):
         assert main(argv + ["--out", str(tmp_path / "run"), "--device", "cpu"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("nlimb-train: error: "), err

@@ -8,14 +8,16 @@ is reported on its own; then the median of ``--repeats`` iterations, each betwee
 synchronisations.
 
     python tools/bench_learner.py --device cuda                    # the gpu preset's shapes
-    python tools/bench_learner.py --device cuda --compile dynamic  # compare compile modes
+    python tools/bench_learner.py --device cuda --tf32 off --small-matmuls on   # compare settings
     python tools/bench_learner.py --device cpu --envs 64 --minibatch 256 --compile off
+
+The controller is built by ``build_controller``, as ``nlimb-train`` builds it; ``--compile``,
+``--bf16``, ``--tf32`` and ``--small-matmuls`` are the ``run.*`` settings of the same names.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import platform
 import statistics
@@ -23,11 +25,14 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 
 from nlimb.files import write_atomic
-from nlimb.learn import PPO, ActorCritic, ObsSpec, PPOConfig
+from nlimb.learn import PPOConfig
+from nlimb.learn.config import RunConfig, TrainConfig
+from nlimb.learn.coopt import autocast, build_controller, setting_on
 from nlimb.learn.synthetic import random_obs, random_structure
 
 
@@ -41,9 +46,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--bodies", type=int, default=15)
     p.add_argument("--geoms", type=int, default=18)
     p.add_argument("--dofs", type=int, default=30)
-    p.add_argument("--compile", choices=("static", "dynamic", "off"), default="static",
-                   help="torch.compile of the controller (nlimb-train uses static on CUDA)")
-    p.add_argument("--bf16", choices=("on", "off"), default=None, help="default: on for CUDA")
+    defaults = RunConfig()
+    for name in ("compile", "bf16", "tf32", "small_matmuls"):
+        p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
+                       help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
     p.add_argument("--out", default=None, help="JSON file for the numbers")
@@ -54,31 +60,31 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     dev = torch.device(args.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    bf16 = (args.bf16 or ("on" if dev.type == "cuda" else "off")) == "on"
     E, T = args.envs, args.steps
     g = torch.Generator().manual_seed(0)
     structure = random_structure(E, args.bodies, args.geoms, args.dofs, generator=g)
     # A few distinct observations, so the normaliser and the rollout see changing inputs.
     bank = [{k: v.to(dev) for k, v in random_obs(structure, generator=g).items()} for _ in range(4)]
 
+    cfg = TrainConfig()
+    for name in ("compile", "bf16", "tf32", "small_matmuls"):
+        setattr(cfg.run, name, getattr(args, name))
+    cfg.ppo = PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs)
     torch.manual_seed(0)
-    model = ActorCritic(ObsSpec(max_bodies=args.bodies, max_dofs=args.dofs)).to(dev)
-    if args.compile != "off":
-        model.compile(dynamic=args.compile == "dynamic")
-    ppo = PPO(model, E, PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs))
-    autocast = functools.partial(torch.autocast, dev.type, dtype=torch.bfloat16, enabled=bf16)
+    ppo = build_controller(cfg, SimpleNamespace(bodies=args.bodies, dofs=args.dofs), E, dev)
+    bf16 = setting_on(cfg.run.bf16, dev)
 
     def iteration() -> tuple[float, float]:
         sync()
         t0 = time.perf_counter()
         for t in range(T):
-            with autocast():
+            with autocast(cfg, dev):
                 ppo.act(bank[t % len(bank)])
             done = torch.rand(E, device=dev) < 1e-3
             ppo.process_env_step(torch.randn(E, device=dev), done, done & (torch.rand(E, device=dev) < 0.5))
         sync()
         t1 = time.perf_counter()
-        with autocast():
+        with autocast(cfg, dev):
             ppo.compute_returns(bank[0])
             ppo.update()
         sync()
@@ -97,7 +103,8 @@ def main(argv=None) -> int:
         "update_minibatch_ms": update / minibatches * 1e3,
         "learner_env_steps_per_s": T * E / (rollout + update),
     }
-    print(f"{card}, torch {torch.__version__}, compile {args.compile}, bf16 {bf16}: "
+    print(f"{card}, torch {torch.__version__}, compile {args.compile}, bf16 {bf16}, tf32 {args.tf32}, "
+          f"small matmuls {args.small_matmuls}: "
           f"{T} x act at {E} envs {rollout * 1e3:.0f} ms, update {update * 1e3:.0f} ms "
           f"({minibatches} minibatches, {result['update_minibatch_ms']:.1f} ms each), first iteration {first:.1f} s, "
           f"learner alone {result['learner_env_steps_per_s']:,.0f} env-steps/s")
