@@ -7,6 +7,7 @@ the same run rather than a similar one.
 
 from __future__ import annotations
 
+import copy
 import io
 import pickle
 import threading
@@ -32,10 +33,11 @@ def checkpoint_path(run_dir: str | Path, iteration: int) -> Path:
 class CheckpointWriter:
     """Rolling checkpoints of one run folder, each written to disk while training goes on.
 
-    ``save`` serialises the state at once, in the caller's thread, so the file holds that
-    moment even though the model keeps training. The write, fsync and pruning then run on a
-    background thread, overlapping the next iteration (28 MB at 8192 envs, docs/PERFORMANCE.md).
-    At most one write is in flight. Call ``wait`` before
+    ``save`` takes a private copy of the state at once, in the caller's thread (tensors are
+    copied on their own device, in stream order), so the file holds that moment even though
+    the model keeps training. Serialising, writing, fsync and pruning then run on a background
+    thread, overlapping the next iteration: in the loop they took ~0.25 s an iteration at 8192
+    envs, 28 MB (H100, docs/PERFORMANCE.md). At most one write is in flight. Call ``wait`` before
     logging the next iteration: then a kill loses at most one iteration, as with synchronous
     writes. A failed write raises from the next ``wait`` or ``save``.
     """
@@ -48,14 +50,17 @@ class CheckpointWriter:
     def save(self, iteration: int, state: dict) -> Path:
         self.wait()
         path = checkpoint_path(self.run_dir, iteration)
-        data = _serialize(iteration, state)
-        self._thread = threading.Thread(target=self._run, args=(path, data), name="nlimb-checkpoint", daemon=True)
+        # deepcopy, not a walk over dicts: it keeps state dicts' _metadata and copies the
+        # loop's own objects (its History) too.
+        snapshot = copy.deepcopy(state)
+        self._thread = threading.Thread(target=self._run, args=(path, iteration, snapshot),
+                                        name="nlimb-checkpoint", daemon=True)
         self._thread.start()
         return path
 
-    def _run(self, path: Path, data: bytes) -> None:
+    def _run(self, path: Path, iteration: int, snapshot: dict) -> None:
         try:
-            _store(path, data, self.run_dir, self.keep)
+            _store(path, _serialize(iteration, snapshot), self.run_dir, self.keep)
         except BaseException as e:  # raised in the training thread by wait()
             self._error = e
 

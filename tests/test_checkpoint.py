@@ -10,18 +10,31 @@ from nlimb.learn import checkpoint as ckpt
 from nlimb.learn.checkpoint import CheckpointWriter, list_checkpoints, load_checkpoint
 
 
-def test_writer_saves_the_state_at_save_time_and_prunes(tmp_path):
+def test_writer_saves_the_state_at_save_time_and_prunes(tmp_path, monkeypatch):
+    trained_on = threading.Event()
+    serialize = ckpt._serialize
+
+    def serialize_after_training_moved_on(iteration, state):
+        assert trained_on.wait(10)
+        return serialize(iteration, state)
+
+    monkeypatch.setattr(ckpt, "_serialize", serialize_after_training_moved_on)
     writer = CheckpointWriter(tmp_path, keep=2)
-    weights = torch.zeros(4)
+    weights, history = torch.zeros(4), []
     for iteration in range(1, 4):
         weights += 1.0
-        writer.save(iteration, {"weights": weights})
+        history.append(iteration)
+        trained_on.clear()
+        writer.save(iteration, {"weights": weights, "history": history})
         weights += 100.0  # training goes on while the file is written
+        history.append(-1)
+        trained_on.set()
     writer.wait()
     assert [p.name for p in list_checkpoints(tmp_path)] == ["ckpt_0000002.pt", "ckpt_0000003.pt"]
     state = load_checkpoint(tmp_path)
     assert state["iteration"] == 3
     assert torch.equal(state["weights"], torch.full((4,), 203.0))
+    assert state["history"] == [1, -1, 2, -1, 3]
 
 
 def test_one_write_in_flight(tmp_path, monkeypatch):
