@@ -112,6 +112,7 @@ class VecEnv:
                      "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
         self._weights = w
+        self._derivation_texts: dict[str, str] = {}  # state_dict's, for the designs in use
 
         # episode state and outputs
         self.prev_root_pos = zeros(E, wp.vec3)
@@ -192,9 +193,15 @@ class VecEnv:
         designs = self.designs
         unique = {d.id: d for d in designs}
         replayable = {i: d for i, d in unique.items() if d.derivation and d.grammar_fingerprint == self.grammar.fingerprint}
+        # One "path<TAB>rule" line per step: strings pickle ~15x faster than tuples. Kept for the
+        # designs in use: building them took 22 ms of a 36 ms snapshot at 8192 envs (CPU), every
+        # iteration, while designs change only at resamples.
+        known = self._derivation_texts
+        self._derivation_texts = texts = {
+            i: known.get(i) or "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()
+        }
         return {
-            # One "path<TAB>rule" line per step: strings pickle ~15x faster than tuples.
-            "derivations": {i: "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()},
+            "derivations": texts,
             "designs": {i: d.to_json() for i, d in unique.items() if i not in replayable},
             "env_design": [d.id for d in designs],
             # .numpy() is a live view on the CPU device: copy, so the snapshot stays put.
