@@ -36,8 +36,8 @@ class CheckpointWriter:
     ``save`` takes a private copy of the state at once, in the caller's thread (tensors are
     copied on their own device, in stream order), so the file holds that moment even though
     the model keeps training. Serialising, writing, fsync and pruning then run on a background
-    thread, overlapping the next iteration: in the loop they took ~0.25 s an iteration at 8192
-    envs, 28 MB (H100, docs/PERFORMANCE.md). At most one write is in flight. Call ``wait`` before
+    thread, overlapping the next iteration (28 MB at 8192 envs; in the loop, serialising was
+    two thirds of the checkpoint's cost, docs/PERFORMANCE.md). At most one write is in flight. Call ``wait`` before
     logging the next iteration: then a kill loses at most one iteration, as with synchronous
     writes. A failed write raises from the next ``wait`` or ``save``.
     """

@@ -77,7 +77,7 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     ).to(device)
     if setting_on(cfg.run.tf32, device) and device.type == "cuda":
         # Process-wide. Under bf16 autocast the float32 matmuls left are the positional table's
-        # one-hot product (73 ms an iteration on an H100 without TF32, docs/PERFORMANCE.md).
+        # one-hot product; TF32 saved 9 ms an iteration of 1.19 s (H100, docs/PERFORMANCE.md).
         torch.backends.cuda.matmul.allow_tf32 = True
     if setting_on(cfg.run.compile, device):
         # In place: state_dict keys and checkpoints stay those of the plain model. Static shapes:
@@ -86,7 +86,8 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         options = {}
         if setting_on(cfg.run.small_matmuls, device):
             # Inductor's pass for memory-bound matmuls: a bmm with two of m, n, k under 32 (the
-            # attention's 15x64 @ 64x15 per env and head) becomes a fused product-and-sum.
+            # attention's 15x64 @ 64x15 per env and head) becomes a fused product-and-sum. It
+            # made the reference network's update 42% slower (H100), hence off by default.
             options["post_grad_fusion_options"] = {"decompose_mm_pass": {}}
         model.compile(dynamic=False, options=options or None)
     if dist_ctx is not None:
