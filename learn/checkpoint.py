@@ -37,9 +37,9 @@ class CheckpointWriter:
     copied on their own device, in stream order), so the file holds that moment even though
     the model keeps training. Serialising, writing, fsync and pruning then run on a background
     thread, overlapping the next iteration (28 MB at 8192 envs; in the loop, serialising was
-    two thirds of the checkpoint's cost, docs/PERFORMANCE.md). At most one write is in flight. Call ``wait`` before
-    logging the next iteration: then a kill loses at most one iteration, as with synchronous
-    writes. A failed write raises from the next ``wait`` or ``save``.
+    two thirds of the checkpoint's cost, docs/PERFORMANCE.md). At most one write is in flight.
+    Call ``wait`` before logging the next iteration: then a kill loses at most one iteration,
+    as with synchronous writes. A failed write raises from the next ``wait`` or ``save``.
     """
 
     def __init__(self, run_dir: str | Path, keep: int = 2):

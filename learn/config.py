@@ -37,6 +37,10 @@ class ConfigError(ValueError):
     """An invalid configuration: unknown key, wrong type or impossible value."""
 
 
+# RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on).
+SWITCHES = ("compile", "bf16", "tf32", "small_matmuls")
+
+
 @dataclass
 class RunConfig:
     out: str = "runs/nlimb"  # run folder
@@ -128,7 +132,7 @@ class TrainConfig:
             problems.append(f"run.steps must be positive, got {self.run.steps}")
         if self.run.device not in ("auto", "cpu", "cuda") and not self.run.device.startswith("cuda:"):
             problems.append(f"run.device must be auto, cpu or cuda, got {self.run.device!r}")
-        for name in ("compile", "bf16", "tf32", "small_matmuls"):
+        for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
         if self.run.host_workers < -1:

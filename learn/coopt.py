@@ -75,7 +75,7 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         spec, embed_dim=m.embed_dim, num_heads=m.num_heads, ff_dim=m.ff_dim, num_layers=m.num_layers,
         terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
     ).to(device)
-    if setting_on(cfg.run.tf32, device) and device.type == "cuda":
+    if setting_on(cfg.run.tf32, device):
         # Process-wide. Under bf16 autocast the float32 matmuls left are the positional table's
         # one-hot product; TF32 saved 9 ms an iteration of 1.19 s (H100, docs/PERFORMANCE.md).
         torch.backends.cuda.matmul.allow_tf32 = True

@@ -31,7 +31,7 @@ import torch
 
 from nlimb.files import write_atomic
 from nlimb.learn import PPOConfig
-from nlimb.learn.config import RunConfig, TrainConfig
+from nlimb.learn.config import SWITCHES, RunConfig, TrainConfig
 from nlimb.learn.coopt import autocast, build_controller, setting_on
 from nlimb.learn.synthetic import random_obs, random_structure
 
@@ -47,7 +47,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--geoms", type=int, default=18)
     p.add_argument("--dofs", type=int, default=30)
     defaults = RunConfig()
-    for name in ("compile", "bf16", "tf32", "small_matmuls"):
+    for name in SWITCHES:
         p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
                        help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     bank = [{k: v.to(dev) for k, v in random_obs(structure, generator=g).items()} for _ in range(4)]
 
     cfg = TrainConfig()
-    for name in ("compile", "bf16", "tf32", "small_matmuls"):
+    for name in SWITCHES:
         setattr(cfg.run, name, getattr(args, name))
     cfg.ppo = PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs)
     torch.manual_seed(0)
