@@ -390,16 +390,26 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
 
     try:
         milestones = milestone_steps(cfg)
+        # The loop's own work after an iteration (the wait for the last checkpoint's write,
+        # logging, the next checkpoint's snapshot), logged with the iteration that follows.
+        gap: dict[str, float] = {}
+        gap_start = None
         while not coopt.done() and not stopping():
             before = coopt.env_steps
-            metrics = coopt.run_iteration()
+            if gap_start is not None:
+                gap["time/between_s"] = time.perf_counter() - gap_start
+            metrics = {**coopt.run_iteration(), **gap}
+            gap_start = time.perf_counter()
             writer.wait()  # the last checkpoint is on disk before this iteration is logged
+            waited = time.perf_counter() - gap_start
             if logger is not None:
                 logger.log(metrics)
             if any(before < m <= coopt.env_steps for m in milestones):
                 save(functools.partial(save_milestone, run_dir))
+            snapshot_start = time.perf_counter()
             if coopt.iteration % cfg.run.checkpoint_every == 0 or coopt.done():
                 save(writer.save)
+            gap = {"time/checkpoint_wait_s": waited, "time/checkpoint_s": time.perf_counter() - snapshot_start}
         writer.wait()
     except KeyboardInterrupt:
         if ctx is not None:  # ranks may be anywhere: no collective checkpoint

@@ -59,6 +59,10 @@ def test_progress_shows_the_design_entropy_from_the_first_iteration(tmp_path, ca
     loop = [m["time/loop_s"] for m in metrics]
     assert all(b > a > 0 for a, b in zip(loop, loop[1:]))
     assert metrics[-1]["fps/loop"] == metrics[-1]["env_steps"] / loop[-1]
+    # The loop's own work after an iteration is logged with the next one, its parts within it.
+    assert "time/between_s" not in metrics[0]
+    for m in metrics[1:]:
+        assert 0 < m["time/checkpoint_wait_s"] + m["time/checkpoint_s"] <= m["time/between_s"]
 
 
 def test_kill_and_resume_matches_uninterrupted(tmp_path):
