@@ -78,6 +78,54 @@ class _ScalarLinearFP32(torch.autograd.Function):
         return grad_x, grad_weight, grad_bias
 
 
+class _AddBias(torch.autograd.Function):
+    """y + bias in y's dtype, whose bias gradient is a matmul with a row of ones.
+
+    As the column sum it usually is, over a minibatch's half a million tokens, Inductor fused
+    the attention's in-projection bias gradient with the q/k/v split's backward into one slow
+    reduction: 3.7 ms a minibatch, 11% of the update (H100, docs/PERFORMANCE.md).
+    """
+
+    @staticmethod
+    def forward(ctx, y: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        ctx.bias_dtype = bias.dtype
+        return y + bias.to(y.dtype)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        rows = grad.reshape(-1, grad.shape[-1])
+        ones = torch.ones(1, rows.shape[0], dtype=rows.dtype, device=rows.device)
+        return grad, (ones @ rows).reshape(-1).to(ctx.bias_dtype)
+
+
+class EncoderLayer(nn.TransformerEncoderLayer):
+    """``nn.TransformerEncoderLayer`` (pre-norm, batch first) whose self-attention block is
+    written out with the layer's own parameters, so state dicts are those of the stock layer.
+
+    Two things differ from ``nn.MultiheadAttention``'s path, both for speed on a GPU: the
+    attention runs in PyTorch's memory-efficient kernel where the device has it (plain maths
+    elsewhere; the update took 8% less time than with plain maths on an H100), and the
+    in-projection's bias gradient is a matmul (:class:`_AddBias`). A key padding mask is
+    required; other masks are not supported.
+    """
+
+    def _sa_block(self, x, attn_mask, key_padding_mask, is_causal=False):
+        if attn_mask is not None or is_causal or key_padding_mask is None:
+            raise ValueError("EncoderLayer takes a key padding mask only")
+        mha = self.self_attn
+        E, L, d = x.shape
+        heads = mha.num_heads
+        qkv = _AddBias.apply(F.linear(x, mha.in_proj_weight), mha.in_proj_bias)
+        q, k, v = qkv.view(E, L, 3, heads, d // heads).permute(2, 0, 3, 1, 4).unbind(0)  # (E,h,L,d/h)
+        # TransformerEncoder made the mask additive (0 or -inf, one row per env).
+        mask = key_padding_mask.to(q.dtype).view(E, 1, 1, L)
+        # cuDNN's fused kernel took 4.3 ms a call for a dozen tokens (H200) and flash attention
+        # takes no mask; memory-efficient or plain maths are left.
+        with sdpa_kernel([SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]):
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.dropout1(mha.out_proj(out.transpose(1, 2).reshape(E, L, d)))
+
+
 def _linear_to_scalar_fp32(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
     """``layer`` (one output) on x (..., H) in float32, also under autocast -> (...)."""
     return _ScalarLinearFP32.apply(x, layer.weight, layer.bias)
@@ -194,9 +242,9 @@ class ActorCritic(nn.Module):
         nn.init.normal_(self.index_embedding.weight, std=0.5**0.5)
         nn.init.normal_(self.parent_embedding.weight, std=0.5**0.5)
 
-        # ELU (as in the reference) also keeps nn.TransformerEncoderLayer off its inference
-        # fast path, which only exists for relu/gelu, so train and eval run the same maths.
-        layer = nn.TransformerEncoderLayer(
+        # ELU (as in the reference) also keeps the encoder off nn.TransformerEncoderLayer's
+        # inference fast path, which only exists for relu/gelu, so train and eval run the same maths.
+        layer = EncoderLayer(
             d_model=d,
             nhead=num_heads,
             dim_feedforward=ff_dim,
@@ -265,19 +313,17 @@ class ActorCritic(nn.Module):
         parent = torch.where(body_mask, obs["body_parent"].long(), -1) + 1  # -1 -> "no parent" 0
         # Positional tables as a slice and a one-hot product, not lookups: every env indexes the
         # same 13 rows, and a lookup's backward is a scatter-add that serialises on them
-        # (2 ms a minibatch on an H200); these backwards are a reduction and a matmul.
-        with torch.autocast(device_type=tokens.device.type, enabled=False):
-            parent_table = self.parent_embedding.weight
-            parent_e = F.one_hot(parent, parent_table.shape[0]).to(parent_table.dtype) @ parent_table
+        # (2 ms a minibatch on an H200); these backwards are a reduction and a matmul. Under
+        # autocast the product runs in bf16, like every other layer (exact for the one-hot; in
+        # float32 it cost 15 ms an update on an H100).
+        parent_table = self.parent_embedding.weight
+        parent_e = F.one_hot(parent, parent_table.shape[0]).to(parent_table.dtype) @ parent_table
         tokens = tokens + self.index_embedding.weight[:B].unsqueeze(0) + parent_e
 
         # Keep slot 0 as a key even in an all-padding env: a query with every key masked gives
         # NaN from the softmax. Real envs always have their root there, so this changes nothing.
         key_padding = ~body_mask & (slot != 0).unsqueeze(0)
-        # Plain-maths attention: with a dozen tokens, the fused kernels' 64-wide tiles are mostly
-        # padding (cuDNN's took 4.3 ms a call on an H200, 29% of an iteration, docs/PERFORMANCE.md).
-        with sdpa_kernel(SDPBackend.MATH):
-            x = self.encoder(tokens, src_key_padding_mask=key_padding)
+        x = self.encoder(tokens, src_key_padding_mask=key_padding)
 
         # The heads' first layers act on [token, terrain] and, for actions, the dof's own
         # embedding. Their weights are applied in column blocks (the same maths): the terrain

@@ -239,3 +239,36 @@ def test_scalar_output_layer_matches_linear_with_exact_gradients():
     torch.testing.assert_close(out, layer(x16.float()).squeeze(-1), atol=1e-6, rtol=1e-6)
     out.sum().backward()
     assert x16.grad.dtype == torch.bfloat16 and layer.weight.grad.dtype == torch.float32
+
+
+def test_encoder_layer_matches_the_stock_layer_with_exact_gradients():
+    """The written-out attention block: the stock nn.TransformerEncoderLayer's outputs and
+    gradients from the same state dict (float64, plain maths on the CPU), and its bias
+    gradient passes gradcheck."""
+    from nlimb.learn.actor_critic import EncoderLayer, _AddBias
+
+    torch.manual_seed(0)
+    kwargs = dict(d_model=16, nhead=4, dim_feedforward=32, dropout=0.0, activation=torch.nn.functional.elu,
+                  batch_first=True, norm_first=True)
+    stock = torch.nn.TransformerEncoder(torch.nn.TransformerEncoderLayer(**kwargs), 2, enable_nested_tensor=False)
+    ours = torch.nn.TransformerEncoder(EncoderLayer(**kwargs), 2, enable_nested_tensor=False)
+    ours.load_state_dict(stock.state_dict())
+    stock.double(), ours.double()
+    x = torch.randn(5, 7, 16, dtype=torch.float64)
+    padding = torch.zeros(5, 7, dtype=torch.bool)
+    padding[1:, 4:] = True
+    padding[3, 1:] = True
+    outs = []
+    for enc in (stock, ours):
+        out = enc(x, src_key_padding_mask=padding)
+        out.square().sum().backward()
+        outs.append((out, [p.grad for p in enc.parameters()]))
+    torch.testing.assert_close(outs[1][0], outs[0][0])
+    for g_ours, g_stock in zip(outs[1][1], outs[0][1]):
+        torch.testing.assert_close(g_ours, g_stock)
+
+    y = torch.randn(3, 4, 6, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(_AddBias.apply, (y, bias))
+    with pytest.raises(ValueError, match="key padding mask only"):
+        ours(x)
