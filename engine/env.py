@@ -13,6 +13,7 @@ where ``done`` is set.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,7 +113,9 @@ class VecEnv:
                      "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
         self._weights = w
-        self._derivation_texts: dict[str, str] = {}  # state_dict's, for the designs in use
+        # state_dict's, for the designs in use: their derivation texts, and those packed as JSON.
+        self._derivation_texts: dict[str, str] = {}
+        self._derivations_json = "{}"
 
         # episode state and outputs
         self.prev_root_pos = zeros(E, wp.vec3)
@@ -185,43 +188,59 @@ class VecEnv:
                    "contact_anchor", "contact_anchored")
 
     def state_dict(self) -> dict:
-        """Everything needed to continue bit-for-bit: designs, physics state, episode state (numpy).
+        """Everything needed to continue bit-for-bit: designs, physics state, episode state.
 
         A design of this grammar is stored as its derivation, replayed on load: a training run
         checkpoints every iteration, and serialising thousands of morphologies each time cost
-        seconds. Others (e.g. loaded from a file) are stored as design JSON."""
+        seconds. Others (e.g. loaded from a file) are stored as design JSON. The derivations
+        and the envs' design ids are one string each, and the arrays CPU tensors: torch.save
+        runs a Python hook for every object it pickles, and 8192 strings and two dozen numpy
+        arrays took 180 of the 200 ms of a checkpoint's serialisation (CPU), holding the GIL on
+        the writer thread while the training loop waited for it."""
         designs = self.designs
         unique = {d.id: d for d in designs}
         replayable = {i: d for i, d in unique.items() if d.derivation and d.grammar_fingerprint == self.grammar.fingerprint}
-        # One "path<TAB>rule" line per step: strings pickle ~15x faster than tuples. Kept for the
-        # designs in use: building them took 22 ms of a 36 ms snapshot at 8192 envs (CPU), every
-        # iteration, while designs change only at resamples.
+        # One "path<TAB>rule" line per step, kept for the designs in use: designs change only at
+        # resamples, and building 8192 texts took 22 ms of a 36 ms snapshot (CPU).
         known = self._derivation_texts
-        self._derivation_texts = texts = {
-            i: known.get(i) or "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()
-        }
+        if replayable.keys() != known.keys():
+            self._derivation_texts = {
+                i: known.get(i) or "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()
+            }
+            self._derivations_json = json.dumps(self._derivation_texts)
         return {
-            "derivations": texts,
+            "derivations": self._derivations_json,
             "designs": {i: d.to_json() for i, d in unique.items() if i not in replayable},
-            "env_design": [d.id for d in designs],
+            "env_design": "\n".join(d.id for d in designs),
             # .numpy() is a live view on the CPU device: copy, so the snapshot stays put.
-            "sim": {k: getattr(self.sim, k).numpy().copy() for k in self._SIM_ARRAYS},
-            "env": {k: getattr(self, k).numpy().copy() for k in self._STATE_ARRAYS},
+            "sim": {k: torch.from_numpy(getattr(self.sim, k).numpy().copy()) for k in self._SIM_ARRAYS},
+            "env": {k: torch.from_numpy(getattr(self, k).numpy().copy()) for k in self._STATE_ARRAYS},
         }
 
+    @staticmethod
+    def state_design_ids(state: dict) -> list[str]:
+        """The design id of every env of a :meth:`state_dict` (or of an older checkpoint's)."""
+        ids = state["env_design"]
+        return ids.split("\n") if isinstance(ids, str) else list(ids)
+
     def load_state_dict(self, state: dict) -> None:
-        """Restore a :meth:`state_dict` taken from an env of the same size and grammar."""
+        """Restore a :meth:`state_dict` taken from an env of the same size and grammar (older
+        checkpoints' plain dicts, lists and numpy arrays load too)."""
+        derivations = state.get("derivations", {})
+        if isinstance(derivations, str):
+            derivations = json.loads(derivations)
         table = {i: Design.from_json(text) for i, text in state["designs"].items()}
-        table |= {i: self._replay(i, text) for i, text in state.get("derivations", {}).items()}
-        designs = [table[i] for i in state["env_design"]]
+        table |= {i: self._replay(i, text) for i, text in derivations.items()}
+        designs = [table[i] for i in self.state_design_ids(state)]
         if len(designs) != self.num_envs:
             raise ValueError(f"checkpoint has {len(designs)} envs, this env has {self.num_envs}")
         self.set_designs(np.arange(self.num_envs), designs)
+        as_numpy = lambda v: v.numpy() if isinstance(v, torch.Tensor) else v  # noqa: E731
         with self._on_stream():
             for k, v in state["sim"].items():
-                getattr(self.sim, k).assign(v)
+                getattr(self.sim, k).assign(as_numpy(v))
             for k, v in state["env"].items():
-                getattr(self, k).assign(v)
+                getattr(self, k).assign(as_numpy(v))
             self.sim.forward_kinematics()
             self.observe()
         self._sync_torch()

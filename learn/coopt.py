@@ -76,8 +76,9 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
     ).to(device)
     if setting_on(cfg.run.tf32, device):
-        # Process-wide. Under bf16 autocast the float32 matmuls left are the positional table's
-        # one-hot product; TF32 saved 9 ms an iteration of 1.19 s (H100, docs/PERFORMANCE.md).
+        # Process-wide. It speeds the float32 matmuls: all of them without bf16, few with it
+        # (TF32 saved 9 ms an iteration of 1.19 s when the positional product was float32;
+        # H100, docs/PERFORMANCE.md).
         torch.backends.cuda.matmul.allow_tf32 = True
     if setting_on(cfg.run.compile, device):
         # In place: state_dict keys and checkpoints stay those of the plain model. Static shapes:
@@ -85,9 +86,10 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         # made the update 7% slower (H100, docs/PERFORMANCE.md).
         options = {}
         if setting_on(cfg.run.small_matmuls, device):
-            # Inductor's pass for memory-bound matmuls: a bmm with two of m, n, k under 32 (the
-            # attention's 15x64 @ 64x15 per env and head) becomes a fused product-and-sum. It
-            # made the reference network's update 42% slower (H100), hence off by default.
+            # Inductor's pass for memory-bound matmuls: a bmm with two of m, n, k under 32 becomes
+            # a fused product-and-sum. On the plain-maths attention (15x64 @ 64x15 per env and
+            # head) it made the update 42% slower (H100), hence off by default; on CUDA the
+            # attention is now one fused kernel, which this pass leaves alone.
             options["post_grad_fusion_options"] = {"decompose_mm_pass": {}}
         model.compile(dynamic=False, options=options or None)
     if dist_ctx is not None:
@@ -408,7 +410,7 @@ class CoOptimizer:
         dev = self.device
         buffers = [*(state["buffer"] if state else []), *extra_buffers]
         self.buffer = [(self._restore_records(rec), ret.to(dev)) for rec, ret in buffers]
-        restored = state is not None and len(state["env"]["env_design"]) == self.env.num_envs
+        restored = state is not None and len(VecEnv.state_design_ids(state["env"])) == self.env.num_envs
         if restored:
             self.env.load_state_dict(state["env"])
             self.records = None if state["records"] is None else self._restore_records(state["records"])

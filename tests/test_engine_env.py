@@ -3,6 +3,8 @@ and match a fresh env, padding and masks, episode timeouts and fall terminations
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -75,7 +77,7 @@ def test_state_dict_round_trip(grammar, designs):
     for _ in range(5):
         env.step(random_actions(env, rng))
     state = env.state_dict()
-    assert set(state["derivations"]) == {designs[0].id, designs[1].id, designs[3].id}
+    assert set(json.loads(state["derivations"])) == {designs[0].id, designs[1].id, designs[3].id}
     assert set(state["designs"]) == {foreign.id}
     restored = make_env(grammar, [designs[3]] * 4)
     restored.load_state_dict(state)
@@ -87,9 +89,19 @@ def test_state_dict_round_trip(grammar, designs):
     real = lambda e: {k: a for k, (a, _) in state_arrays(e).items() if not k.startswith(("link_", "contact_"))}  # noqa: E731
     assert_same(real(env), real(restored))
 
-    state["derivations"][designs[0].id] = state["derivations"][designs[1].id]
+    # Checkpoints from before the packed form (a dict, a list and numpy arrays) load the same.
+    older = make_env(grammar, [designs[3]] * 4)
+    older.load_state_dict({**state, "derivations": json.loads(state["derivations"]),
+                           "env_design": state["env_design"].split("\n"),
+                           "sim": {k: v.numpy() for k, v in state["sim"].items()},
+                           "env": {k: v.numpy() for k, v in state["env"].items()}})
+    older.step(actions)
+    assert_same(real(env), real(older))
+
+    texts = json.loads(state["derivations"])
+    texts[designs[0].id] = texts[designs[1].id]
     with pytest.raises(ValueError, match="does not replay"):
-        restored.load_state_dict(state)
+        restored.load_state_dict({**state, "derivations": json.dumps(texts)})
 
 
 # ---- zero-copy views ---------------------------------------------------------------------------
