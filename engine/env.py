@@ -83,6 +83,14 @@ def torch_device(device: wp.context.Device) -> torch.device:
     return torch.device("cpu" if device.is_cpu else f"cuda:{device.ordinal}")
 
 
+
+def _host_copy(array: wp.array) -> torch.Tensor:
+    """A CPU tensor holding a copy of ``array``: on CUDA ``numpy()`` already copies to the host,
+    on the CPU it is a live view, so only there is it copied again."""
+    host = array.numpy()
+    return torch.from_numpy(host.copy() if array.device.is_cpu else host)
+
+
 class VecEnv:
     """Locomotion envs of different designs. Build from a grammar (padding to its largest design)."""
 
@@ -113,8 +121,8 @@ class VecEnv:
                      "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
         self._weights = w
-        # state_dict's, for the designs in use: their derivation texts, and those packed as JSON.
-        self._derivation_texts: dict[str, str] = {}
+        # state_dict's derivations of the designs in use, as JSON, rebuilt when those change.
+        self._derivation_ids: set[str] = set()
         self._derivations_json = "{}"
 
         # episode state and outputs
@@ -200,21 +208,18 @@ class VecEnv:
         designs = self.designs
         unique = {d.id: d for d in designs}
         replayable = {i: d for i, d in unique.items() if d.derivation and d.grammar_fingerprint == self.grammar.fingerprint}
-        # One "path<TAB>rule" line per step, kept for the designs in use: designs change only at
-        # resamples, and building 8192 texts took 22 ms of a 36 ms snapshot (CPU).
-        known = self._derivation_texts
-        if replayable.keys() != known.keys():
-            self._derivation_texts = {
-                i: known.get(i) or "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()
-            }
-            self._derivations_json = json.dumps(self._derivation_texts)
+        # One "path<TAB>rule" line per step, rebuilt only when the designs in use change (at
+        # resamples): building 8192 texts took 22 ms of a 36 ms snapshot (CPU).
+        if replayable.keys() != self._derivation_ids:
+            self._derivation_ids = set(replayable)
+            self._derivations_json = json.dumps(
+                {i: "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()})
         return {
             "derivations": self._derivations_json,
             "designs": {i: d.to_json() for i, d in unique.items() if i not in replayable},
             "env_design": "\n".join(d.id for d in designs),
-            # .numpy() is a live view on the CPU device: copy, so the snapshot stays put.
-            "sim": {k: torch.from_numpy(getattr(self.sim, k).numpy().copy()) for k in self._SIM_ARRAYS},
-            "env": {k: torch.from_numpy(getattr(self, k).numpy().copy()) for k in self._STATE_ARRAYS},
+            "sim": {k: _host_copy(getattr(self.sim, k)) for k in self._SIM_ARRAYS},
+            "env": {k: _host_copy(getattr(self, k)) for k in self._STATE_ARRAYS},
         }
 
     @staticmethod
@@ -235,12 +240,11 @@ class VecEnv:
         if len(designs) != self.num_envs:
             raise ValueError(f"checkpoint has {len(designs)} envs, this env has {self.num_envs}")
         self.set_designs(np.arange(self.num_envs), designs)
-        as_numpy = lambda v: v.numpy() if isinstance(v, torch.Tensor) else v  # noqa: E731
         with self._on_stream():
             for k, v in state["sim"].items():
-                getattr(self.sim, k).assign(as_numpy(v))
+                getattr(self.sim, k).assign(np.asarray(v))
             for k, v in state["env"].items():
-                getattr(self, k).assign(as_numpy(v))
+                getattr(self, k).assign(np.asarray(v))
             self.sim.forward_kinematics()
             self.observe()
         self._sync_torch()

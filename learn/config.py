@@ -52,8 +52,8 @@ class RunConfig:
     compile: str = "auto"  # torch.compile the policy: auto (CUDA only), on, off
     bf16: str = "auto"  # bf16 autocast for the policy: auto (CUDA only), on, off
     tf32: str = "auto"  # TF32 tensor cores for the float32 matmuls autocast leaves: auto (CUDA only), on, off
-    # torch.compile: tiny batched matmuls (attention over a dozen bodies) as fused reductions
-    # rather than cuBLAS calls: auto (CUDA only), on, off
+    # torch.compile: tiny batched matmuls as fused reductions rather than cuBLAS calls (slower
+    # for the reference network; on CUDA its attention is one fused kernel): auto (CUDA only), on, off
     small_matmuls: str = "off"
     progress: bool = True
     eval_episodes: int = 4  # episodes of the best design for the final gait and summary
