@@ -11,6 +11,7 @@ import copy
 import io
 import pickle
 import threading
+import time
 import zipfile
 from pathlib import Path
 
@@ -40,29 +41,43 @@ class CheckpointWriter:
     two thirds of the checkpoint's cost, docs/PERFORMANCE.md). At most one write is in flight.
     Call ``wait`` before logging the next iteration: then a kill loses at most one iteration,
     as with synchronous writes. A failed write raises from the next ``wait`` or ``save``.
+    ``copy_s`` is the last checkpoint's copy time [s] (the caller's thread), and
+    :meth:`take_write_time` the last write's (the background thread), for the loop's metrics.
     """
 
     def __init__(self, run_dir: str | Path, keep: int = 2):
         self.run_dir, self.keep = Path(run_dir), keep
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self.copy_s = 0.0
+        self._write_s: float | None = None
 
     def save(self, iteration: int, state: dict) -> Path:
         self.wait()
         path = checkpoint_path(self.run_dir, iteration)
+        start = time.perf_counter()
         # deepcopy, not a walk over dicts: it keeps state dicts' _metadata and copies the
         # loop's own objects (its History) too.
         snapshot = copy.deepcopy(state)
+        self.copy_s = time.perf_counter() - start
         self._thread = threading.Thread(target=self._run, args=(path, iteration, snapshot),
                                         name="nlimb-checkpoint", daemon=True)
         self._thread.start()
         return path
 
     def _run(self, path: Path, iteration: int, snapshot: dict) -> None:
+        start = time.perf_counter()
         try:
             _store(path, _serialize(iteration, snapshot), self.run_dir, self.keep)
         except BaseException as e:  # raised in the training thread by wait()
             self._error = e
+        self._write_s = time.perf_counter() - start
+
+    def take_write_time(self) -> float | None:
+        """Wall time [s] of the write finished since the last call (None if none was):
+        serialising, writing, fsync and pruning."""
+        write_s, self._write_s = self._write_s, None
+        return write_s
 
     def close(self) -> None:
         """Let a write in flight finish, without raising (for cleanup on another error)."""

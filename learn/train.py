@@ -369,11 +369,15 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
 
     writer = CheckpointWriter(run_dir, keep=cfg.run.keep_checkpoints)
 
-    def save(write):
-        """A checkpoint: under torchrun every rank takes part, rank 0 writes."""
+    def save(write) -> float:
+        """A checkpoint: under torchrun every rank takes part, rank 0 writes. Returns the
+        time taken to gather its state [s]."""
+        start = time.perf_counter()
         snapshot = coopt.checkpoint_state()
+        gathered = time.perf_counter() - start
         if snapshot is not None:
             write(coopt.iteration, snapshot)
+        return gathered
 
     stop = {"now": False}
     handler = lambda *_: stop.__setitem__("now", True)  # noqa: E731
@@ -407,9 +411,16 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
             if any(before < m <= coopt.env_steps for m in milestones):
                 save(functools.partial(save_milestone, run_dir))
             snapshot_start = time.perf_counter()
+            # wait: for the write of the checkpoint before this iteration, which took write_s
+            # on the writer's thread; state (gathered to the host) and copy: the next one's.
+            gap = {"time/checkpoint_wait_s": waited}
+            written = writer.take_write_time()
+            if written is not None:
+                gap["time/checkpoint_write_s"] = written
             if coopt.iteration % cfg.run.checkpoint_every == 0 or coopt.done():
-                save(writer.save)
-            gap = {"time/checkpoint_wait_s": waited, "time/checkpoint_s": time.perf_counter() - snapshot_start}
+                gap["time/checkpoint_state_s"] = save(writer.save)
+                gap["time/checkpoint_copy_s"] = writer.copy_s
+            gap["time/checkpoint_s"] = time.perf_counter() - snapshot_start
         writer.wait()
     except KeyboardInterrupt:
         if ctx is not None:  # ranks may be anywhere: no collective checkpoint

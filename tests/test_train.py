@@ -48,7 +48,8 @@ def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
 
 def test_progress_shows_the_design_entropy_from_the_first_iteration(tmp_path, capsys):
     run = tmp_path / "run"
-    assert main(["--out", str(run), "--device", "cpu", "--envs", "4", "--steps", "64", *TINY, "--no-progress"]) == 0
+    # Four iterations of 4 envs x 16 steps: the timings between iterations need at least three.
+    assert main(["--out", str(run), "--device", "cpu", "--envs", "4", "--steps", "256", *TINY, "--no-progress"]) == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iter ")]
     entropies = [float(line.split("entropy ")[1]) for line in lines]
     assert lines and all(math.isfinite(h) and h > 0 for h in entropies), lines
@@ -63,6 +64,10 @@ def test_progress_shows_the_design_entropy_from_the_first_iteration(tmp_path, ca
     assert "time/between_s" not in metrics[0]
     for m in metrics[1:]:
         assert 0 < m["time/checkpoint_wait_s"] + m["time/checkpoint_s"] <= m["time/between_s"]
+        assert 0 < m["time/checkpoint_state_s"] + m["time/checkpoint_copy_s"] <= m["time/checkpoint_s"]
+    # Each write after the first checkpoint's is timed (the first is waited for after iteration 2).
+    assert "time/checkpoint_write_s" not in metrics[1]
+    assert len(metrics) == 4 and all(m["time/checkpoint_write_s"] > 0 for m in metrics[2:])
 
 
 def test_kill_and_resume_matches_uninterrupted(tmp_path):
