@@ -177,11 +177,18 @@ class VecEnv:
     def designs(self) -> list[Design]:
         return list(self.sim.model.designs)
 
-    def set_designs(self, env_ids, designs):
-        """Swap the designs of ``env_ids`` in place; those envs restart their episodes."""
+    @property
+    def packer(self):
+        """Packs designs for this env's model (:class:`~nlimb.engine.model.DesignPacker`): its
+        PackedRows may be handed to :meth:`set_designs`."""
+        return self.sim.model.packer
+
+    def set_designs(self, env_ids, designs, packed=()):
+        """Swap the designs of ``env_ids`` in place; those envs restart their episodes.
+        ``packed``: PackedRows of :attr:`packer` for some of them, made beforehand."""
         env_ids = np.asarray(env_ids, dtype=np.int32).reshape(-1)
         with self._on_stream():
-            ids = self.sim.set_designs(env_ids, designs)
+            ids = self.sim.set_designs(env_ids, designs, packed)
             n = len(env_ids)
             wp.launch(scatter_env_values, dim=n, inputs=[self._ones[:n], ids, self.force_reset], device=self.device)
             self._reset_and_observe(use_done=False)

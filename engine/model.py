@@ -194,9 +194,63 @@ def pack_design(m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing:
     return packed
 
 
-def pack_designs(morphologies: list[Morphology], sizes: PaddedSizes, sphere_spacing: float) -> list[PackedDesign]:
-    """:func:`pack_design` of each, padded (module level, for :class:`nlimb.workers.HostPool`)."""
-    return [pack_design(m, sizes, sphere_spacing) for m in morphologies]
+@dataclass
+class PackedRows:
+    """Designs packed and padded, stacked field by field: ``arrays[name]`` is (n, slots, ...)
+    and ``per_design[name]`` (n,), in the order of ``ids``.
+
+    Worker processes return these rather than a list of :class:`PackedDesign`: one pickle of
+    a few dozen arrays instead of a few dozen small arrays per design, which at 8192 designs
+    took longer in the main process than packing them there (docs/PERFORMANCE.md).
+    """
+
+    ids: list[str]
+    arrays: dict[str, np.ndarray]
+    per_design: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @classmethod
+    def stack(cls, ids: list[str], packed: list[PackedDesign]) -> "PackedRows":
+        names = list(SLOT_FIELDS) + list(STRUCTURE_FIELDS)
+        per_design = {
+            "env_num_links": [p.num_links for p in packed], "env_num_bodies": [p.num_bodies for p in packed],
+            "env_num_dofs": [p.num_links - 1 for p in packed], "env_num_geoms": [p.num_geoms for p in packed],
+            "env_num_spheres": [p.num_spheres for p in packed], "env_rest_height": [p.rest_height for p in packed],
+            "env_total_mass": [p.total_mass for p in packed],
+        }
+        if not packed:
+            return cls([], {}, {})
+        return cls(list(ids), {n: np.stack([p.arrays[n] for p in packed]) for n in names},
+                   {n: np.asarray(v) for n, v in per_design.items()})
+
+    @classmethod
+    def concat(cls, parts: list["PackedRows"]) -> "PackedRows":
+        parts = [p for p in parts if len(p)]
+        if len(parts) <= 1:
+            return parts[0] if parts else cls([], {}, {})
+        return cls([i for p in parts for i in p.ids],
+                   {n: np.concatenate([p.arrays[n] for p in parts]) for n in parts[0].arrays},
+                   {n: np.concatenate([p.per_design[n] for p in parts]) for n in parts[0].per_design})
+
+    def take(self, index) -> "PackedRows":
+        index = np.asarray(index, dtype=np.int64)
+        return PackedRows([self.ids[i] for i in index.tolist()], {n: a[index] for n, a in self.arrays.items()},
+                          {n: a[index] for n, a in self.per_design.items()})
+
+
+@dataclass(frozen=True)
+class DesignPacker:
+    """Packs designs for a model of ``sizes`` (a picklable callable, for
+    :class:`nlimb.workers.HostPool` workers, which may run it right after building them)."""
+
+    sizes: PaddedSizes
+    sphere_spacing: float = DEFAULT_SPHERE_SPACING
+
+    def __call__(self, designs: list[Design]) -> PackedRows:
+        return PackedRows.stack([d.id for d in designs],
+                                [pack_design(d.morphology, self.sizes, self.sphere_spacing) for d in designs])
 
 
 def _pad(p: PackedDesign, sizes: PaddedSizes) -> dict[str, np.ndarray]:
@@ -252,6 +306,7 @@ class PackedModel:
             self._table[name] = wp.zeros((C, self._count[kind]), dtype=dtype, device=dev)
         self.designs: list[Design | None] = [None] * num_envs
         self.host_pool = host_pool or HostPool(0)  # packs designs off the main process where given workers
+        self.packer = DesignPacker(sizes, sphere_spacing)
         # set_designs' index buffers and its gathers, recorded once: replaying a recorded launch
         # skips Warp's argument packing, most of a swap's host time with ~40 launches.
         self._swap_ids = wp.zeros(num_envs, dtype=wp.int32, device=dev)
@@ -277,8 +332,9 @@ class PackedModel:
             return arrays[name]
         raise AttributeError(name)
 
-    def _table_slots(self, designs: list[Design]) -> np.ndarray:
-        """Table rows holding ``designs``, uploading the ones not there yet."""
+    def _table_slots(self, designs: list[Design], packed=()) -> np.ndarray:
+        """Table rows holding ``designs``, uploading the ones not there yet (their rows taken
+        from ``packed``, PackedRows, where it has them, else packed here)."""
         wanted = {d.id: d for d in designs}
         if len(wanted) > self.table_size:
             raise ValueError(f"{len(wanted)} distinct designs in one call exceed the design table ({self.table_size} rows)")
@@ -290,39 +346,34 @@ class PackedModel:
             while len(self._free) < len(missing):
                 victim = next(i for i in self._slot_of if i not in wanted)
                 self._free.append(self._slot_of.pop(victim))
-            slots = [self._free.pop() for _ in missing]
-            for d, s in zip(missing, slots):
-                self._slot_of[d.id] = s
-            packed = self.host_pool.map_chunks(pack_designs, [d.morphology for d in missing], self.sizes,
-                                               self.sphere_spacing)
-            self._upload(packed, np.asarray(slots, np.int32))
+            given = PackedRows.concat(list(packed))
+            row_of = {i: r for r, i in enumerate(given.ids)}
+            have = [row_of[d.id] for d in missing if d.id in row_of]
+            rest = [d for d in missing if d.id not in row_of]
+            packed_here = self.host_pool.map_batches(self.packer, rest) if rest else []
+            rows = PackedRows.concat([given.take(have), *packed_here])
+            slots = [self._free.pop() for _ in rows.ids]
+            for design_id, s in zip(rows.ids, slots):
+                self._slot_of[design_id] = s
+            self._upload(rows, np.asarray(slots, np.int32))
         return np.fromiter((self._slot_of[d.id] for d in designs), np.int32, len(designs))
 
-    def _upload(self, packed: list[PackedDesign], slots: np.ndarray):
-        dev, n = self.device, len(packed)
+    def _upload(self, rows: PackedRows, slots: np.ndarray):
+        dev, n = self.device, len(rows)
         ids = wp.array(slots, dtype=wp.int32, device=dev)
         for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
-            host = np.stack([p.arrays[name] for p in packed])
             table = self._table[name]
-            src = wp.array(host, dtype=table.dtype, device=dev)
+            src = wp.array(rows.arrays[name], dtype=table.dtype, device=dev)
             wp.launch(scatter_env_rows, dim=(n, table.shape[1]), inputs=[src, ids, table], device=dev)
-        per_design = {
-            "env_num_links": [p.num_links for p in packed],
-            "env_num_bodies": [p.num_bodies for p in packed],
-            "env_num_dofs": [p.num_links - 1 for p in packed],
-            "env_num_geoms": [p.num_geoms for p in packed],
-            "env_num_spheres": [p.num_spheres for p in packed],
-            "env_rest_height": [p.rest_height for p in packed],
-            "env_total_mass": [p.total_mass for p in packed],
-        }
-        for name, values in per_design.items():
+        for name, values in rows.per_design.items():
             table = self._table[name]
-            src = wp.array(np.asarray(values), dtype=table.dtype, device=dev)
+            src = wp.array(values, dtype=table.dtype, device=dev)
             wp.launch(scatter_env_values, dim=n, inputs=[src, ids, table], device=dev)
 
-    def set_designs(self, env_ids, designs) -> wp.array:
+    def set_designs(self, env_ids, designs, packed=()) -> wp.array:
         """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device. Returns the
-        env ids as a device array, valid until the next call."""
+        env ids as a device array, valid until the next call. ``packed``: PackedRows of
+        :attr:`packer` made beforehand (e.g. by the workers that built the designs)."""
         env_ids = np.asarray(env_ids, dtype=np.int32).reshape(-1)
         designs = list(designs)
         if len(designs) != len(env_ids):
@@ -335,7 +386,7 @@ class PackedModel:
             raise ValueError("env ids must be unique")
         n = len(env_ids)
         # The first n entries of the index buffers; the gathers run over those only.
-        self._swap_slots[:n].assign(self._table_slots(designs))
+        self._swap_slots[:n].assign(self._table_slots(designs, packed))
         self._swap_ids[:n].assign(env_ids)
         for launch, columns in self._gathers:
             launch.set_dim(n if columns is None else (n, columns))

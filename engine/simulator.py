@@ -129,10 +129,10 @@ class Simulator:
         )
 
     # ---- designs and state ----------------------------------------------------------------
-    def set_designs(self, env_ids, designs):
+    def set_designs(self, env_ids, designs, packed=()):
         """Swap the designs of ``env_ids`` in place (their state must be reset afterwards).
         Returns the env ids on the device (see :meth:`PackedModel.set_designs`)."""
-        return self.model.set_designs(env_ids, designs)
+        return self.model.set_designs(env_ids, designs, packed)
 
     def forward_kinematics(self):
         """Recompute world link poses and twists from the reduced state."""

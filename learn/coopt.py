@@ -271,12 +271,18 @@ class CoOptimizer:
                 self.buffer.append((self.records.select(valid), r))
             if self.buffered_designs() >= cfg.coopt.design_batch:
                 out.update(self.update_distribution())
-        designs, self.records = self.dist.sample_designs(self.env.num_envs, self.generator)
-        self.env.set_designs(np.arange(self.env.num_envs), designs)
+        self._set_fresh_designs()
         self.obs = self.env.obs
         self._zero_accumulators()
         self.steps_since_resample = 0
         return out
+
+    def _set_fresh_designs(self) -> None:
+        """Sample a design for every env and set them in place. The workers that build the
+        designs also pack them for the env."""
+        self.records = self.dist.sample(self.env.num_envs, self.generator)
+        designs, packed = self.dist.designs_packed(self.records, self.env.packer)
+        self.env.set_designs(np.arange(self.env.num_envs), designs, packed=packed)
 
     def buffered_designs(self) -> int:
         """Retired designs waiting for p_φ's update, on all ranks."""
@@ -424,8 +430,7 @@ class CoOptimizer:
             seed = self._rank_seed(self.cfg.run.seed, salt=self.iteration + 1)
             self.generator.manual_seed(seed)
             torch.manual_seed(seed)
-            designs, self.records = self.dist.sample_designs(self.env.num_envs, self.generator)
-            self.env.set_designs(np.arange(self.env.num_envs), designs)
+            self._set_fresh_designs()
             self._zero_accumulators()
         self.obs = self.env.obs
         return restored

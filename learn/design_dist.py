@@ -70,7 +70,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import torch
 import torch.nn as nn
@@ -91,6 +91,13 @@ __all__ = [
 
 
 # ---- grammar tables ----------------------------------------------------------------------
+def build_and_pack(choices, grammar, pack: Callable) -> tuple[list, object]:
+    """The designs of ``choices`` (see ``designs_from_choices``) and ``pack`` of them, in one
+    worker call (module level, for :class:`nlimb.workers.HostPool`)."""
+    designs = designs_from_choices(choices, grammar)
+    return designs, pack(designs)
+
+
 def _fragment_dfs(frag, symbol_id):
     """Depth-first (symbol id, local parent index) of a fragment, as PartialDesign lays it out."""
     toks, parents = [], []
@@ -611,6 +618,12 @@ class DesignDistribution(nn.Module):
         The same choice sequence, or another expansion order of the same derivation tree, gives
         the same Design object.
         """
+        return self.designs_packed(records)[0]
+
+    def designs_packed(self, records: DerivationBatch | Iterable, pack: Callable | None = None) -> tuple[list, list]:
+        """``(designs(records), packed)``: ``packed`` holds ``pack(chunk)`` of each chunk of the
+        designs built anew, run by the worker that built them (so their morphologies are not
+        sent back to a worker to be packed), e.g. an env's :attr:`~nlimb.engine.env.VecEnv.packer`."""
         choices = records.choices() if isinstance(records, DerivationBatch) else list(records)
         found = {key: self._by_choices.get(key) for key in choices}
         # Replaying choices is cheap (~0.07 ms), building their Design is not (~0.8 ms): replay
@@ -622,14 +635,19 @@ class DesignDistribution(nn.Module):
         for key, tree in pending.items():
             first_key.setdefault(tree, key)
         new = [tree for tree, d in by_tree.items() if d is None]
-        built = self.host_pool.map_chunks(designs_from_choices, [first_key[tree] for tree in new], self.grammar)
+        keys = [first_key[tree] for tree in new]
+        if pack is None:
+            built, packed = self.host_pool.map_chunks(designs_from_choices, keys, self.grammar), []
+        else:
+            batches = self.host_pool.map_batches(build_and_pack, keys, self.grammar, pack)
+            built, packed = [d for chunk, _ in batches for d in chunk], [rows for _, rows in batches]
         for tree, d in zip(new, built):
             by_tree[tree] = d
             self._by_tree.put(tree, d)
         for key, tree in pending.items():
             found[key] = by_tree[tree]
             self._by_choices.put(key, found[key])
-        return [found[key] for key in choices]
+        return [found[key] for key in choices], packed
 
     def sample_designs(self, num: int, generator: torch.Generator | None = None):
         """``(designs, records)``: ``num`` sampled designs and their derivation records."""

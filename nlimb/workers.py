@@ -53,21 +53,23 @@ class HostPool:
 
     def map_chunks(self, fn: Callable[..., list], items: Sequence, *args) -> list:
         """``fn(chunk, *args)`` over consecutive chunks of ``items``, concatenated in order. ``fn``
-        must be a module-level function (it is pickled by name) that returns one result per
+        must be a module-level function or a picklable callable that returns one result per
         item."""
+        return [result for batch in self.map_batches(fn, items, *args) for result in batch]
+
+    def map_batches(self, fn: Callable, items: Sequence, *args) -> list:
+        """``fn(chunk, *args)`` over consecutive chunks of ``items``: the list of its results,
+        one per chunk, in order (a single chunk when serial)."""
         items = list(items)
         if self.workers == 0 or len(items) < self.min_batch:
-            return fn(items, *args)
+            return [fn(items, *args)]
         if self._executor is None:
             # spawn: the parent holds CUDA contexts and library threads that a fork would copy.
             self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                                  initializer=_worker_init, initargs=(os.getpid(),))
         n = -(-len(items) // (2 * self.workers))  # two chunks per worker evens out their lengths
         futures = [self._executor.submit(fn, items[i : i + n], *args) for i in range(0, len(items), n)]
-        out = []
-        for future in futures:
-            out.extend(future.result())
-        return out
+        return [future.result() for future in futures]
 
     def close(self) -> None:
         if self._executor is not None:

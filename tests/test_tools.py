@@ -30,6 +30,20 @@ def test_bench_learner_writes_its_numbers(tmp_path, capsys):
     assert "update" in capsys.readouterr().out
 
 
+def test_bench_resample_times_each_part_and_checks_the_fused_rows(tmp_path, capsys):
+    tool = load_tool("bench_resample")
+    out = tmp_path / "resample.json"
+    argv = ["--device", "cpu", "--envs", "300", "--workers", "0", "1", "--design-batch", "32",
+            "--estimate-samples", "32", "--repeats", "1", "--out", str(out)]
+    assert tool.main(argv) == 0  # exits non-zero if the fused rows differ from the two-pass ones
+    result = json.loads(out.read_text())
+    for workers in ("0", "1"):
+        parts = result["workers"][workers]
+        assert all(parts[p]["wall_s"] > 0 for p in ("sample", "two_pass", "fused"))
+    assert result["design_update_s"] > 0 and result["estimates_s"] > 0
+    assert "fused" in capsys.readouterr().out
+
+
 def test_bench_times_ours_and_newton_on_the_same_designs(tmp_path, capsys):
     tool = load_tool("bench")
     out = tmp_path / "bench.json"

@@ -8,7 +8,7 @@ import torch
 
 from engine_helpers import DEVICE
 from nlimb.engine.env import EnvConfig, VecEnv
-from nlimb.engine.model import PaddedSizes, pack_designs
+from nlimb.engine.model import DesignPacker, PackedRows, PaddedSizes, pack_design
 from nlimb.engine.simulator import SimConfig
 from nlimb.grammar import load_grammar
 from nlimb.learn.design_dist import DesignDistribution
@@ -36,14 +36,42 @@ def test_designs_and_packing_match_the_main_process(pool):
     assert all(x is y for x, y in zip(again, b))
 
     spacing = SimConfig().sphere_spacing
-    sizes = PaddedSizes.for_grammar(grammar, spacing)
-    mine = pack_designs([d.morphology for d in a], sizes, spacing)
-    theirs = pool.map_chunks(pack_designs, [d.morphology for d in a], sizes, spacing)
-    assert len(mine) == len(theirs) == len(a)
-    for x, y in zip(mine, theirs):
-        assert x.arrays.keys() == y.arrays.keys() and x.num_spheres == y.num_spheres
-        for k in x.arrays:
-            np.testing.assert_array_equal(x.arrays[k], y.arrays[k], err_msg=k)
+    packer = DesignPacker(PaddedSizes.for_grammar(grammar, spacing), spacing)
+    mine = [pack_design(d.morphology, packer.sizes, spacing) for d in a]
+    batches = pool.map_batches(packer, a)
+    assert len(batches) > 1  # really split over the workers
+    theirs = PackedRows.concat(batches)
+    assert theirs.ids == [d.id for d in a]
+    for k in mine[0].arrays:
+        np.testing.assert_array_equal(np.stack([x.arrays[k] for x in mine]), theirs.arrays[k], err_msg=k)
+    np.testing.assert_array_equal(theirs.per_design["env_num_spheres"], [x.num_spheres for x in mine])
+    picked = theirs.take([3, 0])
+    assert picked.ids == [a[3].id, a[0].id]
+    np.testing.assert_array_equal(picked.arrays["link_mass"][1], theirs.arrays["link_mass"][0])
+
+
+def test_designs_built_and_packed_by_one_worker_set_the_same_envs(pool):
+    """The coopt's resample path: workers build the sampled designs and pack them for the env,
+    and the env takes those rows: its arrays equal those of an env that packed them itself."""
+    grammar = load_grammar("hexapod")
+    first = [grammar.sample(rng=np.random.default_rng(1)) for _ in range(24)]
+    plain = VecEnv(grammar, EnvConfig(num_envs=24), device=DEVICE, designs=first)
+    given = VecEnv(grammar, EnvConfig(num_envs=24), device=DEVICE, designs=first)
+    dist = DesignDistribution(grammar)
+    dist.host_pool = pool
+    records = dist.sample(24, torch.Generator().manual_seed(2))
+    designs, packed = dist.designs_packed(records, given.packer)
+    assert len(packed) > 1 and sum(len(rows) for rows in packed) == len({d.id for d in designs})
+    assert [d.id for d in designs] == [d.id for d in dist.designs(records)]
+    given.sim.model.host_pool = None  # it must not pack: every row it needs is given
+    plain.set_designs(np.arange(24), designs)
+    given.set_designs(np.arange(24), designs, packed=packed)
+    for name, arr in plain.sim.model.arrays.items():
+        np.testing.assert_array_equal(arr.numpy(), given.sim.model.arrays[name].numpy(), err_msg=name)
+    # Already in the table: nothing to upload, and the given rows are not needed.
+    given.set_designs(np.arange(24), designs[::-1])
+    plain.set_designs(np.arange(24), designs[::-1])
+    np.testing.assert_array_equal(plain.sim.model.arrays["link_mass"].numpy(), given.sim.model.arrays["link_mass"].numpy())
 
 
 def test_envs_swapped_through_a_pool_match(pool):
@@ -66,6 +94,7 @@ def test_small_batches_and_zero_workers_stay_in_process(monkeypatch):
     assert default_workers(1023) == 0 and default_workers(4096) >= 0
     with HostPool(0) as p:
         assert p.map_chunks(sorted, [3, 1, 2]) == [1, 2, 3] and p._executor is None
+        assert p.map_batches(sorted, [3, 1, 2]) == [[1, 2, 3]]
     with HostPool(4, min_batch=100) as p:
         assert p.map_chunks(sorted, [3, 1, 2]) == [1, 2, 3] and p._executor is None
     with pytest.raises(ValueError, match="workers"):
