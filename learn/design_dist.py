@@ -626,25 +626,32 @@ class DesignDistribution(nn.Module):
         sent back to a worker to be packed), e.g. an env's :attr:`~nlimb.engine.env.VecEnv.packer`."""
         choices = records.choices() if isinstance(records, DerivationBatch) else list(records)
         found = {key: self._by_choices.get(key) for key in choices}
+        todo = [key for key, d in found.items() if d is None]
         # Replaying choices is cheap (~0.07 ms), building their Design is not (~0.8 ms): replay
-        # here to find trees already built under another expansion order, build only new ones.
-        pending = {key: tuple(sorted(replay_choices(self.grammar, key).derivation))
-                   for key, d in found.items() if d is None}
-        by_tree = {tree: self._by_tree.get(tree) for tree in pending.values()}
-        first_key = {}
-        for key, tree in pending.items():
-            first_key.setdefault(tree, key)
-        new = [tree for tree, d in by_tree.items() if d is None]
-        keys = [first_key[tree] for tree in new]
-        if pack is None:
-            built, packed = self.host_pool.map_chunks(designs_from_choices, keys, self.grammar), []
-        else:
-            batches = self.host_pool.map_batches(build_and_pack, keys, self.grammar, pack)
-            built, packed = [d for chunk, _ in batches for d in chunk], [rows for _, rows in batches]
-        for tree, d in zip(new, built):
-            by_tree[tree] = d
-            self._by_tree.put(tree, d)
-        for key, tree in pending.items():
+        # here to find trees already built under another expansion order, and build only new
+        # ones. Each chunk goes to the workers once replayed, so replaying overlaps building.
+        tasks = (self.host_pool.stream(designs_from_choices, self.grammar, total=len(todo)) if pack is None
+                 else self.host_pool.stream(build_and_pack, self.grammar, pack, total=len(todo)))
+        tree_of, by_tree, submitted = {}, {}, []
+        for start in range(0, len(todo), tasks.chunk):
+            new = []
+            for key in todo[start : start + tasks.chunk]:
+                tree = tree_of[key] = tuple(sorted(replay_choices(self.grammar, key).derivation))
+                if tree not in by_tree:
+                    by_tree[tree] = self._by_tree.get(tree)
+                    if by_tree[tree] is None:
+                        new.append(key)
+            if new:
+                tasks.submit(new)
+                submitted.append([tree_of[key] for key in new])
+        packed = []
+        for trees, result in zip(submitted, tasks.results()):
+            built, rows = (result, None) if pack is None else result
+            packed += [] if rows is None else [rows]
+            for tree, d in zip(trees, built):
+                by_tree[tree] = d
+                self._by_tree.put(tree, d)
+        for key, tree in tree_of.items():
             found[key] = by_tree[tree]
             self._by_choices.put(key, found[key])
         return [found[key] for key in choices], packed

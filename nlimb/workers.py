@@ -17,7 +17,7 @@ import os
 import signal
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Callable, Sequence
 
 
@@ -61,15 +61,23 @@ class HostPool:
         """``fn(chunk, *args)`` over consecutive chunks of ``items``: the list of its results,
         one per chunk, in order (a single chunk when serial)."""
         items = list(items)
-        if self.workers == 0 or len(items) < self.min_batch:
-            return [fn(items, *args)]
+        tasks = self.stream(fn, *args, total=len(items))
+        for i in range(0, len(items), tasks.chunk):
+            tasks.submit(items[i : i + tasks.chunk])
+        return tasks.results()
+
+    def stream(self, fn: Callable, *args, total: int) -> "TaskStream":
+        """Tasks ``fn(chunk, *args)`` for a batch of about ``total`` items, handed over a chunk
+        at a time, so the caller can prepare the next chunk while workers run the last. Serial
+        (each task runs at once, in this process) with no workers or under ``min_batch`` items."""
+        if self.workers == 0 or total < self.min_batch:
+            return TaskStream(fn, args, None, max(total, 1))
         if self._executor is None:
             # spawn: the parent holds CUDA contexts and library threads that a fork would copy.
             self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                                  initializer=_worker_init, initargs=(os.getpid(),))
-        n = -(-len(items) // (2 * self.workers))  # two chunks per worker evens out their lengths
-        futures = [self._executor.submit(fn, items[i : i + n], *args) for i in range(0, len(items), n)]
-        return [future.result() for future in futures]
+        # Two chunks per worker even out their lengths.
+        return TaskStream(fn, args, self._executor, -(-total // (2 * self.workers)))
 
     def close(self) -> None:
         if self._executor is not None:
@@ -81,6 +89,26 @@ class HostPool:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class TaskStream:
+    """Tasks of one :meth:`HostPool.stream`: ``submit`` chunks (of about ``chunk`` items), then
+    ``results`` gives ``fn``'s result for each, in submission order."""
+
+    def __init__(self, fn: Callable, args: tuple, executor: ProcessPoolExecutor | None, chunk: int):
+        self.fn, self.args, self.executor, self.chunk = fn, args, executor, chunk
+        self._futures: list[Future] = []
+
+    def submit(self, items: list) -> None:
+        if self.executor is not None:
+            self._futures.append(self.executor.submit(self.fn, items, *self.args))
+        else:
+            done = Future()
+            done.set_result(self.fn(items, *self.args))
+            self._futures.append(done)
+
+    def results(self) -> list:
+        return [future.result() for future in self._futures]
 
 
 _SHARED: dict[int, HostPool] = {}
