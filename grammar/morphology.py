@@ -18,6 +18,7 @@ Conventions (SI units; quaternions are (x, y, z, w)):
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -177,6 +178,31 @@ class Morphology:
         return hashlib.sha256(self.canonical_string().encode()).hexdigest()[:16]
 
     # ---- serialisation --------------------------------------------------------------------
+    def __getstate__(self) -> dict:
+        # Worker processes return thousands of these at a resample: one buffer per dtype
+        # unpickles in a third of the time of two dozen small arrays (docs/PERFORMANCE.md).
+        arrays = {k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)}
+        names: dict[str, list[str]] = {}
+        for k, v in arrays.items():
+            names.setdefault(v.dtype.str, []).append(k)
+        return {
+            "other": {k: v for k, v in self.__dict__.items() if k not in arrays},
+            "names": names,
+            "shapes": {k: v.shape for k, v in arrays.items()},
+            "buffers": {dt: np.concatenate([arrays[k].ravel() for k in ks]) for dt, ks in names.items()},
+        }
+
+    def __setstate__(self, state: dict) -> None:
+        fields_ = dict(state["other"])
+        for dt, ks in state["names"].items():
+            buffer, start = state["buffers"][dt], 0
+            for k in ks:
+                shape = state["shapes"][k]
+                end = start + math.prod(shape)
+                fields_[k] = buffer[start:end].reshape(shape)
+                start = end
+        self.__dict__.update(fields_)
+
     def to_dict(self) -> dict:
         out = {}
         for f in fields(self):

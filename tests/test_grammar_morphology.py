@@ -325,3 +325,31 @@ def test_a_segments_legs_come_before_the_next_segment(hexapod):
     assert m.body_mount == ["", "leg", "end", "leg", "end"] + ["rear", "leg", "end", "leg", "end"] * 2
     assert m.body_mirrored.tolist() == [False, False, False, True, False] * 3
     assert m.body_parent.tolist() == [-1, 0, 1, 0, 3, 0, 5, 6, 5, 8, 5, 10, 11, 10, 13]
+
+
+def test_pickled_morphologies_come_back_exactly(hexapod, small):
+    """Workers send morphologies packed into one buffer per dtype: every field returns with its
+    dtype, shape and values, and the copies are independent."""
+    import copy
+    import pickle
+
+    designs = sample_designs(hexapod, 10) + sample_designs(small, 10)
+    back = pickle.loads(pickle.dumps(designs, protocol=pickle.HIGHEST_PROTOCOL))
+    assert all(b.id == a.id == b.morphology.canonical_id() for a, b in zip(designs, back))
+    rigid = copy.copy(designs[0].morphology)  # empty arrays too (as a design without hinges has)
+    for f, v in vars(rigid).items():
+        if f.startswith("dof_"):
+            setattr(rigid, f, v[:0])
+    originals = [d.morphology for d in designs] + [rigid]
+    for a, b in zip(originals, pickle.loads(pickle.dumps(originals, protocol=pickle.HIGHEST_PROTOCOL))):
+        for f, v in vars(a).items():
+            w = getattr(b, f)
+            if isinstance(v, np.ndarray):
+                assert w.dtype == v.dtype and w.shape == v.shape and np.array_equal(w, v), f
+            else:
+                assert w == v, f
+    m = copy.deepcopy(designs[0].morphology)
+    m.body_mass += 1.0
+    m.dof_axis[:] = 0.0
+    assert not np.array_equal(m.body_mass, designs[0].morphology.body_mass)
+    assert np.array_equal(back[0].morphology.dof_axis, designs[0].morphology.dof_axis)
