@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import warp as wp
@@ -213,6 +214,8 @@ class PackedRows:
 
     @classmethod
     def stack(cls, ids: list[str], packed: list[PackedDesign]) -> "PackedRows":
+        if not packed:
+            return cls([], {}, {})
         names = list(SLOT_FIELDS) + list(STRUCTURE_FIELDS)
         per_design = {
             "env_num_links": [p.num_links for p in packed], "env_num_bodies": [p.num_bodies for p in packed],
@@ -220,8 +223,6 @@ class PackedRows:
             "env_num_spheres": [p.num_spheres for p in packed], "env_rest_height": [p.rest_height for p in packed],
             "env_total_mass": [p.total_mass for p in packed],
         }
-        if not packed:
-            return cls([], {}, {})
         return cls(list(ids), {n: np.stack([p.arrays[n] for p in packed]) for n in names},
                    {n: np.asarray(v) for n, v in per_design.items()})
 
@@ -332,7 +333,7 @@ class PackedModel:
             return arrays[name]
         raise AttributeError(name)
 
-    def _table_slots(self, designs: list[Design], packed=()) -> np.ndarray:
+    def _table_slots(self, designs: list[Design], packed: Sequence[PackedRows] = ()) -> np.ndarray:
         """Table rows holding ``designs``, uploading the ones not there yet (their rows taken
         from ``packed``, PackedRows, where it has them, else packed here)."""
         wanted = {d.id: d for d in designs}
@@ -352,10 +353,10 @@ class PackedModel:
             rest = [d for d in missing if d.id not in row_of]
             packed_here = self.host_pool.map_batches(self.packer, rest) if rest else []
             rows = PackedRows.concat([given.take(have), *packed_here])
-            slots = [self._free.pop() for _ in rows.ids]
-            for design_id, s in zip(rows.ids, slots):
-                self._slot_of[design_id] = s
-            self._upload(rows, np.asarray(slots, np.int32))
+            slots = self._free[::-1][: len(rows)]  # the rows pop() hands out next
+            self._upload(rows, np.asarray(slots, np.int32))  # first: a refused upload claims no slots
+            for design_id in rows.ids:
+                self._slot_of[design_id] = self._free.pop()
         return np.fromiter((self._slot_of[d.id] for d in designs), np.int32, len(designs))
 
     def _upload(self, rows: PackedRows, slots: np.ndarray):
@@ -364,13 +365,15 @@ class PackedModel:
         for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
             table = self._table[name]
             src = wp.array(rows.arrays[name], dtype=table.dtype, device=dev)
+            if src.shape != (n, table.shape[1]):  # rows packed for other sizes would write out of bounds
+                raise ValueError(f"packed rows of {name} have shape {src.shape}, this model needs ({n}, {table.shape[1]})")
             wp.launch(scatter_env_rows, dim=(n, table.shape[1]), inputs=[src, ids, table], device=dev)
         for name, values in rows.per_design.items():
             table = self._table[name]
             src = wp.array(values, dtype=table.dtype, device=dev)
             wp.launch(scatter_env_values, dim=n, inputs=[src, ids, table], device=dev)
 
-    def set_designs(self, env_ids, designs, packed=()) -> wp.array:
+    def set_designs(self, env_ids, designs, packed: Sequence[PackedRows] = ()) -> wp.array:
         """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device. Returns the
         env ids as a device array, valid until the next call. ``packed``: PackedRows of
         :attr:`packer` made beforehand (e.g. by the workers that built the designs)."""

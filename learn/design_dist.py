@@ -90,7 +90,7 @@ __all__ = [
 ]
 
 
-# ---- grammar tables ----------------------------------------------------------------------
+# ---- designs built in worker processes ---------------------------------------------------
 def build_and_pack(choices, grammar, pack: Callable) -> tuple[list, object]:
     """The designs of ``choices`` (see ``designs_from_choices``) and ``pack`` of them, in one
     worker call (module level, for :class:`nlimb.workers.HostPool`)."""
@@ -98,6 +98,7 @@ def build_and_pack(choices, grammar, pack: Callable) -> tuple[list, object]:
     return designs, pack(designs)
 
 
+# ---- grammar tables ----------------------------------------------------------------------
 def _fragment_dfs(frag, symbol_id):
     """Depth-first (symbol id, local parent index) of a fragment, as PartialDesign lays it out."""
     toks, parents = [], []

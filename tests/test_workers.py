@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -68,6 +70,15 @@ def test_designs_built_and_packed_by_one_worker_set_the_same_envs(pool):
     given.set_designs(np.arange(24), designs, packed=packed)
     for name, arr in plain.sim.model.arrays.items():
         np.testing.assert_array_equal(arr.numpy(), given.sim.model.arrays[name].numpy(), err_msg=name)
+    # Rows packed for other padded sizes are refused, not written out of bounds.
+    other = DesignPacker(dataclasses.replace(given.sizes, links=given.sizes.links + 1), given.packer.sphere_spacing)
+    fresh = [grammar.sample(rng=np.random.default_rng(5))]
+    with pytest.raises(ValueError, match="link_parent"):
+        given.set_designs([0], fresh, packed=[other(fresh)])
+    given.sim.model.host_pool = HostPool(0)
+    for env in (plain, given):  # and the refused design was not taken for uploaded
+        env.set_designs([0], fresh)
+    np.testing.assert_array_equal(plain.sim.model.arrays["link_mass"].numpy(), given.sim.model.arrays["link_mass"].numpy())
     # Already in the table: nothing to upload, and the given rows are not needed.
     given.set_designs(np.arange(24), designs[::-1])
     plain.set_designs(np.arange(24), designs[::-1])
