@@ -34,6 +34,7 @@ connection); :func:`is_peer_failure` recognises that and ``nlimb-train`` exits w
 from __future__ import annotations
 
 import datetime
+import gc
 import os
 import signal
 import sys
@@ -186,6 +187,7 @@ class DistContext:
         if self.watchdog is not None:
             self.watchdog.stop()
         if dist.is_initialized():
+            gc.collect()  # free what still holds the process group (DDP's cycles) while it is alive
             dist.destroy_process_group()
 
 

@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     from .distributed import env_world_size
 
     if env_world_size() > 1:
-        return main_distributed(args)
+        exit_rank(main_distributed(args))
     try:
         if args.algorithm == "generalization":
             return study(args)
@@ -214,6 +214,16 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     finally:
         close_shared_pools()
+
+
+def exit_rank(code: int) -> None:
+    """End a torchrun rank, its work closed and written, without interpreter finalisation.
+    There, objects that still held the process group (DDP's, in reference cycles) were freed
+    while a gloo thread needed the GIL, and a rank that had stopped cleanly died with SIGABRT
+    ("terminate called without an active exception", seen twice in tests)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def main_distributed(args) -> int:
