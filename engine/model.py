@@ -237,6 +237,8 @@ class PackedRows:
 
     def take(self, index) -> "PackedRows":
         index = np.asarray(index, dtype=np.int64)
+        if len(index) == len(self) and np.array_equal(index, np.arange(len(self))):
+            return self  # all of them, in order (a resample's usual case): no copy
         return PackedRows([self.ids[i] for i in index.tolist()], {n: a[index] for n, a in self.arrays.items()},
                           {n: a[index] for n, a in self.per_design.items()})
 
