@@ -208,14 +208,15 @@ class PackedRows:
     ids: list[str]
     arrays: dict[str, np.ndarray]
     per_design: dict[str, np.ndarray]
+    packer: "DesignPacker | None" = None  # what made them: rows fit only a model of its sizes
 
     def __len__(self) -> int:
         return len(self.ids)
 
     @classmethod
-    def stack(cls, ids: list[str], packed: list[PackedDesign]) -> "PackedRows":
+    def stack(cls, ids: list[str], packed: list[PackedDesign], packer: "DesignPacker | None" = None) -> "PackedRows":
         if not packed:
-            return cls([], {}, {})
+            return cls([], {}, {}, packer)
         names = list(SLOT_FIELDS) + list(STRUCTURE_FIELDS)
         per_design = {
             "env_num_links": [p.num_links for p in packed], "env_num_bodies": [p.num_bodies for p in packed],
@@ -224,23 +225,26 @@ class PackedRows:
             "env_total_mass": [p.total_mass for p in packed],
         }
         return cls(list(ids), {n: np.stack([p.arrays[n] for p in packed]) for n in names},
-                   {n: np.asarray(v) for n, v in per_design.items()})
+                   {n: np.asarray(v) for n, v in per_design.items()}, packer)
 
     @classmethod
     def concat(cls, parts: list["PackedRows"]) -> "PackedRows":
         parts = [p for p in parts if len(p)]
+        if len({p.packer for p in parts}) > 1:
+            raise ValueError("cannot concatenate rows packed for different models")
         if len(parts) <= 1:
             return parts[0] if parts else cls([], {}, {})
         return cls([i for p in parts for i in p.ids],
                    {n: np.concatenate([p.arrays[n] for p in parts]) for n in parts[0].arrays},
-                   {n: np.concatenate([p.per_design[n] for p in parts]) for n in parts[0].per_design})
+                   {n: np.concatenate([p.per_design[n] for p in parts]) for n in parts[0].per_design},
+                   parts[0].packer)
 
     def take(self, index) -> "PackedRows":
         index = np.asarray(index, dtype=np.int64)
         if len(index) == len(self) and np.array_equal(index, np.arange(len(self))):
             return self  # all of them, in order (a resample's usual case): no copy
         return PackedRows([self.ids[i] for i in index.tolist()], {n: a[index] for n, a in self.arrays.items()},
-                          {n: a[index] for n, a in self.per_design.items()})
+                          {n: a[index] for n, a in self.per_design.items()}, self.packer)
 
 
 @dataclass(frozen=True)
@@ -253,7 +257,7 @@ class DesignPacker:
 
     def __call__(self, designs: list[Design]) -> PackedRows:
         return PackedRows.stack([d.id for d in designs],
-                                [pack_design(d.morphology, self.sizes, self.sphere_spacing) for d in designs])
+                                [pack_design(d.morphology, self.sizes, self.sphere_spacing) for d in designs], self)
 
 
 def _pad(p: PackedDesign, sizes: PaddedSizes) -> dict[str, np.ndarray]:
@@ -339,6 +343,9 @@ class PackedModel:
         """Table rows holding ``designs``, uploading the ones not there yet (their rows taken
         from ``packed``, PackedRows, where it has them, else packed here)."""
         wanted = {d.id: d for d in designs}
+        packed = [rows for rows in packed if len(rows)]
+        if any(rows.packer != self.packer for rows in packed):  # checked before anything is evicted
+            raise ValueError(f"rows packed for another model were given; this one packs with {self.packer}")
         if len(wanted) > self.table_size:
             raise ValueError(f"{len(wanted)} distinct designs in one call exceed the design table ({self.table_size} rows)")
         for design_id in wanted:
@@ -349,7 +356,7 @@ class PackedModel:
             while len(self._free) < len(missing):
                 victim = next(i for i in self._slot_of if i not in wanted)
                 self._free.append(self._slot_of.pop(victim))
-            given = PackedRows.concat(list(packed))
+            given = PackedRows.concat(packed)
             row_of = {i: r for r, i in enumerate(given.ids)}
             have = [row_of[d.id] for d in missing if d.id in row_of]
             rest = [d for d in missing if d.id not in row_of]
@@ -367,8 +374,6 @@ class PackedModel:
         for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
             table = self._table[name]
             src = wp.array(rows.arrays[name], dtype=table.dtype, device=dev)
-            if src.shape != (n, table.shape[1]):  # rows packed for other sizes would write out of bounds
-                raise ValueError(f"packed rows of {name} have shape {src.shape}, this model needs ({n}, {table.shape[1]})")
             wp.launch(scatter_env_rows, dim=(n, table.shape[1]), inputs=[src, ids, table], device=dev)
         for name, values in rows.per_design.items():
             table = self._table[name]

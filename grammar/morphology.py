@@ -193,6 +193,9 @@ class Morphology:
         }
 
     def __setstate__(self, state: dict) -> None:
+        if "buffers" not in state:  # pickled before the buffers: the plain field dict
+            self.__dict__.update(state)
+            return
         fields_ = dict(state["other"])
         for dt, ks in state["names"].items():
             buffer, start = state["buffers"][dt], 0

@@ -35,6 +35,7 @@ import os
 import signal
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from ..files import write_atomic
@@ -184,7 +185,14 @@ def main(argv=None) -> int:
     from .distributed import env_world_size
 
     if env_world_size() > 1:
-        exit_rank(main_distributed(args))
+        try:
+            code = main_distributed(args)
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else int(e.code is not None)
+        except BaseException:  # not bad input: a bug; its traceback, then the same clean exit
+            traceback.print_exc()
+            code = 1
+        exit_rank(code)
     try:
         if args.algorithm == "generalization":
             return study(args)
@@ -444,8 +452,8 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
         writer.close()  # an error still leaves the last iteration's checkpoint on disk
         for sig, old in previous.items():
             signal.signal(sig, old)
-    if logger is not None:
-        logger.close()
+        if logger is not None:  # on an error too: TensorBoard keeps up to 2 minutes of events unwritten
+            logger.close()
     # Under torchrun the loop ends early on every rank when any rank got the signal.
     if stop["now"] if ctx is None else not coopt.done():
         save(writer.save)

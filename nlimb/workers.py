@@ -59,7 +59,7 @@ class HostPool:
 
     def map_batches(self, fn: Callable, items: Sequence, *args) -> list:
         """``fn(chunk, *args)`` over consecutive chunks of ``items``: the list of its results,
-        one per chunk, in order (a single chunk when serial)."""
+        one per chunk, in order (a single chunk when serial, none for no items)."""
         items = list(items)
         tasks = self.stream(fn, *args, total=len(items))
         for i in range(0, len(items), tasks.chunk):
@@ -70,7 +70,7 @@ class HostPool:
         """Tasks ``fn(chunk, *args)`` for a batch of about ``total`` items, handed over a chunk
         at a time, so the caller can prepare the next chunk while workers run the last. Serial
         (each task runs at once, in this process) with no workers or under ``min_batch`` items."""
-        if self.workers == 0 or total < self.min_batch:
+        if self.workers == 0 or total < max(self.min_batch, 1):
             return TaskStream(fn, args, None, max(total, 1))
         if self._executor is None:
             # spawn: the parent holds CUDA contexts and library threads that a fork would copy.

@@ -348,6 +348,9 @@ def test_pickled_morphologies_come_back_exactly(hexapod, small):
                 assert w.dtype == v.dtype and w.shape == v.shape and np.array_equal(w, v), f
             else:
                 assert w == v, f
+    plain = type(rigid).__new__(type(rigid))  # a pickle from before the buffers: the field dict
+    plain.__setstate__(dict(vars(designs[0].morphology)))
+    assert plain.canonical_id() == designs[0].id
     m = copy.deepcopy(designs[0].morphology)
     m.body_mass += 1.0
     m.dof_axis[:] = 0.0

@@ -70,11 +70,13 @@ def test_designs_built_and_packed_by_one_worker_set_the_same_envs(pool):
     given.set_designs(np.arange(24), designs, packed=packed)
     for name, arr in plain.sim.model.arrays.items():
         np.testing.assert_array_equal(arr.numpy(), given.sim.model.arrays[name].numpy(), err_msg=name)
-    # Rows packed for other padded sizes are refused, not written out of bounds.
-    other = DesignPacker(dataclasses.replace(given.sizes, links=given.sizes.links + 1), given.packer.sphere_spacing)
+    # Rows packed for other padded sizes or sphere spacings are refused before anything moves:
+    # they would scatter out of bounds, or put spheres where this model has none.
     fresh = [grammar.sample(rng=np.random.default_rng(5))]
-    with pytest.raises(ValueError, match="link_parent"):
-        given.set_designs([0], fresh, packed=[other(fresh)])
+    for other in (DesignPacker(dataclasses.replace(given.sizes, links=given.sizes.links + 1), given.packer.sphere_spacing),
+                  DesignPacker(given.sizes, given.packer.sphere_spacing * 2.0)):
+        with pytest.raises(ValueError, match="another model"):
+            given.set_designs([0], fresh, packed=[other(fresh)])
     given.sim.model.host_pool = HostPool(0)
     for env in (plain, given):  # and the refused design was not taken for uploaded
         env.set_designs([0], fresh)

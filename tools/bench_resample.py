@@ -6,12 +6,13 @@ builds each new design and packs it into the engine's padded rows (on the host, 
 estimates its entropy and top design. This times each part at ``--envs`` envs:
 
 - ``sample``: ``DesignDistribution.sample``, between two device synchronisations;
-- ``two_pass``: the designs built by one pool pass and packed by another (the main process
-  pickles every morphology back out to a worker);
+- ``two_pass``: the designs built by one pool pass and the distinct ones packed by another (the
+  main process pickles every morphology back out to a worker), as before commit cebd55e;
 - ``fused``: ``designs_packed``, as ``nlimb-train`` does it: each worker packs the designs it
   built, and returns stacked rows. Its rows are checked against the two-pass rows;
 - ``design_update`` and ``estimates``: ``DesignPPO.update`` on ``--design-batch`` designs with
-  random returns, then ``entropy`` and ``top_designs`` as ``CoOptimizer.update_distribution``.
+  random returns, then ``entropy`` and ``top_designs`` as ``CoOptimizer.update_distribution``,
+  each on a fresh p_φ and fresh samples (``top_designs`` builds the designs it ranks).
 
 Host parts report wall time and the main process's CPU time (its threads included: the
 pool's result thread unpickles there). Medians of ``--repeats``, each on freshly sampled designs.
@@ -99,14 +100,18 @@ def main(argv=None) -> int:
 
                 def two_pass():
                     designs = dist.designs(records)
-                    return designs, PackedRows.concat(pool.map_batches(packer, designs))
+                    distinct = list({d.id: d for d in designs}.values())  # as the design table packs
+                    return designs, PackedRows.concat(pool.map_batches(packer, distinct))
+
+                def fused_pass():
+                    designs, parts = dist.designs_packed(records, packer)
+                    return designs, PackedRows.concat(parts)  # as set_designs joins them
 
                 (designs, rows), wall, cpu = timed(two_pass, sync)
                 runs["two_pass"].append((wall, cpu))
                 dist = fresh_dist(pool)  # build again from scratch, the other way
-                (fused_designs, parts), wall, cpu = timed(lambda: dist.designs_packed(records, packer), sync)
+                (fused_designs, fused), wall, cpu = timed(fused_pass, sync)
                 runs["fused"].append((wall, cpu))
-                fused = PackedRows.concat(parts)
                 # The fused pass packs each new design once; the two-pass one every env's.
                 row_of = {i: r for r, i in enumerate(rows.ids)}
                 if [d.id for d in fused_designs] != [d.id for d in designs] or set(fused.ids) != set(row_of):
@@ -124,18 +129,24 @@ def main(argv=None) -> int:
                   f"build then pack {r['two_pass']['wall_s']:.3f} s (main CPU {r['two_pass']['cpu_s']:.3f}); "
                   f"fused {r['fused']['wall_s']:.3f} s (main CPU {r['fused']['cpu_s']:.3f})", flush=True)
 
-    dist = fresh_dist(HostPool(0))
-    cfg = DesignPPOConfig()
-    design_ppo = DesignPPO(dist, cfg)
     n = min(args.design_batch, args.envs)
-    records = dist.sample(n, torch.Generator(device=dev).manual_seed(0))
-    returns = torch.randn(n, device=dev, generator=torch.Generator(device=dev).manual_seed(0))
-    design_ppo.update(records, returns)  # warm-up
-    updates = [timed(lambda: design_ppo.update(records, returns), sync)[1] for _ in range(args.repeats)]
     num = args.estimate_samples or min(2048, 4 * args.envs)
-    estimates = [timed(lambda: (dist.entropy(num_samples=num, generator=torch.Generator(device=dev).manual_seed(1)),
-                                dist.top_designs(1, num_samples=num, generator=torch.Generator(device=dev).manual_seed(2))),
-                       sync)[1] for _ in range(args.repeats)]
+    updates, estimates = [], []
+    with HostPool(max(args.workers)) as pool:
+        for repeat in range(args.repeats + 1):  # the first warms up
+            # Fresh caches and samples each time: top_designs builds the designs it ranks.
+            dist = fresh_dist(pool)
+            design_ppo = DesignPPO(dist, DesignPPOConfig())
+            records = dist.sample(n, torch.Generator(device=dev).manual_seed(next(seeds)))
+            returns = torch.randn(n, device=dev, generator=torch.Generator(device=dev).manual_seed(repeat))
+            update_s = timed(lambda: design_ppo.update(records, returns), sync)[1]
+            estimate_s = timed(lambda: (dist.entropy(num_samples=num, generator=torch.Generator(device=dev).manual_seed(next(seeds))),
+                                        dist.top_designs(1, num_samples=num,
+                                                         generator=torch.Generator(device=dev).manual_seed(next(seeds)))),
+                               sync)[1]
+            if repeat:
+                updates.append(update_s)
+                estimates.append(estimate_s)
     result.update({"design_update_s": statistics.median(updates), "estimates_s": statistics.median(estimates)})
     print(f"p_φ update on {n} designs {result['design_update_s']:.3f} s; entropy and top design from {num} "
           f"samples each {result['estimates_s']:.3f} s", flush=True)
