@@ -83,7 +83,6 @@ def torch_device(device: wp.context.Device) -> torch.device:
     return torch.device("cpu" if device.is_cpu else f"cuda:{device.ordinal}")
 
 
-
 def _host_copy(array: wp.array) -> torch.Tensor:
     """A CPU tensor holding a copy of ``array``: on CUDA ``numpy()`` already copies to the host,
     on the CPU it is a live view, so only there is it copied again."""

@@ -91,11 +91,11 @@ __all__ = [
 
 
 # ---- designs built in worker processes ---------------------------------------------------
-def build_and_pack(choices, grammar, pack: Callable) -> tuple[list, object]:
-    """The designs of ``choices`` (see ``designs_from_choices``) and ``pack`` of them, in one
-    worker call (module level, for :class:`nlimb.workers.HostPool`)."""
+def build_and_pack(choices, grammar, pack: Callable | None) -> tuple[list, object]:
+    """The designs of ``choices`` (see ``designs_from_choices``) and ``pack`` of them (None
+    without one), in one worker call (module level, for :class:`nlimb.workers.HostPool`)."""
     designs = designs_from_choices(choices, grammar)
-    return designs, pack(designs)
+    return designs, None if pack is None else pack(designs)
 
 
 # ---- grammar tables ----------------------------------------------------------------------
@@ -631,8 +631,7 @@ class DesignDistribution(nn.Module):
         # Replaying choices is cheap (~0.07 ms), building their Design is not (~0.8 ms): replay
         # here to find trees already built under another expansion order, and build only new
         # ones. Each chunk goes to the workers once replayed, so replaying overlaps building.
-        tasks = (self.host_pool.stream(designs_from_choices, self.grammar, total=len(todo)) if pack is None
-                 else self.host_pool.stream(build_and_pack, self.grammar, pack, total=len(todo)))
+        tasks = self.host_pool.stream(build_and_pack, self.grammar, pack, total=len(todo))
         tree_of, by_tree, submitted = {}, {}, []
         for start in range(0, len(todo), tasks.chunk):
             new = []
@@ -646,9 +645,9 @@ class DesignDistribution(nn.Module):
                 tasks.submit(new)
                 submitted.append([tree_of[key] for key in new])
         packed = []
-        for trees, result in zip(submitted, tasks.results()):
-            built, rows = (result, None) if pack is None else result
-            packed += [] if rows is None else [rows]
+        for trees, (built, rows) in zip(submitted, tasks.results()):
+            if rows is not None:
+                packed.append(rows)
             for tree, d in zip(trees, built):
                 by_tree[tree] = d
                 self._by_tree.put(tree, d)
