@@ -26,6 +26,11 @@ def test_bench_learner_writes_its_numbers(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert result["settings"]["envs"] == 8 and result["bf16"] is False
     assert result["update_s"] > 0 and result["rollout_act_s"] > 0 and result["learner_env_steps_per_s"] > 0
+    # The update runs forward and backward (3x a forward: two products per matmul backward) over
+    # every sample once per epoch, 2 epochs here.
+    rollout, update = result["rollout_mflop_per_env_step"], result["update_mflop_per_env_step"]
+    assert 2 * 2.5 * rollout < update < 2 * 3.5 * rollout
+    assert result["update_tflops"] > 0 and result["rollout_tflops"] > 0
     assert "aten::" in table.read_text()
     assert "update" in capsys.readouterr().out
 

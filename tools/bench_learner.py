@@ -13,6 +13,11 @@ synchronisations.
 
 The controller is built by ``build_controller``, as ``nlimb-train`` builds it; ``--compile``,
 ``--bf16``, ``--tf32`` and ``--small-matmuls`` are the ``run.*`` settings of the same names.
+
+Next to the times it reports the achieved TFLOP/s of the rollout and of the update, from a
+FLOP count of the model (``count_flops``: torch's FlopCounterMode over one eager iteration of
+the same network on a few envs; FLOPs are linear in the samples, so the count per env step
+holds at any env count).
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 from types import SimpleNamespace
+
+from torch.utils.flop_counter import FlopCounterMode
 
 import torch
 
@@ -51,9 +58,35 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
                        help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--flop-envs", type=int, default=64, help="envs of the eager iteration that counts FLOPs")
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
     p.add_argument("--out", default=None, help="JSON file for the numbers")
     return p.parse_args(argv)
+
+
+def count_flops(cfg: TrainConfig, structure_args: argparse.Namespace, num_envs: int, steps: int,
+                dev: torch.device) -> tuple[float, float]:
+    """(rollout, update) FLOPs per env step of the controller of ``cfg``: one eager iteration
+    (``steps`` act calls on ``num_envs`` envs, then the returns and the PPO update) under
+    FlopCounterMode, which counts the matmuls and attention of forward and backward passes."""
+    counted = TrainConfig(model=cfg.model, ppo=cfg.ppo)
+    counted.run.compile = "off"
+    counted.ppo = PPOConfig(**{**vars(cfg.ppo), "num_steps": steps, "num_minibatches": 1, "minibatch_size": 1})
+    g = torch.Generator().manual_seed(1)
+    a = structure_args
+    structure = random_structure(num_envs, a.bodies, a.geoms, a.dofs, generator=g)
+    obs = {k: v.to(dev) for k, v in random_obs(structure, generator=g).items()}
+    ppo = build_controller(counted, SimpleNamespace(bodies=a.bodies, dofs=a.dofs), num_envs, dev)
+    zeros = torch.zeros(num_envs, device=dev)
+    with FlopCounterMode(display=False) as rollout:
+        for _ in range(steps):
+            ppo.act(obs)
+            ppo.process_env_step(zeros, zeros.bool())
+    with FlopCounterMode(display=False) as update:  # as timed: the returns' value pass, then the update
+        ppo.compute_returns(obs)
+        ppo.update()
+    samples = num_envs * steps
+    return rollout.get_total_flops() / samples, update.get_total_flops() / samples
 
 
 def main(argv=None) -> int:
@@ -90,6 +123,7 @@ def main(argv=None) -> int:
         sync()
         return t1 - t0, time.perf_counter() - t1
 
+    rollout_flops, update_flops = count_flops(cfg, args, min(args.flop_envs, E), T, dev)
     first = sum(iteration())
     times = [iteration() for _ in range(args.repeats)]
     rollout = statistics.median(t[0] for t in times)
@@ -102,12 +136,17 @@ def main(argv=None) -> int:
         "first_iteration_s": first, "rollout_act_s": rollout, "update_s": update,
         "update_minibatch_ms": update / minibatches * 1e3,
         "learner_env_steps_per_s": T * E / (rollout + update),
+        "rollout_mflop_per_env_step": rollout_flops / 1e6, "update_mflop_per_env_step": update_flops / 1e6,
+        "rollout_tflops": rollout_flops * T * E / rollout / 1e12, "update_tflops": update_flops * T * E / update / 1e12,
     }
     print(f"{card}, torch {torch.__version__}, compile {args.compile}, bf16 {bf16}, tf32 {args.tf32}, "
           f"small matmuls {args.small_matmuls}: "
           f"{T} x act at {E} envs {rollout * 1e3:.0f} ms, update {update * 1e3:.0f} ms "
           f"({minibatches} minibatches, {result['update_minibatch_ms']:.1f} ms each), first iteration {first:.1f} s, "
           f"learner alone {result['learner_env_steps_per_s']:,.0f} env-steps/s")
+    print(f"FLOPs per env step: rollout {rollout_flops / 1e6:.1f} M, update {update_flops / 1e6:.1f} M "
+          f"({args.epochs} epochs); achieved: rollout {result['rollout_tflops']:.1f} TFLOP/s, "
+          f"update {result['update_tflops']:.1f} TFLOP/s")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
