@@ -107,14 +107,23 @@ def import_engine(what: str, module: str, names: tuple[str, ...]):
 
 
 def cmd_export(args) -> int:
-    if args.usd is None and args.html is None:
-        raise CommandError("nothing to export: give --usd OUT.usda and/or --html OUT.html")
+    if args.usd is None and args.html is None and args.mjcf is None and args.urdf is None:
+        raise CommandError("nothing to export: give --usd OUT.usda, --html OUT.html, --mjcf OUT.xml and/or --urdf OUT.urdf")
     if args.usd is not None and args.usd.suffix.lower() not in USD_SUFFIXES:
         raise CommandError(f"{args.usd}: a USD file must end in {', '.join(USD_SUFFIXES)}")
+    for path, suffix in ((args.mjcf, ".xml"), (args.urdf, ".urdf")):
+        if path is not None and path.suffix.lower() != suffix:
+            raise CommandError(f"{path}: an {'MJCF' if suffix == '.xml' else 'URDF'} file must end in {suffix}")
     design = load_design(args)
     if args.usd is not None:
         (export_usd,) = import_engine("USD export", "nlimb.engine", ("export_usd",))
         print(f"wrote {export_usd(design, args.usd)}")
+    if args.mjcf is not None:
+        (export_mjcf,) = import_engine("MJCF export", "nlimb.engine.mjcf", ("export_mjcf",))
+        print(f"wrote {export_mjcf(design, args.mjcf)}")
+    if args.urdf is not None:
+        (export_urdf,) = import_engine("URDF export", "nlimb.engine.urdf", ("export_urdf",))
+        print(f"wrote {export_urdf(design, args.urdf)}")
     if args.html is not None:
         (write_html,) = import_engine("the HTML viewer", "nlimb.engine.viewer", ("write_html",))
         print(f"wrote {write_html(design, args.html)}")
@@ -274,14 +283,18 @@ def build_parser() -> argparse.ArgumentParser:
     design_argument(show)
 
     export = command(
-        "export", "write a design as USD and/or a self-contained HTML viewer",
-        "Write a design as a USD stage with UsdPhysics schemas (.usda text, .usd/.usdc binary) "
-        "and/or as a single HTML file that shows it in a browser without a server.",
-        ["nlimb export d.json --usd d.usda", "nlimb export d.json --html d.html --usd d.usdc"], cmd_export,
+        "export", "write a design as USD, MJCF, URDF and/or a self-contained HTML viewer",
+        "Write a design as a USD stage with UsdPhysics schemas (.usda text, .usd/.usdc binary), "
+        "a MuJoCo model (.xml), a URDF (.urdf) and/or a single HTML file that shows it in a browser "
+        "without a server.",
+        ["nlimb export d.json --usd d.usda", "nlimb export d.json --html d.html --usd d.usdc",
+         "nlimb export d.json --mjcf d.xml --urdf d.urdf"], cmd_export,
     )
     design_argument(export)
     export.add_argument("--usd", type=Path, metavar="OUT.usda", help="write a USD file (.usda, .usd or .usdc)")
     export.add_argument("--html", type=Path, metavar="OUT.html", help="write an HTML viewer")
+    export.add_argument("--mjcf", type=Path, metavar="OUT.xml", help="write a MuJoCo model (MJCF) with the engine's contact parameters")
+    export.add_argument("--urdf", type=Path, metavar="OUT.urdf", help="write a URDF (links, joints, limits, inertias, collision capsules)")
 
     view = command(
         "view", "show a design in a meshcat viewer",

@@ -1,0 +1,219 @@
+"""Export a design as a MuJoCo model (MJCF), with the engine's contact and limit parameters.
+
+Units are SI, angles radians, the up axis Z. Layout::
+
+    <option>          the engine's substep (timestep), gravity, implicitfast, elliptic cones, noslip
+    <worldbody>
+      floor           a plane at z = 0 (Flat), optional
+      b00_<part>      the root at its rest pose, with a free joint; children nested inside
+        b01_<part>    pos/quat = the mount (``body_joint_pos``/``body_joint_quat``)
+          j01_<joint>_0, _1, ..   one hinge per DOF, at the body origin, in hinge order
+    <actuator>        one motor per hinge: gear = the DOF's gear, ctrlrange -1..1
+    <custom>          per-hinge velocity limits (MuJoCo motors have none)
+
+Bodies carry explicit ``<inertial>`` (mass, COM, full inertia tensor), so MuJoCo ignores the
+geoms' mass (``inertiafromgeom="false"``). Several hinges in one body compose in order, each
+axis carried by the hinges before it: MuJoCo's rule and ours (see :mod:`nlimb.grammar.morphology`).
+
+Joint parameters map one to one: ``range`` = [lower, upper], ``damping``, ``armature``,
+``stiffness`` with ``springref`` 0 (the engine's spring pulls to q = 0, the rest pose), and
+the motor ``gear``. The engine clamps the action to [-1, 1] (``ctrlrange``). A drive's
+velocity limit has no MuJoCo counterpart; it is kept as ``nlimb_velocity_limit`` numerics.
+
+Friction: MuJoCo takes a contact's friction from the geom of higher ``priority``, so robot
+geoms get priority 1 and their friction is the part's coefficient times the engine's
+``terrain_friction`` (the engine multiplies the two). Robot geoms never touch each other
+(``conaffinity`` 0), as in the engine.
+
+Contact and limit softness (how the engine's penalty laws become MuJoCo's soft constraints).
+With a negative ``solref = (-k, -b)`` ("direct" mode), one MuJoCo contact evolves as the
+mass-normalised spring-damper ``r'' + b r' + k r = (1 - d) g`` [#]_, where ``r`` is the
+penetration and ``d`` the impedance (``solimp``, constant here). The engine's penalty law on a
+load of mass ``m`` is ``m r'' + c r' + K r = m g``. So ``k = K/m`` and ``b = c/m`` give the same
+frequency and damping ratio, which decide bounce and settling; MuJoCo's resting penetration is
+then (1 - d) of the engine's, or less where contacts share a body (fractions of a mm here). The
+load ``m`` is:
+
+- contacts: the engine applies ``contact_stiffness``/``contact_damping`` per contact sphere,
+  and MuJoCo's ``k`` acts per unit load, so the mapping gives each sphere an equal share of the
+  robot, ``m = total_mass / spheres`` (one value per design; MuJoCo has no per-load stiffness);
+- joint limits: ``limit_stiffness``/``limit_damping`` [N m/rad, N m s/rad] act on the hinge, and
+  the load is the hinge's inertia at rest with its parent held (the diagonal of the joint-space
+  mass matrix, MuJoCo's ``dof_M0``, armature included), per hinge.
+
+``k`` and ``b`` are capped at MuJoCo's stable rate (its ``refsafe`` rule, time constant at least
+two steps: ``k <= 1/(2 dt)^2``, ``b <= 1/dt``); at the engine's substep the cap binds for the
+contacts of heavy designs (the largest hexapod's 1.37e5 s^-2 becomes 3.24e4), which makes
+MuJoCo's contacts softer than the engine's. Pass a shorter ``timestep`` to lift it.
+
+``d`` = :data:`IMPEDANCE` = 0.9, MuJoCo's usual value. A small ``d`` would also match the resting
+penetration, but it makes MuJoCo's step unstable at the engine's substep (sampled hexapods blew
+up with d = 0.01). ``noslip_iterations`` removes the creep of MuJoCo's soft friction, leaving
+Coulomb friction that sticks, like the engine's anchored friction.
+
+.. [#] Measured (one contact, MuJoCo 3): the oscillation frequency is sqrt(k) and its decay
+   exp(-b t / 2) whatever ``d``, and the resting penetration (1 - d) g / k (tests/test_mjcf.py).
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from ..files import write_atomic
+from ..grammar.morphology import Morphology
+from .model import capsule_sphere_count
+from .simulator import SimConfig
+
+__all__ = ["build_mjcf", "export_mjcf", "contact_solref", "limit_solref", "hinge_inertia", "IMPEDANCE",
+           "body_name", "joint_names"]
+
+IMPEDANCE = 0.9  # solimp d of contacts and limits (MuJoCo's default range); see the module docstring
+NOSLIP_ITERATIONS = 10  # MuJoCo's post-solve friction projection: soft friction creeps without it
+FLOOR_SIZE = 50.0  # m, half-extent of the floor plane as drawn (collision is infinite)
+
+
+def _morphology_and_id(design) -> tuple[Morphology, str]:
+    if isinstance(design, Morphology):
+        return design, design.canonical_id()
+    return design.morphology, design.id
+
+
+def body_name(m: Morphology, b: int) -> str:
+    return f"b{b:02d}_{m.body_part[b]}"
+
+
+def joint_names(m: Morphology) -> list[str]:
+    """The MJCF joint name of each hinge DOF, in DOF order."""
+    names = []
+    for b in range(1, m.num_bodies):
+        names += [f"j{b:02d}_{m.body_joint[b]}_{k}" for k in range(len(m.body_dofs(b)))]
+    return names
+
+
+def hinge_inertia(m: Morphology) -> np.ndarray:
+    """Each hinge's inertia [kg m^2] at rest with its parent held: armature plus the subtree's
+    inertia about the hinge axis (the diagonal of the joint-space mass matrix at q = 0)."""
+    pos, rot = m.rest_transforms()
+    com = pos + np.einsum("bij,bj->bi", rot, m.body_com)
+    inertia = rot @ m.body_inertia @ rot.transpose(0, 2, 1)
+    subtree = [[b] for b in range(m.num_bodies)]
+    for b in range(m.num_bodies - 1, 0, -1):  # children come after parents: gather bottom-up
+        subtree[m.body_parent[b]] += subtree[b]
+    out = np.array(m.dof_armature, dtype=float)
+    for d in range(m.num_dofs):
+        b = m.dof_body[d]
+        axis = rot[b] @ m.dof_axis[d]  # at rest the earlier hinges of b are at 0
+        for c in subtree[b]:
+            arm = np.cross(com[c] - pos[b], axis)
+            out[d] += axis @ inertia[c] @ axis + m.body_mass[c] * arm @ arm
+    return out
+
+
+def _direct_solref(stiffness, damping, load, timestep: float) -> np.ndarray:
+    """(-k, -b) for a penalty law on ``load``, k and b capped for a stable step (MuJoCo's refsafe
+    rule, time constant >= 2 timesteps: k <= 1/(2 dt)^2 and b <= 1/dt)."""
+    k = np.minimum(stiffness / load, 0.25 / timestep**2)
+    b = np.minimum(damping / load, 1.0 / timestep)
+    return -np.stack([k, b], axis=-1)
+
+
+def contact_solref(m: Morphology, config: SimConfig, timestep: float | None = None) -> np.ndarray:
+    """Direct-mode ``solref`` (-k [1/s^2], -b [1/s]) of the design's contacts (module docstring)."""
+    spheres = sum(capsule_sphere_count(float(np.linalg.norm(m.geom_to[g] - m.geom_from[g])), float(m.geom_radius[g]),
+                                       config.sphere_spacing) for g in range(m.num_geoms))
+    load = m.total_mass / spheres
+    return _direct_solref(config.contact_stiffness, config.contact_damping, load, timestep or config.dt)
+
+
+def limit_solref(m: Morphology, config: SimConfig, timestep: float | None = None) -> np.ndarray:
+    """Direct-mode ``solreflimit`` (D, 2) of each hinge (module docstring)."""
+    return _direct_solref(config.limit_stiffness, config.limit_damping, hinge_inertia(m), timestep or config.dt)
+
+
+def _num(*values) -> str:
+    return " ".join(repr(float(v)) for v in np.ravel(values))
+
+
+def _wxyz(q_xyzw) -> str:
+    x, y, z, w = q_xyzw
+    return _num(w, x, y, z)
+
+
+def build_mjcf(design, config: SimConfig | None = None, *, floor: bool = True,
+               noslip_iterations: int = NOSLIP_ITERATIONS, timestep: float | None = None) -> str:
+    """The design as MJCF text (see the module docstring).
+
+    Args:
+        design: a :class:`nlimb.grammar.Design` (or a bare ``Morphology``).
+        config: the engine settings to carry (timestep, gravity, contact and limit gains,
+            terrain friction); the defaults when None.
+        floor: add the plane z = 0.
+        noslip_iterations: MuJoCo's ``noslip_iterations`` option.
+        timestep: MuJoCo's step [s]; the engine's substep ``config.dt`` when None.
+    """
+    m, design_id = _morphology_and_id(design)
+    config = config or SimConfig()
+    config.validate()
+    imp = _num(IMPEDANCE, IMPEDANCE, 0.001)
+    timestep = float(timestep or config.dt)
+
+    root = ET.Element("mujoco", model=f"nlimb_{design_id}")
+    ET.SubElement(root, "compiler", angle="radian", inertiafromgeom="false", autolimits="true")
+    ET.SubElement(root, "option", timestep=repr(timestep), gravity=_num(config.gravity),
+                  integrator="implicitfast", cone="elliptic", noslip_iterations=str(int(noslip_iterations)))
+    world = ET.SubElement(root, "worldbody")
+    if floor:
+        ET.SubElement(world, "geom", name="floor", type="plane", size=_num(FLOOR_SIZE, FLOOR_SIZE, 0.1),
+                      contype="0", conaffinity="1", friction=_num(config.terrain_friction, 0, 0))
+
+    solref = _num(contact_solref(m, config, timestep))
+    limit_ref = limit_solref(m, config, timestep)
+    names = joint_names(m)
+    bodies = []
+    for b in range(m.num_bodies):
+        parent = world if b == 0 else bodies[m.body_parent[b]]
+        pos = m.body_joint_pos[b] + (np.array([0.0, 0.0, m.rest_root_height]) if b == 0 else 0.0)
+        body = ET.SubElement(parent, "body", name=body_name(m, b), pos=_num(pos), quat=_wxyz(m.body_joint_quat[b]))
+        bodies.append(body)
+        I = m.body_inertia[b]
+        ET.SubElement(body, "inertial", pos=_num(m.body_com[b]), mass=repr(float(m.body_mass[b])),
+                      fullinertia=_num(I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]))
+        if b == 0:
+            ET.SubElement(body, "freejoint", name="root")
+        for d in m.body_dofs(b):
+            ET.SubElement(body, "joint", name=names[d], type="hinge", pos="0 0 0", axis=_num(m.dof_axis[d]),
+                          range=_num(m.dof_lower[d], m.dof_upper[d]), limited="true",
+                          damping=repr(float(m.dof_damping[d])), armature=repr(float(m.dof_armature[d])),
+                          stiffness=repr(float(m.dof_stiffness[d])), springref="0",
+                          solreflimit=_num(limit_ref[d]), solimplimit=imp)
+        for g in np.flatnonzero(m.geom_body == b):
+            a, c = m.geom_from[g], m.geom_to[g]
+            shape = dict(type="capsule", fromto=_num(a, c)) if np.linalg.norm(c - a) > 1e-9 else dict(type="sphere", pos=_num(a))
+            ET.SubElement(body, "geom", name=f"g{g:02d}", size=repr(float(m.geom_radius[g])), **shape,
+                          contype="1", conaffinity="0", priority="1", condim="3",
+                          friction=_num(m.geom_friction[g] * config.terrain_friction, 0, 0),
+                          solref=solref, solimp=imp)
+
+    actuators = ET.SubElement(root, "actuator")
+    for d, name in enumerate(names):
+        ET.SubElement(actuators, "motor", name=f"a_{name}", joint=name, gear=repr(float(m.dof_gear[d])),
+                      ctrlrange="-1 1", ctrllimited="true")
+    if m.num_dofs:
+        custom = ET.SubElement(root, "custom")
+        for d, name in enumerate(names):
+            ET.SubElement(custom, "numeric", name=f"nlimb_velocity_limit_{name}", data=repr(float(m.dof_velocity_limit[d])))
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def export_mjcf(design, path: str | os.PathLike, config: SimConfig | None = None, **kwargs) -> Path:
+    """Write the design as an MJCF file (``.xml``), atomically; returns the path. See :func:`build_mjcf`."""
+    path = Path(path)
+    if path.suffix.lower() != ".xml":
+        raise ValueError(f"unsupported MJCF extension {path.suffix!r} (expected .xml)")
+    write_atomic(path, build_mjcf(design, config, **kwargs))
+    return path
