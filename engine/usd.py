@@ -44,14 +44,27 @@ How Newton 1.8 reads it (``newton/_src/usd/_joints.py`` and ``sim/articulation.p
 
 Drives and passive parameters. Each hinge gets an angular ``PhysicsDriveAPI`` (``angular`` on a
 revolute joint, ``rotX``/``rotY``/``rotZ`` on a D6) with ``maxForce`` = gear [N m] (the torque at
-|action| = 1, also the effort limit), stiffness 0 and, with ``damping="drive"`` (default, the
-PhysX convention), damping = the joint damping (converted to N m s/deg); Newton then reads it as
-``joint_target_kd`` with target velocity 0. With ``damping="passive"`` the drive has no gains
-(Newton: effort mode) and the damping is ``newton:damping`` (Newton's ``joint_damping``).
-Armature [kg m^2] and velocity limit [deg/s] use Newton's ``NewtonJointAPI`` (``newton:armature``,
-``newton:velocityLimit``), which broadcasts one value to all DOFs of a joint. The passive spring
-to q = 0 has no UsdPhysics or Newton schema attribute: it is ``mjc:stiffness`` [N m/rad]
-(MjcJointAPI; Newton reads it only with ``SchemaResolverMjc``) and ``nlimb:stiffness``.
+|action| = 1, also the effort limit) and target position and velocity 0. With
+``damping="drive"`` (default, the PhysX convention) the drive carries the passive spring and
+damping: stiffness = the joint stiffness and damping = the joint damping (both per degree), so
+Newton's default ``add_usd`` reads ``joint_target_ke``/``joint_target_kd`` and the rest angle
+``joint_target_pos`` = 0 (the rest pose). Caveats of the drive form: PhysX clamps the drive's
+whole force at ``maxForce``, and Newton drops the target PD term while a joint is past a limit;
+ours keeps spring and damping on everywhere. With ``damping="passive"`` the drive has no gains
+(Newton: effort mode), the damping is ``newton:damping`` (Newton's ``joint_damping``) and the
+spring ``mjc:stiffness`` [N m/rad] (``joint_stiffness``, read with ``SchemaResolverMjc``),
+which is the engine's law exactly. Armature [kg m^2], velocity limit [deg/s] and the limit
+spring-damper (``newton:limitStiffness``/``newton:limitDamping``, per degree, from
+``SimConfig.limit_stiffness``/``limit_damping``) use Newton's ``NewtonJointAPI``, which
+broadcasts one value to all DOFs of a joint.
+
+Contacts. Each part's physics material has its friction coefficient (times
+``SimConfig.terrain_friction``, which the engine multiplies in) as static and dynamic friction,
+restitution 0, and in Newton's ``NewtonMaterialAPI`` the contact spring-damper
+``newton:contactStiffness`` [N/m] and ``newton:contactDamping`` [N s/m] (``SimConfig``'s, which
+the engine applies per contact sphere; Newton applies them per contact point) and no torsional or
+rolling friction. The scene's ``newton:timeStepsPerSecond`` is the engine's substep rate and its
+gravity the engine's.
 
 Every joint also stores our per-hinge values in SI units (rad) as ``nlimb:`` custom attributes,
 the lossless record of the morphology: ``nlimb:dofIndex``, ``nlimb:hingeAxis`` (``dof_axis``,
@@ -71,6 +84,7 @@ import numpy as np
 
 from ..files import write_atomic
 from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix, rotation_between
+from .simulator import SimConfig
 
 __all__ = ["export_usd", "build_stage", "ROBOT_PATH", "JOINTS_PATH"]
 
@@ -78,7 +92,6 @@ WORLD_PATH = "/World"
 ROBOT_PATH = "/World/Robot"
 JOINTS_PATH = "/World/Robot/Joints"
 MATERIALS_PATH = "/World/Robot/Materials"
-GRAVITY = 9.81  # m/s^2
 
 _ROT_DOFS = ("rotX", "rotY", "rotZ")
 _AXIS_TOKENS = ("X", "Y", "Z")
@@ -132,19 +145,24 @@ def _morphology_and_id(design) -> tuple[Morphology, str]:
     return design.morphology, design.id
 
 
-def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
+def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", config: SimConfig | None = None):
     """The design as an in-memory ``Usd.Stage`` (see the module docstring for its layout).
 
     Args:
         design: a :class:`nlimb.grammar.Design` (or a bare ``Morphology``).
-        damping: ``"drive"`` puts the joint damping [N m s/rad] in the angular drives
-            (PhysX convention); ``"passive"`` puts it in ``newton:damping``.
+        damping: ``"drive"`` puts the joint damping [N m s/rad] and the passive spring in the
+            angular drives (PhysX convention, read by Newton's default import);
+            ``"passive"`` puts them in ``newton:damping`` and ``mjc:stiffness``.
+        config: the engine settings to carry (substep, gravity, contact and limit gains,
+            terrain friction); the defaults when None.
     """
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade
 
     if damping not in ("drive", "passive"):
         raise ValueError(f"damping must be 'drive' or 'passive', not {damping!r}")
     m, design_id = _morphology_and_id(design)
+    config = config or SimConfig()
+    config.validate()
     deg = 180.0 / np.pi
 
     stage = Usd.Stage.CreateInMemory()
@@ -154,16 +172,21 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
     world = UsdGeom.Xform.Define(stage, WORLD_PATH)
     stage.SetDefaultPrim(world.GetPrim())
 
+    f3 = lambda v: Gf.Vec3f(*map(float, v))
+    quatf = lambda q: Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2]))
+
     scene = UsdPhysics.Scene.Define(stage, f"{WORLD_PATH}/PhysicsScene")
-    scene.CreateGravityDirectionAttr(Gf.Vec3f(0.0, 0.0, -1.0))
-    scene.CreateGravityMagnitudeAttr(GRAVITY)
+    gravity = np.asarray(config.gravity, float)
+    g = float(np.linalg.norm(gravity))
+    scene.CreateGravityDirectionAttr(f3(gravity / g if g > 0 else [0.0, 0.0, -1.0]))
+    scene.CreateGravityMagnitudeAttr(g)
+    scene.GetPrim().AddAppliedSchema("NewtonSceneAPI")
+    scene.GetPrim().CreateAttribute("newton:timeStepsPerSecond", Sdf.ValueTypeNames.Int, custom=True).Set(
+        int(round(1.0 / config.dt)))
 
     robot = UsdGeom.Xform.Define(stage, ROBOT_PATH)
     UsdPhysics.ArticulationRootAPI.Apply(robot.GetPrim())
     robot.GetPrim().CreateAttribute("nlimb:designId", Sdf.ValueTypeNames.String, custom=True).Set(design_id)
-
-    f3 = lambda v: Gf.Vec3f(*map(float, v))
-    quatf = lambda q: Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2]))
 
     UsdGeom.Scope.Define(stage, MATERIALS_PATH)
     UsdGeom.Scope.Define(stage, JOINTS_PATH)
@@ -176,9 +199,15 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
             continue
         mat = UsdShade.Material.Define(stage, f"{MATERIALS_PATH}/{part}")
         api = UsdPhysics.MaterialAPI.Apply(mat.GetPrim())
-        api.CreateStaticFrictionAttr(float(m.geom_friction[g]))
-        api.CreateDynamicFrictionAttr(float(m.geom_friction[g]))
+        mu = float(m.geom_friction[g] * config.terrain_friction)  # the engine multiplies the two
+        api.CreateStaticFrictionAttr(mu)
+        api.CreateDynamicFrictionAttr(mu)
         api.CreateRestitutionAttr(0.0)
+        # Newton's material schema: the contact spring-damper, and no torsional or rolling friction.
+        mat.GetPrim().AddAppliedSchema("NewtonMaterialAPI")
+        for name, value in (("newton:contactStiffness", config.contact_stiffness), ("newton:contactDamping", config.contact_damping),
+                            ("newton:torsionalFriction", 0.0), ("newton:rollingFriction", 0.0)):
+            mat.GetPrim().CreateAttribute(name, Sdf.ValueTypeNames.Float, custom=True).Set(float(value))
         materials[part] = mat
 
     # Bodies: flat Xforms at their rest pose in the world.
@@ -262,13 +291,15 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
                 lim.CreateLowAttr(float(lower[k]) if k < len(dofs) else 1.0)
                 lim.CreateHighAttr(float(upper[k]) if k < len(dofs) else -1.0)
             drive_names = names
+        gains = damping == "drive"
         for k, name in enumerate(drive_names):
             drive = UsdPhysics.DriveAPI.Apply(prim, name)
             drive.CreateTypeAttr("force")
             drive.CreateMaxForceAttr(float(m.dof_gear[dofs[k]]))
-            drive.CreateStiffnessAttr(0.0)
-            # USD angular drive damping is per degree: N m s/deg = N m s/rad * (pi/180).
-            drive.CreateDampingAttr(float(m.dof_damping[dofs[k]]) / deg if damping == "drive" else 0.0)
+            # USD angular drive gains are per degree: N m/deg = N m/rad * (pi/180). The target
+            # position 0 is the spring's rest angle (the rest pose).
+            drive.CreateStiffnessAttr(float(m.dof_stiffness[dofs[k]]) / deg if gains else 0.0)
+            drive.CreateDampingAttr(float(m.dof_damping[dofs[k]]) / deg if gains else 0.0)
             drive.CreateTargetPositionAttr(0.0)
             drive.CreateTargetVelocityAttr(0.0)
 
@@ -277,9 +308,11 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
         float_attr = lambda name, v: prim.CreateAttribute(name, Sdf.ValueTypeNames.Float, custom=True).Set(float(v))
         float_attr("newton:armature", _joint_scalar(m.dof_armature[dofs], "armature", path))
         float_attr("newton:velocityLimit", _joint_scalar(m.dof_velocity_limit[dofs], "velocity limits", path) * deg)
-        if damping == "passive":
+        float_attr("newton:limitStiffness", config.limit_stiffness / deg)  # N m/deg, as USD angles
+        float_attr("newton:limitDamping", config.limit_damping / deg)
+        if not gains:
             float_attr("newton:damping", _joint_scalar(m.dof_damping[dofs], "damping", path) / deg)
-        float_attr("mjc:stiffness", _joint_scalar(m.dof_stiffness[dofs], "stiffness", path))
+            float_attr("mjc:stiffness", _joint_scalar(m.dof_stiffness[dofs], "stiffness", path))
 
         # Lossless per-hinge record in our own units.
         farr = lambda name, v: prim.CreateAttribute(name, Sdf.ValueTypeNames.DoubleArray, custom=True).Set(
@@ -300,7 +333,8 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive"):
     return stage
 
 
-def export_usd(design, path: str | os.PathLike, *, damping: Literal["drive", "passive"] = "drive") -> Path:
+def export_usd(design, path: str | os.PathLike, *, damping: Literal["drive", "passive"] = "drive",
+               config: SimConfig | None = None) -> Path:
     """Write the design as a USD file, atomically; returns the path.
 
     ``.usda`` is written as text, ``.usd``/``.usdc`` as binary crate. See :func:`build_stage`.
@@ -309,7 +343,7 @@ def export_usd(design, path: str | os.PathLike, *, damping: Literal["drive", "pa
     suffix = path.suffix.lower()
     if suffix not in (".usda", ".usd", ".usdc"):
         raise ValueError(f"unsupported USD extension {path.suffix!r} (expected .usda, .usd or .usdc)")
-    stage = build_stage(design, damping=damping)
+    stage = build_stage(design, damping=damping, config=config)
     layer = stage.GetRootLayer()
     if suffix == ".usda":
         write_atomic(path, layer.ExportToString())

@@ -348,3 +348,54 @@ def test_non_orthogonal_multi_hinge_is_refused(designs):
     m.dof_axis[dofs[1]] = tilted / np.linalg.norm(tilted)
     with pytest.raises(ValueError, match="orthogonal"):
         build_stage(m)
+
+
+def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
+    """Newton's plain ``add_usd`` (its default resolver) reads the passive spring and its rest
+    angle, damping, armature, limits and their gains, friction, contact gains and the substep."""
+    from nlimb.engine.simulator import SimConfig
+
+    config = SimConfig(limit_stiffness=321.0, limit_damping=3.5, contact_stiffness=3.0e4, contact_damping=40.0,
+                       terrain_friction=0.8, substeps=5, gravity=(0.0, 0.0, -9.0))
+    for d in designs[-2:]:
+        m = d.morphology
+        path = export_usd(d, tmp_path / f"{d.id}.usda", config=config)
+        builder = newton.ModelBuilder()
+        result = builder.add_usd(str(path))
+        model = builder.finalize(device="cpu")
+        assert result["physics_dt"] == pytest.approx(config.dt)
+        np.testing.assert_allclose(model.gravity.numpy()[0], config.gravity, rtol=1e-6)
+        body_map = newton_to_ours(model, path)
+        child, qd_start, q_start = model.joint_child.numpy(), model.joint_qd_start.numpy(), model.joint_q_start.numpy()
+        arrays = {k: getattr(model, f"joint_{k}").numpy() for k in
+                  ("target_ke", "target_kd", "target_q", "limit_ke", "limit_kd", "limit_lower", "limit_upper", "armature",
+                   "effort_limit", "velocity_limit", "stiffness", "damping")}
+        assert len(arrays["target_q"]) == model.joint_coord_count  # per coordinate, like joint_q
+        for j in range(model.joint_count):
+            b = body_map[child[j]]
+            if b == 0:
+                continue
+            ours = m.body_dofs(b)
+            theirs = qd_start[j] + np.arange(len(ours))
+            np.testing.assert_allclose(arrays["target_ke"][theirs], m.dof_stiffness[ours], rtol=1e-5)  # the spring
+            np.testing.assert_allclose(arrays["target_q"][q_start[j] + np.arange(len(ours))], 0.0)  # its rest angle
+            np.testing.assert_allclose(arrays["target_kd"][theirs], m.dof_damping[ours], rtol=1e-5)
+            np.testing.assert_allclose(arrays["stiffness"][theirs], 0.0)  # no second spring
+            np.testing.assert_allclose(arrays["damping"][theirs], 0.0)
+            np.testing.assert_allclose(arrays["limit_ke"][theirs], config.limit_stiffness, rtol=1e-5)
+            np.testing.assert_allclose(arrays["limit_kd"][theirs], config.limit_damping, rtol=1e-5)
+            np.testing.assert_allclose(arrays["limit_lower"][theirs], m.dof_lower[ours], atol=1e-6)
+            np.testing.assert_allclose(arrays["limit_upper"][theirs], m.dof_upper[ours], atol=1e-6)
+            np.testing.assert_allclose(arrays["armature"][theirs], m.dof_armature[ours], rtol=1e-6)
+            np.testing.assert_allclose(arrays["effort_limit"][theirs], m.dof_gear[ours], rtol=1e-6)
+            np.testing.assert_allclose(arrays["velocity_limit"][theirs], m.dof_velocity_limit[ours], rtol=1e-6)
+        # Shapes: friction, contact spring-damper, no torsional/rolling friction, no restitution.
+        shape_body = model.shape_body.numpy()
+        want_mu = {b: m.geom_friction[m.geom_body == b] * config.terrain_friction for b in range(m.num_bodies)}
+        for s in range(model.shape_count):
+            assert model.shape_material_mu.numpy()[s] == pytest.approx(want_mu[body_map[shape_body[s]]][0], rel=1e-6)
+        np.testing.assert_allclose(model.shape_material_ke.numpy(), config.contact_stiffness, rtol=1e-6)
+        np.testing.assert_allclose(model.shape_material_kd.numpy(), config.contact_damping, rtol=1e-6)
+        np.testing.assert_allclose(model.shape_material_mu_torsional.numpy(), 0.0)
+        np.testing.assert_allclose(model.shape_material_mu_rolling.numpy(), 0.0)
+        np.testing.assert_allclose(model.shape_material_restitution.numpy(), 0.0)
