@@ -51,7 +51,7 @@ penetration, but it makes MuJoCo's step unstable at the engine's substep (sample
 up with d = 0.01). ``noslip_iterations`` removes the creep of MuJoCo's soft friction, leaving
 Coulomb friction that sticks, like the engine's anchored friction.
 
-.. [#] Measured (one contact, MuJoCo 3): the oscillation frequency is sqrt(k) and its decay
+.. [#] Measured (one contact, MuJoCo 3.17): the oscillation frequency is sqrt(k) and its decay
    exp(-b t / 2) whatever ``d``, and the resting penetration (1 - d) g / k (tests/test_mjcf.py).
 """
 
