@@ -49,6 +49,16 @@ def newton_to_ours(model, path):
     return np.array([stage.GetPrimAtPath(label).GetAttribute("nlimb:bodyIndex").Get() for label in model.body_label])
 
 
+def hinge_joints(model, body_map, m):
+    """(Newton joint, our DOFs, Newton's DOFs of them in our hinge order) for each jointed body."""
+    child, qd_start = model.joint_child.numpy(), model.joint_qd_start.numpy()
+    for j in range(model.joint_count):
+        b = body_map[child[j]]
+        if b != 0:
+            ours = m.body_dofs(b)
+            yield j, ours, qd_start[j] + np.arange(len(ours))
+
+
 def rot(axis, angle):
     axis = np.asarray(axis, float)
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
@@ -279,15 +289,9 @@ def test_passive_damping_and_mujoco_stiffness(designs, tmp_path):
     resolvers = [newton.usd.SchemaResolverNewton(), newton.usd.SchemaResolverMjc()]
     model = load_newton(path, schema_resolvers=resolvers)
     body_map = newton_to_ours(model, path)
-    child, qd_start = model.joint_child.numpy(), model.joint_qd_start.numpy()
     damping, target_kd = model.joint_damping.numpy(), model.joint_target_kd.numpy()
     stiffness = model.joint_stiffness.numpy()
-    for j in range(model.joint_count):
-        b = body_map[child[j]]
-        if b == 0:
-            continue
-        ours = m.body_dofs(b)
-        theirs = qd_start[j] + np.arange(len(ours))
+    for _, ours, theirs in hinge_joints(model, body_map, m):
         np.testing.assert_allclose(damping[theirs], m.dof_damping[ours], rtol=1e-5)
         np.testing.assert_allclose(target_kd[theirs], 0.0)
         np.testing.assert_allclose(stiffness[theirs], m.dof_stiffness[ours], rtol=1e-6)
@@ -366,17 +370,12 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
         assert result["physics_dt"] == pytest.approx(config.dt)
         np.testing.assert_allclose(model.gravity.numpy()[0], config.gravity, rtol=1e-6)
         body_map = newton_to_ours(model, path)
-        child, qd_start, q_start = model.joint_child.numpy(), model.joint_qd_start.numpy(), model.joint_q_start.numpy()
+        q_start = model.joint_q_start.numpy()
         arrays = {k: getattr(model, f"joint_{k}").numpy() for k in
                   ("target_ke", "target_kd", "target_q", "limit_ke", "limit_kd", "limit_lower", "limit_upper", "armature",
                    "effort_limit", "velocity_limit", "stiffness", "damping")}
         assert len(arrays["target_q"]) == model.joint_coord_count  # per coordinate, like joint_q
-        for j in range(model.joint_count):
-            b = body_map[child[j]]
-            if b == 0:
-                continue
-            ours = m.body_dofs(b)
-            theirs = qd_start[j] + np.arange(len(ours))
+        for j, ours, theirs in hinge_joints(model, body_map, m):
             np.testing.assert_allclose(arrays["target_ke"][theirs], m.dof_stiffness[ours], rtol=1e-5)  # the spring
             np.testing.assert_allclose(arrays["target_q"][q_start[j] + np.arange(len(ours))], 0.0)  # its rest angle
             np.testing.assert_allclose(arrays["target_kd"][theirs], m.dof_damping[ours], rtol=1e-5)
