@@ -38,18 +38,25 @@ load ``m`` is:
   and MuJoCo's ``k`` acts per unit load, so the mapping gives each sphere an equal share of the
   robot, ``m = total_mass / spheres`` (one value per design; MuJoCo has no per-load stiffness);
 - joint limits: ``limit_stiffness``/``limit_damping`` [N m/rad, N m s/rad] act on the hinge, and
-  the load is the hinge's inertia at rest with its parent held (the diagonal of the joint-space
-  mass matrix, MuJoCo's ``dof_M0``, armature included), per hinge.
+  the load is the hinge's effective inertia at rest with the rest of the robot free,
+  ``1 / (M^-1)_ii`` of the joint-space mass matrix M (armature included), per hinge: MuJoCo
+  scales a limit's softness by that same inverse weight (``dof_invweight0``), so a limit
+  holding a load deflects as far as the engine's ((1 - d) of it; using the diagonal ``M_ii``
+  instead made it 1.7 times too soft on a test arm).
 
 ``k`` and ``b`` are capped at MuJoCo's stable rate (its ``refsafe`` rule, time constant at least
 two steps: ``k <= 1/(2 dt)^2``, ``b <= 1/dt``); at the engine's substep the cap binds for the
 contacts of heavy designs (the largest hexapod's 1.37e5 s^-2 becomes 3.24e4), which makes
 MuJoCo's contacts softer than the engine's. Pass a shorter ``timestep`` to lift it.
 
-``d`` = :data:`IMPEDANCE` = 0.9, MuJoCo's usual value. A small ``d`` would also match the resting
-penetration, but it makes MuJoCo's step unstable at the engine's substep (sampled hexapods blew
-up with d = 0.01). ``noslip_iterations`` removes the creep of MuJoCo's soft friction, leaving
-Coulomb friction that sticks, like the engine's anchored friction.
+Contacts use ``d`` = :data:`IMPEDANCE` = 0.9, MuJoCo's usual value: a small ``d`` would also
+match the resting penetration, but it made MuJoCo's step unstable at the engine's substep
+(sampled hexapods blew up with d = 0.01 on contacts). Joint limits use ``d`` =
+:data:`LIMIT_IMPEDANCE` = 0.01, so that a limit holding the robot's weight deflects as far as the
+engine's penalty limit does ((1 - d) of it); with d = 0.9 it held 10 times stiffer, and robots
+resting on their limits stood up to 2 cm higher than in the engine. ``noslip_iterations``
+removes the creep of MuJoCo's soft friction, leaving Coulomb friction that sticks, like the
+engine's anchored friction.
 
 .. [#] Measured (one contact, MuJoCo 3.17): the oscillation frequency is sqrt(k) and its decay
    exp(-b t / 2) whatever ``d``, and the resting penetration (1 - d) g / k (tests/test_mjcf.py).
@@ -68,10 +75,11 @@ from ..grammar.morphology import Morphology
 from .model import capsule_sphere_count
 from .simulator import SimConfig
 
-__all__ = ["build_mjcf", "export_mjcf", "contact_solref", "limit_solref", "hinge_inertia", "IMPEDANCE",
+__all__ = ["build_mjcf", "export_mjcf", "contact_solref", "limit_solref", "hinge_inertia", "mass_matrix", "IMPEDANCE",
            "body_name", "joint_names"]
 
-IMPEDANCE = 0.9  # solimp d of contacts and limits (MuJoCo's default range); see the module docstring
+IMPEDANCE = 0.9  # solimp d of contacts (MuJoCo's default range); see the module docstring
+LIMIT_IMPEDANCE = 0.01  # solimp d of joint limits: small, so a limit holding a load gives the engine's deflection
 NOSLIP_ITERATIONS = 10  # MuJoCo's post-solve friction projection: soft friction creeps without it
 FLOOR_SIZE = 50.0  # m, half-extent of the floor plane as drawn (collision is infinite)
 
@@ -94,23 +102,34 @@ def joint_names(m: Morphology) -> list[str]:
     return names
 
 
-def hinge_inertia(m: Morphology) -> np.ndarray:
-    """Each hinge's inertia [kg m^2] at rest with its parent held: armature plus the subtree's
-    inertia about the hinge axis (the diagonal of the joint-space mass matrix at q = 0)."""
+def mass_matrix(m: Morphology) -> np.ndarray:
+    """The joint-space mass matrix (6 + D, 6 + D) at rest, armature included: coordinates are
+    the root's world linear and angular velocity, then the hinges in DOF order."""
     pos, rot = m.rest_transforms()
     com = pos + np.einsum("bij,bj->bi", rot, m.body_com)
-    inertia = rot @ m.body_inertia @ rot.transpose(0, 2, 1)
-    subtree = [[b] for b in range(m.num_bodies)]
-    for b in range(m.num_bodies - 1, 0, -1):  # children come after parents: gather bottom-up
-        subtree[m.body_parent[b]] += subtree[b]
-    out = np.array(m.dof_armature, dtype=float)
-    for d in range(m.num_dofs):
-        b = m.dof_body[d]
-        axis = rot[b] @ m.dof_axis[d]  # at rest the earlier hinges of b are at 0
-        for c in subtree[b]:
-            arm = np.cross(com[c] - pos[b], axis)
-            out[d] += axis @ inertia[c] @ axis + m.body_mass[c] * arm @ arm
-    return out
+    axis = np.einsum("dij,dj->di", rot[m.dof_body], m.dof_axis)  # at rest the earlier hinges are at 0
+    ancestors = [[b] for b in range(m.num_bodies)]
+    for b in range(1, m.num_bodies):
+        ancestors[b] = ancestors[m.body_parent[b]] + [b]
+    M = np.diag(np.concatenate([np.zeros(6), m.dof_armature]))
+    for c in range(m.num_bodies):
+        # Jacobians of body c's COM velocity (Jv) and angular velocity (Jw).
+        Jv, Jw = np.zeros((3, 6 + m.num_dofs)), np.zeros((3, 6 + m.num_dofs))
+        Jv[:, :3], Jw[:, 3:6] = np.eye(3), np.eye(3)
+        r = com[c] - pos[0]
+        Jv[:, 3:6] = -np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])  # w x r
+        for d in np.flatnonzero(np.isin(m.dof_body, ancestors[c])):
+            Jw[:, 6 + d] = axis[d]
+            Jv[:, 6 + d] = np.cross(axis[d], com[c] - pos[m.dof_body[d]])  # hinges sit at the mount
+        inertia = rot[c] @ m.body_inertia[c] @ rot[c].T
+        M += m.body_mass[c] * Jv.T @ Jv + Jw.T @ inertia @ Jw
+    return M
+
+
+def hinge_inertia(m: Morphology) -> np.ndarray:
+    """Each hinge's effective inertia [kg m^2] at rest, the rest of the robot free:
+    1 / (M^-1)_ii, which is what MuJoCo weights a limit by (``1 / dof_invweight0``)."""
+    return 1.0 / np.diag(np.linalg.inv(mass_matrix(m)))[6:]
 
 
 def _direct_solref(stiffness, damping, load, timestep: float) -> np.ndarray:
@@ -159,6 +178,7 @@ def build_mjcf(design, config: SimConfig | None = None, *, floor: bool = True,
     config = config or SimConfig()
     config.validate()
     imp = _num(IMPEDANCE, IMPEDANCE, 0.001)
+    limit_imp = _num(LIMIT_IMPEDANCE, LIMIT_IMPEDANCE, 0.001)
     timestep = float(timestep or config.dt)
 
     root = ET.Element("mujoco", model=f"nlimb_{design_id}")
@@ -189,7 +209,7 @@ def build_mjcf(design, config: SimConfig | None = None, *, floor: bool = True,
                           range=_num(m.dof_lower[d], m.dof_upper[d]), limited="true",
                           damping=repr(float(m.dof_damping[d])), armature=repr(float(m.dof_armature[d])),
                           stiffness=repr(float(m.dof_stiffness[d])), springref="0",
-                          solreflimit=_num(limit_ref[d]), solimplimit=imp)
+                          solreflimit=_num(limit_ref[d]), solimplimit=limit_imp)
         for g in np.flatnonzero(m.geom_body == b):
             a, c = m.geom_from[g], m.geom_to[g]
             shape = dict(type="capsule", fromto=_num(a, c)) if np.linalg.norm(c - a) > 1e-9 else dict(type="sphere", pos=_num(a))

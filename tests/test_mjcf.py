@@ -12,7 +12,7 @@ mujoco = pytest.importorskip("mujoco")
 from engine_helpers import body_morphology, largest_hexapod, numpy_kinematics, quat_xyzw_to_matrix  # noqa: E402
 from nlimb import cli  # noqa: E402
 from nlimb.engine.mjcf import (  # noqa: E402
-    IMPEDANCE, body_name, build_mjcf, contact_solref, export_mjcf, hinge_inertia, joint_names, limit_solref,
+    IMPEDANCE, LIMIT_IMPEDANCE, body_name, build_mjcf, contact_solref, export_mjcf, hinge_inertia, joint_names, limit_solref, mass_matrix,
 )
 from nlimb.engine.model import capsule_sphere_count  # noqa: E402
 from nlimb.engine.simulator import SimConfig  # noqa: E402
@@ -80,6 +80,7 @@ def test_joints_actuators_and_passive_parameters(designs):
         np.testing.assert_allclose(model.jnt_stiffness[j], m.dof_stiffness, rtol=1e-12)
         np.testing.assert_allclose(model.qpos_spring[model.jnt_qposadr[j]], 0.0)  # rest angle: q = 0
         np.testing.assert_allclose(model.jnt_solref[j], limit_solref(m, config), rtol=1e-12)
+        np.testing.assert_allclose(model.jnt_solimp[j, :2], LIMIT_IMPEDANCE)
         # Actuators: one motor per hinge, gear = the DOF's gear, action clamped to [-1, 1].
         a = ids(model, NAME.mjOBJ_ACTUATOR, [f"a_{n}" for n in names])
         assert model.nu == m.num_dofs and np.all(a >= 0)
@@ -144,7 +145,12 @@ def test_contact_and_limit_mapping_follow_the_config(designs):
     m = designs[-1].morphology
     model = compile_mjcf(m)
     hinges = model.jnt_dofadr[ids(model, NAME.mjOBJ_JOINT, joint_names(m))]
-    np.testing.assert_allclose(hinge_inertia(m), model.dof_M0[hinges], rtol=1e-10)  # MuJoCo's own diagonal
+    np.testing.assert_allclose(1.0 / hinge_inertia(m), model.dof_invweight0[hinges], rtol=1e-8)  # MuJoCo's weights
+    M = np.zeros((model.nv, model.nv))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    mujoco.mj_fullM(model, data, M)
+    np.testing.assert_allclose(mass_matrix(m)[6:, 6:], M[np.ix_(hinges, hinges)], atol=1e-12)  # the hinge block
     # The penalty law per unit load: k = K / m, b = c / m, m = the mass per contact sphere.
     config = SimConfig(contact_stiffness=2.0e4, contact_damping=20.0, limit_stiffness=100.0, limit_damping=1.0)
     spheres = sum(capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g]) for g in range(m.num_geoms))
@@ -203,3 +209,21 @@ def test_cli_writes_mjcf(capsys, designs, tmp_path):
     assert cli.main(["export", str(design_path), "--mjcf", str(tmp_path / "robot.txt")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("nlimb: error: ") and "robot.txt" in err and ".xml" in err and err.count("\n") == 1
+
+
+def test_loaded_limit_deflects_as_the_engine():
+    """An arm held level by its upper limit against gravity deflects past it by tau / K, the
+    engine's penalty limit (K = limit_stiffness), within MuJoCo's (1 - d)."""
+    m = body_morphology([
+        dict(geoms=[((-0.2, 0, 0), (0.2, 0, 0), 0.05)]),
+        dict(geoms=[((0, 0, 0), (0.3, 0, 0), 0.02)], pos=(0.2, 0, 0), hinges=[((0, 1, 0), -1.0, 0.0)]),
+    ])
+    config = SimConfig()
+    timestep = config.dt / 4  # no cap on the limit's stiffness
+    model = compile_mjcf(m, config, timestep=timestep)
+    data = mujoco.MjData(model)
+    data.qpos[2] = 0.05  # the body capsule resting on the floor
+    for _ in range(int(2.0 / timestep)):
+        mujoco.mj_step(model, data)
+    torque = m.body_mass[1] * 9.81 * m.body_com[1][0]  # the arm's weight about the hinge
+    assert data.qpos[7] == pytest.approx(torque / config.limit_stiffness, rel=0.05)
