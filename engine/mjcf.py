@@ -34,9 +34,10 @@ frequency and damping ratio, which decide bounce and settling; MuJoCo's resting 
 then (1 - d) of the engine's, or less where contacts share a body (fractions of a mm here). The
 load ``m`` is:
 
-- contacts: the engine applies ``contact_stiffness``/``contact_damping`` per contact sphere,
-  and MuJoCo's ``k`` acts per unit load, so the mapping gives each sphere an equal share of the
-  robot, ``m = total_mass / spheres`` (one value per design; MuJoCo has no per-load stiffness);
+- contacts: the engine applies ``contact_stiffness`` and its contact damping per contact
+  sphere, and MuJoCo's ``k`` acts per unit load, so each geom's load is the mass of its contact
+  spheres, its body's mass over the body's spheres (:func:`geom_sphere_mass`): MuJoCo then gets
+  the engine's nominal frequency and damping ratio per sphere;
 - joint limits: ``limit_stiffness``/``limit_damping`` [N m/rad, N m s/rad] act on the hinge, and
   the load is the hinge's effective inertia at rest with the rest of the robot free,
   ``1 / (M^-1)_ii`` of the joint-space mass matrix M (armature included), per hinge: MuJoCo
@@ -75,8 +76,8 @@ from ..grammar.morphology import Morphology
 from .model import capsule_sphere_count
 from .simulator import SimConfig
 
-__all__ = ["build_mjcf", "export_mjcf", "contact_solref", "limit_solref", "hinge_inertia", "mass_matrix", "IMPEDANCE",
-           "body_name", "joint_names"]
+__all__ = ["build_mjcf", "export_mjcf", "contact_solref", "limit_solref", "hinge_inertia", "mass_matrix", "geom_sphere_mass",
+           "contact_damping", "IMPEDANCE", "LIMIT_IMPEDANCE", "body_name", "joint_names"]
 
 IMPEDANCE = 0.9  # solimp d of contacts (MuJoCo's default range); see the module docstring
 LIMIT_IMPEDANCE = 0.01  # solimp d of joint limits: small, so a limit holding a load gives the engine's deflection
@@ -140,12 +141,26 @@ def _direct_solref(stiffness, damping, load, timestep: float) -> np.ndarray:
     return -np.stack([k, b], axis=-1)
 
 
+def geom_sphere_mass(m: Morphology, sphere_spacing: float) -> np.ndarray:
+    """Each geom's contact-sphere mass [kg] (G,): its body's mass over the body's contact spheres."""
+    count = [capsule_sphere_count(float(np.linalg.norm(m.geom_to[g] - m.geom_from[g])), float(m.geom_radius[g]), sphere_spacing)
+             for g in range(m.num_geoms)]
+    per_body = np.bincount(m.geom_body, weights=count, minlength=m.num_bodies)
+    return m.body_mass[m.geom_body] / per_body[m.geom_body]
+
+
+def contact_damping(config: SimConfig, sphere_mass):
+    """The engine's normal damping [N s/m] of a contact sphere of mass ``sphere_mass`` [kg]: a
+    constant per sphere, or a function of the sphere's mass where the config gives one (a
+    damping ratio of critical)."""
+    damping = config.contact_damping
+    return damping(sphere_mass) if callable(damping) else np.full_like(np.asarray(sphere_mass, float), damping)
+
+
 def contact_solref(m: Morphology, config: SimConfig, timestep: float | None = None) -> np.ndarray:
-    """Direct-mode ``solref`` (-k [1/s^2], -b [1/s]) of the design's contacts (module docstring)."""
-    spheres = sum(capsule_sphere_count(float(np.linalg.norm(m.geom_to[g] - m.geom_from[g])), float(m.geom_radius[g]),
-                                       config.sphere_spacing) for g in range(m.num_geoms))
-    load = m.total_mass / spheres
-    return _direct_solref(config.contact_stiffness, config.contact_damping, load, timestep or config.dt)
+    """Direct-mode ``solref`` (G, 2) of each geom, (-k [1/s^2], -b [1/s]) (module docstring)."""
+    load = geom_sphere_mass(m, config.sphere_spacing)
+    return _direct_solref(config.contact_stiffness, contact_damping(config, load), load, timestep or config.dt)
 
 
 def limit_solref(m: Morphology, config: SimConfig, timestep: float | None = None) -> np.ndarray:
@@ -190,7 +205,7 @@ def build_mjcf(design, config: SimConfig | None = None, *, floor: bool = True,
         ET.SubElement(world, "geom", name="floor", type="plane", size=_num(FLOOR_SIZE, FLOOR_SIZE, 0.1),
                       contype="0", conaffinity="1", friction=_num(config.terrain_friction, 0, 0))
 
-    solref = _num(contact_solref(m, config, timestep))
+    solref = contact_solref(m, config, timestep)
     limit_ref = limit_solref(m, config, timestep)
     names = joint_names(m)
     bodies = []
@@ -216,7 +231,7 @@ def build_mjcf(design, config: SimConfig | None = None, *, floor: bool = True,
             ET.SubElement(body, "geom", name=f"g{g:02d}", size=repr(float(m.geom_radius[g])), **shape,
                           contype="1", conaffinity="0", priority="1", condim="3",
                           friction=_num(m.geom_friction[g] * config.terrain_friction, 0, 0),
-                          solref=solref, solimp=imp)
+                          solref=_num(solref[g]), solimp=imp)
 
     actuators = ET.SubElement(root, "actuator")
     for d, name in enumerate(names):

@@ -61,9 +61,9 @@ broadcasts one value to all DOFs of a joint.
 Contacts. Each part's physics material has its friction coefficient (times
 ``SimConfig.terrain_friction``, which the engine multiplies in) as static and dynamic friction,
 restitution 0, and in Newton's ``NewtonMaterialAPI`` the contact spring-damper
-``newton:contactStiffness`` [N/m] and ``newton:contactDamping`` [N s/m] (``SimConfig``'s, which
-the engine applies per contact sphere; Newton applies them per contact point) and no torsional or
-rolling friction. The scene's ``newton:timeStepsPerSecond`` is the engine's substep rate and its
+``newton:contactStiffness`` [N/m] and ``newton:contactDamping`` [N s/m] (the engine's, which it
+applies per contact sphere, the damping for the part's sphere mass; Newton applies them per
+contact point) and no torsional or rolling friction. The scene's ``newton:timeStepsPerSecond`` is the engine's substep rate and its
 gravity the engine's.
 
 Every joint also stores our per-hinge values in SI units (rad) as ``nlimb:`` custom attributes,
@@ -84,6 +84,7 @@ import numpy as np
 
 from ..files import write_atomic
 from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix, rotation_between
+from .mjcf import contact_damping, geom_sphere_mass
 from .simulator import SimConfig
 
 __all__ = ["export_usd", "build_stage", "ROBOT_PATH", "JOINTS_PATH"]
@@ -193,6 +194,7 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
 
     # One physics material per part (friction is a part property).
     materials = {}
+    damping_of = contact_damping(config, geom_sphere_mass(m, config.sphere_spacing))
     for g in range(m.num_geoms):
         part = m.body_part[m.geom_body[g]]
         if part in materials:
@@ -205,7 +207,7 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
         api.CreateRestitutionAttr(0.0)
         # Newton's material schema: the contact spring-damper, and no torsional or rolling friction.
         mat.GetPrim().AddAppliedSchema("NewtonMaterialAPI")
-        for name, value in (("newton:contactStiffness", config.contact_stiffness), ("newton:contactDamping", config.contact_damping),
+        for name, value in (("newton:contactStiffness", config.contact_stiffness), ("newton:contactDamping", damping_of[g]),
                             ("newton:torsionalFriction", 0.0), ("newton:rollingFriction", 0.0)):
             mat.GetPrim().CreateAttribute(name, Sdf.ValueTypeNames.Float, custom=True).Set(float(value))
         materials[part] = mat

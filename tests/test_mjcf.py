@@ -4,6 +4,8 @@ MuJoCo is matched to our morphology by name (bodies ``bNN_<part>``, hinges
 :func:`nlimb.engine.mjcf.joint_names`), never by relying on both orders coinciding.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,8 @@ mujoco = pytest.importorskip("mujoco")
 from engine_helpers import body_morphology, largest_hexapod, numpy_kinematics, quat_xyzw_to_matrix  # noqa: E402
 from nlimb import cli  # noqa: E402
 from nlimb.engine.mjcf import (  # noqa: E402
-    IMPEDANCE, LIMIT_IMPEDANCE, body_name, build_mjcf, contact_solref, export_mjcf, hinge_inertia, joint_names, limit_solref, mass_matrix,
+    IMPEDANCE, LIMIT_IMPEDANCE, body_name, build_mjcf, contact_damping, contact_solref, export_mjcf, geom_sphere_mass,
+    hinge_inertia, joint_names, limit_solref, mass_matrix,
 )
 from nlimb.engine.model import capsule_sphere_count  # noqa: E402
 from nlimb.engine.simulator import SimConfig  # noqa: E402
@@ -103,7 +106,7 @@ def test_geoms_friction_and_contact_parameters(designs):
         np.testing.assert_allclose(model.geom_friction[g, 0], m.geom_friction * 0.8, rtol=1e-12)
         assert np.all(model.geom_priority[g] > model.geom_priority[floor])  # robot friction wins
         np.testing.assert_allclose(model.geom_size[g, 0], m.geom_radius, rtol=1e-12)
-        np.testing.assert_allclose(model.geom_solref[g], np.tile(contact_solref(m, config), (m.num_geoms, 1)), rtol=1e-12)
+        np.testing.assert_allclose(model.geom_solref[g], contact_solref(m, config), rtol=1e-12)
         np.testing.assert_allclose(model.geom_solimp[g, :2], IMPEDANCE)
         # Self-collision is off, as in the engine: robot geoms collide with the floor only.
         assert np.all(model.geom_contype[g] & model.geom_conaffinity[g] == 0)
@@ -151,35 +154,37 @@ def test_contact_and_limit_mapping_follow_the_config(designs):
     mujoco.mj_forward(model, data)
     mujoco.mj_fullM(model, data, M)
     np.testing.assert_allclose(mass_matrix(m)[6:, 6:], M[np.ix_(hinges, hinges)], atol=1e-12)  # the hinge block
-    # The penalty law per unit load: k = K / m, b = c / m, m = the mass per contact sphere.
-    config = SimConfig(contact_stiffness=2.0e4, contact_damping=20.0, limit_stiffness=100.0, limit_damping=1.0)
-    spheres = sum(capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g]) for g in range(m.num_geoms))
-    load = m.total_mass / spheres
+    # The penalty law per unit load: k = K / m, b = c / m, m = the geom's contact-sphere mass.
+    config = SimConfig(contact_stiffness=2.0e4, limit_stiffness=100.0, limit_damping=1.0)
+    count = np.array([capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g]) for g in range(m.num_geoms)])
+    load = m.body_mass[m.geom_body] / np.array([count[m.geom_body == m.geom_body[g]].sum() for g in range(m.num_geoms)])
+    np.testing.assert_allclose(geom_sphere_mass(m, config.sphere_spacing), load, rtol=1e-12)
     fine = config.dt / 8  # a step short enough that no cap binds
-    np.testing.assert_allclose(contact_solref(m, config, fine), [-2.0e4 / load, -20.0 / load], rtol=1e-12)
+    np.testing.assert_allclose(contact_solref(m, config, fine),
+                               -np.column_stack([2.0e4 / load, contact_damping(config, load) / load]), rtol=1e-12)
     np.testing.assert_allclose(limit_solref(m, config, fine), -np.column_stack([100.0 / hinge_inertia(m), 1.0 / hinge_inertia(m)]))
     # Capped at MuJoCo's stable rate: time constant >= 2 steps.
-    stiff = SimConfig(contact_stiffness=1.0e9, contact_damping=1.0e9)
-    np.testing.assert_allclose(contact_solref(m, stiff), [-0.25 / stiff.dt**2, -1.0 / stiff.dt], rtol=1e-12)
+    stiff = SimConfig(contact_stiffness=1.0e9)
+    capped = -contact_solref(m, stiff)
+    np.testing.assert_allclose(capped[:, 0], 0.25 / stiff.dt**2, rtol=1e-12)
+    assert np.all(capped[:, 1] <= 1.0 / stiff.dt * (1 + 1e-12))
 
 
 def test_single_contact_follows_the_documented_law():
-    """An upright capsule on the floor (one contact, under its lower end), with a step short
-    enough for no cap: MuJoCo's contact is the spring-damper r'' + b r' + k r = (1 - d) g of
-    the module docstring."""
+    """An upright capsule on the floor (one contact, under its lower end): with solref (-k, -b),
+    MuJoCo's contact is the spring-damper r'' + b r' + k r = (1 - d) g of the module docstring."""
     m = body_morphology([dict(geoms=[((0, 0, 0), (0, 0, 0.1), 0.05)])])
-    config = SimConfig(contact_damping=10.0)
-    timestep = config.dt / 8
-    k, b = -contact_solref(m, config, timestep)
-    model = compile_mjcf(m, config, timestep=timestep)
+    k, b, timestep = 1.0e4, 20.0, 2.5e-4
+    xml = re.sub(r'solref="[^"]*"', f'solref="{-k} {-b}"', build_mjcf(m, timestep=timestep))
+    model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
-    data.qpos[2] = 0.05 - 2 * (1 - IMPEDANCE) * 9.81 / k  # twice the resting penetration
+    rest = (1 - IMPEDANCE) * 9.81 / k
+    data.qpos[2] = 0.05 - 2 * rest  # twice the resting penetration
     depth = []
     for _ in range(int(1.0 / timestep)):
         mujoco.mj_step(model, data)
         depth.append(0.05 - data.qpos[2])
     depth = np.array(depth)
-    rest = (1 - IMPEDANCE) * 9.81 / k
     assert depth[-1] == pytest.approx(rest, rel=0.01)
     # Damped oscillation about rest: period 2 pi / sqrt(k - b^2/4), from the upward crossings.
     crossings = np.flatnonzero((depth[:-1] < rest) & (depth[1:] >= rest))[:3]

@@ -5,8 +5,9 @@ Each design starts at its rest pose (hinges at 0, lowest point 1 cm above Flat) 
 through the MJCF export, with the same engine settings (timestep, gravity, contact and limit
 gains, friction; see :mod:`nlimb.engine.mjcf`). With zero torques a robot folds onto its
 passive springs and limits and comes to rest where friction holds it, so the settled pose
-checks masses, inertias, joints, limits, springs, damping and friction together, and the
-contact law's bounce.
+checks the two engines' contact laws together with the robot. Many designs settle onto their
+body, where the pose hardly depends on joint parameters: tests/test_mjcf.py checks those one
+by one.
 """
 
 import numpy as np
@@ -68,9 +69,3 @@ def test_settled_poses_agree_with_mujoco(settled):
     bad = [r for r in settled if abs(r[3]) > HEIGHT_TOL or r[4] > ANGLE_TOL]
     assert not bad, f"{len(bad)} of {len(settled)} designs settle differently:\n{report(bad)}"
 
-
-def test_most_settled_poses_agree_with_mujoco(settled):
-    """A guard for the export itself while the contact law differs: a wrong mass, axis, limit
-    or spring in the MJCF moves nearly every design, a bounce only some."""
-    good = [r for r in settled if abs(r[3]) <= HEIGHT_TOL and r[4] <= ANGLE_TOL]
-    assert len(good) >= 0.75 * len(settled), f"only {len(good)} of {len(settled)} agree:\n{report(settled)}"

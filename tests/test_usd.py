@@ -359,8 +359,10 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
     angle, damping, armature, limits and their gains, friction, contact gains and the substep."""
     from nlimb.engine.simulator import SimConfig
 
-    config = SimConfig(limit_stiffness=321.0, limit_damping=3.5, contact_stiffness=3.0e4, contact_damping=40.0,
-                       terrain_friction=0.8, substeps=5, gravity=(0.0, 0.0, -9.0))
+    from nlimb.engine.mjcf import contact_damping, geom_sphere_mass
+
+    config = SimConfig(limit_stiffness=321.0, limit_damping=3.5, contact_stiffness=3.0e4, terrain_friction=0.8, substeps=5,
+                       gravity=(0.0, 0.0, -9.0))
     for d in designs[-2:]:
         m = d.morphology
         path = export_usd(d, tmp_path / f"{d.id}.usda", config=config)
@@ -390,11 +392,12 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
             np.testing.assert_allclose(arrays["velocity_limit"][theirs], m.dof_velocity_limit[ours], rtol=1e-6)
         # Shapes: friction, contact spring-damper, no torsional/rolling friction, no restitution.
         shape_body = model.shape_body.numpy()
-        want_mu = {b: m.geom_friction[m.geom_body == b] * config.terrain_friction for b in range(m.num_bodies)}
+        damping = contact_damping(config, geom_sphere_mass(m, config.sphere_spacing))
         for s in range(model.shape_count):
-            assert model.shape_material_mu.numpy()[s] == pytest.approx(want_mu[body_map[shape_body[s]]][0], rel=1e-6)
+            g = np.flatnonzero(m.geom_body == body_map[shape_body[s]])[0]  # a part's geoms share one material
+            assert model.shape_material_mu.numpy()[s] == pytest.approx(m.geom_friction[g] * config.terrain_friction, rel=1e-6)
+            assert model.shape_material_kd.numpy()[s] == pytest.approx(damping[g], rel=1e-6)
         np.testing.assert_allclose(model.shape_material_ke.numpy(), config.contact_stiffness, rtol=1e-6)
-        np.testing.assert_allclose(model.shape_material_kd.numpy(), config.contact_damping, rtol=1e-6)
         np.testing.assert_allclose(model.shape_material_mu_torsional.numpy(), 0.0)
         np.testing.assert_allclose(model.shape_material_mu_rolling.numpy(), 0.0)
         np.testing.assert_allclose(model.shape_material_restitution.numpy(), 0.0)
