@@ -46,8 +46,8 @@ load ``m`` is:
   instead made it 1.7 times too soft on a test arm).
 
 ``k`` and ``b`` are capped at MuJoCo's stable rate (its ``refsafe`` rule, time constant at least
-two steps: ``k <= 1/(2 dt)^2``, ``b <= 1/dt``); at the engine's substep the cap binds for the
-contacts of heavy designs (the largest hexapod's 1.37e5 s^-2 becomes 3.24e4), which makes
+two steps: ``k <= 1/(2 dt)^2``, ``b <= 1/dt``). At the engine's default substep and stiffness
+the cap binds for every sphere lighter than 1.2 kg (all of the reference designs'), which makes
 MuJoCo's contacts softer than the engine's. Pass a shorter ``timestep`` to lift it.
 
 Contacts use ``d`` = :data:`IMPEDANCE` = 0.9, MuJoCo's usual value: a small ``d`` would also

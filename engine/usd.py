@@ -1,15 +1,16 @@
 """Export a design as a USD physics asset (UsdPhysics schemas), loadable by Newton and PhysX.
 
 Units are SI (metersPerUnit = kilogramsPerUnit = 1) and the up axis is Z; as USD requires,
-joint limits are in degrees, angular drive gains per degree and velocity limits in deg/s.
+joint limits are in degrees, angular drive and limit gains per degree and velocity limits in
+deg/s.
 
 Stage layout (``/World`` is the default prim)::
 
-    /World/PhysicsScene                     gravity -Z, 9.81 m/s^2
+    /World/PhysicsScene                     the engine's gravity and substep rate
     /World/Robot                            ArticulationRootAPI, nlimb:designId
     /World/Robot/b00_<part> ...             one Xform per body (RigidBodyAPI, MassAPI),
         collider_<g>                        flat (not nested), at its rest pose
-    /World/Robot/Materials/<part>           physics material (friction) of each part
+    /World/Robot/Materials/<part>           physics material of each part (friction, contact gains)
     /World/Robot/Joints/j01_<joint> ...     one joint per non-root body
 
 The root body gets no joint, so importers make it floating (Newton adds a free joint).
