@@ -59,7 +59,7 @@ class _ScalarLinearFP32(torch.autograd.Function):
     dtype (F.linear would need a float32 copy of x: 1 GB a minibatch for the action head's
     (32768, 30, 256) bf16 input, and again in the backward). Backward: the weight gradient is
     a matmul in x's dtype with float32 accumulation; as a reduction over a million rows it
-    compiled to one slow kernel (3.3 ms a minibatch on an H100).
+    compiled to one slow kernel (docs/PERFORMANCE.md).
     """
 
     @staticmethod
@@ -83,7 +83,7 @@ class _AddBias(torch.autograd.Function):
 
     As the column sum it usually is, over a minibatch's half a million tokens, Inductor fused
     the attention's in-projection bias gradient with the q/k/v split's backward into one slow
-    reduction: 3.7 ms a minibatch, 11% of the update (H100, docs/PERFORMANCE.md).
+    reduction, the update's largest kernel (docs/PERFORMANCE.md).
     """
 
     @staticmethod
@@ -104,7 +104,7 @@ class EncoderLayer(nn.TransformerEncoderLayer):
 
     Two things differ from ``nn.MultiheadAttention``'s path, both for speed on a GPU: the
     attention runs in PyTorch's memory-efficient kernel where the device has it (plain maths
-    elsewhere; the update took 8% less time than with plain maths on an H100), and the
+    elsewhere; faster than plain maths, docs/PERFORMANCE.md), and the
     in-projection's bias gradient is a matmul (:class:`_AddBias`). A key padding mask is
     required; other masks are not supported.
     """
@@ -119,8 +119,8 @@ class EncoderLayer(nn.TransformerEncoderLayer):
         q, k, v = qkv.view(E, L, 3, heads, d // heads).permute(2, 0, 3, 1, 4).unbind(0)  # (E,h,L,d/h)
         # TransformerEncoder made the mask additive (0 or -inf, one row per env).
         mask = key_padding_mask.to(q.dtype).view(E, 1, 1, L)
-        # cuDNN's fused kernel took 4.3 ms a call for a dozen tokens (H200) and flash attention
-        # takes no mask; memory-efficient or plain maths are left.
+        # cuDNN's fused kernel is slow for a dozen tokens and flash attention takes no mask;
+        # memory-efficient or plain maths are left.
         with sdpa_kernel([SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]):
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.dropout1(mha.out_proj(out.transpose(1, 2).reshape(E, L, d)))
@@ -312,10 +312,9 @@ class ActorCritic(nn.Module):
         slot = torch.arange(B, device=body_mask.device)
         parent = torch.where(body_mask, obs["body_parent"].long(), -1) + 1  # -1 -> "no parent" 0
         # Positional tables as a slice and a one-hot product, not lookups: every env indexes the
-        # same 13 rows, and a lookup's backward is a scatter-add that serialises on them
-        # (2 ms a minibatch on an H200); these backwards are a reduction and a matmul. Under
-        # autocast the product runs in bf16, like every other layer (exact for the one-hot; in
-        # float32 it cost 15 ms an update on an H100).
+        # same 13 rows, and a lookup's backward is a scatter-add that serialises on them;
+        # these backwards are a reduction and a matmul. Under autocast the product runs in
+        # bf16, like every other layer (exact for the one-hot).
         parent_table = self.parent_embedding.weight
         parent_e = F.one_hot(parent, parent_table.shape[0]).to(parent_table.dtype) @ parent_table
         tokens = tokens + self.index_embedding.weight[:B].unsqueeze(0) + parent_e
