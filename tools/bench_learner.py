@@ -57,6 +57,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in SWITCHES:
         p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
                        help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
+    p.add_argument("--act-graph", choices=("on", "off"), default="off",
+                   help="experiment: the rollout's act() compiled with mode=reduce-overhead (CUDA graphs)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--flop-envs", type=int, default=64, help="envs of the eager iteration that counts FLOPs")
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
@@ -106,6 +108,8 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     ppo = build_controller(cfg, SimpleNamespace(bodies=args.bodies, dofs=args.dofs), E, dev)
     bf16 = setting_on(cfg.run.bf16, dev)
+    if args.act_graph == "on":
+        ppo.model.act = torch.compile(ppo.model.act, mode="reduce-overhead", dynamic=False)
 
     def iteration() -> tuple[float, float]:
         sync()
