@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import copy
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -48,12 +49,15 @@ from ..engine.model import PaddedSizes
 from ..engine.terrain import make_bank
 from ..files import write_atomic
 from ..grammar import Design, load_grammar
-from .checkpoint import CheckpointError, CheckpointWriter, list_checkpoints, list_milestones, load_checkpoint
+from .checkpoint import (CheckpointError, list_checkpoints, list_milestones, load_checkpoint, load_resumable,
+                         remove_orphans)
 from .config import ConfigError, TrainConfig, to_toml
-from .coopt import CoOptimizer, resolve_devices
+from .coopt import CoOptimizer
+from .distributed import resolve_devices
 from .evaluate import evaluate_designs, load_controller
+from .logger import RunLogger, drop_metrics_after
 from .report import merge_baseline, plot_generalization, write_design_outputs
-from .train import RunLogger, drop_metrics_after
+from .runner import Runner, stop_status
 
 
 # ---- the budget plan -------------------------------------------------------------------------
@@ -126,6 +130,7 @@ class Search:
                 raise ConfigError(f"{run_dir} was planned as {state['ledger']['plan']}, its settings now give {plan}; "
                                   "resume it with its own budget settings, or start a new run")
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        remove_orphans(self.run_dir)
         write_atomic(self.run_dir / "config.toml", to_toml(cfg))
         if state is None:
             self.ledger = {"plan": plan, "results": {}, "spent": 0, "iterations": 0, "best": None}
@@ -137,24 +142,27 @@ class Search:
         stage_steps = self.stage["state"]["counters"]["env_steps"] if self.stage else 0
         progress = copy.deepcopy(cfg)
         progress.run.steps = total
-        self.writer = CheckpointWriter(self.run_dir, keep=cfg.run.keep_checkpoints)
-        self.logger = RunLogger(self.run_dir, progress, start_steps=self.ledger["spent"] + stage_steps,
-                                resumed=state is not None)
+        logger = RunLogger(self.run_dir, progress, start_steps=self.ledger["spent"] + stage_steps,
+                           resumed=state is not None)
+        self.runner = Runner(self.run_dir, logger, keep_checkpoints=cfg.run.keep_checkpoints)
 
     def close(self) -> None:
         """Let the checkpoint in flight finish and close the logs (also after an error)."""
-        self.writer.close()
-        self.logger.close()
+        self.runner.close()
 
     @property
     def results(self) -> dict:
         return self.ledger["results"]
 
-    def checkpoint(self, stage_iterations: int = 0, stage: dict | None = None) -> None:
-        # "ppo" is the best pair's controller: what `nlimb evaluate` loads from any run folder.
-        state = {"algorithm": self.algorithm, "ledger": self.ledger, "ppo": self.best, "universal": self.universal,
-                 "stage": stage}
-        self.writer.save(self.ledger["iterations"] + stage_iterations, state)
+    def state(self, stage: dict | None = None) -> dict:
+        """A checkpoint's content: the ledger, the best pair's and the universal controllers, and
+        the stage in progress. "ppo" is the best pair's controller: what `nlimb evaluate` loads
+        from any run folder."""
+        return {"algorithm": self.algorithm, "ledger": self.ledger, "ppo": self.best, "universal": self.universal,
+                "stage": stage}
+
+    def checkpoint(self) -> None:
+        self.runner.writer.save(self.ledger["iterations"], self.state())
 
     def finish(self, name: str, result: dict, iterations: int, steps: int) -> None:
         self.results[name] = result
@@ -168,16 +176,8 @@ class Search:
         if self.stage is not None and self.stage["name"] == name:
             trainer.load_state_dict(self.stage["state"])
         self.stage = None
-        every = self.cfg.run.checkpoint_every
-        while trainer.iteration < iterations:
-            metrics = trainer.run_iteration()
-            # Global counters, so metrics.jsonl reads as one run over the whole budget.
-            metrics.update(extra, iteration=self.ledger["iterations"] + trainer.iteration,
-                           env_steps=self.ledger["spent"] + trainer.env_steps)
-            self.writer.wait()  # the last checkpoint is on disk before this iteration is logged
-            self.logger.log(metrics)
-            if trainer.iteration % every == 0 and trainer.iteration < iterations:
-                self.checkpoint(trainer.iteration, {"name": name, "state": trainer.state_dict()})
+        if not self.runner.learn(Stage(self, name, trainer, iterations, extra)):
+            raise Stopped(self.runner.stop_signal)
 
     def stage_config(self, iterations: int) -> TrainConfig:
         cfg = copy.deepcopy(self.cfg)
@@ -238,6 +238,44 @@ class Search:
         return np.array(self.results["screen"]["returns"])
 
 
+class Stopped(Exception):
+    """A signal stopped the search (its checkpoint is saved); ``signal`` is the signal's number."""
+
+    def __init__(self, signal: int | None):
+        super().__init__(signal)
+        self.signal = signal
+
+
+class Stage:
+    """One stage's training as the runner sees it: the search's global counters (so metrics.jsonl
+    reads as one run over the whole budget) and the search's checkpoint with the stage in it."""
+
+    def __init__(self, search: Search, name: str, trainer: CoOptimizer, iterations: int, extra: dict):
+        self.search, self.name, self.trainer, self.iterations, self.extra = search, name, trainer, iterations, extra
+
+    @property
+    def iteration(self) -> int:
+        return self.search.ledger["iterations"] + self.trainer.iteration
+
+    @property
+    def env_steps(self) -> int:
+        return self.search.ledger["spent"] + self.trainer.env_steps
+
+    def done(self) -> bool:
+        return self.trainer.iteration >= self.iterations
+
+    def run_iteration(self) -> dict:
+        return {**self.trainer.run_iteration(), **self.extra, "iteration": self.iteration, "env_steps": self.env_steps}
+
+    def checkpoint_due(self) -> bool:
+        """Every run.checkpoint_every iterations of the stage; its end is checkpointed once it is scored."""
+        return self.trainer.iteration % self.search.cfg.run.checkpoint_every == 0 and not self.done()
+
+    def checkpoint_state(self) -> dict:
+        self.trainer.ppo.check_finite(normalizer=True)  # never a checkpoint of a diverged controller
+        return self.search.state({"name": self.name, "state": self.trainer.state_dict()})
+
+
 # ---- the algorithms --------------------------------------------------------------------------
 def random_search(search: Search) -> list[str]:
     cfg = search.cfg
@@ -273,7 +311,11 @@ def run_baseline(cfg: TrainConfig, run_dir: Path, state: dict | None, compare_wi
               f"{search.ledger['spent']:,} env steps spent")
     try:
         names = (random_search if algorithm == "random-search" else ablation)(search)
-        search.writer.wait()
+        search.runner.writer.wait()
+    except Stopped as e:
+        by, code = stop_status(e.signal)
+        print(f"nlimb-train: stopped by {by}; checkpoint saved, continue with --resume {run_dir}", file=sys.stderr)
+        return code
     finally:
         search.close()
     result = write_baseline_outputs(search, names)
@@ -332,14 +374,18 @@ def generalization_study(cfg: TrainConfig, run_dir: Path) -> int:
     work = run_dir / "generalization"
     iteration_steps = cfg.ppo.num_steps * cfg.env.num_envs
     plan = {"designs": g.designs, "iterations": max(1, int(g.budget_fraction * cfg.run.steps) // iteration_steps)}
-    state = load_checkpoint(work) if list_checkpoints(work) else None
+    state = load_resumable(work) if list_checkpoints(work) else None
     total = g.designs * (plan["iterations"] * iteration_steps + cfg.run.eval_episodes * cfg.env.max_episode_steps)
     search = Search(cfg, work, "generalization", plan, total, state)
     designs = initial_designs(search.grammar, g.designs, cfg.run.seed)
     try:
         separate = [search.train_design(f"design {i + 1}/{len(designs)}", d, plan["iterations"], i)["return"]
                     for i, d in enumerate(designs)]
-        search.writer.wait()
+        search.runner.writer.wait()
+    except Stopped as e:
+        by, code = stop_status(e.signal)
+        print(f"nlimb-train: stopped by {by}; checkpoint saved, run the same command to continue", file=sys.stderr)
+        return code
     finally:
         search.close()
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import io
-import pickle
 import threading
 import time
 import zipfile
@@ -135,12 +134,64 @@ def load_checkpoint(path_or_run: str | Path, map_location="cpu") -> dict:
     if not path.exists():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
-    except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, OSError) as e:
-        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {e}") from None
+        data = path.read_bytes()
+        # torch.load does not check the zip's CRCs: a flipped bit would load as a silently wrong
+        # tensor. zipfile's testzip does.
+        damaged = zipfile.ZipFile(io.BytesIO(data)).testzip()
+        if damaged is not None:
+            raise CheckpointError(f"{damaged} fails its CRC check")
+        state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - a torn or damaged file fails in many ways, all one line
+        detail = " ".join(str(e).split())[:200] or type(e).__name__
+        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {detail}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an nlimb checkpoint")
     if state.get("version") != VERSION:
         raise CheckpointError(f"{path} has checkpoint version {state.get('version')!r}; this nlimb reads {VERSION}")
+    _check_controllers_finite(state, path)
     state["path"] = str(path)
     return state
+
+
+def _check_controllers_finite(state: dict, path: Path) -> None:
+    """Refuse a checkpoint whose controller (the run's, a baseline's best, universal or stage
+    one) has a non-finite weight or observation statistic: it came from a diverged run."""
+    stage = state.get("stage")
+    controllers = {"controller": state.get("ppo"), "universal controller": state.get("universal"),
+                   "stage controller": stage.get("state", {}).get("ppo") if isinstance(stage, dict) else None}
+    for what, ppo in controllers.items():
+        if not isinstance(ppo, dict):
+            continue
+        for part in ("model", "normalizer"):
+            tensors = ppo.get(part)
+            for name, t in tensors.items() if isinstance(tensors, dict) else ():
+                if torch.is_tensor(t) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                    raise CheckpointError(f"{path}: its {what} has non-finite values ({part} {name}); "
+                                          "it comes from a run that diverged")
+
+
+def load_resumable(run_dir: str | Path, log=print) -> dict:
+    """The newest usable checkpoint of a run folder. An unusable newer one (corrupt, torn,
+    non-finite) is skipped with one line through ``log``; if none is usable, the newest one's
+    error is raised."""
+    found = list_checkpoints(run_dir)
+    if not found:
+        raise CheckpointError(f"no checkpoints in {Path(run_dir) / 'checkpoints'}")
+    first_error = None
+    for path in reversed(found):
+        try:
+            state = load_checkpoint(path)
+        except CheckpointError as e:
+            first_error = first_error or e
+            continue
+        if first_error is not None:
+            log(f"nlimb-train: {first_error}; resuming from {path.name}, the newest usable checkpoint")
+        return state
+    raise first_error
+
+
+def remove_orphans(run_dir: str | Path) -> None:
+    """Delete the temporary files of checkpoint writes a kill cut short."""
+    for folder in (Path(run_dir) / "checkpoints", Path(run_dir) / "checkpoints" / "milestones"):
+        for tmp in folder.glob(".ckpt_*.tmp"):
+            tmp.unlink(missing_ok=True)

@@ -33,11 +33,19 @@ from ..engine.env import VecEnv
 from ..grammar import load_grammar
 from ..workers import default_workers, shared_pool
 from .actor_critic import ActorCritic
-from .config import ConfigError, TrainConfig
+from .config import TrainConfig
 from .design_dist import DerivationBatch, DesignDistribution
 from .design_ppo import DesignPPO
+from .distributed import (SINGLE_PROCESS, DistContext, SingleProcess, broadcast_module_state, gather_derivations,
+                          rank_seed)
+from .distributed import resolve_devices  # noqa: F401 - the run's devices, also for learn/evaluate.py
 from .ppo import PPO
 from .spaces import ObsSpec
+
+
+# Iterations between checks of the observation normaliser for non-finite statistics (checked at
+# every checkpoint too); the parameters and losses are checked after every update.
+NORMALIZER_CHECK_EVERY = 10
 
 
 @dataclass
@@ -49,25 +57,13 @@ class History:
     entropies: list = field(default_factory=list)  # (env_steps, entropy dict) per design update
 
 
-def resolve_devices(name: str) -> tuple[str, torch.device]:
-    """("cpu" | "cuda:N" warp device, torch device) for a run.device value. Asking for CUDA
-    where torch sees none is bad input (ConfigError)."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(f"device {name}: torch sees no CUDA device here")
-        index = int(name.split(":")[1]) if ":" in name else torch.cuda.current_device()
-        return f"cuda:{index}", torch.device("cuda", index)
-    return "cpu", torch.device("cpu")
-
-
-def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.device, dist_ctx=None) -> PPO:
+def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.device,
+                     dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS) -> PPO:
     """The universal controller (actor-critic and its PPO) for envs padded to ``sizes``.
 
     Everything that loads a run's controller builds it here, so its checkpoint always fits.
-    With ``dist_ctx`` (a DistContext of several ranks) it is a DistributedPPO: the same
-    network and state dict, its update that of every rank's combined batch.
+    With ``dist_ctx`` a DistContext of several ranks it is a DistributedPPO: the same network
+    and state dict, its update that of every rank's combined batch.
     """
     spec = ObsSpec(max_bodies=max(sizes.bodies, 1), max_dofs=max(sizes.dofs, 1))
     m = cfg.model
@@ -92,11 +88,7 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
             # attention is now one fused kernel, which this pass leaves alone.
             options["post_grad_fusion_options"] = {"decompose_mm_pass": {}}
         model.compile(dynamic=False, options=options or None)
-    if dist_ctx is not None:
-        from .distributed import DistributedPPO
-
-        return DistributedPPO(model, num_envs, cfg.ppo, dist_ctx)
-    return PPO(model, num_envs, cfg.ppo)
+    return dist_ctx.controller(model, num_envs, cfg.ppo)
 
 
 def setting_on(setting: str, device: torch.device) -> bool:
@@ -113,15 +105,16 @@ def autocast(cfg: TrainConfig, device: torch.device):
 class CoOptimizer:
     """Holds the env, controller, design distribution and counters of one N-LIMB run."""
 
-    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False, designs=None, dist_ctx=None):
+    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False, designs=None,
+                 dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS):
         """``designs``: the envs' first designs (one per env) instead of samples of p_φ, e.g. the
         baselines' single design; ``records`` is then None until the first resample."""
         self.cfg = cfg
         self.frozen_distribution = frozen_distribution  # the ablation: p_φ stays uniform
-        # Several ranks (torchrun): learn/distributed.py. None for one process.
-        self.ctx = ctx = dist_ctx if dist_ctx is not None and dist_ctx.world_size > 1 else None
-        self.rank, self.world_size = (ctx.rank, ctx.world_size) if ctx else (0, 1)
-        self.wp_device, self.device = ctx.devices(cfg.run.device) if ctx else resolve_devices(cfg.run.device)
+        # Several ranks (torchrun) or one process: learn/distributed.py.
+        self.ctx = ctx = dist_ctx
+        self.rank, self.world_size = ctx.rank, ctx.world_size
+        self.wp_device, self.device = ctx.devices(cfg.run.device)
         torch.manual_seed(cfg.run.seed)  # the same on every rank: shared networks start identical
         self.grammar = load_grammar(cfg.grammar)
         self.dist = DesignDistribution(self.grammar).to(self.device)
@@ -137,12 +130,9 @@ class CoOptimizer:
         self.env = VecEnv(self.grammar, env_cfg, device=self.wp_device, designs=designs, host_pool=host_pool)
         self.ppo = build_controller(cfg, self.env.sizes, E, self.device, dist_ctx=ctx)
         self.model = self.ppo.model
-        if ctx is not None:
-            from .distributed import broadcast_module_state
-
-            broadcast_module_state(ctx, self.dist)  # identical anyway (same seed); now guaranteed
-            if self.rank:
-                torch.manual_seed(self._rank_seed(cfg.run.seed))  # own action noise and minibatches
+        broadcast_module_state(ctx, self.dist)  # identical anyway (same seed); now guaranteed
+        if self.rank:
+            torch.manual_seed(self._rank_seed(cfg.run.seed))  # own action noise and minibatches
         self.design_ppo = DesignPPO(self.dist, cfg.design)
         self.history = History()
         self.env_steps = 0
@@ -155,8 +145,6 @@ class CoOptimizer:
         self.obs = self.env.reset()
 
     def _rank_seed(self, seed: int, salt: int = 0) -> int:
-        from .distributed import rank_seed
-
         return rank_seed(seed, self.rank, salt)
 
     @property
@@ -176,6 +164,10 @@ class CoOptimizer:
 
     def done(self) -> bool:
         return self.env_steps >= self.cfg.run.steps or self.converged
+
+    def checkpoint_due(self) -> bool:
+        """After an iteration: every ``run.checkpoint_every`` iterations, and at the end."""
+        return self.iteration % self.cfg.run.checkpoint_every == 0 or self.done()
 
     def run_iteration(self) -> dict:
         """One rollout, one controller update, and a design resample when one is due."""
@@ -205,17 +197,19 @@ class CoOptimizer:
         t1 = time.perf_counter()
         with autocast(cfg, dev):
             ppo.compute_returns(obs)
-            stats = {f"ppo/{k}": v for k, v in ppo.update().items()}
+            update = ppo.update()
+        # The divergence guard: no iteration is counted, logged or checkpointed past a non-finite value.
+        ppo.check_finite(update, normalizer=(self.iteration + 1) % NORMALIZER_CHECK_EVERY == 0)
+        stats = {f"ppo/{k}": v for k, v in update.items()}
         t2 = time.perf_counter()
         self.iteration += 1
         self.env_steps += T * self.envs_total
         self.steps_since_resample += T
 
-        if self.ctx is not None:  # episodes of every rank
-            sums = torch.cat([torch.stack([ep_return, ep_length, ep_count]), terms]).double()
-            with self.ctx.waiting("episode stats all_reduce"):
-                sums = self.ctx.all_reduce(sums).tolist()
-            ep_return, ep_length, ep_count, terms = sums[0], sums[1], sums[2], torch.tensor(sums[3:])
+        sums = torch.cat([torch.stack([ep_return, ep_length, ep_count]), terms]).double()
+        with self.ctx.waiting("episode stats all_reduce"):  # episodes of every rank
+            sums = self.ctx.all_reduce(sums).tolist()
+        ep_return, ep_length, ep_count, terms = sums[0], sums[1], sums[2], sums[3:]
         count = float(ep_count)
         metrics = {
             "iteration": self.iteration,
@@ -223,7 +217,7 @@ class CoOptimizer:
             "episodes": count,
             "episode_return": float(ep_return) / count if count else float("nan"),
             "episode_length": float(ep_length) / count if count else float("nan"),
-            **{f"reward/{n}": v / (T * self.envs_total) for n, v in zip(env.term_names, terms.tolist())},
+            **{f"reward/{n}": v / (T * self.envs_total) for n, v in zip(env.term_names, terms)},
             **stats,
         }
         if self.steps_since_resample >= cfg.coopt.resample_every:
@@ -234,12 +228,11 @@ class CoOptimizer:
         fps = [T * E / (t1 - t0), T * E / (t3 - t0)]
         # p_φ's entropy [nats], estimated by the mean derivation entropy of the envs' designs.
         entropy = float(self.records.entropy.mean()) if self.records is not None else float("nan")
-        if self.ctx is not None:  # throughput and env counters summed over ranks, times of the slowest
-            with self.ctx.waiting("iteration stats all_reduce"):
-                added = self.ctx.all_reduce(torch.tensor(fps + counters + [entropy], dtype=torch.float64,
-                                                         device=dev)).tolist()
-                times = self.ctx.all_reduce(torch.tensor(times, dtype=torch.float64, device=dev), "max").tolist()
-            fps, counters, entropy = added[:2], [int(c) for c in added[2:-1]], added[-1] / self.world_size
+        with self.ctx.waiting("iteration stats all_reduce"):  # throughput and env counters summed over ranks
+            added = self.ctx.all_reduce(torch.tensor(fps + counters + [entropy], dtype=torch.float64,
+                                                     device=dev)).tolist()
+            times = self.ctx.all_reduce(torch.tensor(times, dtype=torch.float64, device=dev), "max").tolist()  # slowest
+        fps, counters, entropy = added[:2], [int(c) for c in added[2:-1]], added[-1] / self.world_size
         metrics.update({
             "design/entropy": entropy,
             "time/rollout_s": times[0], "time/update_s": times[1], "time/resample_s": times[2],
@@ -258,7 +251,7 @@ class CoOptimizer:
         returns = self.design_return_sum / self.design_episodes.clamp(min=1)
         valid = finished.nonzero().squeeze(-1)
         r = returns[valid]
-        r_all = r if self.ctx is None else torch.cat(self.ctx.all_gather_padded(r))  # every rank's designs
+        r_all = torch.cat(self.ctx.all_gather_padded(r))  # every rank's designs
         if r_all.numel():
             self.history.design_rewards.append(
                 (self.env_steps, float(r_all.mean()), float(r_all.std()) if r_all.numel() > 1 else 0.0,
@@ -287,8 +280,6 @@ class CoOptimizer:
     def buffered_designs(self) -> int:
         """Retired designs waiting for p_φ's update, on all ranks."""
         n = sum(len(rec) for rec, _ in self.buffer)
-        if self.ctx is None:
-            return n
         with self.ctx.waiting("buffer count all_reduce"):
             return int(self.ctx.all_reduce(torch.tensor([n], dtype=torch.long, device=self.device)).item())
 
@@ -298,26 +289,22 @@ class CoOptimizer:
             records = DerivationBatch.cat([rec for rec, _ in self.buffer], self.dist.pad)
             returns = torch.cat([ret for _, ret in self.buffer])
         self.buffer.clear()
-        if self.ctx is not None:
-            from .distributed import broadcast_module_state, gather_derivations
-
-            # Every rank's retired designs, in rank order, on every rank; then the same update.
-            records, returns = gather_derivations(self.ctx, self.dist, records, returns)
+        # Every rank's retired designs, in rank order, on every rank; then the same update.
+        records, returns = gather_derivations(self.ctx, self.dist, records, returns)
         stats = {f"design/{k}": v for k, v in self.design_ppo.update(records, returns).items()}
-        if self.ctx is not None:
-            broadcast_module_state(self.ctx, self.dist, self.design_ppo.optimizer)
+        broadcast_module_state(self.ctx, self.dist, self.design_ppo.optimizer)
         self.design_updates += 1
         n = min(2048, 4 * self.envs_total)
         entropy = self.dist.entropy(num_samples=n, generator=self.generator)
         _, log_prob = self.dist.most_likely_design()
         top_prob = self.top_probability()
-        if self.ctx is not None:  # sampled estimates: rank 0's, so every rank stops at the same update
-            keys = list(entropy)
-            v = torch.tensor([top_prob, log_prob, *entropy.values()], dtype=torch.float64, device=self.device)
-            with self.ctx.waiting("design estimates broadcast"):
-                self.ctx.broadcast_([v])
-                v = v.tolist()
-            top_prob, log_prob, entropy = v[0], v[1], dict(zip(keys, v[2:]))
+        # Sampled estimates: rank 0's, so every rank stops at the same update.
+        keys = list(entropy)
+        v = torch.tensor([top_prob, log_prob, *entropy.values()], dtype=torch.float64, device=self.device)
+        with self.ctx.waiting("design estimates broadcast"):
+            self.ctx.broadcast_([v])
+            v = v.tolist()
+        top_prob, log_prob, entropy = v[0], v[1], dict(zip(keys, v[2:]))
         self.history.entropies.append((self.env_steps, entropy))
         self.converged = top_prob >= self.cfg.coopt.convergence_prob
         stats.update({f"design/entropy_{k}": v for k, v in entropy.items()})
@@ -367,9 +354,9 @@ class CoOptimizer:
         """What a checkpoint holds. Under torchrun a collective (every rank calls it) that returns
         the state on rank 0 and None elsewhere: the shared state and rank 0's own at the top
         level, as a one-process checkpoint (so every tool reads it the same), and
-        ``rank_states[r]`` the own state of rank r >= 1."""
-        if self.ctx is None:
-            return self.state_dict()
+        ``rank_states[r]`` the own state of rank r >= 1. Raises DivergenceError rather than
+        checkpoint a non-finite controller."""
+        self.ppo.check_finite(normalizer=True)
         ranks = self.ctx.gather_objects(self.rank_state())
         if not self.ctx.is_main:
             return None

@@ -40,14 +40,16 @@ import signal
 import sys
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
+from torch.nn.parallel import DistributedDataParallel
 
+from .config import ConfigError
 from .normalizer import ObsNormalizer, Stats, chan_merge
 from .ppo import PPO, PPOConfig
 
@@ -82,6 +84,69 @@ def rank_seed(seed: int, rank: int, salt: int = 0) -> int:
     return int(np.random.SeedSequence([int(seed) % 2**32, rank, salt]).generate_state(1)[0]) % 2**31
 
 
+def resolve_devices(name: str) -> tuple[str, torch.device]:
+    """("cpu" | "cuda:N" warp device, torch device) for a run.device value. Asking for CUDA
+    where torch sees none is bad input (ConfigError)."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {name}: torch sees no CUDA device here")
+        index = int(name.split(":")[1]) if ":" in name else torch.cuda.current_device()
+        return f"cuda:{index}", torch.device("cuda", index)
+    return "cpu", torch.device("cpu")
+
+
+class SingleProcess:
+    """The context of a run in one process: rank 0 of 1, whose collectives return their input,
+    so the trainer has one code path for one process and for many."""
+
+    rank = 0
+    world_size = 1
+    local_rank = 0
+    is_main = True
+    where = "this process"
+
+    def devices(self, name: str) -> tuple[str, torch.device]:
+        return resolve_devices(name)
+
+    def controller(self, model: nn.Module, num_envs: int, config: PPOConfig) -> PPO:
+        return PPO(model, num_envs, config)
+
+    def waiting(self, what: str):
+        return nullcontext()
+
+    def all_reduce(self, x: torch.Tensor, op: str = "sum") -> torch.Tensor:
+        return x
+
+    def all_gather(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return [x]
+
+    def all_gather_padded(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return [x]
+
+    def broadcast_(self, tensors, src: int = 0) -> None:
+        pass
+
+    def broadcast_object(self, obj=None, src: int = 0):
+        return obj
+
+    def scatter_objects(self, objs: list | None = None, src: int = 0):
+        return objs[0]
+
+    def gather_objects(self, obj, dst: int = 0) -> list:
+        return [obj]
+
+    def any(self, flag: bool, device: torch.device | str = "cpu") -> bool:
+        return flag
+
+    def close(self) -> None:
+        pass
+
+
+SINGLE_PROCESS = SingleProcess()
+
+
 @dataclass
 class DistContext:
     """This process's place in the job and the collectives the trainer uses."""
@@ -105,12 +170,14 @@ class DistContext:
     def devices(self, name: str) -> tuple[str, torch.device]:
         """(warp device, torch device) of this rank for run.device ``name``: the GPU LOCAL_RANK
         (a ``cuda:N`` setting is overridden: torchrun hands out the GPUs), or the CPU."""
-        from .coopt import resolve_devices
-
         devices = resolve_devices(name)
         if devices[1].type == "cuda":
             return f"cuda:{self.local_rank}", torch.device("cuda", self.local_rank)
         return devices
+
+    def controller(self, model: nn.Module, num_envs: int, config: PPOConfig) -> "DistributedPPO":
+        """The controller's PPO: its update is that of every rank's combined batch."""
+        return DistributedPPO(model, num_envs, config, self)
 
     # -- collectives ------------------------------------------------------------------------------
     @contextmanager
@@ -191,14 +258,14 @@ class DistContext:
             dist.destroy_process_group()
 
 
-def init_from_env(timeout_s: float = DEFAULT_TIMEOUT_S) -> DistContext | None:
-    """Join the process group of a torchrun launch; None for a single process.
+def init_from_env(timeout_s: float = DEFAULT_TIMEOUT_S) -> DistContext | SingleProcess:
+    """Join the process group of a torchrun launch; :data:`SINGLE_PROCESS` for a single process.
 
     Raises :class:`DistributedError` with one line if the rendezvous fails or times out.
     """
     world = env_world_size()
     if world <= 1:
-        return None
+        return SINGLE_PROCESS
     try:
         rank = int(os.environ["RANK"])
         local_rank = int(os.environ.get("LOCAL_RANK", rank))
@@ -334,12 +401,10 @@ class DistributedPPO(PPO):
         if config.normalize_obs:
             normalizer = DistributedObsNormalizer(actor_critic.spec, clip=config.obs_clip, ctx=ctx).to(device)
         super().__init__(actor_critic, num_envs, config, normalizer=normalizer)
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
         ids = [device.index] if device.type == "cuda" else None
         # Broadcasts rank 0's parameters at construction (the ActorCritic has no buffers). Every
         # parameter gets a gradient in evaluate_with_dist: no find_unused_parameters.
-        self.ddp = DDP(TrainForward(actor_critic), device_ids=ids, output_device=ids[0] if ids else None)
+        self.ddp = DistributedDataParallel(TrainForward(actor_critic), device_ids=ids, output_device=ids[0] if ids else None)
         self.train_forward = self.ddp
 
     @torch.no_grad()
@@ -386,8 +451,10 @@ def gather_derivations(ctx: DistContext, dist_model, records, returns):
     entropies, and the returns, one float64 (N, 5T + 2) tensor per rank -- and the states are
     rebuilt with ``dist_model.replay``; the recorded log-probs replace the replayed ones, so the
     result equals ``DerivationBatch.cat`` of every rank's records. ``records`` may be None
-    (a rank with no retired designs).
+    (a rank with no retired designs). In one process they are returned as they are.
     """
+    if ctx.world_size == 1:
+        return records, returns
     dev = dist_model.device
     T = 0 if records is None else records.positions.shape[1]
     N = 0 if records is None else len(records)
@@ -420,6 +487,4 @@ def broadcast_module_state(ctx: DistContext, module: nn.Module, optimizer: torch
     ctx.broadcast_(list(module.parameters()) + list(module.buffers()), src)
     if optimizer is not None:
         for p in module.parameters():
-            for v in optimizer.state.get(p, {}).values():
-                if torch.is_tensor(v):
-                    dist.broadcast(v, src)
+            ctx.broadcast_([v for v in optimizer.state.get(p, {}).values() if torch.is_tensor(v)], src)

@@ -15,6 +15,7 @@ per minibatch for the adaptive learning rate and once at the end for the stats.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping
 
@@ -25,6 +26,15 @@ from .actor_critic import ActorCritic, masked_gaussian_kl
 from .normalizer import ObsNormalizer
 from .spaces import Obs
 from .storage import RolloutStorage
+
+
+class DivergenceError(ArithmeticError):
+    """Training produced a non-finite value; the message names the first one ("value loss is inf")."""
+
+
+# update()'s stats that must stay finite, in the order they are reported.
+_CHECKED_STATS = {"policy_loss": "policy loss", "value_loss": "value loss", "entropy": "policy entropy",
+                  "bounds_loss": "bounds loss", "kl": "KL divergence", "grad_norm": "gradient norm"}
 
 
 @dataclass
@@ -325,6 +335,24 @@ class PPO:
         stats = dict(zip(keys, values))
         stats["learning_rate"] = self.learning_rate
         return stats
+
+    # -- the divergence guard -------------------------------------------------------------------
+    def check_finite(self, stats: Mapping[str, float] | None = None, normalizer: bool = False) -> None:
+        """Raise :class:`DivergenceError` naming the first non-finite value among ``stats`` (an
+        update's losses and gradient norm), the parameters, and with ``normalizer`` the
+        observation statistics. One device sync for the tensors."""
+        for key, name in _CHECKED_STATS.items():
+            if stats is not None and key in stats and not math.isfinite(stats[key]):
+                raise DivergenceError(f"{name} is {stats[key]}")
+        named = [(f"parameter {n}", p) for n, p in self.model.named_parameters()]
+        if normalizer and self.normalizer is not None:
+            named += [(f"observation normaliser {n}", t) for n, t in self.normalizer.state_dict().items()
+                      if torch.is_tensor(t) and t.is_floating_point()]
+        finite = torch.stack([torch.isfinite(t.detach()).all() for _, t in named]).tolist()
+        for (name, t), ok in zip(named, finite):
+            if not ok:
+                bad = t.detach()[~torch.isfinite(t.detach())].flatten()[0].item()
+                raise DivergenceError(f"{name} is {bad}")
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

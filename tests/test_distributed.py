@@ -283,7 +283,8 @@ def test_torchrun_train_and_resume_with_other_rank_counts(tmp_path, small_gramma
 
     assert main(["--resume", str(run), "--set", "run.steps=160"]) == 0
     assert [m["env_steps"] for m in _metrics(run)][-3:] == [128, 144, 160]  # 16 steps an iteration now
-    assert load_checkpoint(run).get("world_size") is None
+    one = load_checkpoint(run)  # a one-process checkpoint: no other rank's state
+    assert one.get("world_size", 1) == 1 and not any(one.get("rank_states") or [])
 
     # Two ranks again from the one-process checkpoint: rank 1 starts fresh envs.
     again = torchrun(2, ["--resume", str(run), "--set", "run.steps=224"])
