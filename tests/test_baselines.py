@@ -190,7 +190,9 @@ def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsy
     assert milestones == [ITERATION, 2 * ITERATION, 3 * ITERATION]  # 0.05 and 0.25 of the budget; 0.5 and T0; the end
     argv = ["--algorithm", "generalization", "--from", str(nlimb_run), "--set", "generalization.designs=2",
             "--set", "generalization.budget_fraction=0.34"]
+    capsys.readouterr()
     assert main(argv) == 0
+    out = capsys.readouterr().out
     study = read_json(nlimb_run / "generalization.json")
     assert study["t0"] == 2 * ITERATION and study["separate_steps"] == ITERATION and len(study["designs"]) == 2
     points = study["checkpoints"]
@@ -202,8 +204,9 @@ def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsy
         assert p["ratios"] == pytest.approx(expected)
         valid = [r for r in p["ratios"] if r is not None]
         assert p["fraction"] == (pytest.approx(sum(valid) / len(valid)) if valid else None)
-    if any(p["fraction"] is not None for p in points):
-        assert (nlimb_run / "generalization.png").exists()
+    # Seeded: a design's separate controller has a positive return, so the ratios are plotted.
+    assert any(p["fraction"] is not None for p in points), points
+    assert (nlimb_run / "generalization.png").stat().st_size > 0 and "generalization.png" in out, out
 
     # Again: the separately trained controllers are in RUN/generalization/, nothing is retrained.
     monkeypatch.setattr(baselines, "CoOptimizer", None)

@@ -31,7 +31,7 @@ def test_bad_input_is_one_line(tmp_path, capsys):
         assert main(argv + ["--out", str(tmp_path / "run"), "--device", "cpu"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("nlimb-train: error: "), err
-    assert not (tmp_path / "run" / "checkpoints").exists()
+    assert not (tmp_path / "run").exists()  # a failed start leaves nothing behind
 
 
 def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
