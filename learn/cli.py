@@ -117,6 +117,17 @@ def resolve_config(args) -> tuple[TrainConfig, Path, bool]:
     return cfg, Path(cfg.run.out), False
 
 
+def settings_source(args) -> str:
+    """Where a run's settings come from, in words, as :func:`resolve_config` takes them."""
+    if args.resume:
+        return f"settings of {Path(args.resume) / 'config.toml'}"
+    if args.compare_with and not (args.preset or args.config):
+        return f"settings of {Path(args.compare_with) / 'config.toml'}"
+    if args.config:
+        return "config " + ", ".join(args.config) + (f" over preset {args.preset}" if args.preset else "")
+    return f"preset {args.preset or default_preset()}"
+
+
 def nlimb_run_config(run_dir: str, option: str) -> Path:
     """config.toml of the N-LIMB run folder given with ``option``."""
     saved = Path(run_dir) / "config.toml"

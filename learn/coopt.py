@@ -226,15 +226,22 @@ class CoOptimizer:
         counters = env.info["counters"].tolist()
         times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
         fps = [T * E / (t1 - t0), T * E / (t3 - t0)]
-        # p_φ's entropy [nats], estimated by the mean derivation entropy of the envs' designs.
+        # The mean derivation entropy [nats] of the designs now in the envs (not p_φ's own: that
+        # is design/dist_entropy, estimated from fresh samples at the start and at each update).
         entropy = float(self.records.entropy.mean()) if self.records is not None else float("nan")
         with self.ctx.waiting("iteration stats all_reduce"):  # throughput and env counters summed over ranks
             added = self.ctx.all_reduce(torch.tensor(fps + counters + [entropy], dtype=torch.float64,
                                                      device=dev)).tolist()
             times = self.ctx.all_reduce(torch.tensor(times, dtype=torch.float64, device=dev), "max").tolist()  # slowest
         fps, counters, entropy = added[:2], [int(c) for c in added[2:-1]], added[-1] / self.world_size
+        if self.iteration == 1 and "design/dist_entropy" not in metrics:
+            # p_φ's entropy before any update, so its curve starts at the start. Its own
+            # generator: the training samples stay those of a run that does not log it.
+            start = self.entropy_estimate(torch.Generator(device=self.device).manual_seed(self.cfg.run.seed))
+            self.history.entropies.append((0, start))
+            metrics["design/dist_entropy"] = start["derivation"]
         metrics.update({
-            "design/entropy": entropy,
+            "design/env_entropy": entropy,
             "time/rollout_s": times[0], "time/update_s": times[1], "time/resample_s": times[2],
             "time/iteration_s": times[3], "fps/rollout": fps[0], "fps/total": fps[1],
             "env/falls": counters[1], "env/timeouts": counters[2], "env/explosions": counters[3],
@@ -294,23 +301,28 @@ class CoOptimizer:
         stats = {f"design/{k}": v for k, v in self.design_ppo.update(records, returns).items()}
         broadcast_module_state(self.ctx, self.dist, self.design_ppo.optimizer)
         self.design_updates += 1
-        n = min(2048, 4 * self.envs_total)
-        entropy = self.dist.entropy(num_samples=n, generator=self.generator)
+        entropy = self.entropy_estimate(self.generator)
         _, log_prob = self.dist.most_likely_design()
-        top_prob = self.top_probability()
         # Sampled estimates: rank 0's, so every rank stops at the same update.
-        keys = list(entropy)
-        v = torch.tensor([top_prob, log_prob, *entropy.values()], dtype=torch.float64, device=self.device)
-        with self.ctx.waiting("design estimates broadcast"):
-            self.ctx.broadcast_([v])
-            v = v.tolist()
-        top_prob, log_prob, entropy = v[0], v[1], dict(zip(keys, v[2:]))
+        top_prob, log_prob = self.rank0_values([self.top_probability(), log_prob])
         self.history.entropies.append((self.env_steps, entropy))
         self.converged = top_prob >= self.cfg.coopt.convergence_prob
         stats.update({f"design/entropy_{k}": v for k, v in entropy.items()})
-        stats.update({"design/updates": self.design_updates, "design/top_probability": top_prob,
-                      "design/greedy_log_prob": log_prob})
+        stats.update({"design/dist_entropy": entropy["derivation"], "design/updates": self.design_updates,
+                      "design/top_probability": top_prob, "design/greedy_log_prob": log_prob})
         return stats
+
+    def entropy_estimate(self, generator: torch.Generator) -> dict:
+        """p_φ's entropy estimates [nats] (DesignDistribution.entropy), rank 0's on every rank."""
+        entropy = self.dist.entropy(num_samples=min(2048, 4 * self.envs_total), generator=generator)
+        return dict(zip(entropy, self.rank0_values(list(entropy.values()))))
+
+    def rank0_values(self, values: list[float]) -> list[float]:
+        """Rank 0's ``values`` on every rank (sampled estimates: so every rank decides alike)."""
+        v = torch.tensor(values, dtype=torch.float64, device=self.device)
+        with self.ctx.waiting("design estimates broadcast"):
+            self.ctx.broadcast_([v])
+            return v.tolist()
 
     def top_probability(self) -> float:
         """Estimated probability of the most likely design."""

@@ -149,8 +149,9 @@ def merge_baseline(run_dir: str | Path, name: str, result: dict) -> dict:
     return merged
 
 
-def write_run_outputs(coopt, run_dir: str | Path, log=print) -> dict:
-    """Evaluate the distribution's top designs, save the best one and its gait, plots, summary."""
+def write_run_outputs(coopt, run_dir: str | Path, log=print, interim: bool = False) -> dict:
+    """Evaluate the distribution's top designs, save the best one and its gait, plots, summary.
+    ``interim``: of a run stopped before its end (marked so; --resume writes the final ones)."""
     run_dir = Path(run_dir)
     cfg = coopt.cfg
     k = max(1, cfg.coopt.top_designs)
@@ -193,6 +194,7 @@ def write_run_outputs(coopt, run_dir: str | Path, log=print) -> dict:
         ],
         "baselines": lines,
         "files": files,
+        "interim": interim,
     }
     write_atomic(run_dir / "summary.json", json.dumps(summary, indent=1))
     write_atomic(run_dir / "summary.md", summary_markdown(summary))
@@ -209,6 +211,7 @@ def summary_markdown(s: dict) -> str:
     out = [
         f"# nlimb run: {s['grammar']} on {s['terrain']}",
         "",
+        *(["**Interim**: the run was stopped before its end; `--resume` completes it.", ""] if s.get("interim") else []),
         f"- env steps: {s['env_steps']:,} in {s['iterations']} iterations; design updates: {s['design_updates']}"
         f"{' (converged)' if s['converged'] else ''}",
         "- design distribution entropy (nats): " + ", ".join(f"{k} {v:.3g}" for k, v in s["entropy"].items()),

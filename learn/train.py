@@ -43,7 +43,7 @@ from ..grammar import GrammarError, load_grammar
 from ..workers import close_shared_pools, enable_auto_workers
 from .baselines import generalization_study, plan_budget, run_baseline
 from .checkpoint import CheckpointError, list_checkpoints, load_resumable, remove_orphans
-from .cli import nlimb_run_config, overrides_from_args, parser, resolve_config, restarted_config
+from .cli import nlimb_run_config, overrides_from_args, parser, resolve_config, restarted_config, settings_source
 from .config import ConfigError, TrainConfig, build_config, to_toml
 from .coopt import CoOptimizer
 from .distributed import (EXIT_PEER_LOST, SINGLE_PROCESS, DistContext, DistributedError, PeerBadInput, SingleProcess,
@@ -151,7 +151,7 @@ def command(args, ctx: DistContext | SingleProcess) -> int:
             sys.stdout.write(to_toml(cfg))
         return 0
     return train(cfg, run_dir, resuming, Path(args.compare_with) if args.compare_with else None, dist_ctx=ctx,
-                 force=args.force)
+                 force=args.force, source=settings_source(args))
 
 
 def resolve_run(args, ctx: DistContext | SingleProcess) -> tuple[TrainConfig, Path, bool]:
@@ -209,7 +209,7 @@ def agree(ctx: DistContext | SingleProcess, fn, share: bool = True):
 
 
 def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | None = None,
-          dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS, force: bool = False) -> int:
+          dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS, force: bool = False, source: str = "") -> int:
     """One N-LIMB (or baseline) run. Under torchrun (``dist_ctx`` of several ranks) this is one
     rank of the job: every rank trains, rank 0 alone reads and writes the run folder
     (checkpoints gather every rank's envs to it) and logs. Nothing is written before the run
@@ -229,14 +229,18 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
     agree(ctx, lambda: start_run_folder(cfg, run_dir, resuming, coopt.iteration), share=False)
     if resuming and ctx.is_main:
         print(f"nlimb-train: resumed {run_dir} at iteration {coopt.iteration} ({coopt.env_steps:,} env steps)")
-    logger = RunLogger(run_dir, cfg, start_steps=coopt.env_steps, resumed=resuming) if ctx.is_main else None
+    entropies = coopt.history.entropies
+    logger = RunLogger(run_dir, cfg, start_steps=coopt.env_steps, resumed=resuming, source=source,
+                       dist_entropy=entropies[-1][1]["derivation"] if entropies else float("nan")) if ctx.is_main else None
     with Runner(run_dir, logger, keep_checkpoints=cfg.run.keep_checkpoints, ctx=ctx,
                 milestones=milestone_steps(cfg)) as runner:
         finished = runner.learn(coopt)
     if not finished:
         by, code = stop_status(runner.stop_signal)
         if ctx.is_main:
-            print(f"nlimb-train: stopped by {by}; checkpoint saved, continue with --resume {run_dir}", file=sys.stderr)
+            print(f"nlimb-train: stopped by {by} at iteration {coopt.iteration}; checkpoint saved, continue with "
+                  f"--resume {run_dir}. Writing the interim outputs of the best so far", file=sys.stderr, flush=True)
+            write_run_outputs(coopt, run_dir, interim=True)
         return code
     if not ctx.is_main:
         return 0

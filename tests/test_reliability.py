@@ -173,10 +173,14 @@ def test_ctrl_c_then_resume_equals_an_uninterrupted_run(small_grammar, tmp_path,
 
     monkeypatch.setattr(ppo_module.PPO, "update", ctrl_c_in_the_second_update)
     assert main(tiny(stopped, small_grammar, *args, steps=4 * ITERATION)) == 130
-    assert "stopped by Ctrl-C" in capsys.readouterr().err
+    assert "stopped by Ctrl-C at iteration 2" in capsys.readouterr().err
     assert [p.name for p in list_checkpoints(stopped)][-1] == "ckpt_0000002.pt"
+    # The stopped run still reports: interim outputs of the best so far; --resume completes them.
+    assert json.loads((stopped / "summary.json").read_text())["interim"] is True
+    assert (stopped / "best_design.json").exists() and "Interim" in (stopped / "summary.md").read_text()
     monkeypatch.setattr(ppo_module.PPO, "update", update)
     assert main(["--resume", str(stopped)]) == 0
+    assert json.loads((stopped / "summary.json").read_text())["interim"] is False
     assert untimed(stopped) == untimed(straight)
     a, b = load_checkpoint(straight), load_checkpoint(stopped)
     for key, value in a["ppo"]["model"].items():

@@ -50,12 +50,22 @@ def test_progress_shows_the_design_entropy_from_the_first_iteration(tmp_path, ca
     run = tmp_path / "run"
     # Four iterations of 4 envs x 16 steps: the timings between iterations need at least three.
     assert main(["--out", str(run), "--device", "cpu", "--envs", "4", "--steps", "256", *TINY, "--no-progress"]) == 0
-    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iter ")]
+    out = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("nlimb-train:", "iter "))]
+    # Without a terminal: a first line with the run folder, the budget and the preset, then
+    # each iteration's share of the budget and the time left.
+    assert out[0] == f"nlimb-train: run folder {run}, 256 env steps, preset cpu", out[0]
+    lines = [line for line in out if line.startswith("iter ")]
+    for i, line in enumerate(lines, 1):
+        assert f" {100 * 64 * i / 256:5.1f}% ETA " in line and line.split("ETA ")[1].split()[0].count(":") == 2, line
     entropies = [float(line.split("entropy ")[1]) for line in lines]
     assert lines and all(math.isfinite(h) and h > 0 for h in entropies), lines
     metrics = read_metrics(run)
-    logged = [m["design/entropy"] for m in metrics]
-    assert len(logged) == len(entropies) and all(abs(a - b) <= 0.005 for a, b in zip(logged, entropies))
+    # p_phi's own entropy from the first iteration on (and at each design update: none here),
+    # shown until the next estimate; the envs' designs' is design/env_entropy.
+    assert "design/dist_entropy" in metrics[0] and all("design/dist_entropy" not in m for m in metrics[1:])
+    assert all(abs(h - metrics[0]["design/dist_entropy"]) <= 0.005 for h in entropies)
+    assert all(math.isfinite(m["design/env_entropy"]) and "design/entropy" not in m for m in metrics)
+    assert len(metrics) == len(entropies)
     # The loop's clock runs on, and its rate counts every step since the loop started.
     loop = [m["time/loop_s"] for m in metrics]
     assert all(b > a > 0 for a, b in zip(loop, loop[1:]))
@@ -102,3 +112,24 @@ def test_kill_and_resume_matches_uninterrupted(tmp_path):
                 assert x[key] == y[key] or (x[key] != x[key] and y[key] != y[key]), (x["iteration"], key)
     assert json.loads((straight / "summary.json").read_text())["best_design"]["id"] == \
         json.loads((killed / "summary.json").read_text())["best_design"]["id"]
+
+
+def test_tensorboard_keeps_every_step_once_across_a_resume(tmp_path, small_grammar):
+    """Killed after logging iteration 3 but before its checkpoint, then resumed from 2: every
+    tag holds each step exactly once, the checkpoint's own step included."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from learn_runs import ITERATION
+    from learn_runs import TINY as SMALL
+
+    run = tmp_path / "run"
+    args = ["--grammar", str(small_grammar), *SMALL, "--set", "run.checkpoint_every=2"]
+    assert main(["--out", str(run), "--steps", str(3 * ITERATION), *args]) == 0
+    (run / "checkpoints" / "ckpt_0000003.pt").unlink()  # as if killed before iteration 3's checkpoint
+    assert main(["--resume", str(run), "--set", f"run.steps={4 * ITERATION}"]) == 0
+    events = EventAccumulator(str(run / "tb"))
+    events.Reload()
+    tags = events.Tags()["scalars"]
+    assert "episode_return" in tags and "ppo/value_loss" in tags
+    for tag in ("ppo/value_loss", "time/iteration_s", "fps/total"):
+        assert [e.step for e in events.Scalars(tag)] == [ITERATION * i for i in range(1, 5)], tag
