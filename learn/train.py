@@ -215,6 +215,20 @@ def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | 
     (checkpoints gather every rank's envs to it) and logs. Nothing is written before the run
     has started: a start that fails leaves the folder as it was."""
     ctx = dist_ctx
+    created = ctx.is_main and not run_dir.exists()
+    try:
+        return start_and_train(cfg, run_dir, resuming, compare_with, ctx, force, source)
+    except BaseException:
+        # A start that failed before it logged or checkpointed anything leaves no folder of its own.
+        metrics = run_dir / "metrics.jsonl"
+        if created and not list_checkpoints(run_dir) and not (metrics.exists() and metrics.stat().st_size):
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+
+
+def start_and_train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | None,
+                    ctx: DistContext | SingleProcess, force: bool, source: str) -> int:
+    """train()'s work, on a run folder it may have created."""
     state = agree(ctx, lambda: open_run_folder(cfg, run_dir, resuming, force), share=False)  # on rank 0; split below
     if cfg.run.algorithm != "nlimb":
         return run_baseline(cfg, run_dir, state, compare_with)
@@ -324,12 +338,13 @@ def checkpoint_fits(path: str):
 def restore(coopt: CoOptimizer, state: dict | None, ctx: DistContext | SingleProcess) -> None:
     """Load the checkpoint ``state`` (read on rank 0, None elsewhere): the shared learner state
     on every rank, and each rank its own envs where the layout fits."""
-    path = ctx.broadcast_object(state["path"] if ctx.is_main else None)
-    shared = parts = None
-    if ctx.is_main:
-        with checkpoint_fits(path):
-            shared, parts = CoOptimizer.split_checkpoint(state, ctx.world_size)
-    shared, part = ctx.broadcast_object(shared), ctx.scatter_objects(parts)
+    def split():
+        with checkpoint_fits(state["path"]):
+            return CoOptimizer.split_checkpoint(state, ctx.world_size), state["path"]
+
+    (shared, parts), path = agree(ctx, split, share=False) or ((None, None), None)
+    shared, path = ctx.broadcast_object((shared, path))
+    part = ctx.scatter_objects(parts)
     with checkpoint_fits(path):
         coopt.load_shared_state(shared)
         restored = coopt.load_rank_state(*part)
@@ -342,19 +357,12 @@ def restore(coopt: CoOptimizer, state: dict | None, ctx: DistContext | SinglePro
 
 def start_run_folder(cfg: TrainConfig, run_dir: Path, resuming: bool, iteration: int) -> None:
     """The run has started: its config.toml, no temporary files of an interrupted checkpoint
-    write, and (resuming) no metrics past the checkpoint. A folder this creates is removed
-    again if that fails."""
-    created = not run_dir.exists()
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        remove_orphans(run_dir)
-        write_atomic(run_dir / "config.toml", to_toml(cfg))
-        if resuming:
-            drop_metrics_after(run_dir / "metrics.jsonl", iteration)
-    except OSError:
-        if created:
-            shutil.rmtree(run_dir, ignore_errors=True)
-        raise
+    write, and (resuming) no metrics past the checkpoint."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    remove_orphans(run_dir)
+    write_atomic(run_dir / "config.toml", to_toml(cfg))
+    if resuming:
+        drop_metrics_after(run_dir / "metrics.jsonl", iteration)
 
 
 def milestone_steps(cfg: TrainConfig) -> list[int]:

@@ -143,6 +143,35 @@ def test_killed_random_search_resumes_without_redoing_candidates(small_grammar, 
     assert [m["iteration"] for m in read_metrics(run)] == [1, 2, 3, 4, 5, 6]  # nothing logged twice
 
 
+def test_sigterm_stops_a_search_at_the_end_of_an_iteration(small_grammar, tmp_path, monkeypatch, capsys):
+    """The baselines run through the same loop: SIGTERM mid-update stops at the end of that
+    iteration with its checkpoint, and --resume gives the uninterrupted run's metrics."""
+    from nlimb.learn import ppo as ppo_module
+
+    steps = 2 * (2 * ITERATION + EPISODE)
+    args = ["--algorithm", "random-search", "--grammar", str(small_grammar), "--steps", str(steps),
+            "--set", "baselines.candidates=2", *TINY]
+    assert main([*args, "--out", str(tmp_path / "straight")]) == 0
+    update, calls = ppo_module.PPO.update, []
+
+    def sigterm_in_the_third_update(self):  # candidate 2's first iteration
+        calls.append(1)
+        if len(calls) == 3:
+            signal.raise_signal(signal.SIGTERM)
+        return update(self)
+
+    monkeypatch.setattr(ppo_module.PPO, "update", sigterm_in_the_third_update)
+    run = tmp_path / "stopped"
+    assert main([*args, "--out", str(run)]) == 143
+    assert "stopped by SIGTERM" in capsys.readouterr().err
+    assert load_checkpoint(run)["iteration"] == 3 and [m["iteration"] for m in read_metrics(run)] == [1, 2, 3]
+    monkeypatch.setattr(ppo_module.PPO, "update", update)
+    assert main(["--resume", str(run)]) == 0
+    untimed = lambda ms: [{k: v for k, v in m.items() if not k.startswith(("time/", "fps/"))} for m in ms]  # noqa: E731
+    assert untimed(read_metrics(run)) == untimed(read_metrics(tmp_path / "straight"))
+    assert read_json(run / "baseline.json")["best_return"] == read_json(tmp_path / "straight" / "baseline.json")["best_return"]
+
+
 # ---- the ablation -----------------------------------------------------------------------
 def same_tensors(a, b) -> bool:
     if isinstance(a, dict):

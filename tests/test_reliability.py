@@ -20,6 +20,7 @@ from learn_runs import ITERATION, TINY
 from nlimb import cli
 from nlimb.learn import checkpoint as ckpt
 from nlimb.learn import ppo as ppo_module
+from nlimb.learn import train as train_module
 from nlimb.learn.checkpoint import FORMAT, VERSION, list_checkpoints, load_checkpoint
 from nlimb.learn.train import EXIT_DIVERGED, main
 
@@ -137,6 +138,16 @@ def test_failed_start_leaves_nothing_behind(tmp_path, capsys):
     assert main(["--out", str(run), "--device", "cpu", "--grammar", str(tmp_path / "missing.toml")]) == 2
     error_line(capsys)
     assert not (tmp_path / "new").exists()
+
+
+def test_a_start_failing_once_its_folder_exists_removes_it(small_grammar, tmp_path, capsys, monkeypatch):
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", "metrics.jsonl")
+
+    monkeypatch.setattr(train_module, "RunLogger", full)
+    assert main(tiny(tmp_path / "run", small_grammar)) == 2
+    assert "No space left on device" in error_line(capsys)
+    assert not (tmp_path / "run").exists()
 
 
 def test_run_folder_oserrors_are_one_line(small_grammar, tmp_path, capsys):
