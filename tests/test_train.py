@@ -133,3 +133,31 @@ def test_tensorboard_keeps_every_step_once_across_a_resume(tmp_path, small_gramm
     assert "episode_return" in tags and "ppo/value_loss" in tags
     for tag in ("ppo/value_loss", "time/iteration_s", "fps/total"):
         assert [e.step for e in events.Scalars(tag)] == [ITERATION * i for i in range(1, 5)], tag
+
+
+def test_learn_imports_point_one_way():
+    """No import cycles among learn/'s modules (counting imports inside functions too), and the
+    training driver imports nothing inside its functions."""
+    import ast
+
+    learn = Path(__file__).resolve().parent.parent / "learn"
+    imports, inner = {}, {}
+    for path in learn.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        nested = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
+                  for n in ast.walk(f)}
+        found = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                names = [node.module.split(".")[0]] if node.module else [a.name for a in node.names]
+                found.update(names)
+                if id(node) in nested:
+                    inner.setdefault(path.stem, []).append(node.lineno)
+        imports[path.stem] = found & {p.stem for p in learn.glob("*.py")}
+
+    def reaches(start, goal, seen=()):
+        return any(n == goal or (n not in seen and reaches(n, goal, (*seen, n))) for n in imports[start])
+
+    assert not [m for m in imports if reaches(m, m)]
+    driver = ("train", "cli", "runner", "logger", "coopt", "baselines", "distributed", "checkpoint", "ppo")
+    assert not {m: lines for m, lines in inner.items() if m in driver}
