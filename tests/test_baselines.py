@@ -143,6 +143,35 @@ def test_killed_random_search_resumes_without_redoing_candidates(small_grammar, 
     assert [m["iteration"] for m in read_metrics(run)] == [1, 2, 3, 4, 5, 6]  # nothing logged twice
 
 
+def test_sigterm_stops_a_search_at_the_end_of_an_iteration(small_grammar, tmp_path, monkeypatch, capsys):
+    """The baselines run through the same loop: SIGTERM mid-update stops at the end of that
+    iteration with its checkpoint, and --resume gives the uninterrupted run's metrics."""
+    from nlimb.learn import ppo as ppo_module
+
+    steps = 2 * (2 * ITERATION + EPISODE)
+    args = ["--algorithm", "random-search", "--grammar", str(small_grammar), "--steps", str(steps),
+            "--set", "baselines.candidates=2", *TINY]
+    assert main([*args, "--out", str(tmp_path / "straight")]) == 0
+    update, calls = ppo_module.PPO.update, []
+
+    def sigterm_in_the_third_update(self):  # candidate 2's first iteration
+        calls.append(1)
+        if len(calls) == 3:
+            signal.raise_signal(signal.SIGTERM)
+        return update(self)
+
+    monkeypatch.setattr(ppo_module.PPO, "update", sigterm_in_the_third_update)
+    run = tmp_path / "stopped"
+    assert main([*args, "--out", str(run)]) == 143
+    assert "stopped by SIGTERM" in capsys.readouterr().err
+    assert load_checkpoint(run)["iteration"] == 3 and [m["iteration"] for m in read_metrics(run)] == [1, 2, 3]
+    monkeypatch.setattr(ppo_module.PPO, "update", update)
+    assert main(["--resume", str(run)]) == 0
+    untimed = lambda ms: [{k: v for k, v in m.items() if not k.startswith(("time/", "fps/"))} for m in ms]  # noqa: E731
+    assert untimed(read_metrics(run)) == untimed(read_metrics(tmp_path / "straight"))
+    assert read_json(run / "baseline.json")["best_return"] == read_json(tmp_path / "straight" / "baseline.json")["best_return"]
+
+
 # ---- the ablation -----------------------------------------------------------------------
 def same_tensors(a, b) -> bool:
     if isinstance(a, dict):
@@ -190,7 +219,9 @@ def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsy
     assert milestones == [ITERATION, 2 * ITERATION, 3 * ITERATION]  # 0.05 and 0.25 of the budget; 0.5 and T0; the end
     argv = ["--algorithm", "generalization", "--from", str(nlimb_run), "--set", "generalization.designs=2",
             "--set", "generalization.budget_fraction=0.34"]
+    capsys.readouterr()
     assert main(argv) == 0
+    out = capsys.readouterr().out
     study = read_json(nlimb_run / "generalization.json")
     assert study["t0"] == 2 * ITERATION and study["separate_steps"] == ITERATION and len(study["designs"]) == 2
     points = study["checkpoints"]
@@ -202,8 +233,9 @@ def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsy
         assert p["ratios"] == pytest.approx(expected)
         valid = [r for r in p["ratios"] if r is not None]
         assert p["fraction"] == (pytest.approx(sum(valid) / len(valid)) if valid else None)
-    if any(p["fraction"] is not None for p in points):
-        assert (nlimb_run / "generalization.png").exists()
+    # Seeded: a design's separate controller has a positive return, so the ratios are plotted.
+    assert any(p["fraction"] is not None for p in points), points
+    assert (nlimb_run / "generalization.png").stat().st_size > 0 and "generalization.png" in out, out
 
     # Again: the separately trained controllers are in RUN/generalization/, nothing is retrained.
     monkeypatch.setattr(baselines, "CoOptimizer", None)
