@@ -1,0 +1,130 @@
+"""tools/experiments.py: the whole protocol at a tiny budget on the CPU, in chunks that stop
+with SIGTERM and resume, its state file, and the report it writes."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+# tools/ is no package: the driver is loaded from its file (and registered, for its dataclasses).
+_spec = importlib.util.spec_from_file_location(
+    "nlimb_tool_experiments", Path(__file__).resolve().parent.parent / "tools" / "experiments.py")
+tool = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(tool)
+
+ITERATION = 4 * 8  # the tiny profile's env steps per PPO iteration
+
+
+def read_json(path):
+    return json.loads(path.read_text())
+
+
+def iterations(run_dir):
+    return [json.loads(line)["iteration"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("experiments: error: "), err
+    return err[0]
+
+
+def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
+    exp = tmp_path / "exp"
+    assert tool.main(["status", "--dir", str(exp)]) == 2  # nothing planned there
+    assert "no state file" in one_error_line(capsys)
+    for argv in (["--budget", "0"], ["--budget", "1e3", "--generalization", "gaps", "--terrains", "flat"],
+                 ["--seeds", "1", "1"], ["--methods", "ablation"], ["--chunk-minutes", "-1"],
+                 ["--budget", "100"]):  # a budget the baselines' plans cannot split
+        assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", *argv]) == 2, argv
+        one_error_line(capsys)
+    assert not exp.exists()  # bad input writes nothing
+
+    exp = tmp_path / "planned"
+    assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", "--terrains", "gaps", "walls", "--seeds", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "T0 = 32" in out and "gaps/ablation/s3" in out and "walls/nlimb/s3" in out
+    assert "gaps/generalization/s3" in out and "walls/generalization" not in out  # the first terrain's study
+    state = read_json(exp / "state.json")
+    assert state["protocol"]["budget"] == 320 and state["protocol"]["t0"] == 32
+    assert list(state["runs"]) == ["gaps/nlimb/s3", "gaps/random-search/s3", "gaps/ablation/s3",
+                                   "gaps/generalization/s3", "walls/nlimb/s3", "walls/random-search/s3",
+                                   "walls/ablation/s3"]
+    assert all(r["status"] == "pending" for r in state["runs"].values())
+    # The protocol is the state file's now: a contradicting option is refused, a matching one is fine.
+    assert tool.main(["run", "--dir", str(exp), "--seeds", "0", "1"]) == 2
+    assert "--seeds" in one_error_line(capsys)
+    assert tool.main(["status", "--dir", str(exp), "--seeds", "3", "--only", "walls/ablation"]) == 0
+    assert "walls/ablation/s3" in capsys.readouterr().out
+
+    # A chunk its driver never closed (the driver was killed) is recorded as lost, and the run resumes.
+    state["runs"]["gaps/nlimb/s3"]["active"] = {"index": 1, "env_steps_before": 0, "commit": "c", "card": "CPU"}
+    (exp / "state.json").write_text(json.dumps(state))
+    assert tool.main(["run", "--dir", str(exp), "--max-minutes", "0.01"]) == 0  # too little time for a chunk
+    record = read_json(exp / "state.json")["runs"]["gaps/nlimb/s3"]
+    assert "active" not in record and record["chunks"][0]["ended"] == "driver-killed" and record["status"] == "partial"
+
+
+@pytest.mark.slow
+def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, capsys):
+    exp, docs = tmp_path / "exp", tmp_path / "docs"
+    base = ["--dir", str(exp)]
+    # N-LIMB seed 0 and Random Search seed 0 each get a first chunk that ends after 3 iterations.
+    assert tool.main(["run", *base, "--profile", "tiny", "--terrains", "flat", "--grammar", str(small_grammar),
+                      "--only", "flat/nlimb/0", "--chunk-iterations", "3", "--max-chunks", "1"]) == 0
+    assert tool.main(["run", *base, "--only", "flat/random-search/s0", "--chunk-iterations", "3", "--max-chunks", "1"]) == 0
+    state = read_json(exp / "state.json")
+    for key in ("flat/nlimb/s0", "flat/random-search/s0"):
+        record = state["runs"][key]
+        [chunk] = record["chunks"]
+        assert record["status"] == "partial" and chunk["start"] == "fresh" and chunk["card"] == "CPU" and chunk["commit"]
+        # SIGTERM lands after the 3rd iteration is logged: the run stops at the end of the 3rd or 4th.
+        assert chunk["env_steps_after"] in (3 * ITERATION, 4 * ITERATION) and chunk["wall_s"] > 0
+    # N-LIMB stops at an iteration's end with a checkpoint; the baselines have no SIGTERM handler
+    # yet and die, resuming from their last checkpoint.
+    assert state["runs"]["flat/nlimb/s0"]["chunks"][0]["exit"] == 143
+    assert state["runs"]["flat/random-search/s0"]["chunks"][0]["ended"] in ("stopped", "terminated")
+    assert state["runs"]["flat/ablation/s0"]["status"] == "pending"
+
+    # The rest: the two partial runs resume, the others run whole, then the study.
+    assert tool.main(["run", *base]) == 0
+    state = read_json(exp / "state.json")
+    assert {k: r["status"] for k, r in state["runs"].items()} == dict.fromkeys(
+        [f"flat/{m}/s{s}" for s in (0, 1) for m in ("nlimb", "random-search", "ablation")] + ["flat/generalization/s0"],
+        "done")
+    for key in ("flat/nlimb/s0", "flat/random-search/s0"):
+        chunks = state["runs"][key]["chunks"]
+        assert [c["start"] for c in chunks] == ["fresh", "resume"] and chunks[1]["ended"] == "finished"
+        assert chunks[1]["env_steps_before"] == chunks[0]["env_steps_after"] or key != "flat/nlimb/s0"
+    run = exp / "flat"
+    assert iterations(run / "nlimb-s0") == list(range(1, 11))  # 320 steps, nothing lost or logged twice
+    assert state["runs"]["flat/nlimb/s0"]["env_steps"] == 320
+    rs = read_json(run / "random-search-s0" / "baseline.json")
+    assert rs["budget"]["spent"] == state["runs"]["flat/random-search/s0"]["env_steps"] <= 320
+    assert iterations(run / "random-search-s0") == sorted(set(iterations(run / "random-search-s0")))
+    # Equal budgets, and the baselines' results joined their N-LIMB run (--compare-with).
+    for seed in (0, 1):
+        assert set(read_json(run / f"nlimb-s{seed}" / "baselines.json")) == {"random-search", "ablation"}
+        assert {read_json(run / f"{m}-s{seed}" / "baseline.json")["budget"]["run_steps"]
+                for m in ("random-search", "ablation")} == {320}
+    assert (run / "nlimb-s0" / "generalization.json").exists()
+
+    capsys.readouterr()
+    assert tool.main(["report", *base, "--docs", str(docs)]) == 0
+    text = (docs / "RESULTS.md").read_text()
+    assert "## Flat" in text and "170.1" in text and "card CPU" in text
+    for method in ("nlimb", "random-search", "ablation"):
+        assert f"| {method} | 2/2 | " in text
+    assert "### Generalisation (flat/generalization/s0)" in text and "## The paper's claims, checked" in text
+    for figure in ("returns_flat.png", "entropy_flat.png"):
+        assert (docs / "results" / "figures" / figure).stat().st_size > 1000 and figure in text
+    study = read_json(docs / "results" / "flat" / "nlimb-s0" / "generalization.json")
+    if any(p["fraction"] is not None for p in study["checkpoints"]):
+        assert "generalization_flat.png" in text and (docs / "results" / "figures" / "generalization_flat.png").exists()
+    assert read_json(docs / "results" / "state.json") == state
+    assert (docs / "results" / "flat" / "ablation-s1" / "metrics.jsonl").exists()
+    assert sum(1 for _ in (docs / "results").rglob("gait.html")) == 3  # each method's winner only

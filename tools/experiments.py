@@ -1,0 +1,906 @@
+"""Experiment driver: the paper's runs (section VI) in resumable chunks, and docs/RESULTS.md.
+
+For each terrain x method (``nlimb``, ``random-search``, ``ablation``) x seed it runs one
+``nlimb-train`` run, all with the same budget of env steps (the baselines count their training,
+screening and evaluation episodes in it; learn/baselines.py) and design updates from a tenth
+of it (T0 = budget / 10); then the generalisation study (``--algorithm generalization --from``)
+of the first seed's N-LIMB run on the chosen terrains.
+
+GPU time comes in slots of a few minutes, so every run goes in chunks of at most
+``--chunk-minutes``: the driver starts ``nlimb-train`` (or ``--resume RUN``), sends SIGTERM at
+the chunk's end and waits for it to stop. N-LIMB stops at the end of an iteration with a
+checkpoint (exit 143) and loses nothing; a process without a SIGTERM handler dies and resumes
+from its last checkpoint (``run.checkpoint_every`` iterations, 1 by default); the study
+continues from its own checkpoints in RUN/generalization/. After every chunk the state file
+(``DIR/state.json``, written atomically) records each run's status, its chunks, env steps,
+wall time, and the commit and card of every chunk, so running the command again continues
+whichever run is unfinished.
+
+    python tools/experiments.py plan                      # the runs, budget and estimated time
+    python tools/experiments.py run --max-minutes 9       # chunks until the time is spent
+    python tools/experiments.py run --only gaps/ablation  # only these runs (terrain/method/seed)
+    python tools/experiments.py status
+    python tools/experiments.py report                    # docs/results/ and docs/RESULTS.md
+
+The protocol (``--profile``, ``--budget``, ``--seeds``, ``--terrains``, ``--methods``,
+``--generalization``, ``--grammar``, ``--set``) is fixed by the first ``plan`` or ``run`` in the
+state file; later commands use it, and refuse options that contradict it. ``--profile gpu`` is the
+real protocol; ``--profile tiny`` is the same protocol on the CPU at a budget of a few hundred
+env steps, for the test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import platform
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import torch
+
+from nlimb.files import write_atomic
+from nlimb.learn import train
+from nlimb.learn.baselines import plan_budget
+from nlimb.learn.checkpoint import list_checkpoints, load_checkpoint
+from nlimb.learn.config import ConfigError
+from nlimb.learn.report import plot_generalization
+
+EXIT_BAD_INPUT = 2
+STATE_FORMAT, STATE_VERSION = "nlimb-experiments", 1
+TERRAINS = ("flat", "gaps", "walls")
+METHODS = ("nlimb", "random-search", "ablation")
+STUDY = "generalization"
+# The reference's N-LIMB returns at 1e9 env steps, in its units: the episode's reward scaled
+# by 0.01, as its PPO scaled rewards (paper VI).
+REFERENCE_RETURNS = {"flat": 170.1, "gaps": 123.5, "walls": 81.7}
+REFERENCE_SCALE = 0.01
+# The figures' colours per method, the same in every figure.
+COLOURS = {"nlimb": "C0", "random-search": "C1", "ablation": "C2"}
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Settings every run of a protocol shares, and what the plan's estimate assumes."""
+
+    preset: str  # nlimb-train --preset
+    budget: int  # default env steps per run
+    args: tuple[str, ...]  # more nlimb-train options for every run
+    steps_per_s: float  # throughput assumed before a chunk has measured one [env steps/s]
+    start_s: float  # start-up and outputs of one chunk, assumed likewise [s]
+    torch_threads: int | None  # OMP/MKL threads of each run (None: torch's default)
+    min_chunk_s: float  # a chunk shorter than this is not started [s]
+
+
+PROFILES = {
+    # The gpu preset (8192 envs x 32 steps) on one card, at about 200,000 env-steps/s with
+    # learning and checkpoints (docs/PERFORMANCE.md); 100M steps is the issue's least budget.
+    "gpu": Profile("gpu", 100_000_000, (), 200_000.0, 90.0, None, 120.0),
+    # The bookkeeping, not the gait: a network of a few thousand weights, 4 envs x 8 steps per
+    # iteration, 20-step episodes, and the baselines shrunk so that 320 steps fit their plans.
+    "tiny": Profile("cpu", 320, (
+        "--device", "cpu", "--envs", "4",
+        "--set", "model.embed_dim=8", "--set", "model.ff_dim=32", "--set", "model.terrain_hidden=16",
+        "--set", "model.head_hidden=16", "--set", "ppo.num_steps=8", "--set", "env.max_episode_steps=20",
+        "--set", "env.terrain_count=1", "--set", "run.eval_episodes=1", "--set", "coopt.resample_every=24",
+        "--set", "coopt.design_batch=4", "--set", "coopt.top_designs=1", "--set", "baselines.candidates=2",
+        "--set", "baselines.ablation_screen=2", "--set", "baselines.ablation_top=1",
+        "--set", "generalization.designs=2", "--set", "run.host_workers=0",
+    ), 60.0, 10.0, 1, 0.0),
+}
+
+
+class DriverError(Exception):
+    """Bad input to the driver: one line, exit 2."""
+
+
+def now_utc() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+# ---- the protocol and its runs ----------------------------------------------------------------
+PROTOCOL_OPTIONS = ("profile", "budget", "seeds", "terrains", "methods", "generalization", "grammar", "sets")
+
+
+def make_protocol(args, saved: dict | None) -> dict:
+    """The protocol: the saved one, with the options given checked against it; or, with no
+    state yet, the options given over the profile's defaults."""
+    given = {name: getattr(args, name) for name in PROTOCOL_OPTIONS if getattr(args, name) is not None}
+    if saved is not None:
+        differ = [f"--{name} ({saved[name]!r} in the state file)" for name, value in given.items()
+                  if normalise(name, value) != saved[name]]
+        if differ:
+            raise DriverError(f"{args.dir}/state.json was planned with other settings: {', '.join(differ)}; "
+                              "leave them out, or use another --dir")
+        return saved
+    profile = given.get("profile", "gpu")
+    budget = normalise("budget", given.get("budget", PROFILES[profile].budget))
+    protocol = {
+        "profile": profile,
+        "budget": budget,
+        "t0": budget // 10,  # the paper's proportion: design updates from 1e8 of 1e9 steps
+        "seeds": normalise("seeds", given.get("seeds", [0, 1])),
+        "terrains": normalise("terrains", given.get("terrains", list(TERRAINS))),
+        "methods": normalise("methods", given.get("methods", list(METHODS))),
+        "generalization": normalise("generalization", given.get("generalization", None)),
+        "grammar": given.get("grammar"),
+        "sets": normalise("sets", given.get("sets", [])),
+    }
+    if protocol["generalization"] is None:
+        protocol["generalization"] = protocol["terrains"][:1]
+    if len(protocol["seeds"]) != len(set(protocol["seeds"])):
+        raise DriverError(f"--seeds repeats a seed: {protocol['seeds']}")
+    if "nlimb" not in protocol["methods"] and protocol["generalization"]:
+        raise DriverError("the generalisation study needs the nlimb method; add it to --methods or give --generalization none")
+    unknown = [t for t in protocol["generalization"] if t not in protocol["terrains"]]
+    if unknown:
+        raise DriverError(f"--generalization {' '.join(unknown)}: not among --terrains {' '.join(protocol['terrains'])}")
+    return protocol
+
+
+def normalise(name: str, value):
+    """An option's value as the state file keeps it."""
+    if name == "budget":
+        if not math.isfinite(value) or value != int(value) or value <= 0:
+            raise DriverError(f"--budget must be a positive whole number of env steps, got {value}")
+        return int(value)
+    if name == "generalization" and value is not None:
+        return [] if value == ["none"] else list(value)
+    if name in ("seeds", "terrains", "methods", "sets") and value is not None:
+        return list(value)
+    return value
+
+
+def run_key(terrain: str, method: str, seed: int) -> str:
+    return f"{terrain}/{method}/s{seed}"
+
+
+def planned_runs(protocol: dict) -> list[dict]:
+    """Every run, in the order the driver does them: per terrain, seed by seed the methods,
+    then the terrain's generalisation study (of its first seed's N-LIMB run)."""
+    runs = []
+    for terrain in protocol["terrains"]:
+        for seed in protocol["seeds"]:
+            for method in protocol["methods"]:
+                runs.append({"key": run_key(terrain, method, seed), "terrain": terrain, "method": method,
+                             "seed": seed, "dir": f"{terrain}/{method}-s{seed}"})
+        if terrain in protocol["generalization"]:
+            seed = protocol["seeds"][0]
+            runs.append({"key": run_key(terrain, STUDY, seed), "terrain": terrain, "method": STUDY, "seed": seed,
+                         "dir": f"{terrain}/nlimb-s{seed}/generalization"})
+    return runs
+
+
+def nlimb_dir(run: dict) -> str:
+    return f"{run['terrain']}/nlimb-s{run['seed']}"
+
+
+def matches(key: str, patterns: list[str] | None) -> bool:
+    """``--only`` patterns: terrain[/method[/seed]], the seed as 1 or s1."""
+    if not patterns:
+        return True
+    parts = key.split("/")
+    for pattern in patterns:
+        want = [p for p in pattern.strip("/").split("/") if p]
+        if len(want) == 3 and not want[2].startswith("s"):
+            want[2] = f"s{want[2]}"
+        if want == parts[:len(want)]:
+            return True
+    return False
+
+
+# ---- the state file ---------------------------------------------------------------------------
+class Experiment:
+    """One experiment folder: its state file and run folders."""
+
+    def __init__(self, root: Path, protocol: dict, state: dict | None):
+        self.root, self.protocol = root, protocol
+        self.profile = PROFILES[protocol["profile"]]
+        self.runs = planned_runs(protocol)
+        self.state = state or {"format": STATE_FORMAT, "version": STATE_VERSION, "created": now_utc(),
+                               "protocol": protocol, "runs": {}}
+        for run in self.runs:
+            self.state["runs"].setdefault(run["key"], {"dir": run["dir"], "status": "pending", "env_steps": 0,
+                                                       "wall_s": 0.0, "chunks": []})
+
+    @staticmethod
+    def load_state(root: Path) -> dict | None:
+        path = root / "state.json"
+        if not path.exists():
+            return None
+        try:
+            state = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise DriverError(f"{path} is not a readable state file: {e}") from None
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise DriverError(f"{path} is not an experiments state file")
+        if state.get("version") != STATE_VERSION:
+            raise DriverError(f"{path} has version {state.get('version')!r}; this driver reads {STATE_VERSION}")
+        return state
+
+    def save(self) -> None:
+        self.state["updated"] = now_utc()
+        write_atomic(self.root / "state.json", json.dumps(self.state, indent=1))
+
+    def record(self, run: dict) -> dict:
+        return self.state["runs"][run["key"]]
+
+    def path(self, relative: str) -> Path:
+        return self.root / relative
+
+    def blocked(self, run: dict) -> bool:
+        """The study waits for its N-LIMB run."""
+        return run["method"] == STUDY and \
+            self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]["status"] != "done"
+
+    # ---- commands of a run -----------------------------------------------------------------
+    def fresh_command(self, run: dict) -> list[str]:
+        p = self.protocol
+        argv = [*common_options(self), "--terrain", run["terrain"], "--steps", str(p["budget"]), "--t0", str(p["t0"]),
+                "--seed", str(run["seed"]), "--out", str(self.path(run["dir"])), "--no-progress"]
+        if run["method"] != "nlimb":
+            argv += ["--algorithm", run["method"]]
+        return argv
+
+    def command(self, run: dict) -> tuple[list[str], str]:
+        """nlimb-train's arguments for the next chunk of ``run``, and how it starts."""
+        if run["method"] == STUDY:  # it continues from RUN/generalization/ by itself
+            self.clear_unusable(run)
+            return ["--algorithm", STUDY, "--from", str(self.path(nlimb_dir(run))), "--no-progress"], "study"
+        compare = []
+        nlimb = self.path(nlimb_dir(run))
+        if run["method"] != "nlimb" and (nlimb / "config.toml").exists():
+            # Its best return joins the N-LIMB run's baselines.json, reward plot and summary.
+            compare = ["--compare-with", str(nlimb)]
+        if self.clear_unusable(run):
+            return self.fresh_command(run) + compare, "fresh"
+        return ["--resume", str(self.path(run["dir"])), "--no-progress", *compare], "resume"
+
+    def clear_unusable(self, run: dict) -> bool:
+        """True if the run starts afresh. A folder a chunk left without any checkpoint holds
+        nothing to resume from (a stop during start-up); it goes, so the fresh start neither
+        trips over it nor appends to its metrics."""
+        folder = self.path(run["dir"])
+        if list_checkpoints(folder):
+            return False
+        if folder.exists():
+            shutil.rmtree(folder)
+        return True
+
+    def done_marker(self, run: dict) -> Path:
+        name = {"nlimb": "summary.json", STUDY: "../generalization.json"}.get(run["method"], "baseline.json")
+        return (self.path(run["dir"]) / name).resolve()
+
+    def progress(self, run: dict) -> int:
+        """Env steps the run has logged (its metrics' last line)."""
+        return int(last_metrics(self.path(run["dir"]) / "metrics.jsonl").get("env_steps", 0))
+
+    def validate(self) -> None:
+        """Every run's configuration and budget plan, before anything runs (one line if bad)."""
+        for run in self.runs:
+            if run["method"] == STUDY:
+                continue
+            try:
+                cfg, _, _ = train.resolve_config(train.parser().parse_args(self.fresh_command(run)))
+                if run["method"] != "nlimb":
+                    plan_budget(cfg, run["method"])
+            except ConfigError as e:
+                raise DriverError(f"{run['key']}: {e}") from None
+
+
+def common_options(exp: Experiment) -> list[str]:
+    """The nlimb-train options every run of the protocol shares."""
+    p = exp.protocol
+    return ["--preset", exp.profile.preset, *exp.profile.args, *(["--grammar", p["grammar"]] if p["grammar"] else []),
+            *(item for s in p["sets"] for item in ("--set", s))]
+
+
+def last_metrics(path: Path) -> dict:
+    """The last whole line of a metrics.jsonl ({} if none)."""
+    if not path.exists():
+        return {}
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 65536))
+        lines = f.read().decode(errors="replace").splitlines()
+    for line in reversed(lines):
+        try:
+            return json.loads(line)
+        except json.JSONDecodeError:  # the line a kill cut short
+            continue
+    return {}
+
+
+def git_commit() -> str:
+    """The commit that runs (NLIMB_COMMIT where the tree travels without .git), + if dirty."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        head = None
+    if head is None or head.returncode != 0:
+        return os.environ.get("NLIMB_COMMIT", "unknown")
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def card_name(profile: Profile) -> str:
+    if "cpu" in profile.args or not torch.cuda.is_available():
+        return "CPU"
+    return torch.cuda.get_device_name()
+
+
+# ---- running chunks ---------------------------------------------------------------------------
+class Stop:
+    """SIGTERM / Ctrl-C to the driver: the chunk in flight stops cleanly, then the driver."""
+
+    def __init__(self):
+        self.signal = None
+        self.previous = {s: signal.signal(s, self.handle) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def handle(self, signum, _frame):
+        self.signal = signum
+
+    def restore(self):
+        for s, old in self.previous.items():
+            signal.signal(s, old)
+
+
+def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: str, card: str) -> str:
+    """One chunk of ``run`` until the monotonic time ``end`` (or ``--chunk-iterations``
+    iterations); returns how it ended: finished, stopped, terminated, killed, interrupted
+    (the driver was stopped) or failed."""
+    record = exp.record(run)
+    argv, start_kind = exp.command(run)
+    log_path = exp.root / "logs" / (run["key"].replace("/", "_") + ".log")
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    metrics_path = exp.path(run["dir"]) / "metrics.jsonl"
+    before = 0 if start_kind == "fresh" else exp.progress(run)
+    first_iteration = last_metrics(metrics_path).get("iteration", 0) if start_kind != "fresh" else 0
+    chunk = {"index": len(record["chunks"]) + 1, "started": now_utc(), "start": start_kind, "commit": commit,
+             "card": card, "host": platform.node(), "env_steps_before": before}
+    record["status"], record["active"] = "running", chunk
+    exp.save()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if exp.profile.torch_threads:  # tiny networks: more threads only contend
+        env.update(OMP_NUM_THREADS=str(exp.profile.torch_threads), MKL_NUM_THREADS=str(exp.profile.torch_threads))
+    print(f"experiments: {run['key']} chunk {chunk['index']} ({start_kind}, {before:,} env steps)", flush=True)
+    started = time.monotonic()
+    with open(log_path, "a") as log:
+        log.write(f"\n==== chunk {chunk['index']} {chunk['started']}: nlimb-train {' '.join(argv)}\n")
+        log.flush()
+        proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", *argv], stdout=log,
+                                stderr=subprocess.STDOUT, env=env)
+        signalled = killed = None
+        while proc.poll() is None:
+            at = time.monotonic()
+            if signalled is None:
+                iterations = args.chunk_iterations and \
+                    last_metrics(metrics_path).get("iteration", 0) - first_iteration >= args.chunk_iterations
+                if at >= end or stop.signal is not None or iterations:
+                    proc.send_signal(signal.SIGTERM)  # N-LIMB: stop at the iteration's end, checkpointed
+                    signalled = at
+            elif killed is None and at - signalled > args.grace:
+                proc.kill()
+                killed = at
+            time.sleep(0.1)
+    wall = time.monotonic() - started
+    code = proc.returncode
+    if code == 0 and exp.done_marker(run).exists():
+        ended = "finished"
+    elif signalled is not None and code in (143, 130, -signal.SIGTERM, -signal.SIGKILL):
+        # 143/130: stopped at an iteration's end with a checkpoint; -SIGTERM: a process without
+        # a handler died, and resumes from its last checkpoint; -SIGKILL: the grace ran out.
+        ended = {143: "stopped", 130: "stopped", -signal.SIGTERM: "terminated"}.get(code, "killed")
+        if stop.signal is not None:
+            ended = "interrupted"
+    else:
+        ended = "failed"
+    after = exp.progress(run)
+    chunk.update(wall_s=round(wall, 3), exit=code, ended=ended, env_steps_after=after)
+    if ended == "failed":
+        chunk["log_tail"] = log_path.read_text(errors="replace").splitlines()[-15:]
+    del record["active"]
+    record["chunks"].append(chunk)
+    record["wall_s"] = round(record["wall_s"] + wall, 3)
+    record["env_steps"] = final_steps(exp, run) if ended == "finished" else after
+    record["status"] = {"finished": "done", "failed": "failed"}.get(ended, "partial")
+    exp.save()
+    print(f"experiments: {run['key']} chunk {chunk['index']} {ended} after {wall:.0f} s at "
+          f"{record['env_steps']:,} env steps (exit {code})" + (f"; log: {log_path}" if ended == "failed" else ""),
+          flush=True)
+    return ended
+
+
+def final_steps(exp: Experiment, run: dict) -> int:
+    """A finished run's env steps: as its result file states them (the study: its ledger's,
+    scoring episodes included)."""
+    if run["method"] == STUDY:
+        return int(load_checkpoint(exp.path(run["dir"]))["ledger"]["spent"])
+    data = json.loads(exp.done_marker(run).read_text())
+    return int(data["env_steps"])
+
+
+def close_abandoned_chunks(exp: Experiment) -> None:
+    """A chunk left 'running' by a driver that was killed: recorded as lost, the run resumes."""
+    for run in exp.runs:
+        record = exp.record(run)
+        chunk = record.pop("active", None)
+        if chunk is not None:
+            chunk.update(ended="driver-killed", env_steps_after=exp.progress(run), wall_s=None)
+            record["chunks"].append(chunk)
+            record["env_steps"] = chunk["env_steps_after"]
+            record["status"] = "partial"
+    exp.save()
+
+
+def command_run(exp: Experiment, args) -> int:
+    close_abandoned_chunks(exp)
+    commit, card = git_commit(), card_name(exp.profile)
+    started = time.monotonic()
+    deadline = started + args.max_minutes * 60 if args.max_minutes is not None else math.inf
+    stop = Stop()
+    failed_now, chunks = set(), 0
+    try:
+        while stop.signal is None and (args.max_chunks is None or chunks < args.max_chunks):
+            todo = [r for r in exp.runs if matches(r["key"], args.only) and exp.record(r)["status"] != "done"
+                    and r["key"] not in failed_now and not exp.blocked(r)]
+            if not todo:
+                break
+            now = time.monotonic()
+            end = min(now + args.chunk_minutes * 60, deadline - args.grace)
+            if end - now < max(exp.profile.min_chunk_s, 1.0):
+                print(f"experiments: {(deadline - now) / 60:.1f} min left, too little for another chunk", flush=True)
+                break
+            ended = run_chunk(exp, todo[0], end, args, stop, commit, card)
+            chunks += 1
+            if ended == "failed":
+                failed_now.add(todo[0]["key"])
+    finally:
+        stop.restore()
+    print_status(exp, args.only)
+    if stop.signal is not None:
+        return 130 if stop.signal == signal.SIGINT else 143
+    return 1 if failed_now else 0
+
+
+# ---- plan and status --------------------------------------------------------------------------
+def estimate_s(exp: Experiment, run: dict, chunk_s: float) -> tuple[int, float]:
+    """(env steps, seconds) still to go for ``run`` in chunks of ``chunk_s``: at the throughput
+    its method's chunks measured so far, else the profile's, and a start-up per chunk."""
+    steps = run_steps(exp, run)
+    if exp.record(run)["status"] == "done":
+        return 0, 0.0
+    done_steps = sum(max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"])
+                     for key, rec in exp.state["runs"].items() if key.split("/")[1] == run["method"]
+                     for c in rec["chunks"])
+    done_wall = sum(c.get("wall_s") or 0 for key, rec in exp.state["runs"].items()
+                    if key.split("/")[1] == run["method"] for c in rec["chunks"])
+    rate = done_steps / done_wall if done_steps > 0 and done_wall > 0 else exp.profile.steps_per_s
+    left = max(0, steps - exp.record(run)["env_steps"])
+    training_s = left / rate
+    chunks = max(1, math.ceil(training_s / max(chunk_s - exp.profile.start_s, 1.0)))
+    return left, training_s + chunks * exp.profile.start_s
+
+
+def run_steps(exp: Experiment, run: dict) -> int:
+    """The env steps ``run`` spends: the budget, or the study's separately trained controllers."""
+    if run["method"] != STUDY:
+        return exp.protocol["budget"]
+    cfg, _, _ = train.resolve_config(train.parser().parse_args(exp.fresh_command({**run, "method": "nlimb"})))
+    iteration = cfg.ppo.num_steps * cfg.env.num_envs
+    iterations = max(1, int(cfg.generalization.budget_fraction * cfg.run.steps) // iteration)
+    return cfg.generalization.designs * (iterations * iteration + cfg.run.eval_episodes * cfg.env.max_episode_steps)
+
+
+def command_plan(exp: Experiment, args) -> int:
+    p = exp.protocol
+    print(f"profile {p['profile']} (nlimb-train --preset {exp.profile.preset}), budget {p['budget']:,} env steps per "
+          f"run, design updates from T0 = {p['t0']:,}, seeds {', '.join(map(str, p['seeds']))}; chunks of at most "
+          f"{args.chunk_minutes:g} min")
+    print(f"{'run':<28} {'folder':<34} {'env steps':>14} {'left':>14} {'est. time':>10}")
+    total_s = 0.0
+    for run in exp.runs:
+        if not matches(run["key"], args.only):
+            continue
+        left, seconds = estimate_s(exp, run, args.chunk_minutes * 60)
+        total_s += seconds
+        print(f"{run['key']:<28} {run['dir']:<34} {run_steps(exp, run):>14,} {left:>14,} {seconds / 60:>8.1f} m")
+    print(f"estimated time left: {total_s / 3600:.2f} h, start-up of every chunk included")
+    return 0
+
+
+def print_status(exp: Experiment, only=None) -> None:
+    print(f"{'run':<28} {'status':<9} {'env steps':>14} {'of':>14} {'chunks':>6} {'wall':>9}  last chunk")
+    counts: dict[str, int] = {}
+    for run in exp.runs:
+        if not matches(run["key"], only):
+            continue
+        rec = exp.record(run)
+        status = "blocked" if rec["status"] == "pending" and exp.blocked(run) else rec["status"]
+        counts[status] = counts.get(status, 0) + 1
+        last = rec["chunks"][-1] if rec["chunks"] else None
+        where = f"{last['ended']} ({last['commit'][:12]}, {last['card']})" if last else ""
+        print(f"{run['key']:<28} {status:<9} {rec['env_steps']:>14,} {run_steps(exp, run):>14,} "
+              f"{len(rec['chunks']):>6} {rec['wall_s'] / 60:>7.1f} m  {where}")
+    print("runs: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
+
+
+def command_status(exp: Experiment, args) -> int:
+    print_status(exp, args.only)
+    return 0
+
+
+# ---- the report -------------------------------------------------------------------------------
+ENTROPY_KEYS = ("design/dist_entropy", "design/entropy_derivation", "design/entropy")
+# The run folder's plots, kept with the raw data but not shown as pictures of designs.
+PLOTS = ("design_rewards.png", "generalization.png")
+# Files of a run folder kept as raw data (checkpoints and TensorBoard logs are not).
+RAW_FILES = ("config.toml", "metrics.jsonl", "summary.json", "summary.md", "baseline.json", "baselines.json",
+             "generalization.json", "best_design.json")
+
+
+def best_return(exp: Experiment, run: dict) -> float | None:
+    """The run's best design-control pair's return (unscaled episode return), if finished."""
+    if exp.record(run)["status"] != "done":
+        return None
+    data = json.loads(exp.done_marker(run).read_text())
+    value = data["best_design"]["return"] if run["method"] == "nlimb" else data["best_return"]
+    return None if value is None else float(value)
+
+
+def mean_std(values: list[float]) -> str:
+    if not values:
+        return "n/a"
+    scaled = [v * REFERENCE_SCALE for v in values]
+    if len(scaled) == 1:
+        return f"{scaled[0]:.2f} (1 seed)"
+    return f"{statistics.mean(scaled):.2f} ± {statistics.stdev(scaled):.2f}"
+
+
+def provenance(exp: Experiment, runs: list[dict]) -> str:
+    """The commits and cards of the chunks behind ``runs``; flagged when they differ."""
+    commits = sorted({c["commit"] for r in runs for c in exp.record(r)["chunks"]})
+    cards = sorted({c["card"] for r in runs for c in exp.record(r)["chunks"]})
+    if not commits:
+        return "no chunk run yet"
+    text = f"commit {', '.join(c[:12] for c in commits)}; card {', '.join(cards)}"
+    return text + (" (**mixed**: these runs are not all from one commit and card)" if len(commits) > 1 or len(cards) > 1 else "")
+
+
+def read_metrics(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass
+    return rows
+
+
+def png_bytes(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def figure_axes(title: str, footer: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=120)
+    ax.set_title(title, fontsize=9)
+    fig.text(0.01, 0.01, footer, fontsize=6, color="grey")
+    ax.grid(alpha=0.3)
+    return fig, ax
+
+
+def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool:
+    """Returns of designs sampled from p_phi over training (mean over seeds, +-1 std of the
+    sampled designs), with each method's best pair as a dashed line (paper Fig. 5)."""
+    runs = [r for r in exp.runs if r["terrain"] == terrain]
+    curves = []
+    for run in runs:
+        if run["method"] == "nlimb":
+            rows = [m for m in read_metrics(exp.path(run["dir"]) / "metrics.jsonl") if "design/return_mean" in m]
+            if rows:
+                curves.append({m["env_steps"]: (m["design/return_mean"], m["design/return_std"]) for m in rows})
+    lines = {m: [v for r in runs if r["method"] == m and (v := best_return(exp, r)) is not None]
+             for m in exp.protocol["methods"]}
+    if not curves and not any(lines.values()):
+        return False
+    fig, ax = figure_axes(f"{terrain}: returns of sampled designs over training", footer)
+    if curves:
+        steps = sorted(set.intersection(*(set(c) for c in curves)))
+        mean = [statistics.mean(c[s][0] for c in curves) * REFERENCE_SCALE for s in steps]
+        std = [statistics.mean(c[s][1] for c in curves) * REFERENCE_SCALE for s in steps]
+        ax.plot(steps, mean, color=COLOURS["nlimb"], label=f"N-LIMB: designs from p_phi ({len(curves)} seeds)")
+        ax.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
+                        color=COLOURS["nlimb"], alpha=0.2)
+    for method, values in lines.items():
+        if values:
+            ax.axhline(statistics.mean(values) * REFERENCE_SCALE, color=COLOURS[method], linestyle="--",
+                       label=f"{method}: best pair (mean of {len(values)})")
+    ax.axvline(exp.protocol["t0"], color="grey", linestyle=":", label="T0")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode return x 0.01")
+    ax.legend(fontsize=7)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    write_atomic(path, png_bytes(fig))
+    return True
+
+
+def plot_entropy(exp: Experiment, terrain: str, path: Path, footer: str) -> bool:
+    """Entropy of p_phi over training, per N-LIMB seed."""
+    fig = ax = None
+    for run in exp.runs:
+        if run["terrain"] != terrain or run["method"] != "nlimb":
+            continue
+        rows = read_metrics(exp.path(run["dir"]) / "metrics.jsonl")
+        # p_phi's own entropy where logged; else the estimate at each design update; else the
+        # mean derivation entropy of the envs' current designs.
+        key = next((k for k in ENTROPY_KEYS if any(k in m for m in rows)), ENTROPY_KEYS[-1])
+        points = [(m["env_steps"], m[key]) for m in rows if isinstance(m.get(key), (int, float)) and math.isfinite(m[key])]
+        if not points:
+            continue
+        if fig is None:
+            fig, ax = figure_axes(f"{terrain}: entropy of the design distribution", footer)
+        ax.plot(*zip(*points), label=f"seed {run['seed']} ({key})")
+    if fig is None:
+        return False
+    ax.axvline(exp.protocol["t0"], color="grey", linestyle=":", label="T0")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("entropy [nats]")
+    ax.legend(fontsize=7)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    write_atomic(path, png_bytes(fig))
+    return True
+
+
+def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, list[str]]:
+    """Copies each run's raw files (and its pictures; the gait animation of each terrain's
+    winners) into ``results``; returns the copied files per run key, relative to ``results``."""
+    copied: dict[str, list[str]] = {}
+    for run in exp.runs:
+        source = exp.path(run["dir"])
+        if run["method"] == STUDY or not source.exists():
+            continue
+        target = results / run["dir"]
+        names = [n for n in RAW_FILES if (source / n).exists()]
+        names += sorted(p.name for p in source.glob("*.png"))
+        if run["key"] in winners:
+            names += sorted(p.name for p in source.glob("gait*"))
+        for name in names:
+            write_atomic(target / name, (source / name).read_bytes())
+        copied[run["key"]] = [f"{run['dir']}/{n}" for n in names]
+    write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
+    return copied
+
+
+def command_report(exp: Experiment, args) -> int:
+    docs = Path(args.docs)
+    results = docs / "results"
+    p = exp.protocol
+    winners = set()
+    for terrain in p["terrains"]:
+        scored = [(v, r["key"]) for r in exp.runs if r["terrain"] == terrain and r["method"] != STUDY
+                  and (v := best_return(exp, r)) is not None]
+        by_method = {}
+        for value, key in scored:
+            method = key.split("/")[1]
+            if method not in by_method or value > by_method[method][0]:
+                by_method[method] = (value, key)
+        winners |= {key for _, key in by_method.values()}
+    copied = gather_raw(exp, results, winners)
+    out = [
+        "# Results: the paper's experiments on Flat, Gaps and Walls",
+        "",
+        f"Generated by `python tools/experiments.py report` from `{exp.root}` ({now_utc()}); the raw data "
+        "(each run's config, metrics, summary or baseline result, best design and pictures, and the driver's "
+        "state file with every chunk's commit and card) is in `results/`. Paper section VI; issue 20.",
+        "",
+        "## Protocol",
+        "",
+        f"- Profile `{p['profile']}`: every run is `nlimb-train {' '.join(common_options(exp))}` with its terrain, "
+        "seed, budget, T0 and method.",
+        f"- Budget: {p['budget']:,} env steps per run and method, design updates from T0 = {p['t0']:,} "
+        "(a tenth, as the paper's 1e8 of 1e9). The baselines spend the same budget on training, screening and "
+        "scoring episodes (each scoring episode charged at full length); N-LIMB's budget is its training, and its "
+        "final evaluation of the top designs is not charged (learn/baselines.py).",
+        f"- Seeds: {', '.join(map(str, p['seeds']))}. Methods: {', '.join(p['methods'])}. Generalisation study on: "
+        f"{', '.join(p['generalization']) or 'none'}.",
+        "- Returns are the episode return of the best design-control pair (mean over `run.eval_episodes` "
+        "deterministic episodes), mean ± std over seeds, **multiplied by 0.01**: our `episode_return` sums the "
+        "unscaled per-step reward, while the reference reported returns of rewards scaled by 0.01 (its PPO's "
+        "reward scale; ours scales the same way, inside PPO only). The reward terms and weights are the "
+        "reference's, but the physics differs (our Warp engine, not IsaacGym), and joint limits are checked "
+        "against each joint's own range, so only the ordering of methods is comparable, not the numbers.",
+        "",
+    ]
+    for terrain in p["terrains"]:
+        out += terrain_section(exp, terrain, docs, results, copied)
+    out += claims_section(exp)
+    out += ["## Runs", "", "Which runs are done, and their chunks (`python tools/experiments.py status` shows the same):", "",
+            "| run | status | env steps | chunks | wall time | commit | card |", "|---|---|---|---|---|---|---|"]
+    for run in exp.runs:
+        rec = exp.record(run)
+        commits = sorted({c["commit"][:12] for c in rec["chunks"]})
+        cards = sorted({c["card"] for c in rec["chunks"]})
+        out.append(f"| {run['key']} | {rec['status']} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
+                   f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(cards) or '-'} |")
+    out.append("")
+    write_atomic(docs / "RESULTS.md", "\n".join(out))
+    print(f"experiments: wrote {docs / 'RESULTS.md'} and {results}/")
+    return 0
+
+
+def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, copied: dict) -> list[str]:
+    runs = [r for r in exp.runs if r["terrain"] == terrain]
+    method_runs = [r for r in runs if r["method"] != STUDY]
+    where = provenance(exp, method_runs)
+    footer = f"nlimb {terrain}: {where.split(' (')[0]}"
+    out = [f"## {terrain.capitalize()}", "", f"Reference (paper, N-LIMB at 1e9 env steps): "
+           f"{REFERENCE_RETURNS.get(terrain, float('nan')):.1f}. Runs from {where}.", "",
+           "| method | seeds done | best return x 0.01 (mean ± std) | per seed | env steps per run | wall time per run |",
+           "|---|---|---|---|---|---|"]
+    for method in exp.protocol["methods"]:
+        mine = [r for r in method_runs if r["method"] == method]
+        done = [r for r in mine if exp.record(r)["status"] == "done"]
+        values = [best_return(exp, r) for r in done]
+        values = [v for v in values if v is not None]
+        per_seed = ", ".join(f"s{r['seed']} {v * REFERENCE_SCALE:.2f}" for r in done
+                             if (v := best_return(exp, r)) is not None) or "-"
+        steps = ", ".join(sorted({f"{exp.record(r)['env_steps']:,}" for r in done})) or "-"
+        wall = (f"{statistics.mean(exp.record(r)['wall_s'] for r in done) / 60:.1f} min" if done else "-")
+        out.append(f"| {method} | {len(done)}/{len(mine)} | {mean_std(values)} | {per_seed} | {steps} | {wall} |")
+    out.append("")
+    figures = docs / "results" / "figures"
+    if plot_returns(exp, terrain, figures / f"returns_{terrain}.png", footer):
+        out += [f"![returns over training on {terrain}](results/figures/returns_{terrain}.png)", "",
+                f"Returns of designs sampled from the design distribution over training ({where}).", ""]
+    if plot_entropy(exp, terrain, figures / f"entropy_{terrain}.png", footer):
+        out += [f"![design-distribution entropy on {terrain}](results/figures/entropy_{terrain}.png)", "",
+                f"Entropy of the design distribution over training ({where}).", ""]
+    out += designs_section(exp, method_runs, copied)
+    for run in runs:
+        if run["method"] != STUDY or exp.record(run)["status"] != "done":
+            continue
+        study_path = exp.path(nlimb_dir(run)) / "generalization.json"
+        study = json.loads(study_path.read_text())
+        write_atomic(results / nlimb_dir(run) / "generalization.json", study_path.read_bytes())
+        study_where = provenance(exp, [run])
+        out += [f"### Generalisation ({run['key']})", "",
+                f"Universal controller against {len(study['designs'])} separately trained controllers "
+                f"({study['separate_steps']:,} env steps each); {study_where}.", "",
+                "| env steps | fraction of budget | fraction of separate return | designs compared |", "|---|---|---|---|"]
+        for point in study["checkpoints"]:
+            fraction = "n/a" if point["fraction"] is None else f"{point['fraction']:.3f}"
+            out.append(f"| {point['env_steps']:,} | {point['budget_fraction']:.2f} | {fraction} | {point['designs_compared']} |")
+        out.append("")
+        if plot_generalization(study, figures / f"generalization_{terrain}.png"):
+            out += [f"![generalisation on {terrain}](results/figures/generalization_{terrain}.png)", "",
+                    f"The universal controller's return as a fraction of the separately trained ones' ({study_where}).", ""]
+    return out
+
+
+def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str]:
+    """Each finished run's best design, what N-LIMB's distribution converged to, and pictures."""
+    rows = []
+    for run in runs:
+        if exp.record(run)["status"] != "done":
+            continue
+        data = json.loads(exp.done_marker(run).read_text())
+        if run["method"] == "nlimb":
+            best = data["best_design"]
+            design, description = best["id"], best["description"]
+            likely = data["most_likely_design"]
+            distribution = (f"most likely `{likely['id']}`; best design's probability "
+                            f"{'n/a' if best.get('probability') is None else format(best['probability'], '.3g')}; "
+                            f"converged: {'yes' if data['converged'] else 'no'}")
+        else:
+            design, description, distribution = data["best_design"], data["best_description"], "-"
+        files = copied.get(run["key"], [])
+        pictures = " ".join(f"![{run['key']}](results/{f})" for f in files
+                            if f.endswith(".png") and Path(f).name not in PLOTS)
+        gait = " ".join(f"[{Path(f).name}](results/{f})" for f in files if "/gait" in f) or "-"
+        rows.append(f"| {run['key']} | `{design}` | {description} | {distribution} | {gait} | {pictures or '-'} |")
+    if not rows:
+        return []
+    return ["Best designs (the gait animation is kept for each method's winner on the terrain):", "",
+            "| run | best design | description | design distribution | gait | pictures |",
+            "|---|---|---|---|---|---|", *rows, ""]
+
+
+def claims_section(exp: Experiment) -> list[str]:
+    """The paper's claims against the numbers: which orderings hold, with the evidence."""
+    out = ["## The paper's claims, checked", ""]
+    for terrain in exp.protocol["terrains"]:
+        means = {}
+        for method in exp.protocol["methods"]:
+            values = [v for r in exp.runs if r["terrain"] == terrain and r["method"] == method
+                      and (v := best_return(exp, r)) is not None]
+            if values:
+                means[method] = statistics.mean(values) * REFERENCE_SCALE
+        def order(a, b):
+            if a not in means or b not in means:
+                return f"{a} vs {b}: not all runs done"
+            verdict = "holds" if means[a] > means[b] else "**fails**"
+            return f"{a} {means[a]:.2f} > {b} {means[b]:.2f}: {verdict}"
+        checks = [order("nlimb", "random-search"), order("ablation", "random-search")]
+        if terrain != "flat":
+            checks.append(order("nlimb", "ablation"))
+        out.append(f"- {terrain}: " + "; ".join(checks) + ".")
+    out.append("")
+    return out
+
+
+# ---- the command line -------------------------------------------------------------------------
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tools/experiments.py", description=__doc__.splitlines()[0])
+    p.add_argument("command", choices=["plan", "run", "status", "report"],
+                   help="plan: fix the protocol in DIR/state.json and print its runs and estimated time; run: do "
+                   "chunks; status: what is done; report: RESULTS.md and the raw data")
+    p.add_argument("--dir", default="runs/experiments", help="experiment folder: state.json, logs/, run folders")
+    p.add_argument("--profile", choices=sorted(PROFILES), help="gpu: the real protocol (default); tiny: on the CPU, for the test")
+    p.add_argument("--budget", type=float, help="env steps per run (gpu default 1e8)")
+    p.add_argument("--seeds", type=int, nargs="+", help="seeds (default 0 1)")
+    p.add_argument("--terrains", nargs="+", choices=TERRAINS, help="default: flat gaps walls")
+    p.add_argument("--methods", nargs="+", choices=METHODS, help="default: nlimb random-search ablation")
+    p.add_argument("--generalization", nargs="+", metavar="TERRAIN",
+                   help="terrains for the generalisation study (default: the first terrain; none: no study)")
+    p.add_argument("--grammar", help="nlimb-train --grammar for every run")
+    p.add_argument("--set", dest="sets", action="append", metavar="KEY=VALUE", help="nlimb-train --set for every run")
+    p.add_argument("--only", action="append", metavar="TERRAIN[/METHOD[/SEED]]", help="run/plan/status these runs only")
+    p.add_argument("--max-minutes", type=float, help="run: stop starting chunks after this long (default: no limit)")
+    p.add_argument("--chunk-minutes", type=float, default=9.0, help="longest chunk of one run (default 9)")
+    p.add_argument("--chunk-iterations", type=int, help="also end a chunk after this many iterations")
+    p.add_argument("--max-chunks", type=int, help="run: at most this many chunks")
+    p.add_argument("--grace", type=float, default=60.0,
+                   help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
+    p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        for name in ("max_minutes", "chunk_minutes", "chunk_iterations", "max_chunks", "grace"):
+            value = getattr(args, name)
+            if value is not None and not value > 0:
+                raise DriverError(f"--{name.replace('_', '-')} must be positive, got {value}")
+        root = Path(args.dir)
+        saved = Experiment.load_state(root)
+        protocol = make_protocol(args, saved["protocol"] if saved else None)
+        exp = Experiment(root, protocol, saved)
+        if saved is None and args.command in ("status", "report"):
+            raise DriverError(f"no state file in {root}: nothing has run there (start with: run --dir {root})")
+        if args.command in ("plan", "run"):  # the protocol is fixed from here on
+            exp.validate()
+            root.mkdir(parents=True, exist_ok=True)
+            exp.save()
+        return {"plan": command_plan, "run": command_run, "status": command_status, "report": command_report}[
+            args.command](exp, args)
+    except DriverError as e:
+        print(f"experiments: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
