@@ -34,6 +34,7 @@ from ..grammar import load_grammar
 from ..workers import default_workers, shared_pool
 from .actor_critic import ActorCritic
 from .config import ConfigError, TrainConfig
+from .design_builder import DesignBuilder
 from .design_dist import DerivationBatch, DesignDistribution
 from .design_ppo import DesignPPO
 from .ppo import PPO
@@ -126,11 +127,12 @@ class CoOptimizer:
         self.grammar = load_grammar(cfg.grammar)
         self.dist = DesignDistribution(self.grammar).to(self.device)
         workers = cfg.run.host_workers if cfg.run.host_workers >= 0 else default_workers(cfg.env.num_envs)
-        self.dist.host_pool = host_pool = shared_pool(workers)
+        host_pool = shared_pool(workers)
+        self.builder = DesignBuilder(self.grammar, host_pool=host_pool)  # Design objects of p_φ's samples
         self.generator = torch.Generator(device=self.device).manual_seed(self._rank_seed(cfg.run.seed))
         E = cfg.env.num_envs  # per rank
         if designs is None:
-            designs, self.records = self.dist.sample_designs(E, self.generator)
+            designs, self.records = self.builder.sample_designs(self.dist, E, self.generator)
         else:
             self.records = None
         env_cfg = cfg.env if self.rank == 0 else replace(cfg.env, seed=self._rank_seed(cfg.env.seed))
@@ -281,7 +283,7 @@ class CoOptimizer:
         """Sample a design for every env and set them in place. The workers that build the
         designs also pack them for the env."""
         self.records = self.dist.sample(self.env.num_envs, self.generator)
-        designs, packed = self.dist.designs_packed(self.records, self.env.packer)
+        designs, packed = self.builder.designs_packed(self.records, self.env.packer)
         self.env.set_designs(np.arange(self.env.num_envs), designs, packed=packed)
 
     def buffered_designs(self) -> int:
@@ -309,7 +311,7 @@ class CoOptimizer:
         self.design_updates += 1
         n = min(2048, 4 * self.envs_total)
         entropy = self.dist.entropy(num_samples=n, generator=self.generator)
-        _, log_prob = self.dist.most_likely_design()
+        _, log_prob = self.builder.most_likely_design(self.dist)
         top_prob = self.top_probability()
         if self.ctx is not None:  # sampled estimates: rank 0's, so every rank stops at the same update
             keys = list(entropy)
@@ -327,7 +329,7 @@ class CoOptimizer:
 
     def top_probability(self) -> float:
         """Estimated probability of the most likely design."""
-        top = self.dist.top_designs(1, num_samples=min(2048, 4 * self.envs_total), generator=self.generator)
+        top = self.builder.top_designs(self.dist, 1, num_samples=min(2048, 4 * self.envs_total), generator=self.generator)
         return float(top[0][1]) if top else 0.0
 
     # ---- checkpoints -------------------------------------------------------------------------

@@ -56,203 +56,27 @@ With ``order="first"`` all three are equal.
 Batched sampling
 ----------------
 States live on the model's device as padded ``(N, L)`` tensors of symbol ids, depths and
-parent indices. Applying rule r at token p is a splice: the token is replaced by the rule's
-fragment tokens (a node rule; the node's existing child edges and subtrees follow them
-unchanged) or by the joint symbol in place (an edge rule), which :func:`splice` does with one
-gather for the whole batch. Every step's state is recorded (:class:`DerivationBatch`) so
+parent indices, and rules apply to a whole batch in one gather (learn/grammar_tables.py).
+Every step's state is recorded (:class:`DerivationBatch`) so
 :meth:`DesignDistribution.log_prob` can re-evaluate the derivations in one batched pass.
-:class:`Design` objects are built on the host by replaying the choices with
-``PartialDesign.apply`` and cached by choice sequence and by derivation tree.
+:class:`Design` objects of the samples are built on the host by the co-optimiser's
+:class:`~nlimb.learn.design_builder.DesignBuilder`.
 """
 
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Callable, Iterable, Sequence
+from typing import Sequence
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
-from ..grammar.derivation import designs_from_choices, replay_choices
-from ..workers import HostPool
+from .grammar_tables import GrammarTables, splice
 
-__all__ = [
-    "DerivationBatch",
-    "DesignDistConfig",
-    "DesignDistribution",
-    "GrammarTables",
-    "encode_partials",
-    "splice",
-]
-
-
-# ---- designs built in worker processes ---------------------------------------------------
-def build_and_pack(choices, grammar, pack: Callable | None) -> tuple[list, object]:
-    """The designs of ``choices`` (see ``designs_from_choices``) and ``pack`` of them (None
-    without one), in one worker call (module level, for :class:`nlimb.workers.HostPool`)."""
-    designs = designs_from_choices(choices, grammar)
-    return designs, None if pack is None else pack(designs)
-
-
-# ---- grammar tables ----------------------------------------------------------------------
-def _fragment_dfs(frag, symbol_id):
-    """Depth-first (symbol id, local parent index) of a fragment, as PartialDesign lays it out."""
-    toks, parents = [], []
-
-    def visit(node_id, parent):
-        me = len(toks)
-        toks.append(symbol_id[frag.node(node_id).symbol])
-        parents.append(parent)
-        for e in frag.children(node_id):
-            edge = len(toks)
-            toks.append(symbol_id[e.symbol])
-            parents.append(me)
-            visit(e.child, edge)
-
-    visit(frag.root, -1)
-    return toks, parents
-
-
-class GrammarTables:
-    """Integer tables of a grammar for tensorised derivation (CPU tensors; the model keeps copies).
-
-    - ``frag_tokens[r, k]``, ``frag_parent[r, k]`` (local parent, -1 at the fragment root),
-      ``frag_len[r]``: rule r's replacement tokens (an edge rule: its joint symbol, length 1);
-    - ``depth_inc[r]``: 1 for node rules (fragment elements are one level deeper), 0 for edge rules;
-    - ``valid[s, d, r]``: rule r expands symbol s at depth d and fits the remaining budget
-      (``s == pad`` and terminals: all false);
-    - ``max_len`` / ``max_steps``: the longest token sequence / derivation of the grammar
-      (lengths never shrink, so ``max_len`` bounds every partial state too);
-    - the start state's tokens, depths and parents.
-    """
-
-    def __init__(self, grammar):
-        if grammar.max_depth is None:
-            raise ValueError(
-                f"grammar '{grammar.name}' can recurse without bound; set [grammar] max_depth to "
-                "sample it with fixed-size tensors"
-            )
-        self.grammar = grammar
-        self.num_symbols = S = len(grammar.symbols)
-        self.num_rules = R = len(grammar.rules)
-        self.pad = S  # an extra symbol id for padding
-        self.max_depth = D = grammar.max_depth
-        sid = grammar.symbol_id
-        frags = []
-        for r in grammar.rules:
-            if r.is_edge_rule:
-                frags.append(([sid[r.joint]], [-1]))
-            else:
-                frags.append(_fragment_dfs(r.fragment, sid))
-        fmax = max(len(t) for t, _ in frags)
-        self.frag_len = torch.tensor([len(t) for t, _ in frags], dtype=torch.long)
-        self.frag_tokens = torch.full((R, fmax), self.pad, dtype=torch.long)
-        self.frag_parent = torch.full((R, fmax), -1, dtype=torch.long)
-        for k, (t, p) in enumerate(frags):
-            self.frag_tokens[k, : len(t)] = torch.tensor(t)
-            self.frag_parent[k, : len(p)] = torch.tensor(p)
-        self.depth_inc = torch.tensor([0 if r.is_edge_rule else 1 for r in grammar.rules], dtype=torch.long)
-        self.rule_lhs = torch.tensor([sid[r.lhs] for r in grammar.rules], dtype=torch.long)
-        # Depths run 1..D for nonterminals; terminals made by a rule at depth D sit at D + 1.
-        self.valid = torch.zeros((S + 1, D + 2, R), dtype=torch.bool)
-        for r in grammar.rules:
-            for d in range(1, D + 1):
-                self.valid[sid[r.lhs], d, r.id] = grammar.rule_fits(r, D - d + 1)
-        pd = grammar.start_design()
-        self.start_tokens = torch.tensor(pd.tokens(), dtype=torch.long)
-        self.start_parent = torch.tensor(pd.token_parents(), dtype=torch.long)
-        self.start_depth = torch.tensor([e.depth for e in pd.elements()], dtype=torch.long)
-        self.max_len, self.max_steps = self._bounds(pd)
-
-    def _bounds(self, pd) -> tuple[int, int]:
-        g = self.grammar
-        length, steps = {}, {}
-
-        def grow(sym, budget):
-            """(most tokens, most expansions) an element of ``sym`` with ``budget`` levels can become."""
-            if g.is_terminal(sym):
-                return 1, 0
-            key = (sym, budget)
-            if key not in length:
-                best_l, best_s = 0, 0
-                for r in g.rules_for(sym):
-                    if not g.rule_fits(r, budget):
-                        continue
-                    if r.is_edge_rule:
-                        best_l, best_s = max(best_l, 1), max(best_s, 1)
-                        continue
-                    kids = [grow(c, budget - 1) for c in r.child_symbols()]
-                    best_l = max(best_l, sum(k[0] for k in kids))
-                    best_s = max(best_s, 1 + sum(k[1] for k in kids))
-                length[key], steps[key] = best_l, best_s
-            return length[key], steps[key]
-
-        total_l = total_s = 0
-        for i, e in enumerate(pd.elements()):
-            l, s = grow(e.symbol, pd.budget(i))
-            total_l, total_s = total_l + l, total_s + s
-        return total_l, total_s
-
-    def to(self, device) -> dict[str, torch.Tensor]:
-        names = ("frag_len", "frag_tokens", "frag_parent", "depth_inc", "valid", "start_tokens", "start_parent", "start_depth")
-        return {n: getattr(self, n).to(device) for n in names}
-
-
-def encode_partials(grammar, partials: Sequence, length: int | None = None, pad: int | None = None):
-    """Padded (tokens, depth, parent, lengths) tensors of host :class:`PartialDesign` objects.
-
-    The slow, independent encoding (tests, exact probabilities); sampling never uses it.
-    """
-    pad = len(grammar.symbols) if pad is None else pad
-    n = len(partials)
-    lens = [len(pd.elements()) for pd in partials]
-    L = max(lens) if length is None else length
-    tok = torch.full((n, L), pad, dtype=torch.long)
-    dep = torch.zeros((n, L), dtype=torch.long)
-    par = torch.full((n, L), -1, dtype=torch.long)
-    for k, pd in enumerate(partials):
-        m = lens[k]
-        tok[k, :m] = torch.tensor(pd.tokens())
-        dep[k, :m] = torch.tensor([e.depth for e in pd.elements()])
-        par[k, :m] = torch.tensor(pd.token_parents())
-    return tok, dep, par, torch.tensor(lens, dtype=torch.long)
-
-
-def splice(tables: dict, tok, dep, par, length, pos, rule, pad: int):
-    """Apply ``rule[n]`` at token ``pos[n]`` of every state n at once (a gather, no Python loop).
-
-    ``tables`` holds ``frag_len``, ``frag_tokens``, ``frag_parent``, ``depth_inc`` on the states'
-    device. Returns new (tok, dep, par, length); rows must have room (``length + f - 1 <= L``).
-    """
-    N, L = tok.shape
-    f = tables["frag_len"][rule][:, None]  # (N, 1)
-    p = pos[:, None]
-    j = torch.arange(L, device=tok.device)[None, :]
-    in_frag = (j >= p) & (j < p + f)
-    after = j >= p + f
-    src = torch.where(after, j - f + 1, j).clamp_(0, L - 1)
-    k = (j - p).clamp(0, tables["frag_tokens"].shape[1] - 1)
-    ftok = tables["frag_tokens"][rule].gather(1, k)
-    fpar = tables["frag_parent"][rule].gather(1, k)
-    old_par = par.gather(1, src)
-    at_p = lambda x: x.gather(1, p)  # noqa: E731  (value at the expanded token, (N, 1))
-    new_tok = torch.where(in_frag, ftok, tok.gather(1, src))
-    new_dep = torch.where(in_frag, at_p(dep) + tables["depth_inc"][rule][:, None], dep.gather(1, src))
-    frag_parent = torch.where(fpar < 0, at_p(par), p + fpar)
-    # Tokens after the fragment: parents beyond p shift with it; the node's own children keep
-    # pointing at p, which is now the fragment's root.
-    shifted = old_par + (f - 1) * (old_par > p)
-    new_par = torch.where(in_frag, frag_parent, torch.where(after, shifted, old_par))
-    new_len = length + f[:, 0] - 1
-    live = j < new_len[:, None]
-    new_tok = torch.where(live, new_tok, pad)
-    new_dep = torch.where(live, new_dep, 0)
-    new_par = torch.where(live, new_par, -1)
-    return new_tok, new_dep, new_par, new_len
+__all__ = ["DerivationBatch", "DesignDistConfig", "DesignDistribution"]
 
 
 def _sample_rows(probs: torch.Tensor, generator=None) -> torch.Tensor:
@@ -367,29 +191,10 @@ class DesignDistConfig:
     dropout: float = 0.0
     parent_encoding: bool = True  # add a learned embedding of the tree parent's position
     order: str = "any"  # "any": one softmax over all pairs (reference); "first": depth-first order
-    cache_size: int = 200_000  # Design objects kept by choice sequence / derivation tree
 
     def __post_init__(self):
         if self.order not in ("any", "first"):
             raise ValueError(f"order must be 'any' or 'first', got {self.order!r}")
-
-
-class _LRU(OrderedDict):
-    def __init__(self, size):
-        super().__init__()
-        self.size = size
-
-    def get(self, key, default=None):
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
-        return default
-
-    def put(self, key, value):
-        self[key] = value
-        self.move_to_end(key)
-        while len(self) > self.size:
-            self.popitem(last=False)
 
 
 class DesignDistribution(nn.Module):
@@ -397,7 +202,6 @@ class DesignDistribution(nn.Module):
 
     >>> dist = DesignDistribution(load_grammar("hexapod"))
     >>> records = dist.sample(2048, generator=torch.Generator().manual_seed(0))
-    >>> designs = dist.designs(records)          # Design objects, cached
     >>> logp, ent = dist.log_prob(records)       # differentiable, for PPO
     """
 
@@ -420,9 +224,6 @@ class DesignDistribution(nn.Module):
         self.encoder = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
         self.rule_embed = nn.Embedding(self.num_rules, d)
         nn.init.zeros_(self.rule_embed.weight)  # zero logits: the first distribution is uniform
-        self._by_choices = _LRU(cfg.cache_size)
-        self._by_tree = _LRU(cfg.cache_size)
-        self.host_pool = HostPool(0)  # builds designs off the main process where given workers
 
     @property
     def device(self) -> torch.device:
@@ -612,90 +413,6 @@ class DesignDistribution(nn.Module):
         logp, ent = self.step_log_probs(records, chunk)
         return logp.sum(1), ent.sum(1)
 
-    # ---- designs ----------------------------------------------------------------------------
-    def designs(self, records: DerivationBatch | Iterable) -> list:
-        """:class:`Design` objects of the sampled derivations (replayed on the host, cached).
-
-        The same choice sequence, or another expansion order of the same derivation tree, gives
-        the same Design object.
-        """
-        return self.designs_packed(records)[0]
-
-    def designs_packed(self, records: DerivationBatch | Iterable, pack: Callable | None = None) -> tuple[list, list]:
-        """``(designs(records), packed)``: ``packed`` holds ``pack(chunk)`` of each chunk of the
-        designs built anew, run by the worker that built them (so their morphologies are not
-        sent back to a worker to be packed), e.g. an env's :attr:`~nlimb.engine.env.VecEnv.packer`."""
-        choices = records.choices() if isinstance(records, DerivationBatch) else list(records)
-        found = {key: self._by_choices.get(key) for key in choices}
-        todo = [key for key, d in found.items() if d is None]
-        # Replaying choices is cheap (~0.07 ms), building their Design is not (~0.8 ms): replay
-        # here to find trees already built under another expansion order, and build only new
-        # ones. Each chunk goes to the workers once replayed, so replaying overlaps building.
-        tasks = self.host_pool.stream(build_and_pack, self.grammar, pack, total=len(todo))
-        tree_of, by_tree, submitted = {}, {}, []
-        for start in range(0, len(todo), tasks.chunk):
-            new = []
-            for key in todo[start : start + tasks.chunk]:
-                tree = tree_of[key] = tuple(sorted(replay_choices(self.grammar, key).derivation))
-                if tree not in by_tree:
-                    by_tree[tree] = self._by_tree.get(tree)
-                    if by_tree[tree] is None:
-                        new.append(key)
-            if new:
-                tasks.submit(new)
-                submitted.append([tree_of[key] for key in new])
-        packed = []
-        for trees, (built, rows) in zip(submitted, tasks.results()):
-            if rows is not None:
-                packed.append(rows)
-            for tree, d in zip(trees, built):
-                by_tree[tree] = d
-                self._by_tree.put(tree, d)
-        for key, tree in tree_of.items():
-            found[key] = by_tree[tree]
-            self._by_choices.put(key, found[key])
-        return [found[key] for key in choices], packed
-
-    def sample_designs(self, num: int, generator: torch.Generator | None = None):
-        """``(designs, records)``: ``num`` sampled designs and their derivation records."""
-        records = self.sample(num, generator)
-        return self.designs(records), records
-
-    @torch.no_grad()
-    def most_likely_design(self):
-        """Greedy decoding: the most likely (position, rule) pair at every step.
-
-        Returns ``(design, log_prob)`` with the greedy derivation's log-probability. This is the
-        mode of each step, not necessarily the most probable design (that would need a search
-        over all orders); with ``order="first"`` the log-prob is the design's.
-        """
-        rec = self.sample(1, greedy=True)
-        return self.designs(rec)[0], float(rec.log_prob[0])
-
-    @torch.no_grad()
-    def top_designs(self, k: int, num_samples: int = 4096, generator: torch.Generator | None = None):
-        """Sampling-based estimate of the ``k`` most probable designs.
-
-        Samples ``num_samples`` designs and ranks the distinct ones by frequency. Returns a list of
-        ``(design, probability, count)``: with ``order="first"`` the probability is exact (the
-        derivation's); with ``order="any"`` it is the frequency ``count / num_samples``, an
-        unbiased estimate of the design's probability (summed over expansion orders) with
-        standard error ``sqrt(p (1 - p) / num_samples)``. Meaningful once the distribution has
-        concentrated; at initialisation almost every sample is distinct.
-        """
-        designs, rec = self.sample_designs(num_samples, generator)
-        counts, logp = {}, {}
-        lp = rec.log_prob.tolist()
-        for d, l in zip(designs, lp):
-            counts[d.id] = counts.get(d.id, 0) + 1
-            logp[d.id] = l
-        first = {}
-        for d in designs:
-            first.setdefault(d.id, d)
-        exact = self.config.order == "first"
-        ranked = sorted(first, key=lambda i: (-(logp[i] if exact else counts[i]), i))[:k]
-        return [(first[i], math.exp(logp[i]) if exact else counts[i] / num_samples, counts[i]) for i in ranked]
-
     @torch.no_grad()
     def entropy(self, num_samples: int = 2048, generator: torch.Generator | None = None) -> dict:
         """Entropy estimates for logging, from ``num_samples`` fresh samples (nats).
@@ -711,50 +428,3 @@ class DesignDistribution(nn.Module):
             "neg_log_prob": float(-rec.log_prob.mean()),
             "steps": float(rec.num_steps.float().mean()),
         }
-
-    # ---- exact design probabilities (small designs, tests) ----------------------------------
-    @torch.no_grad()
-    def design_log_prob(self, derivation, max_states: int = 500_000) -> float:
-        """Exact log p(design), summed over every expansion order, by dynamic programming over
-        the partial states of the design's tree (one batched forward pass per depth of the
-        derivation). ``derivation``: a :class:`Design` or its (path, rule name) pairs.
-
-        Cost: one forward per order ideal of the tree (about 8e4 for the largest hexapod).
-        """
-        derivation = getattr(derivation, "derivation", derivation)
-        tree = dict(derivation)
-        rule_id = {r.name: r.id for r in self.grammar.rules}
-
-        level = {(): (self.grammar.start_design(), 0.0)}
-        seen = 0
-        for _ in range(len(tree)):
-            seen += len(level)
-            if seen > max_states:
-                raise ValueError(f"more than {max_states} partial states; the design is too large for exact probabilities")
-            keys = list(level)
-            pds = [level[k][0] for k in keys]
-            tok, dep, par, lens = (x.to(self.device) for x in encode_partials(self.grammar, pds, pad=self.pad))
-            logp, _ = self(tok, dep, par, lens)
-            logp = logp.double().cpu()
-            nxt = {}
-            for b, key in enumerate(keys):
-                pd, mass = level[key]
-                for i, rules in pd.expansions():
-                    path = "/".join(pd.elements()[i].path)
-                    name = tree.get(path)
-                    if name is None or rule_id[name] not in rules:
-                        continue
-                    step = float(logp[b, i * self.num_rules + rule_id[name]])
-                    if step == -math.inf:  # a pair the model never takes (order="first")
-                        continue
-                    m = mass + step
-                    nkey = tuple(sorted(key + (path,)))
-                    if nkey in nxt:
-                        a = nxt[nkey][1]
-                        nxt[nkey] = (nxt[nkey][0], max(a, m) + math.log1p(math.exp(-abs(a - m))))
-                    else:
-                        nxt[nkey] = (pd.copy().apply(i, rule_id[name]), m)
-            level = nxt
-        if len(level) != 1 or not next(iter(level.values()))[0].is_complete():
-            raise ValueError("the derivation is not a complete design of this grammar")
-        return next(iter(level.values()))[1]

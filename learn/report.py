@@ -154,8 +154,8 @@ def write_run_outputs(coopt, run_dir: str | Path, log=print) -> dict:
     run_dir = Path(run_dir)
     cfg = coopt.cfg
     k = max(1, cfg.coopt.top_designs)
-    top = coopt.dist.top_designs(k, num_samples=max(512, 64 * k), generator=coopt.generator)
-    greedy, greedy_log_prob = coopt.dist.most_likely_design()
+    top = coopt.builder.top_designs(coopt.dist, k, num_samples=max(512, 64 * k), generator=coopt.generator)
+    greedy, greedy_log_prob = coopt.builder.most_likely_design(coopt.dist)
     candidates = [d for d, _, _ in top]
     if greedy.id not in {d.id for d in candidates}:
         candidates.append(greedy)

@@ -12,7 +12,9 @@ import torch
 
 from grammar_files import LOPSIDED_GRAMMAR, SMALL_GRAMMAR, load_text, recursive_grammar, start_graph_grammar
 from nlimb.grammar import load_grammar
-from nlimb.learn.design_dist import DerivationBatch, DesignDistConfig, DesignDistribution, encode_partials
+from nlimb.learn.design_builder import DesignBuilder
+from nlimb.learn.design_dist import DerivationBatch, DesignDistConfig, DesignDistribution
+from nlimb.learn.grammar_tables import encode_partials
 from nlimb.learn.design_ppo import DesignPPO, DesignPPOConfig
 
 SMALL_TEXTS = {
@@ -80,6 +82,53 @@ def exact_design_probs(dist):
     return done
 
 
+@torch.no_grad()
+def design_log_prob(dist, derivation, max_states: int = 500_000) -> float:
+    """Exact log p(design) under ``dist``, summed over every expansion order, by dynamic programming over
+    the partial states of the design's tree (one batched forward pass per depth of the
+    derivation). ``derivation``: a :class:`Design` or its (path, rule name) pairs.
+
+    Cost: one forward per order ideal of the tree (about 8e4 for the largest hexapod).
+    """
+    derivation = getattr(derivation, "derivation", derivation)
+    tree = dict(derivation)
+    rule_id = {r.name: r.id for r in dist.grammar.rules}
+
+    level = {(): (dist.grammar.start_design(), 0.0)}
+    seen = 0
+    for _ in range(len(tree)):
+        seen += len(level)
+        if seen > max_states:
+            raise ValueError(f"more than {max_states} partial states; the design is too large for exact probabilities")
+        keys = list(level)
+        pds = [level[k][0] for k in keys]
+        tok, dep, par, lens = (x.to(dist.device) for x in encode_partials(dist.grammar, pds, pad=dist.pad))
+        logp, _ = dist(tok, dep, par, lens)
+        logp = logp.double().cpu()
+        nxt = {}
+        for b, key in enumerate(keys):
+            pd, mass = level[key]
+            for i, rules in pd.expansions():
+                path = "/".join(pd.elements()[i].path)
+                name = tree.get(path)
+                if name is None or rule_id[name] not in rules:
+                    continue
+                step = float(logp[b, i * dist.num_rules + rule_id[name]])
+                if step == -math.inf:  # a pair the model never takes (order="first")
+                    continue
+                m = mass + step
+                nkey = tuple(sorted(key + (path,)))
+                if nkey in nxt:
+                    a = nxt[nkey][1]
+                    nxt[nkey] = (nxt[nkey][0], max(a, m) + math.log1p(math.exp(-abs(a - m))))
+                else:
+                    nxt[nkey] = (pd.copy().apply(i, rule_id[name]), m)
+        level = nxt
+    if len(level) != 1 or not next(iter(level.values()))[0].is_complete():
+        raise ValueError("the derivation is not a complete design of this grammar")
+    return next(iter(level.values()))[1]
+
+
 def analytic_init_prob(grammar, design):
     """prod over the design's nonterminal occurrences of 1 / (number of rules that fit there)."""
     pd = grammar.start_design()
@@ -131,7 +180,7 @@ def test_init_design_probabilities_are_the_per_rule_uniform_process(small_gramma
     for d in designs:
         assert probs[d.id] == pytest.approx(analytic_init_prob(g, d), rel=1e-5)
     for d in designs[:: max(1, len(designs) // 4)]:  # the library's exact marginal over orders agrees
-        assert math.exp(dist.design_log_prob(d)) == pytest.approx(probs[d.id], rel=1e-5)
+        assert math.exp(design_log_prob(dist, d)) == pytest.approx(probs[d.id], rel=1e-5)
 
 
 def test_trained_probabilities_still_sum_to_one(small_grammars):
@@ -142,10 +191,10 @@ def test_trained_probabilities_still_sum_to_one(small_grammars):
         assert math.isclose(sum(probs.values()), 1.0, rel_tol=1e-6)
         assert max(probs.values()) > 3 * (1 / 36)  # genuinely non-uniform
         d = next(iter(g.enumerate()))
-        assert math.exp(dist.design_log_prob(d)) == pytest.approx(probs[d.id], rel=1e-4)
+        assert math.exp(design_log_prob(dist, d)) == pytest.approx(probs[d.id], rel=1e-4)
         if order == "first":  # one derivation per design: its log-prob is the design's
             rec = dist.sample(64, torch.Generator().manual_seed(0))
-            for des, lp in zip(dist.designs(rec), rec.log_prob.tolist()):
+            for des, lp in zip(DesignBuilder(g).designs(rec), rec.log_prob.tolist()):
                 assert math.exp(lp) == pytest.approx(probs[des.id], rel=1e-4)
 
 
@@ -161,9 +210,9 @@ def test_init_hexapod_derivation_and_design_probabilities(hexapod):
         assert lp == pytest.approx(expect, abs=1e-4)
     # The marginal over orders equals the per-rule-uniform product on real hexapod designs: two
     # segments with one-link legs (6 bodies) and three segments with one-link legs (9 bodies).
-    designs = {d.morphology.num_bodies: d for d in dist.designs(rec)}
+    designs = {d.morphology.num_bodies: d for d in DesignBuilder(hexapod).designs(rec)}
     for d in (designs[6], designs[9]):
-        assert math.exp(dist.design_log_prob(d)) == pytest.approx(analytic_init_prob(hexapod, d), rel=1e-4)
+        assert math.exp(design_log_prob(dist, d)) == pytest.approx(analytic_init_prob(hexapod, d), rel=1e-4)
 
 
 # ---- sampling against PartialDesign ------------------------------------------------------
@@ -173,7 +222,7 @@ def test_splice_log_prob_and_entropy_match_partial_design(hexapod, small_grammar
     g = hexapod if name == "hexapod" else small_grammars[name]
     dist = make_dist(g, seed=1, order=order, perturb=0.7)
     rec = dist.sample(24 if name == "hexapod" else 48, torch.Generator().manual_seed(2))
-    designs = dist.designs(rec)
+    designs = DesignBuilder(g).designs(rec)
     recomputed, rec_ent = dist.log_prob(rec)
     torch.testing.assert_close(recomputed, rec.log_prob, atol=1e-5, rtol=0)
     torch.testing.assert_close(rec_ent, rec.entropy, atol=1e-5, rtol=0)
@@ -211,7 +260,7 @@ def test_sample_frequencies_match_exact_probabilities(small_grammars):
     dist = make_dist(g, seed=2, perturb=1.0)
     probs = exact_design_probs(dist)
     n = 20000
-    designs = dist.designs(dist.sample(n, torch.Generator().manual_seed(0)))
+    designs = DesignBuilder(g).designs(dist.sample(n, torch.Generator().manual_seed(0)))
     counts = {i: 0 for i in probs}
     for d in designs:
         counts[d.id] += 1
@@ -245,8 +294,9 @@ def test_replay_cat_and_design_cache(hexapod):
     with pytest.raises(ValueError, match="not valid"):
         dist.replay(torch.full_like(a.positions, 5), a.rules)
     # The same derivation, or another order of the same tree, gives the same Design object.
-    d1 = dist.designs(a)
-    assert all(x is y for x, y in zip(d1, dist.designs(a.choices())))
+    builder = DesignBuilder(hexapod)
+    d1 = builder.designs(a)
+    assert all(x is y for x, y in zip(d1, builder.designs(a.choices())))
     pd = hexapod.start_design()
     order = []
     while not pd.is_complete():  # the last nonterminal first: a different order
@@ -257,14 +307,15 @@ def test_replay_cat_and_design_cache(hexapod):
         order.append((i, r))
         pd.apply(i, r)
     assert tuple(order) != a.choices(0)
-    assert dist.designs([tuple(order)])[0] is d1[0]
+    assert builder.designs([tuple(order)])[0] is d1[0]
 
 
 def test_greedy_top_designs_and_entropy(hexapod):
     dist = make_dist(hexapod, order="first")
-    design, lp = dist.most_likely_design()
+    builder = DesignBuilder(hexapod)
+    design, lp = builder.most_likely_design(dist)
     assert lp == pytest.approx(math.log(analytic_init_prob(hexapod, design)), abs=1e-4)
-    top = dist.top_designs(3, num_samples=256, generator=torch.Generator().manual_seed(0))
+    top = builder.top_designs(dist, 3, num_samples=256, generator=torch.Generator().manual_seed(0))
     assert len(top) == 3 and top[0][1] >= top[1][1] >= top[2][1]
     for d, p, _ in top:
         assert p == pytest.approx(analytic_init_prob(hexapod, d), rel=1e-4)
@@ -309,15 +360,16 @@ def test_design_ppo_moves_probability_to_the_best_designs(small_grammars):
     assert p0 == pytest.approx(1 / 36, rel=1e-9)
     ppo = DesignPPO(dist, DesignPPOConfig(num_epochs=4, num_minibatches=4))
     gen = torch.Generator().manual_seed(0)
+    builder = DesignBuilder(g)
     for _ in range(4):
-        designs_n, rec = dist.sample_designs(128, gen)
+        designs_n, rec = builder.sample_designs(dist, 128, gen)
         stats = ppo.update(rec, torch.tensor([toy_return(d) for d in designs_n]))
     p1 = sum(p for i, p in exact_design_probs(dist).items() if i in best)
     assert p1 > 0.3, (p0, p1)  # from 0.028
     assert set(stats) >= {"policy_loss", "entropy", "approx_kl", "clip_fraction", "return_mean"}
     assert all(math.isfinite(v) for v in stats.values())
     assert 0.0 <= stats["clip_fraction"] <= 1.0 and stats["approx_kl"] >= 0.0
-    assert dist.most_likely_design()[0].id in best
+    assert builder.most_likely_design(dist)[0].id in best
 
 
 def test_design_ppo_update_is_a_pure_function(hexapod):
@@ -345,7 +397,7 @@ def test_sample_2048_hexapod_designs_timing(hexapod, capsys):
     t0 = time.perf_counter()
     rec = dist.sample(2048, torch.Generator().manual_seed(0))
     t1 = time.perf_counter()
-    designs = dist.designs(rec)
+    designs = DesignBuilder(hexapod).designs(rec)
     t2 = time.perf_counter()
     assert len(designs) == 2048 and all(d.morphology.num_bodies >= 6 for d in designs)
     with capsys.disabled():

@@ -13,6 +13,7 @@ from nlimb.engine.env import EnvConfig, VecEnv
 from nlimb.engine.model import DesignPacker, PackedRows, PaddedSizes, pack_design
 from nlimb.engine.simulator import SimConfig
 from nlimb.grammar import load_grammar
+from nlimb.learn.design_builder import DesignBuilder
 from nlimb.learn.design_dist import DesignDistribution
 from nlimb import workers
 from nlimb.workers import HostPool, default_workers
@@ -26,10 +27,10 @@ def pool():
 
 def test_designs_and_packing_match_the_main_process(pool):
     grammar = load_grammar("hexapod")
-    serial, parallel = DesignDistribution(grammar), DesignDistribution(grammar)
-    parallel.host_pool = pool
-    a, rec_a = serial.sample_designs(40, torch.Generator().manual_seed(0))
-    b, rec_b = parallel.sample_designs(40, torch.Generator().manual_seed(0))
+    dist = DesignDistribution(grammar)
+    serial, parallel = DesignBuilder(grammar), DesignBuilder(grammar, host_pool=pool)
+    a, rec_a = serial.sample_designs(dist, 40, torch.Generator().manual_seed(0))
+    b, rec_b = parallel.sample_designs(dist, 40, torch.Generator().manual_seed(0))
     assert torch.equal(rec_a.rules, rec_b.rules)
     assert [d.id for d in a] == [d.id for d in b]
     assert [d.derivation for d in a] == [d.derivation for d in b]
@@ -59,12 +60,11 @@ def test_designs_built_and_packed_by_one_worker_set_the_same_envs(pool):
     first = [grammar.sample(rng=np.random.default_rng(1)) for _ in range(24)]
     plain = VecEnv(grammar, EnvConfig(num_envs=24), device=DEVICE, designs=first)
     given = VecEnv(grammar, EnvConfig(num_envs=24), device=DEVICE, designs=first)
-    dist = DesignDistribution(grammar)
-    dist.host_pool = pool
-    records = dist.sample(24, torch.Generator().manual_seed(2))
-    designs, packed = dist.designs_packed(records, given.packer)
+    builder = DesignBuilder(grammar, host_pool=pool)
+    records = DesignDistribution(grammar).sample(24, torch.Generator().manual_seed(2))
+    designs, packed = builder.designs_packed(records, given.packer)
     assert len(packed) > 1 and sum(len(rows) for rows in packed) == len({d.id for d in designs})
-    assert [d.id for d in designs] == [d.id for d in dist.designs(records)]
+    assert [d.id for d in designs] == [d.id for d in builder.designs(records)]
     given.sim.model.host_pool = None  # it must not pack: every row it needs is given
     plain.set_designs(np.arange(24), designs)
     given.set_designs(np.arange(24), designs, packed=packed)

@@ -40,6 +40,7 @@ from nlimb.engine.model import DesignPacker, PackedRows, PaddedSizes
 from nlimb.engine.simulator import SimConfig
 from nlimb.files import write_atomic
 from nlimb.grammar import load_grammar
+from nlimb.learn.design_builder import DesignBuilder
 from nlimb.learn.design_dist import DesignDistribution
 from nlimb.learn.design_ppo import DesignPPO, DesignPPOConfig
 from nlimb.workers import HostPool
@@ -78,11 +79,10 @@ def main(argv=None) -> int:
     packer = DesignPacker(PaddedSizes.for_grammar(grammar, spacing), spacing)
     seeds = iter(range(1, 1_000_000))
 
-    def fresh_dist(pool: HostPool) -> DesignDistribution:
+    def fresh_dist(pool: HostPool) -> tuple[DesignDistribution, DesignBuilder]:
         torch.manual_seed(0)  # the same p_φ every time; empty design caches
         dist = DesignDistribution(grammar).to(dev)
-        dist.host_pool = pool
-        return dist
+        return dist, DesignBuilder(grammar, host_pool=pool)
 
     def sample(dist):
         return dist.sample(args.envs, torch.Generator(device=dev).manual_seed(next(seeds)))
@@ -90,26 +90,26 @@ def main(argv=None) -> int:
     result = {"workers": {}}
     for workers in args.workers:
         with HostPool(workers) as pool:
-            warm = fresh_dist(pool)
-            warm.designs_packed(sample(warm), packer)  # starts the workers; compiles nothing
+            warm, warm_builder = fresh_dist(pool)
+            warm_builder.designs_packed(sample(warm), packer)  # starts the workers; compiles nothing
             runs = {"sample": [], "two_pass": [], "fused": []}
             for _ in range(args.repeats):
-                dist = fresh_dist(pool)
+                dist, builder = fresh_dist(pool)
                 records, wall, cpu = timed(lambda: sample(dist), sync)
                 runs["sample"].append((wall, cpu))
 
                 def two_pass():
-                    designs = dist.designs(records)
+                    designs = builder.designs(records)
                     distinct = list({d.id: d for d in designs}.values())  # as the design table packs
                     return designs, PackedRows.concat(pool.map_batches(packer, distinct))
 
                 def fused_pass():
-                    designs, parts = dist.designs_packed(records, packer)
+                    designs, parts = builder.designs_packed(records, packer)
                     return designs, PackedRows.concat(parts)  # as set_designs joins them
 
                 (designs, rows), wall, cpu = timed(two_pass, sync)
                 runs["two_pass"].append((wall, cpu))
-                dist = fresh_dist(pool)  # build again from scratch, the other way
+                dist, builder = fresh_dist(pool)  # build again from scratch, the other way
                 (fused_designs, fused), wall, cpu = timed(fused_pass, sync)
                 runs["fused"].append((wall, cpu))
                 # The fused pass packs each new design once; the two-pass one every env's.
@@ -135,14 +135,14 @@ def main(argv=None) -> int:
     with HostPool(max(args.workers)) as pool:
         for repeat in range(args.repeats + 1):  # the first warms up
             # Fresh caches and samples each time: top_designs builds the designs it ranks.
-            dist = fresh_dist(pool)
+            dist, builder = fresh_dist(pool)
             design_ppo = DesignPPO(dist, DesignPPOConfig())
             records = dist.sample(n, torch.Generator(device=dev).manual_seed(next(seeds)))
             returns = torch.randn(n, device=dev, generator=torch.Generator(device=dev).manual_seed(repeat))
             update_s = timed(lambda: design_ppo.update(records, returns), sync)[1]
             estimate_s = timed(lambda: (dist.entropy(num_samples=num, generator=torch.Generator(device=dev).manual_seed(next(seeds))),
-                                        dist.top_designs(1, num_samples=num,
-                                                         generator=torch.Generator(device=dev).manual_seed(next(seeds)))),
+                                        builder.top_designs(dist, 1, num_samples=num,
+                                                            generator=torch.Generator(device=dev).manual_seed(next(seeds)))),
                                sync)[1]
             if repeat:
                 updates.append(update_s)
