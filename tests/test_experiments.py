@@ -60,6 +60,8 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
     assert "--seeds" in one_error_line(capsys)
     assert tool.main(["status", "--dir", str(exp), "--seeds", "3", "--only", "walls/ablation"]) == 0
     assert "walls/ablation/s3" in capsys.readouterr().out
+    assert tool.main(["run", "--dir", str(exp), "--only", "walls/nlimb/s0"]) == 2  # no seed 0 here
+    assert "matches no run" in one_error_line(capsys)
 
     # A chunk its driver never closed (the driver was killed) is recorded as lost, and the run resumes.
     state["runs"]["gaps/nlimb/s3"]["active"] = {"index": 1, "env_steps_before": 0, "commit": "c", "card": "CPU"}
@@ -73,39 +75,51 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
 def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, capsys):
     exp, docs = tmp_path / "exp", tmp_path / "docs"
     base = ["--dir", str(exp)]
-    # N-LIMB seed 0 and Random Search seed 0 each get a first chunk that ends after 3 iterations.
+    first_chunk = ["--chunk-iterations", "3", "--max-chunks", "1"]
+    # N-LIMB seed 0 and the ablation seed 0 each get a first chunk that ends after 3 iterations.
     assert tool.main(["run", *base, "--profile", "tiny", "--terrains", "flat", "--grammar", str(small_grammar),
-                      "--only", "flat/nlimb/0", "--chunk-iterations", "3", "--max-chunks", "1"]) == 0
-    assert tool.main(["run", *base, "--only", "flat/random-search/s0", "--chunk-iterations", "3", "--max-chunks", "1"]) == 0
+                      "--only", "flat/nlimb/0", *first_chunk]) == 0
+    assert tool.main(["run", *base, "--only", "flat/ablation/s0", *first_chunk]) == 0
     state = read_json(exp / "state.json")
-    for key in ("flat/nlimb/s0", "flat/random-search/s0"):
+    for key in ("flat/nlimb/s0", "flat/ablation/s0"):
         record = state["runs"][key]
         [chunk] = record["chunks"]
         assert record["status"] == "partial" and chunk["start"] == "fresh" and chunk["card"] == "CPU" and chunk["commit"]
         # SIGTERM lands after the 3rd iteration is logged: the run stops at the end of the 3rd or 4th.
         assert chunk["env_steps_after"] in (3 * ITERATION, 4 * ITERATION) and chunk["wall_s"] > 0
-    # N-LIMB stops at an iteration's end with a checkpoint; the baselines have no SIGTERM handler
-    # yet and die, resuming from their last checkpoint.
+    # N-LIMB stops at an iteration's end with a checkpoint; a process without a SIGTERM handler
+    # dies, and resumes from its last checkpoint.
     assert state["runs"]["flat/nlimb/s0"]["chunks"][0]["exit"] == 143
-    assert state["runs"]["flat/random-search/s0"]["chunks"][0]["ended"] in ("stopped", "terminated")
-    assert state["runs"]["flat/ablation/s0"]["status"] == "pending"
+    assert state["runs"]["flat/ablation/s0"]["chunks"][0]["ended"] in ("stopped", "terminated")
+    assert state["runs"]["flat/random-search/s0"]["status"] == "pending"
 
-    # The rest: the two partial runs resume, the others run whole, then the study.
+    # N-LIMB seed 0 to its end, then the first chunk of its generalisation study, stopped inside
+    # the first separately trained design (2 iterations each): its checkpoint is kept.
+    assert tool.main(["run", *base, "--only", "flat/nlimb/s0"]) == 0
+    assert tool.main(["run", *base, "--only", "flat/generalization", "--chunk-iterations", "2", "--max-chunks", "1"]) == 0
+    study = read_json(exp / "state.json")["runs"]["flat/generalization/s0"]
+    assert study["status"] == "partial" and list((exp / "flat" / "nlimb-s0" / "generalization" / "checkpoints").glob("ckpt_*"))
+
+    # The rest: the partial runs resume, the others run whole.
     assert tool.main(["run", *base]) == 0
     state = read_json(exp / "state.json")
     assert {k: r["status"] for k, r in state["runs"].items()} == dict.fromkeys(
         [f"flat/{m}/s{s}" for s in (0, 1) for m in ("nlimb", "random-search", "ablation")] + ["flat/generalization/s0"],
         "done")
-    for key in ("flat/nlimb/s0", "flat/random-search/s0"):
+    for key in ("flat/nlimb/s0", "flat/ablation/s0"):
         chunks = state["runs"][key]["chunks"]
         assert [c["start"] for c in chunks] == ["fresh", "resume"] and chunks[1]["ended"] == "finished"
-        assert chunks[1]["env_steps_before"] == chunks[0]["env_steps_after"] or key != "flat/nlimb/s0"
+    assert [c["ended"] for c in state["runs"]["flat/generalization/s0"]["chunks"]][1:] == ["finished"]
     run = exp / "flat"
-    assert iterations(run / "nlimb-s0") == list(range(1, 11))  # 320 steps, nothing lost or logged twice
-    assert state["runs"]["flat/nlimb/s0"]["env_steps"] == 320
-    rs = read_json(run / "random-search-s0" / "baseline.json")
-    assert rs["budget"]["spent"] == state["runs"]["flat/random-search/s0"]["env_steps"] <= 320
-    assert iterations(run / "random-search-s0") == sorted(set(iterations(run / "random-search-s0")))
+    # Nothing lost or logged twice: N-LIMB's 320 steps are 10 iterations, the ablation's and the
+    # study's iterations follow on from their checkpoints.
+    assert iterations(run / "nlimb-s0") == list(range(1, 11)) and state["runs"]["flat/nlimb/s0"]["env_steps"] == 320
+    for folder in (run / "ablation-s0", run / "nlimb-s0" / "generalization"):
+        logged = iterations(folder)
+        assert logged == list(range(1, len(logged) + 1))
+    assert iterations(run / "nlimb-s0" / "generalization") == [1, 2, 3, 4]  # 2 designs x 2 iterations
+    ablation = read_json(run / "ablation-s0" / "baseline.json")
+    assert ablation["budget"]["spent"] == state["runs"]["flat/ablation/s0"]["env_steps"] <= 320
     # Equal budgets, and the baselines' results joined their N-LIMB run (--compare-with).
     for seed in (0, 1):
         assert set(read_json(run / f"nlimb-s{seed}" / "baselines.json")) == {"random-search", "ablation"}
@@ -114,6 +128,8 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert (run / "nlimb-s0" / "generalization.json").exists()
 
     capsys.readouterr()
+    assert tool.main(["status", *base]) == 0
+    assert "runs: 7 done" in capsys.readouterr().out
     assert tool.main(["report", *base, "--docs", str(docs)]) == 0
     text = (docs / "RESULTS.md").read_text()
     assert "## Flat" in text and "170.1" in text and "card CPU" in text

@@ -22,6 +22,11 @@ whichever run is unfinished.
     python tools/experiments.py status
     python tools/experiments.py report                    # docs/results/ and docs/RESULTS.md
 
+Each chunk records ``git rev-parse HEAD`` (``+dirty`` with uncommitted changes; where the tree
+travels without its .git, as to the GPU machine, give it as ``NLIMB_COMMIT=<hash>``) and the
+card (``torch.cuda.get_device_name()``, or CPU). The run folders must survive between slots:
+the state file names them relative to ``--dir``, so the folder can move as a whole.
+
 The protocol (``--profile``, ``--budget``, ``--seeds``, ``--terrains``, ``--methods``,
 ``--generalization``, ``--grammar``, ``--set``) is fixed by the first ``plan`` or ``run`` in the
 state file; later commands use it, and refuse options that contradict it. ``--profile gpu`` is the
@@ -85,7 +90,8 @@ class Profile:
 PROFILES = {
     # The gpu preset (8192 envs x 32 steps) on one card, at about 200,000 env-steps/s with
     # learning and checkpoints (docs/PERFORMANCE.md); 100M steps is the issue's least budget.
-    "gpu": Profile("gpu", 100_000_000, (), 200_000.0, 90.0, None, 120.0),
+    # One rolling checkpoint per run: run folders travel between GPU slots, and every copy counts.
+    "gpu": Profile("gpu", 100_000_000, ("--set", "run.keep_checkpoints=1"), 200_000.0, 90.0, None, 120.0),
     # The bookkeeping, not the gait: a network of a few thousand weights, 4 envs x 8 steps per
     # iteration, 20-step episodes, and the baselines shrunk so that 320 steps fit their plans.
     "tiny": Profile("cpu", 320, (
@@ -95,7 +101,8 @@ PROFILES = {
         "--set", "env.terrain_count=1", "--set", "run.eval_episodes=1", "--set", "coopt.resample_every=24",
         "--set", "coopt.design_batch=4", "--set", "coopt.top_designs=1", "--set", "baselines.candidates=2",
         "--set", "baselines.ablation_screen=2", "--set", "baselines.ablation_top=1",
-        "--set", "generalization.designs=2", "--set", "run.host_workers=0",
+        "--set", "generalization.designs=2", "--set", "generalization.budget_fraction=0.2",
+        "--set", "run.host_workers=0",
     ), 60.0, 10.0, 1, 0.0),
 }
 
@@ -334,8 +341,10 @@ def git_commit() -> str:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def card_name(profile: Profile) -> str:
-    if "cpu" in profile.args or not torch.cuda.is_available():
+def card_name(exp: Experiment) -> str:
+    """The card the runs use: what torch names, or CPU where they run on the CPU."""
+    on_cpu = "cpu" in exp.profile.args or "run.device=cpu" in exp.protocol["sets"]
+    if on_cpu or not torch.cuda.is_available():
         return "CPU"
     return torch.cuda.get_device_name()
 
@@ -398,9 +407,11 @@ def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: 
     code = proc.returncode
     if code == 0 and exp.done_marker(run).exists():
         ended = "finished"
-    elif signalled is not None and code in (143, 130, -signal.SIGTERM, -signal.SIGKILL):
+    elif (signalled is not None or stop.signal is not None) and \
+            code in (143, 130, -signal.SIGTERM, -signal.SIGINT, -signal.SIGKILL):
         # 143/130: stopped at an iteration's end with a checkpoint; -SIGTERM: a process without
         # a handler died, and resumes from its last checkpoint; -SIGKILL: the grace ran out.
+        # (A Ctrl-C reaches the run as well as the driver, and may end it before the SIGTERM.)
         ended = {143: "stopped", 130: "stopped", -signal.SIGTERM: "terminated"}.get(code, "killed")
         if stop.signal is not None:
             ended = "interrupted"
@@ -446,7 +457,7 @@ def close_abandoned_chunks(exp: Experiment) -> None:
 
 def command_run(exp: Experiment, args) -> int:
     close_abandoned_chunks(exp)
-    commit, card = git_commit(), card_name(exp.profile)
+    commit, card = git_commit(), card_name(exp)
     started = time.monotonic()
     deadline = started + args.max_minutes * 60 if args.max_minutes is not None else math.inf
     stop = Stop()
@@ -573,7 +584,7 @@ def provenance(exp: Experiment, runs: list[dict]) -> str:
     commits = sorted({c["commit"] for r in runs for c in exp.record(r)["chunks"]})
     cards = sorted({c["card"] for r in runs for c in exp.record(r)["chunks"]})
     if not commits:
-        return "no chunk run yet"
+        return "no chunk has run yet"
     text = f"commit {', '.join(c[:12] for c in commits)}; card {', '.join(cards)}"
     return text + (" (**mixed**: these runs are not all from one commit and card)" if len(commits) > 1 or len(cards) > 1 else "")
 
@@ -612,6 +623,16 @@ def figure_axes(title: str, footer: str):
     return fig, ax
 
 
+def finish_figure(fig, ax, exp: Experiment, ylabel: str, path: Path) -> None:
+    """T0's line, the axes' labels and the legend; then the PNG, atomically."""
+    ax.axvline(exp.protocol["t0"], color="grey", linestyle=":", label="T0")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=7)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))  # room for the footer
+    write_atomic(path, png_bytes(fig))
+
+
 def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool:
     """Returns of designs sampled from p_phi over training (mean over seeds, +-1 std of the
     sampled designs), with each method's best pair as a dashed line (paper Fig. 5)."""
@@ -638,12 +659,7 @@ def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
         if values:
             ax.axhline(statistics.mean(values) * REFERENCE_SCALE, color=COLOURS[method], linestyle="--",
                        label=f"{method}: best pair (mean of {len(values)})")
-    ax.axvline(exp.protocol["t0"], color="grey", linestyle=":", label="T0")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("episode return x 0.01")
-    ax.legend(fontsize=7)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    write_atomic(path, png_bytes(fig))
+    finish_figure(fig, ax, exp, "episode return x 0.01", path)
     return True
 
 
@@ -665,12 +681,7 @@ def plot_entropy(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
         ax.plot(*zip(*points), label=f"seed {run['seed']} ({key})")
     if fig is None:
         return False
-    ax.axvline(exp.protocol["t0"], color="grey", linestyle=":", label="T0")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("entropy [nats]")
-    ax.legend(fontsize=7)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    write_atomic(path, png_bytes(fig))
+    finish_figure(fig, ax, exp, "entropy [nats]", path)
     return True
 
 
@@ -716,6 +727,9 @@ def command_report(exp: Experiment, args) -> int:
         "(each run's config, metrics, summary or baseline result, best design and pictures, and the driver's "
         "state file with every chunk's commit and card) is in `results/`. Paper section VI; issue 20.",
         "",
+        f"Status: {sum(exp.record(r)['status'] == 'done' for r in exp.runs)} of {len(exp.runs)} runs done "
+        "(the table at the end lists them).",
+        "",
         "## Protocol",
         "",
         f"- Profile `{p['profile']}`: every run is `nlimb-train {' '.join(common_options(exp))}` with its terrain, "
@@ -757,7 +771,7 @@ def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, co
     where = provenance(exp, method_runs)
     footer = f"nlimb {terrain}: {where.split(' (')[0]}"
     out = [f"## {terrain.capitalize()}", "", f"Reference (paper, N-LIMB at 1e9 env steps): "
-           f"{REFERENCE_RETURNS.get(terrain, float('nan')):.1f}. Runs from {where}.", "",
+           f"{REFERENCE_RETURNS.get(terrain, float('nan')):.1f}. Provenance: {where}.", "",
            "| method | seeds done | best return x 0.01 (mean ± std) | per seed | env steps per run | wall time per run |",
            "|---|---|---|---|---|---|"]
     for method in exp.protocol["methods"]:
@@ -782,9 +796,7 @@ def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, co
     for run in runs:
         if run["method"] != STUDY or exp.record(run)["status"] != "done":
             continue
-        study_path = exp.path(nlimb_dir(run)) / "generalization.json"
-        study = json.loads(study_path.read_text())
-        write_atomic(results / nlimb_dir(run) / "generalization.json", study_path.read_bytes())
+        study = json.loads((exp.path(nlimb_dir(run)) / "generalization.json").read_text())
         study_where = provenance(exp, [run])
         out += [f"### Generalisation ({run['key']})", "",
                 f"Universal controller against {len(study['designs'])} separately trained controllers "
@@ -891,6 +903,10 @@ def main(argv=None) -> int:
         exp = Experiment(root, protocol, saved)
         if saved is None and args.command in ("status", "report"):
             raise DriverError(f"no state file in {root}: nothing has run there (start with: run --dir {root})")
+        unmatched = [pattern for pattern in args.only or [] if not any(matches(r["key"], [pattern]) for r in exp.runs)]
+        if unmatched:
+            raise DriverError(f"--only {' '.join(unmatched)} matches no run (runs are TERRAIN/METHOD/sSEED, "
+                              f"e.g. {exp.runs[0]['key']})")
         if args.command in ("plan", "run"):  # the protocol is fixed from here on
             exp.validate()
             root.mkdir(parents=True, exist_ok=True)
