@@ -53,6 +53,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import torch
+from matplotlib.figure import Figure  # no pyplot: figures for files only, no backend or window
 
 from nlimb.files import write_atomic
 from nlimb.learn import train
@@ -602,21 +603,14 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 def png_bytes(fig) -> bytes:
-    import matplotlib.pyplot as plt
-
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
-    plt.close(fig)
     return buffer.getvalue()
 
 
 def figure_axes(title: str, footer: str):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=120)
+    fig = Figure(figsize=(6.4, 3.8), dpi=120)
+    ax = fig.subplots()
     ax.set_title(title, fontsize=9)
     fig.text(0.01, 0.01, footer, fontsize=6, color="grey")
     ax.grid(alpha=0.3)
