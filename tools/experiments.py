@@ -817,8 +817,9 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
             best = data["best_design"]
             design, description = best["id"], best["description"]
             likely = data["most_likely_design"]
-            distribution = (f"most likely `{likely['id']}`; best design's probability "
-                            f"{'n/a' if best.get('probability') is None else format(best['probability'], '.3g')}; "
+            top = ", ".join(f"`{d['id']}` p {'n/a' if d.get('probability') is None else format(d['probability'], '.3g')}"
+                            for d in data.get("top_designs", [])[:3])
+            distribution = (f"most likely (greedy) `{likely['id']}`; top sampled: {top or '-'}; "
                             f"converged: {'yes' if data['converged'] else 'no'}")
         else:
             design, description, distribution = data["best_design"], data["best_description"], "-"
