@@ -42,9 +42,14 @@ __all__ = [
     "make_terrain",
     "make_bank",
     "height_at_np",
+    "MAX_HEIGHTFIELD_SIDE",
 ]
 
 DEFAULT_CELL = 0.1  # [m], the reference's heightfield resolution
+# Largest grid along either axis [samples]. The engine keeps every terrain of the bank on the
+# device and the viewer embeds it, so an 8000 x 8000 image (16 GB of host memory in all) is
+# refused before it is decoded; 4096 x 4096 at 0.1 m is 410 m square.
+MAX_HEIGHTFIELD_SIDE = 4096
 IMAGE_SUFFIXES = (".png", ".pgm", ".bmp", ".tif", ".tiff")
 ARRAY_SUFFIXES = (".npy",)
 
@@ -190,6 +195,8 @@ class TerrainParams:
             )
         if self.width < self.cell or self.length < self.cell:
             raise TerrainError(f"{kind} terrain: length and width must be at least one cell ({self.cell} m)")
+        # Before the grid is allocated; as floats, so that 1e300 m gives a message, not an OverflowError.
+        _check_side_lengths(self.length / self.cell + 1, self.width / self.cell + 1, f"{kind} terrain")
 
 
 @dataclass
@@ -397,7 +404,13 @@ def load_heightfield(
         raise TerrainError(f"{name}: heightfield file not found")
     if suffix in ARRAY_SUFFIXES:
         try:
-            a = np.load(p, allow_pickle=False)
+            # Memory-mapped first: the header alone says whether the grid is too large to load.
+            a = np.load(p, allow_pickle=False, mmap_mode="r")
+            if isinstance(a, np.ndarray) and a.ndim == 2:
+                _check_side_lengths(*a.shape, name)
+            a = np.array(a)
+        except TerrainError:
+            raise
         except Exception as e:  # numpy raises several types for corrupt files
             raise TerrainError(f"{name}: cannot read as a .npy array ({e})") from None
         if not isinstance(a, np.ndarray):
@@ -412,6 +425,7 @@ def _read_image(p: Path) -> np.ndarray:
         from PIL import Image
 
         with Image.open(p) as img:
+            _check_side_lengths(*img.size, str(p))  # before decoding: the header has the size
             img.load()
             if img.mode in ("I;16", "I;16B", "I;16L", "I"):
                 px = np.asarray(img, dtype=np.float64) / 65535.0
@@ -419,6 +433,8 @@ def _read_image(p: Path) -> np.ndarray:
                 px = np.asarray(img, dtype=np.float64)
             else:
                 px = np.asarray(img.convert("L"), dtype=np.float64) / 255.0
+    except TerrainError:
+        raise
     except Exception as e:
         raise TerrainError(f"{p}: cannot read as an image ({e})") from None
     # rows top->bottom are +y -> -y; columns are +x
@@ -526,12 +542,19 @@ def height_at_np(bank_heights, k, cell, origin, x, y):
 # Validation
 
 
+def _check_side_lengths(nx, ny, name):
+    if max(nx, ny) > MAX_HEIGHTFIELD_SIDE:
+        raise TerrainError(f"{name}: heightfield of {nx:.6g}x{ny:.6g} samples is larger than the limit of "
+                           f"{MAX_HEIGHTFIELD_SIDE}x{MAX_HEIGHTFIELD_SIDE}; downsample it or use a coarser cell")
+
+
 def _check_heights(h, name):
     a = np.asarray(h)
     if a.ndim != 2:
         raise TerrainError(f"{name}: heights must be a 2-D array, got shape {a.shape}")
     if a.shape[0] < 2 or a.shape[1] < 2:
         raise TerrainError(f"{name}: heights must be at least 2x2 samples, got {a.shape[0]}x{a.shape[1]}")
+    _check_side_lengths(*a.shape, name)
     try:
         with np.errstate(over="ignore", invalid="ignore"):  # reported below as non-finite
             a = np.ascontiguousarray(a, dtype=np.float32)

@@ -603,5 +603,5 @@ def load_grammar(name_or_path: str | Path) -> Grammar:
             rules.append(Rule(len(rules), rname, lhs, fragment=_parse_fragment(rd, r, where, kinds)))
     return Grammar(
         name=name, library=library, node_symbols=node_symbols, edge_symbols=edge_symbols, start=start,
-        rules=rules, max_depth=max_depth, path=str(path), text=path.read_text(),
+        rules=rules, max_depth=max_depth, path=str(path), text=path.read_text(encoding="utf-8"),
     )

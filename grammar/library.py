@@ -209,6 +209,8 @@ def read_toml(path: Path) -> dict:
         raise GrammarError("file not found", file=str(path)) from None
     except tomllib.TOMLDecodeError as e:
         raise GrammarError(f"not valid TOML: {e}", file=str(path)) from None
+    except UnicodeDecodeError as e:  # TOML is UTF-8; tomllib decodes before it parses
+        raise GrammarError(f"not UTF-8 text (byte {e.start}): TOML files must be UTF-8", file=str(path)) from None
     except OSError as e:
         raise GrammarError(f"cannot read: {e.strerror}", file=str(path)) from None
 

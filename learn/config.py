@@ -20,13 +20,23 @@ dataclass defaults, the preset, ``--config FILE``, then command-line overrides.
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
+import re
 import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+import warp as wp
+
 from ..engine.env import EnvConfig
+from ..engine.model import SLOT_FIELDS, SLOT_KIND, PaddedSizes
+from ..engine.terrain import TERRAIN_KINDS, make_bank
+from ..grammar import load_grammar
+from .spaces import ObsSpec
 from .design_ppo import DesignPPOConfig
 from .ppo import PPOConfig
 
@@ -114,6 +124,123 @@ class GeneralizationConfig:
 ALGORITHMS = ("nlimb", "random-search", "ablation")
 
 
+# ---- ranges -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Limit:
+    """The allowed values of a numeric setting: ``lo <= x <= hi``, or strict where ``*_open``."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def contains(self, x) -> bool:
+        above = x > self.lo if self.lo_open else x >= self.lo
+        below = x < self.hi if self.hi_open else x <= self.hi
+        return bool(above and below)
+
+    def __str__(self) -> str:
+        if self.hi == math.inf:
+            return f"{'above' if self.lo_open else 'at least'} {_number(self.lo)}"
+        return f"in {'(' if self.lo_open else '['}{_number(self.lo)}, {_number(self.hi)}{')' if self.hi_open else ']'}"
+
+
+def _number(x: float) -> str:
+    """A bound as people write it: 2**31 - 1, 2**53, 1e+06, 0.5."""
+    for power in range(20, 64):
+        if x in (2**power, 2**power - 1):
+            return f"2**{power}" + (" - 1" if x % 2 else "")
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e4 else f"{x:g}"
+
+
+MAX_SEED = 2**31 - 1  # the env kernels take an int32 seed
+MAX_COUNT = 2**53  # integers beyond this lose their value as float64 (and overflow int64 products)
+MAX_WIDTH = 2**16  # network widths: far beyond any that fits a device
+MAX_MAGNITUDE = 1e6  # reward weights and scales: larger ones overflow float32 returns
+COUNT = Limit(1, MAX_COUNT)
+NON_NEGATIVE_COUNT = Limit(0, MAX_COUNT)
+SEED = Limit(0, MAX_SEED)
+WIDTH = Limit(1, MAX_WIDTH)
+POSITIVE = Limit(0, lo_open=True)
+NON_NEGATIVE = Limit(0)
+PROBABILITY = Limit(0, 1)
+WEIGHT = Limit(-MAX_MAGNITUDE, MAX_MAGNITUDE)
+LEARNING_RATE = Limit(0, 1, lo_open=True)
+
+#: The range of every numeric setting, by dotted name (a tuple's items share its range; None,
+#: where a setting allows it, means "off"). Every value must also be finite.
+LIMITS: dict[str, Limit] = {
+    "run.seed": SEED, "run.steps": COUNT, "run.checkpoint_every": COUNT, "run.keep_checkpoints": COUNT,
+    "run.eval_episodes": COUNT, "run.host_workers": Limit(-1, 1024),
+    "env.num_envs": COUNT, "env.terrain_count": Limit(1, 1024), "env.terrain_seed": SEED,
+    "env.max_episode_steps": COUNT, "env.joint_position_noise": Limit(0, math.pi),
+    "env.joint_velocity_noise": Limit(0, 100), "env.target_distance": Limit(0, 1e6, lo_open=True), "env.seed": SEED,
+    "env.sim.control_dt": Limit(0, 1, lo_open=True), "env.sim.substeps": Limit(1, 1000),
+    "env.sim.gravity": Limit(-1000, 1000), "env.sim.contact_stiffness": Limit(0, 1e9),
+    "env.sim.contact_damping": Limit(0, 1e9), "env.sim.friction_stiffness": Limit(0, 1e9),
+    "env.sim.friction_damping": Limit(0, 1e9), "env.sim.slip_velocity": Limit(0, 1e3, lo_open=True),
+    "env.sim.terrain_friction": Limit(0, 100), "env.sim.limit_stiffness": Limit(0, 1e9),
+    "env.sim.limit_damping": Limit(0, 1e9), "env.sim.sphere_spacing": Limit(0, 100, lo_open=True),
+    **{f"env.reward.{k}": WEIGHT for k in ("progress", "alive", "upright", "heading", "action", "energy",
+                                             "joint_limits", "death")},
+    "env.reward.limit_fraction": Limit(0, 1, lo_open=True), "env.reward.termination_height": Limit(-100, 100),
+    "env.reward.fall_depth": Limit(0, 1e3, lo_open=True),
+    "ppo.num_steps": Limit(1, 2**20), "ppo.num_epochs": Limit(1, 1000), "ppo.minibatch_size": COUNT,
+    "ppo.num_minibatches": COUNT, "ppo.learning_rate": LEARNING_RATE, "ppo.desired_kl": POSITIVE,
+    "ppo.lr_factor": Limit(1, 100), "ppo.min_lr": LEARNING_RATE, "ppo.max_lr": LEARNING_RATE,
+    "ppo.weight_decay": Limit(0, 1), "ppo.adam_eps": Limit(0, 1, lo_open=True), "ppo.gamma": PROBABILITY,
+    "ppo.lam": PROBABILITY, "ppo.clip_param": POSITIVE, "ppo.value_loss_coef": Limit(0, MAX_MAGNITUDE),
+    "ppo.entropy_coef": Limit(0, MAX_MAGNITUDE), "ppo.bounds_loss_coef": Limit(0, MAX_MAGNITUDE),
+    "ppo.bounds_limit": POSITIVE, "ppo.max_grad_norm": POSITIVE, "ppo.reward_scale": Limit(0, MAX_MAGNITUDE, lo_open=True),
+    "ppo.obs_clip": POSITIVE,
+    "design.learning_rate": LEARNING_RATE, "design.num_epochs": Limit(1, 1000), "design.num_minibatches": COUNT,
+    "design.clip_param": POSITIVE, "design.entropy_coef": Limit(0, MAX_MAGNITUDE), "design.max_grad_norm": POSITIVE,
+    "design.weight_decay": Limit(0, 1), "design.adam_eps": Limit(0, 1, lo_open=True),
+    "design.return_eps": Limit(0, 1, lo_open=True), "design.seed": SEED, "design.length_buckets": Limit(1, 1024),
+    "coopt.t0": NON_NEGATIVE_COUNT, "coopt.resample_every": COUNT, "coopt.design_batch": COUNT,
+    "coopt.convergence_prob": Limit(0, 1, lo_open=True), "coopt.top_designs": COUNT,
+    "model.embed_dim": WIDTH, "model.num_heads": WIDTH, "model.ff_dim": WIDTH, "model.num_layers": Limit(1, 256),
+    "model.terrain_hidden": WIDTH, "model.head_hidden": WIDTH, "model.init_std": Limit(0, 100, lo_open=True),
+    "model.design_d_model": WIDTH, "model.design_heads": WIDTH, "model.design_layers": Limit(1, 256),
+    "baselines.candidates": COUNT, "baselines.ablation_fraction": Limit(0, 1, True, True),
+    "baselines.ablation_screen": COUNT, "baselines.ablation_top": COUNT,
+    "generalization.milestones": Limit(0, 1, lo_open=True), "generalization.designs": COUNT,
+    "generalization.budget_fraction": Limit(0, 100, lo_open=True),
+}
+
+
+def numeric_fields(cfg, prefix: str = ""):
+    """(dotted name, value) of every int, float or tuple-of-numbers setting of a config tree."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from numeric_fields(value, f"{prefix}{f.name}.")
+        elif isinstance(value, bool) or isinstance(value, (str, dict)):
+            continue
+        elif value is None or isinstance(value, (int, float)) or (
+            isinstance(value, tuple) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+        ):
+            yield f"{prefix}{f.name}", value
+
+
+def limit_problems(cfg) -> list[tuple[str, str]]:
+    """(setting, what is wrong) for every numeric setting outside :data:`LIMITS` or not finite."""
+    problems = []
+    for name, value in numeric_fields(cfg):
+        if value is None:
+            continue
+        limit = LIMITS[name]
+        for v in value if isinstance(value, tuple) else (value,):
+            if not math.isfinite(v):
+                problems.append((name, f"must be a finite number, got {v}"))
+            elif not limit.contains(v):
+                problems.append((name, f"must be {limit}, got {v}"))
+            else:
+                continue
+            break
+    return problems
+
+
 @dataclass
 class TrainConfig:
     grammar: str = "hexapod"
@@ -127,62 +254,109 @@ class TrainConfig:
     generalization: GeneralizationConfig = field(default_factory=GeneralizationConfig)
 
     def validate(self) -> None:
-        problems = []
-        if self.run.steps <= 0:
-            problems.append(f"run.steps must be positive, got {self.run.steps}")
-        if self.run.device not in ("auto", "cpu", "cuda") and not self.run.device.startswith("cuda:"):
-            problems.append(f"run.device must be auto, cpu or cuda, got {self.run.device!r}")
+        """Raise ConfigError naming every setting out of its range (see :data:`LIMITS`) and every
+        combination a later stage would reject, so a bad value fails here, not mid-run."""
+        problems = [f"{name} {why}" for name, why in limit_problems(self)]
+        if self.run.device not in ("auto", "cpu", "cuda") and not re.fullmatch(r"cuda:\d+", self.run.device):
+            problems.append(f"run.device must be auto, cpu, cuda or cuda:N, got {self.run.device!r}")
         for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
-        if self.run.host_workers < -1:
-            problems.append(f"run.host_workers must be -1 (auto), 0 or a number of processes, got {self.run.host_workers}")
         if self.run.algorithm not in ALGORITHMS:
             problems.append(f"run.algorithm must be one of {', '.join(ALGORITHMS)}, got {self.run.algorithm!r}")
-        b, g = self.baselines, self.generalization
-        for name, value in (("baselines.candidates", b.candidates), ("baselines.ablation_screen", b.ablation_screen),
-                            ("baselines.ablation_top", b.ablation_top), ("generalization.designs", g.designs)):
-            if value < 1:
-                problems.append(f"{name} must be positive, got {value}")
+        b, m, ppo = self.baselines, self.model, self.ppo
         if b.ablation_top > b.ablation_screen:
             problems.append(f"baselines.ablation_top ({b.ablation_top}) is more than the screened designs "
                             f"(baselines.ablation_screen = {b.ablation_screen})")
-        if not 0 < b.ablation_fraction < 1:
-            problems.append(f"baselines.ablation_fraction must be in (0, 1), got {b.ablation_fraction}")
-        if not all(0 < f <= 1 for f in g.milestones):
-            problems.append(f"generalization.milestones must be fractions in (0, 1], got {list(g.milestones)}")
-        if g.budget_fraction <= 0:
-            problems.append(f"generalization.budget_fraction must be positive, got {g.budget_fraction}")
-        if self.coopt.t0 < 0:
-            problems.append(f"coopt.t0 must not be negative, got {self.coopt.t0}")
-        if self.coopt.resample_every < 1:
-            problems.append(f"coopt.resample_every must be positive, got {self.coopt.resample_every}")
-        if self.coopt.design_batch < 1:
-            problems.append(f"coopt.design_batch must be positive, got {self.coopt.design_batch}")
-        if not 0 < self.coopt.convergence_prob <= 1:
-            problems.append(f"coopt.convergence_prob must be in (0, 1], got {self.coopt.convergence_prob}")
-        if self.ppo.num_steps < 1:
-            problems.append(f"ppo.num_steps must be positive, got {self.ppo.num_steps}")
-        per_iteration = self.ppo.num_steps * self.env.num_envs
+        for heads, width in (("num_heads", "embed_dim"), ("design_heads", "design_d_model")):
+            h, w = getattr(m, heads), getattr(m, width)
+            if h >= 1 and w >= 1 and w % h:
+                problems.append(f"model.{heads} ({h}) must divide model.{width} ({w})")
+        if ppo.min_lr > ppo.max_lr:
+            problems.append(f"ppo.min_lr ({ppo.min_lr}) is above ppo.max_lr ({ppo.max_lr})")
+        per_iteration = ppo.num_steps * self.env.num_envs
         if self.run.steps < per_iteration:
             problems.append(f"run.steps ({self.run.steps}) is less than one iteration "
+                            f"(ppo.num_steps x env.num_envs = {per_iteration})")
+        minibatches = ppo.num_minibatches
+        if minibatches is not None and minibatches >= 1 and per_iteration % minibatches:
+            # The storage would drop the remainder of every epoch (or have empty minibatches).
+            problems.append(f"ppo.num_minibatches ({minibatches}) must divide the samples of an iteration "
                             f"(ppo.num_steps x env.num_envs = {per_iteration})")
         for name in ("env", "ppo"):
             try:
                 getattr(self, name).validate()
             except ValueError as e:
                 problems.append(f"{name}: {e}")
-        from ..engine.terrain import TERRAIN_KINDS
-
         terrain = self.env.terrain
         if terrain.lower() not in TERRAIN_KINDS and not Path(terrain).is_file():
             problems.append(f"env.terrain: unknown terrain '{terrain}' (expected one of {', '.join(TERRAIN_KINDS)}, "
                             "or the path of a .npy or image heightfield)")
         if problems:
-            raise ConfigError("; ".join(problems))
+            raise ConfigError("; ".join(dict.fromkeys(problems)))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+# ---- what only the machine can tell ---------------------------------------------------------
+def validate_runtime(cfg: TrainConfig) -> None:
+    """The checks :meth:`TrainConfig.validate` cannot make from the values alone: the grammar
+    loads and is bounded, the device exists, the terrain builds (a heightfield file within
+    its size limit) and ``env.num_envs`` fits the device's memory. Raises ConfigError,
+    GrammarError or TerrainError, each one line; writes nothing, so it suits ``--dry-run``
+    and the start of a run alike."""
+    grammar = load_grammar(cfg.grammar)
+    if grammar.max_depth is None:
+        raise ConfigError(f"grammar '{grammar.name}' ({grammar.path}) can recurse without bound, so its designs have "
+                          "no largest size to pad the envs to; set [grammar] max_depth")
+    device = check_device(cfg.run.device)
+    env = cfg.env
+    make_bank(env.terrain, env.terrain_count, seed=env.terrain_seed, **env.terrain_params)
+    sizes = PaddedSizes.for_grammar(grammar, env.sim.sphere_spacing)
+    per_env = bytes_per_env(sizes, cfg)
+    memory = device_memory(device)
+    if per_env * env.num_envs > memory:
+        raise ConfigError(
+            f"env.num_envs = {env.num_envs:,} needs at least {per_env * env.num_envs / 2**30:,.1f} GiB "
+            f"({per_env / 2**10:,.0f} KiB per env for grammar '{grammar.name}' and ppo.num_steps = {cfg.ppo.num_steps}), "
+            f"more than the {memory / 2**30:,.1f} GiB of {device}; at most {memory // per_env:,} envs fit")
+
+
+def check_device(name: str) -> torch.device:
+    """The torch device of a run.device value; one that this machine lacks is a ConfigError."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"run.device = {name}, but torch sees no CUDA device on this machine (use --device cpu)")
+        index = int(name.split(":")[1]) if ":" in name else torch.cuda.current_device()
+        if index >= torch.cuda.device_count():
+            raise ConfigError(f"run.device = {name}, but this machine has {torch.cuda.device_count()} CUDA device(s)")
+        return torch.device("cuda", index)
+    return torch.device("cpu")
+
+
+def device_memory(device: torch.device) -> int:
+    """Bytes of memory of a device: a GPU's own, or the host's physical memory."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).total_memory
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def bytes_per_env(sizes: PaddedSizes, cfg: TrainConfig) -> int:
+    """A lower bound on the device memory one env takes: its packed model (engine/model.py),
+    twice that again for the simulator's state, and its share of the rollout storage
+    (learn/storage.py: ``ppo.num_steps`` observations padded to ``sizes``, with actions,
+    means, stds and six scalars). Network activations come on top."""
+    slots = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres}
+    model = sum(slots[SLOT_KIND[name]] * wp.types.type_size_in_bytes(dtype) for name, (dtype, _, _) in SLOT_FIELDS.items())
+    spec = ObsSpec()
+    B, G, D = sizes.bodies, sizes.geoms, max(sizes.dofs, 1)
+    features = B * spec.body_dim + G * spec.geom_dim + D * spec.dof_dim + spec.global_dim + spec.terrain_dim
+    structure = 0 if cfg.ppo.freeze_structure else (B + G + D) * (8 + 1)  # int64 indices and bool masks
+    step = 4 * (features + 3 * D + 6) + structure
+    return 3 * model + cfg.ppo.num_steps * step
 
 
 # ---- loading and overriding ------------------------------------------------------------------
@@ -279,6 +453,8 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError(f"config file not found: {path}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config file {path} is not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:  # TOML is UTF-8; tomllib decodes before it parses
+        raise ConfigError(f"config file {path} is not UTF-8 text (byte {e.start}): TOML files must be UTF-8") from None
     except OSError as e:
         raise ConfigError(f"cannot read config file {path}: {e.strerror}") from None
 
@@ -295,12 +471,27 @@ def load_preset(name: str) -> dict:
 
 
 def set_dotted(data: dict, dotted: str, value) -> None:
-    """``set_dotted(d, "env.sim.substeps", 8)`` -> d["env"]["sim"]["substeps"] = 8."""
+    """``set_dotted(d, "env.sim.substeps", 8)`` -> d["env"]["sim"]["substeps"] = 8.
+
+    The name is checked against the :class:`TrainConfig` tree as it is set, so a section given
+    a value (``run=5``) is reported as itself, not as the next ``--set`` that runs into it."""
     keys = dotted.split(".")
+    if not all(keys):
+        raise ConfigError(f"'{dotted}' is not a setting name (sections and settings joined by single dots)")
+    section: type | None = TrainConfig  # the dataclass of keys[:i]; None inside a table or an unknown key
+    for i, k in enumerate(keys):
+        here = ".".join(keys[: i + 1])
+        hint = typing.get_type_hints(section).get(k) if section is not None else None
+        is_section = hint is not None and dataclasses.is_dataclass(hint)
+        if i == len(keys) - 1:
+            if is_section:
+                inside = ", ".join(typing.get_type_hints(hint))
+                raise ConfigError(f"'{here}' is a section, not a setting: set one of its keys ({inside}) as {here}.KEY=VALUE")
+        elif hint is not None and not is_section and typing.get_origin(hint) is not dict and hint is not dict:
+            raise ConfigError(f"'{dotted}': '{here}' is a setting, not a section")
+        section = hint if is_section else None
     for k in keys[:-1]:
         data = data.setdefault(k, {})
-        if not isinstance(data, dict):
-            raise ConfigError(f"'{dotted}': '{k}' is not a section")
     data[keys[-1]] = value
 
 

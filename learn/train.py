@@ -40,7 +40,7 @@ from pathlib import Path
 
 from ..files import write_atomic
 from ..workers import close_shared_pools, enable_auto_workers
-from .config import ConfigError, TrainConfig, build_config, load_toml, preset_names, set_dotted, to_toml
+from .config import ConfigError, TrainConfig, build_config, load_toml, preset_names, set_dotted, to_toml, validate_runtime
 
 EXIT_BAD_INPUT = 2
 
@@ -203,6 +203,7 @@ def main(argv=None) -> int:
             nlimb_run_config(args.compare_with, "--compare-with")
             if cfg.run.algorithm == "nlimb":
                 raise ConfigError("--compare-with is for a baseline run (--algorithm random-search or ablation)")
+        validate_runtime(cfg)  # grammar, device, terrain, memory: before --dry-run says yes or a run writes anything
         if args.dry_run:
             if cfg.run.algorithm != "nlimb":
                 from .baselines import plan_budget
