@@ -18,7 +18,9 @@ counting, sampling and the engine's padding then stay finite.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
+import itertools
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -32,6 +34,13 @@ from .library import Joint, Library, Part, _Reader, load_library, read_toml
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 NODE, EDGE, PART, JOINT = "node", "edge", "part", "joint"
+# A sampled design stops with an error beyond this many elements (nodes and edges): far past any
+# robot the engine could pad a batch to, and shallow enough for the recursive tree walks (a
+# chain of 512 bodies stays under Python's recursion limit).
+MAX_DESIGN_ELEMENTS = 1024
+# Counting stops beyond 2**MAX_COUNT_BITS derivations (about 10**315,000): past that a deeper
+# max_depth only makes the big-integer arithmetic run for hours.
+MAX_COUNT_BITS = 2**20
 
 
 @dataclass(frozen=True)
@@ -279,6 +288,22 @@ class Grammar:
 
         return max(d(s) for s in [n.symbol for n in self.start.nodes] + [e.symbol for e in self.start.edges])
 
+    @cached_property
+    def growth_rate(self) -> float:
+        """Mean nonterminals made per nonterminal expanded when every rule is picked uniformly
+        (the spectral radius of the branching process's mean matrix). Below 1, a derivation
+        of "rules" sampling ends with probability 1 in a size with an exponential tail; at 1
+        or above, with no max_depth, it may never end."""
+        index = {s: i for i, s in enumerate(self.nonterminals)}
+        mean = np.zeros((len(index), len(index)))
+        for s in self.nonterminals:
+            rules = self.rules_for(s)
+            for r in rules:
+                for c in r.child_symbols():
+                    if c in index:
+                        mean[index[s], index[c]] += 1 / len(rules)
+        return float(np.max(np.abs(np.linalg.eigvals(mean)))) if len(index) else 0.0
+
     # ---- counting -------------------------------------------------------------------------
     @cached_property
     def _counts(self) -> list[dict[str, int]]:
@@ -287,6 +312,9 @@ class Grammar:
         for b in range(1, (self.max_depth or 0) + 1):
             prev = table[-1]
             table.append({s: sum(self._rule_count(r, prev) for r in self.rules_for(s)) for s in self.nonterminals})
+            if max(table[-1].values()).bit_length() > MAX_COUNT_BITS:
+                self._fail(f"more than 2**{MAX_COUNT_BITS} derivations fit in {b} of max_depth {self.max_depth} levels, "
+                           "too many to count or to sample uniformly; lower max_depth", "[grammar]", "max_depth")
         return table
 
     def _rule_count(self, rule: Rule, child_counts: dict[str, int]) -> int:
@@ -405,14 +433,20 @@ class Grammar:
             raise ValueError(f"unknown sampling mode '{mode}' (expected 'rules' or 'uniform')")
         if mode == "uniform" and self.max_depth is None:
             raise GrammarError("uniform sampling over designs needs a finite count; set [grammar] max_depth", file=self.path)
+        if self.max_depth is None and self.growth_rate >= 1:
+            self._fail(f"the grammar recurses with no max_depth and its rules make on average {self.growth_rate:.2f} "
+                       "nonterminals per nonterminal they expand, so a sampled design may never finish; set max_depth",
+                       "[grammar]", "max_depth")
         rng = rng if rng is not None else np.random.default_rng(seed)
         pd = self.start_design()
         while not pd.is_complete():
+            if len(pd.elements()) > MAX_DESIGN_ELEMENTS:
+                self._fail(f"a sampled design grew past {MAX_DESIGN_ELEMENTS} elements; set or lower max_depth",
+                           "[grammar]", "max_depth")
             index, options = pd.expansions()[0]
             if mode == "uniform":
                 budget = pd.budget(index)
-                weights = np.array([self.rule_count(self.rules[r], budget) for r in options], dtype=float)
-                choice = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+                choice = options[weighted_choice(rng, [self.rule_count(self.rules[r], budget) for r in options])]
             else:
                 choice = options[int(rng.integers(len(options)))]
             pd.apply(index, choice)
@@ -437,6 +471,21 @@ class Grammar:
 
     def __repr__(self):
         return f"Grammar({self.name!r}, {len(self.rules)} rules, {len(self.symbols)} symbols)"
+
+
+def weighted_choice(rng: np.random.Generator, weights: list[int]) -> int:
+    """An index drawn with probability ``weights[i] / sum(weights)``, exactly for integer weights
+    of any size (design counts pass float range long before they stop fitting in memory)."""
+    total = sum(weights)
+    if total < 2**53:  # exact in float64: numpy's own draw, the one earlier versions made
+        return int(rng.choice(len(weights), p=np.asarray(weights, dtype=float) / total))
+    bits = total.bit_length()
+    while True:  # a uniform integer in [0, total): rejection from `bits` random bits
+        words = rng.integers(0, 2**32, size=-(-bits // 32), dtype=np.uint64)
+        r = int.from_bytes(words.astype("<u4").tobytes(), "little") >> (32 * len(words) - bits)
+        if r < total:
+            break
+    return bisect.bisect_right(list(itertools.accumulate(weights)), r)
 
 
 # ---- loading ------------------------------------------------------------------------------

@@ -37,15 +37,28 @@ class CommandError(Exception):
 # ---- subcommands ------------------------------------------------------------------------
 def cmd_count(args) -> int:
     grammar = load_grammar(args.grammar)
-    print(f"grammar  {grammar.name} ({grammar.path})")
     count = grammar.count()
+    print(f"grammar  {grammar.name} ({grammar.path})")
     if count == math.inf:
         print("designs  infinitely many (the grammar recurses and sets no [grammar] max_depth)")
         return 0
-    print(f"designs  {count}")
+    print(f"designs  {format_count(count)}")
     for label, sizes in (("largest", grammar.max_sizes), ("smallest", grammar.min_sizes)):
         print(f"{label:<8} {sizes.bodies} bodies, {sizes.joints} joints, {sizes.dofs} dofs, {sizes.geoms} geoms")
     return 0
+
+
+def format_count(n: int) -> str:
+    """All the digits of ``n``, or for one too long to print (Python converts at most 4300 digits
+    of an int to text) its first five and its number of digits."""
+    if n.bit_length() <= 14_000:  # 14,000 bits: at most 4,215 digits
+        return str(n)
+    exponent = int((n.bit_length() - 1) * math.log10(2))  # the true one, or one less
+    lead = n // 10 ** (exponent - 4)
+    if lead >= 10**5:
+        exponent, lead = exponent + 1, lead // 10
+    digits = str(lead)
+    return f"{digits[0]}.{digits[1:]}e+{exponent} ({exponent + 1:,} digits)"
 
 
 def cmd_sample(args) -> int:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grammar_files import SMALL_COUNT, SMALL_GRAMMAR, recursive_grammar, write_files
+from grammar_files import SMALL_COUNT, SMALL_GRAMMAR, branching_grammar, recursive_grammar, write_files
 from nlimb import cli
 from nlimb.grammar import Design, load_grammar
 
@@ -102,7 +102,53 @@ def test_count_recursive_grammar(capsys, tmp_path):
     assert status == 0 and "infinitely many" in out and "largest" not in out
 
 
+def test_count_beyond_python_int_printing(capsys, tmp_path):
+    # 18,787 digits: past the 4,300 that str(int) converts
+    status, out, err = run(capsys, "count", "--grammar", write_files(tmp_path, branching_grammar(12)))
+    assert status == 0 and err == ""
+    assert "designs  1.8251e+18786 (18,787 digits)" in out
+
+
+def test_count_of_a_runaway_depth_is_refused(capsys, tmp_path):
+    # t(d) = 1 + t(d-1)**3: max_depth 40 would take 3**40 bits; counting stops with one line
+    assert_bad_input(*run(capsys, "count", "--grammar", write_files(tmp_path, branching_grammar(40))),
+                     "field 'max_depth'", "lower max_depth")
+
+
+def test_count_of_a_non_utf8_grammar(capsys, tmp_path):
+    path = tmp_path / "g.toml"
+    path.write_bytes(b"[grammar]\nname = \"\xff\"\n")
+    assert_bad_input(*run(capsys, "count", "--grammar", path), str(path), "not UTF-8")
+
+
 # ---- sample -----------------------------------------------------------------------------
+def test_uniform_sampling_past_float_range(capsys, tmp_path):
+    # the chain with a second growing rule: c(d) = 2 + 6 c(d - 1), past 2**1024 at d = 400
+    grow_a = '[[rule]]\nname = "grow_a"\nlhs = "CHAIN"\nroot = "l"\nnodes = [{ id = "l", symbol = "limb_a" }, ' \
+             '{ id = "c", symbol = "CHAIN" }]\nedges = [{ parent = "l", child = "c", symbol = "J", mount = "end" }]\n'
+    grammar = write_files(tmp_path, recursive_grammar(400) + grow_a)
+    assert load_grammar(grammar).count() > 2**1024  # the float weights of rule counts were inf, the draw NaN
+    status, out, err = run(capsys, "sample", "--grammar", grammar, "--mode", "uniform", "--n", "2", "--seed", "1")
+    assert status == 0 and err == "" and len(out.splitlines()) == 2
+
+
+def test_sampling_a_grammar_that_may_never_finish_is_refused(capsys, tmp_path):
+    # 1.5 TREEs per TREE expanded and no max_depth: rule sampling ran forever
+    assert_bad_input(*run(capsys, "sample", "--grammar", write_files(tmp_path, branching_grammar()), "--n", "5"),
+                     "field 'max_depth'", "1.50 nonterminals per nonterminal", "may never finish")
+
+
+def test_sampled_designs_are_bounded_in_size(capsys, tmp_path):
+    # max_depth 12 bounds a derivation, but at 3**11 leaves: the sample stops at the element cap
+    status, out, err = run(capsys, "sample", "--grammar", write_files(tmp_path, branching_grammar(12)), "--n", "20")
+    assert_bad_input(status, "", err, "grew past 1024 elements")
+
+
+def test_sampling_a_subcritical_unbounded_grammar_works(capsys, tmp_path):
+    status, out, err = run(capsys, "sample", "--grammar", write_files(tmp_path, recursive_grammar()), "--n", "20")
+    assert status == 0 and len(out.splitlines()) == 20
+
+
 def test_sample_prints_one_line_per_design(capsys):
     status, out, _ = run(capsys, "sample", "--n", "4", "--seed", "9")
     assert status == 0
