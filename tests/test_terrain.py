@@ -332,3 +332,34 @@ def test_height_at_np_per_point_terrain_index():
     h = np.stack([np.zeros((3, 3)), np.ones((3, 3))])
     out = T.height_at_np(h, np.array([0, 1, 1]), 0.1, (0.0, 0.0), np.zeros(3), np.zeros(3))
     np.testing.assert_array_equal(out, [0.0, 1.0, 1.0])
+
+
+# --- size limit -------------------------------------------------------------------------------
+def test_oversized_image_is_refused_before_decoding(tmp_path, monkeypatch):
+    from PIL import Image
+
+    path = tmp_path / "huge.png"
+    Image.new("L", (8000, 8000)).save(path)  # a few KB compressed, 16 GB of float64 heights decoded
+    monkeypatch.setattr(Image.Image, "load", lambda self: pytest.fail("the image was decoded"))
+    with pytest.raises(TerrainError, match="8000x8000 samples is larger than the limit of 4096x4096"):
+        T.make_terrain(str(path))
+
+
+def test_oversized_npy_is_refused_before_loading(tmp_path):
+    path = tmp_path / "long.npy"
+    np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=(T.MAX_HEIGHTFIELD_SIDE + 1, 2)).flush()
+    with pytest.raises(TerrainError, match="4097x2 samples"):
+        T.make_terrain(str(path))
+    np.save(path, np.zeros((T.MAX_HEIGHTFIELD_SIDE, 2), np.float32))  # the limit itself is fine
+    assert T.make_terrain(str(path)).shape == (T.MAX_HEIGHTFIELD_SIDE, 2)
+
+
+@pytest.mark.parametrize("params", [dict(length=1000.0), dict(cell=1e-300), dict(width=1e300)])
+def test_oversized_generated_grid_is_refused_before_allocation(params):
+    with pytest.raises(TerrainError, match="is larger than the limit of 4096x4096"):
+        T.make_terrain("gaps", **params)
+
+
+def test_oversized_array_is_refused():
+    with pytest.raises(TerrainError, match="is larger than the limit"):
+        T.heightfield_from_array(np.zeros((2, T.MAX_HEIGHTFIELD_SIDE + 1)))
