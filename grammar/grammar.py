@@ -41,6 +41,7 @@ MAX_DESIGN_ELEMENTS = 1024
 # Counting stops beyond 2**MAX_COUNT_BITS derivations (about 10**315,000): past that a deeper
 # max_depth only makes the big-integer arithmetic run for hours.
 MAX_COUNT_BITS = 2**20
+MIRROR_PLANE_TOLERANCE = 1e-6  # m: a mount closer than this to y = 0 is on the mirror plane
 
 
 @dataclass(frozen=True)
@@ -251,6 +252,15 @@ class Grammar:
                             f"which has no such mount (its mounts: {known})",
                             where,
                             "mount",
+                        )
+                    # The copy is reflected in the parent's x-z plane: from a mount on that plane
+                    # both copies start at the same point, two bodies in one place.
+                    if e.mirror and abs(self.library.parts[p].mounts[e.mount].pos[1]) < MIRROR_PLANE_TOLERANCE:
+                        self._fail(
+                            f"edge {e.id} is mirrored, but mount '{e.mount}' of part '{p}' lies on the mirror plane "
+                            "(y = 0), so both copies would be in the same place; mirror only from off-plane mounts",
+                            where,
+                            "mirror",
                         )
 
     def _find_cycle(self) -> list[str] | None:

@@ -141,6 +141,14 @@ class Morphology:
                 rot[b] = rot[p] @ local
         return pos, rot
 
+    def derived_rest_root_height(self) -> float:
+        """The root height [m] that puts the rest pose's lowest capsule point ``REST_CLEARANCE``
+        above z = 0: what ``rest_root_height`` must hold (it is not part of the id)."""
+        pos, rot = self.rest_transforms()
+        ends = np.stack([self.geom_from, self.geom_to], axis=1)  # (G, 2, 3) in body frames
+        world_z = pos[self.geom_body, None, 2] + np.einsum("gk,gek->ge", rot[self.geom_body, 2], ends)
+        return float(REST_CLEARANCE - np.min(world_z.min(axis=1) - self.geom_radius))
+
     def canonical_string(self) -> str:
         """The robot as a string independent of derivation order and of child order.
 
@@ -259,6 +267,11 @@ class Morphology:
                 kw[n] = arr
         m = cls(**kw)
         m.check(source)
+        derived = m.derived_rest_root_height()
+        if not math.isclose(m.rest_root_height, derived, rel_tol=1e-9, abs_tol=1e-9):
+            raise GrammarError(f"is {m.rest_root_height!r} m, but the bodies and capsules put the lowest point "
+                               f"{REST_CLEARANCE} m above the ground at {derived!r} m; the file was edited or is corrupt",
+                               file=source, field="morphology.rest_root_height")
         return m
 
     def check(self, source: str = "design"):
@@ -270,6 +283,8 @@ class Morphology:
         B, G, D = self.num_bodies, self.num_geoms, self.num_dofs
         if B < 1:
             bad("needs at least one body", "body_part")
+        if G < 1:
+            bad("needs at least one capsule", "geom_body")
         for n in ("body_parent", "body_mount", "body_joint", "body_mirrored", "body_joint_pos", "body_joint_quat", "body_mass", "body_com"):
             if len(getattr(self, n)) != B:
                 bad(f"has {len(getattr(self, n))} entries for {B} bodies", n)
@@ -379,10 +394,5 @@ def compile_tree(root, library) -> Morphology:
         dof_velocity_limit=arr([d[8] for d in dofs]),
         rest_root_height=0.0,
     )
-    pos, rot = morph.rest_transforms()
-    lowest = min(
-        min((pos[b] + rot[b] @ p)[2] for p in (morph.geom_from[g], morph.geom_to[g])) - morph.geom_radius[g]
-        for g, b in enumerate(morph.geom_body)
-    )
-    morph.rest_root_height = float(REST_CLEARANCE - lowest)
+    morph.rest_root_height = morph.derived_rest_root_height()
     return morph

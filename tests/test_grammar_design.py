@@ -239,6 +239,11 @@ CORRUPTIONS = {
     "limits swapped": (lambda d: d["morphology"]["dof_lower"].__setitem__(0, 10.0), "morphology.dof_lower", "above its upper"),
     "non-finite value": (lambda d: d["morphology"]["body_com"].__setitem__(0, [0, 0, None]), "morphology.body_com", "array of numbers"),
     "bad rest height": (put_morphology("rest_root_height", True), "morphology.rest_root_height", "must be a number"),
+    # Not covered by the id (which digests only the bodies, joints and capsules): derived instead.
+    "edited rest height": (put_morphology("rest_root_height", -50.0), "morphology.rest_root_height", "was edited"),
+    "no capsules": (lambda d: [d["morphology"].__setitem__(k, []) for k in ("geom_body", "geom_from", "geom_to", "geom_radius",
+                                                                             "geom_density", "geom_friction")],
+                    "morphology.geom_body", "at least one capsule"),
 }
 
 

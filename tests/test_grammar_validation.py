@@ -190,6 +190,13 @@ def test_mount_missing_on_one_of_the_possible_parts(tmp_path):
     expect_error(tmp_path, SMALL_GRAMMAR, "rule 'double'", "field 'mount'", "part 'torso_small'", library_text=library)
 
 
+def test_mirror_edge_at_a_mount_on_the_mirror_plane(tmp_path):
+    # torso_small's side mount moved onto y = 0: the mirrored leg and its copy would coincide
+    library = replaced(LIBRARY, "side = { pos = [-0.15, 0.1, 0]", "side = { pos = [-0.15, 0, 0]")
+    expect_error(tmp_path, SMALL_GRAMMAR, "rule 'single'", "field 'mirror'", "edge t>l", "mount 'side' of part 'torso_small'",
+                 "mirror plane", library_text=library)
+
+
 @pytest.mark.parametrize(
     "mount, field, message",
     [
