@@ -174,6 +174,10 @@ def cmd_evaluate(args) -> int:
     grammar = load_grammar(cfg.grammar)
     if args.design is not None:
         designs = [Design.load(args.design)]
+        mismatch = grammar_mismatch(designs[0], grammar)
+        if mismatch:
+            print(f"nlimb: warning: {args.design}: {mismatch}; the run's controller was trained on that grammar's designs",
+                  file=sys.stderr)
     else:
         rng = np.random.default_rng(args.seed)
         designs = [grammar.sample(rng=rng, mode="rules") for _ in range(args.sample)]
@@ -205,6 +209,16 @@ def cmd_evaluate(args) -> int:
         print(f"wrote {write_html(designs[best], args.html, trajectory=trajectory, terrain=terrain)} "
               f"(gait of {designs[best].id})")
     return 0
+
+
+def grammar_mismatch(design: Design, grammar) -> str | None:
+    """Why ``design`` may not be one of ``grammar``'s (None if its fingerprint says it is)."""
+    if design.grammar_fingerprint is None:
+        return f"design {design.id} records no grammar fingerprint, so it may not be from grammar '{grammar.name}'"
+    if design.grammar_fingerprint != grammar.fingerprint:
+        return (f"design {design.id} is from grammar '{design.grammar_name}' (fingerprint {design.grammar_fingerprint}), "
+                f"not the run's grammar '{grammar.name}' (fingerprint {grammar.fingerprint})")
+    return None
 
 
 # ---- argument parsing -------------------------------------------------------------------

@@ -321,3 +321,19 @@ def test_console_script_bad_grammar_path(tmp_path):
     assert result.returncode == 2 and result.stdout == ""
     assert result.stderr.startswith(f"nlimb: error: {grammar}: not valid TOML") and result.stderr.count("\n") == 1
     assert "Traceback" not in result.stderr
+
+
+# ---- evaluate ---------------------------------------------------------------------------
+def test_evaluate_warns_about_a_design_of_another_grammar(nlimb_run, small_grammar, tmp_path, capsys):
+    # An edited copy of the run's grammar: the same robots fit the controller, the fingerprint differs.
+    other = load_grammar(write_files(tmp_path, SMALL_GRAMMAR.replace('name = "small"', 'name = "small-edited"')))
+    foreign = tmp_path / "foreign.json"
+    other.sample(seed=1).save(foreign)
+    status, out, err = run(capsys, "evaluate", nlimb_run, "--design", foreign, "--episodes", 1)
+    assert status == 0 and out.count("return") == 1
+    assert err.startswith(f"nlimb: warning: {foreign}: design ") and err.count("\n") == 1, err
+    assert "is from grammar 'small-edited'" in err and "not the run's grammar 'small'" in err
+    own = tmp_path / "own.json"
+    load_grammar(small_grammar).sample(seed=1).save(own)
+    status, _, err = run(capsys, "evaluate", nlimb_run, "--design", own, "--episodes", 1)
+    assert status == 0 and err == ""
