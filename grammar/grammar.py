@@ -29,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 
+from .ambiguity import Ambiguity, check_ambiguity
 from .errors import GrammarError
 from .library import Joint, Library, Part, _Reader, load_library, read_toml
 
@@ -335,7 +336,8 @@ class Grammar:
         return n
 
     def count(self) -> int | float:
-        """Exact number of complete designs (derivation trees), by dynamic programming.
+        """Exact number of derivation trees, by dynamic programming: the number of designs when
+        the grammar is unambiguous (see :attr:`ambiguity`).
 
         A recursive grammar without ``max_depth`` has infinitely many: ``math.inf``. With
         ``max_depth`` the count is of designs whose derivation tree is at most that deep.
@@ -348,6 +350,14 @@ class Grammar:
             if not self.is_terminal(s):
                 n *= top[s]
         return n
+
+    @cached_property
+    def ambiguity(self) -> Ambiguity:
+        """Whether some design has two derivations, and the exact number of designs where known
+        (:mod:`.ambiguity`). Needs ``max_depth`` (or a grammar that does not recurse)."""
+        if self.max_depth is None:
+            raise GrammarError("a recursive grammar without [grammar] max_depth has infinitely many designs", file=self.path)
+        return check_ambiguity(self)
 
     def rule_count(self, rule: Rule, budget: int) -> int:
         """Completions of ``rule`` applied with ``budget`` levels left (the rule uses one)."""
@@ -443,6 +453,11 @@ class Grammar:
             raise ValueError(f"unknown sampling mode '{mode}' (expected 'rules' or 'uniform')")
         if mode == "uniform" and self.max_depth is None:
             raise GrammarError("uniform sampling over designs needs a finite count; set [grammar] max_depth", file=self.path)
+        if mode == "uniform" and self.ambiguity.status == "ambiguous":
+            # Uniform over derivations would favour the designs that have several.
+            raise GrammarError(f"the grammar is ambiguous ({self.ambiguity.reason}), so uniform sampling over derivations "
+                               "is not uniform over designs; use mode 'rules' or make each design derivable one way",
+                               file=self.path)
         if self.max_depth is None and self.growth_rate >= 1:
             self._fail(f"the grammar recurses with no max_depth and its rules make on average {self.growth_rate:.2f} "
                        "nonterminals per nonterminal they expand, so a sampled design may never finish; set max_depth",

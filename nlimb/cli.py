@@ -42,10 +42,23 @@ def cmd_count(args) -> int:
     if count == math.inf:
         print("designs  infinitely many (the grammar recurses and sets no [grammar] max_depth)")
         return 0
-    print(f"designs  {format_count(count)}")
+    print(f"designs  {designs_line(grammar, count)}")
     for label, sizes in (("largest", grammar.max_sizes), ("smallest", grammar.min_sizes)):
         print(f"{label:<8} {sizes.bodies} bodies, {sizes.joints} joints, {sizes.dofs} dofs, {sizes.geoms} geoms")
     return 0
+
+
+def designs_line(grammar, derivations: int) -> str:
+    """The design count, and where the grammar is ambiguous (a design with two derivations),
+    what that changes: count() counts derivations."""
+    a = grammar.ambiguity
+    if a.status == "unambiguous":
+        return format_count(derivations)
+    if a.status == "ambiguous":
+        designs = format_count(a.designs) if a.designs is not None else "fewer (too many to count exactly)"
+        return (f"{designs}, from {format_count(derivations)} derivations: the grammar is ambiguous ({a.reason}); "
+                "uniform sampling is refused")
+    return f"{format_count(derivations)} derivations, maybe fewer designs: {a.reason}"
 
 
 def format_count(n: int) -> str:
@@ -65,6 +78,9 @@ def cmd_sample(args) -> int:
     grammar = load_grammar(args.grammar)
     # One generator for the whole run, so --n 10 starts with the same designs as --n 5.
     rng = np.random.default_rng(args.seed)
+    if args.mode == "uniform" and grammar.max_depth is not None and grammar.ambiguity.status == "unknown":
+        print(f"nlimb: warning: uniform over derivations, which may not be uniform over designs: {grammar.ambiguity.reason}",
+              file=sys.stderr)
     for _ in range(args.n):
         design = grammar.sample(rng=rng, mode=args.mode)
         if args.out is not None:

@@ -10,9 +10,10 @@ import pytest
 from scipy.stats import chisquare
 
 from grammar_files import (
-    LOPSIDED_COUNT, LOPSIDED_GRAMMAR, SMALL_COUNT, SMALL_GRAMMAR, chain_count, load_text, recursive_grammar,
-    start_graph_grammar,
+    LOPSIDED_COUNT, LOPSIDED_GRAMMAR, SMALL_COUNT, SMALL_GRAMMAR, branching_grammar, chain_count, load_text,
+    recursive_grammar, start_graph_grammar,
 )
+from nlimb.grammar import GrammarError
 from nlimb.grammar import Design
 from nlimb.grammar import Sizes, load_grammar
 from nlimb.grammar.grammar import ASSETS
@@ -57,6 +58,54 @@ def test_depth_limit_on_the_reference_grammar(tmp_path):
     g = load_grammar(tmp_path / "shallow.toml")
     assert g.count() == 8**2 * 4 + 8**3 * 16
     assert all(g.sample(seed=s, mode="uniform").morphology.num_bodies <= 9 for s in range(10))
+
+
+# ---- ambiguity: one design, two derivations ----------------------------------------------
+# Two children at one mount with one joint: swapping their subtrees is another derivation.
+TWINS = branching_grammar(3).replace('symbol = "hinge_z"', 'symbol = "hinge_y"')
+# CHAIN -> limb_a directly, or through an extra nonterminal: two derivations of one limb.
+DETOUR = recursive_grammar(3).replace('nodes = ["CHAIN"]', 'nodes = ["CHAIN", "DETOUR"]') + """
+[[rule]]
+name = "detour"
+lhs = "CHAIN"
+nodes = [{ id = "d", symbol = "DETOUR" }]
+
+[[rule]]
+name = "detour_end"
+lhs = "DETOUR"
+nodes = [{ id = "l", symbol = "limb_a" }]
+"""
+
+
+@pytest.mark.parametrize("text", [SMALL_GRAMMAR, LOPSIDED_GRAMMAR, recursive_grammar(4), start_graph_grammar(),
+                                  branching_grammar(3), TWINS, DETOUR],
+                         ids=["small", "lopsided", "chain", "start-graph", "branching", "twins", "detour"])
+def test_ambiguity_counts_designs_exactly(tmp_path, text):
+    g = load_text(tmp_path, text)
+    designs = {d.id for d in g.enumerate()}
+    assert g.ambiguity.designs == len(designs)
+    assert g.ambiguity.status == ("unambiguous" if len(designs) == g.count() else "ambiguous")
+
+
+def test_ambiguous_grammars_are_detected(tmp_path):
+    twins, detour = load_text(tmp_path, TWINS), load_text(tmp_path, DETOUR)
+    assert twins.count() == 9 and twins.ambiguity.designs == 7 and "'TREE'" in twins.ambiguity.reason
+    assert detour.ambiguity.status == "ambiguous" and "'CHAIN'" in detour.ambiguity.reason
+    for g in (twins, detour):
+        with pytest.raises(GrammarError, match="ambiguous .* not uniform over designs"):
+            g.sample(seed=0, mode="uniform")
+        g.sample(seed=0, mode="rules")  # the rule-uniform distribution needs no count
+
+
+def test_ambiguity_beyond_enumeration(tmp_path, hexapod):
+    # Too many designs to enumerate: decided from the structure (distinct mounts and joints
+    # among siblings, rules whose roots or shapes differ), or proved by a repeated subtree.
+    assert hexapod.ambiguity.status == "unambiguous" and hexapod.ambiguity.designs == hexapod.count()
+    wide = load_text(tmp_path, branching_grammar(6))
+    assert wide.count() > 10**25 and wide.ambiguity.status == "unambiguous"
+    twins = load_text(tmp_path, TWINS.replace("max_depth = 3", "max_depth = 6"))
+    assert twins.ambiguity.status == "ambiguous" and twins.ambiguity.designs is None
+    assert load_text(tmp_path, recursive_grammar(200)).ambiguity.status == "unambiguous"
 
 
 def test_recursive_grammar_is_infinite_without_a_depth(tmp_path):
