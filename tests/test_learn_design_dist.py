@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import fields
-import time
 
 import pytest
 import torch
 
 from grammar_files import LOPSIDED_GRAMMAR, SMALL_GRAMMAR, load_text, recursive_grammar, start_graph_grammar
-from nlimb.grammar import load_grammar
+from nlimb.grammar import Design, load_grammar
 from nlimb.learn.design_dist import DerivationBatch, DesignDistConfig, DesignDistribution, encode_partials
 from nlimb.learn.design_ppo import DesignPPO, DesignPPOConfig
 
@@ -316,7 +315,8 @@ def test_design_ppo_moves_probability_to_the_best_designs(small_grammars):
     assert p1 > 0.3, (p0, p1)  # from 0.028
     assert set(stats) >= {"policy_loss", "entropy", "approx_kl", "clip_fraction", "return_mean"}
     assert all(math.isfinite(v) for v in stats.values())
-    assert 0.0 <= stats["clip_fraction"] <= 1.0 and stats["approx_kl"] >= 0.0
+    # The estimator (r - 1) - log r is never negative: only a policy that moved makes it positive.
+    assert 0.0 <= stats["clip_fraction"] <= 1.0 and 0.0 < stats["approx_kl"] < 0.5
     assert dist.most_likely_design()[0].id in best
 
 
@@ -334,26 +334,26 @@ def test_design_ppo_update_is_a_pure_function(hexapod):
     for x, y in zip(results[0][0], results[1][0]):
         assert torch.equal(x, y)
     assert results[0][1] == results[1][1] and results[0][2] == results[1][2]
-    assert results[0][1]["approx_kl"] == pytest.approx(0.0, abs=1e-9) or results[0][1]["approx_kl"] >= 0
+    assert results[0][1]["approx_kl"] > 0  # the policy moved from the sampler's
+    # With a zero learning rate nothing moves: the ratio stays 1 and the estimate is exactly 0.
+    still = make_dist(hexapod, seed=5)
+    frozen = DesignPPO(still, DesignPPOConfig(num_epochs=2, num_minibatches=2, learning_rate=0.0)).update(rec, returns)
+    assert frozen["approx_kl"] == pytest.approx(0.0, abs=1e-7) and frozen["clip_fraction"] == 0.0
     with pytest.raises(ValueError, match="one return per design"):
         ppo.update(rec, returns[:10])
 
 
-# ---- speed -------------------------------------------------------------------------------
-def test_sample_2048_hexapod_designs_timing(hexapod, capsys):
+# ---- a large batch ----------------------------------------------------------------------
+def test_sample_2048_hexapod_designs(hexapod):
     dist = make_dist(hexapod)
-    t0 = time.perf_counter()
     rec = dist.sample(2048, torch.Generator().manual_seed(0))
-    t1 = time.perf_counter()
     designs = dist.designs(rec)
-    t2 = time.perf_counter()
     assert len(designs) == 2048 and all(d.morphology.num_bodies >= 6 for d in designs)
-    with capsys.disabled():
-        print(
-            f"\n[design_dist] 2048 hexapod designs on CPU ({torch.get_num_threads()} threads): sample "
-            f"{t1 - t0:.2f} s, Design objects {t2 - t1:.2f} s, "
-            f"{len({d.id for d in designs})} distinct"
-        )
+    # ~1,920 distinct of 6M designs at the initial distribution (seeds 0-2); a sampler stuck on
+    # a few rules gives far fewer.
+    assert len({d.id for d in designs}) > 1800
+    for d in designs[::128]:  # each one a derivation of the grammar
+        assert Design.from_json(d.to_json(), grammar=hexapod).id == d.id
 
 
 def test_records_checkpoint_state_restores_every_field(hexapod):

@@ -49,8 +49,10 @@ def test_bench_times_ours_and_newton_on_the_same_designs(tmp_path, capsys):
     out = tmp_path / "bench.json"
     argv = ["--device", "cpu", "--envs", "4", "--steps", "2", "--repeats", "1", "--warmup", "2", "--designs", "2",
             "--newton-steps", "1", "--newton-repeats", "1", "--newton-warmup", "1", "--out", str(out)]
-    tool.main(argv)
-    result = json.loads(out.read_text())["results"]["4"]
+    report = tool.main(argv)
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report))  # the file holds what main returned
+    assert report["settings"]["envs"] == [4] and set(report["results"]) == {"4"}
+    result = report["results"]["4"]
     assert set(result["ours"]["stages"]) >= {"contacts", "articulation", "reward_termination", "sensing"}
     assert result["ours"]["env_steps_per_s"] > 0 and result["newton"]["env_steps_per_s"] > 0
     assert result["newton"]["finite"] and result["ours_over_newton"] > 0

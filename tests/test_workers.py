@@ -104,7 +104,9 @@ def test_small_batches_and_zero_workers_stay_in_process(monkeypatch):
     monkeypatch.setattr(workers, "_auto_enabled", False)  # as in a user's script
     assert default_workers(4096) == 0  # only on request: a script may lack a main guard
     monkeypatch.setattr(workers, "_auto_enabled", True)  # as under nlimb-train
-    assert default_workers(1023) == 0 and default_workers(4096) >= 0
+    for cores, expected in ((None, 0), (1, 0), (2, 1), (5, 4), (64, 8)):  # one per spare core, at most 8
+        monkeypatch.setattr(workers.os, "cpu_count", lambda: cores)
+        assert default_workers(1023) == 0 and default_workers(4096) == expected, cores
     with HostPool(0) as p:
         assert p.map_chunks(sorted, [3, 1, 2]) == [1, 2, 3] and p._executor is None
         assert p.map_batches(sorted, [3, 1, 2]) == [[1, 2, 3]]
