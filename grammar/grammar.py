@@ -610,8 +610,10 @@ def load_grammar(name_or_path: str | Path) -> Grammar:
         rd.fail(f"library file '{lib_ref}' not found (looked in {path.parent})", "[grammar]", "library")
     library = load_library(lib_path)
     max_depth = head.get("max_depth")
-    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, int) or max_depth < 1):
-        rd.fail(f"must be a positive integer, got {max_depth!r}", "[grammar]", "max_depth")
+    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, int)
+                                  or not 1 <= max_depth <= MAX_DESIGN_ELEMENTS):
+        # Deeper derivations make designs of more elements than a sampled design may have.
+        rd.fail(f"must be an integer from 1 to {MAX_DESIGN_ELEMENTS}, got {max_depth!r}", "[grammar]", "max_depth")
 
     syms = rd.table(data, "symbols")
     rd.unknown_keys(syms, ("nodes", "edges"), "[symbols]")

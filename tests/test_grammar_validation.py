@@ -304,10 +304,12 @@ def test_directory_instead_of_grammar(tmp_path):
 
 
 # ---- depth limits -----------------------------------------------------------------------
-@pytest.mark.parametrize("value", ["0", "-2", '"3"', "true", "2.5"])
+@pytest.mark.parametrize("value", ["0", "-2", '"3"', "true", "2.5", "1025", "99999999"])
 def test_bad_max_depth(tmp_path, value):
+    # Past 1024 levels a design outgrows the 1024 elements a sampled one may have (and counting
+    # a chain 10**8 levels deep ran for hours).
     text = recursive_grammar().replace('start = "CHAIN"', f'start = "CHAIN"\nmax_depth = {value}')
-    expect_error(tmp_path, text, "[grammar]", "field 'max_depth'", "positive integer")
+    expect_error(tmp_path, text, "[grammar]", "field 'max_depth'", "must be an integer from 1 to 1024")
 
 
 def test_max_depth_too_small_for_any_design(tmp_path):
