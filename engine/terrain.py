@@ -374,7 +374,8 @@ def heightfield_from_array(
         raise TerrainError(f"{name}: heights must be a 2-D array, got shape {a.shape}")
     scale = _finite(height_scale, "height_scale", name)
     cell = _check_cell(cell, name)
-    heights = a.astype(np.float64) * scale
+    with np.errstate(over="ignore", invalid="ignore"):  # non-finite results are reported by Heightfield
+        heights = a.astype(np.float64) * scale
     if origin is None:
         origin = (-2.0, -(a.shape[1] - 1) * cell / 2)
     return Heightfield(heights, cell, origin, spawn_xy, name)
