@@ -278,34 +278,25 @@ def start_graph_grammar() -> str:
     return head.replace("[symbols]", start + "[symbols]") + '[[rule]]\nname = "big_torso"' + node_rules
 
 
+def one_part_rule(name: str, lhs: str, part: str) -> str:
+    """A [[rule]] table: ``lhs`` becomes the single node ``part``."""
+    return f'\n[[rule]]\nname = "{name}"\nlhs = "{lhs}"\nnodes = [{{ id = "n", symbol = "{part}" }}]\n'
+
+
 def branching_grammar(max_depth: int | None = None) -> str:
     """TREE -> limb | limb with three TREE children: 1.5 TREEs per TREE expanded on average, so
     with no max_depth a rule-uniform derivation may never end. With depth budget d there are
     t(d) = 1 + t(d - 1)**3 designs, t(1) = 1."""
     depth = f"max_depth = {max_depth}" if max_depth is not None else ""
-    return f"""
-[grammar]
-name = "branching"
-library = "parts.toml"
-start = "TREE"
-{depth}
-
-[symbols]
-nodes = ["TREE"]
-
-[[rule]]
-name = "leaf"
-lhs = "TREE"
-nodes = [{{ id = "l", symbol = "limb_a" }}]
-
+    head = f'[grammar]\nname = "branching"\nlibrary = "parts.toml"\nstart = "TREE"\n{depth}\n[symbols]\nnodes = ["TREE"]\n'
+    children = ", ".join(f'{{ parent = "l", child = "{c}", symbol = "{j}", mount = "end" }}'
+                         for c, j in (("a", "hinge_y"), ("b", "hinge_z"), ("c", "ball")))
+    return head + one_part_rule("leaf", "TREE", "limb_a") + f"""
 [[rule]]
 name = "fork"
 lhs = "TREE"
 root = "l"
 nodes = [{{ id = "l", symbol = "limb_b" }}, {{ id = "a", symbol = "TREE" }}, {{ id = "b", symbol = "TREE" }},
          {{ id = "c", symbol = "TREE" }}]
-edges = [{{ parent = "l", child = "a", symbol = "hinge_y", mount = "end" }},
-         {{ parent = "l", child = "b", symbol = "hinge_z", mount = "end" }},
-         {{ parent = "l", child = "c", symbol = "ball", mount = "end" }}]
+edges = [{children}]
 """
-

@@ -11,7 +11,7 @@ from scipy.stats import chisquare
 
 from grammar_files import (
     LOPSIDED_COUNT, LOPSIDED_GRAMMAR, SMALL_COUNT, SMALL_GRAMMAR, branching_grammar, chain_count, load_text,
-    recursive_grammar, start_graph_grammar,
+    one_part_rule, recursive_grammar, start_graph_grammar,
 )
 from nlimb.grammar import GrammarError
 from nlimb.grammar import Design
@@ -64,17 +64,8 @@ def test_depth_limit_on_the_reference_grammar(tmp_path):
 # Two children at one mount with one joint: swapping their subtrees is another derivation.
 TWINS = branching_grammar(3).replace('symbol = "hinge_z"', 'symbol = "hinge_y"')
 # CHAIN -> limb_a directly, or through an extra nonterminal: two derivations of one limb.
-DETOUR = recursive_grammar(3).replace('nodes = ["CHAIN"]', 'nodes = ["CHAIN", "DETOUR"]') + """
-[[rule]]
-name = "detour"
-lhs = "CHAIN"
-nodes = [{ id = "d", symbol = "DETOUR" }]
-
-[[rule]]
-name = "detour_end"
-lhs = "DETOUR"
-nodes = [{ id = "l", symbol = "limb_a" }]
-"""
+DETOUR = (recursive_grammar(3).replace('nodes = ["CHAIN"]', 'nodes = ["CHAIN", "DETOUR"]')
+          + one_part_rule("detour", "CHAIN", "DETOUR") + one_part_rule("detour_end", "DETOUR", "limb_a"))
 
 
 @pytest.mark.parametrize("text", [SMALL_GRAMMAR, LOPSIDED_GRAMMAR, recursive_grammar(4), start_graph_grammar(),
