@@ -190,10 +190,6 @@ def cmd_evaluate(args) -> int:
     grammar = load_grammar(cfg.grammar)
     if args.design is not None:
         designs = [Design.load(args.design)]
-        mismatch = grammar_mismatch(designs[0], grammar)
-        if mismatch:
-            print(f"nlimb: warning: {args.design}: {mismatch}; the run's controller was trained on that grammar's designs",
-                  file=sys.stderr)
     else:
         rng = np.random.default_rng(args.seed)
         designs = [grammar.sample(rng=rng, mode="rules") for _ in range(args.sample)]
@@ -205,6 +201,10 @@ def cmd_evaluate(args) -> int:
         if too_big:
             raise CommandError(f"design {design.id} has {', '.join(too_big)}: more than the largest design of the run's "
                                f"grammar '{cfg.grammar}', which its controller is built for")
+    mismatch = grammar_mismatch(designs[0], grammar) if args.design is not None else None
+    if mismatch:  # after every error: bad input stays one line
+        print(f"nlimb: warning: {args.design}: {mismatch}; the run's controller was trained on that grammar's designs",
+              file=sys.stderr)
     episodes = args.episodes or cfg.run.eval_episodes
     if "ledger" in state:  # a baseline run: its controller is the best candidate's
         trained = f"controller of its best candidate, {state['ledger']['best']}"
