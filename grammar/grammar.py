@@ -18,7 +18,9 @@ counting, sampling and the engine's padding then stay finite.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
+import itertools
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -27,11 +29,20 @@ from typing import Callable
 
 import numpy as np
 
+from .ambiguity import Ambiguity, check_ambiguity
 from .errors import GrammarError
 from .library import Joint, Library, Part, _Reader, load_library, read_toml
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 NODE, EDGE, PART, JOINT = "node", "edge", "part", "joint"
+# A sampled design stops with an error beyond this many elements (nodes and edges): far past any
+# robot the engine could pad a batch to, and shallow enough for the recursive tree walks (a
+# chain of 512 bodies stays under Python's recursion limit).
+MAX_DESIGN_ELEMENTS = 1024
+# Counting stops beyond 2**MAX_COUNT_BITS derivations (about 10**315,000): past that a deeper
+# max_depth only makes the big-integer arithmetic run for hours.
+MAX_COUNT_BITS = 2**20
+MIRROR_PLANE_TOLERANCE = 1e-6  # m: a mount closer than this to y = 0 is on the mirror plane
 
 
 @dataclass(frozen=True)
@@ -243,6 +254,15 @@ class Grammar:
                             where,
                             "mount",
                         )
+                    # The copy is reflected in the parent's x-z plane: from a mount on that plane
+                    # both copies start at the same point, two bodies in one place.
+                    if e.mirror and abs(self.library.parts[p].mounts[e.mount].pos[1]) < MIRROR_PLANE_TOLERANCE:
+                        self._fail(
+                            f"edge {e.id} is mirrored, but mount '{e.mount}' of part '{p}' lies on the mirror plane "
+                            "(y = 0), so both copies would be in the same place; mirror only from off-plane mounts",
+                            where,
+                            "mirror",
+                        )
 
     def _find_cycle(self) -> list[str] | None:
         graph = {s: {c for r in self.rules_for(s) for c in r.child_symbols() if not self.is_terminal(c)} for s in self.nonterminals}
@@ -279,6 +299,22 @@ class Grammar:
 
         return max(d(s) for s in [n.symbol for n in self.start.nodes] + [e.symbol for e in self.start.edges])
 
+    @cached_property
+    def growth_rate(self) -> float:
+        """Mean nonterminals made per nonterminal expanded when every rule is picked uniformly
+        (the spectral radius of the branching process's mean matrix). Below 1, a derivation
+        of "rules" sampling ends with probability 1 in a size with an exponential tail; at 1
+        or above, with no max_depth, it may never end."""
+        index = {s: i for i, s in enumerate(self.nonterminals)}
+        mean = np.zeros((len(index), len(index)))
+        for s in self.nonterminals:
+            rules = self.rules_for(s)
+            for r in rules:
+                for c in r.child_symbols():
+                    if c in index:
+                        mean[index[s], index[c]] += 1 / len(rules)
+        return float(np.max(np.abs(np.linalg.eigvals(mean)))) if len(index) else 0.0
+
     # ---- counting -------------------------------------------------------------------------
     @cached_property
     def _counts(self) -> list[dict[str, int]]:
@@ -287,6 +323,9 @@ class Grammar:
         for b in range(1, (self.max_depth or 0) + 1):
             prev = table[-1]
             table.append({s: sum(self._rule_count(r, prev) for r in self.rules_for(s)) for s in self.nonterminals})
+            if max(table[-1].values()).bit_length() > MAX_COUNT_BITS:
+                self._fail(f"more than 2**{MAX_COUNT_BITS} derivations fit in {b} of max_depth {self.max_depth} levels, "
+                           "too many to count or to sample uniformly; lower max_depth", "[grammar]", "max_depth")
         return table
 
     def _rule_count(self, rule: Rule, child_counts: dict[str, int]) -> int:
@@ -297,7 +336,8 @@ class Grammar:
         return n
 
     def count(self) -> int | float:
-        """Exact number of complete designs (derivation trees), by dynamic programming.
+        """Exact number of derivation trees, by dynamic programming: the number of designs when
+        the grammar is unambiguous (see :attr:`ambiguity`).
 
         A recursive grammar without ``max_depth`` has infinitely many: ``math.inf``. With
         ``max_depth`` the count is of designs whose derivation tree is at most that deep.
@@ -310,6 +350,14 @@ class Grammar:
             if not self.is_terminal(s):
                 n *= top[s]
         return n
+
+    @cached_property
+    def ambiguity(self) -> Ambiguity:
+        """Whether some design has two derivations, and the exact number of designs where known
+        (:mod:`.ambiguity`). Needs ``max_depth`` (or a grammar that does not recurse)."""
+        if self.max_depth is None:
+            raise GrammarError("a recursive grammar without [grammar] max_depth has infinitely many designs", file=self.path)
+        return check_ambiguity(self)
 
     def rule_count(self, rule: Rule, budget: int) -> int:
         """Completions of ``rule`` applied with ``budget`` levels left (the rule uses one)."""
@@ -405,14 +453,25 @@ class Grammar:
             raise ValueError(f"unknown sampling mode '{mode}' (expected 'rules' or 'uniform')")
         if mode == "uniform" and self.max_depth is None:
             raise GrammarError("uniform sampling over designs needs a finite count; set [grammar] max_depth", file=self.path)
+        if mode == "uniform" and self.ambiguity.status == "ambiguous":
+            # Uniform over derivations would favour the designs that have several.
+            raise GrammarError(f"the grammar is ambiguous ({self.ambiguity.reason}), so uniform sampling over derivations "
+                               "is not uniform over designs; use mode 'rules' or make each design derivable one way",
+                               file=self.path)
+        if self.max_depth is None and self.growth_rate >= 1:
+            self._fail(f"the grammar recurses with no max_depth and its rules make on average {self.growth_rate:.2f} "
+                       "nonterminals per nonterminal they expand, so a sampled design may never finish; set max_depth",
+                       "[grammar]", "max_depth")
         rng = rng if rng is not None else np.random.default_rng(seed)
         pd = self.start_design()
         while not pd.is_complete():
+            if len(pd.elements()) > MAX_DESIGN_ELEMENTS:
+                self._fail(f"a sampled design grew past {MAX_DESIGN_ELEMENTS} elements; set or lower max_depth",
+                           "[grammar]", "max_depth")
             index, options = pd.expansions()[0]
             if mode == "uniform":
                 budget = pd.budget(index)
-                weights = np.array([self.rule_count(self.rules[r], budget) for r in options], dtype=float)
-                choice = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+                choice = options[weighted_choice(rng, [self.rule_count(self.rules[r], budget) for r in options])]
             else:
                 choice = options[int(rng.integers(len(options)))]
             pd.apply(index, choice)
@@ -437,6 +496,21 @@ class Grammar:
 
     def __repr__(self):
         return f"Grammar({self.name!r}, {len(self.rules)} rules, {len(self.symbols)} symbols)"
+
+
+def weighted_choice(rng: np.random.Generator, weights: list[int]) -> int:
+    """An index drawn with probability ``weights[i] / sum(weights)``, exactly for integer weights
+    of any size (design counts pass float range long before they stop fitting in memory)."""
+    total = sum(weights)
+    if total < 2**53:  # exact in float64: numpy's own draw, the one earlier versions made
+        return int(rng.choice(len(weights), p=np.asarray(weights, dtype=float) / total))
+    bits = total.bit_length()
+    while True:  # a uniform integer in [0, total): rejection from `bits` random bits
+        words = rng.integers(0, 2**32, size=-(-bits // 32), dtype=np.uint64)
+        r = int.from_bytes(words.astype("<u4").tobytes(), "little") >> (32 * len(words) - bits)
+        if r < total:
+            break
+    return bisect.bisect_right(list(itertools.accumulate(weights)), r)
 
 
 # ---- loading ------------------------------------------------------------------------------
@@ -536,8 +610,10 @@ def load_grammar(name_or_path: str | Path) -> Grammar:
         rd.fail(f"library file '{lib_ref}' not found (looked in {path.parent})", "[grammar]", "library")
     library = load_library(lib_path)
     max_depth = head.get("max_depth")
-    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, int) or max_depth < 1):
-        rd.fail(f"must be a positive integer, got {max_depth!r}", "[grammar]", "max_depth")
+    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, int)
+                                  or not 1 <= max_depth <= MAX_DESIGN_ELEMENTS):
+        # Deeper derivations make designs of more elements than a sampled design may have.
+        rd.fail(f"must be an integer from 1 to {MAX_DESIGN_ELEMENTS}, got {max_depth!r}", "[grammar]", "max_depth")
 
     syms = rd.table(data, "symbols")
     rd.unknown_keys(syms, ("nodes", "edges"), "[symbols]")
@@ -603,5 +679,5 @@ def load_grammar(name_or_path: str | Path) -> Grammar:
             rules.append(Rule(len(rules), rname, lhs, fragment=_parse_fragment(rd, r, where, kinds)))
     return Grammar(
         name=name, library=library, node_symbols=node_symbols, edge_symbols=edge_symbols, start=start,
-        rules=rules, max_depth=max_depth, path=str(path), text=path.read_text(),
+        rules=rules, max_depth=max_depth, path=str(path), text=path.read_text(encoding="utf-8"),
     )

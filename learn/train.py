@@ -44,7 +44,7 @@ from ..workers import close_shared_pools, enable_auto_workers
 from .baselines import generalization_study, plan_budget, run_baseline
 from .checkpoint import CheckpointError, list_checkpoints, load_resumable, remove_orphans
 from .cli import nlimb_run_config, overrides_from_args, parser, resolve_config, restarted_config, settings_source
-from .config import ConfigError, TrainConfig, build_config, to_toml
+from .config import ConfigError, TrainConfig, build_config, to_toml, validate_runtime
 from .coopt import CoOptimizer
 from .distributed import (EXIT_PEER_LOST, SINGLE_PROCESS, DistContext, DistributedError, PeerBadInput, SingleProcess,
                           env_world_size, init_from_env, is_peer_failure, peer_failure_message)
@@ -169,6 +169,7 @@ def resolve_run(args, ctx: DistContext | SingleProcess) -> tuple[TrainConfig, Pa
             raise ConfigError("--compare-with is for a baseline run (--algorithm random-search or ablation)")
     if args.dry_run and cfg.run.algorithm != "nlimb":
         plan_budget(cfg, cfg.run.algorithm)  # a budget the baseline cannot split is bad input too
+    validate_runtime(cfg)  # grammar, device, terrain, memory: before --dry-run says yes or a run writes anything
     return cfg, run_dir, resuming
 
 
@@ -183,6 +184,7 @@ def study(args) -> int:
                           f"into it; {', '.join(extra)} cannot be used with it (give changes with --set)")
     run_dir = Path(args.study_run)
     cfg = build_config(files=[nlimb_run_config(args.study_run, "--from")], overrides=overrides_from_args(args))
+    validate_runtime(cfg)
     if args.dry_run:
         sys.stdout.write(to_toml(cfg))
         return 0

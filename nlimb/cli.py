@@ -37,21 +37,50 @@ class CommandError(Exception):
 # ---- subcommands ------------------------------------------------------------------------
 def cmd_count(args) -> int:
     grammar = load_grammar(args.grammar)
-    print(f"grammar  {grammar.name} ({grammar.path})")
     count = grammar.count()
+    print(f"grammar  {grammar.name} ({grammar.path})")
     if count == math.inf:
         print("designs  infinitely many (the grammar recurses and sets no [grammar] max_depth)")
         return 0
-    print(f"designs  {count}")
+    print(f"designs  {designs_line(grammar, count)}")
     for label, sizes in (("largest", grammar.max_sizes), ("smallest", grammar.min_sizes)):
         print(f"{label:<8} {sizes.bodies} bodies, {sizes.joints} joints, {sizes.dofs} dofs, {sizes.geoms} geoms")
     return 0
+
+
+def designs_line(grammar, derivations: int) -> str:
+    """The design count, and where the grammar is ambiguous (a design with two derivations),
+    what that changes: count() counts derivations."""
+    a = grammar.ambiguity
+    if a.status == "unambiguous":
+        return format_count(derivations)
+    if a.status == "ambiguous":
+        designs = format_count(a.designs) if a.designs is not None else "fewer (too many to count exactly)"
+        return (f"{designs}, from {format_count(derivations)} derivations: the grammar is ambiguous ({a.reason}); "
+                "uniform sampling is refused")
+    return f"{format_count(derivations)} derivations, maybe fewer designs: {a.reason}"
+
+
+def format_count(n: int) -> str:
+    """All the digits of ``n``, or for one too long to print (Python converts at most 4300 digits
+    of an int to text) its first five and its number of digits."""
+    if n.bit_length() <= 14_000:  # 14,000 bits: at most 4,215 digits
+        return str(n)
+    exponent = int((n.bit_length() - 1) * math.log10(2))  # the true one, or one less
+    lead = n // 10 ** (exponent - 4)
+    if lead >= 10**5:
+        exponent, lead = exponent + 1, lead // 10
+    digits = str(lead)
+    return f"{digits[0]}.{digits[1:]}e+{exponent} ({exponent + 1:,} digits)"
 
 
 def cmd_sample(args) -> int:
     grammar = load_grammar(args.grammar)
     # One generator for the whole run, so --n 10 starts with the same designs as --n 5.
     rng = np.random.default_rng(args.seed)
+    if args.mode == "uniform" and grammar.max_depth is not None and grammar.ambiguity.status == "unknown":
+        print(f"nlimb: warning: uniform over derivations, which may not be uniform over designs: {grammar.ambiguity.reason}",
+              file=sys.stderr)
     for _ in range(args.n):
         design = grammar.sample(rng=rng, mode=args.mode)
         if args.out is not None:
@@ -181,6 +210,10 @@ def cmd_evaluate(args) -> int:
         if too_big:
             raise CommandError(f"design {design.id} has {', '.join(too_big)}: more than the largest design of the run's "
                                f"grammar '{cfg.grammar}', which its controller is built for")
+    mismatch = grammar_mismatch(designs[0], grammar) if args.design is not None else None
+    if mismatch:  # after every error: bad input stays one line
+        print(f"nlimb: warning: {args.design}: {mismatch}; the run's controller was trained on that grammar's designs",
+              file=sys.stderr)
     episodes = args.episodes or cfg.run.eval_episodes
     if "ledger" in state:  # a baseline run: its controller is the best candidate's
         trained = f"controller of its best candidate, {state['ledger']['best']}"
@@ -201,6 +234,16 @@ def cmd_evaluate(args) -> int:
         print(f"wrote {write_html(designs[best], args.html, trajectory=trajectory, terrain=terrain)} "
               f"(gait of {designs[best].id})")
     return 0
+
+
+def grammar_mismatch(design: Design, grammar) -> str | None:
+    """Why ``design`` may not be one of ``grammar``'s (None if its fingerprint says it is)."""
+    if design.grammar_fingerprint is None:
+        return f"design {design.id} records no grammar fingerprint, so it may not be from grammar '{grammar.name}'"
+    if design.grammar_fingerprint != grammar.fingerprint:
+        return (f"design {design.id} is from grammar '{design.grammar_name}' (fingerprint {design.grammar_fingerprint}), "
+                f"not the run's grammar '{grammar.name}' (fingerprint {grammar.fingerprint})")
+    return None
 
 
 # ---- argument parsing -------------------------------------------------------------------

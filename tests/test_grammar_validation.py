@@ -190,6 +190,13 @@ def test_mount_missing_on_one_of_the_possible_parts(tmp_path):
     expect_error(tmp_path, SMALL_GRAMMAR, "rule 'double'", "field 'mount'", "part 'torso_small'", library_text=library)
 
 
+def test_mirror_edge_at_a_mount_on_the_mirror_plane(tmp_path):
+    # torso_small's side mount moved onto y = 0: the mirrored leg and its copy would coincide
+    library = replaced(LIBRARY, "side = { pos = [-0.15, 0.1, 0]", "side = { pos = [-0.15, 0, 0]")
+    expect_error(tmp_path, SMALL_GRAMMAR, "rule 'single'", "field 'mirror'", "edge t>l", "mount 'side' of part 'torso_small'",
+                 "mirror plane", library_text=library)
+
+
 @pytest.mark.parametrize(
     "mount, field, message",
     [
@@ -297,10 +304,12 @@ def test_directory_instead_of_grammar(tmp_path):
 
 
 # ---- depth limits -----------------------------------------------------------------------
-@pytest.mark.parametrize("value", ["0", "-2", '"3"', "true", "2.5"])
+@pytest.mark.parametrize("value", ["0", "-2", '"3"', "true", "2.5", "1025", "99999999"])
 def test_bad_max_depth(tmp_path, value):
+    # Past 1024 levels a design outgrows the 1024 elements a sampled one may have (and counting
+    # a chain 10**8 levels deep ran for hours).
     text = recursive_grammar().replace('start = "CHAIN"', f'start = "CHAIN"\nmax_depth = {value}')
-    expect_error(tmp_path, text, "[grammar]", "field 'max_depth'", "positive integer")
+    expect_error(tmp_path, text, "[grammar]", "field 'max_depth'", "must be an integer from 1 to 1024")
 
 
 def test_max_depth_too_small_for_any_design(tmp_path):
