@@ -62,6 +62,9 @@ class RunConfig:
     # one per spare CPU core, at most 8, with 1024 envs or more; 0: none. A script that sets it
     # needs an `if __name__ == "__main__":` guard (workers are spawned).
     host_workers: int = -1
+    # The rollout's act() forward as CUDA graphs (torch.compile mode="reduce-overhead"): auto
+    # (off for now), on (CUDA only), off
+    act_graph: str = "auto"
 
 
 @dataclass
@@ -88,6 +91,10 @@ class CoOptConfig:
     design_batch: int = 4096  # designs (with their returns) per design-distribution update
     convergence_prob: float = 0.9  # stop when the most likely design is this probable
     top_designs: int = 5  # reported in the summary
+    # Build the next designs on the host workers while the controller trains (learn/coopt.py
+    # says how it moves the schedule): auto (when there are host workers), on, off. Off, too,
+    # with resample_every under two iterations.
+    overlap_resample: str = "auto"
 
 
 @dataclass
@@ -135,6 +142,9 @@ class TrainConfig:
         for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
+        for name, value in (("run.act_graph", self.run.act_graph), ("coopt.overlap_resample", self.coopt.overlap_resample)):
+            if value not in ("auto", "on", "off"):
+                problems.append(f"{name} must be auto, on or off, got {value!r}")
         if self.run.host_workers < -1:
             problems.append(f"run.host_workers must be -1 (auto), 0 or a number of processes, got {self.run.host_workers}")
         if self.run.algorithm not in ALGORITHMS:

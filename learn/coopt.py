@@ -8,6 +8,17 @@ return is the mean return of the episodes it finished, and every ``coopt.design_
 designs p_φ takes a PPO step toward the better ones. The run stops at the step budget, or
 when p_φ has converged (its most likely design is ``coopt.convergence_prob`` probable).
 
+With ``coopt.overlap_resample`` on (auto: when there are host workers), the next designs are
+built while the controller trains: the retirement (the designs' returns, p_φ's update when due,
+sampling the next designs from the updated p_φ) moves one iteration earlier, to the iteration
+after which fewer than ``ppo.num_steps`` steps per env remain before the resample; the host
+workers build and pack the sampled designs during the next iteration's rollout and update, and
+the resample itself, at the same env step as without the overlap, only sets them in the envs.
+So designs are sampled from the same p_φ as without the overlap and each design still runs
+``coopt.resample_every`` steps per env, but its return (for p_φ) counts the episodes it finished
+in all of them except the last iteration's (those still train the controller). It needs
+``coopt.resample_every`` of at least two iterations.
+
 Each design's return comes from the training rollouts themselves (the reference ran extra
 evaluation episodes for fresh designs; here the freshly resampled training designs are those
 designs, so no env steps are spent twice). All env steps count toward the budget.
@@ -91,6 +102,15 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     return dist_ctx.controller(model, num_envs, cfg.ppo)
 
 
+def overlap_on(cfg: TrainConfig, host_workers: int) -> bool:
+    """coopt.overlap_resample: "auto" overlaps where host workers build the designs; never with
+    a resample more often than every two iterations (the retirement would come before the last
+    resample)."""
+    setting = cfg.coopt.overlap_resample
+    fits = cfg.coopt.resample_every >= 2 * cfg.ppo.num_steps
+    return fits and (setting == "on" or (setting == "auto" and host_workers > 0))
+
+
 def setting_on(setting: str, device: torch.device) -> bool:
     """run.compile / bf16 / tf32 / small_matmuls: "auto" pays off on CUDA only (measured on an H100, docs/PERFORMANCE.md)."""
     return setting == "on" or (setting == "auto" and device.type == "cuda")
@@ -141,6 +161,11 @@ class CoOptimizer:
         self.design_updates = 0
         self.converged = False
         self.buffer: list[tuple[DerivationBatch, torch.Tensor]] = []
+        self.overlap = overlap_on(cfg, host_pool.workers)
+        # Sampled from p_φ at the retirement, set in the envs at the next resample; and their
+        # build, in the background while the envs run (overlap only).
+        self.next_records: DerivationBatch | None = None
+        self._next_build = None
         self._zero_accumulators()
         self.obs = self.env.reset()
 
@@ -222,6 +247,9 @@ class CoOptimizer:
         }
         if self.steps_since_resample >= cfg.coopt.resample_every:
             metrics.update(self.resample())
+        elif self.retirement_due():
+            metrics.update(self.retire_designs())
+            self._next_build = self.dist.host_pool.background(self._build, self.next_records.choices())
         t3 = time.perf_counter()
         counters = env.info["counters"].tolist()
         times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
@@ -250,8 +278,43 @@ class CoOptimizer:
             self.history.iterations.append((self.env_steps, metrics["episode_return"]))
         return metrics
 
+    def retirement_due(self) -> bool:
+        """With the overlap, after an iteration: the resample comes after the next iteration, and
+        this run goes on to it."""
+        every = self.cfg.coopt.resample_every
+        return (self.overlap and self.next_records is None and not self.done()
+                and self.steps_since_resample + self.cfg.ppo.num_steps >= every)
+
     def resample(self) -> dict:
-        """Retire the envs' designs (feeding p_φ's update) and set fresh samples in place."""
+        """Set fresh designs in the envs in place: those sampled and built since the retirement
+        one iteration before (overlap), else retire the envs' designs (feeding p_φ's update) and
+        sample and build fresh ones now. ``time/resample_wait_s``: how long the loop waited for
+        the designs' build; ``time/resample_build_s``: how long the build took."""
+        out = self.retire_designs() if self.next_records is None else {}
+        wait_start = time.perf_counter()
+        if self._next_build is None:
+            designs, packed, build_s = self._build(self.next_records)
+        else:
+            designs, packed, build_s = self._next_build.result()
+        out["time/resample_wait_s"] = time.perf_counter() - wait_start
+        out["time/resample_build_s"] = build_s
+        self.env.set_designs(np.arange(self.env.num_envs), designs, packed=packed)
+        self.records, self.next_records, self._next_build = self.next_records, None, None
+        self.obs = self.env.obs
+        self._zero_accumulators()
+        self.steps_since_resample = 0
+        return out
+
+    def _build(self, records) -> tuple[list, list, float]:
+        """(designs, packed rows, wall time [s]) of ``records`` (or their choices); the workers
+        that build the designs also pack them for the env."""
+        start = time.perf_counter()
+        designs, packed = self.dist.designs_packed(records, self.env.packer)
+        return designs, packed, time.perf_counter() - start
+
+    def retire_designs(self) -> dict:
+        """The envs' designs' returns so far feed p_φ's update (once due), then the next designs
+        are sampled from p_φ into :attr:`next_records`."""
         cfg = self.cfg
         out = {}
         finished = self.design_episodes > 0
@@ -271,18 +334,15 @@ class CoOptimizer:
                 self.buffer.append((self.records.select(valid), r))
             if self.buffered_designs() >= cfg.coopt.design_batch:
                 out.update(self.update_distribution())
-        self._set_fresh_designs()
-        self.obs = self.env.obs
-        self._zero_accumulators()
-        self.steps_since_resample = 0
+        self.next_records = self.dist.sample(self.env.num_envs, self.generator)
         return out
 
     def _set_fresh_designs(self) -> None:
-        """Sample a design for every env and set them in place. The workers that build the
-        designs also pack them for the env."""
-        self.records = self.dist.sample(self.env.num_envs, self.generator)
-        designs, packed = self.dist.designs_packed(self.records, self.env.packer)
+        """Sample a design for every env and set them in place."""
+        self.next_records, self._next_build = self.dist.sample(self.env.num_envs, self.generator), None
+        designs, packed, _ = self._build(self.next_records)
         self.env.set_designs(np.arange(self.env.num_envs), designs, packed=packed)
+        self.records, self.next_records = self.next_records, None
 
     def buffered_designs(self) -> int:
         """Retired designs waiting for p_φ's update, on all ranks."""
@@ -332,8 +392,8 @@ class CoOptimizer:
     # ---- checkpoints -------------------------------------------------------------------------
     # Shared by every rank (identical there) / each rank's own (its envs, designs and generators).
     SHARED_KEYS = ("ppo", "dist", "design_ppo", "counters", "history")
-    RANK_KEYS = ("env", "records", "buffer", "design_return_sum", "design_episodes", "generator", "torch_rng",
-                 "cuda_rng")
+    RANK_KEYS = ("env", "records", "next_records", "buffer", "design_return_sum", "design_episodes", "generator",
+                 "torch_rng", "cuda_rng")
 
     def shared_state(self) -> dict:
         return {
@@ -350,6 +410,8 @@ class CoOptimizer:
         return {
             "env": self.env.state_dict(),
             "records": None if self.records is None else self.records.checkpoint_state(),
+            # Designs retired, the next ones sampled, their build (overlap) in flight: redone on resume.
+            "next_records": None if self.next_records is None else self.next_records.checkpoint_state(),
             "buffer": [(rec.checkpoint_state(), ret.cpu()) for rec, ret in self.buffer],
             "design_return_sum": self.design_return_sum.cpu(),
             "design_episodes": self.design_episodes.cpu(),
@@ -381,7 +443,7 @@ class CoOptimizer:
         the saved rank r's own state if there was one; the retired designs (and returns) of
         saved ranks beyond ``world_size`` go to rank 0, so p_φ's next update still sees them."""
         shared = {k: state[k] for k in cls.SHARED_KEYS}
-        saved = [{k: state[k] for k in cls.RANK_KEYS}, *(state.get("rank_states") or [None])[1:]]
+        saved = [{k: state.get(k) for k in cls.RANK_KEYS}, *(state.get("rank_states") or [None])[1:]]
         parts = [(saved[r] if r < len(saved) else None, []) for r in range(world_size)]
         parts[0] = (parts[0][0], [b for rs in saved[world_size:] if rs for b in rs["buffer"]])
         return shared, parts
@@ -419,6 +481,10 @@ class CoOptimizer:
         if restored:
             self.env.load_state_dict(state["env"])
             self.records = None if state["records"] is None else self._restore_records(state["records"])
+            saved_next = state.get("next_records")  # absent from checkpoints before the overlap
+            self.next_records = None if saved_next is None else self._restore_records(saved_next)
+            if self.next_records is not None:
+                self._next_build = self.dist.host_pool.background(self._build, self.next_records.choices())
             self.design_return_sum = state["design_return_sum"].to(dev)
             self.design_episodes = state["design_episodes"].to(dev)
             self.generator.set_state(state["generator"])

@@ -68,6 +68,7 @@ gather for the whole batch. Every step's state is recorded (:class:`DerivationBa
 from __future__ import annotations
 
 import math
+import threading
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Callable, Iterable, Sequence
@@ -91,6 +92,11 @@ __all__ = [
 
 
 # ---- designs built in worker processes ---------------------------------------------------
+# Held by designs_packed: the co-optimiser builds the next designs on a background thread
+# (learn/coopt.py), and the design caches are not safe to share with another caller meanwhile.
+_DESIGN_CACHE_LOCK = threading.Lock()
+
+
 def build_and_pack(choices, grammar, pack: Callable | None) -> tuple[list, object]:
     """The designs of ``choices`` (see ``designs_from_choices``) and ``pack`` of them (None
     without one), in one worker call (module level, for :class:`nlimb.workers.HostPool`)."""
@@ -626,6 +632,10 @@ class DesignDistribution(nn.Module):
         designs built anew, run by the worker that built them (so their morphologies are not
         sent back to a worker to be packed), e.g. an env's :attr:`~nlimb.engine.env.VecEnv.packer`."""
         choices = records.choices() if isinstance(records, DerivationBatch) else list(records)
+        with _DESIGN_CACHE_LOCK:
+            return self._designs_packed(choices, pack)
+
+    def _designs_packed(self, choices: list, pack: Callable | None) -> tuple[list, list]:
         found = {key: self._by_choices.get(key) for key in choices}
         todo = [key for key, d in found.items() if d is None]
         # Replaying choices is cheap (~0.07 ms), building their Design is not (~0.8 ms): replay

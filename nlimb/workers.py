@@ -17,7 +17,7 @@ import os
 import signal
 import threading
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import Callable, Sequence
 
 
@@ -50,6 +50,7 @@ class HostPool:
         self.workers = workers
         self.min_batch = min_batch
         self._executor: ProcessPoolExecutor | None = None
+        self._background: ThreadPoolExecutor | None = None
 
     def map_chunks(self, fn: Callable[..., list], items: Sequence, *args) -> list:
         """``fn(chunk, *args)`` over consecutive chunks of ``items``, concatenated in order. ``fn``
@@ -79,7 +80,18 @@ class HostPool:
         # Two chunks per worker even out their lengths.
         return TaskStream(fn, args, self._executor, -(-total // (2 * self.workers)))
 
+    def background(self, fn: Callable, *args) -> Future:
+        """``fn(*args)`` on this pool's one background thread, calls run one after another: the
+        caller goes on while ``fn`` hands chunks to the workers and waits for them (a wait that
+        holds no GIL), and takes the result with ``.result()``."""
+        if self._background is None:
+            self._background = ThreadPoolExecutor(1, thread_name_prefix="host-pool")
+        return self._background.submit(fn, *args)
+
     def close(self) -> None:
+        if self._background is not None:
+            self._background.shutdown(wait=True, cancel_futures=True)
+            self._background = None
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None

@@ -1,0 +1,94 @@
+"""Design resamples overlapped with training (coopt.overlap_resample, learn/coopt.py)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+import torch
+
+from learn_runs import ITERATION, TINY
+from nlimb.learn import design_dist
+from nlimb.learn import ppo as ppo_module
+from nlimb.learn.checkpoint import list_checkpoints, load_checkpoint
+from nlimb.learn.train import main
+
+# Resample every 4 iterations (T = 8 steps): with the overlap, designs retire after iteration 3
+# (24 steps per env, more than an episode) and are set after iteration 4, as without it.
+SCHEDULE = ["--seed", "5", "--t0", str(ITERATION), "--set", "coopt.resample_every=32", "--set", "coopt.design_batch=4"]
+BUILD_DELAY = 1.0  # [s] a slow host build
+
+
+def run(path, grammar, overlap, *extra, steps=5 * ITERATION):
+    return main(["--out", str(path), "--grammar", str(grammar), "--steps", str(steps), *TINY, *SCHEDULE,
+                 "--set", f"coopt.overlap_resample={overlap}", *extra])
+
+
+def metrics(path) -> list[dict]:
+    return [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
+
+
+def untimed(path) -> list[dict]:
+    return [{k: v for k, v in m.items() if not k.startswith(("time/", "fps/"))} for m in metrics(path)]
+
+
+@pytest.fixture
+def slow_build(monkeypatch):
+    build = design_dist.build_and_pack
+
+    def slow(choices, grammar, pack):
+        time.sleep(BUILD_DELAY)
+        return build(choices, grammar, pack)
+
+    monkeypatch.setattr(design_dist, "build_and_pack", slow)
+
+
+@pytest.mark.slow
+def test_overlapped_resample_waits_less_than_its_build(small_grammar, tmp_path, slow_build):
+    assert run(tmp_path / "off", small_grammar, "off") == 0
+    assert run(tmp_path / "on", small_grammar, "on") == 0
+    off, on = metrics(tmp_path / "off"), metrics(tmp_path / "on")
+    resampled = [m["iteration"] for m in off if "time/resample_wait_s" in m]
+    assert resampled == [4] == [m["iteration"] for m in on if "time/resample_wait_s" in m]
+    # Without the overlap the loop waits for the whole build; with it, the build ran during the
+    # iteration before (its rollout and update took longer than what is left of the build).
+    for m in off:
+        if "time/resample_wait_s" in m:
+            assert m["time/resample_wait_s"] >= m["time/resample_build_s"] >= BUILD_DELAY
+    for m in on:
+        if "time/resample_wait_s" in m:
+            assert m["time/resample_build_s"] >= BUILD_DELAY
+            assert m["time/resample_wait_s"] < m["time/resample_build_s"] - m["time/iteration_s"] / 2 + 0.2
+    # The retirement (returns, p_φ's update) comes one iteration before the resample.
+    assert [m["iteration"] for m in off if "design/return_mean" in m] == [4]
+    assert [m["iteration"] for m in on if "design/return_mean" in m] == [3]
+    assert [m["iteration"] for m in on if "design/updates" in m] == [3]
+
+
+@pytest.mark.slow
+def test_ctrl_c_with_a_build_in_flight_then_resume_equals_an_uninterrupted_run(small_grammar, tmp_path,
+                                                                               monkeypatch, capsys):
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    assert run(straight, small_grammar, "on") == 0
+    update, calls = ppo_module.PPO.update, []
+
+    def ctrl_c_in_the_third_update(self):
+        calls.append(1)
+        if len(calls) == 3:  # iteration 3 retires its designs: the checkpoint has a build in flight
+            signal.raise_signal(signal.SIGINT)
+        return update(self)
+
+    monkeypatch.setattr(ppo_module.PPO, "update", ctrl_c_in_the_third_update)
+    assert run(stopped, small_grammar, "on") == 130
+    assert "stopped by Ctrl-C at iteration 3" in capsys.readouterr().err
+    last = list_checkpoints(stopped)[-1]
+    assert last.name == "ckpt_0000003.pt" and load_checkpoint(last)["next_records"] is not None
+    monkeypatch.setattr(ppo_module.PPO, "update", update)
+    assert main(["--resume", str(stopped)]) == 0
+    assert untimed(stopped) == untimed(straight)
+    a, b = load_checkpoint(straight), load_checkpoint(stopped)
+    for key, value in a["ppo"]["model"].items():
+        assert torch.equal(value, b["ppo"]["model"][key]), key
+    assert torch.equal(a["design_return_sum"], b["design_return_sum"])
