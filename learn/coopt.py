@@ -34,6 +34,7 @@ distribution and the counters stay identical on every rank, env steps count over
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field, replace
 
@@ -44,7 +45,7 @@ from ..engine.env import VecEnv
 from ..grammar import load_grammar
 from ..workers import default_workers, shared_pool
 from .actor_critic import ActorCritic
-from .config import TrainConfig
+from .config import ConfigError, TrainConfig
 from .design_dist import DerivationBatch, DesignDistribution
 from .design_ppo import DesignPPO
 from .distributed import (SINGLE_PROCESS, DistContext, SingleProcess, broadcast_module_state, gather_derivations,
@@ -99,7 +100,30 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
             # attention is now one fused kernel, which this pass leaves alone.
             options["post_grad_fusion_options"] = {"decompose_mm_pass": {}}
         model.compile(dynamic=False, options=options or None)
+    if act_graph_on(cfg.run.act_graph, device):
+        model.act = graphed(model.act)  # an instance attribute: state_dict and checkpoints unchanged
     return dist_ctx.controller(model, num_envs, cfg.ppo)
+
+
+def act_graph_on(setting: str, device: torch.device) -> bool:
+    """run.act_graph: "auto" is off until measured; "on" is for CUDA only (a training run refuses
+    it elsewhere, see CoOptimizer; a controller loaded elsewhere, e.g. to evaluate, runs plain)."""
+    return setting == "on" and device.type == "cuda"
+
+
+def graphed(act):
+    """``act`` compiled to replay CUDA graphs (torch.compile mode="reduce-overhead"), one per
+    batch shape: the rollout's sequential forwards at a fixed batch cost one launch each. A
+    replay overwrites the last one's outputs, so a caller copies what it keeps before the next
+    call (PPO.act: storage.add_step copies the step, the returned actions are a new tensor)."""
+    compiled = torch.compile(act, mode="reduce-overhead", dynamic=False)
+
+    @functools.wraps(act)
+    def replay(*args, **kwargs):
+        torch.compiler.cudagraph_mark_step_begin()  # the last replay's outputs are consumed
+        return compiled(*args, **kwargs)
+
+    return replay
 
 
 def overlap_on(cfg: TrainConfig, host_workers: int) -> bool:
@@ -135,6 +159,8 @@ class CoOptimizer:
         self.ctx = ctx = dist_ctx
         self.rank, self.world_size = ctx.rank, ctx.world_size
         self.wp_device, self.device = ctx.devices(cfg.run.device)
+        if cfg.run.act_graph == "on" and self.device.type != "cuda":
+            raise ConfigError(f"run.act_graph=on needs a CUDA device (it replays CUDA graphs), not {self.device.type}")
         torch.manual_seed(cfg.run.seed)  # the same on every rank: shared networks start identical
         self.grammar = load_grammar(cfg.grammar)
         self.dist = DesignDistribution(self.grammar).to(self.device)

@@ -182,14 +182,16 @@ class PPO:
             "mean": mean,
             "std": std,
         }
-        return actions.clamp(-1.0, 1.0) if self.config.clip_actions else actions
+        # A new tensor either way: with run.act_graph the model's outputs are a CUDA graph's,
+        # overwritten by the next replay; _pending is copied into the storage before it.
+        return actions.clamp(-1.0, 1.0) if self.config.clip_actions else actions.clone()
 
     @torch.no_grad()
     def act_inference(self, obs: Mapping[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
         """Actions for evaluation: nothing recorded, statistics untouched. (E,D), clipped like
         :meth:`act`."""
         actions = self.model.act(self.normalize(obs, update=False), deterministic=deterministic)[0]
-        return actions.clamp(-1.0, 1.0) if self.config.clip_actions else actions
+        return actions.clamp(-1.0, 1.0) if self.config.clip_actions else actions.clone()  # as act()
 
     @torch.no_grad()
     def process_env_step(

@@ -39,3 +39,58 @@ def test_cuda_graph_step_matches_the_plain_step():
             graphed, plain = (getattr(env, name).numpy() for env in envs)
             np.testing.assert_array_equal(graphed, plain, err_msg=f"{name} at step {step}")
     assert envs[0]._graph is not None and envs[1]._graph is None
+
+
+def test_graphed_act_matches_the_plain_act_and_trains():
+    """run.act_graph: the rollout's act() replays CUDA graphs. Its means, stds, values and the
+    log-probs of its samples must be those of the plain act() on the same weights and inputs (the
+    sampled noise comes from the compiled graph's own random stream), and a PPO iteration on its
+    rollout must run and stay finite."""
+    from types import SimpleNamespace
+
+    from nlimb.learn import PPOConfig
+    from nlimb.learn.coopt import build_controller
+    from nlimb.learn.config import TrainConfig
+    from nlimb.learn.synthetic import random_obs, random_structure
+
+    E, T, bodies, dofs = 256, 6, 8, 12
+    g = torch.Generator().manual_seed(0)
+    structure = random_structure(E, bodies, 8, dofs, generator=g)
+    bank = [{k: v.cuda() for k, v in random_obs(structure, generator=g).items()} for _ in range(3)]
+    controllers = []
+    tf32 = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = False  # process-wide; float32 on both sides
+    for setting in ("on", "off"):
+        cfg = TrainConfig()
+        cfg.run.act_graph, cfg.run.compile, cfg.run.bf16, cfg.run.tf32 = setting, "off", "off", "off"
+        cfg.ppo = PPOConfig(num_steps=T, num_minibatches=2, num_epochs=1)
+        torch.manual_seed(0)
+        controllers.append(build_controller(cfg, SimpleNamespace(bodies=bodies, dofs=dofs), E, torch.device("cuda")))
+    graphed, plain = controllers
+    assert "act" in vars(graphed.model) and "act" not in vars(plain.model)  # the graph replaces act() only
+    plain.model.load_state_dict(graphed.model.state_dict())
+    done = torch.zeros(E, device="cuda", dtype=torch.bool)
+    kept_log_probs = []
+    try:
+        for t in range(T):
+            obs = bank[t % len(bank)]
+            actions = graphed.act(obs)
+            kept = {k: v.clone() for k, v in graphed._pending.items()}
+            kept_log_probs.append(kept["log_prob"])
+            plain_actions = plain.act(obs)
+            for ppo in controllers:
+                ppo.process_env_step(torch.ones(E, device="cuda"), done, done)
+            # The plain controller's statistics saw the same obs: evaluate the graph's samples on it.
+            log_prob, _, value, mean, std = plain.model.evaluate_with_dist(plain.normalize(obs), kept["actions"])
+            for name, ref in (("log_prob", log_prob), ("value", value), ("mean", mean), ("std", std)):
+                torch.testing.assert_close(kept[name], ref, rtol=1e-4, atol=1e-4, msg=name)
+            assert actions.shape == plain_actions.shape and bool((actions.abs() <= 1).all())
+            torch.testing.assert_close(graphed.act_inference(obs), plain.act_inference(obs), rtol=1e-4, atol=1e-4)
+        # Each stored step is a copy: later replays left it alone.
+        for t in range(T):
+            torch.testing.assert_close(graphed.storage.log_probs[t], kept_log_probs[t], rtol=0, atol=0)
+        graphed.compute_returns(bank[0])
+        stats = graphed.update()
+        assert all(np.isfinite(v) for v in stats.values())
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = tf32

@@ -92,3 +92,13 @@ def test_ctrl_c_with_a_build_in_flight_then_resume_equals_an_uninterrupted_run(s
     for key, value in a["ppo"]["model"].items():
         assert torch.equal(value, b["ppo"]["model"][key]), key
     assert torch.equal(a["design_return_sum"], b["design_return_sum"])
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("run.act_graph=on", "run.act_graph=on needs a CUDA device (it replays CUDA graphs), not cpu"),
+    ("coopt.overlap_resample=maybe", "coopt.overlap_resample must be auto, on or off, got 'maybe'"),
+])
+def test_impossible_settings_are_one_line(small_grammar, tmp_path, capsys, setting, message):
+    assert run(tmp_path / "run", small_grammar, "auto", "--set", setting) == 2
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "warning" not in line]
+    assert err == [f"nlimb-train: error: {message}"]

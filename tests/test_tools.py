@@ -45,6 +45,7 @@ def test_bench_resample_times_each_part_and_checks_the_fused_rows(tmp_path, caps
     for workers in ("0", "1"):
         parts = result["workers"][workers]
         assert all(parts[p]["wall_s"] > 0 for p in ("sample", "two_pass", "fused"))
+        assert parts["overlapped"]["work_s"] > 0 and parts["overlapped"]["wait_s"] >= 0
     assert result["design_update_s"] > 0 and result["estimates_s"] > 0
     assert "fused" in capsys.readouterr().out
 

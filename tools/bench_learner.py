@@ -57,8 +57,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in SWITCHES:
         p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
                        help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
-    p.add_argument("--act-graph", choices=("on", "off"), default="off",
-                   help="experiment: the rollout's act() compiled with mode=reduce-overhead (CUDA graphs)")
+    p.add_argument("--act-graph", choices=("auto", "on", "off"), default=defaults.act_graph,
+                   help=f"run.act_graph: the rollout's act() as CUDA graphs (default: {defaults.act_graph}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--flop-envs", type=int, default=64, help="envs of the eager iteration that counts FLOPs")
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
@@ -104,12 +104,13 @@ def main(argv=None) -> int:
     cfg = TrainConfig()
     for name in SWITCHES:
         setattr(cfg.run, name, getattr(args, name))
+    cfg.run.act_graph = args.act_graph
     cfg.ppo = PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs)
     torch.manual_seed(0)
+    if args.act_graph == "on" and dev.type != "cuda":
+        raise SystemExit("bench_learner: --act-graph on needs a CUDA device (it replays CUDA graphs)")
     ppo = build_controller(cfg, SimpleNamespace(bodies=args.bodies, dofs=args.dofs), E, dev)
     bf16 = setting_on(cfg.run.bf16, dev)
-    if args.act_graph == "on":
-        ppo.model.act = torch.compile(ppo.model.act, mode="reduce-overhead", dynamic=False)
 
     def iteration() -> tuple[float, float]:
         sync()

@@ -10,6 +10,11 @@ estimates its entropy and top design. This times each part at ``--envs`` envs:
   main process pickles every morphology back out to a worker), as before commit cebd55e;
 - ``fused``: ``designs_packed``, as ``nlimb-train`` does it: each worker packs the designs it
   built, and returns stacked rows. Its rows are checked against the two-pass rows;
+- ``overlapped``: the fused pass on the pool's background thread (as ``coopt.overlap_resample``
+  builds the next designs) while this thread runs a stand-in for an iteration's training (small
+  matmuls, about as long as the fused pass alone): ``work_s`` that work's wall time beside the
+  build (``alone_s`` without it: the difference is what the build's main-process share costs
+  the loop) and ``wait_s`` the wait for the build after it;
 - ``design_update`` and ``estimates``: ``DesignPPO.update`` on ``--design-batch`` designs with
   random returns, then ``entropy`` and ``top_designs`` as ``CoOptimizer.update_distribution``,
   each on a fresh p_φ and fresh samples (``top_designs`` builds the designs it ranks).
@@ -69,6 +74,17 @@ def timed(fn, sync):
     return out, time.perf_counter() - wall, time.process_time() - cpu
 
 
+def stand_in_work(steps: int, dev: torch.device) -> float:
+    """Wall time [s] of ``steps`` small matmuls on ``dev``, each read back: the host-bound kind
+    of work a rollout step is."""
+    x = torch.randn(64, 64, device=dev)
+    start = time.perf_counter()
+    for _ in range(steps):
+        x = torch.tanh(x @ x)
+    float(x[0, 0])
+    return time.perf_counter() - start
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     dev = torch.device(args.device)
@@ -93,6 +109,7 @@ def main(argv=None) -> int:
             warm = fresh_dist(pool)
             warm.designs_packed(sample(warm), packer)  # starts the workers; compiles nothing
             runs = {"sample": [], "two_pass": [], "fused": []}
+            overlapped = {"work_s": [], "alone_s": [], "wait_s": []}
             for _ in range(args.repeats):
                 dist = fresh_dist(pool)
                 records, wall, cpu = timed(lambda: sample(dist), sync)
@@ -120,14 +137,26 @@ def main(argv=None) -> int:
                 for name, arr in same.arrays.items():
                     if not np.array_equal(arr, fused.arrays[name]):
                         raise SystemExit(f"bench_resample: fused rows differ from two-pass rows in {name}")
+                # As long as the fused pass, by a rate measured on 200 steps.
+                steps = max(1, int(200 * runs["fused"][-1][0] / stand_in_work(200, dev)))
+                overlapped["alone_s"].append(stand_in_work(steps, dev))
+                dist = fresh_dist(pool)
+                build = pool.background(fused_pass)
+                overlapped["work_s"].append(stand_in_work(steps, dev))
+                wait = time.perf_counter()
+                build.result()
+                overlapped["wait_s"].append(time.perf_counter() - wait)
             result["workers"][str(workers)] = {
                 part: {"wall_s": statistics.median(w for w, _ in t), "cpu_s": statistics.median(c for _, c in t)}
                 for part, t in runs.items()
             }
             r = result["workers"][str(workers)]
+            r["overlapped"] = {k: statistics.median(v) for k, v in overlapped.items()}
+            o = r["overlapped"]
             print(f"{workers:2d} workers, {args.envs} designs: sample {r['sample']['wall_s']:.3f} s; "
                   f"build then pack {r['two_pass']['wall_s']:.3f} s (main CPU {r['two_pass']['cpu_s']:.3f}); "
-                  f"fused {r['fused']['wall_s']:.3f} s (main CPU {r['fused']['cpu_s']:.3f})", flush=True)
+                  f"fused {r['fused']['wall_s']:.3f} s (main CPU {r['fused']['cpu_s']:.3f}); overlapped: "
+                  f"{o['alone_s']:.3f} s of work took {o['work_s']:.3f} s, then waited {o['wait_s']:.3f} s", flush=True)
 
     n = min(args.design_batch, args.envs)
     num = args.estimate_samples or min(2048, 4 * args.envs)
