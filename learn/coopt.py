@@ -275,7 +275,8 @@ class CoOptimizer:
             metrics.update(self.resample())
         elif self.retirement_due():
             metrics.update(self.retire_designs())
-            self._next_build = self.dist.host_pool.background(self._build, self.next_records.choices())
+            if not self.done():  # else a run resumed with a larger budget builds them
+                self._next_build = self.dist.host_pool.background(self._build, self.next_records.choices())
         t3 = time.perf_counter()
         counters = env.info["counters"].tolist()
         times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
@@ -305,11 +306,10 @@ class CoOptimizer:
         return metrics
 
     def retirement_due(self) -> bool:
-        """With the overlap, after an iteration: the resample comes after the next iteration, and
-        this run goes on to it."""
+        """With the overlap, after an iteration: the resample comes after the next iteration (at
+        the budget's end too, so a run resumed with a larger one goes on as if it had it all along)."""
         every = self.cfg.coopt.resample_every
-        return (self.overlap and self.next_records is None and not self.done()
-                and self.steps_since_resample + self.cfg.ppo.num_steps >= every)
+        return self.overlap and self.next_records is None and self.steps_since_resample + self.cfg.ppo.num_steps >= every
 
     def resample(self) -> dict:
         """Set fresh designs in the envs in place: those sampled and built since the retirement

@@ -92,6 +92,12 @@ def test_ctrl_c_with_a_build_in_flight_then_resume_equals_an_uninterrupted_run(s
     for key, value in a["ppo"]["model"].items():
         assert torch.equal(value, b["ppo"]["model"][key]), key
     assert torch.equal(a["design_return_sum"], b["design_return_sum"])
+    # A run that ends where designs retire, resumed with a larger budget: the same again.
+    short = tmp_path / "short"
+    assert run(short, small_grammar, "on", steps=3 * ITERATION) == 0
+    assert load_checkpoint(list_checkpoints(short)[-1])["next_records"] is not None
+    assert main(["--resume", str(short), "--set", f"run.steps={5 * ITERATION}"]) == 0
+    assert untimed(short) == untimed(straight)
 
 
 @pytest.mark.parametrize("setting, message", [
