@@ -3,6 +3,8 @@ ones. Skipped without CUDA; CI has none, so run it on the GPU machine."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +12,10 @@ import warp as wp
 
 from nlimb.engine.env import EnvConfig, VecEnv
 from nlimb.grammar import load_grammar
+from nlimb.learn import PPOConfig
+from nlimb.learn.config import TrainConfig
+from nlimb.learn.coopt import build_controller
+from nlimb.learn.synthetic import random_obs, random_structure
 
 pytestmark = [
     pytest.mark.cuda,
@@ -46,13 +52,6 @@ def test_graphed_act_matches_the_plain_act_and_trains():
     log-probs of its samples must be those of the plain act() on the same weights and inputs (the
     sampled noise comes from the compiled graph's own random stream), and a PPO iteration on its
     rollout must run and stay finite."""
-    from types import SimpleNamespace
-
-    from nlimb.learn import PPOConfig
-    from nlimb.learn.coopt import build_controller
-    from nlimb.learn.config import TrainConfig
-    from nlimb.learn.synthetic import random_obs, random_structure
-
     E, T, bodies, dofs = 256, 6, 8, 12
     g = torch.Generator().manual_seed(0)
     structure = random_structure(E, bodies, 8, dofs, generator=g)
