@@ -19,6 +19,7 @@ from nlimb.learn.train import main
 # (24 steps per env, more than an episode) and are set after iteration 4, as without it.
 SCHEDULE = ["--seed", "5", "--t0", str(ITERATION), "--set", "coopt.resample_every=32", "--set", "coopt.design_batch=4"]
 BUILD_DELAY = 1.0  # [s] a slow host build
+UPDATE_DELAY = 0.7  # [s] a slow controller update
 
 
 def run(path, grammar, overlap, *extra, steps=5 * ITERATION):
@@ -46,7 +47,14 @@ def slow_build(monkeypatch):
 
 
 @pytest.mark.slow
-def test_overlapped_resample_waits_less_than_its_build(small_grammar, tmp_path, slow_build):
+def test_overlapped_resample_waits_less_than_its_build(small_grammar, tmp_path, slow_build, monkeypatch):
+    update = ppo_module.PPO.update
+
+    def slow_update(self):  # an iteration long enough to hide most of the build behind
+        time.sleep(UPDATE_DELAY)
+        return update(self)
+
+    monkeypatch.setattr(ppo_module.PPO, "update", slow_update)
     assert run(tmp_path / "off", small_grammar, "off") == 0
     assert run(tmp_path / "on", small_grammar, "on") == 0
     off, on = metrics(tmp_path / "off"), metrics(tmp_path / "on")
@@ -60,7 +68,9 @@ def test_overlapped_resample_waits_less_than_its_build(small_grammar, tmp_path, 
     for m in on:
         if "time/resample_wait_s" in m:
             assert m["time/resample_build_s"] >= BUILD_DELAY
-            assert m["time/resample_wait_s"] < m["time/resample_build_s"] - m["time/iteration_s"] / 2 + 0.2
+            trained = m["time/rollout_s"] + m["time/update_s"]  # while the build ran
+            assert trained >= UPDATE_DELAY
+            assert m["time/resample_wait_s"] <= max(0.0, m["time/resample_build_s"] - trained) + 0.3
     # The retirement (returns, p_φ's update) comes one iteration before the resample.
     assert [m["iteration"] for m in off if "design/return_mean" in m] == [4]
     assert [m["iteration"] for m in on if "design/return_mean" in m] == [3]
