@@ -93,8 +93,9 @@ class CoOptConfig:
     top_designs: int = 5  # reported in the summary
     # Build the next designs on the host workers while the controller trains (learn/coopt.py
     # says how it moves the schedule): auto (when there are host workers), on, off. Off, too,
-    # with resample_every under two iterations.
+    # with resample_every under overlap_lead + 1 iterations.
     overlap_resample: str = "auto"
+    overlap_lead: int = 1  # iterations the build has: designs retire this many before the resample
 
 
 @dataclass
@@ -167,6 +168,8 @@ class TrainConfig:
             problems.append(f"coopt.t0 must not be negative, got {self.coopt.t0}")
         if self.coopt.resample_every < 1:
             problems.append(f"coopt.resample_every must be positive, got {self.coopt.resample_every}")
+        if self.coopt.overlap_lead < 1:
+            problems.append(f"coopt.overlap_lead must be positive, got {self.coopt.overlap_lead}")
         if self.coopt.design_batch < 1:
             problems.append(f"coopt.design_batch must be positive, got {self.coopt.design_batch}")
         if not 0 < self.coopt.convergence_prob <= 1:

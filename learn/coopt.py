@@ -10,14 +10,14 @@ when p_φ has converged (its most likely design is ``coopt.convergence_prob`` pr
 
 With ``coopt.overlap_resample`` on (auto: when there are host workers), the next designs are
 built while the controller trains: the retirement (the designs' returns, p_φ's update when due,
-sampling the next designs from the updated p_φ) moves one iteration earlier, to the iteration
-after which fewer than ``ppo.num_steps`` steps per env remain before the resample; the host
-workers build and pack the sampled designs during the next iteration's rollout and update, and
-the resample itself, at the same env step as without the overlap, only sets them in the envs.
-So designs are sampled from the same p_φ as without the overlap and each design still runs
-``coopt.resample_every`` steps per env, but its return (for p_φ) counts the episodes it finished
-in all of them except the last iteration's (those still train the controller). It needs
-``coopt.resample_every`` of at least two iterations.
+sampling the next designs from the updated p_φ) moves L = ``coopt.overlap_lead`` iterations
+earlier, to the iteration after which fewer than L x ``ppo.num_steps`` steps per env remain
+before the resample; the host workers build and pack the sampled designs during the next L
+iterations' rollouts and updates, and the resample itself, at the same env step as without the
+overlap, only sets them in the envs. So designs are sampled from the same p_φ as without the
+overlap and each design still runs ``coopt.resample_every`` steps per env, but its return (for
+p_φ) counts the episodes it finished in all of them except the last L iterations' (those still
+train the controller). It needs ``coopt.resample_every`` of at least L + 1 iterations.
 
 Each design's return comes from the training rollouts themselves (the reference ran extra
 evaluation episodes for fresh designs; here the freshly resampled training designs are those
@@ -128,10 +128,10 @@ def graphed(act):
 
 def overlap_on(cfg: TrainConfig, host_workers: int) -> bool:
     """coopt.overlap_resample: "auto" overlaps where host workers build the designs; never with
-    a resample more often than every two iterations (the retirement would come before the last
-    resample)."""
+    a resample more often than every overlap_lead + 1 iterations (the retirement would come
+    before the last resample)."""
     setting = cfg.coopt.overlap_resample
-    fits = cfg.coopt.resample_every >= 2 * cfg.ppo.num_steps
+    fits = cfg.coopt.resample_every >= (cfg.coopt.overlap_lead + 1) * cfg.ppo.num_steps
     return fits and (setting == "on" or (setting == "auto" and host_workers > 0))
 
 
@@ -306,14 +306,16 @@ class CoOptimizer:
         return metrics
 
     def retirement_due(self) -> bool:
-        """With the overlap, after an iteration: the resample comes after the next iteration (at
-        the budget's end too, so a run resumed with a larger one goes on as if it had it all along)."""
-        every = self.cfg.coopt.resample_every
-        return self.overlap and self.next_records is None and self.steps_since_resample + self.cfg.ppo.num_steps >= every
+        """With the overlap, after an iteration: the resample comes within ``coopt.overlap_lead``
+        iterations (at the budget's end too, so a run resumed with a larger one goes on as if it
+        had it all along)."""
+        c = self.cfg.coopt
+        lead = c.overlap_lead * self.cfg.ppo.num_steps
+        return self.overlap and self.next_records is None and self.steps_since_resample + lead >= c.resample_every
 
     def resample(self) -> dict:
         """Set fresh designs in the envs in place: those sampled and built since the retirement
-        one iteration before (overlap), else retire the envs' designs (feeding p_φ's update) and
+        ``coopt.overlap_lead`` iterations before (overlap), else retire the envs' designs (feeding p_φ's update) and
         sample and build fresh ones now. ``time/resample_wait_s``: how long the loop waited for
         the designs' build; ``time/resample_build_s``: how long the build took."""
         out = self.retire_designs() if self.next_records is None else {}
