@@ -143,7 +143,8 @@ class TrainConfig:
         for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
-        for name, value in (("run.act_graph", self.run.act_graph), ("coopt.overlap_resample", self.coopt.overlap_resample)):
+        for name, value in (("run.act_graph", self.run.act_graph),
+                            ("coopt.overlap_resample", self.coopt.overlap_resample)):
             if value not in ("auto", "on", "off"):
                 problems.append(f"{name} must be auto, on or off, got {value!r}")
         if self.run.host_workers < -1:

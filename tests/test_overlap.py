@@ -80,8 +80,8 @@ def test_overlapped_resample_waits_less_than_its_build(small_grammar, tmp_path, 
 @pytest.mark.slow
 def test_a_longer_lead_retires_designs_that_many_iterations_before_the_resample(small_grammar, tmp_path):
     # Resample every 6 iterations, retire 2 before: after 4 iterations (32 steps per env).
-    assert run(tmp_path / "run", small_grammar, "on", "--set", "coopt.resample_every=48", "--set", "coopt.overlap_lead=2",
-               steps=6 * ITERATION) == 0
+    assert run(tmp_path / "run", small_grammar, "on", "--set", "coopt.resample_every=48",
+               "--set", "coopt.overlap_lead=2", steps=6 * ITERATION) == 0
     m = metrics(tmp_path / "run")
     assert [x["iteration"] for x in m if "design/return_mean" in x] == [4]
     assert [x["iteration"] for x in m if "time/resample_wait_s" in x] == [6]

@@ -58,7 +58,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
                        help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
     p.add_argument("--act-graph", choices=("auto", "on", "off"), default=defaults.act_graph,
-                   help=f"run.act_graph: the rollout's act() as CUDA graphs (default: {defaults.act_graph}, as nlimb-train)")
+                   help=f"run.act_graph: the rollout's act() as CUDA graphs "
+                        f"(default: {defaults.act_graph}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--flop-envs", type=int, default=64, help="envs of the eager iteration that counts FLOPs")
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
