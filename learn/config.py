@@ -72,6 +72,9 @@ class RunConfig:
     # one per spare CPU core, at most 8, with 1024 envs or more; 0: none. A script that sets it
     # needs an `if __name__ == "__main__":` guard (workers are spawned).
     host_workers: int = -1
+    # The rollout's act() forward as CUDA graphs (torch.compile mode="reduce-overhead"): auto
+    # (off for now), on (CUDA only), off
+    act_graph: str = "auto"
 
 
 @dataclass
@@ -98,6 +101,11 @@ class CoOptConfig:
     design_batch: int = 4096  # designs (with their returns) per design-distribution update
     convergence_prob: float = 0.9  # stop when the most likely design is this probable
     top_designs: int = 5  # reported in the summary
+    # Build the next designs on the host workers while the controller trains (learn/coopt.py
+    # says how it moves the schedule): auto (when there are host workers), on, off. Off, too,
+    # with resample_every under overlap_lead + 1 iterations.
+    overlap_resample: str = "auto"
+    overlap_lead: int = 1  # iterations the build has: designs retire this many before the resample
 
 
 @dataclass
@@ -197,7 +205,7 @@ LIMITS: dict[str, Limit] = {
     "design.clip_param": POSITIVE, "design.entropy_coef": Limit(0, MAX_MAGNITUDE), "design.max_grad_norm": POSITIVE,
     "design.weight_decay": Limit(0, 1), "design.adam_eps": Limit(0, 1, lo_open=True),
     "design.return_eps": Limit(0, 1, lo_open=True), "design.seed": SEED, "design.length_buckets": Limit(1, 1024),
-    "coopt.t0": NON_NEGATIVE_COUNT, "coopt.resample_every": COUNT, "coopt.design_batch": COUNT,
+    "coopt.t0": NON_NEGATIVE_COUNT, "coopt.resample_every": COUNT, "coopt.overlap_lead": COUNT, "coopt.design_batch": COUNT,
     "coopt.convergence_prob": Limit(0, 1, lo_open=True), "coopt.top_designs": COUNT,
     "model.embed_dim": WIDTH, "model.num_heads": WIDTH, "model.ff_dim": WIDTH, "model.num_layers": Limit(1, 256),
     "model.terrain_hidden": WIDTH, "model.head_hidden": WIDTH, "model.init_std": Limit(0, 100, lo_open=True),
@@ -262,6 +270,10 @@ class TrainConfig:
         for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
+        for name, value in (("run.act_graph", self.run.act_graph),
+                            ("coopt.overlap_resample", self.coopt.overlap_resample)):
+            if value not in ("auto", "on", "off"):
+                problems.append(f"{name} must be auto, on or off, got {value!r}")
         if self.run.algorithm not in ALGORITHMS:
             problems.append(f"run.algorithm must be one of {', '.join(ALGORITHMS)}, got {self.run.algorithm!r}")
         b, m, ppo = self.baselines, self.model, self.ppo

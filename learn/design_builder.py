@@ -11,6 +11,7 @@ tree, so another expansion order of a design already built costs a replay only.
 from __future__ import annotations
 
 import math
+import threading
 from collections import OrderedDict
 from typing import Callable, Iterable
 
@@ -61,6 +62,7 @@ class DesignBuilder:
         self.host_pool = host_pool or HostPool(0)  # builds designs off the main process where given workers
         self._by_choices = _LRU(cache_size)  # Design objects by choice sequence
         self._by_tree = _LRU(cache_size)  # and by derivation tree
+        self._cache_lock = threading.Lock()
 
     def designs(self, records: DerivationBatch | Iterable) -> list:
         """:class:`Design` objects of the sampled derivations (replayed on the host, cached).
@@ -75,6 +77,12 @@ class DesignBuilder:
         designs built anew, run by the worker that built them (so their morphologies are not
         sent back to a worker to be packed), e.g. an env's :attr:`~nlimb.engine.env.VecEnv.packer`."""
         choices = records.choices() if isinstance(records, DerivationBatch) else list(records)
+        # The co-optimiser builds the next designs on a background thread (learn/coopt.py); the
+        # caches are not safe to share with another caller meanwhile.
+        with self._cache_lock:
+            return self._designs_packed(choices, pack)
+
+    def _designs_packed(self, choices: list, pack: Callable | None) -> tuple[list, list]:
         found = {key: self._by_choices.get(key) for key in choices}
         todo = [key for key, d in found.items() if d is None]
         # Replaying choices is cheap, building their Design is not: replay here to find trees
