@@ -199,7 +199,7 @@ class VecEnv:
                      "force_reset", "done", "timeout", "reward", "reward_terms", "finished_return", "finished_length",
                      "finished_terms")
     _SIM_ARRAYS = ("root_pos", "root_rot", "root_vel", "joint_q", "joint_qd", "env_status", "actions", "env_terrain",
-                   "contact_anchor", "contact_anchored")
+                   "contact_spring", "contact_anchored")
 
     def state_dict(self) -> dict:
         """Everything needed to continue bit-for-bit: designs, physics state, episode state.

@@ -94,6 +94,7 @@ SPHERE_FIELDS = {
     "sphere_pos": (wp.vec3, (3,), 0.0),
     "sphere_radius": (wp.float32, (), 0.0),
     "sphere_friction": (wp.float32, (), 0.0),
+    "sphere_mass": (wp.float32, (), 0.0),  # kg: the link's mass over its spheres (the contact damping's mass)
 }
 ENV_FIELDS = {
     "env_num_links": wp.int32,
@@ -180,6 +181,11 @@ def pack_design(m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing:
             sphere_rows["sphere_pos"].append(a + t * (b_ - a))
             sphere_rows["sphere_radius"].append(r)
             sphere_rows["sphere_friction"].append(m.geom_friction[g])
+
+    # Each sphere's share of its link's mass: the mass its contact damping is critical for.
+    links = np.asarray(sphere_rows["sphere_link"], dtype=int)
+    per_link = np.bincount(links, minlength=len(link_rows["link_mass"]))
+    sphere_rows["sphere_mass"] = np.asarray(link_rows["link_mass"], dtype=float)[links] / np.maximum(per_link[links], 1)
 
     arrays = {k: np.asarray(v) for k, v in link_rows.items()}
     arrays["body_link"] = body_link

@@ -38,6 +38,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..grammar.morphology import Morphology, quat_to_matrix, rotation_between
+from .model import pack_design
 
 __all__ = [
     "add_design",
@@ -212,16 +213,20 @@ def replicated_model(morphologies, counts, field=None, *, config=None, device=No
     cfg = config or SimConfig()
     main = newton.ModelBuilder(up_axis=newton.Axis.Z, gravity=tuple(cfg.gravity))
     spawn, ground = (0.0, 0.0), 0.0
+    # Newton's penalty damping is one value per shape pair: ours at the mean sphere's mass share.
+    spheres = [pack_design(m).num_spheres for m in morphologies]
+    kd = [cfg.contact_damping(m.total_mass / max(n, 1)) for m, n in zip(morphologies, spheres)]
     if field is not None:
-        add_terrain(main, field, contact_ke=cfg.contact_stiffness, contact_kd=cfg.contact_damping, friction=cfg.terrain_friction)
+        add_terrain(main, field, contact_ke=cfg.contact_stiffness, contact_kd=float(np.mean(kd)) if kd else 0.0,
+                    friction=cfg.terrain_friction)
         spawn = field.spawn_xy
         ground = float(field.height_at(*spawn))
-    for m, count in zip(morphologies, counts):
+    for m, count, design_kd in zip(morphologies, counts, kd):
         if count <= 0:
             continue
         xform = wp.transform(wp.vec3(spawn[0], spawn[1], ground + float(m.rest_root_height)), wp.quat_identity())
         b = design_builder(m, root_xform=xform, limit_ke=cfg.limit_stiffness, limit_kd=cfg.limit_damping,
-                           contact_ke=cfg.contact_stiffness, contact_kd=cfg.contact_damping)
+                           contact_ke=cfg.contact_stiffness, contact_kd=design_kd)
         main.replicate(b, int(count))
     return main.finalize(device=device)
 

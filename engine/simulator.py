@@ -55,7 +55,9 @@ class SimConfig:
     substeps: int = 6  # dt = 1/360 s: the fewest with no explosions at 1.5x the contact stiffness
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2
     contact_stiffness: float = 4.0e4  # N/m per contact sphere: ~3 mm resting, ~27 mm p99.9 in impacts
-    contact_damping: float = 50.0  # N s/m per contact sphere: explicit, so bounded by the lightest spheres
+    # Normal damping per sphere as a ratio of critical for the sphere's mass share, 2 zeta sqrt(k m_s)
+    # (implicit, so any value is stable): 3 lands light and heavy links alike without rebound.
+    contact_damping_ratio: float = 3.0
     friction_stiffness: float = 2.0e4  # N/m per sphere: the stick-slip anchor spring (0: viscous friction)
     friction_damping: float = 25.0  # N s/m per sphere, on the tangential velocity while sticking
     slip_velocity: float = 0.4  # m/s: viscous-friction regularisation (second corner face, or no anchors)
@@ -70,13 +72,17 @@ class SimConfig:
     def dt(self) -> float:
         return self.control_dt / self.substeps
 
+    def contact_damping(self, sphere_mass: float) -> float:
+        """Normal damping [N s/m] of a contact sphere of mass share ``sphere_mass`` [kg] (see kernels/contact.py)."""
+        return 2.0 * self.contact_damping_ratio * (self.contact_stiffness * sphere_mass) ** 0.5
+
     def validate(self):
         problems = []
         if not self.control_dt > 0:
             problems.append(f"control_dt must be positive, got {self.control_dt}")
         if int(self.substeps) != self.substeps or self.substeps < 1:
             problems.append(f"substeps must be a positive integer, got {self.substeps}")
-        for name in ("contact_stiffness", "contact_damping", "slip_velocity", "limit_stiffness", "limit_damping",
+        for name in ("contact_stiffness", "contact_damping_ratio", "slip_velocity", "limit_stiffness", "limit_damping",
                      "terrain_friction", "sphere_spacing", "friction_stiffness", "friction_damping"):
             v = getattr(self, name)
             if not (v >= 0) or (name in ("slip_velocity", "sphere_spacing") and v == 0):
@@ -119,8 +125,9 @@ class Simulator:
         self.contact_force = zeros((S, E), wp.vec3)
         self.contact_point = zeros((S, E), wp.vec3)
         self.contact_depth = zeros((S, E), float)
-        self.contact_anchor = zeros((S, E), wp.vec3)  # stick-slip friction anchors (state)
-        self.contact_anchored = zeros((S, E), wp.int32)
+        self.contact_gain = zeros((S, E), wp.mat33)
+        self.contact_spring = zeros((S, E), wp.vec3)  # stick-slip friction springs' elongation [m] (state)
+        self.contact_anchored = zeros((S, E), wp.int32)  # whether each spring is in use (state)
         self._scratch = dict(
             R=zeros((L, E), wp.mat33), Rw=zeros((L, E), wp.mat33), xw=zeros((L, E), wp.vec3),
             v=zeros((L, E), wp.spatial_vector), c=zeros((L, E), wp.spatial_vector), IA=zeros((L, E), wp.spatial_matrix),
@@ -151,12 +158,12 @@ class Simulator:
         m, c = self.model, self.config
         wp.launch(
             terrain_contacts, dim=(self.sizes.spheres, self.num_envs),
-            inputs=[m.sphere_link, m.sphere_pos, m.sphere_radius, m.sphere_friction, m.env_num_spheres,
+            inputs=[m.sphere_link, m.sphere_pos, m.sphere_radius, m.sphere_friction, m.sphere_mass, m.env_num_spheres,
                     self.terrain_heights, float(self.terrain.cell), self.terrain_origin, self.env_terrain,
-                    c.contact_stiffness, c.contact_damping, c.slip_velocity, c.terrain_friction,
-                    c.friction_stiffness, c.friction_damping, self.link_pos, self.link_rot, self.link_vel,
-                    self.contact_anchor, self.contact_anchored],
-            outputs=[self.contact_force, self.contact_point, self.contact_depth],
+                    float(c.dt), c.contact_stiffness, c.contact_damping_ratio, c.slip_velocity, c.terrain_friction,
+                    c.friction_stiffness, c.friction_damping, self.link_pos, self.link_rot, self.link_vel],
+            outputs=[self.contact_spring, self.contact_anchored, self.contact_force, self.contact_point,
+                     self.contact_gain, self.contact_depth],
             device=self.device,
         )
 
@@ -166,10 +173,10 @@ class Simulator:
             step_articulations, dim=self.num_envs,
             inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.link_mass, m.link_com, m.link_inertia,
                     m.dof_lower, m.dof_upper, m.dof_gear, m.dof_damping, m.dof_armature, m.dof_stiffness,
-                    m.dof_velocity_limit, m.env_num_links, m.sphere_link, m.env_num_spheres,
+                    m.dof_velocity_limit, m.env_num_links, m.sphere_link, m.sphere_pos, m.env_num_spheres,
                     wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
                     int(c.conserve_momentum), self.env_fixed_base,
-                    self.actions, self.contact_force, self.contact_point,
+                    self.actions, self.contact_force, self.contact_point, self.contact_gain,
                     self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd, self.env_status,
                     s["R"], s["Rw"], s["xw"], s["v"], s["c"], s["IA"], s["pA"], s["U"], s["D"], s["u"], s["a"]],
             outputs=[self.link_pos, self.link_rot, self.link_vel],

@@ -1,16 +1,25 @@
-"""Contacts between robot capsules and the terrain: penalty normal force and stick-slip Coulomb friction.
+"""Contacts between robot capsules and the terrain: an implicit spring-damper normal law and
+stick-slip Coulomb friction that follows the material point.
 
 Each capsule is covered by contact spheres (see the packed model). Every sphere that touches
-terrain k's triangle-mesh heightfield gets
+terrain k's triangle-mesh heightfield gets, per touching face with unit normal ``n``:
 
-- a normal force ``max(0, k_n * depth - c_n * v_n)`` [N] along the terrain normal, where
-  ``v_n`` is the separating speed of the sphere's lowest point: no adhesion;
-- a friction force from a tangential spring-damper anchored where the contact began
-  (``-k_t * d_t - c_t * v_t``), capped at ``mu * f_n``; past the cap the sphere slides and the
-  anchor follows it, so the force is Coulomb's. A body within the friction cone truly sticks:
-  no creep, whatever the load, which a velocity-regularised friction cannot give at a usable
-  time step (its viscous slope mu f_n / v_slip grows with the load and chatters on light links).
-  The anchors are per-sphere state, kept across substeps and cleared when contact ends.
+- a normal force, backward Euler of a spring-damper: ``f_n = k d - (c + k dt) v_n`` [N] at the
+  start of the substep, clamped at ``f_n >= 0`` (no adhesion), plus the implicit part
+  ``-(c + k dt) dt a_n`` that the dynamics kernel solves with the articulated inertia (the
+  contact's gain ``G = (c + k dt) n n^T`` goes out per sphere and is added to its link's
+  spatial inertia, as joint damping is added to the joint's). ``d`` is the depth and ``v_n``
+  the separating speed of the sphere's lowest (material) point. Being implicit, the law is
+  stable for any stiffness and damping, with the true effective mass of every contact.
+  The damping is ``c = 2 zeta sqrt(k m_s)``: a damping ratio ``zeta`` of the sphere's share
+  ``m_s`` of its link's mass (``sphere_mass``), so light and heavy links alike land dead;
+- a friction force from a tangential spring-damper ``-k_t s - c_t v_t``, capped at
+  ``mu f_n``. ``s`` is the spring's elongation, integrated from the tangential velocity
+  ``v_t`` of the material point at the contact (``s += v_t dt``), so a sphere rolling without
+  slip has ``v_t = 0`` and feels no friction, and a body within the friction cone truly
+  sticks (no creep, whatever the load). Past the cap the sphere slides and the elongation is
+  reset to what the spring alone carries (``s = -f_t / k_t``): Coulomb friction. The
+  elongation is per-sphere state, kept across substeps and cleared when contact ends.
 
 Where a sphere sits in an inside corner of the terrain (the foot of a wall, the floor of a gap)
 it gets a second normal force from the other face, with velocity-regularised friction (below
@@ -23,20 +32,7 @@ out per sphere and the dynamics kernel sums them per link, so no atomics are nee
 
 import warp as wp
 
-from .heightfield import _cell_window, _sample, sphere_heightfield_contact
-
-
-@wp.func
-def terrain_top(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, radius: float):
-    """Highest sample under a sphere's footprint: the mesh there is never higher."""
-    i_lo, i_hi = _cell_window((center[0] - x0) / cell, radius / cell)
-    j_lo, j_hi = _cell_window((center[1] - y0) / cell, radius / cell)
-    top = float(-1.0e30)
-    for i in range(i_lo, i_hi + 2):
-        for j in range(j_lo, j_hi + 2):
-            top = wp.max(top, _sample(heights, k, i, j))
-    return top
-
+from .heightfield import sphere_heightfield_contact, terrain_top
 
 # A second contact counts only if it penetrates by more than this [m] along a normal this far
 # from the first (cos): a sphere moved out of a single face is left exactly touching it.
@@ -45,83 +41,81 @@ CORNER_MAX_COS = wp.constant(0.99)
 
 
 @wp.func
-def normal_force(
-    depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector,
-    stiffness: float, damping: float,
-):
-    """The sphere's lowest point [m], its normal spring-damper force magnitude [N] (no adhesion)
-    and its sliding velocity [m/s], for one face; ``x`` is the link origin moving with ``twist``."""
-    lowest = center - normal * r
-    v = wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), lowest - x)
-    vn = wp.dot(v, normal)
-    return lowest, wp.max(stiffness * depth - damping * vn, 0.0), v - normal * vn
+def contact_damping(stiffness: float, damping_ratio: float, sphere_mass: float):
+    """Normal damping [N s/m] of a sphere: ``damping_ratio`` of critical for its mass share [kg]."""
+    return 2.0 * damping_ratio * wp.sqrt(stiffness * sphere_mass)
 
 
 @wp.func
-def penalty_force(
-    depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
-    stiffness: float, damping: float, slip_velocity: float,
-):
-    """Normal spring-damper plus regularised Coulomb friction [N] for one sphere and one face."""
-    lowest, fn, vt = normal_force(depth, normal, center, r, x, twist, stiffness, damping)
-    return normal * fn - vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
+def material_point_velocity(point: wp.vec3, x: wp.vec3, twist: wp.spatial_vector):
+    """World velocity [m/s] of the body point at ``point`` of a link at ``x`` moving with world ``twist``."""
+    return wp.spatial_bottom(twist) + wp.cross(wp.spatial_top(twist), point - x)
 
 
 @wp.func
-def stick_slip_force(
-    depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
-    stiffness: float, damping: float, friction_stiffness: float, friction_damping: float,
-    anchor: wp.vec3, anchored: int,
+def normal_force(depth: float, vn: float, stiffness: float, damping: float, dt: float):
+    """Backward-Euler normal force magnitude [N] at the substep's start, no adhesion."""
+    return wp.max(stiffness * depth - (damping + stiffness * dt) * vn, 0.0)
+
+
+@wp.func
+def stick_slip_friction(
+    fn: float, vt: wp.vec3, normal: wp.vec3, mu: float, friction_stiffness: float, friction_damping: float,
+    spring: wp.vec3, dt: float,
 ):
-    """Normal spring-damper plus anchored tangential spring-damper capped by Coulomb [N]; the new anchor."""
-    lowest, fn, vt = normal_force(depth, normal, center, r, x, twist, stiffness, damping)
-    a = anchor
-    if anchored == 0:
-        a = lowest
-    d = lowest - a
-    dt = d - normal * wp.dot(d, normal)
-    ft = -friction_stiffness * dt - friction_damping * vt
+    """Tangential spring-damper capped by Coulomb [N], and the spring's new elongation [m]."""
+    s = spring + vt * dt
+    s = s - normal * wp.dot(s, normal)  # the face may have turned: keep the spring in its plane
+    ft = -friction_stiffness * s - friction_damping * vt
     limit = mu * fn
     magnitude = wp.length(ft)
     if magnitude > limit:
         ft = ft * (limit / wp.max(magnitude, 1.0e-12))
-        # Sliding: move the anchor so that the spring alone carries the Coulomb force.
-        a = lowest + ft / friction_stiffness
-    return normal * fn + ft, a
+        # Sliding: the spring alone carries the Coulomb force.
+        s = -ft / friction_stiffness
+    return ft, s
+
+
+@wp.func
+def viscous_friction(fn: float, vt: wp.vec3, mu: float, slip_velocity: float):
+    """Coulomb friction regularised below ``slip_velocity`` [m/s] into a viscous one [N]."""
+    return -vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
 
 
 @wp.kernel
 def terrain_contacts(
-    # model
+    # Model:
     sphere_link: wp.array2d(dtype=wp.int32),
     sphere_pos: wp.array2d(dtype=wp.vec3),
     sphere_radius: wp.array2d(dtype=float),
     sphere_friction: wp.array2d(dtype=float),
+    sphere_mass: wp.array2d(dtype=float),
     env_num_spheres: wp.array(dtype=wp.int32),
     terrain_heights: wp.array3d(dtype=float),
     terrain_cell: float,
     terrain_origin: wp.vec2,
     env_terrain: wp.array(dtype=wp.int32),
-    # options
+    dt: float,
     stiffness: float,
-    damping: float,
+    damping_ratio: float,
     slip_velocity: float,
     terrain_friction: float,
     friction_stiffness: float,
     friction_damping: float,
-    # state
+    # State in:
     link_pos_in: wp.array2d(dtype=wp.vec3),
     link_rot_in: wp.array2d(dtype=wp.quat),
     link_vel_in: wp.array2d(dtype=wp.spatial_vector),
-    # friction anchors, updated in place: world point [m] and whether it is set
-    contact_anchor: wp.array2d(dtype=wp.vec3),
-    contact_anchored: wp.array2d(dtype=wp.int32),
-    # outputs
+    # State out:
+    contact_spring_inout: wp.array2d(dtype=wp.vec3),
+    contact_anchored_inout: wp.array2d(dtype=wp.int32),
     contact_force_out: wp.array2d(dtype=wp.vec3),
     contact_point_out: wp.array2d(dtype=wp.vec3),
+    contact_gain_out: wp.array2d(dtype=wp.mat33),
     contact_depth_out: wp.array2d(dtype=float),
 ):
-    """Launch over (spheres, envs): world force [N] and its world application point [m] per sphere."""
+    """Launch over (spheres, envs): per sphere its explicit world force [N], the world point it
+    acts at [m], its implicit gain [N s/m] and its depth [m]; the friction spring is state."""
     s, e = wp.tid()
     if s >= env_num_spheres[e]:
         return
@@ -135,22 +129,32 @@ def terrain_contacts(
     y0 = terrain_origin[1]
     force = wp.vec3()
     point = center
+    gain = wp.mat33()
     depth = float(0.0)
     anchored = int(0)
+    spring = wp.vec3()
     # Most spheres are well clear of the ground: skip the triangle search for them.
     if center[2] - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, center, r):
         depth, normal, surface = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, center, r)
         if depth > 0.0:
             twist = link_vel_in[l, e]
             mu = sphere_friction[s, e] * terrain_friction
+            c = contact_damping(stiffness, damping_ratio, sphere_mass[s, e])
+            h = c + stiffness * dt
+            v = material_point_velocity(center - normal * r, x, twist)
+            vn = wp.dot(v, normal)
+            vt = v - normal * vn
+            fn = normal_force(depth, vn, stiffness, c, dt)
+            if fn > 0.0:
+                gain = h * wp.outer(normal, normal)
             if friction_stiffness > 0.0:
-                force, anchor = stick_slip_force(depth, normal, center, r, x, twist, mu, stiffness, damping,
-                                                 friction_stiffness, friction_damping, contact_anchor[s, e],
-                                                 contact_anchored[s, e])
-                contact_anchor[s, e] = anchor
+                if contact_anchored_inout[s, e] != 0:
+                    spring = contact_spring_inout[s, e]
+                ft, spring = stick_slip_friction(fn, vt, normal, mu, friction_stiffness, friction_damping, spring, dt)
                 anchored = 1
             else:
-                force = penalty_force(depth, normal, center, r, x, twist, mu, stiffness, damping, slip_velocity)
+                ft = viscous_friction(fn, vt, mu, slip_velocity)
+            force = normal * fn + ft
             point = surface
             # An inside corner (a wall's foot, a gap's floor) touches two faces, but the query
             # reports the nearer one only: alone, the sphere is pushed out of one face into the
@@ -159,7 +163,12 @@ def terrain_contacts(
             moved = center + normal * depth
             depth2, normal2, surface2 = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, moved, r)
             if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
-                force2 = penalty_force(depth2, normal2, center, r, x, twist, mu, stiffness, damping, slip_velocity)
+                v2 = material_point_velocity(center - normal2 * r, x, twist)
+                vn2 = wp.dot(v2, normal2)
+                fn2 = normal_force(depth2, vn2, stiffness, c, dt)
+                if fn2 > 0.0:
+                    gain = gain + h * wp.outer(normal2, normal2)
+                force2 = normal2 * fn2 + viscous_friction(fn2, v2 - normal2 * vn2, mu, slip_velocity)
                 point2 = surface2 - normal * depth
                 # one force and point per sphere: apply the sum at the force-weighted mean point
                 w1 = wp.length(force)
@@ -167,7 +176,9 @@ def terrain_contacts(
                 if w1 + w2 > 0.0:
                     point = (surface * w1 + point2 * w2) / (w1 + w2)
                 force = force + force2
-    contact_anchored[s, e] = anchored
+    contact_anchored_inout[s, e] = anchored
+    contact_spring_inout[s, e] = spring
     contact_force_out[s, e] = force
     contact_point_out[s, e] = point
+    contact_gain_out[s, e] = gain
     contact_depth_out[s, e] = wp.max(depth, 0.0)

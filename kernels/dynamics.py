@@ -31,6 +31,7 @@ from .spatial import (
     inertia_to_parent,
     motion_cross,
     motion_to_child,
+    point_inertia,
     quat_integrate_body,
     rigid_body_inertia,
     solve_spatial,
@@ -129,22 +130,21 @@ def propagate_kinematics(
 
 @wp.kernel
 def forward_kinematics(
-    # model
+    # Model:
     link_parent: wp.array2d(dtype=wp.int32),
     link_joint_pos: wp.array2d(dtype=wp.vec3),
     link_joint_rot: wp.array2d(dtype=wp.quat),
     link_axis: wp.array2d(dtype=wp.vec3),
     env_num_links: wp.array(dtype=wp.int32),
-    # state
+    # State in:
     root_pos_in: wp.array(dtype=wp.vec3),
     root_rot_in: wp.array(dtype=wp.quat),
     root_vel_in: wp.array(dtype=wp.spatial_vector),
     joint_q_in: wp.array2d(dtype=float),
     joint_qd_in: wp.array2d(dtype=float),
-    # scratch
-    scratch_v: wp.array2d(dtype=wp.spatial_vector),
-    scratch_Rw: wp.array2d(dtype=wp.mat33),
-    # outputs
+    # State out:
+    scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_Rw_out: wp.array2d(dtype=wp.mat33),
     link_pos_out: wp.array2d(dtype=wp.vec3),
     link_rot_out: wp.array2d(dtype=wp.quat),
     link_vel_out: wp.array2d(dtype=wp.spatial_vector),
@@ -154,7 +154,7 @@ def forward_kinematics(
     propagate_kinematics(
         e, env_num_links[e], link_parent, link_joint_pos, link_joint_rot, link_axis,
         root_pos_in[e], root_rot_in[e], root_vel_in[e], joint_q_in, joint_qd_in,
-        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
     )
 
 
@@ -174,9 +174,21 @@ def link_world_inertia(m: float, com: wp.vec3, inertia: wp.mat33, Rw: wp.mat33, 
     return rigid_body_inertia(m, xw + Rw * com - point, Rw * inertia * wp.transpose(Rw))
 
 
+@wp.func
+def contact_implicit_terms(center: wp.vec3, H: wp.mat33, v: wp.spatial_vector):
+    """A contact's implicit force ``-H a_c``, with ``a_c`` the classical acceleration of the
+    sphere's centre (link coordinates [m]) and ``H`` [kg] in link axes, as the inertia and bias
+    force [N] it adds to its link of twist ``v``. The centre, not the contact's material point:
+    the surface of a rolling sphere keeps its place while its lowest point leaves the ground."""
+    w = wp.spatial_top(v)
+    velocity_product = wp.cross(w, wp.spatial_bottom(v) + wp.cross(w, center))  # a_c minus the spatial one
+    f = H * velocity_product
+    return point_inertia(center, H), wp.spatial_vector(wp.cross(center, f), f)
+
+
 @wp.kernel
 def step_articulations(
-    # model
+    # Model:
     link_parent: wp.array2d(dtype=wp.int32),
     link_joint_pos: wp.array2d(dtype=wp.vec3),
     link_joint_rot: wp.array2d(dtype=wp.quat),
@@ -193,8 +205,8 @@ def step_articulations(
     dof_velocity_limit: wp.array2d(dtype=float),
     env_num_links: wp.array(dtype=wp.int32),
     sphere_link: wp.array2d(dtype=wp.int32),
+    sphere_pos: wp.array2d(dtype=wp.vec3),
     env_num_spheres: wp.array(dtype=wp.int32),
-    # options
     gravity: wp.vec3,
     dt: float,
     limit_ke: float,
@@ -202,147 +214,172 @@ def step_articulations(
     implicit_joints: int,
     conserve_momentum: int,
     env_fixed_base: wp.array(dtype=wp.int32),
-    # state inputs
+    # State in:
     actions_in: wp.array2d(dtype=float),
     contact_force_in: wp.array2d(dtype=wp.vec3),
     contact_point_in: wp.array2d(dtype=wp.vec3),
-    # state, advanced in place by dt [s]
-    root_pos: wp.array(dtype=wp.vec3),
-    root_rot: wp.array(dtype=wp.quat),
-    root_vel: wp.array(dtype=wp.spatial_vector),
-    joint_q: wp.array2d(dtype=float),
-    joint_qd: wp.array2d(dtype=float),
-    env_status: wp.array(dtype=wp.int32),
-    # scratch, [link, env]
-    scratch_R: wp.array2d(dtype=wp.mat33),
-    scratch_Rw: wp.array2d(dtype=wp.mat33),
-    scratch_xw: wp.array2d(dtype=wp.vec3),
-    scratch_v: wp.array2d(dtype=wp.spatial_vector),
-    scratch_c: wp.array2d(dtype=wp.spatial_vector),
-    scratch_IA: wp.array2d(dtype=wp.spatial_matrix),
-    scratch_pA: wp.array2d(dtype=wp.spatial_vector),
-    scratch_U: wp.array2d(dtype=wp.spatial_vector),
-    scratch_D: wp.array2d(dtype=float),
-    scratch_u: wp.array2d(dtype=float),
-    scratch_a: wp.array2d(dtype=wp.spatial_vector),
-    # outputs: world poses and twists of the links after the step
+    contact_gain_in: wp.array2d(dtype=wp.mat33),
+    # State out (the reduced state is advanced in place by dt [s]; scratch is [link, env]):
+    root_pos_inout: wp.array(dtype=wp.vec3),
+    root_rot_inout: wp.array(dtype=wp.quat),
+    root_vel_inout: wp.array(dtype=wp.spatial_vector),
+    joint_q_inout: wp.array2d(dtype=float),
+    joint_qd_inout: wp.array2d(dtype=float),
+    env_status_inout: wp.array(dtype=wp.int32),
+    scratch_R_out: wp.array2d(dtype=wp.mat33),
+    scratch_Rw_out: wp.array2d(dtype=wp.mat33),
+    scratch_xw_out: wp.array2d(dtype=wp.vec3),
+    scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_c_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_IA_out: wp.array2d(dtype=wp.spatial_matrix),
+    scratch_pA_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_U_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_D_out: wp.array2d(dtype=float),
+    scratch_u_out: wp.array2d(dtype=float),
+    scratch_a_out: wp.array2d(dtype=wp.spatial_vector),
     link_pos_out: wp.array2d(dtype=wp.vec3),
     link_rot_out: wp.array2d(dtype=wp.quat),
     link_vel_out: wp.array2d(dtype=wp.spatial_vector),
 ):
     """One substep of every env: contact and gravity forces in, ABA, semi-implicit Euler, FK out."""
     e = wp.tid()
-    if env_status[e] != 0:
+    if env_status_inout[e] != 0:
         return
     n = env_num_links[e]
 
     # Pass 1, root to leaves: placements, velocities, velocity-product terms, bias forces.
     # Also the momentum and the external impulse about the root's start point, for the projection.
-    x_ref = root_pos[e]
+    x_ref = root_pos_inout[e]
     momentum_target = wp.spatial_vector()
-    R0 = wp.quat_to_matrix(root_rot[e])
+    R0 = wp.quat_to_matrix(root_rot_inout[e])
     for l in range(n):
         R = R0
-        r = root_pos[e]
-        v = root_vel[e]
+        r = root_pos_inout[e]
+        v = root_vel_inout[e]
         c = wp.spatial_vector()
         Rw = R0
         xw = r
         if l > 0:
             p = int(link_parent[l, e])
-            R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q[l, e])
-            vj = wp.spatial_vector(link_axis[l, e] * joint_qd[l, e], wp.vec3())
-            v = motion_to_child(R, r, scratch_v[p, e]) + vj
+            R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q_inout[l, e])
+            vj = wp.spatial_vector(link_axis[l, e] * joint_qd_inout[l, e], wp.vec3())
+            v = motion_to_child(R, r, scratch_v_out[p, e]) + vj
             c = motion_cross(v, vj)
-            Rw = scratch_Rw[p, e] * R
-            xw = scratch_xw[p, e] + scratch_Rw[p, e] * r
-        scratch_R[l, e] = R
-        scratch_Rw[l, e] = Rw
-        scratch_xw[l, e] = xw
-        scratch_v[l, e] = v
-        scratch_c[l, e] = c
+            Rw = scratch_Rw_out[p, e] * R
+            xw = scratch_xw_out[p, e] + scratch_Rw_out[p, e] * r
+        scratch_R_out[l, e] = R
+        scratch_Rw_out[l, e] = Rw
+        scratch_xw_out[l, e] = xw
+        scratch_v_out[l, e] = v
+        scratch_c_out[l, e] = c
         m = link_mass[l, e]
         com = link_com[l, e]
         I = rigid_body_inertia(m, com, link_inertia[l, e])
         g_local = wp.transpose(Rw) * gravity * m
-        scratch_IA[l, e] = I
-        scratch_pA[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
+        scratch_IA_out[l, e] = I
+        scratch_pA_out[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
         g_world = gravity * m
         momentum_target += link_momentum(m, com, link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
         momentum_target += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
 
-    # External contact forces (world force at a world point) into link coordinates.
+    # External contact forces (world force at a world point) into link coordinates, and the
+    # contacts' implicit part: a force -dt G a_p against the contact point's acceleration is
+    # an inertia dt G at that point, added to the link's (backward Euler, see kernels/contact.py).
     for s in range(env_num_spheres[e]):
         l = int(sphere_link[s, e])
         f = contact_force_in[s, e]
-        RwT = wp.transpose(scratch_Rw[l, e])
-        moment = wp.cross(contact_point_in[s, e] - scratch_xw[l, e], f)
-        scratch_pA[l, e] = scratch_pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
+        Rw = scratch_Rw_out[l, e]
+        RwT = wp.transpose(Rw)
+        lever = contact_point_in[s, e] - scratch_xw_out[l, e]
+        moment = wp.cross(lever, f)
+        scratch_pA_out[l, e] = scratch_pA_out[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
         momentum_target += dt * wp.spatial_vector(wp.cross(contact_point_in[s, e] - x_ref, f), f)
+        G = contact_gain_in[s, e]
+        if G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
+            I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * dt) * Rw, scratch_v_out[l, e])
+            scratch_IA_out[l, e] = scratch_IA_out[l, e] + I_c
+            scratch_pA_out[l, e] = scratch_pA_out[l, e] + f_c
 
     # Pass 2, leaves to root: articulated inertias and bias forces.
     for k in range(n - 1):
         l = n - 1 - k
         p = int(link_parent[l, e])
         S = wp.spatial_vector(link_axis[l, e], wp.vec3())
-        IA = scratch_IA[l, e]
-        pA = scratch_pA[l, e]
+        IA = scratch_IA_out[l, e]
+        pA = scratch_pA_out[l, e]
         U = IA * S
         tau, kd, ke = joint_torque(
-            actions_in[e, l - 1], joint_q[l, e], joint_qd[l, e], dof_lower[l, e], dof_upper[l, e], dof_gear[l, e],
+            actions_in[e, l - 1], joint_q_inout[l, e], joint_qd_inout[l, e], dof_lower[l, e], dof_upper[l, e], dof_gear[l, e],
             dof_damping[l, e], dof_stiffness[l, e], dof_velocity_limit[l, e], limit_ke, limit_kd,
         )
         D = wp.dot(S, U) + dof_armature[l, e]
         if implicit_joints != 0:
             D += dt * kd + dt * dt * ke
         u = tau - wp.dot(S, pA)
-        scratch_U[l, e] = U
-        scratch_D[l, e] = D
-        scratch_u[l, e] = u
+        scratch_U_out[l, e] = U
+        scratch_D_out[l, e] = D
+        scratch_u_out[l, e] = u
         Ia = IA - wp.outer(U, U) / D
-        pa = pA + Ia * scratch_c[l, e] + U * (u / D)
-        R = scratch_R[l, e]
+        pa = pA + Ia * scratch_c_out[l, e] + U * (u / D)
+        R = scratch_R_out[l, e]
         r = link_joint_pos[l, e]
-        scratch_IA[p, e] = scratch_IA[p, e] + inertia_to_parent(R, r, Ia)
-        scratch_pA[p, e] = scratch_pA[p, e] + force_to_parent(R, r, pa)
+        scratch_IA_out[p, e] = scratch_IA_out[p, e] + inertia_to_parent(R, r, Ia)
+        scratch_pA_out[p, e] = scratch_pA_out[p, e] + force_to_parent(R, r, pa)
 
     # Pass 3, root to leaves: accelerations; then integrate velocities and positions.
     fixed = env_fixed_base[e] != 0
     a0 = wp.spatial_vector()
     if not fixed:
-        a0 = -solve_spatial(scratch_IA[0, e], scratch_pA[0, e])
-    scratch_a[0, e] = a0
+        a0 = -solve_spatial(scratch_IA_out[0, e], scratch_pA_out[0, e])
+    scratch_a_out[0, e] = a0
     ok = int(1)
     for l in range(1, n):
         p = int(link_parent[l, e])
         S = wp.spatial_vector(link_axis[l, e], wp.vec3())
-        a = motion_to_child(scratch_R[l, e], link_joint_pos[l, e], scratch_a[p, e]) + scratch_c[l, e]
-        qdd = (scratch_u[l, e] - wp.dot(scratch_U[l, e], a)) / scratch_D[l, e]
-        scratch_a[l, e] = a + S * qdd
-        qd = joint_qd[l, e] + qdd * dt
-        joint_qd[l, e] = qd
-        joint_q[l, e] = joint_q[l, e] + qd * dt
+        a = motion_to_child(scratch_R_out[l, e], link_joint_pos[l, e], scratch_a_out[p, e]) + scratch_c_out[l, e]
+        qdd = (scratch_u_out[l, e] - wp.dot(scratch_U_out[l, e], a)) / scratch_D_out[l, e]
+        scratch_a_out[l, e] = a + S * qdd
+        qd = joint_qd_inout[l, e] + qdd * dt
+        joint_qd_inout[l, e] = qd
+        joint_q_inout[l, e] = joint_q_inout[l, e] + qd * dt
         if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
             ok = 0
 
-    v0 = root_vel[e] + a0 * dt
-    x0 = root_pos[e] + R0 * wp.spatial_bottom(v0) * dt
-    q0 = quat_integrate_body(root_rot[e], wp.spatial_top(v0), dt)
-    root_vel[e] = v0
-    root_pos[e] = x0
-    root_rot[e] = q0
+    if conserve_momentum != 0 and not fixed:
+        # The contacts' implicit impulses, -dt^2 G a_p, are external too.
+        for s in range(env_num_spheres[e]):
+            G = contact_gain_in[s, e]
+            if G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
+                l = int(sphere_link[s, e])
+                Rw = scratch_Rw_out[l, e]
+                RwT = wp.transpose(Rw)
+                I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * dt) * Rw, scratch_v_out[l, e])
+                f_local = -(I_c * scratch_a_out[l, e] + f_c)
+                f = Rw * wp.spatial_bottom(f_local)
+                moment = Rw * wp.spatial_top(f_local) + wp.cross(scratch_xw_out[l, e] - x_ref, f)
+                momentum_target += dt * wp.spatial_vector(moment, f)
+
+    v0 = root_vel_inout[e] + a0 * dt
+    # Semi-implicit Euler in world axes: the root origin moves with its new world velocity,
+    # the new body-frame velocity seen in the new orientation. Seen in the old orientation it
+    # is turned by omega dt, which lifted a rolling wheel by r (1 - cos(omega dt)) a step.
+    q0 = quat_integrate_body(root_rot_inout[e], wp.spatial_top(v0), dt)
+    x0 = root_pos_inout[e] + wp.quat_to_matrix(q0) * wp.spatial_bottom(v0) * dt
+    root_vel_inout[e] = v0
+    root_pos_inout[e] = x0
+    root_rot_inout[e] = q0
     if not (wp.length(wp.spatial_bottom(v0)) < MAX_ROOT_SPEED and wp.length(wp.spatial_top(v0)) < MAX_JOINT_SPEED):
         ok = 0
     if not (wp.isfinite(x0) and wp.isfinite(q0)):
         ok = 0
     if ok == 0:
-        env_status[e] = STATUS_EXPLODED
+        env_status_inout[e] = STATUS_EXPLODED
         return
 
     # Forward kinematics at the new state, for contacts, sensing and observations.
     propagate_kinematics(
-        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q, joint_qd,
-        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q_inout, joint_qd_inout,
+        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
     )
     if conserve_momentum == 0 or fixed:
         return
@@ -364,10 +401,10 @@ def step_articulations(
     dvp = wp.spatial_bottom(dv)
     R0T = wp.transpose(wp.quat_to_matrix(q0))
     v0 = v0 + wp.spatial_vector(R0T * dw, R0T * (dvp + wp.cross(dw, x0 - x_ref)))
-    root_vel[e] = v0
+    root_vel_inout[e] = v0
     # Kinematics again from the corrected state, so link arrays are always exactly FK(state):
     # a checkpoint then needs only the reduced state.
     propagate_kinematics(
-        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q, joint_qd,
-        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q_inout, joint_qd_inout,
+        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
     )

@@ -25,8 +25,8 @@ _EPS = wp.constant(1.0e-6)
 
 
 @wp.func
-def _sample(heights: wp.array3d(dtype=float), k: int, i: int, j: int) -> float:
-    # clamping the index is what makes the edge extend beyond the grid
+def sample(heights: wp.array3d(dtype=float), k: int, i: int, j: int) -> float:
+    """Sample (i, j) of terrain k [m]; indices are clamped, which extends the edge beyond the grid."""
     ic = wp.clamp(i, 0, heights.shape[1] - 1)
     jc = wp.clamp(j, 0, heights.shape[2] - 1)
     return heights[k, ic, jc]
@@ -64,12 +64,12 @@ def _surface_height_uv(heights: wp.array3d(dtype=float), k: int, u: float, v: fl
     j = int(fj)
     fu = u - fi
     fv = v - fj
-    h00 = _sample(heights, k, i, j)
-    h11 = _sample(heights, k, i + 1, j + 1)
+    h00 = sample(heights, k, i, j)
+    h11 = sample(heights, k, i + 1, j + 1)
     if fu >= fv:
-        h10 = _sample(heights, k, i + 1, j)
+        h10 = sample(heights, k, i + 1, j)
         return h00 + fu * (h10 - h00) + fv * (h11 - h10)
-    h01 = _sample(heights, k, i, j + 1)
+    h01 = sample(heights, k, i, j + 1)
     return h00 + fv * (h01 - h00) + fu * (h11 - h01)
 
 
@@ -119,8 +119,8 @@ def closest_point_triangle(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3):
 
 
 @wp.func
-def _cell_window(u: float, r: float):
-    # cells overlapping [u - r, u + r] (in cell units), capped to the CONTACT_MAX_CELLS nearest u
+def cell_window(u: float, r: float):
+    """Cells overlapping [u - r, u + r] (in cell units), capped to the CONTACT_MAX_CELLS nearest u."""
     lo = int(wp.floor(u - r))
     hi = int(wp.floor(u + r))
     if hi - lo + 1 > CONTACT_MAX_CELLS:
@@ -168,8 +168,8 @@ def sphere_heightfield_contact(
     u = (center[0] - x0) / cell
     v = (center[1] - y0) / cell
     rc = radius / cell
-    i_lo, i_hi = _cell_window(u, rc)
-    j_lo, j_hi = _cell_window(v, rc)
+    i_lo, i_hi = cell_window(u, rc)
+    j_lo, j_hi = cell_window(v, rc)
 
     # work relative to the centre: world coordinates (tens of m) would cost float32 digits
     best_d2 = float(1.0e30)
@@ -183,10 +183,10 @@ def sphere_heightfield_contact(
         for j in range(j_lo, j_hi + 1):
             ya = (float(j) - v) * cell
             yb = (float(j + 1) - v) * cell
-            p00 = wp.vec3(xa, ya, _sample(heights, k, i, j) - center[2])
-            p10 = wp.vec3(xb, ya, _sample(heights, k, i + 1, j) - center[2])
-            p01 = wp.vec3(xa, yb, _sample(heights, k, i, j + 1) - center[2])
-            p11 = wp.vec3(xb, yb, _sample(heights, k, i + 1, j + 1) - center[2])
+            p00 = wp.vec3(xa, ya, sample(heights, k, i, j) - center[2])
+            p10 = wp.vec3(xb, ya, sample(heights, k, i + 1, j) - center[2])
+            p01 = wp.vec3(xa, yb, sample(heights, k, i, j + 1) - center[2])
+            p11 = wp.vec3(xb, yb, sample(heights, k, i + 1, j + 1) - center[2])
             # two triangles, both wound counter-clockwise seen from above (normal z > 0)
             q, interior = closest_point_triangle(p00, p10, p11, origin)
             d2 = wp.length_sq(q)
@@ -215,3 +215,15 @@ def sphere_heightfield_contact(
     if below:
         depth = radius + d
     return depth, normal, center + best_q
+
+
+@wp.func
+def terrain_top(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, radius: float):
+    """Highest sample under a sphere's footprint [m]: the mesh there is never higher."""
+    i_lo, i_hi = cell_window((center[0] - x0) / cell, radius / cell)
+    j_lo, j_hi = cell_window((center[1] - y0) / cell, radius / cell)
+    top = float(-1.0e30)
+    for i in range(i_lo, i_hi + 2):
+        for j in range(j_lo, j_hi + 2):
+            top = wp.max(top, sample(heights, k, i, j))
+    return top

@@ -91,6 +91,23 @@ def rigid_body_inertia(mass: float, com: wp.vec3, inertia_com: wp.mat33):
 
 
 @wp.func
+def point_inertia(r: wp.vec3, H: wp.mat33):
+    """Spatial inertia at the frame origin of a force ``-H a_p`` that opposes the linear
+    acceleration ``a_p`` of the body point at ``r`` [m]; ``H`` [kg] is symmetric."""
+    C = skew(r)
+    top_left = C * H * wp.transpose(C)
+    top_right = C * H
+    I = wp.spatial_matrix()
+    for i in range(3):
+        for j in range(3):
+            I[i, j] = top_left[i, j]
+            I[i, j + 3] = top_right[i, j]
+            I[i + 3, j] = top_right[j, i]
+            I[i + 3, j + 3] = H[i, j]
+    return I
+
+
+@wp.func
 def solve_spatial(I: wp.spatial_matrix, b: wp.spatial_vector):
     """Solve I x = b for a symmetric positive definite spatial inertia, by 3x3 blocks."""
     A = wp.mat33()
@@ -117,3 +134,4 @@ def quat_integrate_body(q: wp.quat, w_body: wp.vec3, dt: float):
     if angle > 1.0e-12:
         dq = wp.quat_from_axis_angle(wp.normalize(w_body), angle)
     return wp.normalize(q * dq)
+

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from engine_helpers import body_morphology, make_sim, quat_xyzw_to_matrix, set_state, slope_bank
+from engine_helpers import body_morphology, make_sim, quat_xyzw_to_matrix, set_state, slope_bank, with_joint_params
 from nlimb.engine.simulator import SimConfig
 from nlimb.grammar import load_grammar
 
@@ -76,8 +76,8 @@ def test_pendulum_period():
 def sled(friction: float = 1.0, density: float = 3000.0, r: float = 0.04):
     """A rigid "sled": two parallel capsules along x (0.3 m, y = +-0.1), no hinges.
 
-    Density 3000 keeps ~1.07 kg per contact sphere, so the per-sphere contact damping is well
-    inside explicit stability at the default dt (c dt / m = 150 / 240 / 1.07 = 0.59 < 2).
+    Density 3000 gives ~1.07 kg per contact sphere: a heavy, well-resolved contact
+    (k dt^2 / m = 4e4 / 360^2 / 1.07 = 0.29 at the default dt).
     """
     return body_morphology([dict(geoms=[((0.15, 0.1, 0), (-0.15, 0.1, 0), r), ((0.15, -0.1, 0), (-0.15, -0.1, 0), r)],
                                  friction=friction, density=density)])
@@ -88,13 +88,14 @@ def test_free_fall(conserve_momentum):
     """A floating body without hinges dropped from rest at z0 = 10 m with a horizontal speed.
 
     Semi-implicit Euler gives v_n = -g n dt and z_n = z0 - g dt^2 n(n+1)/2 exactly, i.e.
-    z0 - g t^2/2 - g t dt/2: an O(dt) lag of g t dt / 2 = 20 mm after 1 s at dt = 1/240 s.
+    z0 - g t^2/2 - g t dt/2: an O(dt) lag of g t dt / 2 = 14 mm after 1 s at dt = 1/360 s.
     Asserted: the exact discrete values within float32 round-off (1e-4 m, 1e-4 m/s), hence the
     continuous law within g t dt / 2 + 1e-4 m; x = vx t.
 
     Rotation: none without the momentum projection. With it, float32 positions near z = 10 m
     (ulp 1e-6 m) give the lever arms about the step's start point a rounding error of m v ulp,
-    which the projection answers with a spurious spin of ~1e-4 rad/s; bounded here by 1e-3.
+    which the projection answers with a spurious spin of ~1e-3 rad/s (it grows with the speed,
+    10 m/s here); bounded here by 5e-3.
     """
     cfg = SimConfig(conserve_momentum=conserve_momentum)
     sim = make_sim([sled()], cfg)
@@ -113,7 +114,7 @@ def test_free_fall(conserve_momentum):
     assert abs(z - (z0 - G * t * t / 2)) < G * t * dt / 2 + 1e-4
     assert abs(v[2] + G * t) < 1e-4 and abs(v[0] - vx) < 1e-4 and abs(v[1]) < 1e-6
     assert abs(x - vx * t) < 1e-4 and abs(y) < 1e-6
-    spin_bound = 1e-3 if conserve_momentum else 1e-7
+    spin_bound = 5e-3 if conserve_momentum else 1e-7
     assert np.linalg.norm(twist[:3]) < spin_bound
     assert 2 * np.arcsin(min(1.0, np.linalg.norm(quat[:3]))) < spin_bound
     assert sim.contact_depth.numpy().max() == 0.0
@@ -209,3 +210,80 @@ def test_slope_creep_with_viscous_friction():
     creep = np.polyfit(t[t > 0.5], s[t > 0.5], 1)[0]
     expected = cfg.slip_velocity * math.tan(THETA) / mu
     assert abs(creep / expected - 1) < 0.05, (creep, expected)
+
+# ---- 1e: impacts and rolling -----------------------------------------------------------------
+def per_substep(config: SimConfig | None = None) -> SimConfig:
+    """The same dt as ``config`` (default SimConfig), one substep per step, to sample every substep."""
+    cfg = config or SimConfig()
+    return SimConfig(substeps=1, control_dt=cfg.dt)
+
+
+@pytest.mark.parametrize("part", ["big_limb_link", "big_body_link"])
+def test_drop_is_dead(part):
+    """A reference limb capsule (0.95 kg over 4 spheres) and a body part (its 0.4 m capsule and
+    cross-bar) dropped flat from 5 cm onto Flat: the coefficient of restitution (the fastest
+    upward root speed after first contact over the impact speed) is at most 0.05, at the default
+    stiffness and dt. Measured ~0.03 (the explicit spring-damper of old: 0.39 and 0.51). The
+    contact then rests: depth under 5 mm and the forces sum to the weight."""
+    m, radius, rot = reference_part(part)
+    cfg = per_substep()
+    sim = make_sim([m], cfg)
+    set_state(sim, root_pos=[[0.0, 0.0, radius + 0.05]], root_rot=[rot])
+    impact, rebound, touched = 0.0, 0.0, False
+    for _ in range(360):
+        sim.step()
+        vz = float((quat_xyzw_to_matrix(sim.root_rot.numpy()[0]) @ sim.root_vel.numpy()[0][3:])[2])
+        touched = touched or sim.contact_depth.numpy().max() > 0
+        if touched:
+            rebound = max(rebound, vz)
+        else:
+            impact = vz
+    assert impact < -0.9  # sqrt(2 g 0.05) = 0.99 m/s
+    assert rebound / -impact <= 0.05, rebound / -impact
+    assert sim.contact_depth.numpy().max() < 5e-3
+    assert abs(sim.contact_force.numpy()[:, 0, 2].sum() / (m.total_mass * G) - 1) < 1e-2
+
+
+@pytest.mark.parametrize("friction_stiffness", [2.0e4, 0.0])
+def test_rolling_capsule_keeps_speed(friction_stiffness):
+    """A limb-sized capsule (r = 3.5 cm, axis along y) rolling without slip at 0.5 m/s on Flat
+    keeps at least 99% of its speed over 1 s, with stick-slip friction (the spring follows the
+    material point at the contact, which is at rest while rolling) and with viscous friction.
+    Measured 1.0002 (stick-slip's old anchor at the moving lowest point: 0.50 and falling)."""
+    r = 0.035
+    m = body_morphology([dict(geoms=[((0.0, -0.1, 0.0), (0.0, 0.1, 0.0), r)], friction=1.5)])
+    cfg = SimConfig(friction_stiffness=friction_stiffness)
+    sim = make_sim([m], cfg)
+    set_state(sim, root_pos=[[0.0, 0.0, r]])
+    for _ in range(30):  # settle onto the contact
+        sim.step()
+    set_state(sim, root_pos=[sim.root_pos.numpy()[0]], root_vel=[[0.0, 0.5 / r, 0.0, 0.5, 0.0, 0.0]])
+    x0 = float(sim.root_pos.numpy()[0][0])
+    for _ in range(60):
+        sim.step()
+    speed = float(np.linalg.norm(sim.link_vel.numpy()[0, 0][3:]))
+    assert 0.99 <= speed / 0.5 <= 1.01, speed
+    assert abs(float(sim.root_pos.numpy()[0][0]) - x0 - 0.5) < 0.01
+    assert sim.contact_depth.numpy().max() > 0  # it rolled on the ground, not above it
+
+
+def test_standing_robot_holds_on_slope():
+    """A sampled hexapod (11 bodies) standing on a 20 degree slope, its stiff passive joints
+    holding its pose, mu = 1.5 > tan 20: once settled (1.5 s) its root moves under 0.1 mm over
+    the next 2 s. Measured ~1 um. It is put down square to the slope, 2 cm above it."""
+    design = load_grammar("hexapod").sample(seed=2)
+    m = with_joint_params(design.morphology, stiffness=300.0, damping=5.0)
+    sim = make_sim([m], SimConfig(), terrain=slope_bank(THETA, x_range=(-3.0, 3.0), width=3.0))
+    h = m.rest_root_height + 0.02
+    tilt = [0.0, math.sin(THETA / 2), 0.0, math.cos(THETA / 2)]
+    set_state(sim, root_pos=[[math.sin(THETA) * h, 0.0, math.cos(THETA) * h]], root_rot=[tilt])
+    for _ in range(90):
+        sim.step()
+    start = sim.root_pos.numpy()[0].astype(np.float64)
+    for _ in range(120):
+        sim.step()
+    assert sim.env_status.numpy()[0] == 0
+    assert (sim.contact_depth.numpy() > 0).sum() >= 3
+    assert abs(float(sim.root_rot.numpy()[0][1]) - tilt[1]) < 0.05  # still standing, not toppled
+    moved = np.linalg.norm(sim.root_pos.numpy()[0] - start)
+    assert moved < 1e-4, moved

@@ -27,7 +27,7 @@ Measures, per env, from the 30 control-step samples of a 0.5 s run (t = k/60 s):
 - ``q``: max |q_ours - q_newton| over hinges [rad] divided by the largest hinge excursion.
 
 What agrees and why not everything at 60 Hz x 4: orientations and joint angles agree to ~1e-5
-relative even at our default 4 substeps (the articulated-body algorithm and Newton's
+relative even at 4 substeps (our default is 6) (the articulated-body algorithm and Newton's
 CRBA/Cholesky give the same accelerations). Body positions differ at first order in dt: Newton
 integrates the root's COM with its world twist and a first-order quaternion step, we integrate
 the root origin with its body-frame twist and an exact exponential. Both are semi-implicit

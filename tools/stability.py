@@ -385,13 +385,13 @@ def recommend(rows, bounds=BOUNDS):
 
         ok = [r for r in same if not failures(r, bounds) and robust(r)]
         if ok:
-            return min(ok, key=lambda r: (r["contact_stiffness"], -r["contact_damping"], r["slip_velocity"]))
+            return min(ok, key=lambda r: (r["contact_stiffness"], -r["contact_damping_ratio"], r["slip_velocity"]))
     return None
 
 
 def table(rows, timing, ref_substeps, bounds=BOUNDS):
     ref = timing.get(ref_substeps) if timing else None
-    head = ("| substeps | k [N/m] | c [N s/m] | v_slip [m/s] | explosions (bang) | depth p99.9 flat+gaps / walls [mm] | "
+    head = ("| substeps | k [N/m] | zeta | v_slip [m/s] | explosions (bang) | depth p99.9 flat+gaps / walls [mm] | "
             "depth max [mm] | rest depth [mm] | rest chatter | rest jitter [m/s] | rest creep [mm/s] | max root speed flat [m/s] | "
             "launched | "
             "cost | fails |")
@@ -399,7 +399,7 @@ def table(rows, timing, ref_substeps, bounds=BOUNDS):
     for r in rows:
         cost = f"{ref / timing[r['substeps']]:.2f}" if ref and r["substeps"] in timing else "-"
         lines.append(
-            f"| {r['substeps']} | {r['contact_stiffness']:.0f} | {r['contact_damping']:.0f} | {r['slip_velocity']:.2f} | "
+            f"| {r['substeps']} | {r['contact_stiffness']:.0f} | {r['contact_damping_ratio']:.1f} | {r['slip_velocity']:.2f} | "
             f"{r['explosions']} ({r['explosions_bang']}) | {1e3 * r['depth_p999']:.1f} / {1e3 * r['depth_p999_walls']:.1f} | "
             f"{1e3 * r['depth_max']:.0f} | {1e3 * r['rest_depth']:.1f} | {r['rest_chatter']:.3f} | {r['rest_jitter']:.3f} | "
             f"{1e3 * r['rest_creep']:.1f} | "
@@ -408,10 +408,10 @@ def table(rows, timing, ref_substeps, bounds=BOUNDS):
     return "\n".join(lines)
 
 
-# The default grid: substeps x (stiffness, damping) pairs at v_slip 0.4, then a slip-velocity sweep.
-CONTACT_PAIRS = ["1e4:25", "2e4:50", "3e4:50", "4e4:25", "4e4:50", "6e4:25", "6e4:50"]
+# The default grid: substeps x (stiffness, damping ratio) pairs at v_slip 0.4, then a slip-velocity sweep.
+CONTACT_PAIRS = ["1e4:3", "2e4:3", "3e4:3", "4e4:1", "4e4:3", "6e4:1", "6e4:3"]
 MAIN_SLIP = [0.4]
-SLIP_SWEEP = dict(substeps=[4, 6, 8], contact=["4e4:50"], slip_velocity=[0.05, 0.1, 0.2, 0.3, 0.6])
+SLIP_SWEEP = dict(substeps=[4, 6, 8], contact=["4e4:3"], slip_velocity=[0.05, 0.1, 0.2, 0.3, 0.6])
 
 
 def grid(substeps, contact, slip_velocity):
@@ -420,7 +420,7 @@ def grid(substeps, contact, slip_velocity):
         for pair in contact:
             k, c = (float(x) for x in pair.split(":"))
             for v in slip_velocity:
-                out.append(dict(substeps=int(s), contact_stiffness=k, contact_damping=c, slip_velocity=float(v)))
+                out.append(dict(substeps=int(s), contact_stiffness=k, contact_damping_ratio=c, slip_velocity=float(v)))
     return out
 
 
@@ -436,7 +436,7 @@ def main(argv=None):
     p.add_argument("--measure", type=int, default=60, help="rest test: control steps measured after settling")
     p.add_argument("--substeps", type=int, nargs="+", default=None, help="default 2 3 4 6 8")
     p.add_argument("--contact", nargs="+", default=None, metavar="K:C",
-                   help=f"contact stiffness [N/m] : damping [N s/m] pairs; default {' '.join(CONTACT_PAIRS)}")
+                   help=f"contact stiffness [N/m] : damping ratio pairs; default {' '.join(CONTACT_PAIRS)}")
     p.add_argument("--slip-velocity", type=float, nargs="+", default=None, help=f"default {MAIN_SLIP}")
     p.add_argument("--no-slip-sweep", action="store_true",
                    help=f"skip the slip sweep ({SLIP_SWEEP}), which is added to the default grid")
@@ -462,7 +462,7 @@ def main(argv=None):
     if args.quick:
         args.envs, args.steps, args.settle, args.measure = min(args.envs, 12), min(args.steps, 200), 120, 20
     substeps = args.substeps or ([3, 6] if args.quick else [2, 3, 4, 6, 8])
-    contact = args.contact or (["4e4:50", "6e4:50"] if args.quick else CONTACT_PAIRS)
+    contact = args.contact or (["4e4:3", "6e4:3"] if args.quick else CONTACT_PAIRS)
     settings = grid(substeps, contact, args.slip_velocity or MAIN_SLIP)
     if not (custom or args.quick or args.no_slip_sweep):
         settings += grid(SLIP_SWEEP["substeps"], SLIP_SWEEP["contact"], SLIP_SWEEP["slip_velocity"])
