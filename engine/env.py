@@ -27,7 +27,7 @@ from ..kernels.observation import (
 )
 from ..kernels.reset import advance_counter, reset_envs
 from ..kernels.scatter import scatter_env_values
-from ..kernels.reward import NUM_TERMS, TERM_NAMES, RewardWeights, reward_and_termination
+from ..kernels.reward import NUM_COUNTERS, NUM_TERMS, TERM_NAMES, RewardWeights, reward_and_termination
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
 from .model import PaddedSizes
 from .simulator import SimConfig, Simulator
@@ -139,7 +139,7 @@ class VecEnv:
         self.finished_return = zeros(E, float)
         self.finished_length = zeros(E, wp.int32)
         self.finished_terms = zeros((E, NUM_TERMS), float)
-        self.counters = zeros(4, wp.int32)  # episodes, falls, timeouts, explosions
+        self.counters = zeros(NUM_COUNTERS, wp.int32)  # indexed by kernels.reward.EpisodeCounter
         self.obs_body = zeros((E, B, BODY_FEATURES), float)
         self.obs_geom = zeros((E, G, GEOM_FEATURES), float)
         self.obs_dof = zeros((E, D, DOF_FEATURES), float)
@@ -189,7 +189,7 @@ class VecEnv:
         with self._on_stream():
             ids = self.sim.set_designs(env_ids, designs, packed)
             n = len(env_ids)
-            wp.launch(scatter_env_values, dim=n, inputs=[self._ones[:n], ids, self.force_reset], device=self.device)
+            wp.launch(scatter_env_values, dim=n, inputs=[ids, self._ones[:n], self.force_reset], device=self.device)
             self._reset_and_observe(use_done=False)
         self._sync_torch()
 
@@ -331,7 +331,7 @@ class VecEnv:
                     m.env_num_links, m.env_rest_height, m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres,
                     sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin,
                     sim.env_terrain, self.spawn_ground, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
-                    int(cfg.seed), self.counter, int(use_done), self.done, self.force_reset, sim.root_pos, sim.root_rot, sim.root_vel,
+                    int(cfg.seed), int(use_done), self.counter, self.done, self.force_reset, sim.root_pos, sim.root_rot, sim.root_vel,
                     sim.joint_q, sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step,
                     self.episode_return, self.episode_terms, sim.contact_anchored, sim._scratch["v"], sim._scratch["Rw"]],
             outputs=[sim.link_pos, sim.link_rot, sim.link_vel],
@@ -357,7 +357,7 @@ class VecEnv:
         wp.launch(global_observations, dim=E,
                   inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, sim.env_terrain,
                           self.target_xy, sim.root_pos, sim.root_rot, sim.root_vel], outputs=[self.obs_global], device=dev)
-        wp.launch(terrain_sensing, dim=(E, SENSE_COUNT),
+        wp.launch(terrain_sensing, dim=(SENSE_COUNT, E),
                   inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, sim.env_terrain,
                           sim.root_pos, sim.root_rot], outputs=[self.obs_terrain], device=dev)
 

@@ -334,7 +334,7 @@ class PackedModel:
         else:
             kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
             columns = table.shape[1]
-            dim = (self.num_envs, columns)
+            dim = (columns, self.num_envs)
         launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, self.arrays[name]],
                            device=self.device, record_cmd=True)
         return launch, columns
@@ -380,11 +380,11 @@ class PackedModel:
         for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
             table = self._table[name]
             src = wp.array(rows.arrays[name], dtype=table.dtype, device=dev)
-            wp.launch(scatter_env_rows, dim=(n, table.shape[1]), inputs=[src, ids, table], device=dev)
+            wp.launch(scatter_env_rows, dim=(table.shape[1], n), inputs=[ids, src, table], device=dev)
         for name, values in rows.per_design.items():
             table = self._table[name]
             src = wp.array(values, dtype=table.dtype, device=dev)
-            wp.launch(scatter_env_values, dim=n, inputs=[src, ids, table], device=dev)
+            wp.launch(scatter_env_values, dim=n, inputs=[ids, src, table], device=dev)
 
     def set_designs(self, env_ids, designs, packed: Sequence[PackedRows] = ()) -> wp.array:
         """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device. Returns the
@@ -405,7 +405,7 @@ class PackedModel:
         self._swap_slots[:n].assign(self._table_slots(designs, packed))
         self._swap_ids[:n].assign(env_ids)
         for launch, columns in self._gathers:
-            launch.set_dim(n if columns is None else (n, columns))
+            launch.set_dim(n if columns is None else (columns, n))
             launch.launch()
         for i, d in zip(env_ids.tolist(), designs):
             self.designs[i] = d

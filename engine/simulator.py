@@ -27,6 +27,7 @@ from ..kernels.dynamics import forward_kinematics, step_articulations
 from .model import DEFAULT_SPHERE_SPACING, PackedModel, PaddedSizes
 from .terrain import TerrainBank
 
+INTEGRATORS = {"euler": dynamics.Integrator.SEMI_IMPLICIT_EULER, "rk4": dynamics.Integrator.RK4}
 KERNEL_MODULES = (contact, dynamics, observation, reset, reward, scatter, sensing)
 _loaded_on: set[str] = set()
 
@@ -65,6 +66,10 @@ class SimConfig:
     limit_stiffness: float = 500.0  # N m/rad past a joint limit (implicit: stable at any value)
     limit_damping: float = 5.0  # N m s/rad past a joint limit (implicit)
     implicit_joints: bool = True  # joint damping, stiffness and limits linearly implicit
+    # "euler": semi-implicit Euler with implicit joint and contact gains (stable with contacts and
+    # limits: the default). "rk4": fourth order with every force explicit, for contact-free accuracy:
+    # it conserves momentum and energy without the projection (docs/STABILITY.md).
+    integrator: str = "euler"
     conserve_momentum: bool = True  # project each substep onto momentum + external impulse
     sphere_spacing: float = DEFAULT_SPHERE_SPACING  # contact spheres per capsule, in radii
 
@@ -87,6 +92,8 @@ class SimConfig:
             v = getattr(self, name)
             if not (v >= 0) or (name in ("slip_velocity", "sphere_spacing") and v == 0):
                 problems.append(f"{name} must be {'positive' if name in ('slip_velocity', 'sphere_spacing') else 'non-negative'}, got {v}")
+        if self.integrator not in INTEGRATORS:
+            problems.append(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -132,8 +139,11 @@ class Simulator:
             R=zeros((L, E), wp.mat33), Rw=zeros((L, E), wp.mat33), xw=zeros((L, E), wp.vec3),
             v=zeros((L, E), wp.spatial_vector), c=zeros((L, E), wp.spatial_vector), IA=zeros((L, E), wp.spatial_matrix),
             pA=zeros((L, E), wp.spatial_vector), U=zeros((L, E), wp.spatial_vector), D=zeros((L, E), float),
-            u=zeros((L, E), float), a=zeros((L, E), wp.spatial_vector),
+            u=zeros((L, E), float), a=zeros((L, E), wp.spatial_vector), qdd=zeros((L, E), float),
         )
+        # Runge-Kutta stages: [link, env] (one column when the integrator has none)
+        stage_envs = E if self.config.integrator == "rk4" else 1
+        self._stages = [zeros((L, stage_envs), float) for _ in range(4)]
 
     # ---- designs and state ----------------------------------------------------------------
     def set_designs(self, env_ids, designs, packed=()):
@@ -175,10 +185,10 @@ class Simulator:
                     m.dof_lower, m.dof_upper, m.dof_gear, m.dof_damping, m.dof_armature, m.dof_stiffness,
                     m.dof_velocity_limit, m.env_num_links, m.sphere_link, m.sphere_pos, m.env_num_spheres,
                     wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
-                    int(c.conserve_momentum), self.env_fixed_base,
+                    int(INTEGRATORS[c.integrator]), int(c.conserve_momentum), self.env_fixed_base,
                     self.actions, self.contact_force, self.contact_point, self.contact_gain,
                     self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd, self.env_status,
-                    s["R"], s["Rw"], s["xw"], s["v"], s["c"], s["IA"], s["pA"], s["U"], s["D"], s["u"], s["a"]],
+                    s["R"], s["Rw"], s["xw"], s["v"], s["c"], s["IA"], s["pA"], s["U"], s["D"], s["u"], s["a"], s["qdd"], *self._stages],
             outputs=[self.link_pos, self.link_rot, self.link_vel],
             device=self.device,
         )

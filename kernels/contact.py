@@ -34,6 +34,8 @@ import warp as wp
 
 from .heightfield import sphere_heightfield_contact, terrain_top
 
+wp.set_module_options({"enable_backward": False})
+
 # A second contact counts only if it penetrates by more than this [m] along a normal this far
 # from the first (cos): a sphere moved out of a single face is left exactly touching it.
 CORNER_MIN_DEPTH = wp.constant(1.0e-5)

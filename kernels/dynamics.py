@@ -23,6 +23,8 @@ The root's twist is in root-body coordinates, whose time derivative equals the s
 acceleration in those coordinates, so it integrates directly.
 """
 
+import enum
+
 import warp as wp
 
 from .spatial import (
@@ -37,8 +39,23 @@ from .spatial import (
     solve_spatial,
 )
 
-#: env_status bits
-STATUS_EXPLODED = 1
+wp.set_module_options({"enable_backward": False})
+
+class EnvStatus(enum.IntEnum):
+    """Bits of ``Simulator.env_status``."""
+
+    EXPLODED = 1
+
+
+class Integrator(enum.IntEnum):
+    """``SimConfig.integrator``: how ``step_articulations`` advances the state."""
+
+    SEMI_IMPLICIT_EULER = 0  # implicit joint and contact gains, the momentum projection
+    RK4 = 1  # fourth order, all forces explicit: accurate where nothing is stiff
+
+
+STATUS_EXPLODED = wp.constant(int(EnvStatus.EXPLODED))
+INTEGRATOR_RK4 = wp.constant(int(Integrator.RK4))
 
 #: An env whose speeds pass these is reported as exploded and reset.
 MAX_ROOT_SPEED = 50.0  # m/s
@@ -186,6 +203,171 @@ def contact_implicit_terms(center: wp.vec3, H: wp.mat33, v: wp.spatial_vector):
     return point_inertia(center, H), wp.spatial_vector(wp.cross(center, f), f)
 
 
+@wp.func
+def articulated_accelerations(
+    e: int,
+    n: int,
+    link_parent: wp.array2d(dtype=wp.int32),
+    link_joint_pos: wp.array2d(dtype=wp.vec3),
+    link_joint_rot: wp.array2d(dtype=wp.quat),
+    link_axis: wp.array2d(dtype=wp.vec3),
+    link_mass: wp.array2d(dtype=float),
+    link_com: wp.array2d(dtype=wp.vec3),
+    link_inertia: wp.array2d(dtype=wp.mat33),
+    dof_lower: wp.array2d(dtype=float),
+    dof_upper: wp.array2d(dtype=float),
+    dof_gear: wp.array2d(dtype=float),
+    dof_damping: wp.array2d(dtype=float),
+    dof_armature: wp.array2d(dtype=float),
+    dof_stiffness: wp.array2d(dtype=float),
+    dof_velocity_limit: wp.array2d(dtype=float),
+    sphere_link: wp.array2d(dtype=wp.int32),
+    sphere_pos: wp.array2d(dtype=wp.vec3),
+    env_num_spheres: wp.array(dtype=wp.int32),
+    gravity: wp.vec3,
+    dt: float,
+    implicit_dt: float,
+    limit_ke: float,
+    limit_kd: float,
+    fixed: int,
+    actions_in: wp.array2d(dtype=float),
+    contact_force_in: wp.array2d(dtype=wp.vec3),
+    contact_point_in: wp.array2d(dtype=wp.vec3),
+    contact_gain_in: wp.array2d(dtype=wp.mat33),
+    root_pos: wp.vec3,
+    root_rot: wp.quat,
+    root_vel: wp.spatial_vector,
+    joint_q: wp.array2d(dtype=float),
+    joint_qd: wp.array2d(dtype=float),
+    scratch_R: wp.array2d(dtype=wp.mat33),
+    scratch_Rw: wp.array2d(dtype=wp.mat33),
+    scratch_xw: wp.array2d(dtype=wp.vec3),
+    scratch_v: wp.array2d(dtype=wp.spatial_vector),
+    scratch_c: wp.array2d(dtype=wp.spatial_vector),
+    scratch_IA: wp.array2d(dtype=wp.spatial_matrix),
+    scratch_pA: wp.array2d(dtype=wp.spatial_vector),
+    scratch_U: wp.array2d(dtype=wp.spatial_vector),
+    scratch_D: wp.array2d(dtype=float),
+    scratch_u: wp.array2d(dtype=float),
+    scratch_a: wp.array2d(dtype=wp.spatial_vector),
+    scratch_qdd: wp.array2d(dtype=float),
+):
+    """The ABA at one state of env e: writes the joint accelerations [rad/s^2] to ``scratch_qdd``
+    and returns the root's spatial acceleration (root coordinates) and the momentum plus the
+    external impulse over ``dt`` about the root's origin, world axes (the projection's target).
+
+    ``implicit_dt`` is the step the joint and contact gains are implicit over (0: explicit).
+    """
+    # Pass 1, root to leaves: placements, velocities, velocity-product terms, bias forces.
+    x_ref = root_pos
+    momentum_target = wp.spatial_vector()
+    R0 = wp.quat_to_matrix(root_rot)
+    for l in range(n):
+        R = R0
+        r = root_pos
+        v = root_vel
+        c = wp.spatial_vector()
+        Rw = R0
+        xw = r
+        if l > 0:
+            p = int(link_parent[l, e])
+            R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q[l, e])
+            vj = wp.spatial_vector(link_axis[l, e] * joint_qd[l, e], wp.vec3())
+            v = motion_to_child(R, r, scratch_v[p, e]) + vj
+            c = motion_cross(v, vj)
+            Rw = scratch_Rw[p, e] * R
+            xw = scratch_xw[p, e] + scratch_Rw[p, e] * r
+        scratch_R[l, e] = R
+        scratch_Rw[l, e] = Rw
+        scratch_xw[l, e] = xw
+        scratch_v[l, e] = v
+        scratch_c[l, e] = c
+        m = link_mass[l, e]
+        com = link_com[l, e]
+        I = rigid_body_inertia(m, com, link_inertia[l, e])
+        g_local = wp.transpose(Rw) * gravity * m
+        scratch_IA[l, e] = I
+        scratch_pA[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
+        g_world = gravity * m
+        momentum_target += link_momentum(m, com, link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
+        momentum_target += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
+
+    # External contact forces (world force at a world point) into link coordinates, and the
+    # contacts' implicit part: a force -dt G a_p against the contact point's acceleration is
+    # an inertia dt G at that point, added to the link's (backward Euler, see kernels/contact.py).
+    for s in range(env_num_spheres[e]):
+        l = int(sphere_link[s, e])
+        f = contact_force_in[s, e]
+        Rw = scratch_Rw[l, e]
+        RwT = wp.transpose(Rw)
+        moment = wp.cross(contact_point_in[s, e] - scratch_xw[l, e], f)
+        scratch_pA[l, e] = scratch_pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
+        momentum_target += dt * wp.spatial_vector(wp.cross(contact_point_in[s, e] - x_ref, f), f)
+        G = contact_gain_in[s, e]
+        if implicit_dt > 0.0 and G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
+            I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch_v[l, e])
+            scratch_IA[l, e] = scratch_IA[l, e] + I_c
+            scratch_pA[l, e] = scratch_pA[l, e] + f_c
+
+    # Pass 2, leaves to root: articulated inertias and bias forces.
+    for k in range(n - 1):
+        l = n - 1 - k
+        p = int(link_parent[l, e])
+        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
+        IA = scratch_IA[l, e]
+        pA = scratch_pA[l, e]
+        U = IA * S
+        tau, kd, ke = joint_torque(
+            actions_in[e, l - 1], joint_q[l, e], joint_qd[l, e], dof_lower[l, e], dof_upper[l, e], dof_gear[l, e],
+            dof_damping[l, e], dof_stiffness[l, e], dof_velocity_limit[l, e], limit_ke, limit_kd,
+        )
+        D = wp.dot(S, U) + dof_armature[l, e] + implicit_dt * kd + implicit_dt * implicit_dt * ke
+        u = tau - wp.dot(S, pA)
+        scratch_U[l, e] = U
+        scratch_D[l, e] = D
+        scratch_u[l, e] = u
+        Ia = IA - wp.outer(U, U) / D
+        pa = pA + Ia * scratch_c[l, e] + U * (u / D)
+        R = scratch_R[l, e]
+        r = link_joint_pos[l, e]
+        scratch_IA[p, e] = scratch_IA[p, e] + inertia_to_parent(R, r, Ia)
+        scratch_pA[p, e] = scratch_pA[p, e] + force_to_parent(R, r, pa)
+
+    # Pass 3, root to leaves: accelerations.
+    a0 = wp.spatial_vector()
+    if fixed == 0:
+        a0 = -solve_spatial(scratch_IA[0, e], scratch_pA[0, e])
+    scratch_a[0, e] = a0
+    for l in range(1, n):
+        p = int(link_parent[l, e])
+        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
+        a = motion_to_child(scratch_R[l, e], link_joint_pos[l, e], scratch_a[p, e]) + scratch_c[l, e]
+        qdd = (scratch_u[l, e] - wp.dot(scratch_U[l, e], a)) / scratch_D[l, e]
+        scratch_a[l, e] = a + S * qdd
+        scratch_qdd[l, e] = qdd
+
+    if implicit_dt > 0.0 and fixed == 0:
+        # The contacts' implicit impulses, -dt^2 G a_p, are external too.
+        for s in range(env_num_spheres[e]):
+            G = contact_gain_in[s, e]
+            if G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
+                l = int(sphere_link[s, e])
+                Rw = scratch_Rw[l, e]
+                RwT = wp.transpose(Rw)
+                I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch_v[l, e])
+                f_local = -(I_c * scratch_a[l, e] + f_c)
+                f = Rw * wp.spatial_bottom(f_local)
+                moment = Rw * wp.spatial_top(f_local) + wp.cross(scratch_xw[l, e] - x_ref, f)
+                momentum_target += dt * wp.spatial_vector(moment, f)
+    return a0, momentum_target
+
+
+@wp.func
+def quat_rate(q: wp.quat, w_body: wp.vec3):
+    """dq/dt [1/s] of an orientation turning at body-frame angular velocity ``w_body`` [rad/s]."""
+    return 0.5 * (q * wp.quat(w_body[0], w_body[1], w_body[2], 0.0))
+
+
 @wp.kernel
 def step_articulations(
     # Model:
@@ -212,6 +394,7 @@ def step_articulations(
     limit_ke: float,
     limit_kd: float,
     implicit_joints: int,
+    integrator: int,
     conserve_momentum: int,
     env_fixed_base: wp.array(dtype=wp.int32),
     # State in:
@@ -219,7 +402,7 @@ def step_articulations(
     contact_force_in: wp.array2d(dtype=wp.vec3),
     contact_point_in: wp.array2d(dtype=wp.vec3),
     contact_gain_in: wp.array2d(dtype=wp.mat33),
-    # State out (the reduced state is advanced in place by dt [s]; scratch is [link, env]):
+    # State out:
     root_pos_inout: wp.array(dtype=wp.vec3),
     root_rot_inout: wp.array(dtype=wp.quat),
     root_vel_inout: wp.array(dtype=wp.spatial_vector),
@@ -237,134 +420,112 @@ def step_articulations(
     scratch_D_out: wp.array2d(dtype=float),
     scratch_u_out: wp.array2d(dtype=float),
     scratch_a_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_qdd_out: wp.array2d(dtype=float),
+    stage_q_out: wp.array2d(dtype=float),
+    stage_qd_out: wp.array2d(dtype=float),
+    stage_dq_out: wp.array2d(dtype=float),
+    stage_dqd_out: wp.array2d(dtype=float),
     link_pos_out: wp.array2d(dtype=wp.vec3),
     link_rot_out: wp.array2d(dtype=wp.quat),
     link_vel_out: wp.array2d(dtype=wp.spatial_vector),
 ):
-    """One substep of every env: contact and gravity forces in, ABA, semi-implicit Euler, FK out."""
+    """One substep of every env: contact and gravity forces in, ABA, integration, FK out.
+
+    The reduced state (root pose and twist, joint_q, joint_qd) advances in place by dt [s].
+    ``integrator`` is an :class:`Integrator`; scratch and stage arrays are [link, env].
+    """
     e = wp.tid()
     if env_status_inout[e] != 0:
         return
     n = env_num_links[e]
-
-    # Pass 1, root to leaves: placements, velocities, velocity-product terms, bias forces.
-    # Also the momentum and the external impulse about the root's start point, for the projection.
-    x_ref = root_pos_inout[e]
+    fixed = env_fixed_base[e]
+    x0 = root_pos_inout[e]
+    q0 = root_rot_inout[e]
+    v0 = root_vel_inout[e]
     momentum_target = wp.spatial_vector()
-    R0 = wp.quat_to_matrix(root_rot_inout[e])
-    for l in range(n):
-        R = R0
-        r = root_pos_inout[e]
-        v = root_vel_inout[e]
-        c = wp.spatial_vector()
-        Rw = R0
-        xw = r
-        if l > 0:
-            p = int(link_parent[l, e])
-            R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q_inout[l, e])
-            vj = wp.spatial_vector(link_axis[l, e] * joint_qd_inout[l, e], wp.vec3())
-            v = motion_to_child(R, r, scratch_v_out[p, e]) + vj
-            c = motion_cross(v, vj)
-            Rw = scratch_Rw_out[p, e] * R
-            xw = scratch_xw_out[p, e] + scratch_Rw_out[p, e] * r
-        scratch_R_out[l, e] = R
-        scratch_Rw_out[l, e] = Rw
-        scratch_xw_out[l, e] = xw
-        scratch_v_out[l, e] = v
-        scratch_c_out[l, e] = c
-        m = link_mass[l, e]
-        com = link_com[l, e]
-        I = rigid_body_inertia(m, com, link_inertia[l, e])
-        g_local = wp.transpose(Rw) * gravity * m
-        scratch_IA_out[l, e] = I
-        scratch_pA_out[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
-        g_world = gravity * m
-        momentum_target += link_momentum(m, com, link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
-        momentum_target += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
-
-    # External contact forces (world force at a world point) into link coordinates, and the
-    # contacts' implicit part: a force -dt G a_p against the contact point's acceleration is
-    # an inertia dt G at that point, added to the link's (backward Euler, see kernels/contact.py).
-    for s in range(env_num_spheres[e]):
-        l = int(sphere_link[s, e])
-        f = contact_force_in[s, e]
-        Rw = scratch_Rw_out[l, e]
-        RwT = wp.transpose(Rw)
-        lever = contact_point_in[s, e] - scratch_xw_out[l, e]
-        moment = wp.cross(lever, f)
-        scratch_pA_out[l, e] = scratch_pA_out[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
-        momentum_target += dt * wp.spatial_vector(wp.cross(contact_point_in[s, e] - x_ref, f), f)
-        G = contact_gain_in[s, e]
-        if G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
-            I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * dt) * Rw, scratch_v_out[l, e])
-            scratch_IA_out[l, e] = scratch_IA_out[l, e] + I_c
-            scratch_pA_out[l, e] = scratch_pA_out[l, e] + f_c
-
-    # Pass 2, leaves to root: articulated inertias and bias forces.
-    for k in range(n - 1):
-        l = n - 1 - k
-        p = int(link_parent[l, e])
-        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
-        IA = scratch_IA_out[l, e]
-        pA = scratch_pA_out[l, e]
-        U = IA * S
-        tau, kd, ke = joint_torque(
-            actions_in[e, l - 1], joint_q_inout[l, e], joint_qd_inout[l, e], dof_lower[l, e], dof_upper[l, e], dof_gear[l, e],
-            dof_damping[l, e], dof_stiffness[l, e], dof_velocity_limit[l, e], limit_ke, limit_kd,
-        )
-        D = wp.dot(S, U) + dof_armature[l, e]
-        if implicit_joints != 0:
-            D += dt * kd + dt * dt * ke
-        u = tau - wp.dot(S, pA)
-        scratch_U_out[l, e] = U
-        scratch_D_out[l, e] = D
-        scratch_u_out[l, e] = u
-        Ia = IA - wp.outer(U, U) / D
-        pa = pA + Ia * scratch_c_out[l, e] + U * (u / D)
-        R = scratch_R_out[l, e]
-        r = link_joint_pos[l, e]
-        scratch_IA_out[p, e] = scratch_IA_out[p, e] + inertia_to_parent(R, r, Ia)
-        scratch_pA_out[p, e] = scratch_pA_out[p, e] + force_to_parent(R, r, pa)
-
-    # Pass 3, root to leaves: accelerations; then integrate velocities and positions.
-    fixed = env_fixed_base[e] != 0
-    a0 = wp.spatial_vector()
-    if not fixed:
-        a0 = -solve_spatial(scratch_IA_out[0, e], scratch_pA_out[0, e])
-    scratch_a_out[0, e] = a0
     ok = int(1)
-    for l in range(1, n):
-        p = int(link_parent[l, e])
-        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
-        a = motion_to_child(scratch_R_out[l, e], link_joint_pos[l, e], scratch_a_out[p, e]) + scratch_c_out[l, e]
-        qdd = (scratch_u_out[l, e] - wp.dot(scratch_U_out[l, e], a)) / scratch_D_out[l, e]
-        scratch_a_out[l, e] = a + S * qdd
-        qd = joint_qd_inout[l, e] + qdd * dt
-        joint_qd_inout[l, e] = qd
-        joint_q_inout[l, e] = joint_q_inout[l, e] + qd * dt
-        if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
-            ok = 0
-
-    if conserve_momentum != 0 and not fixed:
-        # The contacts' implicit impulses, -dt^2 G a_p, are external too.
-        for s in range(env_num_spheres[e]):
-            G = contact_gain_in[s, e]
-            if G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
-                l = int(sphere_link[s, e])
-                Rw = scratch_Rw_out[l, e]
-                RwT = wp.transpose(Rw)
-                I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * dt) * Rw, scratch_v_out[l, e])
-                f_local = -(I_c * scratch_a_out[l, e] + f_c)
-                f = Rw * wp.spatial_bottom(f_local)
-                moment = Rw * wp.spatial_top(f_local) + wp.cross(scratch_xw_out[l, e] - x_ref, f)
-                momentum_target += dt * wp.spatial_vector(moment, f)
-
-    v0 = root_vel_inout[e] + a0 * dt
-    # Semi-implicit Euler in world axes: the root origin moves with its new world velocity,
-    # the new body-frame velocity seen in the new orientation. Seen in the old orientation it
-    # is turned by omega dt, which lifted a rolling wheel by r (1 - cos(omega dt)) a step.
-    q0 = quat_integrate_body(root_rot_inout[e], wp.spatial_top(v0), dt)
-    x0 = root_pos_inout[e] + wp.quat_to_matrix(q0) * wp.spatial_bottom(v0) * dt
+    if integrator == INTEGRATOR_RK4:
+        # Classical fourth-order Runge-Kutta on (root pose, root twist, q, qd), forces explicit
+        # and contact forces held over the substep. stage_dq/dqd accumulate the weighted slopes.
+        x = x0
+        q = q0
+        v = v0
+        dx = wp.vec3()
+        dquat = wp.quat(0.0, 0.0, 0.0, 0.0)
+        dv = wp.spatial_vector()
+        for l in range(1, n):
+            stage_q_out[l, e] = joint_q_inout[l, e]
+            stage_qd_out[l, e] = joint_qd_inout[l, e]
+            stage_dq_out[l, e] = 0.0
+            stage_dqd_out[l, e] = 0.0
+        for k in range(4):
+            a, target = articulated_accelerations(
+                e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, link_mass, link_com, link_inertia,
+                dof_lower, dof_upper, dof_gear, dof_damping, dof_armature, dof_stiffness, dof_velocity_limit,
+                sphere_link, sphere_pos, env_num_spheres, gravity, dt, 0.0, limit_ke, limit_kd, fixed,
+                actions_in, contact_force_in, contact_point_in, contact_gain_in, x, q, v, stage_q_out, stage_qd_out,
+                scratch_R_out, scratch_Rw_out, scratch_xw_out, scratch_v_out, scratch_c_out, scratch_IA_out,
+                scratch_pA_out, scratch_U_out, scratch_D_out, scratch_u_out, scratch_a_out, scratch_qdd_out,
+            )
+            if k == 0:
+                momentum_target = target
+            weight = 1.0 / 6.0
+            step = 0.5 * dt
+            if k == 1 or k == 2:
+                weight = 1.0 / 3.0
+            if k == 2:
+                step = dt
+            kx = wp.quat_to_matrix(q) * wp.spatial_bottom(v)
+            kq = quat_rate(q, wp.spatial_top(v))
+            dx = dx + weight * kx
+            dquat = dquat + weight * kq
+            dv = dv + weight * a
+            x = x0 + step * kx
+            q = wp.normalize(q0 + step * kq)
+            v = v0 + step * a
+            for l in range(1, n):
+                kqd = stage_qd_out[l, e]
+                kqdd = scratch_qdd_out[l, e]
+                stage_dq_out[l, e] = stage_dq_out[l, e] + weight * kqd
+                stage_dqd_out[l, e] = stage_dqd_out[l, e] + weight * kqdd
+                stage_q_out[l, e] = joint_q_inout[l, e] + step * kqd
+                stage_qd_out[l, e] = joint_qd_inout[l, e] + step * kqdd
+        for l in range(1, n):
+            qd = joint_qd_inout[l, e] + dt * stage_dqd_out[l, e]
+            joint_q_inout[l, e] = joint_q_inout[l, e] + dt * stage_dq_out[l, e]
+            joint_qd_inout[l, e] = qd
+            if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
+                ok = 0
+        if fixed == 0:
+            x0 = x0 + dt * dx
+            q0 = wp.normalize(q0 + dt * dquat)
+            v0 = v0 + dt * dv
+    else:
+        implicit_dt = float(0.0)
+        if implicit_joints != 0:
+            implicit_dt = dt
+        a0, momentum_target = articulated_accelerations(
+            e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, link_mass, link_com, link_inertia,
+            dof_lower, dof_upper, dof_gear, dof_damping, dof_armature, dof_stiffness, dof_velocity_limit,
+            sphere_link, sphere_pos, env_num_spheres, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
+            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0, joint_q_inout, joint_qd_inout,
+            scratch_R_out, scratch_Rw_out, scratch_xw_out, scratch_v_out, scratch_c_out, scratch_IA_out,
+            scratch_pA_out, scratch_U_out, scratch_D_out, scratch_u_out, scratch_a_out, scratch_qdd_out,
+        )
+        # Semi-implicit Euler: velocities first, then positions with the new velocities.
+        for l in range(1, n):
+            qd = joint_qd_inout[l, e] + scratch_qdd_out[l, e] * dt
+            joint_qd_inout[l, e] = qd
+            joint_q_inout[l, e] = joint_q_inout[l, e] + qd * dt
+            if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
+                ok = 0
+        v0 = v0 + a0 * dt
+        # In world axes: the root origin moves with its new world velocity, the new body-frame
+        # velocity seen in the new orientation. Seen in the old orientation it is turned by
+        # omega dt, which lifted a rolling wheel by r (1 - cos(omega dt)) a step.
+        q0 = quat_integrate_body(q0, wp.spatial_top(v0), dt)
+        x0 = x0 + wp.quat_to_matrix(q0) * wp.spatial_bottom(v0) * dt
+    x_ref = root_pos_inout[e]
     root_vel_inout[e] = v0
     root_pos_inout[e] = x0
     root_rot_inout[e] = q0
@@ -381,11 +542,11 @@ def step_articulations(
         e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q_inout, joint_qd_inout,
         scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
     )
-    if conserve_momentum == 0 or fixed:
+    if conserve_momentum == 0 or fixed != 0:
         return
 
     # Momentum projection: semi-implicit Euler changes a free tree's momentum by O(dt^2) per
-    # step. Correct the root's twist by the rigid motion that makes the new momentum equal the
+    # step (RK4 by O(dt^5)). Correct the root's twist by the rigid motion that makes the new momentum equal the
     # old one plus the external impulse, so momentum changes only by what forces put in.
     h = wp.spatial_vector()
     I_sys = wp.spatial_matrix()

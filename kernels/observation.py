@@ -17,6 +17,8 @@ import warp as wp
 
 from .heightfield import height_at
 
+wp.set_module_options({"enable_backward": False})
+
 BODY_FEATURES = wp.constant(17)
 GEOM_FEATURES = wp.constant(9)
 DOF_FEATURES = wp.constant(12)
@@ -34,17 +36,17 @@ def scaled_position(q: float, lower: float, upper: float):
 
 @wp.kernel
 def body_observations(
-    # model
+    # Model:
     body_link: wp.array2d(dtype=wp.int32),
     link_mass: wp.array2d(dtype=float),
     link_com: wp.array2d(dtype=wp.vec3),
     link_inertia: wp.array2d(dtype=wp.mat33),
     env_num_bodies: wp.array(dtype=wp.int32),
-    # state
+    # State in:
     link_pos_in: wp.array2d(dtype=wp.vec3),
     link_rot_in: wp.array2d(dtype=wp.quat),
     link_vel_in: wp.array2d(dtype=wp.spatial_vector),
-    # outputs
+    # State out:
     body_obs_out: wp.array3d(dtype=float),
 ):
     """Launch over (bodies, envs)."""
@@ -76,7 +78,7 @@ def body_observations(
 
 @wp.kernel
 def geom_observations(
-    # model
+    # Model:
     geom_link: wp.array2d(dtype=wp.int32),
     geom_from: wp.array2d(dtype=wp.vec3),
     geom_to: wp.array2d(dtype=wp.vec3),
@@ -84,10 +86,10 @@ def geom_observations(
     geom_density: wp.array2d(dtype=float),
     geom_friction: wp.array2d(dtype=float),
     env_num_geoms: wp.array(dtype=wp.int32),
-    # state
+    # State in:
     link_pos_in: wp.array2d(dtype=wp.vec3),
     link_rot_in: wp.array2d(dtype=wp.quat),
-    # outputs
+    # State out:
     geom_obs_out: wp.array3d(dtype=float),
 ):
     """Launch over (geoms, envs)."""
@@ -111,7 +113,7 @@ def geom_observations(
 
 @wp.kernel
 def dof_observations(
-    # model
+    # Model:
     link_axis: wp.array2d(dtype=wp.vec3),
     dof_lower: wp.array2d(dtype=float),
     dof_upper: wp.array2d(dtype=float),
@@ -120,11 +122,11 @@ def dof_observations(
     dof_stiffness: wp.array2d(dtype=float),
     dof_damping: wp.array2d(dtype=float),
     env_num_dofs: wp.array(dtype=wp.int32),
-    # state
+    # State in:
     joint_q_in: wp.array2d(dtype=float),
     joint_qd_in: wp.array2d(dtype=float),
     link_rot_in: wp.array2d(dtype=wp.quat),
-    # outputs
+    # State out:
     dof_obs_out: wp.array3d(dtype=float),
 ):
     """Launch over (dofs, envs). DOF d is hinge link d + 1."""
@@ -153,17 +155,17 @@ def dof_observations(
 
 @wp.kernel
 def global_observations(
-    # model
+    # Model:
     terrain_heights: wp.array3d(dtype=float),
     terrain_cell: float,
     terrain_origin: wp.vec2,
     env_terrain: wp.array(dtype=wp.int32),
     target_xy: wp.vec2,
-    # state
+    # State in:
     root_pos_in: wp.array(dtype=wp.vec3),
     root_rot_in: wp.array(dtype=wp.quat),
     root_vel_in: wp.array(dtype=wp.spatial_vector),
-    # outputs
+    # State out:
     global_obs_out: wp.array2d(dtype=float),
 ):
     """Launch over envs."""

@@ -3,19 +3,24 @@ raised where that noise would put a contact sphere inside the terrain."""
 
 import warp as wp
 
-from .contact import terrain_top
+from .heightfield import terrain_top
 from .dynamics import propagate_kinematics
+
+wp.set_module_options({"enable_backward": False})
 
 
 @wp.kernel
-def advance_counter(counter: wp.array(dtype=wp.int32)):
+def advance_counter(
+    # State out:
+    counter_inout: wp.array(dtype=wp.int32),
+):
     """Bump the step counter that seeds reset noise, so graph replays draw fresh noise."""
-    counter[0] = counter[0] + 1
+    counter_inout[0] = counter_inout[0] + 1
 
 
 @wp.kernel
 def reset_envs(
-    # model
+    # Model:
     link_parent: wp.array2d(dtype=wp.int32),
     link_joint_pos: wp.array2d(dtype=wp.vec3),
     link_joint_rot: wp.array2d(dtype=wp.quat),
@@ -33,63 +38,62 @@ def reset_envs(
     terrain_origin: wp.vec2,
     env_terrain: wp.array(dtype=wp.int32),
     spawn_ground: wp.array(dtype=float),
-    # options
     spawn_xy: wp.vec2,
     joint_position_noise: float,
     joint_velocity_noise: float,
     seed: int,
-    counter: wp.array(dtype=wp.int32),
-    # which envs: force_reset ones, and done ones if use_done (inside the control step)
     use_done: int,
+    # State in:
+    counter_in: wp.array(dtype=wp.int32),
     done_in: wp.array(dtype=wp.bool),
-    force_reset: wp.array(dtype=wp.int32),
-    # state, rewritten for reset envs
-    root_pos: wp.array(dtype=wp.vec3),
-    root_rot: wp.array(dtype=wp.quat),
-    root_vel: wp.array(dtype=wp.spatial_vector),
-    joint_q: wp.array2d(dtype=float),
-    joint_qd: wp.array2d(dtype=float),
-    env_status: wp.array(dtype=wp.int32),
-    prev_root_pos: wp.array(dtype=wp.vec3),
-    episode_step: wp.array(dtype=wp.int32),
-    episode_return: wp.array(dtype=float),
-    episode_terms: wp.array2d(dtype=float),
-    contact_anchored: wp.array2d(dtype=wp.int32),
-    # scratch and kinematics outputs
-    scratch_v: wp.array2d(dtype=wp.spatial_vector),
-    scratch_Rw: wp.array2d(dtype=wp.mat33),
+    # State out:
+    force_reset_inout: wp.array(dtype=wp.int32),
+    root_pos_inout: wp.array(dtype=wp.vec3),
+    root_rot_inout: wp.array(dtype=wp.quat),
+    root_vel_inout: wp.array(dtype=wp.spatial_vector),
+    joint_q_inout: wp.array2d(dtype=float),
+    joint_qd_inout: wp.array2d(dtype=float),
+    env_status_inout: wp.array(dtype=wp.int32),
+    prev_root_pos_inout: wp.array(dtype=wp.vec3),
+    episode_step_inout: wp.array(dtype=wp.int32),
+    episode_return_inout: wp.array(dtype=float),
+    episode_terms_inout: wp.array2d(dtype=float),
+    contact_anchored_inout: wp.array2d(dtype=wp.int32),
+    scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_Rw_out: wp.array2d(dtype=wp.mat33),
     link_pos_out: wp.array2d(dtype=wp.vec3),
     link_rot_out: wp.array2d(dtype=wp.quat),
     link_vel_out: wp.array2d(dtype=wp.spatial_vector),
 ):
-    """Launch over envs. Joint angles get U(-noise, noise) [rad], clipped to the limits; speeds U(-noise, noise) [rad/s]."""
+    """Launch over envs; resets those with force_reset, and the done ones if use_done (inside the
+    control step). Joint angles get U(-noise, noise) [rad], clipped to the limits; speeds U(-noise, noise) [rad/s]."""
     e = wp.tid()
-    if not ((use_done != 0 and done_in[e]) or force_reset[e] != 0):
+    if not ((use_done != 0 and done_in[e]) or force_reset_inout[e] != 0):
         return
-    force_reset[e] = 0
-    rng = wp.rand_init(seed, counter[0] * root_pos.shape[0] + e)
+    force_reset_inout[e] = 0
+    rng = wp.rand_init(seed, counter_in[0] * root_pos_inout.shape[0] + e)
     n = env_num_links[e]
     for l in range(1, n):
         q = wp.randf(rng, -joint_position_noise, joint_position_noise)
-        joint_q[l, e] = wp.clamp(q, dof_lower[l, e], dof_upper[l, e])
-        joint_qd[l, e] = wp.randf(rng, -joint_velocity_noise, joint_velocity_noise)
+        joint_q_inout[l, e] = wp.clamp(q, dof_lower[l, e], dof_upper[l, e])
+        joint_qd_inout[l, e] = wp.randf(rng, -joint_velocity_noise, joint_velocity_noise)
     x = wp.vec3(spawn_xy[0], spawn_xy[1], spawn_ground[env_terrain[e]] + env_rest_height[e])
     rot = wp.quat_identity()
     vel = wp.spatial_vector()
-    root_pos[e] = x
-    root_rot[e] = rot
-    root_vel[e] = vel
-    env_status[e] = 0
-    prev_root_pos[e] = x
-    episode_step[e] = 0
-    episode_return[e] = 0.0
-    for k in range(episode_terms.shape[1]):
-        episode_terms[e, k] = 0.0
+    root_pos_inout[e] = x
+    root_rot_inout[e] = rot
+    root_vel_inout[e] = vel
+    env_status_inout[e] = 0
+    prev_root_pos_inout[e] = x
+    episode_step_inout[e] = 0
+    episode_return_inout[e] = 0.0
+    for k in range(episode_terms_inout.shape[1]):
+        episode_terms_inout[e, k] = 0.0
     for s in range(env_num_spheres[e]):
-        contact_anchored[s, e] = 0  # friction anchors belong to the last episode's contacts
+        contact_anchored_inout[s, e] = 0  # friction springs belong to the last episode's contacts
     propagate_kinematics(
-        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q, joint_qd,
-        scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q_inout, joint_qd_inout,
+        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
     )
     # The rest height holds for the straight rest pose only: the joint noise on body joints
     # tilts later segments, whose legs can then start up to ~0.19 m inside the ground, and the
@@ -105,10 +109,10 @@ def reset_envs(
         lift = wp.max(lift, top + r - c[2])
     if lift > 0.0:
         x = x + wp.vec3(0.0, 0.0, lift)
-        root_pos[e] = x
-        prev_root_pos[e] = x
+        root_pos_inout[e] = x
+        prev_root_pos_inout[e] = x
         # FK again rather than shifting links, so link arrays stay exactly FK(state).
         propagate_kinematics(
-            e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q, joint_qd,
-            scratch_v, scratch_Rw, link_pos_out, link_rot_out, link_vel_out,
+            e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q_inout, joint_qd_inout,
+            scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
         )

@@ -17,11 +17,30 @@ as a timeout so the learner bootstraps rather than learning from it). ``spawn_gr
 terrain k's height at the spawn point.
 """
 
+import enum
+
 import warp as wp
 
 from .heightfield import height_at
 from .observation import scaled_position
 
+wp.set_module_options({"enable_backward": False})
+
+
+class EpisodeCounter(enum.IntEnum):
+    """Indices of the cumulative episode counters (``VecEnv.counters``, ``info["counters"]``)."""
+
+    FINISHED = 0  # episodes ended, for any reason
+    FALLS = 1
+    TIMEOUTS = 2
+    EXPLOSIONS = 3  # dynamics flagged EnvStatus.EXPLODED (reported to the learner as timeouts)
+
+
+NUM_COUNTERS = len(EpisodeCounter)
+COUNTER_FINISHED = wp.constant(int(EpisodeCounter.FINISHED))
+COUNTER_FALLS = wp.constant(int(EpisodeCounter.FALLS))
+COUNTER_TIMEOUTS = wp.constant(int(EpisodeCounter.TIMEOUTS))
+COUNTER_EXPLOSIONS = wp.constant(int(EpisodeCounter.EXPLOSIONS))
 NUM_TERMS = wp.constant(8)
 TERM_NAMES = ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death")
 
@@ -43,7 +62,7 @@ class RewardWeights:
 
 @wp.kernel
 def reward_and_termination(
-    # model
+    # Model:
     dof_lower: wp.array2d(dtype=float),
     dof_upper: wp.array2d(dtype=float),
     env_num_dofs: wp.array(dtype=wp.int32),
@@ -52,24 +71,22 @@ def reward_and_termination(
     terrain_origin: wp.vec2,
     env_terrain: wp.array(dtype=wp.int32),
     spawn_ground: wp.array(dtype=float),
-    # options
     weights: RewardWeights,
     target_xy: wp.vec2,
     control_dt: float,
     max_episode_steps: int,
-    # state inputs
+    # State in:
     root_pos_in: wp.array(dtype=wp.vec3),
     root_rot_in: wp.array(dtype=wp.quat),
     actions_in: wp.array2d(dtype=float),
     joint_q_in: wp.array2d(dtype=float),
     joint_qd_in: wp.array2d(dtype=float),
     env_status_in: wp.array(dtype=wp.int32),
-    # episode state, updated in place
-    prev_root_pos: wp.array(dtype=wp.vec3),
-    episode_step: wp.array(dtype=wp.int32),
-    episode_return: wp.array(dtype=float),
-    episode_terms: wp.array2d(dtype=float),
-    # outputs
+    # State out:
+    prev_root_pos_inout: wp.array(dtype=wp.vec3),
+    episode_step_inout: wp.array(dtype=wp.int32),
+    episode_return_inout: wp.array(dtype=float),
+    episode_terms_inout: wp.array2d(dtype=float),
     reward_out: wp.array(dtype=float),
     reward_terms_out: wp.array2d(dtype=float),
     done_out: wp.array(dtype=wp.bool),
@@ -77,16 +94,16 @@ def reward_and_termination(
     finished_return_out: wp.array(dtype=float),
     finished_length_out: wp.array(dtype=wp.int32),
     finished_terms_out: wp.array2d(dtype=float),
-    counters_out: wp.array(dtype=wp.int32),
+    counters_inout: wp.array(dtype=wp.int32),
 ):
-    """Launch over envs. ``counters_out``: [episodes finished, falls, timeouts, explosions] (cumulative)."""
+    """Launch over envs. ``counters_inout``: cumulative, indexed by :class:`EpisodeCounter`."""
     e = wp.tid()
     x = root_pos_in[e]
     q = root_rot_in[e]
     exploded = env_status_in[e] != 0
     terms = wp.vector(dtype=float, length=8)
     if not exploded:
-        xp = prev_root_pos[e]
+        xp = prev_root_pos_inout[e]
         to_prev = wp.vec2(target_xy[0] - xp[0], target_xy[1] - xp[1])
         to_now = wp.vec2(target_xy[0] - x[0], target_xy[1] - x[1])
         # d_prev - d_now as (|a|^2 - |b|^2) / (|a| + |b|) with a - b = x - xp: subtracting two
@@ -126,29 +143,29 @@ def reward_and_termination(
         terms[2] = 0.0
         terms[3] = 0.0
         terms[7] = weights.death
-    step = episode_step[e] + 1
+    step = episode_step_inout[e] + 1
     timeout = exploded or step >= max_episode_steps
     done = fell or timeout
     total = float(0.0)
     for k in range(NUM_TERMS):
         total += terms[k]
         reward_terms_out[e, k] = terms[k]
-        episode_terms[e, k] = episode_terms[e, k] + terms[k]
+        episode_terms_inout[e, k] = episode_terms_inout[e, k] + terms[k]
     reward_out[e] = total
-    episode_return[e] = episode_return[e] + total
-    episode_step[e] = step
-    prev_root_pos[e] = x
+    episode_return_inout[e] = episode_return_inout[e] + total
+    episode_step_inout[e] = step
+    prev_root_pos_inout[e] = x
     done_out[e] = done
     timeout_out[e] = timeout and not fell
     if done:
-        finished_return_out[e] = episode_return[e]
+        finished_return_out[e] = episode_return_inout[e]
         finished_length_out[e] = step
         for k in range(NUM_TERMS):
-            finished_terms_out[e, k] = episode_terms[e, k]
-        wp.atomic_add(counters_out, 0, 1)
+            finished_terms_out[e, k] = episode_terms_inout[e, k]
+        wp.atomic_add(counters_inout, COUNTER_FINISHED, 1)
         if fell:
-            wp.atomic_add(counters_out, 1, 1)
+            wp.atomic_add(counters_inout, COUNTER_FALLS, 1)
         elif exploded:
-            wp.atomic_add(counters_out, 3, 1)
+            wp.atomic_add(counters_inout, COUNTER_EXPLOSIONS, 1)
         else:
-            wp.atomic_add(counters_out, 2, 1)
+            wp.atomic_add(counters_inout, COUNTER_TIMEOUTS, 1)

@@ -52,20 +52,20 @@ def terrain_sensing(
     terrain_heights: wp.array3d(dtype=float),
     terrain_cell: float,
     terrain_origin: wp.vec2,
-    env_terrain_in: wp.array(dtype=int),
+    env_terrain: wp.array(dtype=int),
     # State in:
     root_pos_in: wp.array(dtype=wp.vec3),
     root_quat_in: wp.array(dtype=wp.quat),
-    # Out:
+    # State out:
     terrain_obs_out: wp.array2d(dtype=float),
 ):
-    """Launch over (E, SENSE_COUNT). Quaternions are Warp's (x, y, z, w)."""
-    env, s = wp.tid()
+    """Launch over (SENSE_COUNT, E). Quaternions are Warp's (x, y, z, w)."""
+    s, e = wp.tid()
     ox = _axis_offset(s // SENSE_NY, SENSE_NX // 2, SENSE_X_INNER)
     oy = _axis_offset(s % SENSE_NY, SENSE_NY // 2, SENSE_Y_INNER)
 
-    p = root_pos_in[env]
-    q = root_quat_in[env]
+    p = root_pos_in[e]
+    q = root_quat_in[e]
     # heading = the body x axis projected on the ground (the yaw of a z-y-x Euler split)
     hx = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
     hy = 2.0 * (q[0] * q[1] + q[3] * q[2])
@@ -79,9 +79,9 @@ def terrain_sensing(
     x = p[0] + c * ox - sn * oy
     y = p[1] + sn * ox + c * oy
 
-    k = env_terrain_in[env]
+    k = env_terrain[e]
     h = height_at(terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1], x, y)
-    terrain_obs_out[env, s] = h - p[2]
+    terrain_obs_out[e, s] = h - p[2]
 
 
 def sense_terrain(terrain_heights, terrain_cell, terrain_origin, env_terrain, root_pos, root_quat, terrain_obs):
@@ -91,14 +91,14 @@ def sense_terrain(terrain_heights, terrain_cell, terrain_origin, env_terrain, ro
         terrain_heights: wp.array3d (N, nx, ny) [m].
         terrain_cell: grid spacing [m].
         terrain_origin: world (x0, y0) [m] of sample (0, 0).
-        env_terrain: wp.array (E,) int, terrain index per env.
+        env_terrain: wp.array (E,) int, terrain index per e.
         root_pos: wp.array (E,) vec3 [m].
         root_quat: wp.array (E,) quat, (x, y, z, w).
         terrain_obs: wp.array2d (E, 140) float, written.
     """
     wp.launch(
         terrain_sensing,
-        dim=(root_pos.shape[0], SENSE_COUNT),
+        dim=(SENSE_COUNT, root_pos.shape[0]),
         inputs=[terrain_heights, float(terrain_cell), wp.vec2(*terrain_origin), env_terrain, root_pos, root_quat],
         outputs=[terrain_obs],
         device=root_pos.device,

@@ -243,3 +243,27 @@ def energy(sim: Simulator, env: int, gravity=(0.0, 0.0, 0.0)) -> float:
         E += 0.5 * a["mass"][l] * v @ v + 0.5 * w @ (R @ a["inertia"][l] @ R.T) @ w
         E -= a["mass"][l] * g @ (a["pos"][l] + r)
     return E
+
+
+def body_momentum_energy(sim: Simulator, m: Morphology, env: int = 0, point=(0.0, 0.0, 0.0)):
+    """World linear momentum [kg m/s], angular momentum about a fixed world point [kg m^2/s] and
+    kinetic energy (bodies plus armature) [J] of one env, from its reduced state alone: body poses
+    and velocities by :func:`numpy_kinematics`, masses and inertias from the Morphology. Nothing of
+    the engine's link arrays or packed model is used, so it checks the dynamics, not the projection."""
+    root_pos = sim.root_pos.numpy()[env].astype(np.float64)
+    R0 = quat_xyzw_to_matrix(sim.root_rot.numpy()[env])
+    twist = sim.root_vel.numpy()[env].astype(np.float64)  # root axes
+    q = sim.joint_q.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
+    qd = sim.joint_qd.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
+    k = numpy_kinematics(m, root_pos, R0, q, qd, omega0=R0 @ twist[:3], v0=R0 @ twist[3:])
+    P, L = np.zeros(3), np.zeros(3)
+    E = 0.5 * float(np.sum(m.dof_armature * qd**2))
+    for b in range(m.num_bodies):
+        R, w = k["R"][b], k["w"][b]
+        r = R @ m.body_com[b]
+        v = k["v"][b] + np.cross(w, r)
+        I = R @ m.body_inertia[b] @ R.T
+        P += m.body_mass[b] * v
+        L += I @ w + np.cross(k["pos"][b] + r - np.asarray(point), m.body_mass[b] * v)
+        E += 0.5 * m.body_mass[b] * v @ v + 0.5 * w @ I @ w
+    return P, L, E

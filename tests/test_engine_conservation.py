@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from engine_helpers import (
-    body_morphology, energy, largest_hexapod, make_sim, momentum, set_state, with_joint_params,
+    body_momentum_energy, body_morphology, energy, largest_hexapod, make_sim, momentum, set_state, with_joint_params,
 )
 from nlimb.engine.model import PaddedSizes
 from nlimb.engine.simulator import SimConfig
@@ -163,3 +163,30 @@ def test_energy_drift_shrinks_with_dt_chain_in_gravity():
     drifts = np.array(drifts)
     assert np.all(drifts[1:] < 0.75 * drifts[:-1]), drifts
     assert drifts[0] < 0.12, drifts
+
+
+@pytest.mark.parametrize("conserve_momentum", [False, True])
+def test_rk4_conserves_without_projection(largest, conserve_momentum):
+    """Zero gravity, 20 m up (no contact), no damping, springs or limits, no torques: the largest
+    design with joint speeds U(-2, 2) rad/s and a root twist, 1000 control steps (6000 substeps)
+    with ``integrator="rk4"``. Linear and angular momentum (about the world origin) stay within
+    1e-3 relative and kinetic energy within 1%, with the projection off and on. Momentum and
+    energy come from the reduced state and the Morphology alone (numpy kinematics), not from
+    the engine's link arrays. Measured: off 1.7e-5, 1.6e-5, 2.6e-5; on 3.2e-5, 3.1e-5, 1.5e-4
+    (semi-implicit Euler, off: 0.40, 0.44, 0.79: first order in dt, see the test above)."""
+    m = free_hexapod(largest)
+    cfg = SimConfig(gravity=(0.0, 0.0, 0.0), conserve_momentum=conserve_momentum, integrator="rk4")
+    sim = make_sim([m], cfg)
+    qd = np.zeros((m.num_dofs + 1, 1))
+    qd[1:, 0] = np.random.default_rng(1).uniform(-2.0, 2.0, m.num_dofs)
+    set_state(sim, root_pos=[[0.0, 0.0, 20.0]], root_vel=[ROOT_TWIST], joint_qd=qd)
+    P0, L0, E0 = body_momentum_energy(sim, m)
+    worst = np.zeros(3)
+    for i in range(1000):
+        sim.step()
+        if i % 20 == 19:
+            P, L, E = body_momentum_energy(sim, m)
+            assert sim.contact_depth.numpy().max() == 0.0
+            worst = np.maximum(worst, [drift(P0, P), drift(L0, L), abs(E - E0) / E0])
+    assert not sim.env_status.numpy().any()
+    assert worst[0] < 1e-3 and worst[1] < 1e-3 and worst[2] < 1e-2, worst
