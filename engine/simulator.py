@@ -141,6 +141,12 @@ class Simulator:
             pA=zeros((L, E), wp.spatial_vector), U=zeros((L, E), wp.spatial_vector), D=zeros((L, E), float),
             u=zeros((L, E), float), a=zeros((L, E), wp.spatial_vector), qdd=zeros((L, E), float),
         )
+        self._articulation = dynamics.ArticulationModel()
+        for name in dynamics.ArticulationModel.vars:
+            setattr(self._articulation, name, getattr(self.model, name))
+        self._aba_scratch = dynamics.AbaScratch()
+        for name in dynamics.AbaScratch.vars:
+            setattr(self._aba_scratch, name, self._scratch[name])
         # Runge-Kutta stages: [link, env] (one column when the integrator has none)
         stage_envs = E if self.config.integrator == "rk4" else 1
         self._stages = [zeros((L, stage_envs), float) for _ in range(4)]
@@ -178,17 +184,14 @@ class Simulator:
         )
 
     def dynamics(self, dt: float):
-        m, c, s = self.model, self.config, self._scratch
+        c = self.config
         wp.launch(
             step_articulations, dim=self.num_envs,
-            inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.link_mass, m.link_com, m.link_inertia,
-                    m.dof_lower, m.dof_upper, m.dof_gear, m.dof_damping, m.dof_armature, m.dof_stiffness,
-                    m.dof_velocity_limit, m.env_num_links, m.sphere_link, m.sphere_pos, m.env_num_spheres,
-                    wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
+            inputs=[self._articulation, wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
                     int(INTEGRATORS[c.integrator]), int(c.conserve_momentum), self.env_fixed_base,
                     self.actions, self.contact_force, self.contact_point, self.contact_gain,
                     self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd, self.env_status,
-                    s["R"], s["Rw"], s["xw"], s["v"], s["c"], s["IA"], s["pA"], s["U"], s["D"], s["u"], s["a"], s["qdd"], *self._stages],
+                    self._aba_scratch, *self._stages],
             outputs=[self.link_pos, self.link_rot, self.link_vel],
             device=self.device,
         )

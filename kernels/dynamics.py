@@ -203,27 +203,55 @@ def contact_implicit_terms(center: wp.vec3, H: wp.mat33, v: wp.spatial_vector):
     return point_inertia(center, H), wp.spatial_vector(wp.cross(center, f), f)
 
 
+@wp.struct
+class ArticulationModel:
+    """The packed model's arrays the articulated-body algorithm reads, [slot, env] (engine/model.py)."""
+
+    link_parent: wp.array2d(dtype=wp.int32)
+    link_joint_pos: wp.array2d(dtype=wp.vec3)
+    link_joint_rot: wp.array2d(dtype=wp.quat)
+    link_axis: wp.array2d(dtype=wp.vec3)
+    link_mass: wp.array2d(dtype=float)
+    link_com: wp.array2d(dtype=wp.vec3)
+    link_inertia: wp.array2d(dtype=wp.mat33)
+    dof_lower: wp.array2d(dtype=float)
+    dof_upper: wp.array2d(dtype=float)
+    dof_gear: wp.array2d(dtype=float)
+    dof_damping: wp.array2d(dtype=float)
+    dof_armature: wp.array2d(dtype=float)
+    dof_stiffness: wp.array2d(dtype=float)
+    dof_velocity_limit: wp.array2d(dtype=float)
+    env_num_links: wp.array(dtype=wp.int32)
+    sphere_link: wp.array2d(dtype=wp.int32)
+    sphere_pos: wp.array2d(dtype=wp.vec3)
+    env_num_spheres: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class AbaScratch:
+    """Per-link working arrays of the articulated-body algorithm, [link, env]: placements in the
+    parent (R) and world (Rw, xw), twists (v), velocity-product terms (c), articulated inertias
+    and bias forces (IA, pA), U = IA S, D, u, spatial accelerations (a) and joint accelerations (qdd)."""
+
+    R: wp.array2d(dtype=wp.mat33)
+    Rw: wp.array2d(dtype=wp.mat33)
+    xw: wp.array2d(dtype=wp.vec3)
+    v: wp.array2d(dtype=wp.spatial_vector)
+    c: wp.array2d(dtype=wp.spatial_vector)
+    IA: wp.array2d(dtype=wp.spatial_matrix)
+    pA: wp.array2d(dtype=wp.spatial_vector)
+    U: wp.array2d(dtype=wp.spatial_vector)
+    D: wp.array2d(dtype=float)
+    u: wp.array2d(dtype=float)
+    a: wp.array2d(dtype=wp.spatial_vector)
+    qdd: wp.array2d(dtype=float)
+
+
 @wp.func
 def articulated_accelerations(
     e: int,
     n: int,
-    link_parent: wp.array2d(dtype=wp.int32),
-    link_joint_pos: wp.array2d(dtype=wp.vec3),
-    link_joint_rot: wp.array2d(dtype=wp.quat),
-    link_axis: wp.array2d(dtype=wp.vec3),
-    link_mass: wp.array2d(dtype=float),
-    link_com: wp.array2d(dtype=wp.vec3),
-    link_inertia: wp.array2d(dtype=wp.mat33),
-    dof_lower: wp.array2d(dtype=float),
-    dof_upper: wp.array2d(dtype=float),
-    dof_gear: wp.array2d(dtype=float),
-    dof_damping: wp.array2d(dtype=float),
-    dof_armature: wp.array2d(dtype=float),
-    dof_stiffness: wp.array2d(dtype=float),
-    dof_velocity_limit: wp.array2d(dtype=float),
-    sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_pos: wp.array2d(dtype=wp.vec3),
-    env_num_spheres: wp.array(dtype=wp.int32),
+    model: ArticulationModel,
     gravity: wp.vec3,
     dt: float,
     implicit_dt: float,
@@ -239,20 +267,9 @@ def articulated_accelerations(
     root_vel: wp.spatial_vector,
     joint_q: wp.array2d(dtype=float),
     joint_qd: wp.array2d(dtype=float),
-    scratch_R: wp.array2d(dtype=wp.mat33),
-    scratch_Rw: wp.array2d(dtype=wp.mat33),
-    scratch_xw: wp.array2d(dtype=wp.vec3),
-    scratch_v: wp.array2d(dtype=wp.spatial_vector),
-    scratch_c: wp.array2d(dtype=wp.spatial_vector),
-    scratch_IA: wp.array2d(dtype=wp.spatial_matrix),
-    scratch_pA: wp.array2d(dtype=wp.spatial_vector),
-    scratch_U: wp.array2d(dtype=wp.spatial_vector),
-    scratch_D: wp.array2d(dtype=float),
-    scratch_u: wp.array2d(dtype=float),
-    scratch_a: wp.array2d(dtype=wp.spatial_vector),
-    scratch_qdd: wp.array2d(dtype=float),
+    scratch: AbaScratch,
 ):
-    """The ABA at one state of env e: writes the joint accelerations [rad/s^2] to ``scratch_qdd``
+    """The ABA at one state of env e: writes the joint accelerations [rad/s^2] to ``scratch.qdd``
     and returns the root's spatial acceleration (root coordinates) and the momentum plus the
     external impulse over ``dt`` about the root's origin, world axes (the projection's target).
 
@@ -270,94 +287,94 @@ def articulated_accelerations(
         Rw = R0
         xw = r
         if l > 0:
-            p = int(link_parent[l, e])
-            R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q[l, e])
-            vj = wp.spatial_vector(link_axis[l, e] * joint_qd[l, e], wp.vec3())
-            v = motion_to_child(R, r, scratch_v[p, e]) + vj
+            p = int(model.link_parent[l, e])
+            R, r = link_placement(model.link_joint_pos[l, e], model.link_joint_rot[l, e], model.link_axis[l, e], joint_q[l, e])
+            vj = wp.spatial_vector(model.link_axis[l, e] * joint_qd[l, e], wp.vec3())
+            v = motion_to_child(R, r, scratch.v[p, e]) + vj
             c = motion_cross(v, vj)
-            Rw = scratch_Rw[p, e] * R
-            xw = scratch_xw[p, e] + scratch_Rw[p, e] * r
-        scratch_R[l, e] = R
-        scratch_Rw[l, e] = Rw
-        scratch_xw[l, e] = xw
-        scratch_v[l, e] = v
-        scratch_c[l, e] = c
-        m = link_mass[l, e]
-        com = link_com[l, e]
-        I = rigid_body_inertia(m, com, link_inertia[l, e])
+            Rw = scratch.Rw[p, e] * R
+            xw = scratch.xw[p, e] + scratch.Rw[p, e] * r
+        scratch.R[l, e] = R
+        scratch.Rw[l, e] = Rw
+        scratch.xw[l, e] = xw
+        scratch.v[l, e] = v
+        scratch.c[l, e] = c
+        m = model.link_mass[l, e]
+        com = model.link_com[l, e]
+        I = rigid_body_inertia(m, com, model.link_inertia[l, e])
         g_local = wp.transpose(Rw) * gravity * m
-        scratch_IA[l, e] = I
-        scratch_pA[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
+        scratch.IA[l, e] = I
+        scratch.pA[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
         g_world = gravity * m
-        momentum_target += link_momentum(m, com, link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
+        momentum_target += link_momentum(m, com, model.link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
         momentum_target += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
 
     # External contact forces (world force at a world point) into link coordinates, and the
     # contacts' implicit part: a force -dt G a_p against the contact point's acceleration is
     # an inertia dt G at that point, added to the link's (backward Euler, see kernels/contact.py).
-    for s in range(env_num_spheres[e]):
-        l = int(sphere_link[s, e])
+    for s in range(model.env_num_spheres[e]):
+        l = int(model.sphere_link[s, e])
         f = contact_force_in[s, e]
-        Rw = scratch_Rw[l, e]
+        Rw = scratch.Rw[l, e]
         RwT = wp.transpose(Rw)
-        moment = wp.cross(contact_point_in[s, e] - scratch_xw[l, e], f)
-        scratch_pA[l, e] = scratch_pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
+        moment = wp.cross(contact_point_in[s, e] - scratch.xw[l, e], f)
+        scratch.pA[l, e] = scratch.pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
         momentum_target += dt * wp.spatial_vector(wp.cross(contact_point_in[s, e] - x_ref, f), f)
         G = contact_gain_in[s, e]
         if implicit_dt > 0.0 and G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
-            I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch_v[l, e])
-            scratch_IA[l, e] = scratch_IA[l, e] + I_c
-            scratch_pA[l, e] = scratch_pA[l, e] + f_c
+            I_c, f_c = contact_implicit_terms(model.sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch.v[l, e])
+            scratch.IA[l, e] = scratch.IA[l, e] + I_c
+            scratch.pA[l, e] = scratch.pA[l, e] + f_c
 
     # Pass 2, leaves to root: articulated inertias and bias forces.
     for k in range(n - 1):
         l = n - 1 - k
-        p = int(link_parent[l, e])
-        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
-        IA = scratch_IA[l, e]
-        pA = scratch_pA[l, e]
+        p = int(model.link_parent[l, e])
+        S = wp.spatial_vector(model.link_axis[l, e], wp.vec3())
+        IA = scratch.IA[l, e]
+        pA = scratch.pA[l, e]
         U = IA * S
         tau, kd, ke = joint_torque(
-            actions_in[e, l - 1], joint_q[l, e], joint_qd[l, e], dof_lower[l, e], dof_upper[l, e], dof_gear[l, e],
-            dof_damping[l, e], dof_stiffness[l, e], dof_velocity_limit[l, e], limit_ke, limit_kd,
+            actions_in[e, l - 1], joint_q[l, e], joint_qd[l, e], model.dof_lower[l, e], model.dof_upper[l, e], model.dof_gear[l, e],
+            model.dof_damping[l, e], model.dof_stiffness[l, e], model.dof_velocity_limit[l, e], limit_ke, limit_kd,
         )
-        D = wp.dot(S, U) + dof_armature[l, e] + implicit_dt * kd + implicit_dt * implicit_dt * ke
+        D = wp.dot(S, U) + model.dof_armature[l, e] + implicit_dt * kd + implicit_dt * implicit_dt * ke
         u = tau - wp.dot(S, pA)
-        scratch_U[l, e] = U
-        scratch_D[l, e] = D
-        scratch_u[l, e] = u
+        scratch.U[l, e] = U
+        scratch.D[l, e] = D
+        scratch.u[l, e] = u
         Ia = IA - wp.outer(U, U) / D
-        pa = pA + Ia * scratch_c[l, e] + U * (u / D)
-        R = scratch_R[l, e]
-        r = link_joint_pos[l, e]
-        scratch_IA[p, e] = scratch_IA[p, e] + inertia_to_parent(R, r, Ia)
-        scratch_pA[p, e] = scratch_pA[p, e] + force_to_parent(R, r, pa)
+        pa = pA + Ia * scratch.c[l, e] + U * (u / D)
+        R = scratch.R[l, e]
+        r = model.link_joint_pos[l, e]
+        scratch.IA[p, e] = scratch.IA[p, e] + inertia_to_parent(R, r, Ia)
+        scratch.pA[p, e] = scratch.pA[p, e] + force_to_parent(R, r, pa)
 
     # Pass 3, root to leaves: accelerations.
     a0 = wp.spatial_vector()
     if fixed == 0:
-        a0 = -solve_spatial(scratch_IA[0, e], scratch_pA[0, e])
-    scratch_a[0, e] = a0
+        a0 = -solve_spatial(scratch.IA[0, e], scratch.pA[0, e])
+    scratch.a[0, e] = a0
     for l in range(1, n):
-        p = int(link_parent[l, e])
-        S = wp.spatial_vector(link_axis[l, e], wp.vec3())
-        a = motion_to_child(scratch_R[l, e], link_joint_pos[l, e], scratch_a[p, e]) + scratch_c[l, e]
-        qdd = (scratch_u[l, e] - wp.dot(scratch_U[l, e], a)) / scratch_D[l, e]
-        scratch_a[l, e] = a + S * qdd
-        scratch_qdd[l, e] = qdd
+        p = int(model.link_parent[l, e])
+        S = wp.spatial_vector(model.link_axis[l, e], wp.vec3())
+        a = motion_to_child(scratch.R[l, e], model.link_joint_pos[l, e], scratch.a[p, e]) + scratch.c[l, e]
+        qdd = (scratch.u[l, e] - wp.dot(scratch.U[l, e], a)) / scratch.D[l, e]
+        scratch.a[l, e] = a + S * qdd
+        scratch.qdd[l, e] = qdd
 
     if implicit_dt > 0.0 and fixed == 0:
         # The contacts' implicit impulses, -dt^2 G a_p, are external too.
-        for s in range(env_num_spheres[e]):
+        for s in range(model.env_num_spheres[e]):
             G = contact_gain_in[s, e]
             if G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
-                l = int(sphere_link[s, e])
-                Rw = scratch_Rw[l, e]
+                l = int(model.sphere_link[s, e])
+                Rw = scratch.Rw[l, e]
                 RwT = wp.transpose(Rw)
-                I_c, f_c = contact_implicit_terms(sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch_v[l, e])
-                f_local = -(I_c * scratch_a[l, e] + f_c)
+                I_c, f_c = contact_implicit_terms(model.sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch.v[l, e])
+                f_local = -(I_c * scratch.a[l, e] + f_c)
                 f = Rw * wp.spatial_bottom(f_local)
-                moment = Rw * wp.spatial_top(f_local) + wp.cross(scratch_xw[l, e] - x_ref, f)
+                moment = Rw * wp.spatial_top(f_local) + wp.cross(scratch.xw[l, e] - x_ref, f)
                 momentum_target += dt * wp.spatial_vector(moment, f)
     return a0, momentum_target
 
@@ -371,24 +388,7 @@ def quat_rate(q: wp.quat, w_body: wp.vec3):
 @wp.kernel
 def step_articulations(
     # Model:
-    link_parent: wp.array2d(dtype=wp.int32),
-    link_joint_pos: wp.array2d(dtype=wp.vec3),
-    link_joint_rot: wp.array2d(dtype=wp.quat),
-    link_axis: wp.array2d(dtype=wp.vec3),
-    link_mass: wp.array2d(dtype=float),
-    link_com: wp.array2d(dtype=wp.vec3),
-    link_inertia: wp.array2d(dtype=wp.mat33),
-    dof_lower: wp.array2d(dtype=float),
-    dof_upper: wp.array2d(dtype=float),
-    dof_gear: wp.array2d(dtype=float),
-    dof_damping: wp.array2d(dtype=float),
-    dof_armature: wp.array2d(dtype=float),
-    dof_stiffness: wp.array2d(dtype=float),
-    dof_velocity_limit: wp.array2d(dtype=float),
-    env_num_links: wp.array(dtype=wp.int32),
-    sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_pos: wp.array2d(dtype=wp.vec3),
-    env_num_spheres: wp.array(dtype=wp.int32),
+    model: ArticulationModel,
     gravity: wp.vec3,
     dt: float,
     limit_ke: float,
@@ -409,18 +409,7 @@ def step_articulations(
     joint_q_inout: wp.array2d(dtype=float),
     joint_qd_inout: wp.array2d(dtype=float),
     env_status_inout: wp.array(dtype=wp.int32),
-    scratch_R_out: wp.array2d(dtype=wp.mat33),
-    scratch_Rw_out: wp.array2d(dtype=wp.mat33),
-    scratch_xw_out: wp.array2d(dtype=wp.vec3),
-    scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
-    scratch_c_out: wp.array2d(dtype=wp.spatial_vector),
-    scratch_IA_out: wp.array2d(dtype=wp.spatial_matrix),
-    scratch_pA_out: wp.array2d(dtype=wp.spatial_vector),
-    scratch_U_out: wp.array2d(dtype=wp.spatial_vector),
-    scratch_D_out: wp.array2d(dtype=float),
-    scratch_u_out: wp.array2d(dtype=float),
-    scratch_a_out: wp.array2d(dtype=wp.spatial_vector),
-    scratch_qdd_out: wp.array2d(dtype=float),
+    scratch_out: AbaScratch,
     stage_q_out: wp.array2d(dtype=float),
     stage_qd_out: wp.array2d(dtype=float),
     stage_dq_out: wp.array2d(dtype=float),
@@ -437,7 +426,7 @@ def step_articulations(
     e = wp.tid()
     if env_status_inout[e] != 0:
         return
-    n = env_num_links[e]
+    n = model.env_num_links[e]
     fixed = env_fixed_base[e]
     x0 = root_pos_inout[e]
     q0 = root_rot_inout[e]
@@ -460,12 +449,8 @@ def step_articulations(
             stage_dqd_out[l, e] = 0.0
         for k in range(4):
             a, target = articulated_accelerations(
-                e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, link_mass, link_com, link_inertia,
-                dof_lower, dof_upper, dof_gear, dof_damping, dof_armature, dof_stiffness, dof_velocity_limit,
-                sphere_link, sphere_pos, env_num_spheres, gravity, dt, 0.0, limit_ke, limit_kd, fixed,
-                actions_in, contact_force_in, contact_point_in, contact_gain_in, x, q, v, stage_q_out, stage_qd_out,
-                scratch_R_out, scratch_Rw_out, scratch_xw_out, scratch_v_out, scratch_c_out, scratch_IA_out,
-                scratch_pA_out, scratch_U_out, scratch_D_out, scratch_u_out, scratch_a_out, scratch_qdd_out,
+                e, n, model, gravity, dt, 0.0, limit_ke, limit_kd, fixed,
+                actions_in, contact_force_in, contact_point_in, contact_gain_in, x, q, v, stage_q_out, stage_qd_out, scratch_out,
             )
             if k == 0:
                 momentum_target = target
@@ -485,7 +470,7 @@ def step_articulations(
             v = v0 + step * a
             for l in range(1, n):
                 kqd = stage_qd_out[l, e]
-                kqdd = scratch_qdd_out[l, e]
+                kqdd = scratch_out.qdd[l, e]
                 stage_dq_out[l, e] = stage_dq_out[l, e] + weight * kqd
                 stage_dqd_out[l, e] = stage_dqd_out[l, e] + weight * kqdd
                 stage_q_out[l, e] = joint_q_inout[l, e] + step * kqd
@@ -505,16 +490,12 @@ def step_articulations(
         if implicit_joints != 0:
             implicit_dt = dt
         a0, momentum_target = articulated_accelerations(
-            e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, link_mass, link_com, link_inertia,
-            dof_lower, dof_upper, dof_gear, dof_damping, dof_armature, dof_stiffness, dof_velocity_limit,
-            sphere_link, sphere_pos, env_num_spheres, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
-            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0, joint_q_inout, joint_qd_inout,
-            scratch_R_out, scratch_Rw_out, scratch_xw_out, scratch_v_out, scratch_c_out, scratch_IA_out,
-            scratch_pA_out, scratch_U_out, scratch_D_out, scratch_u_out, scratch_a_out, scratch_qdd_out,
+            e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
+            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0, joint_q_inout, joint_qd_inout, scratch_out,
         )
         # Semi-implicit Euler: velocities first, then positions with the new velocities.
         for l in range(1, n):
-            qd = joint_qd_inout[l, e] + scratch_qdd_out[l, e] * dt
+            qd = joint_qd_inout[l, e] + scratch_out.qdd[l, e] * dt
             joint_qd_inout[l, e] = qd
             joint_q_inout[l, e] = joint_q_inout[l, e] + qd * dt
             if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
@@ -539,8 +520,8 @@ def step_articulations(
 
     # Forward kinematics at the new state, for contacts, sensing and observations.
     propagate_kinematics(
-        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q_inout, joint_qd_inout,
-        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
+        e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
+        joint_q_inout, joint_qd_inout, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
     )
     if conserve_momentum == 0 or fixed != 0:
         return
@@ -554,9 +535,9 @@ def step_articulations(
         Rw = wp.quat_to_matrix(link_rot_out[l, e])
         xw = link_pos_out[l, e]
         vw = link_vel_out[l, e]
-        m = link_mass[l, e]
-        h += link_momentum(m, link_com[l, e], link_inertia[l, e], Rw, xw, wp.spatial_top(vw), wp.spatial_bottom(vw), x_ref)
-        I_sys += link_world_inertia(m, link_com[l, e], link_inertia[l, e], Rw, xw, x_ref)
+        m = model.link_mass[l, e]
+        h += link_momentum(m, model.link_com[l, e], model.link_inertia[l, e], Rw, xw, wp.spatial_top(vw), wp.spatial_bottom(vw), x_ref)
+        I_sys += link_world_inertia(m, model.link_com[l, e], model.link_inertia[l, e], Rw, xw, x_ref)
     dv = solve_spatial(I_sys, momentum_target - h)  # (omega, velocity at x_ref), world axes
     dw = wp.spatial_top(dv)
     dvp = wp.spatial_bottom(dv)
@@ -566,6 +547,6 @@ def step_articulations(
     # Kinematics again from the corrected state, so link arrays are always exactly FK(state):
     # a checkpoint then needs only the reduced state.
     propagate_kinematics(
-        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x0, q0, v0, joint_q_inout, joint_qd_inout,
-        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
+        e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
+        joint_q_inout, joint_qd_inout, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
     )

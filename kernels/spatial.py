@@ -73,21 +73,23 @@ def inertia_to_parent(R: wp.mat33, r: wp.vec3, I: wp.spatial_matrix):
 
 
 @wp.func
-def rigid_body_inertia(mass: float, com: wp.vec3, inertia_com: wp.mat33):
-    """Spatial inertia at the frame origin of a body with mass [kg], COM [m], inertia about the COM [kg m^2]."""
-    C = skew(com)
-    top_left = inertia_com + mass * C * wp.transpose(C)
-    top_right = mass * C
+def symmetric_spatial_matrix(top_left: wp.mat33, top_right: wp.mat33, bottom_right: wp.mat33):
+    """The symmetric 6x6 matrix [[top_left, top_right], [top_right^T, bottom_right]]."""
     I = wp.spatial_matrix()
     for i in range(3):
         for j in range(3):
             I[i, j] = top_left[i, j]
             I[i, j + 3] = top_right[i, j]
             I[i + 3, j] = top_right[j, i]
-    I[3, 3] = mass
-    I[4, 4] = mass
-    I[5, 5] = mass
+            I[i + 3, j + 3] = bottom_right[i, j]
     return I
+
+
+@wp.func
+def rigid_body_inertia(mass: float, com: wp.vec3, inertia_com: wp.mat33):
+    """Spatial inertia at the frame origin of a body with mass [kg], COM [m], inertia about the COM [kg m^2]."""
+    C = skew(com)
+    return symmetric_spatial_matrix(inertia_com + mass * C * wp.transpose(C), mass * C, wp.identity(n=3, dtype=float) * mass)
 
 
 @wp.func
@@ -95,16 +97,7 @@ def point_inertia(r: wp.vec3, H: wp.mat33):
     """Spatial inertia at the frame origin of a force ``-H a_p`` that opposes the linear
     acceleration ``a_p`` of the body point at ``r`` [m]; ``H`` [kg] is symmetric."""
     C = skew(r)
-    top_left = C * H * wp.transpose(C)
-    top_right = C * H
-    I = wp.spatial_matrix()
-    for i in range(3):
-        for j in range(3):
-            I[i, j] = top_left[i, j]
-            I[i, j + 3] = top_right[i, j]
-            I[i + 3, j] = top_right[j, i]
-            I[i + 3, j + 3] = H[i, j]
-    return I
+    return symmetric_spatial_matrix(C * H * wp.transpose(C), C * H, H)
 
 
 @wp.func
