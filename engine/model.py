@@ -92,6 +92,10 @@ GEOM_FIELDS = {
 SPHERE_FIELDS = {
     "sphere_link": (wp.int32, (), -1),
     "sphere_pos": (wp.vec3, (3,), 0.0),
+    # The piece of the capsule's segment each sphere covers, link coordinates [m]: halfway to
+    # its neighbours, so the pieces tile the segment and contact is exact between spheres.
+    "sphere_from": (wp.vec3, (3,), 0.0),
+    "sphere_to": (wp.vec3, (3,), 0.0),
     "sphere_radius": (wp.float32, (), 0.0),
     "sphere_friction": (wp.float32, (), 0.0),
     "sphere_mass": (wp.float32, (), 0.0),  # kg: the link's mass over its spheres (the contact damping's mass)
@@ -176,9 +180,13 @@ def pack_design(m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing:
     for g in range(m.num_geoms):
         a, b_, r = m.geom_from[g], m.geom_to[g], m.geom_radius[g]
         count = capsule_sphere_count(float(np.linalg.norm(b_ - a)), r, sphere_spacing)
-        for t in np.linspace(0.0, 1.0, count):
+        ts = np.linspace(0.0, 1.0, count)
+        half = 0.5 / (count - 1)
+        for t in ts:
             sphere_rows["sphere_link"].append(geom_link[g])
             sphere_rows["sphere_pos"].append(a + t * (b_ - a))
+            sphere_rows["sphere_from"].append(a + max(t - half, 0.0) * (b_ - a))
+            sphere_rows["sphere_to"].append(a + min(t + half, 1.0) * (b_ - a))
             sphere_rows["sphere_radius"].append(r)
             sphere_rows["sphere_friction"].append(m.geom_friction[g])
 

@@ -57,8 +57,8 @@ class SimConfig:
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2
     contact_stiffness: float = 4.0e4  # N/m per contact sphere: ~3 mm resting, ~27 mm p99.9 in impacts
     # Normal damping per sphere as a ratio of critical for the sphere's mass share, 2 zeta sqrt(k m_s)
-    # (implicit, so any value is stable): 3 lands light and heavy links alike without rebound.
-    contact_damping_ratio: float = 3.0
+    # (implicit, so any value is stable): 5 lands light and heavy links alike without rebound.
+    contact_damping_ratio: float = 5.0
     friction_stiffness: float = 2.0e4  # N/m per sphere: the stick-slip anchor spring (0: viscous friction)
     friction_damping: float = 25.0  # N s/m per sphere, on the tangential velocity while sticking
     slip_velocity: float = 0.4  # m/s: viscous-friction regularisation (second corner face, or no anchors)
@@ -174,7 +174,7 @@ class Simulator:
         m, c = self.model, self.config
         wp.launch(
             terrain_contacts, dim=(self.sizes.spheres, self.num_envs),
-            inputs=[m.sphere_link, m.sphere_pos, m.sphere_radius, m.sphere_friction, m.sphere_mass, m.env_num_spheres,
+            inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass, m.env_num_spheres,
                     self.terrain_heights, float(self.terrain.cell), self.terrain_origin, self.env_terrain,
                     float(c.dt), c.contact_stiffness, c.contact_damping_ratio, c.slip_velocity, c.terrain_friction,
                     c.friction_stiffness, c.friction_damping, self.link_pos, self.link_rot, self.link_vel],

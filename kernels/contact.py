@@ -1,8 +1,11 @@
 """Contacts between robot capsules and the terrain: an implicit spring-damper normal law and
 stick-slip Coulomb friction that follows the material point.
 
-Each capsule is covered by contact spheres (see the packed model). Every sphere that touches
-terrain k's triangle-mesh heightfield gets, per touching face with unit normal ``n``:
+Each capsule is covered by contact spheres (see the packed model), and each sphere stands for
+the piece of the capsule's segment halfway to its neighbours (``sphere_from``/``sphere_to``):
+its contact is the exact closest approach of that piece to terrain k's triangle-mesh
+heightfield, faces, edges and vertices, so a ridge or a corner between two spheres is found
+where it is. Every piece that touches gets, per touching face with unit normal ``n``:
 
 - a normal force, backward Euler of a spring-damper: ``f_n = k d - (c + k dt) v_n`` [N] at the
   start of the substep, clamped at ``f_n >= 0`` (no adhesion), plus the implicit part
@@ -32,7 +35,7 @@ out per sphere and the dynamics kernel sums them per link, so no atomics are nee
 
 import warp as wp
 
-from .heightfield import sphere_heightfield_contact, terrain_top
+from .heightfield import segment_heightfield_contact, terrain_top
 
 wp.set_module_options({"enable_backward": False})
 
@@ -88,7 +91,8 @@ def viscous_friction(fn: float, vt: wp.vec3, mu: float, slip_velocity: float):
 def terrain_contacts(
     # Model:
     sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_pos: wp.array2d(dtype=wp.vec3),
+    sphere_from: wp.array2d(dtype=wp.vec3),
+    sphere_to: wp.array2d(dtype=wp.vec3),
     sphere_radius: wp.array2d(dtype=float),
     sphere_friction: wp.array2d(dtype=float),
     sphere_mass: wp.array2d(dtype=float),
@@ -124,20 +128,24 @@ def terrain_contacts(
     l = int(sphere_link[s, e])
     x = link_pos_in[l, e]
     rot = link_rot_in[l, e]
-    center = x + wp.quat_rotate(rot, sphere_pos[s, e])
+    seg_from = x + wp.quat_rotate(rot, sphere_from[s, e])
+    seg_to = x + wp.quat_rotate(rot, sphere_to[s, e])
+    mid = 0.5 * (seg_from + seg_to)
     r = sphere_radius[s, e]
     k = env_terrain[e]
     x0 = terrain_origin[0]
     y0 = terrain_origin[1]
     force = wp.vec3()
-    point = center
+    point = mid
     gain = wp.mat33()
     depth = float(0.0)
     anchored = int(0)
     spring = wp.vec3()
     # Most spheres are well clear of the ground: skip the triangle search for them.
-    if center[2] - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, center, r):
-        depth, normal, surface = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, center, r)
+    reach = r + 0.5 * wp.length(seg_to - seg_from)
+    if wp.min(seg_from[2], seg_to[2]) - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, mid, reach):
+        depth, normal, surface, center = segment_heightfield_contact(
+            terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
         if depth > 0.0:
             twist = link_vel_in[l, e]
             mu = sphere_friction[s, e] * terrain_friction
@@ -162,10 +170,11 @@ def terrain_contacts(
             # reports the nearer one only: alone, the sphere is pushed out of one face into the
             # other, next substep back, gaining energy each time. Query again from the centre
             # moved out of the first face; what is still penetrated is the second face.
-            moved = center + normal * depth
-            depth2, normal2, surface2 = sphere_heightfield_contact(terrain_heights, k, terrain_cell, x0, y0, moved, r)
+            moved = normal * depth
+            depth2, normal2, surface2, center2 = segment_heightfield_contact(
+                terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r)
             if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
-                v2 = material_point_velocity(center - normal2 * r, x, twist)
+                v2 = material_point_velocity(center2 - moved - normal2 * r, x, twist)
                 vn2 = wp.dot(v2, normal2)
                 fn2 = normal_force(depth2, vn2, stiffness, c, dt)
                 if fn2 > 0.0:

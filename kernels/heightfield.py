@@ -20,6 +20,10 @@ import warp as wp
 # Contact searches at most this many cells per axis around a sphere: exact for radius <= 1.5 cell.
 CONTACT_MAX_CELLS = wp.constant(4)
 
+# A capsule piece's contact stays at its middle unless another of its points is this much
+# closer [m] (the depth error this allows is far below a millimetre).
+PIECE_TIE_TOLERANCE = wp.constant(2.0e-4)
+
 # below this distance [m] the closest-point direction is noise: use the face normal
 _EPS = wp.constant(1.0e-6)
 
@@ -216,6 +220,175 @@ def sphere_heightfield_contact(
         depth = radius + d
     return depth, normal, center + best_q
 
+
+
+@wp.func
+def closest_points_segments(p1: wp.vec3, q1: wp.vec3, p2: wp.vec3, q2: wp.vec3):
+    """Closest points of segments p1q1 and p2q2 (Ericson 5.1.9): ``(on the first, on the second)``."""
+    d1 = q1 - p1
+    d2 = q2 - p2
+    r = p1 - p2
+    a = wp.dot(d1, d1)
+    e = wp.dot(d2, d2)
+    f = wp.dot(d2, r)
+    s = float(0.0)
+    t = float(0.0)
+    if a <= _EPS * _EPS:
+        if e > _EPS * _EPS:
+            t = wp.clamp(f / e, 0.0, 1.0)
+    else:
+        c = wp.dot(d1, r)
+        if e <= _EPS * _EPS:
+            s = wp.clamp(-c / a, 0.0, 1.0)
+        else:
+            b = wp.dot(d1, d2)
+            denom = a * e - b * b
+            if denom > 0.0:
+                s = wp.clamp((b * f - c * e) / denom, 0.0, 1.0)
+            t = (b * s + f) / e
+            if t < 0.0:
+                t = 0.0
+                s = wp.clamp(-c / a, 0.0, 1.0)
+            elif t > 1.0:
+                t = 1.0
+                s = wp.clamp((b - c) / a, 0.0, 1.0)
+    return p1 + d1 * s, p2 + d2 * t
+
+
+@wp.func
+def closest_points_segment_triangle(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Closest points of segment pq and triangle abc, for a segment that does not cross the
+    triangle: the nearest of its ends to the face and of its distances to the three edges.
+    Returns ``(on the segment, on the triangle, 1 if the latter is inside the face)``."""
+    tp, interior = closest_point_triangle(a, b, c, p)
+    best_s = p
+    best_t = tp
+    best_i = interior
+    best = wp.length_sq(tp - p)
+    tq, interior_q = closest_point_triangle(a, b, c, q)
+    if wp.length_sq(tq - q) < best:
+        best = wp.length_sq(tq - q)
+        best_s = q
+        best_t = tq
+        best_i = interior_q
+    for k in range(3):
+        e0 = a
+        e1 = b
+        if k == 1:
+            e0 = b
+            e1 = c
+        elif k == 2:
+            e0 = c
+            e1 = a
+        sp, ep = closest_points_segments(p, q, e0, e1)
+        if wp.length_sq(ep - sp) < best:
+            best = wp.length_sq(ep - sp)
+            best_s = sp
+            best_t = ep
+            best_i = 0
+    return best_s, best_t, best_i
+
+
+@wp.func
+def segment_heightfield_contact(
+    heights: wp.array3d(dtype=float),
+    k: int,
+    cell: float,
+    x0: float,
+    y0: float,
+    seg_from: wp.vec3,
+    seg_to: wp.vec3,
+    radius: float,
+):
+    """Deepest contact of the swept sphere (capsule piece) of ``radius`` [m] around the world
+    segment seg_from-seg_to with terrain k's triangle mesh: exact against faces, edges and
+    vertices, so a ridge or corner between two points of the segment is found.
+
+    Returns ``(depth, normal, point, center)`` as :func:`sphere_heightfield_contact` does, plus
+    the segment point the contact is centred on (world [m]). Where the segment's middle or an
+    end is below the surface (a contact deeper than the radius) it falls back to the sphere
+    query at the deepest of those three points.
+    """
+    mid = 0.5 * (seg_from + seg_to)
+    h_from = surface_height(heights, k, cell, x0, y0, seg_from[0], seg_from[1]) - seg_from[2]
+    h_mid = surface_height(heights, k, cell, x0, y0, mid[0], mid[1]) - mid[2]
+    h_to = surface_height(heights, k, cell, x0, y0, seg_to[0], seg_to[1]) - seg_to[2]
+    if h_from > 0.0 or h_mid > 0.0 or h_to > 0.0:
+        center = mid
+        if h_from > h_mid and h_from >= h_to:
+            center = seg_from
+        elif h_to > h_mid:
+            center = seg_to
+        depth, normal, point = sphere_heightfield_contact(heights, k, cell, x0, y0, center, radius)
+        return depth, normal, point, center
+
+    u = (mid[0] - x0) / cell
+    v = (mid[1] - y0) / cell
+    i_lo, i_hi = cell_window(u, (0.5 * wp.abs(seg_to[0] - seg_from[0]) + radius) / cell)
+    j_lo, j_hi = cell_window(v, (0.5 * wp.abs(seg_to[1] - seg_from[1]) + radius) / cell)
+    # work relative to the middle: world coordinates (tens of m) would cost float32 digits
+    p = seg_from - mid
+    q = seg_to - mid
+    best_d2 = float(1.0e30)
+    best_s = wp.vec3(0.0)
+    best_t = wp.vec3(0.0, 0.0, -1.0e30)
+    best_n = wp.vec3(0.0, 0.0, 1.0)
+    best_interior = int(0)
+    # the middle's own closest approach, preferred unless the segment comes clearly closer
+    mid_d2 = float(1.0e30)
+    mid_t = wp.vec3(0.0, 0.0, -1.0e30)
+    mid_n = wp.vec3(0.0, 0.0, 1.0)
+    mid_interior = int(0)
+    origin = wp.vec3(0.0)
+    for i in range(i_lo, i_hi + 1):
+        xa = (float(i) - u) * cell
+        xb = (float(i + 1) - u) * cell
+        for j in range(j_lo, j_hi + 1):
+            ya = (float(j) - v) * cell
+            yb = (float(j + 1) - v) * cell
+            p00 = wp.vec3(xa, ya, sample(heights, k, i, j) - mid[2])
+            p10 = wp.vec3(xb, ya, sample(heights, k, i + 1, j) - mid[2])
+            p01 = wp.vec3(xa, yb, sample(heights, k, i, j + 1) - mid[2])
+            p11 = wp.vec3(xb, yb, sample(heights, k, i + 1, j + 1) - mid[2])
+            m1, im1 = closest_point_triangle(p00, p10, p11, origin)
+            if wp.length_sq(m1) < mid_d2:
+                mid_d2 = wp.length_sq(m1)
+                mid_t = m1
+                mid_n = wp.normalize(wp.cross(p10 - p00, p11 - p00))
+                mid_interior = im1
+            m2, im2 = closest_point_triangle(p00, p11, p01, origin)
+            if wp.length_sq(m2) < mid_d2:
+                mid_d2 = wp.length_sq(m2)
+                mid_t = m2
+                mid_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
+                mid_interior = im2
+            s1, t1, in1 = closest_points_segment_triangle(p, q, p00, p10, p11)
+            if wp.length_sq(t1 - s1) < best_d2:
+                best_d2 = wp.length_sq(t1 - s1)
+                best_s = s1
+                best_t = t1
+                best_n = wp.normalize(wp.cross(p10 - p00, p11 - p00))
+                best_interior = in1
+            s2, t2, in2 = closest_points_segment_triangle(p, q, p00, p11, p01)
+            if wp.length_sq(t2 - s2) < best_d2:
+                best_d2 = wp.length_sq(t2 - s2)
+                best_s = s2
+                best_t = t2
+                best_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
+                best_interior = in2
+    d = wp.sqrt(best_d2)
+    # A piece lying (nearly) parallel to a face is equally close all along: keep its contact at
+    # the middle then, or the contact point would jump between its ends as it rocks.
+    if wp.sqrt(mid_d2) - d < PIECE_TIE_TOLERANCE:
+        d = wp.sqrt(mid_d2)
+        best_s = origin
+        best_t = mid_t
+        best_n = mid_n
+        best_interior = mid_interior
+    normal = best_n
+    if best_interior == 0 and d > _EPS:
+        normal = (best_s - best_t) / d
+    return radius - d, normal, mid + best_t, mid + best_s
 
 @wp.func
 def terrain_top(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, radius: float):
