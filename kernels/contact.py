@@ -82,9 +82,12 @@ def stick_slip_friction(
 
 
 @wp.func
-def viscous_friction(fn: float, vt: wp.vec3, mu: float, slip_velocity: float):
-    """Coulomb friction regularised below ``slip_velocity`` [m/s] into a viscous one [N]."""
-    return -vt * (mu * fn / wp.max(wp.length(vt), slip_velocity))
+def viscous_friction(fn: float, vt: wp.vec3, mu: float, slip_velocity: float, mass: float, dt: float):
+    """Coulomb friction regularised below ``slip_velocity`` [m/s] into a viscous one [N]. It is
+    explicit, so its slope is capped at ``mass / dt`` [N s/m]: under a large normal force it
+    would otherwise reverse the sliding velocity of a light link every step, and grow."""
+    slope = wp.min(mu * fn / wp.max(wp.length(vt), slip_velocity), mass / dt)
+    return -vt * slope
 
 
 @wp.kernel
@@ -163,7 +166,7 @@ def terrain_contacts(
                 ft, spring = stick_slip_friction(fn, vt, normal, mu, friction_stiffness, friction_damping, spring, dt)
                 anchored = 1
             else:
-                ft = viscous_friction(fn, vt, mu, slip_velocity)
+                ft = viscous_friction(fn, vt, mu, slip_velocity, sphere_mass[s, e], dt)
             force = normal * fn + ft
             point = surface
             # An inside corner (a wall's foot, a gap's floor) touches two faces, but the query
@@ -179,7 +182,7 @@ def terrain_contacts(
                 fn2 = normal_force(depth2, vn2, stiffness, c, dt)
                 if fn2 > 0.0:
                     gain = gain + h * wp.outer(normal2, normal2)
-                force2 = normal2 * fn2 + viscous_friction(fn2, v2 - normal2 * vn2, mu, slip_velocity)
+                force2 = normal2 * fn2 + viscous_friction(fn2, v2 - normal2 * vn2, mu, slip_velocity, sphere_mass[s, e], dt)
                 point2 = surface2 - normal * depth
                 # one force and point per sphere: apply the sum at the force-weighted mean point
                 w1 = wp.length(force)

@@ -501,11 +501,16 @@ def step_articulations(
             if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
                 ok = 0
         v0 = v0 + a0 * dt
-        # In world axes: the root origin moves with its new world velocity, the new body-frame
-        # velocity seen in the new orientation. Seen in the old orientation it is turned by
-        # omega dt, which lifted a rolling wheel by r (1 - cos(omega dt)) a step.
+        # In world axes: the root's centre of mass moves with its new world velocity (the new
+        # body-frame velocity seen in the new orientation), and the origin follows the turned
+        # body. Moving the origin along the old orientation's axes instead turned its velocity
+        # by omega dt, which lifted a rolling wheel by r (1 - cos(omega dt)) a step.
+        com = model.link_com[0, e]
+        com_old = x0 + wp.quat_rotate(q0, com)
         q0 = quat_integrate_body(q0, wp.spatial_top(v0), dt)
-        x0 = x0 + wp.quat_to_matrix(q0) * wp.spatial_bottom(v0) * dt
+        R_new = wp.quat_to_matrix(q0)
+        v_com = R_new * (wp.spatial_bottom(v0) + wp.cross(wp.spatial_top(v0), com))
+        x0 = com_old + v_com * dt - R_new * com
     x_ref = root_pos_inout[e]
     root_vel_inout[e] = v0
     root_pos_inout[e] = x0

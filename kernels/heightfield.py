@@ -181,6 +181,8 @@ def sphere_heightfield_contact(
     best_n = wp.vec3(0.0, 0.0, 1.0)
     best_interior = int(0)
     origin = wp.vec3(0.0)
+    crossings = int(0)
+    crossing_sum = wp.vec3(0.0)
     for i in range(i_lo, i_hi + 1):
         xa = (float(i) - u) * cell
         xb = (float(i + 1) - u) * cell
@@ -290,6 +292,29 @@ def closest_points_segment_triangle(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.ve
 
 
 @wp.func
+def segment_crosses_triangle(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Where segment pq crosses triangle abc (Moller-Trumbore): ``(1, point)`` or ``(0, p)``."""
+    d = q - p
+    e1 = b - a
+    e2 = c - a
+    h = wp.cross(d, e2)
+    det = wp.dot(e1, h)
+    hit = int(0)
+    point = p
+    if wp.abs(det) > 1.0e-12:
+        f = 1.0 / det
+        w = p - a
+        u = f * wp.dot(w, h)
+        g = wp.cross(w, e1)
+        v = f * wp.dot(d, g)
+        t = f * wp.dot(e2, g)
+        if u >= 0.0 and v >= 0.0 and u + v <= 1.0 and t >= 0.0 and t <= 1.0:
+            hit = 1
+            point = p + d * t
+    return hit, point
+
+
+@wp.func
 def segment_heightfield_contact(
     heights: wp.array3d(dtype=float),
     k: int,
@@ -340,6 +365,8 @@ def segment_heightfield_contact(
     mid_n = wp.vec3(0.0, 0.0, 1.0)
     mid_interior = int(0)
     origin = wp.vec3(0.0)
+    crossings = int(0)
+    crossing_sum = wp.vec3(0.0)
     for i in range(i_lo, i_hi + 1):
         xa = (float(i) - u) * cell
         xb = (float(i + 1) - u) * cell
@@ -362,6 +389,14 @@ def segment_heightfield_contact(
                 mid_t = m2
                 mid_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
                 mid_interior = im2
+            hit1, x1 = segment_crosses_triangle(p, q, p00, p10, p11)
+            hit2, x2 = segment_crosses_triangle(p, q, p00, p11, p01)
+            if hit1 != 0:
+                crossings = crossings + 1
+                crossing_sum = crossing_sum + x1
+            if hit2 != 0:
+                crossings = crossings + 1
+                crossing_sum = crossing_sum + x2
             s1, t1, in1 = closest_points_segment_triangle(p, q, p00, p10, p11)
             if wp.length_sq(t1 - s1) < best_d2:
                 best_d2 = wp.length_sq(t1 - s1)
@@ -376,6 +411,13 @@ def segment_heightfield_contact(
                 best_t = t2
                 best_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
                 best_interior = in2
+    if crossings > 0:
+        # The segment passes through the surface between its middle and ends (a steep face or a
+        # sharp ridge), so part of it is deeper than the radius: the sphere query at the mean
+        # of its crossings, which lies in the buried part or on its rim.
+        center = mid + crossing_sum / float(crossings)
+        depth, normal, point = sphere_heightfield_contact(heights, k, cell, x0, y0, center, radius)
+        return depth, normal, point, center
     d = wp.sqrt(best_d2)
     # A piece lying (nearly) parallel to a face is equally close all along: keep its contact at
     # the middle then, or the contact point would jump between its ends as it rocks.

@@ -223,8 +223,8 @@ def test_drop_is_dead(part):
     """A reference limb capsule (0.95 kg over 4 spheres) and a body part (its 0.4 m capsule and
     cross-bar) dropped flat from 5 cm onto Flat: the coefficient of restitution (the fastest
     upward root speed after first contact over the impact speed) is at most 0.05, at the default
-    stiffness and dt. Measured ~0.03 (the explicit spring-damper of old: 0.39 and 0.51). The
-    contact then rests: depth under 5 mm and the forces sum to the weight."""
+    stiffness and dt. Measured 0.018 and 0.038 (the explicit spring-damper of old: 0.39 and
+    0.81). The contact then rests: depth under 5 mm and the forces sum to the weight."""
     m, radius, rot = reference_part(part)
     cfg = per_substep()
     sim = make_sim([m], cfg)
@@ -268,9 +268,9 @@ def test_rolling_capsule_keeps_speed(friction_stiffness):
 
 
 def test_standing_robot_holds_on_slope():
-    """A sampled hexapod (11 bodies) standing on a 20 degree slope, its stiff passive joints
+    """A sampled hexapod (9 bodies) standing on a 20 degree slope, its stiff passive joints
     holding its pose, mu = 1.5 > tan 20: once settled (1.5 s) its root moves under 0.1 mm over
-    the next 2 s. Measured ~1 um. It is put down square to the slope, 2 cm above it."""
+    the next 2 s. Measured 0.6 um. It is put down square to the slope, 2 cm above it."""
     design = load_grammar("hexapod").sample(seed=2)
     m = with_joint_params(design.morphology, stiffness=300.0, damping=5.0)
     sim = make_sim([m], SimConfig(), terrain=slope_bank(THETA, x_range=(-3.0, 3.0), width=3.0))

@@ -43,6 +43,8 @@ import numpy as np
 # One thread per process: jobs run side by side on the cores.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from nlimb.kernels.reward import EpisodeCounter  # noqa: E402  (after the thread setting)
+
 TERRAINS = ("flat", "gaps", "walls")
 POLICIES = ("uniform", "bang")
 
@@ -186,12 +188,13 @@ def run_episodes(env, policy, steps, seed):
         pos = env.sim.root_pos.numpy()
         speed[t] = np.linalg.norm(env.sim.root_vel.numpy()[:, 3:], axis=1)
         top = terrain.height_at(kidx[:, None], pos[:, :1] + reach, pos[:, 1:2] + 0 * reach).max(axis=1)
-        # contact_point is the sphere centre where a sphere does not touch
+        # contact_point is the middle of the sphere's capsule piece where it does not touch
         low = np.where(real, env.sim.contact_point.numpy()[..., 2] - radius, np.inf).min(axis=0)
         launched[t] = (depth_max[t] <= 0) & (low - top > 0.3)
     c = (env.info["counters"].cpu() - counters0).tolist()
     return dict(
-        episodes=c[0], falls=c[1], timeouts=c[2], explosions=c[3],
+        episodes=c[EpisodeCounter.FINISHED], falls=c[EpisodeCounter.FALLS], timeouts=c[EpisodeCounter.TIMEOUTS],
+        explosions=c[EpisodeCounter.EXPLOSIONS],
         depth_max=float(depth_max.max()), depth_p999=float(np.quantile(depth_max, 0.999)),
         depth_p99=float(np.quantile(depth_max, 0.99)),
         speed_max=float(speed.max()), speed_p999=float(np.quantile(speed, 0.999)),
