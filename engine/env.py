@@ -248,6 +248,8 @@ class VecEnv:
         self.set_designs(np.arange(self.num_envs), designs)
         with self._on_stream():
             for k, v in state["sim"].items():
+                if k == "contact_anchor":  # an older checkpoint's friction anchors: the springs restart at rest
+                    continue
                 getattr(self.sim, k).assign(np.asarray(v))
             for k, v in state["env"].items():
                 getattr(self, k).assign(np.asarray(v))

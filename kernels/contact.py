@@ -26,7 +26,7 @@ where it is. Every piece that touches gets, per touching face with unit normal `
 
 Where a sphere sits in an inside corner of the terrain (the foot of a wall, the floor of a gap)
 it gets a second normal force from the other face, with velocity-regularised friction (below
-``v_slip`` viscous): see :func:`terrain_contacts`.
+``v_slip`` viscous, its slope capped at ``m_s / dt``): see :func:`terrain_contacts`.
 
 Robots never touch each other (self-collision is off, as in the reference implementation, and
 envs share the terrain), so contacts are independent per sphere: one thread each. Forces go

@@ -137,6 +137,21 @@ def cell_window(u: float, r: float):
 
 
 @wp.func
+def cell_corners(heights: wp.array3d(dtype=float), k: int, cell: float, i: int, j: int, u: float, v: float, z: float):
+    """Cell (i, j)'s four mesh vertices relative to the point at (u, v) cells and height z [m]
+    (world coordinates, tens of metres, would cost float32 digits): p00, p10, p01, p11."""
+    xa = (float(i) - u) * cell
+    xb = (float(i + 1) - u) * cell
+    ya = (float(j) - v) * cell
+    yb = (float(j + 1) - v) * cell
+    p00 = wp.vec3(xa, ya, sample(heights, k, i, j) - z)
+    p10 = wp.vec3(xb, ya, sample(heights, k, i + 1, j) - z)
+    p01 = wp.vec3(xa, yb, sample(heights, k, i, j + 1) - z)
+    p11 = wp.vec3(xb, yb, sample(heights, k, i + 1, j + 1) - z)
+    return p00, p10, p01, p11
+
+
+@wp.func
 def sphere_heightfield_contact(
     heights: wp.array3d(dtype=float),
     k: int,
@@ -184,15 +199,8 @@ def sphere_heightfield_contact(
     crossings = int(0)
     crossing_sum = wp.vec3(0.0)
     for i in range(i_lo, i_hi + 1):
-        xa = (float(i) - u) * cell
-        xb = (float(i + 1) - u) * cell
         for j in range(j_lo, j_hi + 1):
-            ya = (float(j) - v) * cell
-            yb = (float(j + 1) - v) * cell
-            p00 = wp.vec3(xa, ya, sample(heights, k, i, j) - center[2])
-            p10 = wp.vec3(xb, ya, sample(heights, k, i + 1, j) - center[2])
-            p01 = wp.vec3(xa, yb, sample(heights, k, i, j + 1) - center[2])
-            p11 = wp.vec3(xb, yb, sample(heights, k, i + 1, j + 1) - center[2])
+            p00, p10, p01, p11 = cell_corners(heights, k, cell, i, j, u, v, center[2])
             # two triangles, both wound counter-clockwise seen from above (normal z > 0)
             q, interior = closest_point_triangle(p00, p10, p11, origin)
             d2 = wp.length_sq(q)
@@ -368,15 +376,8 @@ def segment_heightfield_contact(
     crossings = int(0)
     crossing_sum = wp.vec3(0.0)
     for i in range(i_lo, i_hi + 1):
-        xa = (float(i) - u) * cell
-        xb = (float(i + 1) - u) * cell
         for j in range(j_lo, j_hi + 1):
-            ya = (float(j) - v) * cell
-            yb = (float(j + 1) - v) * cell
-            p00 = wp.vec3(xa, ya, sample(heights, k, i, j) - mid[2])
-            p10 = wp.vec3(xb, ya, sample(heights, k, i + 1, j) - mid[2])
-            p01 = wp.vec3(xa, yb, sample(heights, k, i, j + 1) - mid[2])
-            p11 = wp.vec3(xb, yb, sample(heights, k, i + 1, j + 1) - mid[2])
+            p00, p10, p01, p11 = cell_corners(heights, k, cell, i, j, u, v, mid[2])
             m1, im1 = closest_point_triangle(p00, p10, p11, origin)
             if wp.length_sq(m1) < mid_d2:
                 mid_d2 = wp.length_sq(m1)

@@ -10,6 +10,7 @@ import pytest
 from engine_helpers import body_morphology, make_sim, set_state
 from nlimb.engine.simulator import SimConfig
 from nlimb.engine.terrain import TerrainBank, heightfield_from_array
+from test_heightfield import cell_triangles_np, closest_on_triangle_np
 
 CELL = 0.1
 ORIGIN = (-1.0, -0.5)
@@ -29,49 +30,15 @@ def terrain(feature: str) -> np.ndarray:
     return h
 
 
-def closest_point_triangle(a, b, c, p):
-    """Ericson 5.1.5, in float64."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = ab @ ap, ac @ ap
-    if d1 <= 0 and d2 <= 0:
-        return a
-    bp = p - b
-    d3, d4 = ab @ bp, ac @ bp
-    if d3 >= 0 and d4 <= d3:
-        return b
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0 and d1 >= 0 and d3 <= 0:
-        return a + ab * d1 / (d1 - d3)
-    cp = p - c
-    d5, d6 = ab @ cp, ac @ cp
-    if d6 >= 0 and d5 <= d6:
-        return c
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0 and d2 >= 0 and d6 <= 0:
-        return a + ac * d2 / (d2 - d6)
-    va = d3 * d6 - d5 * d4
-    if va <= 0 and d4 - d3 >= 0 and d5 - d6 >= 0:
-        return b + (c - b) * (d4 - d3) / ((d4 - d3) + (d5 - d6))
-    denom = 1.0 / (va + vb + vc)
-    return a + ab * vb * denom + ac * vc * denom
-
-
 def exact_depth(h: np.ndarray, a: np.ndarray, b: np.ndarray, samples: int = 601) -> float:
     """Penetration [m] of the capsule (segment ab, radius R) into the mesh: R minus the smallest
-    distance of 601 points along ab to every triangle near it (the mesh of
-    kernels/heightfield.py: each cell split along its (i, j)-(i+1, j+1) diagonal)."""
+    distance of 601 points along ab to every triangle of the cells around it (the brute-force
+    numpy mesh of test_heightfield.py, the kernels' split)."""
     pts = a + np.linspace(0.0, 1.0, samples)[:, None] * (b - a)
-    lo = np.floor((np.minimum(a, b)[:2] - R - ORIGIN) / CELL).astype(int) - 1
-    hi = np.floor((np.maximum(a, b)[:2] + R - ORIGIN) / CELL).astype(int) + 1
-    best = np.inf
-    for i in range(max(lo[0], 0), min(hi[0], h.shape[0] - 2) + 1):
-        for j in range(max(lo[1], 0), min(hi[1], h.shape[1] - 2) + 1):
-            corner = lambda di, dj: np.array([ORIGIN[0] + (i + di) * CELL, ORIGIN[1] + (j + dj) * CELL, h[i + di, j + dj]])
-            p00, p10, p01, p11 = corner(0, 0), corner(1, 0), corner(0, 1), corner(1, 1)
-            for tri in ((p00, p10, p11), (p00, p11, p01)):
-                for p in pts:
-                    best = min(best, float(np.linalg.norm(closest_point_triangle(*tri, p) - p)))
-    return R - best
+    i, j = np.meshgrid(np.arange(h.shape[0] - 1), np.arange(h.shape[1] - 1), indexing="ij")
+    tris = cell_triangles_np(h[None], 0, CELL, ORIGIN, i, j).reshape(-1, 3, 3)
+    _, d = closest_on_triangle_np(pts[:, None], tris[None])
+    return R - float(d.min())
 
 
 # Each case: the capsule centre and its tilt about y [rad], chosen so that the feature meets the

@@ -8,7 +8,8 @@ import torch
 from engine_helpers import DEVICE, largest_hexapod, make_sim, set_state, smallest_quadruped
 from nlimb.engine.env import EnvConfig, VecEnv
 from nlimb.grammar import load_grammar
-from nlimb.kernels.dynamics import STATUS_EXPLODED
+from nlimb.kernels.dynamics import EnvStatus
+from nlimb.kernels.reward import EpisodeCounter
 
 E = 4
 STEPS = 30
@@ -56,14 +57,14 @@ def run(grammar, designs, faults):
 
 def test_exploding_env_is_reset_counted_and_isolated():
     """Faults injected between steps: each is flagged in the kernel and reported on that step as
-    done + timeout with a zero reward, counted in counters[3], and the env restarts with a finite
+    done + timeout with a zero reward, counted in counters[EpisodeCounter.EXPLOSIONS], and the env restarts with a finite
     state; envs 0 and 3 follow trajectories bit-identical to a run without the faults (and the
     faulty envs too, up to their fault)."""
     g = load_grammar("hexapod")
     designs = [largest_hexapod(g), smallest_quadruped(g), g.sample(seed=5), g.sample(seed=6)]
     clean = run(g, designs, {})
     faulty = run(g, designs, FAULTS)
-    assert clean[-1][1][3] == 0  # no explosion of its own in the clean run
+    assert clean[-1][1][EpisodeCounter.EXPLOSIONS] == 0  # no explosion of its own in the clean run
     explosions = 0
     for step, ((a, ca, _), (b, cb, lb)) in enumerate(zip(clean, faulty)):
         same_envs = [0, 3] + [e for s, (e, _) in FAULTS.items() if step < s]
@@ -79,15 +80,16 @@ def test_exploding_env_is_reset_counted_and_isolated():
             for k in ("root_pos", "root_vel", "joint_q", "joint_qd", "obs_body", "obs_dof", "obs_global"):
                 assert np.isfinite(b[k][e]).all(), k
             assert np.abs(b["root_vel"][e]).max() < 1.0  # a fresh episode, not the 1000 m/s state
-        assert cb[3] == explosions
-        assert cb[1] + cb[2] + cb[3] == cb[0]  # every finished episode is a fall, a timeout or an explosion
+        assert cb[EpisodeCounter.EXPLOSIONS] == explosions
+        assert (cb[EpisodeCounter.FALLS] + cb[EpisodeCounter.TIMEOUTS] + cb[EpisodeCounter.EXPLOSIONS]
+                == cb[EpisodeCounter.FINISHED])  # every finished episode is a fall, a timeout or an explosion
         assert not b["env_status"].any()  # nothing stays flagged past its step
 
 
 def test_kernel_flags_and_freezes_exploded_env():
     """Simulator level: a NaN root twist and a 1e4 rad/s joint speed (still above MAX_JOINT_SPEED
     after one substep of implicit joint damping; 600 rad/s is not, and rightly is not flagged)
-    are flagged STATUS_EXPLODED by the dynamics kernel in the substep they appear; a flagged env
+    are flagged EnvStatus.EXPLODED by the dynamics kernel in the substep they appear; a flagged env
     is no longer advanced, and the healthy env steps bit-identically to itself alone."""
     g = load_grammar("hexapod")
     d = smallest_quadruped(g)
@@ -102,7 +104,7 @@ def test_kernel_flags_and_freezes_exploded_env():
     set_state(trio, root_pos=[[0, 0, z]] * 3, root_vel=twist, joint_qd=qd)
     alone.step()
     trio.step()
-    np.testing.assert_array_equal(trio.env_status.numpy(), [0, STATUS_EXPLODED, STATUS_EXPLODED])
+    np.testing.assert_array_equal(trio.env_status.numpy(), [0, EnvStatus.EXPLODED, EnvStatus.EXPLODED])
     frozen = trio.root_pos.numpy()[1:].copy(), trio.joint_q.numpy()[:, 1:].copy()
     for _ in range(3):
         alone.step()

@@ -99,32 +99,32 @@ def run_contact(h, cell, origin, k, centers, radii):
 # --- numpy reference --------------------------------------------------------------------------
 
 
-def _sample_np(h, k, i, j):
+def sample_np(h, k, i, j):
     nx, ny = h.shape[1:]
     return h[k, np.clip(i, 0, nx - 1), np.clip(j, 0, ny - 1)]
 
 
-def _cell_triangles(h, k, cell, origin, i, j):
+def cell_triangles_np(h, k, cell, origin, i, j):
     """(..., 2, 3, 3) triangles of cells (i, j): same split as the kernel, edge-clamped."""
     xa = origin[0] + i * cell
     ya = origin[1] + j * cell
 
     def v(di, dj):
         return np.stack(
-            np.broadcast_arrays(xa + di * cell, ya + dj * cell, _sample_np(h, k, i + di, j + dj)), axis=-1
+            np.broadcast_arrays(xa + di * cell, ya + dj * cell, sample_np(h, k, i + di, j + dj)), axis=-1
         )
 
     p00, p10, p01, p11 = v(0, 0), v(1, 0), v(0, 1), v(1, 1)
     return np.stack([np.stack([p00, p10, p11], -2), np.stack([p00, p11, p01], -2)], -3)
 
 
-def _closest_on_segment(p, a, b):
+def closest_on_segment_np(p, a, b):
     ab = b - a
     t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-30), 0.0, 1.0)
     return a + t[..., None] * ab
 
 
-def _closest_on_triangle(p, tri):
+def closest_on_triangle_np(p, tri):
     """Closest point: plane projection if inside, else the best of the three edges."""
     a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     n = np.cross(b - a, c - a)
@@ -136,7 +136,7 @@ def _closest_on_triangle(p, tri):
     best = q
     best_d = np.where(inside, np.linalg.norm(p - q, axis=-1), np.inf)
     for u, w in ((a, b), (b, c), (c, a)):
-        e = _closest_on_segment(p, u, w)
+        e = closest_on_segment_np(p, u, w)
         d = np.linalg.norm(p - e, axis=-1)
         better = (d < best_d) & ~inside
         best = np.where(better[..., None], e, best)
@@ -149,7 +149,7 @@ def surface_height_np(h, k, cell, origin, x, y):
     x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
     i = np.floor((x - origin[0]) / cell).astype(int)
     j = np.floor((y - origin[1]) / cell).astype(int)
-    tris = _cell_triangles(h, k, cell, origin, i, j)  # (..., 2, 3, 3)
+    tris = cell_triangles_np(h, k, cell, origin, i, j)  # (..., 2, 3, 3)
     out = np.full(x.shape, np.nan)
     for t in range(2):
         a, b, c = (tris[..., t, m, :] for m in range(3))
@@ -169,8 +169,8 @@ def contact_np(h, k, cell, origin, center, radius, window=8):
     ci = int(np.floor((center[0] - origin[0]) / cell))
     cj = int(np.floor((center[1] - origin[1]) / cell))
     i, j = np.meshgrid(np.arange(ci - window, ci + window + 1), np.arange(cj - window, cj + window + 1), indexing="ij")
-    tris = _cell_triangles(h, k, cell, origin, i, j).reshape(-1, 3, 3)
-    q, d = _closest_on_triangle(center[None], tris)
+    tris = cell_triangles_np(h, k, cell, origin, i, j).reshape(-1, 3, 3)
+    q, d = closest_on_triangle_np(center[None], tris)
     m = int(np.argmin(d))
     below = center[2] < surface_height_np(h, k, cell, origin, center[0], center[1])
     dist = d[m]
