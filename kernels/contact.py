@@ -145,8 +145,9 @@ def terrain_contacts(
     anchored = int(0)
     spring = wp.vec3()
     # Most spheres are well clear of the ground: skip the triangle search for them.
-    reach = r + 0.5 * wp.length(seg_to - seg_from)
-    if wp.min(seg_from[2], seg_to[2]) - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, mid, reach):
+    half_x = r + 0.5 * wp.abs(seg_to[0] - seg_from[0])
+    half_y = r + 0.5 * wp.abs(seg_to[1] - seg_from[1])
+    if wp.min(seg_from[2], seg_to[2]) - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y):
         depth, normal, surface, center = segment_heightfield_contact(
             terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
         if depth > 0.0:

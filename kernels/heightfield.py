@@ -362,6 +362,7 @@ def segment_heightfield_contact(
     # work relative to the middle: world coordinates (tens of m) would cost float32 digits
     p = seg_from - mid
     q = seg_to - mid
+    half = wp.length(q)
     best_d2 = float(1.0e30)
     best_s = wp.vec3(0.0)
     best_t = wp.vec3(0.0, 0.0, -1.0e30)
@@ -390,28 +391,38 @@ def segment_heightfield_contact(
                 mid_t = m2
                 mid_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
                 mid_interior = im2
-            hit1, x1 = segment_crosses_triangle(p, q, p00, p10, p11)
-            hit2, x2 = segment_crosses_triangle(p, q, p00, p11, p01)
-            if hit1 != 0:
-                crossings = crossings + 1
-                crossing_sum = crossing_sum + x1
-            if hit2 != 0:
-                crossings = crossings + 1
-                crossing_sum = crossing_sum + x2
-            s1, t1, in1 = closest_points_segment_triangle(p, q, p00, p10, p11)
-            if wp.length_sq(t1 - s1) < best_d2:
-                best_d2 = wp.length_sq(t1 - s1)
-                best_s = s1
-                best_t = t1
-                best_n = wp.normalize(wp.cross(p10 - p00, p11 - p00))
-                best_interior = in1
-            s2, t2, in2 = closest_points_segment_triangle(p, q, p00, p11, p01)
-            if wp.length_sq(t2 - s2) < best_d2:
-                best_d2 = wp.length_sq(t2 - s2)
-                best_s = s2
-                best_t = t2
-                best_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
-                best_interior = in2
+            # No point of the piece is nearer a triangle than its middle's distance minus the
+            # half-length: skip the exact search where that bound is beyond the radius or the
+            # best so far, and the crossing test where it is positive.
+            bound = wp.min(radius, wp.sqrt(best_d2))
+            lower1 = wp.length(m1) - half
+            lower2 = wp.length(m2) - half
+            if lower1 <= 0.0:
+                hit1, x1 = segment_crosses_triangle(p, q, p00, p10, p11)
+                if hit1 != 0:
+                    crossings = crossings + 1
+                    crossing_sum = crossing_sum + x1
+            if lower2 <= 0.0:
+                hit2, x2 = segment_crosses_triangle(p, q, p00, p11, p01)
+                if hit2 != 0:
+                    crossings = crossings + 1
+                    crossing_sum = crossing_sum + x2
+            if lower1 < bound:
+                s1, t1, in1 = closest_points_segment_triangle(p, q, p00, p10, p11)
+                if wp.length_sq(t1 - s1) < best_d2:
+                    best_d2 = wp.length_sq(t1 - s1)
+                    best_s = s1
+                    best_t = t1
+                    best_n = wp.normalize(wp.cross(p10 - p00, p11 - p00))
+                    best_interior = in1
+            if lower2 < wp.min(radius, wp.sqrt(best_d2)):
+                s2, t2, in2 = closest_points_segment_triangle(p, q, p00, p11, p01)
+                if wp.length_sq(t2 - s2) < best_d2:
+                    best_d2 = wp.length_sq(t2 - s2)
+                    best_s = s2
+                    best_t = t2
+                    best_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
+                    best_interior = in2
     if crossings > 0:
         # The segment passes through the surface between its middle and ends (a steep face or a
         # sharp ridge), so part of it is deeper than the radius: the sphere query at the mean
@@ -434,10 +445,14 @@ def segment_heightfield_contact(
     return radius - d, normal, mid + best_t, mid + best_s
 
 @wp.func
-def terrain_top(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, radius: float):
-    """Highest sample under a sphere's footprint [m]: the mesh there is never higher."""
-    i_lo, i_hi = cell_window((center[0] - x0) / cell, radius / cell)
-    j_lo, j_hi = cell_window((center[1] - y0) / cell, radius / cell)
+def terrain_top(
+    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, half_x: float,
+    half_y: float,
+):
+    """Highest sample under the box of half-widths half_x, half_y [m] around center: the mesh
+    there is never higher."""
+    i_lo, i_hi = cell_window((center[0] - x0) / cell, half_x / cell)
+    j_lo, j_hi = cell_window((center[1] - y0) / cell, half_y / cell)
     top = float(-1.0e30)
     for i in range(i_lo, i_hi + 2):
         for j in range(j_lo, j_hi + 2):

@@ -105,7 +105,7 @@ def reset_envs(
         l = int(sphere_link[s, e])
         c = link_pos_out[l, e] + wp.quat_rotate(link_rot_out[l, e], sphere_pos[s, e])
         r = sphere_radius[s, e]
-        top = terrain_top(terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1], c, r)
+        top = terrain_top(terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1], c, r, r)
         lift = wp.max(lift, top + r - c[2])
     if lift > 0.0:
         x = x + wp.vec3(0.0, 0.0, lift)
