@@ -10,7 +10,12 @@ State (SI units), per env ``e``:
   ``root_vel[e]``: the root's twist in root coordinates, (omega [rad/s], v [m/s]) with v the
   velocity of the root origin;
 - ``joint_q[l, e]`` [rad] and ``joint_qd[l, e]`` [rad/s] for hinge link l >= 1 (dof l - 1);
-- ``link_pos/link_rot/link_vel[l, e]``: world poses and world twists from forward kinematics.
+- ``link_pos/link_rot/link_vel[l, e]``: world poses and world twists from forward kinematics;
+- ``contact_spring[s, e]`` [m] and ``contact_anchored[s, e]``: each sphere's friction spring
+  elongation (world) and whether it is in use (state, kept across substeps);
+- per substep, from the contact kernel: ``contact_force[s, e]`` [N] (explicit part, world),
+  ``contact_point[s, e]`` [m], ``contact_gain[s, e]`` [N s/m] (the implicit part's gain, see
+  kernels/contact.py) and ``contact_depth[s, e]`` [m].
 """
 
 from __future__ import annotations
