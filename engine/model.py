@@ -92,8 +92,13 @@ GEOM_FIELDS = {
 SPHERE_FIELDS = {
     "sphere_link": (wp.int32, (), -1),
     "sphere_pos": (wp.vec3, (3,), 0.0),
+    # The piece of the capsule's segment each sphere covers, link coordinates [m]: halfway to
+    # its neighbours, so the pieces tile the segment and contact is exact between spheres.
+    "sphere_from": (wp.vec3, (3,), 0.0),
+    "sphere_to": (wp.vec3, (3,), 0.0),
     "sphere_radius": (wp.float32, (), 0.0),
     "sphere_friction": (wp.float32, (), 0.0),
+    "sphere_mass": (wp.float32, (), 0.0),  # kg: the link's mass over its spheres (the contact damping's mass)
 }
 ENV_FIELDS = {
     "env_num_links": wp.int32,
@@ -175,11 +180,20 @@ def pack_design(m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing:
     for g in range(m.num_geoms):
         a, b_, r = m.geom_from[g], m.geom_to[g], m.geom_radius[g]
         count = capsule_sphere_count(float(np.linalg.norm(b_ - a)), r, sphere_spacing)
-        for t in np.linspace(0.0, 1.0, count):
+        ts = np.linspace(0.0, 1.0, count)
+        half = 0.5 / (count - 1)
+        for t in ts:
             sphere_rows["sphere_link"].append(geom_link[g])
             sphere_rows["sphere_pos"].append(a + t * (b_ - a))
+            sphere_rows["sphere_from"].append(a + max(t - half, 0.0) * (b_ - a))
+            sphere_rows["sphere_to"].append(a + min(t + half, 1.0) * (b_ - a))
             sphere_rows["sphere_radius"].append(r)
             sphere_rows["sphere_friction"].append(m.geom_friction[g])
+
+    # Each sphere's share of its link's mass: the mass its contact damping is critical for.
+    links = np.asarray(sphere_rows["sphere_link"], dtype=int)
+    per_link = np.bincount(links, minlength=len(link_rows["link_mass"]))
+    sphere_rows["sphere_mass"] = np.asarray(link_rows["link_mass"], dtype=float)[links] / np.maximum(per_link[links], 1)
 
     arrays = {k: np.asarray(v) for k, v in link_rows.items()}
     arrays["body_link"] = body_link
@@ -328,7 +342,7 @@ class PackedModel:
         else:
             kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
             columns = table.shape[1]
-            dim = (self.num_envs, columns)
+            dim = (columns, self.num_envs)
         launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, self.arrays[name]],
                            device=self.device, record_cmd=True)
         return launch, columns
@@ -374,11 +388,11 @@ class PackedModel:
         for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
             table = self._table[name]
             src = wp.array(rows.arrays[name], dtype=table.dtype, device=dev)
-            wp.launch(scatter_env_rows, dim=(n, table.shape[1]), inputs=[src, ids, table], device=dev)
+            wp.launch(scatter_env_rows, dim=(table.shape[1], n), inputs=[ids, src, table], device=dev)
         for name, values in rows.per_design.items():
             table = self._table[name]
             src = wp.array(values, dtype=table.dtype, device=dev)
-            wp.launch(scatter_env_values, dim=n, inputs=[src, ids, table], device=dev)
+            wp.launch(scatter_env_values, dim=n, inputs=[ids, src, table], device=dev)
 
     def set_designs(self, env_ids, designs, packed: Sequence[PackedRows] = ()) -> wp.array:
         """Write ``designs[i]`` into env ``env_ids[i]``, in place, on the device. Returns the
@@ -399,7 +413,7 @@ class PackedModel:
         self._swap_slots[:n].assign(self._table_slots(designs, packed))
         self._swap_ids[:n].assign(env_ids)
         for launch, columns in self._gathers:
-            launch.set_dim(n if columns is None else (n, columns))
+            launch.set_dim(n if columns is None else (columns, n))
             launch.launch()
         for i, d in zip(env_ids.tolist(), designs):
             self.designs[i] = d

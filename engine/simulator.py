@@ -10,7 +10,12 @@ State (SI units), per env ``e``:
   ``root_vel[e]``: the root's twist in root coordinates, (omega [rad/s], v [m/s]) with v the
   velocity of the root origin;
 - ``joint_q[l, e]`` [rad] and ``joint_qd[l, e]`` [rad/s] for hinge link l >= 1 (dof l - 1);
-- ``link_pos/link_rot/link_vel[l, e]``: world poses and world twists from forward kinematics.
+- ``link_pos/link_rot/link_vel[l, e]``: world poses and world twists from forward kinematics;
+- ``contact_spring[s, e]`` [m] and ``contact_anchored[s, e]``: each sphere's friction spring
+  elongation (world) and whether it is in use (state, kept across substeps);
+- per substep, from the contact kernel: ``contact_force[s, e]`` [N] (explicit part, world),
+  ``contact_point[s, e]`` [m], ``contact_gain[s, e]`` [N s/m] (the implicit part's gain, see
+  kernels/contact.py) and ``contact_depth[s, e]`` [m].
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from ..kernels.dynamics import forward_kinematics, step_articulations
 from .model import DEFAULT_SPHERE_SPACING, PackedModel, PaddedSizes
 from .terrain import TerrainBank
 
+INTEGRATORS = {"euler": dynamics.Integrator.SEMI_IMPLICIT_EULER, "rk4": dynamics.Integrator.RK4}
 KERNEL_MODULES = (contact, dynamics, observation, reset, reward, scatter, sensing)
 _loaded_on: set[str] = set()
 
@@ -55,7 +61,9 @@ class SimConfig:
     substeps: int = 6  # dt = 1/360 s: the fewest with no explosions at 1.5x the contact stiffness
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2
     contact_stiffness: float = 4.0e4  # N/m per contact sphere: ~3 mm resting, ~27 mm p99.9 in impacts
-    contact_damping: float = 50.0  # N s/m per contact sphere: explicit, so bounded by the lightest spheres
+    # Normal damping per sphere as a ratio of critical for the sphere's mass share, 2 zeta sqrt(k m_s)
+    # (implicit, so any value is stable): 5 lands light and heavy links alike without rebound.
+    contact_damping_ratio: float = 5.0
     friction_stiffness: float = 2.0e4  # N/m per sphere: the stick-slip anchor spring (0: viscous friction)
     friction_damping: float = 25.0  # N s/m per sphere, on the tangential velocity while sticking
     slip_velocity: float = 0.4  # m/s: viscous-friction regularisation (second corner face, or no anchors)
@@ -63,6 +71,10 @@ class SimConfig:
     limit_stiffness: float = 500.0  # N m/rad past a joint limit (implicit: stable at any value)
     limit_damping: float = 5.0  # N m s/rad past a joint limit (implicit)
     implicit_joints: bool = True  # joint damping, stiffness and limits linearly implicit
+    # "euler": semi-implicit Euler with implicit joint and contact gains (stable with contacts and
+    # limits: the default). "rk4": fourth order with every force explicit, for contact-free accuracy:
+    # it conserves momentum and energy without the projection (docs/STABILITY.md).
+    integrator: str = "euler"
     conserve_momentum: bool = True  # project each substep onto momentum + external impulse
     sphere_spacing: float = DEFAULT_SPHERE_SPACING  # contact spheres per capsule, in radii
 
@@ -70,17 +82,23 @@ class SimConfig:
     def dt(self) -> float:
         return self.control_dt / self.substeps
 
+    def contact_damping(self, sphere_mass: float) -> float:
+        """Normal damping [N s/m] of a contact sphere of mass share ``sphere_mass`` [kg] (see kernels/contact.py)."""
+        return 2.0 * self.contact_damping_ratio * (self.contact_stiffness * sphere_mass) ** 0.5
+
     def validate(self):
         problems = []
         if not self.control_dt > 0:
             problems.append(f"control_dt must be positive, got {self.control_dt}")
         if int(self.substeps) != self.substeps or self.substeps < 1:
             problems.append(f"substeps must be a positive integer, got {self.substeps}")
-        for name in ("contact_stiffness", "contact_damping", "slip_velocity", "limit_stiffness", "limit_damping",
+        for name in ("contact_stiffness", "contact_damping_ratio", "slip_velocity", "limit_stiffness", "limit_damping",
                      "terrain_friction", "sphere_spacing", "friction_stiffness", "friction_damping"):
             v = getattr(self, name)
             if not (v >= 0) or (name in ("slip_velocity", "sphere_spacing") and v == 0):
                 problems.append(f"{name} must be {'positive' if name in ('slip_velocity', 'sphere_spacing') else 'non-negative'}, got {v}")
+        if self.integrator not in INTEGRATORS:
+            problems.append(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -119,14 +137,24 @@ class Simulator:
         self.contact_force = zeros((S, E), wp.vec3)
         self.contact_point = zeros((S, E), wp.vec3)
         self.contact_depth = zeros((S, E), float)
-        self.contact_anchor = zeros((S, E), wp.vec3)  # stick-slip friction anchors (state)
-        self.contact_anchored = zeros((S, E), wp.int32)
+        self.contact_gain = zeros((S, E), wp.mat33)
+        self.contact_spring = zeros((S, E), wp.vec3)  # stick-slip friction springs' elongation [m] (state)
+        self.contact_anchored = zeros((S, E), wp.int32)  # whether each spring is in use (state)
         self._scratch = dict(
             R=zeros((L, E), wp.mat33), Rw=zeros((L, E), wp.mat33), xw=zeros((L, E), wp.vec3),
             v=zeros((L, E), wp.spatial_vector), c=zeros((L, E), wp.spatial_vector), IA=zeros((L, E), wp.spatial_matrix),
             pA=zeros((L, E), wp.spatial_vector), U=zeros((L, E), wp.spatial_vector), D=zeros((L, E), float),
-            u=zeros((L, E), float), a=zeros((L, E), wp.spatial_vector),
+            u=zeros((L, E), float), a=zeros((L, E), wp.spatial_vector), qdd=zeros((L, E), float),
         )
+        self._articulation = dynamics.ArticulationModel()
+        for name in dynamics.ArticulationModel.vars:
+            setattr(self._articulation, name, getattr(self.model, name))
+        self._aba_scratch = dynamics.AbaScratch()
+        for name in dynamics.AbaScratch.vars:
+            setattr(self._aba_scratch, name, self._scratch[name])
+        # Runge-Kutta stages: [link, env] (one column when the integrator has none)
+        stage_envs = E if self.config.integrator == "rk4" else 1
+        self._stages = [zeros((L, stage_envs), float) for _ in range(4)]
 
     # ---- designs and state ----------------------------------------------------------------
     def set_designs(self, env_ids, designs, packed=()):
@@ -151,27 +179,24 @@ class Simulator:
         m, c = self.model, self.config
         wp.launch(
             terrain_contacts, dim=(self.sizes.spheres, self.num_envs),
-            inputs=[m.sphere_link, m.sphere_pos, m.sphere_radius, m.sphere_friction, m.env_num_spheres,
+            inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass, m.env_num_spheres,
                     self.terrain_heights, float(self.terrain.cell), self.terrain_origin, self.env_terrain,
-                    c.contact_stiffness, c.contact_damping, c.slip_velocity, c.terrain_friction,
-                    c.friction_stiffness, c.friction_damping, self.link_pos, self.link_rot, self.link_vel,
-                    self.contact_anchor, self.contact_anchored],
-            outputs=[self.contact_force, self.contact_point, self.contact_depth],
+                    float(c.dt), c.contact_stiffness, c.contact_damping_ratio, c.slip_velocity, c.terrain_friction,
+                    c.friction_stiffness, c.friction_damping, self.link_pos, self.link_rot, self.link_vel],
+            outputs=[self.contact_spring, self.contact_anchored, self.contact_force, self.contact_point,
+                     self.contact_gain, self.contact_depth],
             device=self.device,
         )
 
     def dynamics(self, dt: float):
-        m, c, s = self.model, self.config, self._scratch
+        c = self.config
         wp.launch(
             step_articulations, dim=self.num_envs,
-            inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.link_mass, m.link_com, m.link_inertia,
-                    m.dof_lower, m.dof_upper, m.dof_gear, m.dof_damping, m.dof_armature, m.dof_stiffness,
-                    m.dof_velocity_limit, m.env_num_links, m.sphere_link, m.env_num_spheres,
-                    wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
-                    int(c.conserve_momentum), self.env_fixed_base,
-                    self.actions, self.contact_force, self.contact_point,
+            inputs=[self._articulation, wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
+                    int(INTEGRATORS[c.integrator]), int(c.conserve_momentum), self.env_fixed_base,
+                    self.actions, self.contact_force, self.contact_point, self.contact_gain,
                     self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd, self.env_status,
-                    s["R"], s["Rw"], s["xw"], s["v"], s["c"], s["IA"], s["pA"], s["U"], s["D"], s["u"], s["a"]],
+                    self._aba_scratch, *self._stages],
             outputs=[self.link_pos, self.link_rot, self.link_vel],
             device=self.device,
         )

@@ -43,6 +43,8 @@ import numpy as np
 # One thread per process: jobs run side by side on the cores.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from nlimb.kernels.reward import EpisodeCounter  # noqa: E402  (after the thread setting)
+
 TERRAINS = ("flat", "gaps", "walls")
 POLICIES = ("uniform", "bang")
 
@@ -186,12 +188,13 @@ def run_episodes(env, policy, steps, seed):
         pos = env.sim.root_pos.numpy()
         speed[t] = np.linalg.norm(env.sim.root_vel.numpy()[:, 3:], axis=1)
         top = terrain.height_at(kidx[:, None], pos[:, :1] + reach, pos[:, 1:2] + 0 * reach).max(axis=1)
-        # contact_point is the sphere centre where a sphere does not touch
+        # contact_point is the middle of the sphere's capsule piece where it does not touch
         low = np.where(real, env.sim.contact_point.numpy()[..., 2] - radius, np.inf).min(axis=0)
         launched[t] = (depth_max[t] <= 0) & (low - top > 0.3)
     c = (env.info["counters"].cpu() - counters0).tolist()
     return dict(
-        episodes=c[0], falls=c[1], timeouts=c[2], explosions=c[3],
+        episodes=c[EpisodeCounter.FINISHED], falls=c[EpisodeCounter.FALLS], timeouts=c[EpisodeCounter.TIMEOUTS],
+        explosions=c[EpisodeCounter.EXPLOSIONS],
         depth_max=float(depth_max.max()), depth_p999=float(np.quantile(depth_max, 0.999)),
         depth_p99=float(np.quantile(depth_max, 0.99)),
         speed_max=float(speed.max()), speed_p999=float(np.quantile(speed, 0.999)),
@@ -385,13 +388,13 @@ def recommend(rows, bounds=BOUNDS):
 
         ok = [r for r in same if not failures(r, bounds) and robust(r)]
         if ok:
-            return min(ok, key=lambda r: (r["contact_stiffness"], -r["contact_damping"], r["slip_velocity"]))
+            return min(ok, key=lambda r: (r["contact_stiffness"], -r["contact_damping_ratio"], r["slip_velocity"]))
     return None
 
 
 def table(rows, timing, ref_substeps, bounds=BOUNDS):
     ref = timing.get(ref_substeps) if timing else None
-    head = ("| substeps | k [N/m] | c [N s/m] | v_slip [m/s] | explosions (bang) | depth p99.9 flat+gaps / walls [mm] | "
+    head = ("| substeps | k [N/m] | zeta | v_slip [m/s] | explosions (bang) | depth p99.9 flat+gaps / walls [mm] | "
             "depth max [mm] | rest depth [mm] | rest chatter | rest jitter [m/s] | rest creep [mm/s] | max root speed flat [m/s] | "
             "launched | "
             "cost | fails |")
@@ -399,7 +402,7 @@ def table(rows, timing, ref_substeps, bounds=BOUNDS):
     for r in rows:
         cost = f"{ref / timing[r['substeps']]:.2f}" if ref and r["substeps"] in timing else "-"
         lines.append(
-            f"| {r['substeps']} | {r['contact_stiffness']:.0f} | {r['contact_damping']:.0f} | {r['slip_velocity']:.2f} | "
+            f"| {r['substeps']} | {r['contact_stiffness']:.0f} | {r['contact_damping_ratio']:.1f} | {r['slip_velocity']:.2f} | "
             f"{r['explosions']} ({r['explosions_bang']}) | {1e3 * r['depth_p999']:.1f} / {1e3 * r['depth_p999_walls']:.1f} | "
             f"{1e3 * r['depth_max']:.0f} | {1e3 * r['rest_depth']:.1f} | {r['rest_chatter']:.3f} | {r['rest_jitter']:.3f} | "
             f"{1e3 * r['rest_creep']:.1f} | "
@@ -408,10 +411,10 @@ def table(rows, timing, ref_substeps, bounds=BOUNDS):
     return "\n".join(lines)
 
 
-# The default grid: substeps x (stiffness, damping) pairs at v_slip 0.4, then a slip-velocity sweep.
-CONTACT_PAIRS = ["1e4:25", "2e4:50", "3e4:50", "4e4:25", "4e4:50", "6e4:25", "6e4:50"]
+# The default grid: substeps x (stiffness, damping ratio) pairs at v_slip 0.4, then a slip-velocity sweep.
+CONTACT_PAIRS = ["1e4:3", "2e4:3", "3e4:3", "4e4:1", "4e4:3", "6e4:1", "6e4:3"]
 MAIN_SLIP = [0.4]
-SLIP_SWEEP = dict(substeps=[4, 6, 8], contact=["4e4:50"], slip_velocity=[0.05, 0.1, 0.2, 0.3, 0.6])
+SLIP_SWEEP = dict(substeps=[4, 6, 8], contact=["4e4:3"], slip_velocity=[0.05, 0.1, 0.2, 0.3, 0.6])
 
 
 def grid(substeps, contact, slip_velocity):
@@ -420,7 +423,7 @@ def grid(substeps, contact, slip_velocity):
         for pair in contact:
             k, c = (float(x) for x in pair.split(":"))
             for v in slip_velocity:
-                out.append(dict(substeps=int(s), contact_stiffness=k, contact_damping=c, slip_velocity=float(v)))
+                out.append(dict(substeps=int(s), contact_stiffness=k, contact_damping_ratio=c, slip_velocity=float(v)))
     return out
 
 
@@ -436,7 +439,7 @@ def main(argv=None):
     p.add_argument("--measure", type=int, default=60, help="rest test: control steps measured after settling")
     p.add_argument("--substeps", type=int, nargs="+", default=None, help="default 2 3 4 6 8")
     p.add_argument("--contact", nargs="+", default=None, metavar="K:C",
-                   help=f"contact stiffness [N/m] : damping [N s/m] pairs; default {' '.join(CONTACT_PAIRS)}")
+                   help=f"contact stiffness [N/m] : damping ratio pairs; default {' '.join(CONTACT_PAIRS)}")
     p.add_argument("--slip-velocity", type=float, nargs="+", default=None, help=f"default {MAIN_SLIP}")
     p.add_argument("--no-slip-sweep", action="store_true",
                    help=f"skip the slip sweep ({SLIP_SWEEP}), which is added to the default grid")
@@ -462,7 +465,7 @@ def main(argv=None):
     if args.quick:
         args.envs, args.steps, args.settle, args.measure = min(args.envs, 12), min(args.steps, 200), 120, 20
     substeps = args.substeps or ([3, 6] if args.quick else [2, 3, 4, 6, 8])
-    contact = args.contact or (["4e4:50", "6e4:50"] if args.quick else CONTACT_PAIRS)
+    contact = args.contact or (["4e4:3", "6e4:3"] if args.quick else CONTACT_PAIRS)
     settings = grid(substeps, contact, args.slip_velocity or MAIN_SLIP)
     if not (custom or args.quick or args.no_slip_sweep):
         settings += grid(SLIP_SWEEP["substeps"], SLIP_SWEEP["contact"], SLIP_SWEEP["slip_velocity"])
