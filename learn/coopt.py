@@ -43,6 +43,7 @@ import torch
 
 from ..engine.env import VecEnv
 from ..grammar import load_grammar
+from ..kernels.reward import EpisodeCounter
 from ..workers import default_workers, shared_pool
 from .actor_critic import ActorCritic
 from .config import ConfigError, TrainConfig
@@ -301,7 +302,8 @@ class CoOptimizer:
             "design/env_entropy": entropy,
             "time/rollout_s": times[0], "time/update_s": times[1], "time/resample_s": times[2],
             "time/iteration_s": times[3], "fps/rollout": fps[0], "fps/total": fps[1],
-            "env/falls": counters[1], "env/timeouts": counters[2], "env/explosions": counters[3],
+            "env/falls": counters[EpisodeCounter.FALLS], "env/timeouts": counters[EpisodeCounter.TIMEOUTS],
+            "env/explosions": counters[EpisodeCounter.EXPLOSIONS],
         })
         if count:
             self.history.iterations.append((self.env_steps, metrics["episode_return"]))
