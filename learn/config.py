@@ -185,7 +185,7 @@ LIMITS: dict[str, Limit] = {
     "env.joint_velocity_noise": Limit(0, 100), "env.target_distance": Limit(0, 1e6, lo_open=True), "env.seed": SEED,
     "env.sim.control_dt": Limit(0, 1, lo_open=True), "env.sim.substeps": Limit(1, 1000),
     "env.sim.gravity": Limit(-1000, 1000), "env.sim.contact_stiffness": Limit(0, 1e9),
-    "env.sim.contact_damping": Limit(0, 1e9), "env.sim.friction_stiffness": Limit(0, 1e9),
+    "env.sim.contact_damping_ratio": Limit(0, 1e3), "env.sim.friction_stiffness": Limit(0, 1e9),
     "env.sim.friction_damping": Limit(0, 1e9), "env.sim.slip_velocity": Limit(0, 1e3, lo_open=True),
     "env.sim.terrain_friction": Limit(0, 100), "env.sim.limit_stiffness": Limit(0, 1e9),
     "env.sim.limit_damping": Limit(0, 1e9), "env.sim.sphere_spacing": Limit(0, 100, lo_open=True),
