@@ -21,8 +21,9 @@ drawing command a ``data:`` URL), so the file works offline.
 from __future__ import annotations
 
 import base64
+import html
+import json
 import os
-import zlib
 from pathlib import Path
 
 import meshcat
@@ -33,30 +34,21 @@ import umsgpack
 from meshcat.servers.tree import SceneTree, find_node, walk
 
 from ..files import write_atomic
-from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix, rotation_between
+from ..grammar.morphology import Morphology, quat_to_matrix, rotation_between
+from .media import part_color, rest_poses, terrain_parts
 
 __all__ = [
     "show", "write_html", "offline_visualizer", "draw_design", "draw_ground", "close", "body_node", "part_color",
 ]
 
-# One colour per body kind (part); unknown parts get a stable colour from their name.
-PART_COLORS = {
-    "big_body_link": 0x2E5C8A,
-    "small_body_link": 0x5B8FC7,
-    "big_limb_link": 0xC8642B,
-    "small_limb_link": 0xEBA150,
-}
-_FALLBACK_COLORS = (0x6A9A48, 0x9C5BB5, 0xC2464B, 0x3C9D9B, 0x8C7A3E, 0x5F6B7A)
 GROUND_COLOR = 0xB8B8B0
-GROUND_MARGIN = 2.0  # m of flat ground around everything drawn
+GROUND_MARGIN = 30.0  # m of flat ground around everything drawn: past the far edge of any view
+TERRAIN_MARGIN = 3.0  # m of a heightfield kept around the path (the rest is cropped)
+MAX_TERRAIN_SAMPLES = 256  # per side of the embedded heightfield grid (a larger one is subsampled)
+# A cap sphere as large as its cylinder meets it along a band of nearly coincident surfaces, which
+# z-fight; slightly smaller, it stays inside the faceted cylinder there and shows only at the end.
+CAP_SHRINK = 0.97
 _CAPSULE_SEGMENTS = 24  # cylinder facets: meshcat's 50 make large animations heavy to render
-
-
-def part_color(part: str) -> int:
-    """The 0xRRGGBB colour of a body kind."""
-    if part in PART_COLORS:
-        return PART_COLORS[part]
-    return _FALLBACK_COLORS[zlib.crc32(part.encode()) % len(_FALLBACK_COLORS)]
 
 
 def body_node(morphology: Morphology, b: int) -> str:
@@ -72,13 +64,6 @@ def _matrix(pos, rot) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = rot, pos
     return out
-
-
-def _rest_poses(m: Morphology) -> np.ndarray:
-    """(B, 7) body world poses at rest, the root at its rest height."""
-    pos, rot = m.rest_transforms()
-    pos = pos + np.array([0.0, 0.0, m.rest_root_height])
-    return np.array([[*pos[b], *matrix_to_quat(rot[b])] for b in range(m.num_bodies)])
 
 
 def _check_trajectory(m: Morphology, trajectory) -> np.ndarray:
@@ -98,7 +83,7 @@ def _check_trajectory(m: Morphology, trajectory) -> np.ndarray:
 def draw_design(vis, design, poses=None):
     """Draw the design's capsules under ``vis["robot"]``, bodies at ``poses`` (B, 7) or at rest."""
     m = _morphology(design)
-    poses = _rest_poses(m) if poses is None else np.asarray(poses, float)
+    poses = rest_poses(m) if poses is None else np.asarray(poses, float)
     y_axis = np.array([0.0, 1.0, 0.0])
     for b in range(m.num_bodies):
         node = vis[body_node(m, b)]
@@ -114,16 +99,25 @@ def draw_design(vis, design, poses=None):
                 # three.js cylinders run along their local y axis
                 geom["cylinder"].set_transform(_matrix(0.5 * (a + c), rotation_between(y_axis, (c - a) / length)))
             for name, end in (("cap_from", a), ("cap_to", c)):
-                geom[name].set_object(mg.Sphere(r), material)
+                geom[name].set_object(mg.Sphere(CAP_SHRINK * r if length > 1e-9 else r), material)
                 geom[name].set_transform(_matrix(end, np.eye(3)))
         node.set_transform(_matrix(poses[b, :3], quat_to_matrix(poses[b, 3:])))
 
 
-def _terrain_parts(terrain):
-    if hasattr(terrain, "heights"):
-        return np.asarray(terrain.heights, float), float(terrain.cell), tuple(map(float, terrain.origin))
-    heights, cell, origin = terrain
-    return np.asarray(heights, float), float(cell), tuple(map(float, origin))
+def _embedded_terrain(heights: np.ndarray, cell: float, origin, around):
+    """The part of a heightfield within TERRAIN_MARGIN of the points ``around`` (N, 3), at most
+    MAX_TERRAIN_SAMPLES a side (every k-th sample): ``(heights, cell, origin)``."""
+    ox, oy = origin
+    if around is not None:
+        pts = np.asarray(around, float).reshape(-1, 3)
+        lo = np.floor((pts[:, :2].min(0) - TERRAIN_MARGIN - (ox, oy)) / cell).astype(int)
+        hi = np.ceil((pts[:, :2].max(0) + TERRAIN_MARGIN - (ox, oy)) / cell).astype(int) + 1
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, heights.shape)
+        if np.all(hi - lo >= 2):
+            heights = heights[lo[0]:hi[0], lo[1]:hi[1]]
+            ox, oy = ox + lo[0] * cell, oy + lo[1] * cell
+    step = max(1, -(-max(heights.shape) // MAX_TERRAIN_SAMPLES))
+    return heights[::step, ::step], cell * step, (ox, oy)
 
 
 def draw_ground(vis, terrain=None, *, around=None):
@@ -134,20 +128,29 @@ def draw_ground(vis, terrain=None, *, around=None):
             origin)`` or a :class:`nlimb.engine.terrain.Heightfield`: ``heights[i, j]`` [m] at
             world ``(origin[0] + i*cell, origin[1] + j*cell)``, meshed like the contact surface
             (each cell split along its (i, j)-(i+1, j+1) diagonal).
-        around: (N, 3) world points [m] the flat plane must cover (with a margin).
+        around: (N, 3) world points [m] the ground must cover: a flat plane covers them with
+            GROUND_MARGIN to spare; a heightfield is cropped to TERRAIN_MARGIN around them.
+
+    A heightfield of one height is drawn as a flat plane at that height; others are embedded
+    with at most MAX_TERRAIN_SAMPLES samples a side, so the page stays small whatever the grid.
     """
     material = mg.MeshLambertMaterial(color=GROUND_COLOR)
+    level = 0.0
+    if terrain is not None:
+        heights, cell, origin = terrain_parts(terrain)
+        if heights.ndim == 2 and heights.size and np.ptp(heights) == 0:
+            terrain, level = None, float(heights.flat[0])
     if terrain is None:
         pts = np.zeros((1, 3)) if around is None else np.asarray(around, float).reshape(-1, 3)
         (x0, y0), (x1, y1) = pts[:, :2].min(0) - GROUND_MARGIN, pts[:, :2].max(0) + GROUND_MARGIN
         # just below z = 0, so meshcat's grid stays visible on it instead of z-fighting
-        z = -1e-3
+        z = level - 1e-3
         vertices = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
         faces = np.array([[0, 1, 2], [0, 2, 3]])
     else:
-        heights, cell, (ox, oy) = _terrain_parts(terrain)
         if heights.ndim != 2 or min(heights.shape) < 2:
             raise ValueError(f"terrain heights must be a 2-D grid of at least 2 x 2 samples, got {heights.shape}")
+        heights, cell, (ox, oy) = _embedded_terrain(heights, cell, origin, around)
         nx, ny = heights.shape
         i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
         vertices = np.stack([ox + i * cell, oy + j * cell, heights], axis=-1).reshape(-1, 3)
@@ -174,7 +177,7 @@ def _add_animation(vis, m: Morphology, traj: np.ndarray, fps: float, repetitions
 
 def _draw_all(vis, m: Morphology, trajectory, terrain, fps, repetitions):
     traj = None if trajectory is None else _check_trajectory(m, trajectory)
-    poses = _rest_poses(m) if traj is None else traj[0]
+    poses = rest_poses(m) if traj is None else traj[0]
     draw_ground(vis, terrain, around=poses[:, :3] if traj is None else traj[:, :, :3])
     draw_design(vis, m, poses)
     if traj is not None:
@@ -218,6 +221,10 @@ class _OfflineWindow:
 
     def __init__(self):
         self.tree = SceneTree()
+        # Page additions (write_html's): meshcat's own page has none of them.
+        self.title = "MeshCat"
+        self.overlay = ""  # HTML over the 3D pane
+        self.script = ""  # JavaScript run after the scene is loaded
 
     def send(self, command):
         data = command.lower()
@@ -246,7 +253,13 @@ class _OfflineWindow:
         for node in walk(self.tree):
             blobs = [node.object, *node.properties, node.transform, node.animation]
             commands.extend(_fetch_command(blob) for blob in blobs if blob is not None)
-        return _STATIC_PAGE.format(mainminjs=_viewer_js(), commands="".join(commands))
+        page = _STATIC_PAGE.format(mainminjs=_viewer_js(), commands="".join(commands))
+        if self.title != "MeshCat":
+            page = page.replace("<title>MeshCat</title>", f"<title>{html.escape(self.title)}</title>", 1)
+        if self.overlay or self.script:
+            extra = self.overlay + (f"<script>{self.script}</script>" if self.script else "")
+            page = page.replace('<script id="embedded-json"></script>', extra + '<script id="embedded-json"></script>', 1)
+        return page
 
 
 def _fetch_command(data: bytes) -> str:
@@ -296,19 +309,71 @@ def offline_visualizer():
     return meshcat.Visualizer(window=_OfflineWindow())
 
 
-def write_html(design, path: str | os.PathLike, *, trajectory=None, fps=60, terrain=None, repetitions=1) -> Path:
+# The page's camera: it looks at the root body from behind its left side and above, at a
+# distance that fits the design, and with a trajectory it follows the root horizontally (the
+# user can still orbit and zoom). three.js's world is Y-up: meshcat's Z-up scene is rotated by
+# -90 deg about X, and the camera's parents compose to the identity, so the camera and the
+# orbit target live in three.js world coordinates.
+_CAMERA_SCRIPT = """
+(function () {
+    var cfg = %s;
+    var root = viewer.scene_tree.find(cfg.root).object;
+    var last = null;
+    function place() {
+        root.updateWorldMatrix(true, false);
+        var e = root.matrixWorld.elements, x = e[12], y = e[13], z = e[14];
+        var cam = viewer.camera.position, target = viewer.controls.target;
+        if (last === null) {
+            target.set(x, y, z);
+            cam.set(x + cfg.offset[0], y + cfg.offset[1], z + cfg.offset[2]);
+        } else if (cfg.follow) {
+            target.x += x - last[0]; target.z += z - last[2];
+            cam.x += x - last[0]; cam.z += z - last[2];
+        }
+        if (last === null || x !== last[0] || z !== last[2]) {
+            viewer.controls.update();
+            viewer.set_dirty();
+        }
+        last = [x, y, z];
+        requestAnimationFrame(place);
+    }
+    place();
+})();
+"""
+_CAPTION_STYLE = ("position:absolute;top:10px;left:10px;z-index:10;padding:6px 10px;border-radius:4px;"
+                  "background:rgba(255,255,255,0.85);font:15px/1.4 sans-serif;color:#111;pointer-events:none")
+VIEW_OFFSET = np.array([-0.45, -1.0, 0.5])  # camera direction from the root, Z-up world
+
+
+def write_html(design, path: str | os.PathLike, *, trajectory=None, fps=60, terrain=None, repetitions=1,
+               caption=(), title: str | None = None) -> Path:
     """Write a self-contained HTML viewer of the design, atomically; returns the path.
 
     Args:
         trajectory: optional (T, B, 7) body world poses over time, position [m] then quaternion
-            (x, y, z, w), bodies in morphology order; embedded as a meshcat animation.
+            (x, y, z, w), bodies in morphology order; embedded as a meshcat animation, and the
+            camera follows the root body.
         fps: animation frame rate [frames/s]: frame t plays at t / fps seconds.
         terrain: ground under the robot (see :func:`draw_ground`); flat when ``None``.
         repetitions: how many times the animation plays.
+        caption: text lines shown over the view's top-left corner.
+        title: the page title (default: the design id).
     """
     m = _morphology(design)
     vis = offline_visualizer()
     _draw_all(vis, m, trajectory, terrain, fps, repetitions)
+    window = vis.window
+    design_id = getattr(design, "id", None)
+    window.title = title or (f"nlimb design {design_id}" if design_id else "nlimb design")
+    if caption:
+        window.overlay = (f'<div id="nlimb-caption" style="{_CAPTION_STYLE}">'
+                          + "<br>".join(html.escape(line) for line in caption) + "</div>")
+    pos, _ = m.rest_transforms()
+    size = float(np.ptp(pos, axis=0).max()) + 2 * float(m.geom_radius.max()) if m.num_bodies else 0.5
+    x, y, z = VIEW_OFFSET / np.linalg.norm(VIEW_OFFSET) * max(1.0, 2.2 * size)
+    config = {"root": ["meshcat", *body_node(m, 0).split("/")], "offset": [x, z, -y],  # Z-up -> three.js Y-up
+              "follow": trajectory is not None}
+    window.script = _CAMERA_SCRIPT % json.dumps(config)
     path = Path(path)
     write_atomic(path, vis.static_html())
     return path

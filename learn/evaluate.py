@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 
 import numpy as np
 import torch
+import warp as wp
 
 from ..engine.env import EnvConfig, VecEnv
+from ..grammar import load_grammar
+from .coopt import build_controller
+from .design_dist import DesignDistribution
 from .ppo import PPO
 
 
@@ -28,6 +33,19 @@ def load_controller(cfg, ppo_state: dict, device: torch.device) -> PPO:
         raise CheckpointError(f"the checkpoint's controller does not fit the run's config (another nlimb version?): "
                               f"{detail}") from None
     return ppo
+
+
+def initial_controller(cfg, sizes, device: torch.device) -> PPO:
+    """The run's controller before its first update, rebuilt from its seed: CoOptimizer seeds
+    torch with ``run.seed``, builds the design distribution (whose networks draw first) and
+    then the controller; this does the same, leaving torch's global generator as it was."""
+    saved = torch.get_rng_state()
+    try:
+        torch.manual_seed(cfg.run.seed)
+        DesignDistribution(load_grammar(cfg.grammar))
+        return build_controller(cfg, sizes, 1, device)
+    finally:
+        torch.set_rng_state(saved)
 
 
 def load_run(run_dir, device: str = "auto"):
@@ -52,14 +70,68 @@ def load_run(run_dir, device: str = "auto"):
     return cfg, load_controller(cfg, state["ppo"], torch_device), state, wp_device
 
 
+#: A design walks when its mean forward speed (root displacement along +x over the episode,
+#: divided by the episode's duration) exceeds this [m/s]. A robot lying still scores about 1 a
+#: step from the survival terms; this rule tells it from one that moves.
+WALKING_SPEED = 0.1
+
+
+@dataclass
+class Evaluation:
+    """Episodes of each design under one controller: arrays (designs, episodes) unless noted."""
+
+    returns: np.ndarray  # total reward of each episode
+    distance: np.ndarray  # [m] root displacement along +x from the reset to the episode's last step
+    length: np.ndarray  # [control steps] episode length
+    control_dt: float  # [s] one control step
+    trajectory: np.ndarray | None = None  # (T, B, 7) body poses of the recorded design's first episode
+
+    @property
+    def duration(self) -> np.ndarray:
+        """[s] each episode's duration."""
+        return self.length * self.control_dt
+
+    @property
+    def speed(self) -> np.ndarray:
+        """[m/s] each episode's mean forward speed."""
+        return self.distance / np.maximum(self.duration, 1e-9)
+
+    def design_stats(self, i: int) -> dict:
+        """Means over design ``i``'s episodes, JSON-ready (None for a number that is not finite)."""
+        speed = float(np.mean(self.speed[i]))
+        return {
+            "return": _finite(np.mean(self.returns[i])),
+            "forward_distance_m": _finite(np.mean(self.distance[i])),
+            "forward_speed_mps": _finite(speed),
+            "episode_length": _finite(np.mean(self.length[i])),
+            "episode_s": _finite(np.mean(self.duration[i])),
+            "walking": bool(np.isfinite(speed) and speed > WALKING_SPEED),
+        }
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
 @torch.no_grad()
 def evaluate_designs(ppo: PPO, grammar, designs, env_config: EnvConfig, *, device: str, episodes: int = 1,
                      deterministic: bool = True, record: int | None = None, sizes=None, seed: int = 12345):
-    """Mean return of each design over ``episodes`` episodes under ``ppo``'s controller.
+    """Each design's episode returns under ``ppo``'s controller: :func:`evaluate_episodes`'s
+    ``(returns, trajectory)``."""
+    result = evaluate_episodes(ppo, grammar, designs, env_config, device=device, episodes=episodes,
+                               deterministic=deterministic, record=record, sizes=sizes, seed=seed)
+    return result.returns, result.trajectory
 
-    Returns ``(returns, trajectory)``: returns (len(designs), episodes) float array of each
-    episode's total reward; trajectory (T, B, 7) world body poses (position, quaternion
-    x, y, z, w) of design ``record``'s first episode, or None.
+
+@torch.no_grad()
+def evaluate_episodes(ppo: PPO, grammar, designs, env_config: EnvConfig, *, device: str, episodes: int = 1,
+                      deterministic: bool = True, record: int | None = None, sizes=None,
+                      seed: int = 12345) -> Evaluation:
+    """Run ``episodes`` episodes of every design under ``ppo``'s controller, all in one batch.
+
+    Each episode's return, forward distance and length; with ``record``, the trajectory (T, B, 7)
+    of world body poses (position, quaternion x, y, z, w) of design ``record``'s first episode.
     """
     designs = list(designs)
     n = len(designs) * episodes
@@ -70,6 +142,11 @@ def evaluate_designs(ppo: PPO, grammar, designs, env_config: EnvConfig, *, devic
     obs = env.reset()
     tdev = env.torch_device
     returns = torch.full((n,), float("nan"), device=tdev)
+    lengths = torch.full((n,), float("nan"), device=tdev)
+    root = wp.to_torch(env.sim.root_pos)  # (n, 3) zero-copy view
+    start_x = root[:, 0].clone()
+    last_x = start_x.clone()
+    distance = torch.full((n,), float("nan"), device=tdev)
     finished = torch.zeros(n, dtype=torch.bool, device=tdev)
     frames = []
     record_env = None if record is None else record * episodes
@@ -83,8 +160,11 @@ def evaluate_designs(ppo: PPO, grammar, designs, env_config: EnvConfig, *, devic
             obs, reward, done, timeout, info = env.step(actions)
             first = done & ~finished
             returns = torch.where(first, info["episode_return"], returns)
+            lengths = torch.where(first, info["episode_length"].float(), lengths)
+            # A finished env has already been reset: its last pose is the one before this step.
+            distance = torch.where(first, last_x - start_x, distance)
+            last_x = root[:, 0].clone()
             finished |= done
-            # A finished env has already been reset: its episode's last pose is gone.
             if record is not None and not bool(finished[record_env]):
                 pos = env.sim.link_pos.numpy()[body_link[:nb], record_env]
                 rot = env.sim.link_rot.numpy()[body_link[:nb], record_env]
@@ -94,5 +174,9 @@ def evaluate_designs(ppo: PPO, grammar, designs, env_config: EnvConfig, *, devic
     finally:
         if was_training:
             ppo.train_mode()
-    trajectory = np.stack(frames) if frames else None
-    return returns.view(len(designs), episodes).cpu().numpy(), trajectory
+    shape = (len(designs), episodes)
+    return Evaluation(
+        returns=returns.view(shape).cpu().numpy(), distance=distance.view(shape).cpu().numpy(),
+        length=lengths.view(shape).cpu().numpy(), control_dt=float(cfg.sim.control_dt),
+        trajectory=np.stack(frames) if frames else None,
+    )

@@ -1,4 +1,5 @@
-"""The run folder's results: best design (JSON, USD, gait HTML), plots and a summary.
+"""The run folder's results: best design (JSON, USD), its gait (HTML, GIF, animated USD),
+pictures of the top designs, plots and a summary that says whether anything walks.
 
 Plots follow the paper's figures: the reward of designs sampled from the distribution over
 training (mean and standard deviation, with dashed lines for baselines found in the run
@@ -8,14 +9,17 @@ controller's return as a fraction of separately trained controllers'.
 
 from __future__ import annotations
 
+import functools
 import json
-import math
+import time
 from pathlib import Path
 
 import numpy as np
 
+from ..engine.media import write_design_grid, write_gait_gif
+from ..engine.usd_gait import write_gait_usd
 from ..files import write_atomic
-from .evaluate import evaluate_designs
+from .evaluate import WALKING_SPEED, evaluate_episodes, initial_controller
 
 
 def plot_design_rewards(history, path: Path, baselines: dict | None = None, t0: int | None = None) -> Path | None:
@@ -70,6 +74,40 @@ def plot_generalization(study: dict, path: Path) -> Path | None:
     return _save_figure(fig, path)
 
 
+def plot_design_entropy(metrics_path: Path, history, path: Path, t0: int | None = None) -> Path | None:
+    """Figure: the design distribution's own entropy over training (``design/dist_entropy`` in
+    metrics.jsonl; the checkpointed estimates where a run logged none), PNG, atomically."""
+    points = []
+    if metrics_path.exists():
+        for line in metrics_path.read_text().splitlines():
+            try:
+                m = json.loads(line)
+            except json.JSONDecodeError:  # the line a kill cut short
+                continue
+            if isinstance(m.get("design/dist_entropy"), (int, float)):
+                points.append((m["env_steps"], m["design/dist_entropy"]))
+    if not points:
+        points = [(step, e["derivation"]) for step, e in history.entropies if "derivation" in e]
+    if not points:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, values = zip(*sorted(points))
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    ax.plot(steps, values, marker="o", markersize=3, color="C0", label="entropy of p_phi (derivation, nats)")
+    if t0:
+        ax.axvline(t0, color="grey", linestyle=":", label="T0: design updates start")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("entropy [nats]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save_figure(fig, path)
+
+
 def _save_figure(fig, path: Path) -> Path:
     import io
 
@@ -83,30 +121,45 @@ def _save_figure(fig, path: Path) -> Path:
 
 
 def write_design_outputs(ppo, grammar, design, env_config, run_dir: Path, *, device, sizes, terrain,
-                         log=print) -> dict:
-    """best_design.json, .usda and gait.html (one deterministic episode under ``ppo``) of ``design``.
+                         log=print, extra: dict | None = None) -> dict:
+    """The outputs of ``design`` under ``ppo`` from one recorded deterministic episode:
+    best_design.json (with that episode's return, distance, speed and length, and ``extra``),
+    .usda, gait.html, gait.gif and best_gait.usda (animated).
 
     Returns the files written, by kind, relative to ``run_dir``.
     """
-    _, trajectory = evaluate_designs(ppo, grammar, [design], env_config, device=device, episodes=1, record=0,
-                                     sizes=sizes)
+    episode = evaluate_episodes(ppo, grammar, [design], env_config, device=device, episodes=1, record=0, sizes=sizes)
+    stats = episode.design_stats(0)
     files = {}
-    design.save(run_dir / "best_design.json")
+    record = {**json.loads(design.to_json()), **(extra or {}), "gait_episode": stats, "walking_rule": WALKING_RULE}
+    write_atomic(run_dir / "best_design.json", json.dumps(record, indent=1))
     files["design"] = "best_design.json"
+    caption = [f"design {design.id}",
+               f"return {fmt_return(stats['return'])}   speed {fmt_speed(stats['forward_speed_mps'])}"
+               f"{'' if stats['walking'] else '   (not walking)'}"]
+    traj = episode.trajectory
     try:
         from ..engine import export_usd
 
         export_usd(design, run_dir / "best_design.usda")
         files["usd"] = "best_design.usda"
+        if traj is not None:
+            write_gait_usd(design, traj, run_dir / "best_gait.usda", control_dt=episode.control_dt)
+            files["gait_usd"] = "best_gait.usda"
     except ImportError as e:  # usd-core missing (e.g. a bare GPU image)
         log(f"skipping USD export: {e}")
     try:
         from ..engine.viewer import write_html
 
-        write_html(design, run_dir / "gait.html", trajectory=trajectory, terrain=terrain)
+        write_html(design, run_dir / "gait.html", trajectory=traj, terrain=terrain, caption=caption,
+                   title=f"nlimb design {design.id}")
         files["gait"] = "gait.html"
     except ImportError as e:
         log(f"skipping the gait animation: {e}")
+    if traj is not None:
+        write_gait_gif(design, traj, run_dir / "gait.gif", control_dt=episode.control_dt, caption=caption,
+                       terrain=terrain)
+        files["gait_video"] = "gait.gif"
     return files
 
 
@@ -149,78 +202,201 @@ def merge_baseline(run_dir: str | Path, name: str, result: dict) -> dict:
     return merged
 
 
-def write_run_outputs(coopt, run_dir: str | Path, log=print) -> dict:
-    """Evaluate the distribution's top designs, save the best one and its gait, plots, summary."""
+def write_run_outputs(coopt, run_dir: str | Path, log=None, interim: bool = False) -> dict:
+    """Evaluate the distribution's top designs with the initial and the final controller; save
+    the best one, its gait (HTML, GIF, animated USD), the pictures, the plots and the summary.
+
+    ``interim``: the run stopped before its budget (a signal); the outputs say so, and a
+    resumed run that finishes writes them again. Prints a line as each stage starts.
+    """
     run_dir = Path(run_dir)
     cfg = coopt.cfg
+    start = time.perf_counter()
+    say = log or functools.partial(print, flush=True)
+
+    def progress(message):
+        say(f"nlimb-train: outputs: {message} [{time.perf_counter() - start:.0f} s]")
+
     k = max(1, cfg.coopt.top_designs)
-    top = coopt.dist.top_designs(k, num_samples=max(512, 64 * k), generator=coopt.generator)
-    greedy, greedy_log_prob = coopt.dist.most_likely_design()
+    samples = max(MODE_SAMPLES, 64 * k)
+    progress(f"sampling {samples:,} designs for the most probable ones")
+    top = coopt.dist.top_designs(k, num_samples=samples, generator=coopt.generator)
     candidates = [d for d, _, _ in top]
-    if greedy.id not in {d.id for d in candidates}:
-        candidates.append(greedy)
     probability = {d.id: p for d, p, _ in top}
-    returns, _ = evaluate_designs(coopt.ppo, coopt.grammar, candidates, cfg.env, device=coopt.wp_device,
-                                  episodes=cfg.run.eval_episodes, sizes=coopt.env.sizes)
-    mean_returns = returns.mean(axis=1)
+    episodes = cfg.run.eval_episodes
+    evaluate = functools.partial(evaluate_episodes, grammar=coopt.grammar, designs=candidates, env_config=cfg.env,
+                                 device=coopt.wp_device, episodes=episodes, sizes=coopt.env.sizes)
+    progress(f"evaluating {len(candidates)} designs x {episodes} episodes with the final controller")
+    final = evaluate(coopt.ppo)
+    progress("the same with the initial controller (rebuilt from the run's seed)")
+    initial = evaluate(initial_controller(cfg, coopt.env.sizes, coopt.device))
+    mean_returns = final.returns.mean(axis=1)
     best_index = int(np.nanargmax(mean_returns)) if np.isfinite(mean_returns).any() else 0
     best = candidates[best_index]
+    rows = [{"id": d.id, "probability": probability.get(d.id), "description": d.describe(),
+             **final.design_stats(i), "initial": initial.design_stats(i)} for i, d in enumerate(candidates)]
+    best_row = rows[best_index]
+    mode_design, mode_probability, _ = top[0]
+    entropy = coopt.history.entropies[-1][1] if coopt.history.entropies else coopt.dist.entropy(
+        num_samples=512, generator=coopt.generator)
+    progress(f"recording the gait of the best design {best.id} (HTML, GIF, animated USD)")
     files = write_design_outputs(coopt.ppo, coopt.grammar, best, cfg.env, run_dir, device=coopt.wp_device,
-                                 sizes=coopt.env.sizes, terrain=coopt.env.terrain[0], log=log)
+                                 sizes=coopt.env.sizes, terrain=coopt.env.terrain[0], log=say,
+                                 extra={"interim": interim, "evaluation": best_row, "env_steps": coopt.env_steps})
+    progress("drawing the designs and the plots")
+    write_design_grid(candidates, [_design_caption(i, r) for i, r in enumerate(rows)], run_dir / "designs.png")
+    files["designs_picture"] = "designs.png"
     lines = baseline_lines(run_dir)
-    if plot_design_rewards(coopt.history, run_dir / "design_rewards.png", lines, cfg.coopt.t0 if not coopt.frozen_distribution else None):
+    t0 = cfg.coopt.t0 if not coopt.frozen_distribution else None
+    if plot_design_rewards(coopt.history, run_dir / "design_rewards.png", lines, t0):
         files["design_rewards_plot"] = "design_rewards.png"
+    if plot_design_entropy(run_dir / "metrics.jsonl", coopt.history, run_dir / "design_entropy.png", t0):
+        files["design_entropy_plot"] = "design_entropy.png"
     study_path = run_dir / "generalization.json"
     if study_path.exists() and plot_generalization(json.loads(study_path.read_text()), run_dir / "generalization.png"):
         files["generalization_plot"] = "generalization.png"
-
-    entropy = coopt.history.entropies[-1][1] if coopt.history.entropies else coopt.dist.entropy(
-        num_samples=512, generator=coopt.generator)
+    training_s, sessions = training_wall_clock(run_dir / "metrics.jsonl")
     summary = {
+        "interim": interim,
         "env_steps": coopt.env_steps,
+        "steps_budget": cfg.run.steps,
         "iterations": coopt.iteration,
         "design_updates": coopt.design_updates,
         "converged": coopt.converged,
         "terrain": cfg.env.terrain,
         "grammar": cfg.grammar,
+        "wall_clock": {"training_s": training_s, "sessions": sessions,
+                       "outputs_s": round(time.perf_counter() - start, 1)},
         "entropy": entropy,
-        "most_likely_design": {"id": greedy.id, "greedy_log_prob": greedy_log_prob, "description": greedy.describe()},
-        "best_design": {"id": best.id, "description": best.describe(), "return": _finite(mean_returns[best_index]),
-                        "probability": probability.get(best.id)},
-        "top_designs": [
-            {"id": d.id, "probability": probability.get(d.id), "return": _finite(r), "description": d.describe()}
-            for d, r in zip(candidates, mean_returns)
-        ],
+        "walking_rule": WALKING_RULE,
+        "eval_episodes": episodes,
+        "mode_design": {"id": mode_design.id, "probability": mode_probability, "samples": samples,
+                        "description": mode_design.describe()},
+        "best_design": best_row,
+        "top_designs": rows,
+        "verdict": verdict(rows, best_row, coopt.env_steps),
         "baselines": lines,
         "files": files,
     }
     write_atomic(run_dir / "summary.json", json.dumps(summary, indent=1))
     write_atomic(run_dir / "summary.md", summary_markdown(summary))
+    progress(f"wrote summary.md and {len(files)} other files")
     return summary
 
 
-def _finite(x) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
+WALKING_RULE = (f"walking: mean forward speed (root displacement along +x over a deterministic episode / its "
+                f"duration) above {WALKING_SPEED} m/s")
+MODE_SAMPLES = 1024  # designs sampled to find the most probable ones
+
+
+def verdict(rows: list, best: dict, env_steps: int) -> str:
+    """One plain sentence or two: does anything walk, and did training help the best design."""
+    walkers = [r for r in rows if r["walking"]]
+    gain = (f"Under the initial controller the best design scored {fmt_return(best['initial']['return'])} "
+            f"at {fmt_speed(best['initial']['forward_speed_mps'])}; now {fmt_return(best['return'])} "
+            f"at {fmt_speed(best['forward_speed_mps'])}.")
+    if not walkers:
+        fastest = max((r["forward_speed_mps"] for r in rows if r["forward_speed_mps"] is not None), default=None)
+        return (f"No design walks: none of the top designs moves forward faster than {WALKING_SPEED} m/s "
+                f"(fastest {fmt_speed(fastest)}). {env_steps:,} env steps did not teach a gait; the returns come "
+                f"from staying upright. Train longer (--steps) or on a GPU. {gain}")
+    travel = (f"travels {fmt_distance(best['forward_distance_m'])} forward at {fmt_speed(best['forward_speed_mps'])}")
+    if best["walking"]:
+        return f"{len(walkers)} of {len(rows)} top designs walk; the best design (by return) {travel}. {gain}"
+    return (f"{len(walkers)} of {len(rows)} top designs walk, but not the best design by return, which only {travel} "
+            f"(the fastest: {max(walkers, key=lambda r: r['forward_speed_mps'])['id']} at "
+            f"{fmt_speed(max(r['forward_speed_mps'] for r in walkers))}). {gain}")
+
+
+def fmt_return(x) -> str:
+    return "n/a" if x is None else f"{x:.1f}"
+
+
+def fmt_speed(x) -> str:
+    return "n/a" if x is None else f"{x:.3f} m/s"
+
+
+def fmt_distance(x) -> str:
+    return "n/a" if x is None else f"{x:.2f} m"
+
+
+def fmt_probability(x) -> str:
+    return "n/a" if x is None else f"{x:.4f}"
+
+
+def _design_caption(i: int, row: dict) -> list[str]:
+    return [f"#{i + 1} {row['id']}  p {fmt_probability(row['probability'])}",
+            f"return {fmt_return(row['return'])}  {fmt_speed(row['forward_speed_mps'])}"
+            f"{'  walking' if row['walking'] else ''}"]
+
+
+def training_wall_clock(metrics_path: Path) -> tuple[float | None, int]:
+    """(seconds, sessions) of training loop time in metrics.jsonl: each session's last
+    ``time/loop_s`` (it restarts from 0 in a resumed session), summed."""
+    if not metrics_path.exists():
+        return None, 0
+    total, last, sessions = 0.0, None, 0
+    for line in metrics_path.read_text().splitlines():
+        try:
+            loop_s = json.loads(line).get("time/loop_s")
+        except json.JSONDecodeError:  # the line a kill cut short
+            continue
+        if loop_s is None:
+            continue
+        if last is None or loop_s < last:
+            total += last or 0.0
+            sessions += 1
+        last = loop_s
+    return (round(total + (last or 0.0), 1) if sessions else None), sessions
 
 
 def summary_markdown(s: dict) -> str:
-    fmt = lambda x, spec=".3g": "n/a" if x is None else format(x, spec)  # noqa: E731
-    out = [
-        f"# nlimb run: {s['grammar']} on {s['terrain']}",
+    """summary.md: one format per quantity throughout (returns .1f, speeds m/s .3f, distances m .2f)."""
+    wall = s["wall_clock"]
+    training = "n/a" if wall["training_s"] is None else f"{wall['training_s'] / 60:.1f} min"
+    best, mode = s["best_design"], s["mode_design"]
+    out = [f"# nlimb run: {s['grammar']} on {s['terrain']}", ""]
+    if s["interim"]:
+        out += [f"**Interim results**: the run stopped at {s['env_steps']:,} of {s['steps_budget']:,} env steps. "
+                "`nlimb-train --resume` on this folder finishes it and writes them again.", ""]
+    out += [
+        f"**{s['verdict']}**",
         "",
-        f"- env steps: {s['env_steps']:,} in {s['iterations']} iterations; design updates: {s['design_updates']}"
-        f"{' (converged)' if s['converged'] else ''}",
-        "- design distribution entropy (nats): " + ", ".join(f"{k} {v:.3g}" for k, v in s["entropy"].items()),
-        f"- best design: `{s['best_design']['id']}`, return {fmt(s['best_design']['return'])}: {s['best_design']['description']}",
-        f"- most likely design: `{s['most_likely_design']['id']}`: {s['most_likely_design']['description']}",
+        f"- env steps: {s['env_steps']:,} of {s['steps_budget']:,} in {s['iterations']} iterations; design updates: "
+        f"{s['design_updates']}{' (converged)' if s['converged'] else ''}",
+        f"- wall-clock: training loop {training} over {wall['sessions']} session(s); these outputs "
+        f"{wall['outputs_s']:.0f} s",
+        "- design distribution entropy (nats): " + ", ".join(f"{k} {v:.2f}" for k, v in s["entropy"].items()),
+        f"- best design `{best['id']}`: return {fmt_return(best['return'])}, "
+        f"{fmt_distance(best['forward_distance_m'])} forward at {fmt_speed(best['forward_speed_mps'])} over "
+        f"{_fmt_length(best['episode_length'])} steps{' (walking)' if best['walking'] else ' (not walking)'}: "
+        f"{best['description']}",
+        f"- most probable design (mode among {mode['samples']:,} samples) `{mode['id']}`, probability "
+        f"{fmt_probability(mode['probability'])}: {mode['description']}",
+        f"- {s['walking_rule']}; each design evaluated over {s['eval_episodes']} deterministic episode(s) with "
+        "the initial controller (before training) and the final one",
         "",
-        "| design | probability | return | description |",
-        "|---|---|---|---|",
+        "| design | probability | return initial → final | forward distance | forward speed | episode steps "
+        "| walking | description |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for d in s["top_designs"]:
-        out.append(f"| `{d['id']}` | {fmt(d['probability'])} | {fmt(d['return'])} | {d['description']} |")
+        i = d["initial"]
+        out.append(f"| `{d['id']}` | {fmt_probability(d['probability'])} | {fmt_return(i['return'])} → "
+                   f"{fmt_return(d['return'])} | {fmt_distance(i['forward_distance_m'])} → "
+                   f"{fmt_distance(d['forward_distance_m'])} | {fmt_speed(i['forward_speed_mps'])} → "
+                   f"{fmt_speed(d['forward_speed_mps'])} | {_fmt_length(i['episode_length'])} → "
+                   f"{_fmt_length(d['episode_length'])} | {'yes' if d['walking'] else 'no'} | {d['description']} |")
     if s["baselines"]:
-        out += ["", "Baselines (best return): " + ", ".join(f"{k} {v:.3g}" for k, v in s["baselines"].items())]
-    out += ["", "Files: " + ", ".join(f"{k}: `{v}`" for k, v in s["files"].items()), ""]
+        out += ["", "Baselines (best return): " + ", ".join(f"{k} {fmt_return(v)}" for k, v in s["baselines"].items())]
+    files = s["files"]
+    out.append("")
+    for kind in ("gait_video", "designs_picture", "design_rewards_plot", "design_entropy_plot", "generalization_plot"):
+        if kind in files:
+            out += [f"![{kind.replace('_', ' ')}]({files[kind]})", ""]
+    out += ["Files: " + ", ".join(f"{k}: [`{v}`]({v})" for k, v in files.items()), ""]
     return "\n".join(out)
+
+
+def _fmt_length(x) -> str:
+    return "n/a" if x is None else f"{x:.0f}"

@@ -39,6 +39,7 @@ import traceback
 from pathlib import Path
 
 from ..files import write_atomic
+from ..threads import configure_threads
 from ..workers import close_shared_pools, enable_auto_workers
 from .config import ConfigError, TrainConfig, build_config, load_toml, preset_names, set_dotted, to_toml
 
@@ -182,6 +183,7 @@ def study(args) -> int:
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     enable_auto_workers()  # our entry points are safe for spawned workers to re-import
+    configure_threads()  # before any torch work: its pools start at the first op
     from .distributed import env_world_size
 
     if env_world_size() > 1:

@@ -141,6 +141,9 @@ def cmd_view(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
+    from .threads import configure_threads  # imports torch: only the commands that run a controller need it
+
+    configure_threads()
     load_run, evaluate_designs = import_engine("evaluation", "nlimb.learn.evaluate", ("load_run", "evaluate_designs"))
     import warp
 
