@@ -11,6 +11,7 @@ import argparse
 import importlib
 import math
 import os
+import signal
 import sys
 import textwrap
 import time
@@ -124,20 +125,28 @@ def cmd_export(args) -> int:
 def cmd_view(args) -> int:
     design = load_design(args)
     show, close = import_engine("the meshcat viewer", "nlimb.engine.viewer", ("show", "close"))
-    vis = show(design, zmq_url=args.zmq_url, open_browser=args.open)
-    print(f"showing {design.id} at {vis.url()}")
-    if args.zmq_url is not None:
-        return 0  # the scene lives on in that server
-    # Our meshcat server dies with this process: keep it up until the user is done.
-    print("press Ctrl-C to stop the viewer")
+    # SIGTERM ends the viewer as Ctrl-C does, so our meshcat server goes with it either way.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    vis = None
     try:
+        vis = show(design, zmq_url=args.zmq_url, open_browser=args.open)
+        print(f"showing {design.id} at {vis.url()}", flush=True)
+        if args.zmq_url is not None:
+            return 0  # the scene lives on in that server
+        # Our meshcat server dies with this process: keep it up until the user is done.
+        print("press Ctrl-C to stop the viewer", flush=True)
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
-        pass
+        return 0
     finally:
-        close(vis)
-    return 0
+        if vis is not None:
+            close(vis)
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def cmd_evaluate(args) -> int:

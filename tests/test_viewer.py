@@ -131,10 +131,75 @@ def test_terrain_mesh(design, tmp_path):
     # Upward-facing triangles everywhere (counter-clockwise seen from above).
     a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     assert np.all(np.cross(b - a, c - a)[:, 2] > 0)
-    # A Heightfield object works the same way.
+    # A Heightfield object works the same way: its gaps are in the mesh, at the grid's spacing.
     from nlimb.engine.terrain import make_terrain
 
-    viewer.write_html(design, tmp_path / "gaps.html", terrain=make_terrain("gaps"))
+    gaps = make_terrain("gaps")
+    verts, _ = ground_mesh(viewer.write_html(design, tmp_path / "gaps.html", terrain=gaps).read_text())
+    assert verts[:, 2].min() == pytest.approx(gaps.heights.min()) and verts[:, 2].max() == pytest.approx(0.0)
+    assert np.diff(np.unique(verts[:, 0])).min() == pytest.approx(gaps.cell)
+
+
+def ground_mesh(html):
+    (ground,) = [c for c in commands(html) if c["type"] == "set_object" and c["path"] == "/meshcat/ground"]
+    data = ground["object"]["geometries"][0]["data"]
+    verts = np.frombuffer(data["attributes"]["position"]["array"].data, dtype=np.float32).reshape(-1, 3)
+    faces = np.frombuffer(data["index"]["array"].data, dtype=np.uint32).reshape(-1, 3)
+    return verts, faces
+
+
+def test_a_large_heightfield_is_cropped_and_capped(design, tmp_path):
+    """An 8000 x 8000 grid made a 3 GB page: the page embeds the path's surroundings, at most
+    MAX_TERRAIN_SAMPLES a side, whatever the grid."""
+    rng = np.random.default_rng(0)
+    heights = rng.uniform(0, 0.05, (3000, 3000))
+    traj = walking(design.morphology)  # 0.9 m forward from the origin
+    path = viewer.write_html(design, tmp_path / "big.html", trajectory=traj, terrain=(heights, 0.01, (-15.0, -15.0)))
+    verts, faces = ground_mesh(path.read_text())
+    xs, ys = np.unique(verts[:, 0]), np.unique(verts[:, 1])
+    assert len(xs) <= viewer.MAX_TERRAIN_SAMPLES and len(ys) <= viewer.MAX_TERRAIN_SAMPLES
+    # It covers the path with TERRAIN_MARGIN to spare, not the whole 30 m grid.
+    lo, hi = traj[:, :, :2].reshape(-1, 2).min(0), traj[:, :, :2].reshape(-1, 2).max(0)
+    assert xs[0] <= lo[0] - viewer.TERRAIN_MARGIN + 0.2 and xs[-1] >= hi[0] + viewer.TERRAIN_MARGIN - 0.2
+    assert xs[-1] - xs[0] < 2 * viewer.TERRAIN_MARGIN + 3
+    assert path.stat().st_size < 5_000_000
+
+
+def test_flat_ground_reaches_past_the_view(design, tmp_path):
+    """A flat heightfield (a flat run's) or none: one plane GROUND_MARGIN beyond the path, so
+    neither `nlimb export --html` nor a gait page shows its edge in front of the camera."""
+    from nlimb.engine.terrain import make_terrain
+
+    traj = walking(design.morphology)
+    for terrain in (None, make_terrain("flat")):
+        verts, faces = ground_mesh(viewer.write_html(design, tmp_path / "flat.html", trajectory=traj,
+                                                     terrain=terrain).read_text())
+        assert len(faces) == 2
+        assert verts[:, 0].min() <= traj[..., 0].min() - 20 and verts[:, 0].max() >= traj[..., 0].max() + 20
+
+
+def test_gait_page_names_the_design_and_follows_it(design, tmp_path):
+    """The title is the design id, the caption says its return and speed, the camera script
+    follows the root body, and cap spheres sit inside their cylinders (no z-fighting)."""
+    import json
+
+    m = design.morphology
+    caption = ["design " + design.id, "return 12.5   speed 0.300 m/s <walking>"]
+    html = viewer.write_html(design, tmp_path / "gait.html", trajectory=walking(m), caption=caption).read_text()
+    assert f"<title>nlimb design {design.id}</title>" in html and "<title>MeshCat</title>" not in html
+    assert "return 12.5   speed 0.300 m/s &lt;walking&gt;" in html  # escaped
+    config = json.loads(re.search(r"var cfg = (\{.*?\});", html).group(1))
+    assert config["follow"] is True and config["root"] == ["meshcat", *viewer.body_node(m, 0).split("/")]
+    assert np.linalg.norm(config["offset"]) >= 1.0
+    static = viewer.write_html(design, tmp_path / "d.html").read_text()
+    assert json.loads(re.search(r"var cfg = (\{.*?\});", static).group(1))["follow"] is False
+    assert "nlimb-caption" not in static
+    objects = {c["path"]: c["object"]["geometries"][0] for c in commands(html) if c["type"] == "set_object"}
+    for g in range(m.num_geoms):
+        node = f"/meshcat/{viewer.body_node(m, int(m.geom_body[g]))}/geom_{g:02d}"
+        if f"{node}/cylinder" in objects:
+            assert objects[f"{node}/cap_to"]["radius"] < objects[f"{node}/cylinder"]["radiusTop"] * np.cos(
+                np.pi / viewer._CAPSULE_SEGMENTS)
 
 
 def _start_server_or_skip():
@@ -172,3 +237,42 @@ def test_show_and_server_page_match(design):
     finally:
         viewer.close(vis)
     assert vis.window.server_proc.poll() is not None
+
+
+def _children(pid):
+    from pathlib import Path
+
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+@pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])
+def test_nlimb_view_stops_its_server_on_a_signal(design, tmp_path, signum):
+    """`nlimb view`: SIGTERM and SIGINT both end it, and its meshcat server with it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    probe = _start_server_or_skip()
+    viewer.close(probe)
+    design.save(tmp_path / "d.json")
+    proc = subprocess.Popen([sys.executable, "-m", "nlimb.cli", "view", str(tmp_path / "d.json")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        while not (lines and lines[-1].startswith("press Ctrl-C")):  # meshcat prints its URL too
+            lines.append(proc.stdout.readline())
+            assert lines[-1], (lines, proc.stderr.read())  # the viewer ended before it was up
+        (server,) = _children(proc.pid)
+        os.kill(proc.pid, getattr(signal, signum))
+        assert proc.wait(timeout=30) == 0
+        for _ in range(100):  # the server is reaped by close(); give the kernel a moment
+            if not os.path.exists(f"/proc/{server}") or open(f"/proc/{server}/stat").read().split()[2] == "Z":
+                break
+            time.sleep(0.05)
+        assert not os.path.exists(f"/proc/{server}"), f"meshcat server {server} outlived nlimb view"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
