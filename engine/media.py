@@ -222,14 +222,14 @@ def render_frame(design, poses=None, *, size=(400, 300), terrain=None, caption=(
     Args:
         terrain: ground heights (a Heightfield or ``(heights, cell, origin)``); flat z = 0 when None.
         caption: text lines drawn in the top-left corner.
-        target: world point [m] at the image centre (default: the root body).
+        target: world point [m] at the image centre (default: the bodies' centroid).
         scale: px/m (default: the design at rest fills about half the image).
         ground: a prepared ground texture (clips reuse one for every frame).
     """
     m = _morphology(design)
     poses = rest_poses(m) if poses is None else np.asarray(poses, float)
     heights = None if terrain is None else terrain_parts(terrain)
-    cam = _Camera(poses[0, :3] if target is None else target, scale or _view_scale(m, size), size)
+    cam = _Camera(poses[:, :3].mean(0) if target is None else target, scale or _view_scale(m, size), size)
     image = Image.new("RGB", size, SKY)
     (ground or _ground_for(cam, heights)).draw(image, cam)
     draw = ImageDraw.Draw(image)
@@ -243,8 +243,8 @@ def write_gait_gif(design, trajectory, path: str | os.PathLike, *, control_dt: f
                    size=(400, 300), max_frames: int = 150) -> Path:
     """Write the trajectory (T, B, 7) as a looping GIF that plays in real time, atomically.
 
-    The camera follows the root horizontally (its height stays that of the start, so falls
-    show); at most ``max_frames`` frames, evenly spaced. Each frame adds the time [s] and the
+    The camera follows the bodies' centroid horizontally (its height stays that of the start,
+    so falls show); at most ``max_frames`` frames, evenly spaced. Each frame adds the time [s] and the
     root's forward travel [m] to ``caption``.
     """
     m = _morphology(design)
@@ -253,19 +253,20 @@ def write_gait_gif(design, trajectory, path: str | os.PathLike, *, control_dt: f
         raise ValueError(f"trajectory must have shape (T, {m.num_bodies}, 7) with T >= 1, got {traj.shape}")
     stride = max(1, math.ceil(len(traj) / max_frames))
     scale = _view_scale(m, size)
-    z = traj[0, 0, 2]
+    centre = traj[:, :, :3].mean(axis=1)  # (T, 3)
+    z = centre[0, 2]
     heights = None if terrain is None else terrain_parts(terrain)
-    first = _Camera((*traj[0, 0, :2], z), scale, size).ground_window()
-    last = _Camera((*traj[-1, 0, :2], z), scale, size).ground_window()
+    first = _Camera((*centre[0, :2], z), scale, size).ground_window()
+    last = _Camera((*centre[-1, :2], z), scale, size).ground_window()
     path_window = (min(first[0], last[0], traj[:, 0, 0].min() - 1), max(first[1], last[1], traj[:, 0, 0].max() + 1),
                    min(first[2], last[2], traj[:, 0, 1].min() - 1), max(first[3], last[3], traj[:, 0, 1].max() + 1))
-    ground = _ground_for(_Camera((*traj[0, 0, :2], z), scale, size), heights, path_window)
+    ground = _ground_for(_Camera((*centre[0, :2], z), scale, size), heights, path_window)
     frames = []
     for t in range(0, len(traj), stride):
         root = traj[t, 0, :3]
         lines = [*caption, f"t {t * control_dt:5.2f} s   x {root[0] - traj[0, 0, 0]:+.2f} m"]
         frames.append(render_frame(m, traj[t], size=size, terrain=terrain, caption=lines,
-                                   target=(root[0], root[1], z), scale=scale, ground=ground))
+                                   target=(*centre[t, :2], z), scale=scale, ground=ground))
     buf = io.BytesIO()
     # One palette for every frame: fast, and no colour flicker between frames.
     palette = frames[0].quantize(colors=128, method=Image.Quantize.MEDIANCUT)
