@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -84,7 +84,12 @@ class Evaluation:
     distance: np.ndarray  # [m] root displacement along +x from the reset to the episode's last step
     length: np.ndarray  # [control steps] episode length
     control_dt: float  # [s] one control step
-    trajectory: np.ndarray | None = None  # (T, B, 7) body poses of the recorded design's first episode
+    trajectories: dict = field(default_factory=dict)  # design index -> (T, B, 7) body poses, first episode
+
+    @property
+    def trajectory(self) -> np.ndarray | None:
+        """The first recorded design's trajectory, or None."""
+        return next(iter(self.trajectories.values()), None)
 
     @property
     def duration(self) -> np.ndarray:
@@ -96,15 +101,17 @@ class Evaluation:
         """[m/s] each episode's mean forward speed."""
         return self.distance / np.maximum(self.duration, 1e-9)
 
-    def design_stats(self, i: int) -> dict:
-        """Means over design ``i``'s episodes, JSON-ready (None for a number that is not finite)."""
-        speed = float(np.mean(self.speed[i]))
+    def design_stats(self, i: int, episode: int | None = None) -> dict:
+        """Means over design ``i``'s episodes (or of that one ``episode``), JSON-ready (None for a
+        number that is not finite)."""
+        e = slice(None) if episode is None else slice(episode, episode + 1)
+        speed = float(np.mean(self.speed[i, e]))
         return {
-            "return": _finite(np.mean(self.returns[i])),
-            "forward_distance_m": _finite(np.mean(self.distance[i])),
+            "return": _finite(np.mean(self.returns[i, e])),
+            "forward_distance_m": _finite(np.mean(self.distance[i, e])),
             "forward_speed_mps": _finite(speed),
-            "episode_length": _finite(np.mean(self.length[i])),
-            "episode_s": _finite(np.mean(self.duration[i])),
+            "episode_length": _finite(np.mean(self.length[i, e])),
+            "episode_s": _finite(np.mean(self.duration[i, e])),
             "walking": bool(np.isfinite(speed) and speed > WALKING_SPEED),
         }
 
@@ -133,12 +140,26 @@ def evaluate_episodes(ppo: PPO, grammar, designs, env_config: EnvConfig, *, devi
     Each episode's return, forward distance and length; with ``record``, the trajectory (T, B, 7)
     of world body poses (position, quaternion x, y, z, w) of design ``record``'s first episode.
     """
+    return evaluate_controllers([ppo], grammar, designs, env_config, device=device, episodes=episodes,
+                                deterministic=deterministic, record=() if record is None else (record,), sizes=sizes,
+                                seed=seed)[0]
+
+
+@torch.no_grad()
+def evaluate_controllers(controllers, grammar, designs, env_config: EnvConfig, *, device: str, episodes: int = 1,
+                         deterministic: bool = True, record=(), sizes=None, seed: int = 12345) -> list[Evaluation]:
+    """:func:`evaluate_episodes` for several controllers at once: one env batch of every
+    (controller, design, episode), each controller acting on its own envs, so the per-step
+    cost is paid once. ``record``: indices of designs whose first episode under the first
+    controller is recorded (``Evaluation.trajectories``). Returns one Evaluation per controller."""
     designs = list(designs)
-    n = len(designs) * episodes
+    per = len(designs) * episodes  # envs per controller
+    n = per * len(controllers)
     cfg = copy.deepcopy(env_config)
     cfg.num_envs = n
     cfg.seed = seed
-    env = VecEnv(grammar, cfg, device=device, designs=[d for d in designs for _ in range(episodes)], sizes=sizes)
+    env = VecEnv(grammar, cfg, device=device, designs=[d for _ in controllers for d in designs for _ in range(episodes)],
+                 sizes=sizes)
     obs = env.reset()
     tdev = env.torch_device
     returns = torch.full((n,), float("nan"), device=tdev)
@@ -148,15 +169,17 @@ def evaluate_episodes(ppo: PPO, grammar, designs, env_config: EnvConfig, *, devi
     last_x = start_x.clone()
     distance = torch.full((n,), float("nan"), device=tdev)
     finished = torch.zeros(n, dtype=torch.bool, device=tdev)
-    frames = []
-    record_env = None if record is None else record * episodes
-    body_link = env.sim.model.body_link.numpy()[:, record_env] if record is not None else None
-    nb = designs[record].morphology.num_bodies if record is not None else 0
-    was_training = ppo.training
-    ppo.eval_mode()
+    record = list(record)
+    body_link = env.sim.model.body_link.numpy()
+    links = {i: body_link[:designs[i].morphology.num_bodies, i * episodes] for i in record}
+    frames = {i: [] for i in record}
+    modes = [c.training for c in controllers]
+    for c in controllers:
+        c.eval_mode()
     try:
         for _ in range(cfg.max_episode_steps):
-            actions = ppo.act_inference(obs, deterministic=deterministic)
+            actions = torch.cat([c.act_inference({k: v[j * per:(j + 1) * per] for k, v in obs.items()},
+                                                 deterministic=deterministic) for j, c in enumerate(controllers)])
             obs, reward, done, timeout, info = env.step(actions)
             first = done & ~finished
             returns = torch.where(first, info["episode_return"], returns)
@@ -165,18 +188,19 @@ def evaluate_episodes(ppo: PPO, grammar, designs, env_config: EnvConfig, *, devi
             distance = torch.where(first, last_x - start_x, distance)
             last_x = root[:, 0].clone()
             finished |= done
-            if record is not None and not bool(finished[record_env]):
-                pos = env.sim.link_pos.numpy()[body_link[:nb], record_env]
-                rot = env.sim.link_rot.numpy()[body_link[:nb], record_env]
-                frames.append(np.concatenate([pos, rot], axis=1))
+            live = [i for i in record if not bool(finished[i * episodes])]
+            if live:
+                pos, rot = env.sim.link_pos.numpy(), env.sim.link_rot.numpy()
+                for i in live:
+                    frames[i].append(np.concatenate([pos[links[i], i * episodes], rot[links[i], i * episodes]], axis=1))
             if bool(finished.all()):
                 break
     finally:
-        if was_training:
-            ppo.train_mode()
-    shape = (len(designs), episodes)
-    return Evaluation(
-        returns=returns.view(shape).cpu().numpy(), distance=distance.view(shape).cpu().numpy(),
-        length=lengths.view(shape).cpu().numpy(), control_dt=float(cfg.sim.control_dt),
-        trajectory=np.stack(frames) if frames else None,
-    )
+        for c, was_training in zip(controllers, modes):
+            if was_training:
+                c.train_mode()
+    shape = (len(controllers), len(designs), episodes)
+    out = [returns.view(shape).cpu().numpy(), distance.view(shape).cpu().numpy(), lengths.view(shape).cpu().numpy()]
+    trajectories = {i: np.stack(f) for i, f in frames.items() if f}
+    return [Evaluation(returns=out[0][j], distance=out[1][j], length=out[2][j], control_dt=float(cfg.sim.control_dt),
+                       trajectories=trajectories if j == 0 else {}) for j in range(len(controllers))]

@@ -19,7 +19,7 @@ import numpy as np
 from ..engine.media import write_design_grid, write_gait_gif
 from ..engine.usd_gait import write_gait_usd
 from ..files import write_atomic
-from .evaluate import WALKING_SPEED, evaluate_episodes, initial_controller
+from .evaluate import WALKING_SPEED, evaluate_controllers, evaluate_episodes, initial_controller
 
 
 def plot_design_rewards(history, path: Path, baselines: dict | None = None, t0: int | None = None) -> Path | None:
@@ -37,14 +37,7 @@ def plot_design_rewards(history, path: Path, baselines: dict | None = None, t0: 
     ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.25)
     for k, (name, value) in enumerate((baselines or {}).items()):
         ax.axhline(value, color=f"C{k + 1}", linestyle="--", label=name)
-    if t0:
-        ax.axvline(t0, color="grey", linestyle=":", label="T0: design updates start")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("episode return")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return _save_figure(fig, path)
+    return _save_over_steps(fig, ax, path, t0, "episode return")
 
 
 def plot_generalization(study: dict, path: Path) -> Path | None:
@@ -98,10 +91,15 @@ def plot_design_entropy(metrics_path: Path, history, path: Path, t0: int | None 
     steps, values = zip(*sorted(points))
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
     ax.plot(steps, values, marker="o", markersize=3, color="C0", label="entropy of p_phi (derivation, nats)")
+    return _save_over_steps(fig, ax, path, t0, "entropy [nats]")
+
+
+def _save_over_steps(fig, ax, path: Path, t0: int | None, ylabel: str) -> Path:
+    """A figure over env steps, finished (T0 marked, labels, legend, grid) and saved."""
     if t0:
         ax.axvline(t0, color="grey", linestyle=":", label="T0: design updates start")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("entropy [nats]")
+    ax.set_ylabel(ylabel)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -121,15 +119,20 @@ def _save_figure(fig, path: Path) -> Path:
 
 
 def write_design_outputs(ppo, grammar, design, env_config, run_dir: Path, *, device, sizes, terrain,
-                         log=print, extra: dict | None = None) -> dict:
+                         log=print, extra: dict | None = None, recorded: tuple | None = None) -> dict:
     """The outputs of ``design`` under ``ppo`` from one recorded deterministic episode:
     best_design.json (with that episode's return, distance, speed and length, and ``extra``),
-    .usda, gait.html, gait.gif and best_gait.usda (animated).
+    .usda, gait.html, gait.gif and best_gait.usda (animated). ``recorded``: ``(Evaluation, i)``
+    where design ``i`` of that evaluation is ``design``, its first episode recorded under
+    ``ppo``; else the episode is run here.
 
     Returns the files written, by kind, relative to ``run_dir``.
     """
-    episode = evaluate_episodes(ppo, grammar, [design], env_config, device=device, episodes=1, record=0, sizes=sizes)
-    stats = episode.design_stats(0)
+    if recorded is None:
+        recorded = evaluate_episodes(ppo, grammar, [design], env_config, device=device, episodes=1, record=0,
+                                     sizes=sizes), 0
+    episode, index = recorded
+    stats = episode.design_stats(index, episode=0)
     files = {}
     record = {**json.loads(design.to_json()), **(extra or {}), "gait_episode": stats, "walking_rule": WALKING_RULE}
     write_atomic(run_dir / "best_design.json", json.dumps(record, indent=1))
@@ -137,7 +140,7 @@ def write_design_outputs(ppo, grammar, design, env_config, run_dir: Path, *, dev
     caption = [f"design {design.id}",
                f"return {fmt_return(stats['return'])}   speed {fmt_speed(stats['forward_speed_mps'])}"
                f"{'' if stats['walking'] else '   (not walking)'}"]
-    traj = episode.trajectory
+    traj = episode.trajectories.get(index)
     try:
         from ..engine import export_usd
 
@@ -218,18 +221,19 @@ def write_run_outputs(coopt, run_dir: str | Path, log=None, interim: bool = Fals
         say(f"nlimb-train: outputs: {message} [{time.perf_counter() - start:.0f} s]")
 
     k = max(1, cfg.coopt.top_designs)
-    samples = max(MODE_SAMPLES, 64 * k)
+    # Many samples, but not more than the run's scale pays for (a 4-env test run gets 256).
+    samples = max(64 * k, min(MODE_SAMPLES, 64 * coopt.envs_total))
     progress(f"sampling {samples:,} designs for the most probable ones")
     top = coopt.dist.top_designs(k, num_samples=samples, generator=coopt.generator)
     candidates = [d for d, _, _ in top]
     probability = {d.id: p for d, p, _ in top}
     episodes = cfg.run.eval_episodes
-    evaluate = functools.partial(evaluate_episodes, grammar=coopt.grammar, designs=candidates, env_config=cfg.env,
-                                 device=coopt.wp_device, episodes=episodes, sizes=coopt.env.sizes)
-    progress(f"evaluating {len(candidates)} designs x {episodes} episodes with the final controller")
-    final = evaluate(coopt.ppo)
-    progress("the same with the initial controller (rebuilt from the run's seed)")
-    initial = evaluate(initial_controller(cfg, coopt.env.sizes, coopt.device))
+    # One batch for both controllers: on a CPU the per-step cost, not the env count, dominates.
+    progress(f"evaluating {len(candidates)} designs x {episodes} episodes with the final controller and the "
+             "initial one (rebuilt from the run's seed), recording each design's first episode")
+    final, initial = evaluate_controllers(
+        [coopt.ppo, initial_controller(cfg, coopt.env.sizes, coopt.device)], coopt.grammar, candidates, cfg.env,
+        device=coopt.wp_device, episodes=episodes, record=range(len(candidates)), sizes=coopt.env.sizes)
     mean_returns = final.returns.mean(axis=1)
     best_index = int(np.nanargmax(mean_returns)) if np.isfinite(mean_returns).any() else 0
     best = candidates[best_index]
@@ -239,10 +243,12 @@ def write_run_outputs(coopt, run_dir: str | Path, log=None, interim: bool = Fals
     mode_design, mode_probability, _ = top[0]
     entropy = coopt.history.entropies[-1][1] if coopt.history.entropies else coopt.dist.entropy(
         num_samples=512, generator=coopt.generator)
-    progress(f"recording the gait of the best design {best.id} (HTML, GIF, animated USD)")
+    progress(f"writing the gait of the best design {best.id} (HTML, GIF, animated USD)")
     files = write_design_outputs(coopt.ppo, coopt.grammar, best, cfg.env, run_dir, device=coopt.wp_device,
-                                 sizes=coopt.env.sizes, terrain=coopt.env.terrain[0], log=say,
-                                 extra={"interim": interim, "evaluation": best_row, "env_steps": coopt.env_steps})
+                                 sizes=coopt.env.sizes, log=say,
+                                 terrain=coopt.env.terrain[best_index * episodes % coopt.env.terrain.count],  # its env's
+                                 extra={"interim": interim, "evaluation": best_row, "env_steps": coopt.env_steps},
+                                 recorded=(final, best_index))
     progress("drawing the designs and the plots")
     write_design_grid(candidates, [_design_caption(i, r) for i, r in enumerate(rows)], run_dir / "designs.png")
     files["designs_picture"] = "designs.png"

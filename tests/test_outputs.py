@@ -54,7 +54,7 @@ def test_run_summary_gives_distance_speed_walking_and_the_gain(nlimb_run):
             assert speed == pytest.approx(stats["forward_distance_m"] / stats["episode_s"])
             assert stats["walking"] == (speed > WALKING_SPEED)
     mode = summary["mode_design"]
-    assert mode["samples"] >= report.MODE_SAMPLES and 0 < mode["probability"] <= 1
+    assert mode["samples"] >= 256 and 0 < mode["probability"] <= 1
     assert mode["probability"] == max(d["probability"] for d in summary["top_designs"])
     assert summary["verdict"] and str(WALKING_SPEED) in summary["walking_rule"]
     assert {"gait.gif", "designs.png", "best_gait.usda", "design_entropy.png", "gait.html"} <= set(summary["files"].values())
