@@ -70,9 +70,10 @@ def load_run(run_dir, device: str = "auto"):
     return cfg, load_controller(cfg, state["ppo"], torch_device), state, wp_device
 
 
-#: A design walks when its mean forward speed (root displacement along +x over the episode,
-#: divided by the episode's duration) exceeds this [m/s]. A robot lying still scores about 1 a
-#: step from the survival terms; this rule tells it from one that moves.
+#: A design walks when its root travels forward (along +x) faster than this [m/s] averaged over
+#: the whole episode time limit: a robot lying still scores about 1 a step from the survival
+#: terms, and one that lunges and falls within a second has a high speed over its short episode;
+#: neither travels WALKING_SPEED x the time limit (1.67 m at the default 1000 steps of 1/60 s).
 WALKING_SPEED = 0.1
 
 
@@ -84,6 +85,7 @@ class Evaluation:
     distance: np.ndarray  # [m] root displacement along +x from the reset to the episode's last step
     length: np.ndarray  # [control steps] episode length
     control_dt: float  # [s] one control step
+    time_limit_s: float  # [s] the episode time limit (max_episode_steps control steps)
     trajectories: dict = field(default_factory=dict)  # design index -> (T, B, 7) body poses, first episode
 
     @property
@@ -106,13 +108,14 @@ class Evaluation:
         number that is not finite)."""
         e = slice(None) if episode is None else slice(episode, episode + 1)
         speed = float(np.mean(self.speed[i, e]))
+        pace = float(np.mean(self.distance[i, e])) / self.time_limit_s  # over the whole time limit
         return {
             "return": _finite(np.mean(self.returns[i, e])),
             "forward_distance_m": _finite(np.mean(self.distance[i, e])),
             "forward_speed_mps": _finite(speed),
             "episode_length": _finite(np.mean(self.length[i, e])),
             "episode_s": _finite(np.mean(self.duration[i, e])),
-            "walking": bool(np.isfinite(speed) and speed > WALKING_SPEED),
+            "walking": bool(np.isfinite(pace) and pace > WALKING_SPEED),
         }
 
 
@@ -203,4 +206,4 @@ def evaluate_controllers(controllers, grammar, designs, env_config: EnvConfig, *
     out = [returns.view(shape).cpu().numpy(), distance.view(shape).cpu().numpy(), lengths.view(shape).cpu().numpy()]
     trajectories = {i: np.stack(f) for i, f in frames.items() if f}
     return [Evaluation(returns=out[0][j], distance=out[1][j], length=out[2][j], control_dt=float(cfg.sim.control_dt),
-                       trajectories=trajectories if j == 0 else {}) for j in range(len(controllers))]
+                       time_limit_s=cfg.max_episode_steps * float(cfg.sim.control_dt), trajectories=trajectories if j == 0 else {}) for j in range(len(controllers))]

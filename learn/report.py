@@ -290,8 +290,8 @@ def write_run_outputs(coopt, run_dir: str | Path, log=None, interim: bool = Fals
     return summary
 
 
-WALKING_RULE = (f"walking: mean forward speed (root displacement along +x over a deterministic episode / its "
-                f"duration) above {WALKING_SPEED} m/s")
+WALKING_RULE = (f"walking: the root travels forward (+x) more than {WALKING_SPEED} m/s x the episode time limit "
+                "in a deterministic episode (a fall within seconds does not count, however fast)")
 MODE_SAMPLES = 1024  # designs sampled to find the most probable ones
 
 
@@ -303,9 +303,11 @@ def verdict(rows: list, best: dict, env_steps: int) -> str:
             f"at {fmt_speed(best['forward_speed_mps'])}.")
     if not walkers:
         fastest = max((r["forward_speed_mps"] for r in rows if r["forward_speed_mps"] is not None), default=None)
-        return (f"No design walks: none of the top designs moves forward faster than {WALKING_SPEED} m/s "
-                f"(fastest {fmt_speed(fastest)}). {env_steps:,} env steps did not teach a gait; the returns come "
-                f"from staying upright. Train longer (--steps) or on a GPU. {gain}")
+        farthest = max((r["forward_distance_m"] for r in rows if r["forward_distance_m"] is not None), default=None)
+        return (f"No design walks: none of the top designs keeps moving forward at {WALKING_SPEED} m/s over an "
+                f"episode (farthest {fmt_distance(farthest)}, fastest {fmt_speed(fastest)} before its episode "
+                f"ended). {env_steps:,} env steps did not teach a gait; the returns come from staying upright. "
+                f"Train longer (--steps) or on a GPU. {gain}")
     travel = (f"travels {fmt_distance(best['forward_distance_m'])} forward at {fmt_speed(best['forward_speed_mps'])}")
     if best["walking"]:
         return f"{len(walkers)} of {len(rows)} top designs walk; the best design (by return) {travel}. {gain}"

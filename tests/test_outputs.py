@@ -16,6 +16,7 @@ from nlimb.grammar import Design, load_grammar
 from nlimb.learn import report
 from nlimb.learn.evaluate import WALKING_SPEED, evaluate_episodes, initial_controller
 from nlimb.threads import configure_threads, default_threads
+from learn_runs import EPISODE
 
 
 def glide(m, frames=120, speed=0.6, dt=1 / 60):
@@ -52,7 +53,8 @@ def test_run_summary_gives_distance_speed_walking_and_the_gain(nlimb_run):
             assert set(stats) >= {"return", "forward_distance_m", "forward_speed_mps", "episode_length", "walking"}
             speed = stats["forward_speed_mps"]
             assert speed == pytest.approx(stats["forward_distance_m"] / stats["episode_s"])
-            assert stats["walking"] == (speed > WALKING_SPEED)
+            limit = EPISODE / 60  # the tiny runs' episode time limit [s]
+            assert stats["walking"] == (stats["forward_distance_m"] > WALKING_SPEED * limit)
     mode = summary["mode_design"]
     assert mode["samples"] >= 256 and 0 < mode["probability"] <= 1
     assert mode["probability"] == max(d["probability"] for d in summary["top_designs"])
@@ -84,6 +86,7 @@ def test_verdict_says_plainly_when_nothing_walks():
     row = {**still, "id": "abc", "initial": dict(still, **{"return": 900.0})}
     text = report.verdict([row], row, 250_000)
     assert text.startswith("No design walks") and "did not teach a gait" in text and "250,000" in text
+    assert "farthest 0.00 m" in text
     walker = {**row, "id": "def", "forward_speed_mps": 0.4, "forward_distance_m": 6.0, "walking": True}
     assert report.verdict([row, walker], row, 1).startswith("1 of 2 top designs walk, but not the best")
     assert report.verdict([walker], walker, 1).startswith("1 of 1 top designs walk; the best design")
@@ -118,6 +121,13 @@ def test_episode_distance_is_the_roots_travel_and_initial_controller_is_the_runs
     assert len(traj) == result.length[0, 0] - 1
     assert result.distance[0, 0] == pytest.approx(traj[-1, 0, 0] - coopt.env.terrain.spawn_xy[0], abs=1e-5)
     np.testing.assert_allclose(result.speed, result.distance / (result.length * cfg.env.sim.control_dt))
+    # Walking is judged over the whole time limit: a short fast lunge is not a gait.
+    assert result.time_limit_s == pytest.approx(12 / 60)
+    result.distance[0] = 0.5 * WALKING_SPEED * result.time_limit_s
+    result.length[0] = 1  # an episode that ended at once: fast, but not far
+    assert result.design_stats(0)["forward_speed_mps"] > WALKING_SPEED and not result.design_stats(0)["walking"]
+    result.distance[0] = 1.5 * WALKING_SPEED * result.time_limit_s
+    assert result.design_stats(0)["walking"]
 
 
 def test_interim_outputs_are_marked_and_progress_is_printed(small_grammar, tmp_path, monkeypatch):
