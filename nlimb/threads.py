@@ -3,10 +3,10 @@
 A CPU run here is many small tensor ops (the default model is 16 wide) between Warp kernel
 launches, which run on the calling thread. Intra-op threads gain little on such ops, and when
 the cores are shared with other work, threads that wait for each other at every op's barrier
-lose far more: on a loaded 2-core machine sampling 512 designs took 4x longer with 2 threads
-than with 1 (docs/PERFORMANCE.md). So by default torch gets half the cores this process may run
-on, at most 4 (1 on a 2-core machine), and one inter-op thread; spawned worker processes get one
-(they inherit ``OMP_NUM_THREADS``). ``NLIMB_THREADS`` overrides the count.
+lose far more (docs/PERFORMANCE.md has the measurements). So by default torch gets half the
+cores this process may run on, at most 4 (1 on a 2-core machine), and one inter-op thread;
+spawned worker processes get one (they inherit ``OMP_NUM_THREADS``). ``NLIMB_THREADS``
+overrides the count. Warp's CPU kernels need no setting: each launch runs on the calling thread.
 """
 
 from __future__ import annotations
