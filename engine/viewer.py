@@ -7,7 +7,8 @@ Scene layout (meshcat paths)::
     /meshcat/robot/b03_big_limb_link          one node per body (named like the USD prims),
         geom_05/cylinder, cap_from, cap_to    posed in the world; each capsule is a cylinder
                                               plus two spheres, fixed in its body's frame
-    /meshcat/ground                           a flat plane, or a terrain heightfield mesh
+    /meshcat/ground                           a flat plane, or a terrain heightfield mesh (the
+                                              path's surroundings, at most 256 samples a side)
 
 A trajectory (T, B, 7) of body world poses becomes one meshcat animation (a position and a
 quaternion track per body) that plays in the browser with meshcat's own controls.
