@@ -48,7 +48,10 @@ TERRAIN_MARGIN = 3.0  # m of a heightfield kept around the path (the rest is cro
 MAX_TERRAIN_SAMPLES = 256  # per side of the embedded heightfield grid (a larger one is subsampled)
 # A cap sphere as large as its cylinder meets it along a band of nearly coincident surfaces, which
 # z-fight; slightly smaller, it stays inside the faceted cylinder there and shows only at the end.
+# Capsules meeting at a joint put caps of one radius at one point: each further cap there is
+# slightly smaller, so one always hides the others.
 CAP_SHRINK = 0.97
+CAP_STEP = 0.012
 _CAPSULE_SEGMENTS = 24  # cylinder facets: meshcat's 50 make large animations heavy to render
 
 
@@ -86,6 +89,8 @@ def draw_design(vis, design, poses=None):
     m = _morphology(design)
     poses = rest_poses(m) if poses is None else np.asarray(poses, float)
     y_axis = np.array([0.0, 1.0, 0.0])
+    rest_pos, rest_rot = m.rest_transforms()
+    at_point: dict[tuple, int] = {}  # caps so far at each rest-pose point
     for b in range(m.num_bodies):
         node = vis[body_node(m, b)]
         material = mg.MeshLambertMaterial(color=part_color(m.body_part[b]))
@@ -100,7 +105,10 @@ def draw_design(vis, design, poses=None):
                 # three.js cylinders run along their local y axis
                 geom["cylinder"].set_transform(_matrix(0.5 * (a + c), rotation_between(y_axis, (c - a) / length)))
             for name, end in (("cap_from", a), ("cap_to", c)):
-                geom[name].set_object(mg.Sphere(CAP_SHRINK * r if length > 1e-9 else r), material)
+                point = tuple(np.round(rest_pos[b] + rest_rot[b] @ end, 6))
+                k = at_point[point] = at_point.get(point, -1) + 1
+                scale = (CAP_SHRINK if length > 1e-9 else 1.0) - CAP_STEP * k
+                geom[name].set_object(mg.Sphere(scale * r), material)
                 geom[name].set_transform(_matrix(end, np.eye(3)))
         node.set_transform(_matrix(poses[b, :3], quat_to_matrix(poses[b, 3:])))
 

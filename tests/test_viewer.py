@@ -195,6 +195,17 @@ def test_gait_page_names_the_design_and_follows_it(design, tmp_path):
     assert json.loads(re.search(r"var cfg = (\{.*?\});", static).group(1))["follow"] is False
     assert "nlimb-caption" not in static
     objects = {c["path"]: c["object"]["geometries"][0] for c in commands(html) if c["type"] == "set_object"}
+    # Caps of capsules that meet at a joint (same point, same radius) must not coincide either.
+    pos, rot = m.rest_transforms()
+    ends = {}
+    for g in range(m.num_geoms):
+        b = int(m.geom_body[g])
+        node = f"/meshcat/{viewer.body_node(m, b)}/geom_{g:02d}"
+        for cap, end in (("cap_from", m.geom_from[g]), ("cap_to", m.geom_to[g])):
+            key = tuple(np.round(pos[b] + rot[b] @ end, 6))
+            ends.setdefault(key, []).append(objects[f"{node}/{cap}"]["radius"])
+    shared = [radii for radii in ends.values() if len(radii) > 1]
+    assert shared and all(len(set(radii)) == len(radii) for radii in shared)
     for g in range(m.num_geoms):
         node = f"/meshcat/{viewer.body_node(m, int(m.geom_body[g]))}/geom_{g:02d}"
         if f"{node}/cylinder" in objects:
