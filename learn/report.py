@@ -321,11 +321,17 @@ def fmt_return(x) -> str:
 
 
 def fmt_speed(x) -> str:
-    return "n/a" if x is None else f"{x:.3f} m/s"
+    return "n/a" if x is None else f"{_unsigned_zero(x, 3)} m/s"
 
 
 def fmt_distance(x) -> str:
-    return "n/a" if x is None else f"{x:.2f} m"
+    return "n/a" if x is None else f"{_unsigned_zero(x, 2)} m"
+
+
+def _unsigned_zero(x: float, digits: int) -> str:
+    """``x`` to ``digits`` decimals, with no minus sign on a value that rounds to zero."""
+    text = f"{x:.{digits}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0 else text
 
 
 def fmt_probability(x) -> str:

@@ -92,6 +92,12 @@ def test_verdict_says_plainly_when_nothing_walks():
     assert report.verdict([walker], walker, 1).startswith("1 of 1 top designs walk; the best design")
 
 
+def test_number_formats():
+    assert report.fmt_speed(-0.0004) == "0.000 m/s" and report.fmt_speed(-0.02) == "-0.020 m/s"
+    assert report.fmt_distance(-0.001) == "0.00 m" and report.fmt_return(1038.64) == "1038.6"
+    assert report.fmt_return(None) == report.fmt_speed(None) == "n/a"
+
+
 def test_training_wall_clock_sums_sessions(tmp_path):
     path = tmp_path / "metrics.jsonl"
     loops = [10.0, 20.0, 30.0, 5.0, 12.0]  # a resumed session restarts the loop clock
