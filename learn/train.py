@@ -40,6 +40,7 @@ from pathlib import Path
 from ..engine.terrain import TerrainError
 from ..files import write_atomic
 from ..grammar import GrammarError, load_grammar
+from ..threads import configure_threads
 from ..workers import close_shared_pools, enable_auto_workers
 from .baselines import generalization_study, plan_budget, run_baseline
 from .checkpoint import CheckpointError, list_checkpoints, load_resumable, remove_orphans
@@ -59,6 +60,7 @@ EXIT_DIVERGED = 4  # the divergence guard stopped training (a non-finite loss, g
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     enable_auto_workers()  # our entry points are safe for spawned workers to re-import
+    configure_threads()  # before any torch work: its pools start at the first op
     if env_world_size() > 1:
         try:
             code = main_distributed(args)

@@ -816,11 +816,12 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
         if run["method"] == "nlimb":
             best = data["best_design"]
             design, description = best["id"], best["description"]
-            likely = data["most_likely_design"]
+            mode = data["mode_design"]
             top = ", ".join(f"`{d['id']}` p {'n/a' if d.get('probability') is None else format(d['probability'], '.3g')}"
                             for d in data.get("top_designs", [])[:3])
-            distribution = (f"most likely (greedy) `{likely['id']}`; top sampled: {top or '-'}; "
-                            f"converged: {'yes' if data['converged'] else 'no'}")
+            speed = "" if best.get("forward_speed_mps") is None else f"; {best['forward_speed_mps']:.3f} m/s"
+            distribution = (f"mode `{mode['id']}` p {mode['probability']:.3g}; top sampled: {top or '-'}; "
+                            f"converged: {'yes' if data['converged'] else 'no'}{speed}")
         else:
             design, description, distribution = data["best_design"], data["best_description"], "-"
         files = copied.get(run["key"], [])
