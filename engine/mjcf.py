@@ -34,10 +34,12 @@ frequency and damping ratio, which decide bounce and settling; MuJoCo's resting 
 then (1 - d) of the engine's, or less where contacts share a body (fractions of a mm here). The
 load ``m`` is:
 
-- contacts: the engine applies ``contact_stiffness`` and its contact damping per contact
-  sphere, and MuJoCo's ``k`` acts per unit load, so each geom's load is the mass of its contact
-  spheres, its body's mass over the body's spheres (:func:`geom_sphere_mass`): MuJoCo then gets
-  the engine's nominal frequency and damping ratio per sphere;
+- contacts: the engine applies ``K`` = ``contact_stiffness`` and ``c = 2 zeta sqrt(K m_s)``
+  (``SimConfig.contact_damping``, ``zeta`` = ``contact_damping_ratio``) per contact sphere,
+  ``m_s`` the sphere's share of its body's mass (the engine's ``sphere_mass``). MuJoCo's ``k``
+  acts per unit load, so each geom's load is ``m_s`` (:func:`geom_sphere_mass`, the body's mass
+  over the body's spheres), ``k = K / m_s`` and ``b = c / m_s = 2 zeta sqrt(k)``: the engine's
+  frequency and damping ratio per sphere;
 - joint limits: ``limit_stiffness``/``limit_damping`` [N m/rad, N m s/rad] act on the hinge, and
   the load is the hinge's effective inertia at rest with the rest of the robot free,
   ``1 / (M^-1)_ii`` of the joint-space mass matrix M (armature included), per hinge: MuJoCo
@@ -45,10 +47,13 @@ load ``m`` is:
   holding a load deflects as far as the engine's ((1 - d) of it; using the diagonal ``M_ii``
   instead made it 1.7 times too soft on a test arm).
 
-``k`` and ``b`` are capped at MuJoCo's stable rate (its ``refsafe`` rule, time constant at least
-two steps: ``k <= 1/(2 dt)^2``, ``b <= 1/dt``). At the engine's default substep and stiffness
-the cap binds for every sphere lighter than 1.2 kg (all of the reference designs'), which makes
-MuJoCo's contacts softer than the engine's. Pass a shorter ``timestep`` to lift it.
+``k`` and ``b`` are capped at MuJoCo's stable rate (as its ``refsafe`` rule for time constants,
+at least two steps: ``k <= 1/(2 dt)^2``; and ``b <= 1/dt``, since MuJoCo's soft constraint
+updates the velocity explicitly, by about ``1 - d b dt`` per step). At the engine's default substep
+and stiffness the ``k`` cap binds for every sphere lighter than 1.2 kg (all of the reference
+designs'), which makes MuJoCo's contacts softer than the engine's, and the ``b`` cap then holds
+MuJoCo's damping ratio ``b / (2 sqrt(k))`` at 1 (critical) where the engine's ``zeta`` is larger.
+Pass a shorter ``timestep`` to lift both (``b`` needs ``dt < 1 / (2 zeta sqrt(k))``).
 
 Contacts use ``d`` = :data:`IMPEDANCE` = 0.9, MuJoCo's usual value: a small ``d`` would also
 match the resting penetration, but it made MuJoCo's step unstable at the engine's substep
@@ -77,7 +82,7 @@ from .model import capsule_sphere_count
 from .simulator import SimConfig
 
 __all__ = ["build_mjcf", "export_mjcf", "contact_solref", "limit_solref", "hinge_inertia", "mass_matrix", "geom_sphere_mass",
-           "contact_damping", "IMPEDANCE", "LIMIT_IMPEDANCE", "body_name", "joint_names"]
+           "IMPEDANCE", "LIMIT_IMPEDANCE", "body_name", "joint_names"]
 
 IMPEDANCE = 0.9  # solimp d of contacts (MuJoCo's default range); see the module docstring
 LIMIT_IMPEDANCE = 0.01  # solimp d of joint limits: small, so a limit holding a load gives the engine's deflection
@@ -149,18 +154,10 @@ def geom_sphere_mass(m: Morphology, sphere_spacing: float) -> np.ndarray:
     return m.body_mass[m.geom_body] / per_body[m.geom_body]
 
 
-def contact_damping(config: SimConfig, sphere_mass):
-    """The engine's normal damping [N s/m] of a contact sphere of mass ``sphere_mass`` [kg]: a
-    constant per sphere, or a function of the sphere's mass where the config gives one (a
-    damping ratio of critical)."""
-    damping = config.contact_damping
-    return damping(sphere_mass) if callable(damping) else np.full_like(np.asarray(sphere_mass, float), damping)
-
-
 def contact_solref(m: Morphology, config: SimConfig, timestep: float | None = None) -> np.ndarray:
     """Direct-mode ``solref`` (G, 2) of each geom, (-k [1/s^2], -b [1/s]) (module docstring)."""
     load = geom_sphere_mass(m, config.sphere_spacing)
-    return _direct_solref(config.contact_stiffness, contact_damping(config, load), load, timestep or config.dt)
+    return _direct_solref(config.contact_stiffness, config.contact_damping(load), load, timestep or config.dt)
 
 
 def limit_solref(m: Morphology, config: SimConfig, timestep: float | None = None) -> np.ndarray:

@@ -14,10 +14,10 @@ mujoco = pytest.importorskip("mujoco")
 from engine_helpers import body_morphology, largest_hexapod, numpy_kinematics, quat_xyzw_to_matrix  # noqa: E402
 from nlimb import cli  # noqa: E402
 from nlimb.engine.mjcf import (  # noqa: E402
-    IMPEDANCE, LIMIT_IMPEDANCE, body_name, build_mjcf, contact_damping, contact_solref, export_mjcf, geom_sphere_mass,
+    IMPEDANCE, LIMIT_IMPEDANCE, body_name, build_mjcf, contact_solref, export_mjcf, geom_sphere_mass,
     hinge_inertia, joint_names, limit_solref, mass_matrix,
 )
-from nlimb.engine.model import capsule_sphere_count  # noqa: E402
+from nlimb.engine.model import capsule_sphere_count, pack_design  # noqa: E402
 from nlimb.engine.simulator import SimConfig  # noqa: E402
 from nlimb.grammar import load_grammar  # noqa: E402
 from nlimb.grammar.morphology import quat_to_matrix  # noqa: E402
@@ -159,9 +159,14 @@ def test_contact_and_limit_mapping_follow_the_config(designs):
     count = np.array([capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g]) for g in range(m.num_geoms)])
     load = m.body_mass[m.geom_body] / np.array([count[m.geom_body == m.geom_body[g]].sum() for g in range(m.num_geoms)])
     np.testing.assert_allclose(geom_sphere_mass(m, config.sphere_spacing), load, rtol=1e-12)
-    fine = config.dt / 8  # a step short enough that no cap binds
+    packed = pack_design(m, sphere_spacing=config.sphere_spacing).arrays  # the engine's own sphere masses
+    np.testing.assert_allclose(packed["sphere_mass"], np.repeat(load, count), rtol=1e-6)
+    # The engine's damping c = 2 zeta sqrt(K m_s) gives b = c / m_s = 2 zeta sqrt(k): at zeta = 5,
+    # b passes the 1/dt cap unless the step is short, so none binds at dt/64.
+    fine = config.dt / 64
+    zeta = config.contact_damping_ratio
     np.testing.assert_allclose(contact_solref(m, config, fine),
-                               -np.column_stack([2.0e4 / load, contact_damping(config, load) / load]), rtol=1e-12)
+                               -np.column_stack([2.0e4 / load, 2.0 * zeta * np.sqrt(2.0e4 / load)]), rtol=1e-12)
     np.testing.assert_allclose(limit_solref(m, config, fine), -np.column_stack([100.0 / hinge_inertia(m), 1.0 / hinge_inertia(m)]))
     # Capped at MuJoCo's stable rate: time constant >= 2 steps.
     stiff = SimConfig(contact_stiffness=1.0e9)
