@@ -43,6 +43,7 @@ from .model import pack_design
 __all__ = [
     "add_design",
     "add_terrain",
+    "design_contact_damping",
     "design_builder",
     "replicated_model",
     "dof_maps",
@@ -51,6 +52,15 @@ __all__ = [
 ]
 
 _IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)
+
+
+def design_contact_damping(m: Morphology, config) -> float:
+    """The design's one contact damping for Newton [N s/m]: the engine's law
+    ``SimConfig.contact_damping`` at the design's mean sphere mass (its mass over its contact
+    spheres). Newton averages a shape pair's two gains, robot and ground, so per-part values
+    would not reach a contact as they are; one value per design keeps each robot's law whole."""
+    spheres = pack_design(m, sphere_spacing=config.sphere_spacing).num_spheres
+    return float(config.contact_damping(m.total_mass / max(spheres, 1)))
 
 
 def _newton():
@@ -213,9 +223,9 @@ def replicated_model(morphologies, counts, field=None, *, config=None, device=No
     cfg = config or SimConfig()
     main = newton.ModelBuilder(up_axis=newton.Axis.Z, gravity=tuple(cfg.gravity))
     spawn, ground = (0.0, 0.0), 0.0
-    # Newton's penalty damping is one value per shape pair: ours at the mean sphere's mass share.
-    spheres = [pack_design(m).num_spheres for m in morphologies]
-    kd = [cfg.contact_damping(m.total_mass / max(n, 1)) for m, n in zip(morphologies, spheres)]
+    # Newton's penalty damping is one value per shape pair (the two shapes' mean): each design's
+    # own, and the terrain's at the designs' mean, so a pair is near its design's value.
+    kd = [design_contact_damping(m, cfg) for m in morphologies]
     if field is not None:
         add_terrain(main, field, contact_ke=cfg.contact_stiffness, contact_kd=float(np.mean(kd)) if kd else 0.0,
                     friction=cfg.terrain_friction)

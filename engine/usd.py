@@ -62,9 +62,12 @@ broadcasts one value to all DOFs of a joint.
 Contacts. Each part's physics material has its friction coefficient (times
 ``SimConfig.terrain_friction``, which the engine multiplies in) as static and dynamic friction,
 restitution 0, and in Newton's ``NewtonMaterialAPI`` the contact spring-damper
-``newton:contactStiffness`` [N/m] and ``newton:contactDamping`` [N s/m] (the engine's, which it
-applies per contact sphere, the damping for the part's sphere mass; Newton applies them per
-contact point) and no torsional or rolling friction. The scene's ``newton:timeStepsPerSecond`` is the engine's substep rate and its
+``newton:contactStiffness`` [N/m] and ``newton:contactDamping`` [N s/m], and no torsional or
+rolling friction. The engine applies both per contact sphere, its damping
+``2 zeta sqrt(k m_s)`` for the sphere's mass share ``m_s`` (``SimConfig.contact_damping``);
+Newton applies them per contact point and averages a pair's two values, so every material of a
+design carries one damping, the engine's at the design's mean sphere mass (its mass over its
+contact spheres), the value :func:`nlimb.engine.newton_bridge.replicated_model` gives Newton. The scene's ``newton:timeStepsPerSecond`` is the engine's substep rate and its
 gravity the engine's.
 
 Every joint also stores our per-hinge values in SI units (rad) as ``nlimb:`` custom attributes,
@@ -85,7 +88,7 @@ import numpy as np
 
 from ..files import write_atomic
 from ..grammar.morphology import Morphology, matrix_to_quat, quat_to_matrix, rotation_between
-from .mjcf import contact_damping, geom_sphere_mass
+from .newton_bridge import design_contact_damping
 from .simulator import SimConfig
 
 __all__ = ["export_usd", "build_stage", "ROBOT_PATH", "JOINTS_PATH"]
@@ -195,7 +198,7 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
 
     # One physics material per part (friction is a part property).
     materials = {}
-    damping_of = contact_damping(config, geom_sphere_mass(m, config.sphere_spacing))
+    contact_damping = design_contact_damping(m, config)
     for g in range(m.num_geoms):
         part = m.body_part[m.geom_body[g]]
         if part in materials:
@@ -208,7 +211,7 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
         api.CreateRestitutionAttr(0.0)
         # Newton's material schema: the contact spring-damper, and no torsional or rolling friction.
         mat.GetPrim().AddAppliedSchema("NewtonMaterialAPI")
-        for name, value in (("newton:contactStiffness", config.contact_stiffness), ("newton:contactDamping", damping_of[g]),
+        for name, value in (("newton:contactStiffness", config.contact_stiffness), ("newton:contactDamping", contact_damping),
                             ("newton:torsionalFriction", 0.0), ("newton:rollingFriction", 0.0)):
             mat.GetPrim().CreateAttribute(name, Sdf.ValueTypeNames.Float, custom=True).Set(float(value))
         materials[part] = mat

@@ -359,7 +359,7 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
     angle, damping, armature, limits and their gains, friction, contact gains and the substep."""
     from nlimb.engine.simulator import SimConfig
 
-    from nlimb.engine.mjcf import contact_damping, geom_sphere_mass
+    from nlimb.engine.model import capsule_sphere_count
 
     config = SimConfig(limit_stiffness=321.0, limit_damping=3.5, contact_stiffness=3.0e4, terrain_friction=0.8, substeps=5,
                        gravity=(0.0, 0.0, -9.0))
@@ -392,11 +392,14 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
             np.testing.assert_allclose(arrays["velocity_limit"][theirs], m.dof_velocity_limit[ours], rtol=1e-6)
         # Shapes: friction, contact spring-damper, no torsional/rolling friction, no restitution.
         shape_body = model.shape_body.numpy()
-        damping = contact_damping(config, geom_sphere_mass(m, config.sphere_spacing))
+        # One damping per design: the engine's law at the design's mass over its contact spheres.
+        spheres = sum(capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g], config.sphere_spacing)
+                      for g in range(m.num_geoms))
+        damping = 2.0 * config.contact_damping_ratio * np.sqrt(config.contact_stiffness * m.total_mass / spheres)
         for s in range(model.shape_count):
             g = np.flatnonzero(m.geom_body == body_map[shape_body[s]])[0]  # a part's geoms share one material
             assert model.shape_material_mu.numpy()[s] == pytest.approx(m.geom_friction[g] * config.terrain_friction, rel=1e-6)
-            assert model.shape_material_kd.numpy()[s] == pytest.approx(damping[g], rel=1e-6)
+            assert model.shape_material_kd.numpy()[s] == pytest.approx(damping, rel=1e-6)
         np.testing.assert_allclose(model.shape_material_ke.numpy(), config.contact_stiffness, rtol=1e-6)
         np.testing.assert_allclose(model.shape_material_mu_torsional.numpy(), 0.0)
         np.testing.assert_allclose(model.shape_material_mu_rolling.numpy(), 0.0)
