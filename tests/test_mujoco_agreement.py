@@ -7,7 +7,9 @@ gains, friction; see :mod:`nlimb.engine.mjcf`). With zero torques a robot folds 
 passive springs and limits and comes to rest where friction holds it, so the settled pose
 checks the two engines' contact laws together with the robot. Many designs settle onto their
 body, where the pose hardly depends on joint parameters: tests/test_mjcf.py checks those one
-by one.
+by one. Settling longer does not help: some designs rest on a slowly tipping balance and start
+to fall between 3 and 10 s in one engine or both. Designs known to settle differently are listed
+with their reason in ``KNOWN_DISAGREEMENTS``; every other sampled design must agree.
 """
 
 import numpy as np
@@ -24,6 +26,16 @@ SEEDS = range(16)
 SETTLE_TIME = 3.0  # s
 HEIGHT_TOL = 0.01  # m, settled root height
 ANGLE_TOL = 5.0  # deg, settled root orientation
+# Designs the engines settle differently, with the reason: excluded from the agreement by id, and
+# checked to still disagree, so that the list only shrinks.
+KNOWN_DISAGREEMENTS = {
+    # A hexapod standing on sprung elbows, at rest in both engines at 3 s: nlimb 10.1 mm lower
+    # (elbows 0.07 rad more bent). The engine's pose depends on its contact damping ratio (zeta
+    # 1 or 2: within 3 mm of MuJoCo; friction springs off: 11 mm higher), MuJoCo's does not
+    # (its uncapped zeta = 5 at 1/64 of the step: 1 mm from the capped one), so the feet's slide
+    # while settling, not the export, decides it.
+    "06ffd4d232b135b4": "nlimb's settled pose depends on contact_damping_ratio",
+}
 
 
 def rotation_angle(q_xyzw, q_wxyz) -> float:
@@ -62,10 +74,18 @@ def report(rows) -> str:
                      for i, h, hm, dz, a in rows)
 
 
-@pytest.mark.xfail(strict=False, reason="today's contacts bounce (restitution ~0.4 against MuJoCo's ~0), which "
-                                        "tips some designs into another resting pose; the physics helper's "
-                                        "non-bouncing contact law is meant to close this (issue 17)")
+def disagrees(row) -> bool:
+    return abs(row[3]) > HEIGHT_TOL or row[4] > ANGLE_TOL
+
+
 def test_settled_poses_agree_with_mujoco(settled):
-    bad = [r for r in settled if abs(r[3]) > HEIGHT_TOL or r[4] > ANGLE_TOL]
+    bad = [r for r in settled if r[0] not in KNOWN_DISAGREEMENTS and disagrees(r)]
     assert not bad, f"{len(bad)} of {len(settled)} designs settle differently:\n{report(bad)}"
 
+
+def test_known_disagreements_are_still_sampled_and_still_disagree(settled):
+    """Each known disagreement is still one: once the engines agree on it, drop it from the list."""
+    known = [r for r in settled if r[0] in KNOWN_DISAGREEMENTS]
+    assert len(known) == len(KNOWN_DISAGREEMENTS), "a known disagreement is no longer sampled"
+    agreeing = [r for r in known if not disagrees(r)]
+    assert not agreeing, f"now agreeing, remove from KNOWN_DISAGREEMENTS:\n{report(agreeing)}"
