@@ -8,8 +8,10 @@ passive springs and limits and comes to rest where friction holds it, so the set
 checks the two engines' contact laws together with the robot. Many designs settle onto their
 body, where the pose hardly depends on joint parameters: tests/test_mjcf.py checks those one
 by one. Settling longer does not help: some designs rest on a slowly tipping balance and start
-to fall between 3 and 10 s in one engine or both. Designs known to settle differently are listed
-with their reason in ``KNOWN_DISAGREEMENTS``; every other sampled design must agree.
+to fall between 3 and 10 s in one engine or both. A design still moving in MuJoCo at 3 s (root
+faster than 1 cm/s) is left out, at most two of them (one of 32 today). Designs known to settle
+differently are listed with their reason in ``KNOWN_DISAGREEMENTS``; every other sampled design
+must agree.
 """
 
 import numpy as np
@@ -22,16 +24,20 @@ from nlimb.engine.mjcf import build_mjcf  # noqa: E402
 from nlimb.engine.simulator import SimConfig  # noqa: E402
 from nlimb.grammar import load_grammar  # noqa: E402
 
-SEEDS = range(16)
+SEEDS = range(32)
 SETTLE_TIME = 3.0  # s
 HEIGHT_TOL = 0.01  # m, settled root height
 ANGLE_TOL = 5.0  # deg, settled root orientation
+# A design whose root still moves faster than this in MuJoCo at SETTLE_TIME has not settled there,
+# so its pose at that time is no resting pose to compare; at most MAX_UNSETTLED of them.
+SETTLED_SPEED = 0.01  # m/s
+MAX_UNSETTLED = 2
 # Designs the engines settle differently, with the reason: excluded from the agreement by id, and
 # checked to still disagree, so that the list only shrinks.
 KNOWN_DISAGREEMENTS = {
     # A hexapod standing on sprung elbows, at rest in both engines at 3 s: nlimb 10.1 mm lower
     # (elbows 0.07 rad more bent). The engine's pose depends on its contact damping ratio (zeta
-    # 1 or 2: within 3 mm of MuJoCo; friction springs off: 11 mm higher), MuJoCo's does not
+    # 1 or 2: within 3 mm of MuJoCo; friction springs off: 11 mm above MuJoCo), MuJoCo's does not
     # (its uncapped zeta = 5 at 1/64 of the step: 1 mm from the capped one), so the feet's slide
     # while settling, not the export, decides it.
     "06ffd4d232b135b4": "nlimb's settled pose depends on contact_damping_ratio",
@@ -47,7 +53,7 @@ def rotation_angle(q_xyzw, q_wxyz) -> float:
 
 @pytest.fixture(scope="module")
 def settled():
-    """Per design: (id, nlimb height, MuJoCo height, height difference [m], angle [deg])."""
+    """Per design: (id, nlimb height, MuJoCo height, height difference [m], angle [deg], MuJoCo root speed [m/s])."""
     grammar = load_grammar("hexapod")
     designs = [grammar.sample(seed=s) for s in SEEDS]
     config = SimConfig()
@@ -65,13 +71,13 @@ def settled():
             mujoco.mj_step(model, data)
         assert np.all(np.isfinite(data.qpos)), f"MuJoCo diverged on design {d.id}"
         rows.append((d.id, float(ours_pos[e, 2]), float(data.qpos[2]), float(ours_pos[e, 2] - data.qpos[2]),
-                     rotation_angle(ours_rot[e], data.qpos[3:7])))
+                     rotation_angle(ours_rot[e], data.qpos[3:7]), float(np.linalg.norm(data.qvel[:3]))))
     return rows
 
 
 def report(rows) -> str:
     return "\n".join(f"  {i}: nlimb {h:.3f} m, MuJoCo {hm:.3f} m, dz {dz * 1000:+.0f} mm, angle {a:.1f} deg"
-                     for i, h, hm, dz, a in rows)
+                     for i, h, hm, dz, a, _ in rows)
 
 
 def disagrees(row) -> bool:
@@ -79,8 +85,11 @@ def disagrees(row) -> bool:
 
 
 def test_settled_poses_agree_with_mujoco(settled):
-    bad = [r for r in settled if r[0] not in KNOWN_DISAGREEMENTS and disagrees(r)]
-    assert not bad, f"{len(bad)} of {len(settled)} designs settle differently:\n{report(bad)}"
+    unsettled = [r for r in settled if r[5] > SETTLED_SPEED]
+    assert len(unsettled) <= MAX_UNSETTLED, f"{len(unsettled)} designs still move in MuJoCo:\n{report(unsettled)}"
+    compared = [r for r in settled if r[5] <= SETTLED_SPEED and r[0] not in KNOWN_DISAGREEMENTS]
+    bad = [r for r in compared if disagrees(r)]
+    assert not bad, f"{len(bad)} of {len(compared)} designs settle differently:\n{report(bad)}"
 
 
 def test_known_disagreements_are_still_sampled_and_still_disagree(settled):
