@@ -52,12 +52,46 @@ def run_copy(nlimb_run, tmp_path):
 
 
 # ---- the divergence guard --------------------------------------------------------------------
-@pytest.mark.parametrize("setting, quantity", [("ppo.learning_rate=1e3", " is nan"),
-                                               ("ppo.reward_scale=1e38", " is "),
-                                               ("env.reward.progress=1e38", " is ")])
-def test_divergence_stops_at_once_with_one_line(small_grammar, tmp_path, capsys, setting, quantity):
+# The issue's settings that blew a run up are out of range now and refused before anything runs;
+# the guard is tested on runs that go non-finite from within, at a chosen update.
+@pytest.mark.parametrize("setting", ["ppo.learning_rate=1e3", "ppo.reward_scale=1e38", "env.reward.progress=1e38"])
+def test_settings_that_diverge_are_refused_up_front(small_grammar, tmp_path, capsys, setting):
     run = tmp_path / "run"
-    assert main(tiny(run, small_grammar, "--set", setting, steps=3 * ITERATION)) == EXIT_DIVERGED
+    assert main(tiny(run, small_grammar, "--set", setting, steps=3 * ITERATION)) == 2
+    assert setting.partition("=")[0] in error_line(capsys)
+    assert not run.exists()
+
+
+@pytest.fixture
+def diverge_at(monkeypatch):
+    """``diverge_at(n, what)``: PPO's n-th update (1-based) goes non-finite: ``"parameter"`` leaves
+    a weight NaN (a step that blew up), ``"loss"`` reports an infinite value loss."""
+    update = ppo_module.PPO.update
+
+    def arm(n, what):
+        calls = {"n": 0}
+
+        def poisoned(self):
+            stats = update(self)
+            calls["n"] += 1
+            if calls["n"] == n:
+                if what == "parameter":
+                    with torch.no_grad():
+                        next(self.model.parameters()).view(-1)[0] = float("nan")
+                else:
+                    stats = {**stats, "value_loss": float("inf")}
+            return stats
+
+        monkeypatch.setattr(ppo_module.PPO, "update", poisoned)
+
+    return arm
+
+
+@pytest.mark.parametrize("what, quantity", [("parameter", " is nan"), ("loss", "value loss is inf")])
+def test_divergence_stops_at_once_with_one_line(small_grammar, tmp_path, capsys, diverge_at, what, quantity):
+    run = tmp_path / "run"
+    diverge_at(1, what)
+    assert main(tiny(run, small_grammar, steps=3 * ITERATION)) == EXIT_DIVERGED
     line = error_line(capsys)
     assert line.startswith("nlimb-train: error: training diverged at iteration 1: ") and quantity in line, line
     assert "no checkpoint was written before" in line
@@ -65,11 +99,12 @@ def test_divergence_stops_at_once_with_one_line(small_grammar, tmp_path, capsys,
     assert not (run / "best_design.json").exists() and not (run / "summary.json").exists()
 
 
-def test_divergence_keeps_the_last_finite_checkpoint(run_copy, capsys):
+def test_divergence_keeps_the_last_finite_checkpoint(run_copy, capsys, diverge_at):
     """Late divergence, keep_checkpoints=2: the checkpoints before it stay as they were."""
     before = snapshot(run_copy)
-    assert main(["--resume", str(run_copy), "--set", f"run.steps={6 * ITERATION}", "--set", "run.keep_checkpoints=2",
-                 "--set", "ppo.reward_scale=1e38"]) == EXIT_DIVERGED
+    diverge_at(1, "parameter")  # the resumed run's first update: iteration 4
+    assert main(["--resume", str(run_copy), "--set", f"run.steps={6 * ITERATION}",
+                 "--set", "run.keep_checkpoints=2"]) == EXIT_DIVERGED
     line = error_line(capsys)
     assert "training diverged at iteration 4: " in line and "checkpoints/ckpt_0000003.pt" in line, line
     after = snapshot(run_copy)
