@@ -282,7 +282,9 @@ class CoOptimizer:
                 self._next_build = self.builder.host_pool.background(self._build, self.next_records.choices())
         t3 = time.perf_counter()
         counters = env.info["counters"].tolist()
-        times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0]
+        # A resample's timings exist on every rank at the same iteration: reduced with the others.
+        resample_keys = [k for k in ("time/resample_wait_s", "time/resample_build_s") if k in metrics]
+        times = [t1 - t0, t2 - t1, t3 - t2, t3 - t0, *(metrics.pop(k) for k in resample_keys)]
         fps = [T * E / (t1 - t0), T * E / (t3 - t0)]
         # The mean derivation entropy [nats] of the designs now in the envs (not p_φ's own: that
         # is design/dist_entropy, estimated from fresh samples at the start and at each update).
@@ -292,6 +294,7 @@ class CoOptimizer:
                                                      device=dev)).tolist()
             times = self.ctx.all_reduce(torch.tensor(times, dtype=torch.float64, device=dev), "max").tolist()  # slowest
         fps, counters, entropy = added[:2], [int(c) for c in added[2:-1]], added[-1] / self.world_size
+        metrics.update(zip(resample_keys, times[4:]))
         if self.iteration == 1 and "design/dist_entropy" not in metrics:
             # p_φ's entropy before any update, so its curve starts at the start. Its own
             # generator: the training samples stay those of a run that does not log it.

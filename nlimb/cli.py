@@ -178,7 +178,7 @@ def cmd_view(args) -> int:
     except KeyboardInterrupt:
         return 0
     finally:
-        if vis is not None:
+        if vis is not None and args.zmq_url is None:  # a server given by --zmq-url is not ours to close
             close(vis)
         signal.signal(signal.SIGTERM, previous)
 
