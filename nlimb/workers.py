@@ -20,7 +20,6 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import Callable, Sequence
 
-
 _auto_enabled = False
 
 
@@ -75,8 +74,12 @@ class HostPool:
             return TaskStream(fn, args, None, max(total, 1))
         if self._executor is None:
             # spawn: the parent holds CUDA contexts and library threads that a fork would copy.
-            self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_worker_init, initargs=(os.getpid(),))
+            self._executor = ProcessPoolExecutor(
+                self.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(os.getpid(),),
+            )
         # Two chunks per worker even out their lengths.
         return TaskStream(fn, args, self._executor, -(-total // (2 * self.workers)))
 

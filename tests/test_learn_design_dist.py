@@ -8,13 +8,13 @@ from dataclasses import fields
 
 import pytest
 import torch
-
 from grammar_files import LOPSIDED_GRAMMAR, SMALL_GRAMMAR, load_text, recursive_grammar, start_graph_grammar
+
 from nlimb.grammar import Design, load_grammar
 from nlimb.learn.design_builder import DesignBuilder
 from nlimb.learn.design_dist import DerivationBatch, DesignDistConfig, DesignDistribution
-from nlimb.learn.grammar_tables import encode_partials
 from nlimb.learn.design_ppo import DesignPPO, DesignPPOConfig
+from nlimb.learn.grammar_tables import encode_partials
 
 SMALL_TEXTS = {
     "small": SMALL_GRAMMAR,
@@ -22,8 +22,6 @@ SMALL_TEXTS = {
     "start_graph": start_graph_grammar(),
     "chain4": recursive_grammar(4),  # recursion cut by the depth budget: masks must follow it
 }
-
-
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +131,9 @@ def analytic_init_prob(grammar, design):
     pd = grammar.start_design()
     p = 1.0
     for path, rule in design.derivation:
-        i = next(k for k, e in enumerate(pd.elements()) if "/".join(e.path) == path and not grammar.is_terminal(e.symbol))
+        i = next(
+            k for k, e in enumerate(pd.elements()) if "/".join(e.path) == path and not grammar.is_terminal(e.symbol)
+        )
         options = dict(pd.expansions())[i]
         p /= len(options)
         pd.apply(i, grammar.rule_by_name[rule].id)

@@ -8,8 +8,6 @@ from nlimb.learn.spaces import ENTITY_MASKS, FEATURE_KEYS, STRUCTURE_KEYS
 from nlimb.learn.synthetic import random_obs, random_structure
 
 
-
-
 def make_obs(E=16, seed=0, padding_value=float("nan")):
     g = torch.Generator().manual_seed(seed)
     s = random_structure(E, 6, 9, 8, generator=g)
