@@ -14,7 +14,7 @@ where ``done`` is set.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -30,7 +30,7 @@ from ..kernels.scatter import scatter_env_values
 from ..kernels.reward import NUM_COUNTERS, NUM_TERMS, TERM_NAMES, RewardWeights, reward_and_termination
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
 from .model import PaddedSizes
-from .simulator import SimConfig, Simulator
+from .simulator import SimConfig, Simulator, State
 from .terrain import TerrainBank, make_bank
 
 
@@ -90,6 +90,56 @@ def _host_copy(array: wp.array) -> torch.Tensor:
     return torch.from_numpy(host.copy() if array.device.is_cpu else host)
 
 
+@dataclass(eq=False)  # compared and hashed by identity, like the arrays it holds
+class EpisodeState:
+    """Every env's episode bookkeeping and step outputs as Warp arrays, ``E`` envs and ``T``
+    reward terms (:data:`~nlimb.kernels.reward.TERM_NAMES`). A checkpoint keeps all of it."""
+
+    prev_root_pos: wp.array = None
+    """Root position at the previous control step (the progress term's start), [E] vec3 [m]."""
+    episode_step: wp.array = None
+    """Control steps taken in the current episode, [E] int32."""
+    episode_return: wp.array = None
+    """Reward summed over the current episode, [E] float."""
+    episode_terms: wp.array = None
+    """Each reward term summed over the current episode, [E, T] float."""
+    counter: wp.array = None
+    """Reset launches so far, [1] int32: seeds the reset noise, so graph replays draw fresh noise."""
+    counters: wp.array = None
+    """Finished episodes by how they ended, cumulative, [len(EpisodeCounter)] int32 (kernels.reward.EpisodeCounter)."""
+    force_reset: wp.array = None
+    """Envs to restart at the next reset launch whether done or not, [E] int32 (0 or 1)."""
+    done: wp.array = None
+    """Whether the episode ended at this step (fall, explosion or time limit), [E] bool."""
+    timeout: wp.array = None
+    """Whether it ended by the time limit or an explosion, not a fall, [E] bool."""
+    reward: wp.array = None
+    """This step's reward, [E] float."""
+    reward_terms: wp.array = None
+    """This step's reward terms, [E, T] float."""
+    finished_return: wp.array = None
+    """Return of each env's last finished episode, [E] float."""
+    finished_length: wp.array = None
+    """Length of each env's last finished episode, [E] int32 [control steps]."""
+    finished_terms: wp.array = None
+    """Reward terms summed over each env's last finished episode, [E, T] float."""
+
+
+@dataclass
+class BodyPoses:
+    """World poses of every env's design bodies (each body's mass-carrying link), CPU copies.
+    ``B`` is the padded body count; slots past an env's own bodies hold zeros."""
+
+    root_pos: np.ndarray
+    """Root origin, (E, 3) [m]."""
+    pos: np.ndarray
+    """Body frame origins, (E, B, 3) [m]."""
+    rot: np.ndarray
+    """Body orientations, body axes to world, (E, B, 4) quaternions (x, y, z, w)."""
+    num_bodies: np.ndarray
+    """Bodies of each env's design, (E,) int."""
+
+
 class VecEnv:
     """Locomotion envs of different designs. Build from a grammar (padding to its largest design)."""
 
@@ -108,7 +158,7 @@ class VecEnv:
         dev = self.device
         zeros = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
         B, G, D = self.sizes.bodies, self.sizes.geoms, max(self.sizes.dofs, 1)
-        self.sim.env_terrain.assign(np.arange(E, dtype=np.int32) % self.terrain.count)
+        self.sim.state.env_terrain.assign(np.arange(E, dtype=np.int32) % self.terrain.count)
         spawn = self.terrain.spawn_xy
         self.spawn_xy = wp.vec2(*spawn)
         # Each terrain's height [m] at the spawn point, for resets and the fall-depth rule.
@@ -124,22 +174,16 @@ class VecEnv:
         self._derivation_ids: set[str] = set()
         self._derivations_json = "{}"
 
-        # episode state and outputs
-        self.prev_root_pos = zeros(E, wp.vec3)
-        self.episode_step = zeros(E, wp.int32)
-        self.episode_return = zeros(E, float)
-        self.episode_terms = zeros((E, NUM_TERMS), float)
-        self.force_reset = wp.array(np.ones(E, np.int32), dtype=wp.int32, device=dev)
+        self.episode = EpisodeState(
+            prev_root_pos=zeros(E, wp.vec3), episode_step=zeros(E, wp.int32), episode_return=zeros(E, float),
+            episode_terms=zeros((E, NUM_TERMS), float), counter=zeros(1, wp.int32),
+            counters=zeros(NUM_COUNTERS, wp.int32),  # indexed by kernels.reward.EpisodeCounter
+            force_reset=wp.array(np.ones(E, np.int32), dtype=wp.int32, device=dev),
+            done=zeros(E, wp.bool), timeout=zeros(E, wp.bool), reward=zeros(E, float),
+            reward_terms=zeros((E, NUM_TERMS), float), finished_return=zeros(E, float),
+            finished_length=zeros(E, wp.int32), finished_terms=zeros((E, NUM_TERMS), float),
+        )
         self._ones = wp.full(E, 1, dtype=wp.int32, device=dev)  # set_designs' reset flags
-        self.counter = zeros(1, wp.int32)
-        self.reward = zeros(E, float)
-        self.reward_terms = zeros((E, NUM_TERMS), float)
-        self.done = zeros(E, wp.bool)
-        self.timeout = zeros(E, wp.bool)
-        self.finished_return = zeros(E, float)
-        self.finished_length = zeros(E, wp.int32)
-        self.finished_terms = zeros((E, NUM_TERMS), float)
-        self.counters = zeros(NUM_COUNTERS, wp.int32)  # indexed by kernels.reward.EpisodeCounter
         self.obs_body = zeros((E, B, BODY_FEATURES), float)
         self.obs_geom = zeros((E, G, GEOM_FEATURES), float)
         self.obs_dof = zeros((E, D, DOF_FEATURES), float)
@@ -155,12 +199,14 @@ class VecEnv:
             "geom_body": t(m.geom_body), "dof_body": t(m.dof_body), "body_parent": t(m.body_parent),
             "body_mask": t(m.body_mask), "geom_mask": t(m.geom_mask), "dof_mask": t(m.dof_mask),
         }
-        self.actions = t(self.sim.actions)
-        self.reward_t, self.done_t, self.timeout_t = t(self.reward), t(self.done), t(self.timeout)
+        self.actions = t(self.sim.state.actions)
+        self._root_pos_t = t(self.sim.state.root_pos)
+        ep = self.episode
+        self.reward_t, self.done_t, self.timeout_t = t(ep.reward), t(ep.done), t(ep.timeout)
         self.info = {
-            "reward_terms": t(self.reward_terms), "episode_return": t(self.finished_return),
-            "episode_length": t(self.finished_length), "episode_terms": t(self.finished_terms),
-            "counters": t(self.counters),
+            "reward_terms": t(ep.reward_terms), "episode_return": t(ep.finished_return),
+            "episode_length": t(ep.finished_length), "episode_terms": t(ep.finished_terms),
+            "counters": t(ep.counters),
         }
         self.term_names = TERM_NAMES
         self._graph = None
@@ -189,17 +235,35 @@ class VecEnv:
         with self._on_stream():
             ids = self.sim.set_designs(env_ids, designs, packed)
             n = len(env_ids)
-            wp.launch(scatter_env_values, dim=n, inputs=[ids, self._ones[:n], self.force_reset], device=self.device)
+            wp.launch(scatter_env_values, dim=n, inputs=[ids, self._ones[:n], self.episode.force_reset], device=self.device)
             self._reset_and_observe(use_done=False)
         self._sync_torch()
 
+    # ---- reading the state ------------------------------------------------------------------
+    @property
+    def root_position(self) -> torch.Tensor:
+        """Every env's root origin, (E, 3) [m]: a zero-copy view, overwritten by the next step."""
+        return self._root_pos_t
+
+    def body_poses(self, env_ids=None) -> BodyPoses:
+        """World poses of the design bodies of ``env_ids`` (default: every env), copied to the host."""
+        st, m = self.sim.state, self.sim.model
+        ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids, dtype=np.int64).reshape(-1)
+        with self._on_stream():
+            link_pos, link_rot, root_pos = st.link_pos.numpy(), st.link_rot.numpy(), st.root_pos.numpy()
+            body_link, num_bodies = m.body_link.numpy()[:, ids], m.env_num_bodies.numpy()[ids]
+        used = body_link >= 0  # [B, n]; padding slots read link 0 and are zeroed below
+        links = np.where(used, body_link, 0)
+        pos = np.where(used[..., None], link_pos[links, ids[None, :]], 0.0).transpose(1, 0, 2)
+        rot = np.where(used[..., None], link_rot[links, ids[None, :]], 0.0).transpose(1, 0, 2)
+        return BodyPoses(root_pos=root_pos[ids].copy(), pos=np.ascontiguousarray(pos, np.float32),
+                         rot=np.ascontiguousarray(rot, np.float32), num_bodies=num_bodies.astype(np.int64))
+
     # ---- checkpoints -----------------------------------------------------------------------
-    # Link poses, contacts and observations are functions of these, recomputed on load.
-    _STATE_ARRAYS = ("prev_root_pos", "episode_step", "episode_return", "episode_terms", "counter", "counters",
-                     "force_reset", "done", "timeout", "reward", "reward_terms", "finished_return", "finished_length",
-                     "finished_terms")
-    _SIM_ARRAYS = ("root_pos", "root_rot", "root_vel", "joint_q", "joint_qd", "env_status", "actions", "env_terrain",
-                   "contact_spring", "contact_anchored")
+    # A checkpoint keeps State's saved fields and all of EpisodeState; link poses, contacts and
+    # observations are functions of them, recomputed on load.
+    _EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeState))
+    _RETIRED_SIM_FIELDS = ("contact_anchor",)  # older checkpoints' friction anchors: the springs restart at rest
 
     def state_dict(self) -> dict:
         """Everything needed to continue bit-for-bit: designs, physics state, episode state.
@@ -224,8 +288,8 @@ class VecEnv:
             "derivations": self._derivations_json,
             "designs": {i: d.to_json() for i, d in unique.items() if i not in replayable},
             "env_design": "\n".join(d.id for d in designs),
-            "sim": {k: _host_copy(getattr(self.sim, k)) for k in self._SIM_ARRAYS},
-            "env": {k: _host_copy(getattr(self, k)) for k in self._STATE_ARRAYS},
+            "sim": {k: _host_copy(getattr(self.sim.state, k)) for k in State.saved_fields()},
+            "env": {k: _host_copy(getattr(self.episode, k)) for k in self._EPISODE_FIELDS},
         }
 
     @staticmethod
@@ -245,14 +309,18 @@ class VecEnv:
         designs = [table[i] for i in self.state_design_ids(state)]
         if len(designs) != self.num_envs:
             raise ValueError(f"checkpoint has {len(designs)} envs, this env has {self.num_envs}")
+        saved = set(State.saved_fields())
+        unknown = [k for k in state["sim"] if k not in saved and k not in self._RETIRED_SIM_FIELDS]
+        unknown += [k for k in state["env"] if k not in self._EPISODE_FIELDS]
+        if unknown:
+            raise ValueError(f"checkpoint has state this env does not know: {', '.join(sorted(unknown))}")
         self.set_designs(np.arange(self.num_envs), designs)
         with self._on_stream():
             for k, v in state["sim"].items():
-                if k == "contact_anchor":  # an older checkpoint's friction anchors: the springs restart at rest
-                    continue
-                getattr(self.sim, k).assign(np.asarray(v))
+                if k in saved:  # a field missing from an older checkpoint keeps the reset's value
+                    getattr(self.sim.state, k).assign(np.asarray(v))
             for k, v in state["env"].items():
-                getattr(self, k).assign(np.asarray(v))
+                getattr(self.episode, k).assign(np.asarray(v))
             self.sim.forward_kinematics()
             self.observe()
         self._sync_torch()
@@ -268,7 +336,7 @@ class VecEnv:
     def reset(self) -> dict[str, torch.Tensor]:
         """Restart every env's episode; returns the observation dict."""
         with self._on_stream():
-            self.force_reset.fill_(1)
+            self.episode.force_reset.fill_(1)
             self._reset_and_observe(use_done=False)
         self._sync_torch()
         return self.obs
@@ -309,59 +377,59 @@ class VecEnv:
         self._reset_and_observe()
 
     def _reward_and_termination(self):
-        sim, m = self.sim, self.sim.model
+        sim, m, st, ep = self.sim, self.sim.model, self.sim.state, self.episode
         wp.launch(
             reward_and_termination, dim=self.num_envs,
             inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, sim.terrain_heights, float(self.terrain.cell),
-                    sim.terrain_origin, sim.env_terrain, self.spawn_ground, self._weights, self.target_xy,
+                    sim.terrain_origin, st.env_terrain, self.spawn_ground, self._weights, self.target_xy,
                     float(self.config.sim.control_dt),
-                    int(self.config.max_episode_steps), sim.root_pos, sim.root_rot, sim.actions, sim.joint_q,
-                    sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step, self.episode_return,
-                    self.episode_terms],
-            outputs=[self.reward, self.reward_terms, self.done, self.timeout, self.finished_return,
-                     self.finished_length, self.finished_terms, self.counters],
+                    int(self.config.max_episode_steps), st.root_pos, st.root_rot, st.actions, st.joint_q,
+                    st.joint_qd, st.env_status, ep.prev_root_pos, ep.episode_step, ep.episode_return,
+                    ep.episode_terms],
+            outputs=[ep.reward, ep.reward_terms, ep.done, ep.timeout, ep.finished_return,
+                     ep.finished_length, ep.finished_terms, ep.counters],
             device=self.device,
         )
 
     def _reset_and_observe(self, use_done: bool = True):
-        sim, m, cfg = self.sim, self.sim.model, self.config
+        sim, m, st, ep, cfg = self.sim, self.sim.model, self.sim.state, self.episode, self.config
         dev = self.device
-        wp.launch(advance_counter, dim=1, inputs=[self.counter], device=dev)
+        wp.launch(advance_counter, dim=1, inputs=[ep.counter], device=dev)
         wp.launch(
             reset_envs, dim=self.num_envs,
             inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.dof_lower, m.dof_upper,
                     m.env_num_links, m.env_rest_height, m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres,
                     sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin,
-                    sim.env_terrain, self.spawn_ground, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
-                    int(cfg.seed), int(use_done), self.counter, self.done, self.force_reset, sim.root_pos, sim.root_rot, sim.root_vel,
-                    sim.joint_q, sim.joint_qd, sim.env_status, self.prev_root_pos, self.episode_step,
-                    self.episode_return, self.episode_terms, sim.contact_anchored, sim._scratch["v"], sim._scratch["Rw"]],
-            outputs=[sim.link_pos, sim.link_rot, sim.link_vel],
+                    st.env_terrain, self.spawn_ground, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
+                    int(cfg.seed), int(use_done), ep.counter, ep.done, ep.force_reset, st.root_pos, st.root_rot, st.root_vel,
+                    st.joint_q, st.joint_qd, st.env_status, ep.prev_root_pos, ep.episode_step,
+                    ep.episode_return, ep.episode_terms, st.contact_anchored, sim.scratch.v, sim.scratch.Rw],
+            outputs=[st.link_pos, st.link_rot, st.link_vel],
             device=dev,
         )
         self.observe()
 
     def observe(self):
         """Write the observation arrays from the current state."""
-        sim, m, s = self.sim, self.sim.model, self.sizes
+        sim, m, st, s = self.sim, self.sim.model, self.sim.state, self.sizes
         dev, E = self.device, self.num_envs
         wp.launch(body_observations, dim=(s.bodies, E),
                   inputs=[m.body_link, m.link_mass, m.link_com, m.link_inertia, m.env_num_bodies,
-                          sim.link_pos, sim.link_rot, sim.link_vel], outputs=[self.obs_body], device=dev)
+                          st.link_pos, st.link_rot, st.link_vel], outputs=[self.obs_body], device=dev)
         wp.launch(geom_observations, dim=(s.geoms, E),
                   inputs=[m.geom_link, m.geom_from, m.geom_to, m.geom_radius, m.geom_density, m.geom_friction,
-                          m.env_num_geoms, sim.link_pos, sim.link_rot], outputs=[self.obs_geom], device=dev)
+                          m.env_num_geoms, st.link_pos, st.link_rot], outputs=[self.obs_geom], device=dev)
         if s.dofs > 0:
             wp.launch(dof_observations, dim=(s.dofs, E),
                       inputs=[m.link_axis, m.dof_lower, m.dof_upper, m.dof_gear, m.dof_armature, m.dof_stiffness,
-                              m.dof_damping, m.env_num_dofs, sim.joint_q, sim.joint_qd, sim.link_rot],
+                              m.dof_damping, m.env_num_dofs, st.joint_q, st.joint_qd, st.link_rot],
                       outputs=[self.obs_dof], device=dev)
         wp.launch(global_observations, dim=E,
-                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, sim.env_terrain,
-                          self.target_xy, sim.root_pos, sim.root_rot, sim.root_vel], outputs=[self.obs_global], device=dev)
+                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, st.env_terrain,
+                          self.target_xy, st.root_pos, st.root_rot, st.root_vel], outputs=[self.obs_global], device=dev)
         wp.launch(terrain_sensing, dim=(SENSE_COUNT, E),
-                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, sim.env_terrain,
-                          sim.root_pos, sim.root_rot], outputs=[self.obs_terrain], device=dev)
+                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, st.env_terrain,
+                          st.root_pos, st.root_rot], outputs=[self.obs_terrain], device=dev)
 
 
 class _NullContext:

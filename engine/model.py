@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Sequence
 
 import numpy as np
@@ -62,65 +62,140 @@ class PaddedSizes:
         )
 
 
-# Field name -> (slot kind, warp dtype, numpy per-slot shape, padding value)
-LINK_FIELDS = {
-    "link_parent": (wp.int32, (), -1),
-    "link_joint_pos": (wp.vec3, (3,), 0.0),
-    "link_joint_rot": (wp.quat, (4,), 0.0),
-    "link_axis": (wp.vec3, (3,), 0.0),
-    "link_mass": (wp.float32, (), 0.0),
-    "link_com": (wp.vec3, (3,), 0.0),
-    "link_inertia": (wp.mat33, (3, 3), 0.0),
-    "link_body": (wp.int32, (), -1),
-    "dof_lower": (wp.float32, (), 0.0),
-    "dof_upper": (wp.float32, (), 0.0),
-    "dof_gear": (wp.float32, (), 0.0),
-    "dof_damping": (wp.float32, (), 0.0),
-    "dof_armature": (wp.float32, (), 0.0),
-    "dof_stiffness": (wp.float32, (), 0.0),
-    "dof_velocity_limit": (wp.float32, (), 0.0),
-}
-BODY_FIELDS = {"body_link": (wp.int32, (), -1)}
-GEOM_FIELDS = {
-    "geom_link": (wp.int32, (), -1),
-    "geom_from": (wp.vec3, (3,), 0.0),
-    "geom_to": (wp.vec3, (3,), 0.0),
-    "geom_radius": (wp.float32, (), 0.0),
-    "geom_density": (wp.float32, (), 0.0),
-    "geom_friction": (wp.float32, (), 0.0),
-}
-SPHERE_FIELDS = {
-    "sphere_link": (wp.int32, (), -1),
-    "sphere_pos": (wp.vec3, (3,), 0.0),
-    # The piece of the capsule's segment each sphere covers, link coordinates [m]: halfway to
-    # its neighbours, so the pieces tile the segment and contact is exact between spheres.
-    "sphere_from": (wp.vec3, (3,), 0.0),
-    "sphere_to": (wp.vec3, (3,), 0.0),
-    "sphere_radius": (wp.float32, (), 0.0),
-    "sphere_friction": (wp.float32, (), 0.0),
-    "sphere_mass": (wp.float32, (), 0.0),  # kg: the link's mass over its spheres (the contact damping's mass)
-}
-ENV_FIELDS = {
-    "env_num_links": wp.int32,
-    "env_num_bodies": wp.int32,
-    "env_num_dofs": wp.int32,
-    "env_num_geoms": wp.int32,
-    "env_num_spheres": wp.int32,
-    "env_rest_height": wp.float32,
-    "env_total_mass": wp.float32,
-}
-# The learner's view of each design's structure, env-major: (dtype, slot kind, padding).
-STRUCTURE_FIELDS = {
-    "body_parent": (wp.int32, "bodies", -1),
-    "geom_body": (wp.int32, "geoms", -1),
-    "dof_body": (wp.int32, "dofs", -1),
-    "body_mask": (wp.bool, "bodies", False),
-    "geom_mask": (wp.bool, "geoms", False),
-    "dof_mask": (wp.bool, "dofs", False),
-}
-SLOT_KIND = {**{k: "links" for k in LINK_FIELDS}, **{k: "bodies" for k in BODY_FIELDS},
-             **{k: "geoms" for k in GEOM_FIELDS}, **{k: "spheres" for k in SPHERE_FIELDS}}
-SLOT_FIELDS = {**LINK_FIELDS, **BODY_FIELDS, **GEOM_FIELDS, **SPHERE_FIELDS}
+def _slot(kind: str, dtype, shape: tuple = (), pad=0.0):
+    """A slot-major model field, ``[slot, env]``: ``shape`` is the numpy shape of one slot's
+    value, ``pad`` fills the slots a design does not use."""
+    return field(default=None, metadata=dict(layout="slot", kind=kind, dtype=dtype, shape=shape, pad=pad))
+
+
+def _per_env(dtype):
+    """A model field of one value per env, ``[env]``."""
+    return field(default=None, metadata=dict(layout="env", dtype=dtype))
+
+
+def _structure(kind: str, dtype, pad):
+    """An env-major field of the learner's structure arrays, ``[env, slot]``."""
+    return field(default=None, metadata=dict(layout="structure", kind=kind, dtype=dtype, pad=pad))
+
+
+@dataclass(eq=False)  # compared and hashed by identity, like the arrays it holds
+class Model:
+    """Every env's design, as Warp arrays padded to :class:`PaddedSizes` (SI units).
+
+    ``L``, ``B``, ``G``, ``S`` and ``D`` are the padded link, body, geom, sphere and dof slot
+    counts and ``E`` the number of envs. Link ``l >= 1`` is hinge dof ``l - 1``, so the
+    ``dof_*`` fields are per link (link 0, the root, has zeros). Slots past a design's own
+    counts hold the padding (``-1`` for indices, else zero).
+    """
+
+    # Links, [L, E]
+    link_parent: wp.array = _slot("links", wp.int32, pad=-1)
+    """Parent link index, [L, E] int32 (-1 for the root)."""
+    link_joint_pos: wp.array = _slot("links", wp.vec3, (3,))
+    """Hinge position in the parent link's frame, [L, E] vec3 [m]."""
+    link_joint_rot: wp.array = _slot("links", wp.quat, (4,))
+    """Rest rotation of the link's frame in its parent's, [L, E] quat (x, y, z, w)."""
+    link_axis: wp.array = _slot("links", wp.vec3, (3,))
+    """Hinge axis in the link's frame, unit, [L, E] vec3 (zero for the root)."""
+    link_mass: wp.array = _slot("links", wp.float32)
+    """Mass, [L, E] float [kg] (zero for the massless links of a multi-hinge joint)."""
+    link_com: wp.array = _slot("links", wp.vec3, (3,))
+    """Centre of mass in the link's frame, [L, E] vec3 [m]."""
+    link_inertia: wp.array = _slot("links", wp.mat33, (3, 3))
+    """Inertia about the centre of mass in the link's frame, [L, E] mat33 [kg m^2]."""
+    link_body: wp.array = _slot("links", wp.int32, pad=-1)
+    """Design body the link belongs to, [L, E] int32."""
+    dof_lower: wp.array = _slot("links", wp.float32)
+    """Lower joint limit, [L, E] float [rad]."""
+    dof_upper: wp.array = _slot("links", wp.float32)
+    """Upper joint limit, [L, E] float [rad]."""
+    dof_gear: wp.array = _slot("links", wp.float32)
+    """Torque at action 1, [L, E] float [N m]."""
+    dof_damping: wp.array = _slot("links", wp.float32)
+    """Joint damping, [L, E] float [N m s/rad]."""
+    dof_armature: wp.array = _slot("links", wp.float32)
+    """Rotor inertia added on the joint's diagonal, [L, E] float [kg m^2]."""
+    dof_stiffness: wp.array = _slot("links", wp.float32)
+    """Joint spring towards q = 0, [L, E] float [N m/rad]."""
+    dof_velocity_limit: wp.array = _slot("links", wp.float32)
+    """Speed at or past which the drive gives no torque in the direction of motion, [L, E] float [rad/s]."""
+    # Bodies, [B, E]
+    body_link: wp.array = _slot("bodies", wp.int32, pad=-1)
+    """Link carrying the body's mass (its last hinge's link; 0 for the root), [B, E] int32."""
+    # Capsule geoms, [G, E]
+    geom_link: wp.array = _slot("geoms", wp.int32, pad=-1)
+    """Link the capsule is fixed to, [G, E] int32."""
+    geom_from: wp.array = _slot("geoms", wp.vec3, (3,))
+    """First end of the capsule's segment in the link's frame, [G, E] vec3 [m]."""
+    geom_to: wp.array = _slot("geoms", wp.vec3, (3,))
+    """Second end of the capsule's segment in the link's frame, [G, E] vec3 [m]."""
+    geom_radius: wp.array = _slot("geoms", wp.float32)
+    """Capsule radius, [G, E] float [m]."""
+    geom_density: wp.array = _slot("geoms", wp.float32)
+    """Capsule density, [G, E] float [kg/m^3]."""
+    geom_friction: wp.array = _slot("geoms", wp.float32)
+    """Coulomb friction coefficient, [G, E] float."""
+    # Contact spheres along the capsules, [S, E]
+    sphere_link: wp.array = _slot("spheres", wp.int32, pad=-1)
+    """Link the sphere is fixed to, [S, E] int32."""
+    sphere_pos: wp.array = _slot("spheres", wp.vec3, (3,))
+    """Sphere centre in the link's frame, [S, E] vec3 [m]."""
+    sphere_from: wp.array = _slot("spheres", wp.vec3, (3,))
+    """Start of the piece of the capsule's segment the sphere covers, link frame, [S, E] vec3 [m]:
+    halfway to its neighbours, so the pieces tile the segment and contact is exact between spheres."""
+    sphere_to: wp.array = _slot("spheres", wp.vec3, (3,))
+    """End of that piece, link frame, [S, E] vec3 [m]."""
+    sphere_radius: wp.array = _slot("spheres", wp.float32)
+    """Sphere (capsule) radius, [S, E] float [m]."""
+    sphere_friction: wp.array = _slot("spheres", wp.float32)
+    """Coulomb friction coefficient of the sphere's capsule, [S, E] float."""
+    sphere_mass: wp.array = _slot("spheres", wp.float32)
+    """The link's mass over its spheres, [S, E] float [kg]: the mass the contact damping is critical for."""
+    # Per env, [E]
+    env_num_links: wp.array = _per_env(wp.int32)
+    """Links the env's design uses, [E] int32."""
+    env_num_bodies: wp.array = _per_env(wp.int32)
+    """Bodies of the env's design, [E] int32."""
+    env_num_dofs: wp.array = _per_env(wp.int32)
+    """Hinge dofs of the env's design, [E] int32."""
+    env_num_geoms: wp.array = _per_env(wp.int32)
+    """Capsules of the env's design, [E] int32."""
+    env_num_spheres: wp.array = _per_env(wp.int32)
+    """Contact spheres of the env's design, [E] int32."""
+    env_rest_height: wp.array = _per_env(wp.float32)
+    """Root height above the ground at which the design stands at rest, [E] float [m]."""
+    env_total_mass: wp.array = _per_env(wp.float32)
+    """Design mass, [E] float [kg]."""
+    # The learner's view of each design's structure, env-major, [E, slot]
+    body_parent: wp.array = _structure("bodies", wp.int32, -1)
+    """Parent body, [E, B] int32 (-1 for the root and padding)."""
+    geom_body: wp.array = _structure("geoms", wp.int32, -1)
+    """Body each capsule belongs to, [E, G] int32."""
+    dof_body: wp.array = _structure("dofs", wp.int32, -1)
+    """Body each dof moves, [E, D] int32."""
+    body_mask: wp.array = _structure("bodies", wp.bool, False)
+    """Which body slots the design uses, [E, B] bool."""
+    geom_mask: wp.array = _structure("geoms", wp.bool, False)
+    """Which geom slots the design uses, [E, G] bool."""
+    dof_mask: wp.array = _structure("dofs", wp.bool, False)
+    """Which dof slots the design uses, [E, D] bool."""
+
+
+def _model_fields(layout: str) -> dict:
+    return {f.name: f.metadata for f in fields(Model) if f.metadata["layout"] == layout}
+
+
+# Tables of the Model's fields by layout, from their metadata.
+#: slot-major fields: name -> (warp dtype, numpy per-slot shape, padding value)
+SLOT_FIELDS = {k: (m["dtype"], m["shape"], m["pad"]) for k, m in _model_fields("slot").items()}
+#: slot-major fields: name -> slot kind ("links", "bodies", "geoms" or "spheres")
+SLOT_KIND = {k: m["kind"] for k, m in _model_fields("slot").items()}
+#: per-env fields: name -> warp dtype
+ENV_FIELDS = {k: m["dtype"] for k, m in _model_fields("env").items()}
+#: env-major structure fields: name -> (warp dtype, slot kind, padding value)
+STRUCTURE_FIELDS = {k: (m["dtype"], m["kind"], m["pad"]) for k, m in _model_fields("structure").items()}
+LINK_FIELDS = {k: v for k, v in SLOT_FIELDS.items() if SLOT_KIND[k] == "links"}
+SPHERE_FIELDS = {k: v for k, v in SLOT_FIELDS.items() if SLOT_KIND[k] == "spheres"}
 
 
 @dataclass
@@ -293,8 +368,9 @@ def _pad(p: PackedDesign, sizes: PaddedSizes) -> dict[str, np.ndarray]:
     return out
 
 
-class PackedModel:
-    """Per-env design arrays on one device, padded to ``sizes``.
+class PackedModel(Model):
+    """The :class:`Model` of ``num_envs`` envs on one device, padded to ``sizes``, with the
+    design table its rows are gathered from.
 
     Packed designs live in a device-resident design table of ``table_size`` rows, indexed by
     design id (least recently used rows are recycled). :meth:`set_designs` uploads only the
@@ -313,17 +389,16 @@ class PackedModel:
         self._count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres,
                        "dofs": sizes.dofs}
         dev, C = self.device, self.table_size
-        self.arrays: dict[str, wp.array] = {}
         self._table: dict[str, wp.array] = {}
         for name, (dtype, _, _) in SLOT_FIELDS.items():
             n = self._count[SLOT_KIND[name]]
-            self.arrays[name] = wp.zeros((n, num_envs), dtype=dtype, device=dev)
+            setattr(self, name, wp.zeros((n, num_envs), dtype=dtype, device=dev))
             self._table[name] = wp.zeros((C, n), dtype=dtype, device=dev)
         for name, dtype in ENV_FIELDS.items():
-            self.arrays[name] = wp.zeros(num_envs, dtype=dtype, device=dev)
+            setattr(self, name, wp.zeros(num_envs, dtype=dtype, device=dev))
             self._table[name] = wp.zeros(C, dtype=dtype, device=dev)
         for name, (dtype, kind, _) in STRUCTURE_FIELDS.items():
-            self.arrays[name] = wp.zeros((num_envs, self._count[kind]), dtype=dtype, device=dev)
+            setattr(self, name, wp.zeros((num_envs, self._count[kind]), dtype=dtype, device=dev))
             self._table[name] = wp.zeros((C, self._count[kind]), dtype=dtype, device=dev)
         self.designs: list[Design | None] = [None] * num_envs
         self.host_pool = host_pool or HostPool(0)  # packs designs off the main process where given workers
@@ -343,15 +418,14 @@ class PackedModel:
             kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
             columns = table.shape[1]
             dim = (columns, self.num_envs)
-        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, self.arrays[name]],
+        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, getattr(self, name)],
                            device=self.device, record_cmd=True)
         return launch, columns
 
-    def __getattr__(self, name):
-        arrays = self.__dict__.get("arrays")
-        if arrays is not None and name in arrays:
-            return arrays[name]
-        raise AttributeError(name)
+    @property
+    def arrays(self) -> dict[str, wp.array]:
+        """The :class:`Model` fields by name, in declaration order."""
+        return {f.name: getattr(self, f.name) for f in fields(Model)}
 
     def _table_slots(self, designs: list[Design], packed: Sequence[PackedRows] = ()) -> np.ndarray:
         """Table rows holding ``designs``, uploading the ones not there yet (their rows taken

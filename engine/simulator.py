@@ -4,24 +4,14 @@ A :class:`Simulator` owns the packed model, the reduced-coordinate state of ever
 terrain bank, and advances all envs by one control step: ``substeps`` times contacts then
 articulated dynamics. It knows nothing of rewards or learning (see :mod:`.env`).
 
-State (SI units), per env ``e``:
-
-- ``root_pos[e]`` [m], ``root_rot[e]`` (quaternion x, y, z, w: root axes to world), and
-  ``root_vel[e]``: the root's twist in root coordinates, (omega [rad/s], v [m/s]) with v the
-  velocity of the root origin;
-- ``joint_q[l, e]`` [rad] and ``joint_qd[l, e]`` [rad/s] for hinge link l >= 1 (dof l - 1);
-- ``link_pos/link_rot/link_vel[l, e]``: world poses and world twists from forward kinematics;
-- ``contact_spring[s, e]`` [m] and ``contact_anchored[s, e]``: each sphere's friction spring
-  elongation (world) and whether it is in use (state, kept across substeps);
-- per substep, from the contact kernel: ``contact_force[s, e]`` [N] (explicit part, world),
-  ``contact_point[s, e]`` [m], ``contact_gain[s, e]`` [N s/m] (the implicit part's gain, see
-  kernels/contact.py) and ``contact_depth[s, e]`` [m].
+Its state is a :class:`State` of Warp arrays, its designs a
+:class:`~nlimb.engine.model.PackedModel`.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import warp as wp
@@ -103,6 +93,65 @@ class SimConfig:
             raise ValueError("; ".join(problems))
 
 
+def _saved():
+    """A state field a checkpoint keeps."""
+    return field(default=None, metadata=dict(derived=False))
+
+
+def _derived():
+    """A state field recomputed from the saved ones (forward kinematics, the contact kernel)."""
+    return field(default=None, metadata=dict(derived=True))
+
+
+@dataclass(eq=False)  # compared and hashed by identity, like the arrays it holds
+class State:
+    """Every env's physics state as Warp arrays (SI units), ``E`` envs, ``L`` link slots and
+    ``S`` contact-sphere slots. Fields marked saved are what a checkpoint keeps; the others are
+    functions of them, recomputed on load."""
+
+    root_pos: wp.array = _saved()
+    """Root origin in the world, [E] vec3 [m]."""
+    root_rot: wp.array = _saved()
+    """Root orientation, root axes to world, [E] quat (x, y, z, w)."""
+    root_vel: wp.array = _saved()
+    """Root twist in root coordinates, [E] spatial_vector (omega [rad/s], v [m/s]), v the root origin's velocity."""
+    joint_q: wp.array = _saved()
+    """Hinge angle of link l >= 1 (dof l - 1), [L, E] float [rad] (row 0 unused)."""
+    joint_qd: wp.array = _saved()
+    """Hinge speed of link l >= 1, [L, E] float [rad/s] (row 0 unused)."""
+    env_status: wp.array = _saved()
+    """Bits of :class:`~nlimb.kernels.dynamics.EnvStatus`, [E] int32 (0: healthy)."""
+    actions: wp.array = _saved()
+    """Actions in [-1, 1] held over the control step, [E, max(D, 1)] float (times ``dof_gear``: torque)."""
+    env_terrain: wp.array = _saved()
+    """Terrain of the bank each env stands on, [E] int32."""
+    env_fixed_base: wp.array = _saved()
+    """Whether each env's root is fixed in the world, [E] int32 (0 or 1)."""
+    contact_spring: wp.array = _saved()
+    """Each sphere's stick-slip friction spring elongation, world, [S, E] vec3 [m]."""
+    contact_anchored: wp.array = _saved()
+    """Whether each sphere's friction spring is in use, [S, E] int32 (0 or 1)."""
+    link_pos: wp.array = _derived()
+    """Link origin in the world (forward kinematics), [L, E] vec3 [m]."""
+    link_rot: wp.array = _derived()
+    """Link orientation, link axes to world, [L, E] quat (x, y, z, w)."""
+    link_vel: wp.array = _derived()
+    """Link twist in world coordinates at the world origin, [L, E] spatial_vector (omega [rad/s], v [m/s])."""
+    contact_force: wp.array = _derived()
+    """Explicit part of each sphere's contact force, world, per substep, [S, E] vec3 [N]."""
+    contact_point: wp.array = _derived()
+    """Where that force acts, world, [S, E] vec3 [m]."""
+    contact_gain: wp.array = _derived()
+    """Gain of the contact force's implicit part (see kernels/contact.py), [S, E] mat33 [N s/m]."""
+    contact_depth: wp.array = _derived()
+    """Penetration depth of each sphere, [S, E] float [m] (0 out of contact)."""
+
+    @classmethod
+    def saved_fields(cls) -> list[str]:
+        """Names of the fields a checkpoint keeps, in declaration order."""
+        return [f.name for f in fields(cls) if not f.metadata["derived"]]
+
+
 class Simulator:
     """Envs of padded designs on a bank of terrains; ``step`` advances them by ``control_dt``."""
 
@@ -119,39 +168,29 @@ class Simulator:
         dev = self.device
         L, S, E = sizes.links, sizes.spheres, num_envs
         zeros = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
+        #: The terrain bank's heights, [terrain, x cell, y cell] float [m], and the world xy [m] of cell (0, 0).
         self.terrain_heights = wp.array(terrain.heights, dtype=float, device=dev)
         self.terrain_origin = wp.vec2(*terrain.origin)
-        self.env_terrain = zeros(E, wp.int32)
-        self.env_fixed_base = zeros(E, wp.int32)
-        # state
-        self.root_pos = zeros(E, wp.vec3)
-        self.root_rot = wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (E, 1)), dtype=wp.quat, device=dev)
-        self.root_vel = zeros(E, wp.spatial_vector)
-        self.joint_q = zeros((L, E), float)
-        self.joint_qd = zeros((L, E), float)
-        self.env_status = zeros(E, wp.int32)
-        self.actions = zeros((E, max(sizes.dofs, 1)), float)
-        self.link_pos = zeros((L, E), wp.vec3)
-        self.link_rot = zeros((L, E), wp.quat)
-        self.link_vel = zeros((L, E), wp.spatial_vector)
-        self.contact_force = zeros((S, E), wp.vec3)
-        self.contact_point = zeros((S, E), wp.vec3)
-        self.contact_depth = zeros((S, E), float)
-        self.contact_gain = zeros((S, E), wp.mat33)
-        self.contact_spring = zeros((S, E), wp.vec3)  # stick-slip friction springs' elongation [m] (state)
-        self.contact_anchored = zeros((S, E), wp.int32)  # whether each spring is in use (state)
-        self._scratch = dict(
-            R=zeros((L, E), wp.mat33), Rw=zeros((L, E), wp.mat33), xw=zeros((L, E), wp.vec3),
-            v=zeros((L, E), wp.spatial_vector), c=zeros((L, E), wp.spatial_vector), IA=zeros((L, E), wp.spatial_matrix),
-            pA=zeros((L, E), wp.spatial_vector), U=zeros((L, E), wp.spatial_vector), D=zeros((L, E), float),
-            u=zeros((L, E), float), a=zeros((L, E), wp.spatial_vector), qdd=zeros((L, E), float),
+        self.state = State(
+            root_pos=zeros(E, wp.vec3),
+            root_rot=wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (E, 1)), dtype=wp.quat, device=dev),
+            root_vel=zeros(E, wp.spatial_vector),
+            joint_q=zeros((L, E), float), joint_qd=zeros((L, E), float),
+            env_status=zeros(E, wp.int32),
+            actions=zeros((E, max(sizes.dofs, 1)), float),
+            env_terrain=zeros(E, wp.int32), env_fixed_base=zeros(E, wp.int32),
+            contact_spring=zeros((S, E), wp.vec3), contact_anchored=zeros((S, E), wp.int32),
+            link_pos=zeros((L, E), wp.vec3), link_rot=zeros((L, E), wp.quat), link_vel=zeros((L, E), wp.spatial_vector),
+            contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
+            contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
         )
         self._articulation = dynamics.ArticulationModel()
         for name in dynamics.ArticulationModel.vars:
             setattr(self._articulation, name, getattr(self.model, name))
-        self._aba_scratch = dynamics.AbaScratch()
-        for name in dynamics.AbaScratch.vars:
-            setattr(self._aba_scratch, name, self._scratch[name])
+        #: Work arrays of forward kinematics and the dynamics, [link, env] (no state between steps).
+        self.scratch = dynamics.AbaScratch()
+        for name, var in dynamics.AbaScratch.vars.items():
+            setattr(self.scratch, name, zeros((L, E), var.type.dtype))
         # Runge-Kutta stages: [link, env] (one column when the integrator has none)
         stage_envs = E if self.config.integrator == "rk4" else 1
         self._stages = [zeros((L, stage_envs), float) for _ in range(4)]
@@ -164,45 +203,45 @@ class Simulator:
 
     def forward_kinematics(self):
         """Recompute world link poses and twists from the reduced state."""
-        m = self.model
+        m, st = self.model, self.state
         wp.launch(
             forward_kinematics, dim=self.num_envs,
             inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.env_num_links,
-                    self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd,
-                    self._scratch["v"], self._scratch["Rw"]],
-            outputs=[self.link_pos, self.link_rot, self.link_vel],
+                    st.root_pos, st.root_rot, st.root_vel, st.joint_q, st.joint_qd,
+                    self.scratch.v, self.scratch.Rw],
+            outputs=[st.link_pos, st.link_rot, st.link_vel],
             device=self.device,
         )
 
     # ---- stepping -------------------------------------------------------------------------
     def contacts(self):
-        m, c = self.model, self.config
+        m, c, st = self.model, self.config, self.state
         wp.launch(
             terrain_contacts, dim=(self.sizes.spheres, self.num_envs),
             inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass, m.env_num_spheres,
-                    self.terrain_heights, float(self.terrain.cell), self.terrain_origin, self.env_terrain,
+                    self.terrain_heights, float(self.terrain.cell), self.terrain_origin, st.env_terrain,
                     float(c.dt), c.contact_stiffness, c.contact_damping_ratio, c.slip_velocity, c.terrain_friction,
-                    c.friction_stiffness, c.friction_damping, self.link_pos, self.link_rot, self.link_vel],
-            outputs=[self.contact_spring, self.contact_anchored, self.contact_force, self.contact_point,
-                     self.contact_gain, self.contact_depth],
+                    c.friction_stiffness, c.friction_damping, st.link_pos, st.link_rot, st.link_vel],
+            outputs=[st.contact_spring, st.contact_anchored, st.contact_force, st.contact_point,
+                     st.contact_gain, st.contact_depth],
             device=self.device,
         )
 
     def dynamics(self, dt: float):
-        c = self.config
+        c, st = self.config, self.state
         wp.launch(
             step_articulations, dim=self.num_envs,
             inputs=[self._articulation, wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
-                    int(INTEGRATORS[c.integrator]), int(c.conserve_momentum), self.env_fixed_base,
-                    self.actions, self.contact_force, self.contact_point, self.contact_gain,
-                    self.root_pos, self.root_rot, self.root_vel, self.joint_q, self.joint_qd, self.env_status,
-                    self._aba_scratch, *self._stages],
-            outputs=[self.link_pos, self.link_rot, self.link_vel],
+                    int(INTEGRATORS[c.integrator]), int(c.conserve_momentum), st.env_fixed_base,
+                    st.actions, st.contact_force, st.contact_point, st.contact_gain,
+                    st.root_pos, st.root_rot, st.root_vel, st.joint_q, st.joint_qd, st.env_status,
+                    self.scratch, *self._stages],
+            outputs=[st.link_pos, st.link_rot, st.link_vel],
             device=self.device,
         )
 
     def step(self):
-        """Advance every env by one control step, holding ``self.actions`` for all substeps."""
+        """Advance every env by one control step, holding ``state.actions`` for all substeps."""
         dt = self.config.dt
         for _ in range(self.config.substeps):
             self.contacts()

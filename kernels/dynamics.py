@@ -42,7 +42,7 @@ from .spatial import (
 wp.set_module_options({"enable_backward": False})
 
 class EnvStatus(enum.IntEnum):
-    """Bits of ``Simulator.env_status``."""
+    """Bits of each env's status word, ``env_status``."""
 
     EXPLODED = 1
 

@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import warp as wp
 
 from ..engine.env import EnvConfig, VecEnv
 from ..grammar import load_grammar
@@ -167,14 +166,12 @@ def evaluate_controllers(controllers, grammar, designs, env_config: EnvConfig, *
     tdev = env.torch_device
     returns = torch.full((n,), float("nan"), device=tdev)
     lengths = torch.full((n,), float("nan"), device=tdev)
-    root = wp.to_torch(env.sim.root_pos)  # (n, 3) zero-copy view
+    root = env.root_position  # (n, 3) zero-copy view
     start_x = root[:, 0].clone()
     last_x = start_x.clone()
     distance = torch.full((n,), float("nan"), device=tdev)
     finished = torch.zeros(n, dtype=torch.bool, device=tdev)
     record = list(record)
-    body_link = env.sim.model.body_link.numpy()
-    links = {i: body_link[:designs[i].morphology.num_bodies, i * episodes] for i in record}
     frames = {i: [] for i in record}
     modes = [c.training for c in controllers]
     for c in controllers:
@@ -193,9 +190,10 @@ def evaluate_controllers(controllers, grammar, designs, env_config: EnvConfig, *
             finished |= done
             live = [i for i in record if not bool(finished[i * episodes])]
             if live:
-                pos, rot = env.sim.link_pos.numpy(), env.sim.link_rot.numpy()
-                for i in live:
-                    frames[i].append(np.concatenate([pos[links[i], i * episodes], rot[links[i], i * episodes]], axis=1))
+                poses = env.body_poses([i * episodes for i in live])
+                for k, i in enumerate(live):
+                    n_bodies = poses.num_bodies[k]
+                    frames[i].append(np.concatenate([poses.pos[k, :n_bodies], poses.rot[k, :n_bodies]], axis=1))
             if bool(finished.all()):
                 break
     finally:

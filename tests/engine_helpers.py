@@ -135,8 +135,8 @@ def set_state(sim: Simulator, root_pos=None, root_rot=None, root_vel=None, joint
     for name, value in (("root_pos", root_pos), ("root_rot", root_rot), ("root_vel", root_vel),
                         ("joint_q", joint_q), ("joint_qd", joint_qd)):
         if value is not None:
-            getattr(sim, name).assign(np.asarray(value, np.float32))
-    sim.env_status.zero_()
+            getattr(sim.state, name).assign(np.asarray(value, np.float32))
+    sim.state.env_status.zero_()
     sim.forward_kinematics()
 
 
@@ -210,9 +210,9 @@ def link_arrays(sim: Simulator, env: int) -> dict:
     n = int(sim.model.env_num_links.numpy()[env])
     col = lambda a: a.numpy()[:n, env].astype(np.float64)
     return dict(
-        n=n, pos=col(sim.link_pos), rot=col(sim.link_rot), vel=col(sim.link_vel),
+        n=n, pos=col(sim.state.link_pos), rot=col(sim.state.link_rot), vel=col(sim.state.link_vel),
         mass=col(sim.model.link_mass), com=col(sim.model.link_com), inertia=col(sim.model.link_inertia),
-        qd=col(sim.joint_qd), armature=col(sim.model.dof_armature),
+        qd=col(sim.state.joint_qd), armature=col(sim.model.dof_armature),
     )
 
 
@@ -250,11 +250,11 @@ def body_momentum_energy(sim: Simulator, m: Morphology, env: int = 0, point=(0.0
     kinetic energy (bodies plus armature) [J] of one env, from its reduced state alone: body poses
     and velocities by :func:`numpy_kinematics`, masses and inertias from the Morphology. Nothing of
     the engine's link arrays or packed model is used, so it checks the dynamics, not the projection."""
-    root_pos = sim.root_pos.numpy()[env].astype(np.float64)
-    R0 = quat_xyzw_to_matrix(sim.root_rot.numpy()[env])
-    twist = sim.root_vel.numpy()[env].astype(np.float64)  # root axes
-    q = sim.joint_q.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
-    qd = sim.joint_qd.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
+    root_pos = sim.state.root_pos.numpy()[env].astype(np.float64)
+    R0 = quat_xyzw_to_matrix(sim.state.root_rot.numpy()[env])
+    twist = sim.state.root_vel.numpy()[env].astype(np.float64)  # root axes
+    q = sim.state.joint_q.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
+    qd = sim.state.joint_qd.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
     k = numpy_kinematics(m, root_pos, R0, q, qd, omega0=R0 @ twist[:3], v0=R0 @ twist[3:])
     P, L = np.zeros(3), np.zeros(3)
     E = 0.5 * float(np.sum(m.dof_armature * qd**2))

@@ -48,7 +48,7 @@ def test_pendulum_period():
     ])
     dt = 1.0 / 240.0
     sim = make_sim([pendulum], SimConfig(control_dt=dt, substeps=1))
-    sim.env_fixed_base.assign(np.array([1], np.int32))
+    sim.state.env_fixed_base.assign(np.array([1], np.int32))
     q = np.zeros((2, 1))
     q[1, 0] = q0
     set_state(sim, root_pos=[[0.0, 0.0, 2.0]], joint_q=q)  # 1.6 m above the ground: no contact
@@ -59,7 +59,7 @@ def test_pendulum_period():
     qs = np.empty(n)
     for i in range(n):
         sim.step()
-        qs[i] = sim.joint_q.numpy()[1, 0]
+        qs[i] = sim.state.joint_q.numpy()[1, 0]
     # upward zero crossings, linearly interpolated between substeps
     k = np.flatnonzero((qs[:-1] < 0) & (qs[1:] >= 0))
     t_cross = (k + 1 + qs[k] / (qs[k] - qs[k + 1])) * dt
@@ -69,7 +69,7 @@ def test_pendulum_period():
     # no damping, no stiffness: the amplitude stays (within 1% over 8 periods)
     assert abs(np.abs(qs[-int(period / dt):]).max() / q0 - 1) < 1e-2
     # the fixed root stays where it was put
-    np.testing.assert_allclose(sim.root_pos.numpy()[0], [0.0, 0.0, 2.0], atol=1e-6)
+    np.testing.assert_allclose(sim.state.root_pos.numpy()[0], [0.0, 0.0, 2.0], atol=1e-6)
 
 
 # ---- 1b: free fall ---------------------------------------------------------------------------
@@ -106,9 +106,9 @@ def test_free_fall(conserve_momentum):
         sim.step()
     n = steps * cfg.substeps
     dt, t = cfg.dt, steps * cfg.control_dt
-    x, y, z = sim.root_pos.numpy()[0]
-    quat = sim.root_rot.numpy()[0].astype(np.float64)
-    twist = sim.root_vel.numpy()[0].astype(np.float64)
+    x, y, z = sim.state.root_pos.numpy()[0]
+    quat = sim.state.root_rot.numpy()[0].astype(np.float64)
+    twist = sim.state.root_vel.numpy()[0].astype(np.float64)
     v = quat_xyzw_to_matrix(quat) @ twist[3:]  # root twist is in root axes
     assert abs(z - (z0 - G * dt * dt * n * (n + 1) / 2)) < 1e-4
     assert abs(z - (z0 - G * t * t / 2)) < G * t * dt / 2 + 1e-4
@@ -117,7 +117,7 @@ def test_free_fall(conserve_momentum):
     spin_bound = 5e-3 if conserve_momentum else 1e-7
     assert np.linalg.norm(twist[:3]) < spin_bound
     assert 2 * np.arcsin(min(1.0, np.linalg.norm(quat[:3]))) < spin_bound
-    assert sim.contact_depth.numpy().max() == 0.0
+    assert sim.state.contact_depth.numpy().max() == 0.0
 
 
 # ---- 1c: resting on a plane ------------------------------------------------------------------
@@ -147,9 +147,9 @@ def test_resting_on_plane(body):
     for step in range(60):
         sim.step()
         if step >= 50:
-            f = sim.contact_force.numpy()[:, 0].astype(np.float64).sum(0)
-            assert sim.env_status.numpy()[0] == 0
-            assert sim.contact_depth.numpy().max() < 5e-3
+            f = sim.state.contact_force.numpy()[:, 0].astype(np.float64).sum(0)
+            assert sim.state.env_status.numpy()[0] == 0
+            assert sim.state.contact_depth.numpy().max() < 5e-3
             assert abs(f[2] / weight - 1) < 1e-2, (step, f, weight)
             assert np.hypot(f[0], f[1]) < 1e-2 * weight
 
@@ -171,8 +171,8 @@ def slide(mu: float, seconds: float = 2.0, config: SimConfig | None = None):
     s = np.empty(steps)
     for i in range(steps):
         sim.step()
-        s[i] = (sim.root_pos.numpy()[0].astype(np.float64) - start) @ down
-    assert sim.env_status.numpy()[0] == 0
+        s[i] = (sim.state.root_pos.numpy()[0].astype(np.float64) - start) @ down
+    assert sim.state.env_status.numpy()[0] == 0
     return (np.arange(steps) + 1) * cfg.control_dt, s, cfg
 
 
@@ -232,16 +232,16 @@ def test_drop_is_dead(part):
     impact, rebound, touched = 0.0, 0.0, False
     for _ in range(360):
         sim.step()
-        vz = float((quat_xyzw_to_matrix(sim.root_rot.numpy()[0]) @ sim.root_vel.numpy()[0][3:])[2])
-        touched = touched or sim.contact_depth.numpy().max() > 0
+        vz = float((quat_xyzw_to_matrix(sim.state.root_rot.numpy()[0]) @ sim.state.root_vel.numpy()[0][3:])[2])
+        touched = touched or sim.state.contact_depth.numpy().max() > 0
         if touched:
             rebound = max(rebound, vz)
         else:
             impact = vz
     assert impact < -0.9  # sqrt(2 g 0.05) = 0.99 m/s
     assert rebound / -impact <= 0.05, rebound / -impact
-    assert sim.contact_depth.numpy().max() < 5e-3
-    assert abs(sim.contact_force.numpy()[:, 0, 2].sum() / (m.total_mass * G) - 1) < 1e-2
+    assert sim.state.contact_depth.numpy().max() < 5e-3
+    assert abs(sim.state.contact_force.numpy()[:, 0, 2].sum() / (m.total_mass * G) - 1) < 1e-2
 
 
 @pytest.mark.parametrize("friction_stiffness", [2.0e4, 0.0])
@@ -257,14 +257,14 @@ def test_rolling_capsule_keeps_speed(friction_stiffness):
     set_state(sim, root_pos=[[0.0, 0.0, r]])
     for _ in range(30):  # settle onto the contact
         sim.step()
-    set_state(sim, root_pos=[sim.root_pos.numpy()[0]], root_vel=[[0.0, 0.5 / r, 0.0, 0.5, 0.0, 0.0]])
-    x0 = float(sim.root_pos.numpy()[0][0])
+    set_state(sim, root_pos=[sim.state.root_pos.numpy()[0]], root_vel=[[0.0, 0.5 / r, 0.0, 0.5, 0.0, 0.0]])
+    x0 = float(sim.state.root_pos.numpy()[0][0])
     for _ in range(60):
         sim.step()
-    speed = float(np.linalg.norm(sim.link_vel.numpy()[0, 0][3:]))
+    speed = float(np.linalg.norm(sim.state.link_vel.numpy()[0, 0][3:]))
     assert 0.99 <= speed / 0.5 <= 1.01, speed
-    assert abs(float(sim.root_pos.numpy()[0][0]) - x0 - 0.5) < 0.01
-    assert sim.contact_depth.numpy().max() > 0  # it rolled on the ground, not above it
+    assert abs(float(sim.state.root_pos.numpy()[0][0]) - x0 - 0.5) < 0.01
+    assert sim.state.contact_depth.numpy().max() > 0  # it rolled on the ground, not above it
 
 
 def test_standing_robot_holds_on_slope():
@@ -279,11 +279,11 @@ def test_standing_robot_holds_on_slope():
     set_state(sim, root_pos=[[math.sin(THETA) * h, 0.0, math.cos(THETA) * h]], root_rot=[tilt])
     for _ in range(90):
         sim.step()
-    start = sim.root_pos.numpy()[0].astype(np.float64)
+    start = sim.state.root_pos.numpy()[0].astype(np.float64)
     for _ in range(120):
         sim.step()
-    assert sim.env_status.numpy()[0] == 0
-    assert (sim.contact_depth.numpy() > 0).sum() >= 3
-    assert abs(float(sim.root_rot.numpy()[0][1]) - tilt[1]) < 0.05  # still standing, not toppled
-    moved = np.linalg.norm(sim.root_pos.numpy()[0] - start)
+    assert sim.state.env_status.numpy()[0] == 0
+    assert (sim.state.contact_depth.numpy() > 0).sum() >= 3
+    assert abs(float(sim.state.root_rot.numpy()[0][1]) - tilt[1]) < 0.05  # still standing, not toppled
+    moved = np.linalg.norm(sim.state.root_pos.numpy()[0] - start)
     assert moved < 1e-4, moved

@@ -63,7 +63,7 @@ def test_capsule_depth_is_exact_between_spheres(feature):
     quat = [0.0, np.sin(tilt / 2), 0.0, np.cos(tilt / 2)]
     set_state(sim, root_pos=[center], root_rot=[quat])
     sim.contacts()
-    measured = float(sim.contact_depth.numpy()[:, 0].max())
+    measured = float(sim.state.contact_depth.numpy()[:, 0].max())
     axis = np.array([np.cos(tilt), 0.0, -np.sin(tilt)])  # the body x axis after the tilt about y
     a, b = np.asarray(center) - HALF * axis, np.asarray(center) + HALF * axis
     expected = exact_depth(h, a, b)

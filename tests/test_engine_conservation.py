@@ -48,12 +48,12 @@ def run_random_torques(designs, sizes, config, steps, seed=0):
     rng = np.random.default_rng(seed)
     qd_max = 0.0
     for i in range(steps):
-        sim.actions.assign(rng.uniform(-1, 1, (E, sizes.dofs)).astype(np.float32))
+        sim.state.actions.assign(rng.uniform(-1, 1, (E, sizes.dofs)).astype(np.float32))
         sim.step()
         if i % 50 == 0:
-            qd_max = max(qd_max, float(np.abs(sim.joint_qd.numpy()).max()))
-    assert not sim.env_status.numpy().any()
-    assert sim.contact_depth.numpy().max() == 0.0
+            qd_max = max(qd_max, float(np.abs(sim.state.joint_qd.numpy()).max()))
+    assert not sim.state.env_status.numpy().any()
+    assert sim.state.contact_depth.numpy().max() == 0.0
     return start, [momentum(sim, e) for e in range(E)], qd_max
 
 
@@ -103,7 +103,7 @@ def energy_drift(morph, config, joint_q, joint_qd, root_pos, root_vel, steps, gr
     arbitrary)."""
     sim = make_sim([morph], config)
     if fixed:
-        sim.env_fixed_base.assign(np.array([1], np.int32))
+        sim.state.env_fixed_base.assign(np.array([1], np.int32))
     q, qd = np.zeros((2, morph.num_dofs + 1, 1))
     q[1:, 0], qd[1:, 0] = joint_q, joint_qd
     set_state(sim, root_pos=[root_pos], root_vel=[root_vel], joint_q=q, joint_qd=qd)
@@ -113,8 +113,8 @@ def energy_drift(morph, config, joint_q, joint_qd, root_pos, root_vel, steps, gr
         sim.step()
         worst = max(worst, abs(energy(sim, 0, gravity) - E0))
         ke_peak = max(ke_peak, energy(sim, 0))
-    assert not sim.env_status.numpy().any()
-    assert sim.contact_depth.numpy().max() == 0.0
+    assert not sim.state.env_status.numpy().any()
+    assert sim.state.contact_depth.numpy().max() == 0.0
     return worst / ke_peak
 
 
@@ -186,7 +186,7 @@ def test_rk4_conserves_without_projection(largest, conserve_momentum):
         sim.step()
         if i % 20 == 19:
             P, L, E = body_momentum_energy(sim, m)
-            assert sim.contact_depth.numpy().max() == 0.0
+            assert sim.state.contact_depth.numpy().max() == 0.0
             worst = np.maximum(worst, [drift(P0, P), drift(L0, L), abs(E - E0) / E0])
-    assert not sim.env_status.numpy().any()
+    assert not sim.state.env_status.numpy().any()
     assert worst[0] < 1e-3 and worst[1] < 1e-3 and worst[2] < 1e-2, worst

@@ -42,11 +42,12 @@ def state_arrays(env):
     """Every per-env array of the sim and env, as numpy, with the axis that indexes envs."""
     sim, out = env.sim, {}
     for name in ("root_pos", "root_rot", "root_vel", "env_status", "env_terrain"):
-        out[name] = (getattr(sim, name).numpy().copy(), 0)
+        out[name] = (getattr(sim.state, name).numpy().copy(), 0)
     for name in ("joint_q", "joint_qd", "link_pos", "link_rot", "link_vel", "contact_force"):
-        out[name] = (getattr(sim, name).numpy().copy(), 1)
-    for name in ("prev_root_pos", "episode_step", "episode_return", "episode_terms", "reward", "done", "timeout",
-                 "obs_body", "obs_geom", "obs_dof", "obs_global", "obs_terrain"):
+        out[name] = (getattr(sim.state, name).numpy().copy(), 1)
+    for name in ("prev_root_pos", "episode_step", "episode_return", "episode_terms", "reward", "done", "timeout"):
+        out[name] = (getattr(env.episode, name).numpy().copy(), 0)
+    for name in ("obs_body", "obs_geom", "obs_dof", "obs_global", "obs_terrain"):
         out[name] = (getattr(env, name).numpy().copy(), 0)
     return out
 
@@ -123,17 +124,17 @@ def test_torch_views_are_zero_copy(grammar, designs):
     actions = torch.full((2, env.sizes.dofs), 0.3)
     o, r, d, t, info = env.step(actions)
     assert o is obs and o["global"] is global_before
-    for tensor, arr in ((r, env.reward), (d, env.done), (t, env.timeout), (env.actions, env.sim.actions),
-                        (info["reward_terms"], env.reward_terms), (info["episode_return"], env.finished_return),
-                        (info["episode_length"], env.finished_length), (info["episode_terms"], env.finished_terms),
-                        (info["counters"], env.counters)):
+    for tensor, arr in ((r, env.episode.reward), (d, env.episode.done), (t, env.episode.timeout), (env.actions, env.sim.state.actions),
+                        (info["reward_terms"], env.episode.reward_terms), (info["episode_return"], env.episode.finished_return),
+                        (info["episode_length"], env.episode.finished_length), (info["episode_terms"], env.episode.finished_terms),
+                        (info["counters"], env.episode.counters)):
         assert tensor.data_ptr() == arr.ptr
     # the view held from before the step shows the step's values
     np.testing.assert_array_equal(global_before.numpy(), env.obs_global.numpy())
     assert np.any(global_before.numpy()[:, 5:8] != 0)  # the robots move
-    np.testing.assert_array_equal(env.sim.actions.numpy(), np.float32(0.3))
+    np.testing.assert_array_equal(env.sim.state.actions.numpy(), np.float32(0.3))
     env.actions[1, 0] = -0.7  # and writing through the actions view writes the Warp array
-    assert env.sim.actions.numpy()[1, 0] == np.float32(-0.7)
+    assert env.sim.state.actions.numpy()[1, 0] == np.float32(-0.7)
 
 
 # ---- in-place design swaps -----------------------------------------------------------------------
@@ -154,7 +155,7 @@ def test_set_designs_touches_only_its_envs(grammar, designs):
     for name in list(SLOT_FIELDS) + list(STRUCTURE_FIELDS):
         np.testing.assert_array_equal(take(model_after, 1)[name], packed.arrays[name], err_msg=name)
     assert env.designs[1] is designs[3]
-    assert env.episode_step.numpy()[1] == 0 and env.episode_step.numpy()[0] == 5
+    assert env.episode.episode_step.numpy()[1] == 0 and env.episode.episode_step.numpy()[0] == 5
 
 
 def test_swapped_env_matches_fresh_env(grammar, designs):
@@ -222,12 +223,12 @@ def test_timeout_at_max_episode_steps(grammar, designs):
             assert bool(done.all()) == bool(timeout.all()) == (step == 5), (cycle, step)
             assert not done.any() or step == 5
         np.testing.assert_array_equal(info["episode_length"].numpy(), 5)
-        np.testing.assert_array_equal(env.episode_step.numpy(), 0)
+        np.testing.assert_array_equal(env.episode.episode_step.numpy(), 0)
         np.testing.assert_array_equal(info["counters"].numpy(), [E * (cycle + 1), 0, E * (cycle + 1), 0])
         rest = env.sim.model.env_rest_height.numpy()
         spawn = np.column_stack([np.tile(env.terrain.spawn_xy, (E, 1)), rest])
-        np.testing.assert_array_equal(env.sim.root_pos.numpy(), spawn.astype(np.float32))
-        assert not env.sim.joint_q.numpy().any() and not env.sim.root_vel.numpy().any()
+        np.testing.assert_array_equal(env.sim.state.root_pos.numpy(), spawn.astype(np.float32))
+        assert not env.sim.state.joint_q.numpy().any() and not env.sim.state.root_vel.numpy().any()
 
 
 def test_fall_termination_above_the_terrain_under_the_root(grammar, designs):
@@ -239,11 +240,11 @@ def test_fall_termination_above_the_terrain_under_the_root(grammar, designs):
     bank = env.terrain
     gap_x = bank.origin[0] + bank.cell * np.flatnonzero(bank.heights[0, :, 0] < -1.0)
     gap_x = gap_x[np.flatnonzero(np.diff(gap_x) < 1.5 * bank.cell)[2]]  # a sample inside a gap
-    pos = env.sim.root_pos.numpy()
+    pos = env.sim.state.root_pos.numpy()
     pos[0, 2] = 3.0  # high above flat ground
     pos[2, :2], pos[2, 2] = (gap_x, 0.0), 0.3  # over the gap, below 0.5 m from the rim
     assert pos[1, 2] < 0.5  # env 1 at its rest height
-    env.sim.root_pos.assign(pos)
+    env.sim.state.root_pos.assign(pos)
     env.sim.forward_kinematics()
     _, reward, done, timeout, info = env.step(torch.zeros(3, env.sizes.dofs))
     np.testing.assert_array_equal(done.numpy(), [False, True, False])
@@ -267,10 +268,10 @@ def test_fall_into_a_gap_ends_the_episode(tmp_path, grammar, designs):
     heights[:30] = 0.0  # flat start, the pit from x = 1 m on
     np.save(tmp_path / "pit.npy", heights)
     env = make_env(grammar, designs[:2], terrain=str(tmp_path / "pit.npy"), terrain_count=1, **NO_NOISE)
-    pos = env.sim.root_pos.numpy()
+    pos = env.sim.state.root_pos.numpy()
     pos[:, 0] += 8.0  # well inside the pit: nothing to touch
     pos[0, 2], pos[1, 2] = -1.5, -0.5
-    env.sim.root_pos.assign(pos)
+    env.sim.state.root_pos.assign(pos)
     env.sim.forward_kinematics()
     _, _, done, timeout, info = env.step(torch.zeros(2, env.sizes.dofs))
     np.testing.assert_array_equal(done.numpy(), [True, False])

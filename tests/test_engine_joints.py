@@ -35,16 +35,16 @@ def run_hinge(morphs, config, steps, q0=0.0, action=0.0):
     """Fixed-base hinges, one env each, sampled every substep (control_dt = dt, 1 substep)."""
     sim = make_sim(morphs, config)
     n = len(morphs)
-    sim.env_fixed_base.assign(np.ones(n, np.int32))
+    sim.state.env_fixed_base.assign(np.ones(n, np.int32))
     q = np.zeros((2, n))
     q[1] = q0
     set_state(sim, root_pos=[[0.0, 0.0, 2.0]] * n, joint_q=q)
-    sim.actions.assign(np.broadcast_to(np.asarray(action, np.float32).reshape(-1, 1), (n, 1)).copy())
+    sim.state.actions.assign(np.broadcast_to(np.asarray(action, np.float32).reshape(-1, 1), (n, 1)).copy())
     qs, qds = np.empty((steps, n)), np.empty((steps, n))
     for i in range(steps):
         sim.step()
-        qs[i], qds[i] = sim.joint_q.numpy()[1], sim.joint_qd.numpy()[1]
-    assert not sim.env_status.numpy().any()
+        qs[i], qds[i] = sim.state.joint_q.numpy()[1], sim.state.joint_qd.numpy()[1]
+    assert not sim.state.env_status.numpy().any()
     return qs, qds
 
 

@@ -47,7 +47,7 @@ def random_state(env, seed):
         q[1:m.num_dofs + 1, e] = rng.uniform(m.dof_lower, m.dof_upper)
         qd[1:m.num_dofs + 1, e] = rng.uniform(-3.0, 3.0, m.num_dofs)
     for name, value in (("root_pos", pos), ("root_rot", rot), ("root_vel", twist), ("joint_q", q), ("joint_qd", qd)):
-        getattr(sim, name).assign(value.astype(np.float32))
+        getattr(sim.state, name).assign(value.astype(np.float32))
     sim.forward_kinematics()
     return read_state(sim)
 
@@ -55,7 +55,7 @@ def random_state(env, seed):
 def read_state(sim):
     """The state as float64 numpy, from what is stored (float32), so the reference sees the same inputs."""
     f = lambda a: a.numpy().astype(np.float64)
-    return dict(pos=f(sim.root_pos), rot=f(sim.root_rot), twist=f(sim.root_vel), q=f(sim.joint_q), qd=f(sim.joint_qd))
+    return dict(pos=f(sim.state.root_pos), rot=f(sim.state.root_rot), twist=f(sim.state.root_vel), q=f(sim.state.joint_q), qd=f(sim.state.joint_qd))
 
 
 def reference(design, state, e):
@@ -69,7 +69,7 @@ def reference(design, state, e):
 def check_links(env, state):
     """Every link's world pose and twist: link 0 is the root, link d + 1 the frame after DOF d."""
     sim = env.sim
-    link_pos, link_rot, link_vel = (a.numpy().astype(np.float64) for a in (sim.link_pos, sim.link_rot, sim.link_vel))
+    link_pos, link_rot, link_vel = (a.numpy().astype(np.float64) for a in (sim.state.link_pos, sim.state.link_rot, sim.state.link_vel))
     for e, design in enumerate(env.designs):
         ref = reference(design, state, e)
         D = design.morphology.num_dofs
@@ -100,7 +100,7 @@ def test_step_kinematics_output(env):
     observations) are the forward kinematics of the state it leaves, momentum correction included."""
     random_state(env, 3)
     env.sim.dynamics(env.sim.config.dt)
-    assert not env.sim.env_status.numpy().any()
+    assert not env.sim.state.env_status.numpy().any()
     check_links(env, read_state(env.sim))
 
 
@@ -122,13 +122,13 @@ def test_mirrored_legs_are_mirror_images(env):
             assert len(da) == len(db)
             q[db + 1, e] = q[da + 1, e]
         pairs_per_env.append(pairs)
-    sim.root_pos.assign(np.column_stack([rng.uniform(0, 5, E), rng.uniform(-1, 1, E), np.ones(E)]).astype(np.float32))
-    sim.root_rot.assign(np.array([random_quat(rng) for _ in range(E)], np.float32))
-    sim.root_vel.zero_()
-    sim.joint_q.assign(q.astype(np.float32))
-    sim.joint_qd.zero_()
+    sim.state.root_pos.assign(np.column_stack([rng.uniform(0, 5, E), rng.uniform(-1, 1, E), np.ones(E)]).astype(np.float32))
+    sim.state.root_rot.assign(np.array([random_quat(rng) for _ in range(E)], np.float32))
+    sim.state.root_vel.zero_()
+    sim.state.joint_q.assign(q.astype(np.float32))
+    sim.state.joint_qd.zero_()
     sim.forward_kinematics()
-    link_pos, link_rot = sim.link_pos.numpy().astype(np.float64), sim.link_rot.numpy().astype(np.float64)
+    link_pos, link_rot = sim.state.link_pos.numpy().astype(np.float64), sim.state.link_rot.numpy().astype(np.float64)
     body_link = sim.model.body_link.numpy()
     for e, (d, pairs) in enumerate(zip(env.designs, pairs_per_env)):
         m = d.morphology
@@ -155,7 +155,7 @@ def test_observations_match_numpy(env, seed):
     env.observe()
     obs = {k: v.numpy().astype(np.float64) for k, v in env.obs.items()}
     bank, target = env.terrain, np.asarray(env.target_xy)
-    env_terrain = env.sim.env_terrain.numpy()
+    env_terrain = env.sim.state.env_terrain.numpy()
     for e, design in enumerate(env.designs):
         m = design.morphology
         B, G, D = m.num_bodies, m.num_geoms, m.num_dofs

@@ -63,30 +63,30 @@ def run():
     sim = env.sim
     env.reset()
     # every other DOF 0.5% inside a limit (alternating sides), robots lifted 0.3 m clear of the ground
-    q = sim.joint_q.numpy()
+    q = sim.state.joint_q.numpy()
     for e, d in enumerate(designs):
         m = d.morphology
         span = m.dof_upper - m.dof_lower
         near = np.where(np.arange(m.num_dofs) % 4 == 0, m.dof_upper - 0.005 * span, m.dof_lower + 0.005 * span)
         q[1:m.num_dofs + 1, e] = np.where(np.arange(m.num_dofs) % 2 == 0, near, q[1:m.num_dofs + 1, e])
-    sim.joint_q.assign(q)
-    pos = sim.root_pos.numpy()
+    sim.state.joint_q.assign(q)
+    pos = sim.state.root_pos.numpy()
     pos[:, 2] += 0.3
-    sim.root_pos.assign(pos)
-    env.prev_root_pos.assign(pos)
+    sim.state.root_pos.assign(pos)
+    env.episode.prev_root_pos.assign(pos)
     sim.forward_kinematics()
 
     rng = np.random.default_rng(0)
     records = []
     for _ in range(STEPS):
         env.actions.copy_(torch.from_numpy(rng.uniform(-1.5, 1.5, (E, env.sizes.dofs)).astype(np.float32)))
-        rec = {"prev_root_pos": env.prev_root_pos.numpy().astype(np.float64)}
+        rec = {"prev_root_pos": env.episode.prev_root_pos.numpy().astype(np.float64)}
         sim.step()  # VecEnv._control_step, split open to record the scored state
-        rec.update({k: getattr(sim, k).numpy().astype(np.float64) for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")})
-        rec["status"] = sim.env_status.numpy().copy()
+        rec.update({k: getattr(sim.state, k).numpy().astype(np.float64) for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")})
+        rec["status"] = sim.state.env_status.numpy().copy()
         env._reward_and_termination()
-        rec.update(reward=env.reward.numpy().copy(), terms=env.reward_terms.numpy().copy(), done=env.done.numpy().copy(),
-                   timeout=env.timeout.numpy().copy(), finished_return=env.finished_return.numpy().copy())
+        rec.update(reward=env.episode.reward.numpy().copy(), terms=env.episode.reward_terms.numpy().copy(), done=env.episode.done.numpy().copy(),
+                   timeout=env.episode.timeout.numpy().copy(), finished_return=env.episode.finished_return.numpy().copy())
         env._reset_and_observe()
         records.append(rec)
     return env, designs, reward, records
@@ -98,7 +98,7 @@ def test_reward_terms_match_numpy(run):
     it was quantised to 6e-5 m / dt * 3.8 = 0.014 and missed this by up to 7e-3."""
     env, designs, w, records = run
     target = np.asarray(env.target_xy, np.float64)
-    env_terrain = env.sim.env_terrain.numpy()
+    env_terrain = env.sim.state.env_terrain.numpy()
     for step, rec in enumerate(records):
         assert not rec["status"].any()
         terms, fell = recompute(rec, designs, w, target, env.config.sim.control_dt, env.terrain, env_terrain)

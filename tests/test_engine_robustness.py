@@ -20,24 +20,24 @@ FAULTS = {10: (1, "speed"), 20: (2, "nan")}
 def corrupt(env, e, what):
     sim = env.sim
     if what == "speed":
-        v = sim.root_vel.numpy()
+        v = sim.state.root_vel.numpy()
         v[e, 3] = 1000.0
-        sim.root_vel.assign(v)
+        sim.state.root_vel.assign(v)
     else:
-        qd = sim.joint_qd.numpy()
+        qd = sim.state.joint_qd.numpy()
         qd[3, e] = np.nan
-        sim.joint_qd.assign(qd)
+        sim.state.joint_qd.assign(qd)
 
 
 def snapshot(env):
     sim = env.sim
-    arrays = dict(root_pos=sim.root_pos, root_rot=sim.root_rot, root_vel=sim.root_vel, env_status=sim.env_status,
-                  reward=env.reward, reward_terms=env.reward_terms, done=env.done, timeout=env.timeout,
-                  episode_step=env.episode_step, obs_body=env.obs_body, obs_dof=env.obs_dof, obs_global=env.obs_global,
+    arrays = dict(root_pos=sim.state.root_pos, root_rot=sim.state.root_rot, root_vel=sim.state.root_vel, env_status=sim.state.env_status,
+                  reward=env.episode.reward, reward_terms=env.episode.reward_terms, done=env.episode.done, timeout=env.episode.timeout,
+                  episode_step=env.episode.episode_step, obs_body=env.obs_body, obs_dof=env.obs_dof, obs_global=env.obs_global,
                   obs_terrain=env.obs_terrain)
     out = {k: a.numpy().copy() for k, a in arrays.items()}
-    out.update(joint_q=sim.joint_q.numpy().T.copy(), joint_qd=sim.joint_qd.numpy().T.copy(),
-               link_pos=sim.link_pos.numpy().transpose(1, 0, 2).copy())
+    out.update(joint_q=sim.state.joint_q.numpy().T.copy(), joint_qd=sim.state.joint_qd.numpy().T.copy(),
+               link_pos=sim.state.link_pos.numpy().transpose(1, 0, 2).copy())
     return out
 
 
@@ -104,14 +104,14 @@ def test_kernel_flags_and_freezes_exploded_env():
     set_state(trio, root_pos=[[0, 0, z]] * 3, root_vel=twist, joint_qd=qd)
     alone.step()
     trio.step()
-    np.testing.assert_array_equal(trio.env_status.numpy(), [0, EnvStatus.EXPLODED, EnvStatus.EXPLODED])
-    frozen = trio.root_pos.numpy()[1:].copy(), trio.joint_q.numpy()[:, 1:].copy()
+    np.testing.assert_array_equal(trio.state.env_status.numpy(), [0, EnvStatus.EXPLODED, EnvStatus.EXPLODED])
+    frozen = trio.state.root_pos.numpy()[1:].copy(), trio.state.joint_q.numpy()[:, 1:].copy()
     for _ in range(3):
         alone.step()
         trio.step()
-    np.testing.assert_array_equal(trio.root_pos.numpy()[1:], frozen[0])
-    np.testing.assert_array_equal(trio.joint_q.numpy()[:, 1:], frozen[1])
+    np.testing.assert_array_equal(trio.state.root_pos.numpy()[1:], frozen[0])
+    np.testing.assert_array_equal(trio.state.joint_q.numpy()[:, 1:], frozen[1])
     for name in ("root_pos", "root_rot", "root_vel"):
-        np.testing.assert_array_equal(getattr(alone, name).numpy()[0], getattr(trio, name).numpy()[0], err_msg=name)
+        np.testing.assert_array_equal(getattr(alone.state, name).numpy()[0], getattr(trio.state, name).numpy()[0], err_msg=name)
     for name in ("joint_q", "joint_qd", "link_pos", "link_vel", "contact_force"):
-        np.testing.assert_array_equal(getattr(alone, name).numpy()[:, 0], getattr(trio, name).numpy()[:, 0], err_msg=name)
+        np.testing.assert_array_equal(getattr(alone.state, name).numpy()[:, 0], getattr(trio.state, name).numpy()[:, 0], err_msg=name)

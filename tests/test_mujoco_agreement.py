@@ -44,7 +44,7 @@ def settled():
     set_state(sim, root_pos=[[0.0, 0.0, m.rest_root_height] for m in morphs], root_rot=[m.body_joint_quat[0] for m in morphs])
     for _ in range(int(round(SETTLE_TIME / config.control_dt))):
         sim.step()
-    ours_pos, ours_rot = sim.root_pos.numpy(), sim.root_rot.numpy()
+    ours_pos, ours_rot = sim.state.root_pos.numpy(), sim.state.root_rot.numpy()
     rows = []
     for e, d in enumerate(designs):
         model = mujoco.MjModel.from_xml_string(build_mjcf(d, config))

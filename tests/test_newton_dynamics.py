@@ -161,25 +161,25 @@ def run_ours(morphs, init, actions, substeps, *, implicit_joints, conserve_momen
     for e, m in enumerate(morphs):
         jq[1 : m.num_dofs + 1, e] = q[e]
         jqd[1 : m.num_dofs + 1, e] = qd[e]
-    sim.root_pos.assign(root_pos.astype(np.float32))
-    sim.root_rot.assign(root_rot.astype(np.float32))
-    sim.root_vel.assign(root_vel.astype(np.float32))
-    sim.joint_q.assign(jq)
-    sim.joint_qd.assign(jqd)
+    sim.state.root_pos.assign(root_pos.astype(np.float32))
+    sim.state.root_rot.assign(root_rot.astype(np.float32))
+    sim.state.root_vel.assign(root_vel.astype(np.float32))
+    sim.state.joint_q.assign(jq)
+    sim.state.joint_qd.assign(jqd)
     links = [pack_design(m).arrays["body_link"] for m in morphs]
 
     def sample():
-        lp, lr, q_now = sim.link_pos.numpy(), sim.link_rot.numpy(), sim.joint_q.numpy()
+        lp, lr, q_now = sim.state.link_pos.numpy(), sim.state.link_rot.numpy(), sim.state.joint_q.numpy()
         return ([lp[links[e], e].copy() for e in range(E)], [lr[links[e], e].copy() for e in range(E)],
                 [q_now[1 : m.num_dofs + 1, e].copy() for e, m in enumerate(morphs)])
 
     sim.forward_kinematics()
     out = [sample()]
     for a in actions:
-        sim.actions.assign(a)
+        sim.state.actions.assign(a)
         for _ in range(substeps):
             sim.dynamics(cfg.dt)  # contact-free: the contact kernel never runs, its forces stay 0
-        assert not sim.env_status.numpy().any(), "our simulator flagged an explosion"
+        assert not sim.state.env_status.numpy().any(), "our simulator flagged an explosion"
         out.append(sample())
     return out
 

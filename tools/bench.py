@@ -231,7 +231,7 @@ def bench_ours(args, grammar, pool, fresh, bank, E, device, log):
     for _ in range(args.warmup):
         control_step()
     wp.synchronize_device(device)
-    snap = Snapshot(env, env.sim)
+    snap = Snapshot(env.sim.state, env.episode, env)
     timer = Timer(device, args.steps, args.repeats, restore=snap.restore)
     sim, dt = env.sim, sim_cfg.dt
     stages = {

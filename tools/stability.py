@@ -5,7 +5,7 @@ VecEnvs of a fixed design set run ``--steps`` control steps of random actions on
 Walls with auto-reset, and rest tests settle the same designs on Flat. Measured per run:
 
 - explosions (``info["counters"][3]``: envs whose speeds or state went out of bounds) and falls;
-- contact penetration (``sim.contact_depth``): the maximum and the 99.9th percentile over
+- contact penetration (``sim.state.contact_depth``): the maximum and the 99.9th percentile over
   (env, step) of each env's deepest sphere;
 - energy blow-ups: the maximum root speed, and the fraction of env-steps with the whole robot
   launched (airborne more than 0.3 m above the terrain around it);
@@ -140,8 +140,8 @@ def policy_actions(policy, gen, E, D, env=None):
     if policy == "hold":  # joint-space PD to the rest pose, in action units (x gear)
         import warp as wp
 
-        q = wp.to_torch(env.sim.joint_q)[1: D + 1].T
-        qd = wp.to_torch(env.sim.joint_qd)[1: D + 1].T
+        q = wp.to_torch(env.sim.state.joint_q)[1: D + 1].T
+        qd = wp.to_torch(env.sim.state.joint_qd)[1: D + 1].T
         return torch.clamp(-2.0 * q - 0.05 * qd, -1.0, 1.0)
     raise ValueError(policy)
 
@@ -169,7 +169,7 @@ def run_episodes(env, policy, steps, seed):
     env.reset()
     counters0 = env.info["counters"].clone().cpu()
     terrain = env.terrain
-    kidx = env.sim.env_terrain.numpy()
+    kidx = env.sim.state.env_terrain.numpy()
     reach = np.linspace(-1.0, 1.0, 21)
     depth_max = np.zeros((steps, E), np.float32)
     speed = np.zeros((steps, E), np.float32)
@@ -184,12 +184,12 @@ def run_episodes(env, policy, steps, seed):
         env.step(a)
         wp.synchronize_device(env.device)
         t_step += time.perf_counter() - t0
-        depth_max[t] = env.sim.contact_depth.numpy().max(axis=0)
-        pos = env.sim.root_pos.numpy()
-        speed[t] = np.linalg.norm(env.sim.root_vel.numpy()[:, 3:], axis=1)
+        depth_max[t] = env.sim.state.contact_depth.numpy().max(axis=0)
+        pos = env.sim.state.root_pos.numpy()
+        speed[t] = np.linalg.norm(env.sim.state.root_vel.numpy()[:, 3:], axis=1)
         top = terrain.height_at(kidx[:, None], pos[:, :1] + reach, pos[:, 1:2] + 0 * reach).max(axis=1)
         # contact_point is the middle of the sphere's capsule piece where it does not touch
-        low = np.where(real, env.sim.contact_point.numpy()[..., 2] - radius, np.inf).min(axis=0)
+        low = np.where(real, env.sim.state.contact_point.numpy()[..., 2] - radius, np.inf).min(axis=0)
         launched[t] = (depth_max[t] <= 0) & (low - top > 0.3)
     c = (env.info["counters"].cpu() - counters0).tolist()
     return dict(
@@ -223,35 +223,35 @@ def run_rest(env, policy, settle, measure):
     jitter = np.zeros(E, np.float32)
     flips = touching_pairs = 0
     for t in range(settle + measure):
-        sim.actions.assign(policy_actions(policy, None, E, D, env).numpy().astype(np.float32).reshape(E, -1))
+        sim.state.actions.assign(policy_actions(policy, None, E, D, env).numpy().astype(np.float32).reshape(E, -1))
         if t < settle:
             sim.step()
             continue
         if t == settle:
-            xy0 = sim.root_pos.numpy()[:, :2].copy()
+            xy0 = sim.state.root_pos.numpy()[:, :2].copy()
         prev = None
         for _ in range(sim.config.substeps):
             sim.contacts()
-            force = sim.contact_force.numpy()
+            force = sim.state.contact_force.numpy()
             f = force[..., :2].copy()
             # touching with tangential force above half the friction cone (saturated friction)
-            on = (sim.contact_depth.numpy() > 0) & (np.linalg.norm(f, axis=-1) > 0.5 * mu * force[..., 2])
-            touch = sim.contact_depth.numpy() > 0
+            on = (sim.state.contact_depth.numpy() > 0) & (np.linalg.norm(f, axis=-1) > 0.5 * mu * force[..., 2])
+            touch = sim.state.contact_depth.numpy() > 0
             if prev is not None:
                 both = on & prev[1]
                 flips += int(((f * prev[0]).sum(-1)[both] < 0).sum())
                 touching_pairs += int((touch & prev[2]).sum())
             prev = (f, on, touch)
             sim.dynamics(sim.config.dt)
-        d = sim.contact_depth.numpy()
+        d = sim.state.contact_depth.numpy()
         depth = np.maximum(depth, d.max(axis=0))
-        vel = sim.link_vel.numpy()  # (L, E, 6): world omega, velocity of the link origin
+        vel = sim.state.link_vel.numpy()  # (L, E, 6): world omega, velocity of the link origin
         for e in range(E):
             ls = links[d[:, e] > 0, e]
             if len(ls):
                 jitter[e] = max(jitter[e], float(np.linalg.norm(vel[ls, e, 3:], axis=1).max()))
-    status = sim.env_status.numpy()
-    creep = np.linalg.norm(sim.root_pos.numpy()[:, :2] - xy0, axis=1) / (measure * sim.config.control_dt)
+    status = sim.state.env_status.numpy()
+    creep = np.linalg.norm(sim.state.root_pos.numpy()[:, :2] - xy0, axis=1) / (measure * sim.config.control_dt)
     return dict(rest_depth_max=float(depth.max()), rest_depth_mean=float(depth.mean()),
                 rest_jitter_max=float(jitter.max()), rest_jitter_mean=float(jitter.mean()),
                 rest_creep_max=float(creep.max()), rest_chatter=flips / max(touching_pairs, 1),
