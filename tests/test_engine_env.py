@@ -4,14 +4,16 @@ and match a fresh env, padding and masks, episode timeouts and fall terminations
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 
 import numpy as np
 import pytest
 import torch
 
 from engine_helpers import DEVICE, largest_hexapod, smallest_quadruped
-from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv
+from nlimb.engine.env import EnvConfig, EpisodeState, RewardConfig, VecEnv
 from nlimb.engine.model import ENV_FIELDS, SLOT_FIELDS, STRUCTURE_FIELDS, pack_design
+from nlimb.engine.simulator import State
 from nlimb.grammar import Design, load_grammar
 
 NO_NOISE = dict(joint_position_noise=0.0, joint_velocity_noise=0.0)
@@ -103,6 +105,43 @@ def test_state_dict_round_trip(grammar, designs):
     texts[designs[0].id] = texts[designs[1].id]
     with pytest.raises(ValueError, match="does not replay"):
         restored.load_state_dict({**state, "derivations": json.dumps(texts)})
+
+
+def test_checkpoint_holds_the_typed_state(grammar, designs):
+    """The checkpoint is State's saved fields and all of EpisodeState; one from before a field
+    existed (here env_fixed_base, with the retired friction anchors) loads, and state the env
+    does not know is refused by name."""
+    env = make_env(grammar, designs[:2])
+    env.step(random_actions(env, np.random.default_rng(0)))
+    state = env.state_dict()
+    assert list(state["sim"]) == State.saved_fields()
+    assert "link_pos" not in state["sim"] and "contact_force" not in state["sim"]
+    assert list(state["env"]) == [f.name for f in fields(EpisodeState)]
+    sim_state = {k: v for k, v in state["sim"].items() if k != "env_fixed_base"}
+    sim_state["contact_anchor"] = state["sim"]["contact_spring"]
+    older = make_env(grammar, designs[:2])
+    older.load_state_dict({**state, "sim": sim_state})
+    np.testing.assert_array_equal(older.sim.state.root_pos.numpy(), env.sim.state.root_pos.numpy())
+    with pytest.raises(ValueError, match="does not know: bogus"):
+        older.load_state_dict({**state, "env": {**state["env"], "bogus": state["env"]["counter"]}})
+
+
+def test_body_poses_are_the_bodies_links(grammar, designs):
+    """body_poses gives each design body's link pose (zeros in padding slots) and the root."""
+    env = make_env(grammar, designs)
+    env.step(random_actions(env, np.random.default_rng(1)))
+    st, m = env.sim.state, env.sim.model
+    link_pos, link_rot, body_link = st.link_pos.numpy(), st.link_rot.numpy(), m.body_link.numpy()
+    poses = env.body_poses([2, 0])
+    for k, e in enumerate([2, 0]):
+        n = designs[e].morphology.num_bodies
+        assert poses.num_bodies[k] == n
+        np.testing.assert_array_equal(poses.pos[k, :n], link_pos[body_link[:n, e], e])
+        np.testing.assert_array_equal(poses.rot[k, :n], link_rot[body_link[:n, e], e])
+        assert not poses.pos[k, n:].any() and not poses.rot[k, n:].any()
+        np.testing.assert_array_equal(poses.root_pos[k], st.root_pos.numpy()[e])
+    assert env.body_poses().pos.shape == (len(designs), env.sizes.bodies, 3)
+    np.testing.assert_array_equal(env.root_position.numpy(), st.root_pos.numpy())
 
 
 # ---- zero-copy views ---------------------------------------------------------------------------
