@@ -23,6 +23,7 @@ import warp as wp
 
 from ..grammar import Design, Grammar, Morphology, Sizes
 from ..workers import HostPool
+from ..kernels.dynamics import ArticulationModel
 from ..kernels.scatter import gather_env_columns, gather_env_rows, gather_env_values, scatter_env_rows, scatter_env_values
 
 #: Contact spheres along a capsule are at most this many radii apart.
@@ -400,6 +401,10 @@ class PackedModel(Model):
         for name, (dtype, kind, _) in STRUCTURE_FIELDS.items():
             setattr(self, name, wp.zeros((num_envs, self._count[kind]), dtype=dtype, device=dev))
             self._table[name] = wp.zeros((C, self._count[kind]), dtype=dtype, device=dev)
+        #: The fields the dynamics kernel reads, as one Warp struct (the same arrays).
+        self.articulation = ArticulationModel()
+        for name in ArticulationModel.vars:
+            setattr(self.articulation, name, getattr(self, name))
         self.designs: list[Design | None] = [None] * num_envs
         self.host_pool = host_pool or HostPool(0)  # packs designs off the main process where given workers
         self.packer = DesignPacker(sizes, sphere_spacing)

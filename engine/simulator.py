@@ -18,7 +18,7 @@ import warp as wp
 
 from ..kernels import contact, dynamics, observation, reset, reward, scatter, sensing
 from ..kernels.contact import terrain_contacts
-from ..kernels.dynamics import forward_kinematics, step_articulations
+from ..kernels.dynamics import step_articulations
 from .model import DEFAULT_SPHERE_SPACING, PackedModel, PaddedSizes
 from .terrain import TerrainBank
 
@@ -145,11 +145,80 @@ class State:
     """Gain of the contact force's implicit part (see kernels/contact.py), [S, E] mat33 [N s/m]."""
     contact_depth: wp.array = _derived()
     """Penetration depth of each sphere, [S, E] float [m] (0 out of contact)."""
+    scratch: dynamics.AbaScratch = _derived()
+    """Work arrays of forward kinematics and the dynamics, [L, E] each (nothing kept between steps)."""
+    rk_q: wp.array = _derived()
+    """Runge-Kutta work: joint angles at the substep's start, [L, E] float [rad] ([L, 1] unless rk4)."""
+    rk_qd: wp.array = _derived()
+    """Runge-Kutta work: joint speeds at the substep's start, [L, E] float [rad/s] ([L, 1] unless rk4)."""
+    rk_dq: wp.array = _derived()
+    """Runge-Kutta work: weighted sum of the angle slopes, [L, E] float [rad/s] ([L, 1] unless rk4)."""
+    rk_dqd: wp.array = _derived()
+    """Runge-Kutta work: weighted sum of the speed slopes, [L, E] float [rad/s^2] ([L, 1] unless rk4)."""
 
     @classmethod
     def saved_fields(cls) -> list[str]:
         """Names of the fields a checkpoint keeps, in declaration order."""
         return [f.name for f in fields(cls) if not f.metadata["derived"]]
+
+
+@dataclass(frozen=True)
+class TerrainGrid:
+    """The terrain bank on the device: what the contact, reward, reset and sensing kernels read."""
+
+    heights: wp.array
+    """Heights of every terrain of the bank, [K, nx, ny] float [m]; ``heights[k, i, j]`` is at
+    world ``(origin + (i, j) * cell)``."""
+    cell: float
+    """Grid spacing [m]."""
+    origin: wp.vec2
+    """World xy of cell (0, 0) [m]."""
+
+
+# ---- stages: each launches its kernel on the typed model and state ------------------------------
+def forward_kinematics(m: PackedModel, d: State):
+    """World link poses and twists (``d.link_*``) from the reduced state."""
+    wp.launch(
+        dynamics.forward_kinematics, dim=d.root_pos.shape[0],
+        inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.env_num_links,
+                d.root_pos, d.root_rot, d.root_vel, d.joint_q, d.joint_qd, d.scratch.v, d.scratch.Rw],
+        outputs=[d.link_pos, d.link_rot, d.link_vel],
+        device=d.root_pos.device,
+    )
+
+
+def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
+    """Every contact sphere against its env's terrain: forces, gains and depths of one substep."""
+    wp.launch(
+        terrain_contacts, dim=d.contact_force.shape,
+        inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass,
+                m.env_num_spheres, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
+                float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio, opt.slip_velocity, opt.terrain_friction,
+                opt.friction_stiffness, opt.friction_damping, d.link_pos, d.link_rot, d.link_vel],
+        outputs=[d.contact_spring, d.contact_anchored, d.contact_force, d.contact_point, d.contact_gain, d.contact_depth],
+        device=d.root_pos.device,
+    )
+
+
+def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = None):
+    """One substep of articulated dynamics under the held contact forces (``dt`` [s], default ``opt.dt``)."""
+    wp.launch(
+        step_articulations, dim=d.root_pos.shape[0],
+        inputs=[m.articulation, wp.vec3(*opt.gravity), float(opt.dt if dt is None else dt), opt.limit_stiffness,
+                opt.limit_damping, int(opt.implicit_joints), int(INTEGRATORS[opt.integrator]), int(opt.conserve_momentum),
+                d.env_fixed_base, d.actions, d.contact_force, d.contact_point, d.contact_gain,
+                d.root_pos, d.root_rot, d.root_vel, d.joint_q, d.joint_qd, d.env_status,
+                d.scratch, d.rk_q, d.rk_qd, d.rk_dq, d.rk_dqd],
+        outputs=[d.link_pos, d.link_rot, d.link_vel],
+        device=d.root_pos.device,
+    )
+
+
+def physics_step(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
+    """One control step: ``opt.substeps`` times contacts then articulated dynamics, actions held."""
+    for _ in range(opt.substeps):
+        contacts(m, d, grid, opt)
+        articulation(m, d, opt)
 
 
 class Simulator:
@@ -168,9 +237,8 @@ class Simulator:
         dev = self.device
         L, S, E = sizes.links, sizes.spheres, num_envs
         zeros = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
-        #: The terrain bank's heights, [terrain, x cell, y cell] float [m], and the world xy [m] of cell (0, 0).
-        self.terrain_heights = wp.array(terrain.heights, dtype=float, device=dev)
-        self.terrain_origin = wp.vec2(*terrain.origin)
+        self.grid = TerrainGrid(wp.array(terrain.heights, dtype=float, device=dev), float(terrain.cell),
+                                wp.vec2(*terrain.origin))
         self.state = State(
             root_pos=zeros(E, wp.vec3),
             root_rot=wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (E, 1)), dtype=wp.quat, device=dev),
@@ -183,17 +251,12 @@ class Simulator:
             link_pos=zeros((L, E), wp.vec3), link_rot=zeros((L, E), wp.quat), link_vel=zeros((L, E), wp.spatial_vector),
             contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
             contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
+            scratch=dynamics.AbaScratch(),
+            # Runge-Kutta work arrays: one column when the integrator has none
+            **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float) for k in ("rk_q", "rk_qd", "rk_dq", "rk_dqd")},
         )
-        self._articulation = dynamics.ArticulationModel()
-        for name in dynamics.ArticulationModel.vars:
-            setattr(self._articulation, name, getattr(self.model, name))
-        #: Work arrays of forward kinematics and the dynamics, [link, env] (no state between steps).
-        self.scratch = dynamics.AbaScratch()
         for name, var in dynamics.AbaScratch.vars.items():
-            setattr(self.scratch, name, zeros((L, E), var.type.dtype))
-        # Runge-Kutta stages: [link, env] (one column when the integrator has none)
-        stage_envs = E if self.config.integrator == "rk4" else 1
-        self._stages = [zeros((L, stage_envs), float) for _ in range(4)]
+            setattr(self.state.scratch, name, zeros((L, E), var.type.dtype))
 
     # ---- designs and state ----------------------------------------------------------------
     def set_designs(self, env_ids, designs, packed=()):
@@ -203,46 +266,16 @@ class Simulator:
 
     def forward_kinematics(self):
         """Recompute world link poses and twists from the reduced state."""
-        m, st = self.model, self.state
-        wp.launch(
-            forward_kinematics, dim=self.num_envs,
-            inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.env_num_links,
-                    st.root_pos, st.root_rot, st.root_vel, st.joint_q, st.joint_qd,
-                    self.scratch.v, self.scratch.Rw],
-            outputs=[st.link_pos, st.link_rot, st.link_vel],
-            device=self.device,
-        )
+        forward_kinematics(self.model, self.state)
 
-    # ---- stepping -------------------------------------------------------------------------
     def contacts(self):
-        m, c, st = self.model, self.config, self.state
-        wp.launch(
-            terrain_contacts, dim=(self.sizes.spheres, self.num_envs),
-            inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass, m.env_num_spheres,
-                    self.terrain_heights, float(self.terrain.cell), self.terrain_origin, st.env_terrain,
-                    float(c.dt), c.contact_stiffness, c.contact_damping_ratio, c.slip_velocity, c.terrain_friction,
-                    c.friction_stiffness, c.friction_damping, st.link_pos, st.link_rot, st.link_vel],
-            outputs=[st.contact_spring, st.contact_anchored, st.contact_force, st.contact_point,
-                     st.contact_gain, st.contact_depth],
-            device=self.device,
-        )
+        """The contact stage alone (one substep's forces)."""
+        contacts(self.model, self.state, self.grid, self.config)
 
     def dynamics(self, dt: float):
-        c, st = self.config, self.state
-        wp.launch(
-            step_articulations, dim=self.num_envs,
-            inputs=[self._articulation, wp.vec3(*c.gravity), float(dt), c.limit_stiffness, c.limit_damping, int(c.implicit_joints),
-                    int(INTEGRATORS[c.integrator]), int(c.conserve_momentum), st.env_fixed_base,
-                    st.actions, st.contact_force, st.contact_point, st.contact_gain,
-                    st.root_pos, st.root_rot, st.root_vel, st.joint_q, st.joint_qd, st.env_status,
-                    self.scratch, *self._stages],
-            outputs=[st.link_pos, st.link_rot, st.link_vel],
-            device=self.device,
-        )
+        """The articulated-dynamics stage alone, by ``dt`` [s]."""
+        articulation(self.model, self.state, self.config, dt)
 
     def step(self):
         """Advance every env by one control step, holding ``state.actions`` for all substeps."""
-        dt = self.config.dt
-        for _ in range(self.config.substeps):
-            self.contacts()
-            self.dynamics(dt)
+        physics_step(self.model, self.state, self.grid, self.config)

@@ -22,8 +22,8 @@ pytestmark = [
     pytest.mark.skipif(not torch.cuda.is_available() or not wp.is_cuda_available(), reason="needs a CUDA GPU"),
 ]
 
-OUTPUTS = ("obs_body", "obs_geom", "obs_dof", "obs_global", "obs_terrain", "reward", "done", "timeout",
-           "episode_step", "episode_return")
+OBSERVATIONS = ("obs_body", "obs_geom", "obs_dof", "obs_global", "obs_terrain")
+EPISODE = ("reward", "done", "timeout", "episode_step", "episode_return")
 
 
 def test_cuda_graph_step_matches_the_plain_step():
@@ -41,8 +41,10 @@ def test_cuda_graph_step_matches_the_plain_step():
         for env in envs:
             env.step(actions)
         torch.cuda.synchronize()
-        for name in OUTPUTS:
-            graphed, plain = (getattr(env, name).numpy() for env in envs)
+        outputs = [(name, lambda env, n=name: getattr(env, n)) for name in OBSERVATIONS]
+        outputs += [(name, lambda env, n=name: getattr(env.episode, n)) for name in EPISODE]
+        for name, array_of in outputs:
+            graphed, plain = (array_of(env).numpy() for env in envs)
             np.testing.assert_array_equal(graphed, plain, err_msg=f"{name} at step {step}")
     assert envs[0]._graph is not None and envs[1]._graph is None
 
