@@ -29,8 +29,8 @@ from ..kernels.reset import advance_counter, reset_envs
 from ..kernels.scatter import scatter_env_values
 from ..kernels.reward import NUM_COUNTERS, NUM_TERMS, TERM_NAMES, RewardWeights, reward_and_termination
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
-from .model import PaddedSizes
-from .simulator import SimConfig, Simulator, State
+from .model import PackedModel, PaddedSizes
+from .simulator import SimConfig, Simulator, State, TerrainGrid, physics_step
 from .terrain import TerrainBank, make_bank
 
 
@@ -125,6 +125,91 @@ class EpisodeState:
     """Reward terms summed over each env's last finished episode, [E, T] float."""
 
 
+@dataclass(frozen=True)
+class Task:
+    """The task's constants as the kernels read them."""
+
+    weights: RewardWeights
+    """Reward weights and the termination rule (a Warp struct of :class:`RewardConfig`)."""
+    spawn_xy: wp.vec2
+    """Where every episode starts, world xy [m]."""
+    spawn_ground: wp.array
+    """Each terrain's height at the spawn point, [K] float [m] (resets and the fall-depth rule)."""
+    target_xy: wp.vec2
+    """The point the progress reward heads for, world xy [m]."""
+    control_dt: float
+    """Control step [s]."""
+    max_episode_steps: int
+    """Episode time limit [control steps]."""
+    joint_position_noise: float
+    """Half-width of the reset's uniform joint-angle noise [rad]."""
+    joint_velocity_noise: float
+    """Half-width of the reset's uniform joint-speed noise [rad/s]."""
+    seed: int
+    """Seed of the reset noise."""
+
+
+# ---- stages: each launches its kernels on the typed model and state -----------------------------
+def rewards(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task: Task):
+    """This step's reward and terms, termination, episode totals and the finished episodes' records."""
+    wp.launch(
+        reward_and_termination, dim=d.root_pos.shape[0],
+        inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
+                task.spawn_ground, task.weights, task.target_xy, float(task.control_dt), int(task.max_episode_steps),
+                d.root_pos, d.root_rot, d.actions, d.joint_q, d.joint_qd, d.env_status,
+                ep.prev_root_pos, ep.episode_step, ep.episode_return, ep.episode_terms],
+        outputs=[ep.reward, ep.reward_terms, ep.done, ep.timeout, ep.finished_return, ep.finished_length,
+                 ep.finished_terms, ep.counters],
+        device=d.root_pos.device,
+    )
+
+
+def resets(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task: Task, use_done: bool = True):
+    """Restart the envs flagged in ``ep.force_reset`` (and the done ones if ``use_done``) at the spawn
+    point with fresh noise, their link poses recomputed."""
+    dev = d.root_pos.device
+    wp.launch(advance_counter, dim=1, inputs=[ep.counter], device=dev)
+    wp.launch(
+        reset_envs, dim=d.root_pos.shape[0],
+        inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.dof_lower, m.dof_upper,
+                m.env_num_links, m.env_rest_height, m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres,
+                grid.heights, float(grid.cell), grid.origin, d.env_terrain, task.spawn_ground, task.spawn_xy,
+                float(task.joint_position_noise), float(task.joint_velocity_noise), int(task.seed), int(use_done),
+                ep.counter, ep.done, ep.force_reset, d.root_pos, d.root_rot, d.root_vel, d.joint_q, d.joint_qd,
+                d.env_status, ep.prev_root_pos, ep.episode_step, ep.episode_return, ep.episode_terms,
+                d.contact_anchored, d.scratch.v, d.scratch.Rw],
+        outputs=[d.link_pos, d.link_rot, d.link_vel],
+        device=dev,
+    )
+
+
+def observations(m: PackedModel, d: State, grid: TerrainGrid, task: Task, body_out: wp.array, geom_out: wp.array,
+                 dof_out: wp.array, global_out: wp.array):
+    """Per-body, per-geom, per-dof and global observations from the current state."""
+    dev, E = d.root_pos.device, d.root_pos.shape[0]
+    wp.launch(body_observations, dim=(body_out.shape[1], E),
+              inputs=[m.body_link, m.link_mass, m.link_com, m.link_inertia, m.env_num_bodies,
+                      d.link_pos, d.link_rot, d.link_vel], outputs=[body_out], device=dev)
+    wp.launch(geom_observations, dim=(geom_out.shape[1], E),
+              inputs=[m.geom_link, m.geom_from, m.geom_to, m.geom_radius, m.geom_density, m.geom_friction,
+                      m.env_num_geoms, d.link_pos, d.link_rot], outputs=[geom_out], device=dev)
+    if m.dof_body.shape[1] > 0:
+        wp.launch(dof_observations, dim=(m.dof_body.shape[1], E),
+                  inputs=[m.link_axis, m.dof_lower, m.dof_upper, m.dof_gear, m.dof_armature, m.dof_stiffness,
+                          m.dof_damping, m.env_num_dofs, d.joint_q, d.joint_qd, d.link_rot],
+                  outputs=[dof_out], device=dev)
+    wp.launch(global_observations, dim=E,
+              inputs=[grid.heights, float(grid.cell), grid.origin, d.env_terrain, task.target_xy,
+                      d.root_pos, d.root_rot, d.root_vel], outputs=[global_out], device=dev)
+
+
+def sensing(d: State, grid: TerrainGrid, terrain_out: wp.array):
+    """Terrain heights sampled around each root, in its heading frame."""
+    wp.launch(terrain_sensing, dim=(SENSE_COUNT, d.root_pos.shape[0]),
+              inputs=[grid.heights, float(grid.cell), grid.origin, d.env_terrain, d.root_pos, d.root_rot],
+              outputs=[terrain_out], device=d.root_pos.device)
+
+
 @dataclass
 class BodyPoses:
     """World poses of every env's design bodies (each body's mass-carrying link), CPU copies.
@@ -160,16 +245,18 @@ class VecEnv:
         B, G, D = self.sizes.bodies, self.sizes.geoms, max(self.sizes.dofs, 1)
         self.sim.state.env_terrain.assign(np.arange(E, dtype=np.int32) % self.terrain.count)
         spawn = self.terrain.spawn_xy
-        self.spawn_xy = wp.vec2(*spawn)
-        # Each terrain's height [m] at the spawn point, for resets and the fall-depth rule.
-        self.spawn_ground = wp.array(self.terrain.height_at(np.arange(self.terrain.count), *spawn).astype(np.float32),
-                                     dtype=float, device=dev)
-        self.target_xy = wp.vec2(spawn[0] + cfg.target_distance, spawn[1])
         w = RewardWeights()
         for name in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death",
                      "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
-        self._weights = w
+        self.task = Task(
+            weights=w, spawn_xy=wp.vec2(*spawn),
+            spawn_ground=wp.array(self.terrain.height_at(np.arange(self.terrain.count), *spawn).astype(np.float32),
+                                  dtype=float, device=dev),
+            target_xy=wp.vec2(spawn[0] + cfg.target_distance, spawn[1]), control_dt=float(cfg.sim.control_dt),
+            max_episode_steps=int(cfg.max_episode_steps), joint_position_noise=float(cfg.joint_position_noise),
+            joint_velocity_noise=float(cfg.joint_velocity_noise), seed=int(cfg.seed),
+        )
         # state_dict's derivations of the designs in use, as JSON, rebuilt when those change.
         self._derivation_ids: set[str] = set()
         self._derivations_json = "{}"
@@ -372,64 +459,23 @@ class VecEnv:
         return wp.ScopedStream(self._stream) if self._stream is not None else _NullContext()
 
     def _control_step(self):
-        self.sim.step()
-        self._reward_and_termination()
-        self._reset_and_observe()
-
-    def _reward_and_termination(self):
-        sim, m, st, ep = self.sim, self.sim.model, self.sim.state, self.episode
-        wp.launch(
-            reward_and_termination, dim=self.num_envs,
-            inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, sim.terrain_heights, float(self.terrain.cell),
-                    sim.terrain_origin, st.env_terrain, self.spawn_ground, self._weights, self.target_xy,
-                    float(self.config.sim.control_dt),
-                    int(self.config.max_episode_steps), st.root_pos, st.root_rot, st.actions, st.joint_q,
-                    st.joint_qd, st.env_status, ep.prev_root_pos, ep.episode_step, ep.episode_return,
-                    ep.episode_terms],
-            outputs=[ep.reward, ep.reward_terms, ep.done, ep.timeout, ep.finished_return,
-                     ep.finished_length, ep.finished_terms, ep.counters],
-            device=self.device,
-        )
+        """The control step's stages, in order (captured as one CUDA graph on a GPU)."""
+        m, d, ep, grid, task = self.sim.model, self.sim.state, self.episode, self.sim.grid, self.task
+        physics_step(m, d, grid, self.config.sim)
+        rewards(m, d, ep, grid, task)
+        resets(m, d, ep, grid, task)
+        observations(m, d, grid, task, self.obs_body, self.obs_geom, self.obs_dof, self.obs_global)
+        sensing(d, grid, self.obs_terrain)
 
     def _reset_and_observe(self, use_done: bool = True):
-        sim, m, st, ep, cfg = self.sim, self.sim.model, self.sim.state, self.episode, self.config
-        dev = self.device
-        wp.launch(advance_counter, dim=1, inputs=[ep.counter], device=dev)
-        wp.launch(
-            reset_envs, dim=self.num_envs,
-            inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.dof_lower, m.dof_upper,
-                    m.env_num_links, m.env_rest_height, m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres,
-                    sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin,
-                    st.env_terrain, self.spawn_ground, self.spawn_xy, float(cfg.joint_position_noise), float(cfg.joint_velocity_noise),
-                    int(cfg.seed), int(use_done), ep.counter, ep.done, ep.force_reset, st.root_pos, st.root_rot, st.root_vel,
-                    st.joint_q, st.joint_qd, st.env_status, ep.prev_root_pos, ep.episode_step,
-                    ep.episode_return, ep.episode_terms, st.contact_anchored, sim.scratch.v, sim.scratch.Rw],
-            outputs=[st.link_pos, st.link_rot, st.link_vel],
-            device=dev,
-        )
+        resets(self.sim.model, self.sim.state, self.episode, self.sim.grid, self.task, use_done)
         self.observe()
 
     def observe(self):
         """Write the observation arrays from the current state."""
-        sim, m, st, s = self.sim, self.sim.model, self.sim.state, self.sizes
-        dev, E = self.device, self.num_envs
-        wp.launch(body_observations, dim=(s.bodies, E),
-                  inputs=[m.body_link, m.link_mass, m.link_com, m.link_inertia, m.env_num_bodies,
-                          st.link_pos, st.link_rot, st.link_vel], outputs=[self.obs_body], device=dev)
-        wp.launch(geom_observations, dim=(s.geoms, E),
-                  inputs=[m.geom_link, m.geom_from, m.geom_to, m.geom_radius, m.geom_density, m.geom_friction,
-                          m.env_num_geoms, st.link_pos, st.link_rot], outputs=[self.obs_geom], device=dev)
-        if s.dofs > 0:
-            wp.launch(dof_observations, dim=(s.dofs, E),
-                      inputs=[m.link_axis, m.dof_lower, m.dof_upper, m.dof_gear, m.dof_armature, m.dof_stiffness,
-                              m.dof_damping, m.env_num_dofs, st.joint_q, st.joint_qd, st.link_rot],
-                      outputs=[self.obs_dof], device=dev)
-        wp.launch(global_observations, dim=E,
-                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, st.env_terrain,
-                          self.target_xy, st.root_pos, st.root_rot, st.root_vel], outputs=[self.obs_global], device=dev)
-        wp.launch(terrain_sensing, dim=(SENSE_COUNT, E),
-                  inputs=[sim.terrain_heights, float(self.terrain.cell), sim.terrain_origin, st.env_terrain,
-                          st.root_pos, st.root_rot], outputs=[self.obs_terrain], device=dev)
+        m, d, grid = self.sim.model, self.sim.state, self.sim.grid
+        observations(m, d, grid, self.task, self.obs_body, self.obs_geom, self.obs_dof, self.obs_global)
+        sensing(d, grid, self.obs_terrain)
 
 
 class _NullContext:

@@ -154,7 +154,7 @@ def test_observations_match_numpy(env, seed):
     state = random_state(env, 10 + seed)
     env.observe()
     obs = {k: v.numpy().astype(np.float64) for k, v in env.obs.items()}
-    bank, target = env.terrain, np.asarray(env.target_xy)
+    bank, target = env.terrain, np.asarray(env.task.target_xy)
     env_terrain = env.sim.state.env_terrain.numpy()
     for e, design in enumerate(env.designs):
         m = design.morphology

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from engine_helpers import DEVICE, largest_hexapod, quat_xyzw_to_matrix, smallest_quadruped
-from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv
+from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv, resets, rewards
 from nlimb.engine.terrain import height_at_np
 from nlimb.grammar import load_grammar
 
@@ -81,13 +81,15 @@ def run():
     for _ in range(STEPS):
         env.actions.copy_(torch.from_numpy(rng.uniform(-1.5, 1.5, (E, env.sizes.dofs)).astype(np.float32)))
         rec = {"prev_root_pos": env.episode.prev_root_pos.numpy().astype(np.float64)}
-        sim.step()  # VecEnv._control_step, split open to record the scored state
-        rec.update({k: getattr(sim.state, k).numpy().astype(np.float64) for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")})
-        rec["status"] = sim.state.env_status.numpy().copy()
-        env._reward_and_termination()
-        rec.update(reward=env.episode.reward.numpy().copy(), terms=env.episode.reward_terms.numpy().copy(), done=env.episode.done.numpy().copy(),
-                   timeout=env.episode.timeout.numpy().copy(), finished_return=env.episode.finished_return.numpy().copy())
-        env._reset_and_observe()
+        sim.step()  # VecEnv._control_step's stages, one by one, to record the scored state
+        d, ep = sim.state, env.episode
+        rec.update({k: getattr(d, k).numpy().astype(np.float64) for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")})
+        rec["status"] = d.env_status.numpy().copy()
+        rewards(sim.model, d, ep, sim.grid, env.task)
+        rec.update(reward=ep.reward.numpy().copy(), terms=ep.reward_terms.numpy().copy(), done=ep.done.numpy().copy(),
+                   timeout=ep.timeout.numpy().copy(), finished_return=ep.finished_return.numpy().copy())
+        resets(sim.model, d, ep, sim.grid, env.task)
+        env.observe()
         records.append(rec)
     return env, designs, reward, records
 
@@ -97,7 +99,7 @@ def test_reward_terms_match_numpy(run):
     terms reach 8). Before the progress term avoided cancelling two float32 distances of ~1000 m,
     it was quantised to 6e-5 m / dt * 3.8 = 0.014 and missed this by up to 7e-3."""
     env, designs, w, records = run
-    target = np.asarray(env.target_xy, np.float64)
+    target = np.asarray(env.task.target_xy, np.float64)
     env_terrain = env.sim.state.env_terrain.numpy()
     for step, rec in enumerate(records):
         assert not rec["status"].any()

@@ -40,7 +40,6 @@ with a short table. Needs only numpy, torch, warp and newton (no usd-core): e.g.
 """
 
 import argparse
-import contextlib
 import datetime
 import json
 import platform
@@ -150,45 +149,6 @@ class Snapshot:
             wp.copy(dst, src)
 
 
-class _OnlyKernels:
-    """Stand-in for a module's ``wp`` that launches only the kernels ``keep`` accepts."""
-
-    def __init__(self, wp, keep):
-        self._wp, self._keep, self.launched = wp, keep, 0
-
-    def __getattr__(self, name):
-        return getattr(self._wp, name)
-
-    def launch(self, kernel, *args, **kwargs):
-        if self._keep(kernel):
-            self.launched += 1
-            return self._wp.launch(kernel, *args, **kwargs)
-        return None
-
-
-@contextlib.contextmanager
-def only_kernels(module, keep):
-    """Run a VecEnv method with only some of its kernel launches: one stage, timed on its own."""
-    old = module.wp
-    module.wp = proxy = _OnlyKernels(old, keep)
-    try:
-        yield proxy
-    finally:
-        module.wp = old
-
-
-def stage(module, keep, fn):
-    """``fn`` restricted to the kernels ``keep`` accepts; fails loudly if that leaves nothing."""
-
-    def run():
-        with only_kernels(module, keep) as proxy:
-            fn()
-        if proxy.launched == 0:
-            raise RuntimeError("stage launched no kernel: the VecEnv method no longer launches it")
-
-    return run
-
-
 # ---- designs --------------------------------------------------------------------------------
 def distinct_designs(grammar, n, rng, exclude=()):
     seen, out = set(exclude), []
@@ -208,11 +168,8 @@ def distinct_designs(grammar, n, rng, exclude=()):
 def bench_ours(args, grammar, pool, fresh, bank, E, device, log):
     import torch
 
-    import nlimb.engine.env as env_module
-    from nlimb.engine.env import EnvConfig, VecEnv
-    from nlimb.engine.simulator import SimConfig
-    from nlimb.kernels.reset import advance_counter, reset_envs
-    from nlimb.kernels.sensing import terrain_sensing
+    from nlimb.engine.env import EnvConfig, VecEnv, observations, resets, rewards, sensing
+    from nlimb.engine.simulator import SimConfig, articulation, contacts
 
     sim_cfg = SimConfig() if args.substeps is None else SimConfig(substeps=args.substeps)
     cfg = EnvConfig(num_envs=E, terrain=args.terrain, terrain_count=args.terrain_count, seed=args.seed, sim=sim_cfg)
@@ -233,14 +190,16 @@ def bench_ours(args, grammar, pool, fresh, bank, E, device, log):
     wp.synchronize_device(device)
     snap = Snapshot(env.sim.state, env.episode, env)
     timer = Timer(device, args.steps, args.repeats, restore=snap.restore)
-    sim, dt = env.sim, sim_cfg.dt
+    m, d, ep, grid, task = env.sim.model, env.sim.state, env.episode, env.sim.grid, env.task
+    # VecEnv._control_step's stages, each called on its own
     stages = {
-        "contacts": (lambda: sim.contacts(), sim_cfg.substeps),
-        "articulation": (lambda: sim.dynamics(dt), sim_cfg.substeps),
-        "reward_termination": (env._reward_and_termination, 1),
-        "reset": (stage(env_module, lambda k: k in (advance_counter, reset_envs), env._reset_and_observe), 1),
-        "observations": (stage(env_module, lambda k: k is not terrain_sensing, env.observe), 1),
-        "sensing": (stage(env_module, lambda k: k is terrain_sensing, env.observe), 1),
+        "contacts": (lambda: contacts(m, d, grid, sim_cfg), sim_cfg.substeps),
+        "articulation": (lambda: articulation(m, d, sim_cfg), sim_cfg.substeps),
+        "reward_termination": (lambda: rewards(m, d, ep, grid, task), 1),
+        "reset": (lambda: resets(m, d, ep, grid, task), 1),
+        "observations": (lambda: observations(m, d, grid, task, env.obs_body, env.obs_geom, env.obs_dof,
+                                              env.obs_global), 1),
+        "sensing": (lambda: sensing(d, grid, env.obs_terrain), 1),
     }
     out = {"build_s": build_s, "substeps": sim_cfg.substeps, "stages": {}}
     for name, (fn, per_step) in stages.items():
