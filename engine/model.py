@@ -24,7 +24,7 @@ import warp as wp
 from ..grammar import Design, Grammar, Morphology, Sizes
 from ..workers import HostPool
 from ..kernels.dynamics import ArticulationModel
-from ..kernels.scatter import gather_env_columns, gather_env_rows, gather_env_values, scatter_env_rows, scatter_env_values
+from ..kernels.scatter import gather_env_columns, gather_env_values, scatter_env_rows, scatter_env_values
 
 #: Contact spheres along a capsule are at most this many radii apart.
 DEFAULT_SPHERE_SPACING = 2.0
@@ -417,13 +417,15 @@ class PackedModel(Model):
 
     def _record_gather(self, name: str, table: wp.array) -> tuple[wp.Launch, int | None]:
         """A recorded gather of table rows into the envs' slots, and its column count."""
+        dst = getattr(self, name)
         if name in ENV_FIELDS:
             kernel, dim, columns = gather_env_values, (self.num_envs,), None
         else:
-            kernel = gather_env_rows if name in STRUCTURE_FIELDS else gather_env_columns
-            columns = table.shape[1]
+            kernel, columns = gather_env_columns, table.shape[1]
             dim = (columns, self.num_envs)
-        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, getattr(self, name)],
+            if name in STRUCTURE_FIELDS:
+                dst = dst.transpose()  # env-major: its transposed view has the envs as columns
+        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, dst],
                            device=self.device, record_cmd=True)
         return launch, columns
 

@@ -50,23 +50,10 @@ def gather_env_columns(
     # State out:
     dst_out: wp.array2d(dtype=Any),
 ):
-    """dst_out[j, env_ids[e]] = table[slots[e], j]: design-table rows into slot-major env columns."""
+    """dst_out[j, env_ids[e]] = table[slots[e], j]: design-table rows into env columns, of a
+    slot-major array or of the transposed view of an env-major one."""
     j, e = wp.tid()
     dst_out[j, env_ids[e]] = table[slots[e], j]
-
-
-@wp.kernel
-def gather_env_rows(
-    # Model:
-    table: wp.array2d(dtype=Any),
-    slots: wp.array(dtype=wp.int32),
-    env_ids: wp.array(dtype=wp.int32),
-    # State out:
-    dst_out: wp.array2d(dtype=Any),
-):
-    """dst_out[env_ids[e], j] = table[slots[e], j]: design-table rows into env-major rows."""
-    j, e = wp.tid()
-    dst_out[env_ids[e], j] = table[slots[e], j]
 
 
 @wp.kernel
@@ -90,8 +77,7 @@ for _dtype in _SLOT_DTYPES:
                                    "dst_out": wp.array2d(dtype=_dtype)})
     wp.overload(scatter_env_values, {"rows": wp.array(dtype=wp.int32), "src_in": wp.array(dtype=_dtype),
                                      "dst_out": wp.array(dtype=_dtype)})
-    for _kernel in (gather_env_columns, gather_env_rows):
-        wp.overload(_kernel, {"table": wp.array2d(dtype=_dtype), "slots": wp.array(dtype=wp.int32),
-                              "env_ids": wp.array(dtype=wp.int32), "dst_out": wp.array2d(dtype=_dtype)})
+    wp.overload(gather_env_columns, {"table": wp.array2d(dtype=_dtype), "slots": wp.array(dtype=wp.int32),
+                                     "env_ids": wp.array(dtype=wp.int32), "dst_out": wp.array2d(dtype=_dtype)})
     wp.overload(gather_env_values, {"table": wp.array(dtype=_dtype), "slots": wp.array(dtype=wp.int32),
                                     "env_ids": wp.array(dtype=wp.int32), "dst_out": wp.array(dtype=_dtype)})
