@@ -27,7 +27,7 @@ from ..kernels.observation import (
 )
 from ..kernels.reset import advance_counter, reset_envs
 from ..kernels.scatter import scatter_env_values
-from ..kernels.reward import NUM_COUNTERS, NUM_TERMS, TERM_NAMES, RewardWeights, reward_and_termination
+from ..kernels.reward import NUM_COUNTERS, NUM_TERMS, TERM_NAMES, EpisodeTotals, RewardWeights, reward_and_termination
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
 from .model import PackedModel, PaddedSizes
 from .simulator import SimConfig, Simulator, State, TerrainGrid, physics_step
@@ -93,7 +93,7 @@ def _host_copy(array: wp.array) -> torch.Tensor:
 @dataclass(eq=False)  # compared and hashed by identity, like the arrays it holds
 class EpisodeState:
     """Every env's episode bookkeeping and step outputs as Warp arrays, ``E`` envs and ``T``
-    reward terms (:data:`~nlimb.kernels.reward.TERM_NAMES`). A checkpoint keeps all of it."""
+    reward terms (:data:`~nlimb.kernels.reward.TERM_NAMES`). A checkpoint keeps all but the struct view."""
 
     prev_root_pos: wp.array = None
     """Root position at the previous control step (the progress term's start), [E] vec3 [m]."""
@@ -123,6 +123,8 @@ class EpisodeState:
     """Length of each env's last finished episode, [E] int32 [control steps]."""
     finished_terms: wp.array = None
     """Reward terms summed over each env's last finished episode, [E, T] float."""
+    totals: EpisodeTotals = field(default=None, metadata=dict(derived=True))
+    """The running episode's fields (prev_root_pos ... episode_terms) as one Warp struct: the same arrays."""
 
 
 @dataclass(frozen=True)
@@ -156,8 +158,7 @@ def rewards(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task:
         reward_and_termination, dim=d.root_pos.shape[0],
         inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
                 task.spawn_ground, task.weights, task.target_xy, float(task.control_dt), int(task.max_episode_steps),
-                d.root_pos, d.root_rot, d.actions, d.joint_q, d.joint_qd, d.env_status,
-                ep.prev_root_pos, ep.episode_step, ep.episode_return, ep.episode_terms],
+                d.reduced, d.actions, ep.totals],
         outputs=[ep.reward, ep.reward_terms, ep.done, ep.timeout, ep.finished_return, ep.finished_length,
                  ep.finished_terms, ep.counters],
         device=d.root_pos.device,
@@ -171,13 +172,10 @@ def resets(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task: 
     wp.launch(advance_counter, dim=1, inputs=[ep.counter], device=dev)
     wp.launch(
         reset_envs, dim=d.root_pos.shape[0],
-        inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.dof_lower, m.dof_upper,
-                m.env_num_links, m.env_rest_height, m.sphere_link, m.sphere_pos, m.sphere_radius, m.env_num_spheres,
+        inputs=[m.articulation, m.env_rest_height, m.sphere_radius,
                 grid.heights, float(grid.cell), grid.origin, d.env_terrain, task.spawn_ground, task.spawn_xy,
                 float(task.joint_position_noise), float(task.joint_velocity_noise), int(task.seed), int(use_done),
-                ep.counter, ep.done, ep.force_reset, d.root_pos, d.root_rot, d.root_vel, d.joint_q, d.joint_qd,
-                d.env_status, ep.prev_root_pos, ep.episode_step, ep.episode_return, ep.episode_terms,
-                d.contact_anchored, d.scratch.v, d.scratch.Rw],
+                ep.counter, ep.done, ep.force_reset, d.reduced, ep.totals, d.contact_anchored, d.scratch.v, d.scratch.Rw],
         outputs=[d.link_pos, d.link_rot, d.link_vel],
         device=dev,
     )
@@ -270,6 +268,9 @@ class VecEnv:
             reward_terms=zeros((E, NUM_TERMS), float), finished_return=zeros(E, float),
             finished_length=zeros(E, wp.int32), finished_terms=zeros((E, NUM_TERMS), float),
         )
+        self.episode.totals = EpisodeTotals()
+        for name in EpisodeTotals.vars:
+            setattr(self.episode.totals, name, getattr(self.episode, name))
         self._ones = wp.full(E, 1, dtype=wp.int32, device=dev)  # set_designs' reset flags
         self.obs_body = zeros((E, B, BODY_FEATURES), float)
         self.obs_geom = zeros((E, G, GEOM_FEATURES), float)
@@ -349,7 +350,7 @@ class VecEnv:
     # ---- checkpoints -----------------------------------------------------------------------
     # A checkpoint keeps State's saved fields and all of EpisodeState; link poses, contacts and
     # observations are functions of them, recomputed on load.
-    _EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeState))
+    _EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeState) if not f.metadata.get("derived"))
     _RETIRED_SIM_FIELDS = ("contact_anchor",)  # older checkpoints' friction anchors: the springs restart at rest
 
     def state_dict(self) -> dict:

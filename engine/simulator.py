@@ -145,6 +145,8 @@ class State:
     """Gain of the contact force's implicit part (see kernels/contact.py), [S, E] mat33 [N s/m]."""
     contact_depth: wp.array = _derived()
     """Penetration depth of each sphere, [S, E] float [m] (0 out of contact)."""
+    reduced: dynamics.ReducedState = _derived()
+    """The reduced-state fields above (root_pos ... env_status) as one Warp struct: the same arrays."""
     scratch: dynamics.AbaScratch = _derived()
     """Work arrays of forward kinematics and the dynamics, [L, E] each (nothing kept between steps)."""
     rk_q: wp.array = _derived()
@@ -180,8 +182,7 @@ def forward_kinematics(m: PackedModel, d: State):
     """World link poses and twists (``d.link_*``) from the reduced state."""
     wp.launch(
         dynamics.forward_kinematics, dim=d.root_pos.shape[0],
-        inputs=[m.link_parent, m.link_joint_pos, m.link_joint_rot, m.link_axis, m.env_num_links,
-                d.root_pos, d.root_rot, d.root_vel, d.joint_q, d.joint_qd, d.scratch.v, d.scratch.Rw],
+        inputs=[m.articulation, d.reduced, d.scratch.v, d.scratch.Rw],
         outputs=[d.link_pos, d.link_rot, d.link_vel],
         device=d.root_pos.device,
     )
@@ -207,8 +208,7 @@ def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = No
         inputs=[m.articulation, wp.vec3(*opt.gravity), float(opt.dt if dt is None else dt), opt.limit_stiffness,
                 opt.limit_damping, int(opt.implicit_joints), int(INTEGRATORS[opt.integrator]), int(opt.conserve_momentum),
                 d.env_fixed_base, d.actions, d.contact_force, d.contact_point, d.contact_gain,
-                d.root_pos, d.root_rot, d.root_vel, d.joint_q, d.joint_qd, d.env_status,
-                d.scratch, d.rk_q, d.rk_qd, d.rk_dq, d.rk_dqd],
+                d.reduced, d.scratch, d.rk_q, d.rk_qd, d.rk_dq, d.rk_dqd],
         outputs=[d.link_pos, d.link_rot, d.link_vel],
         device=d.root_pos.device,
     )
@@ -257,6 +257,9 @@ class Simulator:
         )
         for name, var in dynamics.AbaScratch.vars.items():
             setattr(self.state.scratch, name, zeros((L, E), var.type.dtype))
+        self.state.reduced = dynamics.ReducedState()
+        for name in dynamics.ReducedState.vars:
+            setattr(self.state.reduced, name, getattr(self.state, name))
 
     # ---- designs and state ----------------------------------------------------------------
     def set_designs(self, env_ids, designs, packed=()):

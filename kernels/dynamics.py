@@ -145,36 +145,6 @@ def propagate_kinematics(
         write_link_world(l, e, Rw, link_pos_out[p, e] + Rw_p * r, v, link_pos_out, link_rot_out, link_vel_out)
 
 
-@wp.kernel
-def forward_kinematics(
-    # Model:
-    link_parent: wp.array2d(dtype=wp.int32),
-    link_joint_pos: wp.array2d(dtype=wp.vec3),
-    link_joint_rot: wp.array2d(dtype=wp.quat),
-    link_axis: wp.array2d(dtype=wp.vec3),
-    env_num_links: wp.array(dtype=wp.int32),
-    # State in:
-    root_pos_in: wp.array(dtype=wp.vec3),
-    root_rot_in: wp.array(dtype=wp.quat),
-    root_vel_in: wp.array(dtype=wp.spatial_vector),
-    joint_q_in: wp.array2d(dtype=float),
-    joint_qd_in: wp.array2d(dtype=float),
-    # State out:
-    scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
-    scratch_Rw_out: wp.array2d(dtype=wp.mat33),
-    link_pos_out: wp.array2d(dtype=wp.vec3),
-    link_rot_out: wp.array2d(dtype=wp.quat),
-    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
-):
-    """World poses [m] and twists of every link from the reduced state."""
-    e = wp.tid()
-    propagate_kinematics(
-        e, env_num_links[e], link_parent, link_joint_pos, link_joint_rot, link_axis,
-        root_pos_in[e], root_rot_in[e], root_vel_in[e], joint_q_in, joint_qd_in,
-        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
-    )
-
-
 @wp.func
 def link_momentum(m: float, com: wp.vec3, inertia: wp.mat33, Rw: wp.mat33, xw: wp.vec3, w_world: wp.vec3, v_origin_world: wp.vec3, point: wp.vec3):
     """Spatial momentum (angular about ``point``, linear) [kg m^2/s, kg m/s] of one link, world axes."""
@@ -228,6 +198,20 @@ class ArticulationModel:
 
 
 @wp.struct
+class ReducedState:
+    """Each env's reduced-coordinate state: root pose [m] and twist (root coordinates, omega
+    [rad/s], v [m/s]), hinge angles [rad] and speeds [rad/s] as [link, env], and the status bits
+    (:class:`EnvStatus`)."""
+
+    root_pos: wp.array(dtype=wp.vec3)
+    root_rot: wp.array(dtype=wp.quat)
+    root_vel: wp.array(dtype=wp.spatial_vector)
+    joint_q: wp.array2d(dtype=float)
+    joint_qd: wp.array2d(dtype=float)
+    env_status: wp.array(dtype=wp.int32)
+
+
+@wp.struct
 class AbaScratch:
     """Per-link working arrays of the articulated-body algorithm, [link, env]: placements in the
     parent (R) and world (Rw, xw), twists (v), velocity-product terms (c), articulated inertias
@@ -245,6 +229,28 @@ class AbaScratch:
     u: wp.array2d(dtype=float)
     a: wp.array2d(dtype=wp.spatial_vector)
     qdd: wp.array2d(dtype=float)
+
+
+@wp.kernel
+def forward_kinematics(
+    # Model:
+    model: ArticulationModel,
+    # State in:
+    state_in: ReducedState,
+    # State out:
+    scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
+    scratch_Rw_out: wp.array2d(dtype=wp.mat33),
+    link_pos_out: wp.array2d(dtype=wp.vec3),
+    link_rot_out: wp.array2d(dtype=wp.quat),
+    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+):
+    """World poses [m] and twists of every link from the reduced state."""
+    e = wp.tid()
+    propagate_kinematics(
+        e, model.env_num_links[e], model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis,
+        state_in.root_pos[e], state_in.root_rot[e], state_in.root_vel[e], state_in.joint_q, state_in.joint_qd,
+        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
+    )
 
 
 @wp.func
@@ -403,12 +409,7 @@ def step_articulations(
     contact_point_in: wp.array2d(dtype=wp.vec3),
     contact_gain_in: wp.array2d(dtype=wp.mat33),
     # State out:
-    root_pos_inout: wp.array(dtype=wp.vec3),
-    root_rot_inout: wp.array(dtype=wp.quat),
-    root_vel_inout: wp.array(dtype=wp.spatial_vector),
-    joint_q_inout: wp.array2d(dtype=float),
-    joint_qd_inout: wp.array2d(dtype=float),
-    env_status_inout: wp.array(dtype=wp.int32),
+    state_inout: ReducedState,
     scratch_out: AbaScratch,
     stage_q_out: wp.array2d(dtype=float),
     stage_qd_out: wp.array2d(dtype=float),
@@ -424,13 +425,13 @@ def step_articulations(
     ``integrator`` is an :class:`Integrator`; scratch and stage arrays are [link, env].
     """
     e = wp.tid()
-    if env_status_inout[e] != 0:
+    if state_inout.env_status[e] != 0:
         return
     n = model.env_num_links[e]
     fixed = env_fixed_base[e]
-    x0 = root_pos_inout[e]
-    q0 = root_rot_inout[e]
-    v0 = root_vel_inout[e]
+    x0 = state_inout.root_pos[e]
+    q0 = state_inout.root_rot[e]
+    v0 = state_inout.root_vel[e]
     momentum_target = wp.spatial_vector()
     ok = int(1)
     if integrator == INTEGRATOR_RK4:
@@ -443,8 +444,8 @@ def step_articulations(
         dquat = wp.quat(0.0, 0.0, 0.0, 0.0)
         dv = wp.spatial_vector()
         for l in range(1, n):
-            stage_q_out[l, e] = joint_q_inout[l, e]
-            stage_qd_out[l, e] = joint_qd_inout[l, e]
+            stage_q_out[l, e] = state_inout.joint_q[l, e]
+            stage_qd_out[l, e] = state_inout.joint_qd[l, e]
             stage_dq_out[l, e] = 0.0
             stage_dqd_out[l, e] = 0.0
         for k in range(4):
@@ -473,12 +474,12 @@ def step_articulations(
                 kqdd = scratch_out.qdd[l, e]
                 stage_dq_out[l, e] = stage_dq_out[l, e] + weight * kqd
                 stage_dqd_out[l, e] = stage_dqd_out[l, e] + weight * kqdd
-                stage_q_out[l, e] = joint_q_inout[l, e] + step * kqd
-                stage_qd_out[l, e] = joint_qd_inout[l, e] + step * kqdd
+                stage_q_out[l, e] = state_inout.joint_q[l, e] + step * kqd
+                stage_qd_out[l, e] = state_inout.joint_qd[l, e] + step * kqdd
         for l in range(1, n):
-            qd = joint_qd_inout[l, e] + dt * stage_dqd_out[l, e]
-            joint_q_inout[l, e] = joint_q_inout[l, e] + dt * stage_dq_out[l, e]
-            joint_qd_inout[l, e] = qd
+            qd = state_inout.joint_qd[l, e] + dt * stage_dqd_out[l, e]
+            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + dt * stage_dq_out[l, e]
+            state_inout.joint_qd[l, e] = qd
             if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
                 ok = 0
         if fixed == 0:
@@ -491,13 +492,13 @@ def step_articulations(
             implicit_dt = dt
         a0, momentum_target = articulated_accelerations(
             e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
-            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0, joint_q_inout, joint_qd_inout, scratch_out,
+            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0, state_inout.joint_q, state_inout.joint_qd, scratch_out,
         )
         # Semi-implicit Euler: velocities first, then positions with the new velocities.
         for l in range(1, n):
-            qd = joint_qd_inout[l, e] + scratch_out.qdd[l, e] * dt
-            joint_qd_inout[l, e] = qd
-            joint_q_inout[l, e] = joint_q_inout[l, e] + qd * dt
+            qd = state_inout.joint_qd[l, e] + scratch_out.qdd[l, e] * dt
+            state_inout.joint_qd[l, e] = qd
+            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + qd * dt
             if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
                 ok = 0
         v0 = v0 + a0 * dt
@@ -511,22 +512,22 @@ def step_articulations(
         R_new = wp.quat_to_matrix(q0)
         v_com = R_new * (wp.spatial_bottom(v0) + wp.cross(wp.spatial_top(v0), com))
         x0 = com_old + v_com * dt - R_new * com
-    x_ref = root_pos_inout[e]
-    root_vel_inout[e] = v0
-    root_pos_inout[e] = x0
-    root_rot_inout[e] = q0
+    x_ref = state_inout.root_pos[e]
+    state_inout.root_vel[e] = v0
+    state_inout.root_pos[e] = x0
+    state_inout.root_rot[e] = q0
     if not (wp.length(wp.spatial_bottom(v0)) < MAX_ROOT_SPEED and wp.length(wp.spatial_top(v0)) < MAX_JOINT_SPEED):
         ok = 0
     if not (wp.isfinite(x0) and wp.isfinite(q0)):
         ok = 0
     if ok == 0:
-        env_status_inout[e] = STATUS_EXPLODED
+        state_inout.env_status[e] = STATUS_EXPLODED
         return
 
     # Forward kinematics at the new state, for contacts, sensing and observations.
     propagate_kinematics(
         e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
-        joint_q_inout, joint_qd_inout, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
+        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
     )
     if conserve_momentum == 0 or fixed != 0:
         return
@@ -548,10 +549,10 @@ def step_articulations(
     dvp = wp.spatial_bottom(dv)
     R0T = wp.transpose(wp.quat_to_matrix(q0))
     v0 = v0 + wp.spatial_vector(R0T * dw, R0T * (dvp + wp.cross(dw, x0 - x_ref)))
-    root_vel_inout[e] = v0
+    state_inout.root_vel[e] = v0
     # Kinematics again from the corrected state, so link arrays are always exactly FK(state):
     # a checkpoint then needs only the reduced state.
     propagate_kinematics(
         e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
-        joint_q_inout, joint_qd_inout, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
+        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
     )

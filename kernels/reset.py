@@ -3,8 +3,9 @@ raised where that noise would put a contact sphere inside the terrain."""
 
 import warp as wp
 
+from .dynamics import ArticulationModel, ReducedState, propagate_kinematics
 from .heightfield import terrain_top
-from .dynamics import propagate_kinematics
+from .reward import EpisodeTotals
 
 wp.set_module_options({"enable_backward": False})
 
@@ -21,18 +22,9 @@ def advance_counter(
 @wp.kernel
 def reset_envs(
     # Model:
-    link_parent: wp.array2d(dtype=wp.int32),
-    link_joint_pos: wp.array2d(dtype=wp.vec3),
-    link_joint_rot: wp.array2d(dtype=wp.quat),
-    link_axis: wp.array2d(dtype=wp.vec3),
-    dof_lower: wp.array2d(dtype=float),
-    dof_upper: wp.array2d(dtype=float),
-    env_num_links: wp.array(dtype=wp.int32),
+    model: ArticulationModel,
     env_rest_height: wp.array(dtype=float),
-    sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_pos: wp.array2d(dtype=wp.vec3),
     sphere_radius: wp.array2d(dtype=float),
-    env_num_spheres: wp.array(dtype=wp.int32),
     terrain_heights: wp.array3d(dtype=float),
     terrain_cell: float,
     terrain_origin: wp.vec2,
@@ -48,16 +40,8 @@ def reset_envs(
     done_in: wp.array(dtype=wp.bool),
     # State out:
     force_reset_inout: wp.array(dtype=wp.int32),
-    root_pos_inout: wp.array(dtype=wp.vec3),
-    root_rot_inout: wp.array(dtype=wp.quat),
-    root_vel_inout: wp.array(dtype=wp.spatial_vector),
-    joint_q_inout: wp.array2d(dtype=float),
-    joint_qd_inout: wp.array2d(dtype=float),
-    env_status_inout: wp.array(dtype=wp.int32),
-    prev_root_pos_inout: wp.array(dtype=wp.vec3),
-    episode_step_inout: wp.array(dtype=wp.int32),
-    episode_return_inout: wp.array(dtype=float),
-    episode_terms_inout: wp.array2d(dtype=float),
+    state_inout: ReducedState,
+    episode_inout: EpisodeTotals,
     contact_anchored_inout: wp.array2d(dtype=wp.int32),
     scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
     scratch_Rw_out: wp.array2d(dtype=wp.mat33),
@@ -71,28 +55,29 @@ def reset_envs(
     if not ((use_done != 0 and done_in[e]) or force_reset_inout[e] != 0):
         return
     force_reset_inout[e] = 0
-    rng = wp.rand_init(seed, counter_in[0] * root_pos_inout.shape[0] + e)
-    n = env_num_links[e]
+    rng = wp.rand_init(seed, counter_in[0] * state_inout.root_pos.shape[0] + e)
+    n = model.env_num_links[e]
     for l in range(1, n):
         q = wp.randf(rng, -joint_position_noise, joint_position_noise)
-        joint_q_inout[l, e] = wp.clamp(q, dof_lower[l, e], dof_upper[l, e])
-        joint_qd_inout[l, e] = wp.randf(rng, -joint_velocity_noise, joint_velocity_noise)
+        state_inout.joint_q[l, e] = wp.clamp(q, model.dof_lower[l, e], model.dof_upper[l, e])
+        state_inout.joint_qd[l, e] = wp.randf(rng, -joint_velocity_noise, joint_velocity_noise)
     x = wp.vec3(spawn_xy[0], spawn_xy[1], spawn_ground[env_terrain[e]] + env_rest_height[e])
     rot = wp.quat_identity()
     vel = wp.spatial_vector()
-    root_pos_inout[e] = x
-    root_rot_inout[e] = rot
-    root_vel_inout[e] = vel
-    env_status_inout[e] = 0
-    prev_root_pos_inout[e] = x
-    episode_step_inout[e] = 0
-    episode_return_inout[e] = 0.0
-    for k in range(episode_terms_inout.shape[1]):
-        episode_terms_inout[e, k] = 0.0
-    for s in range(env_num_spheres[e]):
+    state_inout.root_pos[e] = x
+    state_inout.root_rot[e] = rot
+    state_inout.root_vel[e] = vel
+    state_inout.env_status[e] = 0
+    episode_inout.prev_root_pos[e] = x
+    episode_inout.episode_step[e] = 0
+    episode_inout.episode_return[e] = 0.0
+    for k in range(episode_inout.episode_terms.shape[1]):
+        episode_inout.episode_terms[e, k] = 0.0
+    for s in range(model.env_num_spheres[e]):
         contact_anchored_inout[s, e] = 0  # friction springs belong to the last episode's contacts
     propagate_kinematics(
-        e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q_inout, joint_qd_inout,
+        e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x, rot, vel,
+        state_inout.joint_q, state_inout.joint_qd,
         scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
     )
     # The rest height holds for the straight rest pose only: the joint noise on body joints
@@ -101,18 +86,19 @@ def reset_envs(
     # sphere below the highest terrain sample under it (the contact broad phase's bound).
     k = env_terrain[e]
     lift = float(0.0)
-    for s in range(env_num_spheres[e]):
-        l = int(sphere_link[s, e])
-        c = link_pos_out[l, e] + wp.quat_rotate(link_rot_out[l, e], sphere_pos[s, e])
+    for s in range(model.env_num_spheres[e]):
+        l = int(model.sphere_link[s, e])
+        c = link_pos_out[l, e] + wp.quat_rotate(link_rot_out[l, e], model.sphere_pos[s, e])
         r = sphere_radius[s, e]
         top = terrain_top(terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1], c, r, r)
         lift = wp.max(lift, top + r - c[2])
     if lift > 0.0:
         x = x + wp.vec3(0.0, 0.0, lift)
-        root_pos_inout[e] = x
-        prev_root_pos_inout[e] = x
+        state_inout.root_pos[e] = x
+        episode_inout.prev_root_pos[e] = x
         # FK again rather than shifting links, so link arrays stay exactly FK(state).
         propagate_kinematics(
-            e, n, link_parent, link_joint_pos, link_joint_rot, link_axis, x, rot, vel, joint_q_inout, joint_qd_inout,
+            e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x, rot, vel,
+        state_inout.joint_q, state_inout.joint_qd,
             scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
         )

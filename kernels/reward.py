@@ -21,6 +21,7 @@ import enum
 
 import warp as wp
 
+from .dynamics import ReducedState
 from .heightfield import height_at
 from .observation import scaled_position
 
@@ -60,6 +61,17 @@ class RewardWeights:
     fall_depth: float
 
 
+@wp.struct
+class EpisodeTotals:
+    """Each env's running episode: the root position at the previous control step [m], control
+    steps taken, the return and each reward term summed, [env, term]."""
+
+    prev_root_pos: wp.array(dtype=wp.vec3)
+    episode_step: wp.array(dtype=wp.int32)
+    episode_return: wp.array(dtype=float)
+    episode_terms: wp.array2d(dtype=float)
+
+
 @wp.kernel
 def reward_and_termination(
     # Model:
@@ -76,17 +88,10 @@ def reward_and_termination(
     control_dt: float,
     max_episode_steps: int,
     # State in:
-    root_pos_in: wp.array(dtype=wp.vec3),
-    root_rot_in: wp.array(dtype=wp.quat),
+    state_in: ReducedState,
     actions_in: wp.array2d(dtype=float),
-    joint_q_in: wp.array2d(dtype=float),
-    joint_qd_in: wp.array2d(dtype=float),
-    env_status_in: wp.array(dtype=wp.int32),
     # State out:
-    prev_root_pos_inout: wp.array(dtype=wp.vec3),
-    episode_step_inout: wp.array(dtype=wp.int32),
-    episode_return_inout: wp.array(dtype=float),
-    episode_terms_inout: wp.array2d(dtype=float),
+    episode_inout: EpisodeTotals,
     reward_out: wp.array(dtype=float),
     reward_terms_out: wp.array2d(dtype=float),
     done_out: wp.array(dtype=wp.bool),
@@ -98,12 +103,12 @@ def reward_and_termination(
 ):
     """Launch over envs. ``counters_inout``: cumulative, indexed by :class:`EpisodeCounter`."""
     e = wp.tid()
-    x = root_pos_in[e]
-    q = root_rot_in[e]
-    exploded = env_status_in[e] != 0
+    x = state_in.root_pos[e]
+    q = state_in.root_rot[e]
+    exploded = state_in.env_status[e] != 0
     terms = wp.vector(dtype=float, length=8)
     if not exploded:
-        xp = prev_root_pos_inout[e]
+        xp = episode_inout.prev_root_pos[e]
         to_prev = wp.vec2(target_xy[0] - xp[0], target_xy[1] - xp[1])
         to_now = wp.vec2(target_xy[0] - x[0], target_xy[1] - x[1])
         # d_prev - d_now as (|a|^2 - |b|^2) / (|a| + |b|) with a - b = x - xp: subtracting two
@@ -127,8 +132,8 @@ def reward_and_termination(
         for d in range(env_num_dofs[e]):
             a = wp.clamp(actions_in[e, d], -1.0, 1.0)
             action_sq += a * a
-            energy += wp.abs(a * joint_qd_in[d + 1, e])
-            if wp.abs(scaled_position(joint_q_in[d + 1, e], dof_lower[d + 1, e], dof_upper[d + 1, e])) > weights.limit_fraction:
+            energy += wp.abs(a * state_in.joint_qd[d + 1, e])
+            if wp.abs(scaled_position(state_in.joint_q[d + 1, e], dof_lower[d + 1, e], dof_upper[d + 1, e])) > weights.limit_fraction:
                 at_limit += 1.0
         terms[4] = -weights.action * action_sq
         terms[5] = -weights.energy * energy
@@ -143,25 +148,25 @@ def reward_and_termination(
         terms[2] = 0.0
         terms[3] = 0.0
         terms[7] = weights.death
-    step = episode_step_inout[e] + 1
+    step = episode_inout.episode_step[e] + 1
     timeout = exploded or step >= max_episode_steps
     done = fell or timeout
     total = float(0.0)
     for k in range(NUM_TERMS):
         total += terms[k]
         reward_terms_out[e, k] = terms[k]
-        episode_terms_inout[e, k] = episode_terms_inout[e, k] + terms[k]
+        episode_inout.episode_terms[e, k] = episode_inout.episode_terms[e, k] + terms[k]
     reward_out[e] = total
-    episode_return_inout[e] = episode_return_inout[e] + total
-    episode_step_inout[e] = step
-    prev_root_pos_inout[e] = x
+    episode_inout.episode_return[e] = episode_inout.episode_return[e] + total
+    episode_inout.episode_step[e] = step
+    episode_inout.prev_root_pos[e] = x
     done_out[e] = done
     timeout_out[e] = timeout and not fell
     if done:
-        finished_return_out[e] = episode_return_inout[e]
+        finished_return_out[e] = episode_inout.episode_return[e]
         finished_length_out[e] = step
         for k in range(NUM_TERMS):
-            finished_terms_out[e, k] = episode_terms_inout[e, k]
+            finished_terms_out[e, k] = episode_inout.episode_terms[e, k]
         wp.atomic_add(counters_inout, COUNTER_FINISHED, 1)
         if fell:
             wp.atomic_add(counters_inout, COUNTER_FALLS, 1)

@@ -108,7 +108,7 @@ def test_state_dict_round_trip(grammar, designs):
 
 
 def test_checkpoint_holds_the_typed_state(grammar, designs):
-    """The checkpoint is State's saved fields and all of EpisodeState; one from before a field
+    """The checkpoint is State's saved fields and EpisodeState's arrays; one from before a field
     existed (here env_fixed_base, with the retired friction anchors) loads, and state the env
     does not know is refused by name."""
     env = make_env(grammar, designs[:2])
@@ -116,7 +116,7 @@ def test_checkpoint_holds_the_typed_state(grammar, designs):
     state = env.state_dict()
     assert list(state["sim"]) == State.saved_fields()
     assert "link_pos" not in state["sim"] and "contact_force" not in state["sim"]
-    assert list(state["env"]) == [f.name for f in fields(EpisodeState)]
+    assert list(state["env"]) == [f.name for f in fields(EpisodeState) if f.name != "totals"]
     sim_state = {k: v for k, v in state["sim"].items() if k != "env_fixed_base"}
     sim_state["contact_anchor"] = state["sim"]["contact_spring"]
     older = make_env(grammar, designs[:2])
