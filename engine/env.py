@@ -22,12 +22,18 @@ import warp as wp
 
 from ..grammar import Design, Grammar
 from ..kernels.observation import (
-    BODY_FEATURES, DOF_FEATURES, GEOM_FEATURES, GLOBAL_FEATURES, body_observations, dof_observations,
-    geom_observations, global_observations,
+    BODY_FEATURES,
+    DOF_FEATURES,
+    GEOM_FEATURES,
+    GLOBAL_FEATURES,
+    body_observations,
+    dof_observations,
+    geom_observations,
+    global_observations,
 )
 from ..kernels.reset import advance_counter, reset_envs
-from ..kernels.scatter import scatter_env_values
 from ..kernels.reward import NUM_COUNTERS, NUM_TERMS, TERM_NAMES, EpisodeTotals, RewardWeights, reward_and_termination
+from ..kernels.scatter import scatter_env_values
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
 from .model import PackedModel, PaddedSizes
 from .simulator import SimConfig, Simulator, State, TerrainGrid, physics_step
@@ -175,7 +181,8 @@ def resets(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task: 
         inputs=[m.articulation, m.env_rest_height, m.sphere_radius,
                 grid.heights, float(grid.cell), grid.origin, d.env_terrain, task.spawn_ground, task.spawn_xy,
                 float(task.joint_position_noise), float(task.joint_velocity_noise), int(task.seed), int(use_done),
-                ep.counter, ep.done, ep.force_reset, d.reduced, ep.totals, d.contact_anchored, d.scratch.v, d.scratch.Rw],
+                ep.counter, ep.done, ep.force_reset, d.reduced, ep.totals, d.contact_anchored,
+                d.scratch.v, d.scratch.Rw],
         outputs=[d.link_pos, d.link_rot, d.link_vel],
         device=dev,
     )
@@ -323,7 +330,8 @@ class VecEnv:
         with self._on_stream():
             ids = self.sim.set_designs(env_ids, designs, packed)
             n = len(env_ids)
-            wp.launch(scatter_env_values, dim=n, inputs=[ids, self._ones[:n], self.episode.force_reset], device=self.device)
+            wp.launch(scatter_env_values, dim=n, inputs=[ids, self._ones[:n], self.episode.force_reset],
+                      device=self.device)
             self._reset_and_observe(use_done=False)
         self._sync_torch()
 

@@ -22,9 +22,9 @@ import numpy as np
 import warp as wp
 
 from ..grammar import Design, Grammar, Morphology, Sizes
-from ..workers import HostPool
 from ..kernels.dynamics import ArticulationModel
 from ..kernels.scatter import gather_env_columns, gather_env_values, scatter_env_rows, scatter_env_values
+from ..workers import HostPool
 
 #: Contact spheres along a capsule are at most this many radii apart.
 DEFAULT_SPHERE_SPACING = 2.0

@@ -194,9 +194,10 @@ def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
         terrain_contacts, dim=d.contact_force.shape,
         inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass,
                 m.env_num_spheres, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
-                float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio, opt.slip_velocity, opt.terrain_friction,
-                opt.friction_stiffness, opt.friction_damping, d.link_pos, d.link_rot, d.link_vel],
-        outputs=[d.contact_spring, d.contact_anchored, d.contact_force, d.contact_point, d.contact_gain, d.contact_depth],
+                float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio, opt.slip_velocity,
+                opt.terrain_friction, opt.friction_stiffness, opt.friction_damping, d.link_pos, d.link_rot, d.link_vel],
+        outputs=[d.contact_spring, d.contact_anchored, d.contact_force, d.contact_point, d.contact_gain,
+                 d.contact_depth],
         device=d.root_pos.device,
     )
 
@@ -206,7 +207,8 @@ def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = No
     wp.launch(
         step_articulations, dim=d.root_pos.shape[0],
         inputs=[m.articulation, wp.vec3(*opt.gravity), float(opt.dt if dt is None else dt), opt.limit_stiffness,
-                opt.limit_damping, int(opt.implicit_joints), int(INTEGRATORS[opt.integrator]), int(opt.conserve_momentum),
+                opt.limit_damping, int(opt.implicit_joints), int(INTEGRATORS[opt.integrator]),
+                int(opt.conserve_momentum),
                 d.env_fixed_base, d.actions, d.contact_force, d.contact_point, d.contact_gain,
                 d.reduced, d.scratch, d.rk_q, d.rk_qd, d.rk_dq, d.rk_dqd],
         outputs=[d.link_pos, d.link_rot, d.link_vel],
@@ -253,7 +255,8 @@ class Simulator:
             contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
             scratch=dynamics.AbaScratch(),
             # Runge-Kutta work arrays: one column when the integrator has none
-            **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float) for k in ("rk_q", "rk_qd", "rk_dq", "rk_dqd")},
+            **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float)
+               for k in ("rk_q", "rk_qd", "rk_dq", "rk_dqd")},
         )
         for name, var in dynamics.AbaScratch.vars.items():
             setattr(self.state.scratch, name, zeros((L, E), var.type.dtype))
