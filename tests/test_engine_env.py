@@ -163,10 +163,11 @@ def test_torch_views_are_zero_copy(grammar, designs):
     actions = torch.full((2, env.sizes.dofs), 0.3)
     o, r, d, t, info = env.step(actions)
     assert o is obs and o["global"] is global_before
-    for tensor, arr in ((r, env.episode.reward), (d, env.episode.done), (t, env.episode.timeout), (env.actions, env.sim.state.actions),
-                        (info["reward_terms"], env.episode.reward_terms), (info["episode_return"], env.episode.finished_return),
-                        (info["episode_length"], env.episode.finished_length), (info["episode_terms"], env.episode.finished_terms),
-                        (info["counters"], env.episode.counters)):
+    ep = env.episode
+    for tensor, arr in ((r, ep.reward), (d, ep.done), (t, ep.timeout), (env.actions, env.sim.state.actions),
+                        (info["reward_terms"], ep.reward_terms), (info["episode_return"], ep.finished_return),
+                        (info["episode_length"], ep.finished_length), (info["episode_terms"], ep.finished_terms),
+                        (info["counters"], ep.counters)):
         assert tensor.data_ptr() == arr.ptr
     # the view held from before the step shows the step's values
     np.testing.assert_array_equal(global_before.numpy(), env.obs_global.numpy())

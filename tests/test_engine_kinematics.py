@@ -55,7 +55,8 @@ def random_state(env, seed):
 def read_state(sim):
     """The state as float64 numpy, from what is stored (float32), so the reference sees the same inputs."""
     f = lambda a: a.numpy().astype(np.float64)
-    return dict(pos=f(sim.state.root_pos), rot=f(sim.state.root_rot), twist=f(sim.state.root_vel), q=f(sim.state.joint_q), qd=f(sim.state.joint_qd))
+    d = sim.state
+    return dict(pos=f(d.root_pos), rot=f(d.root_rot), twist=f(d.root_vel), q=f(d.joint_q), qd=f(d.joint_qd))
 
 
 def reference(design, state, e):
@@ -69,7 +70,8 @@ def reference(design, state, e):
 def check_links(env, state):
     """Every link's world pose and twist: link 0 is the root, link d + 1 the frame after DOF d."""
     sim = env.sim
-    link_pos, link_rot, link_vel = (a.numpy().astype(np.float64) for a in (sim.state.link_pos, sim.state.link_rot, sim.state.link_vel))
+    d = sim.state
+    link_pos, link_rot, link_vel = (a.numpy().astype(np.float64) for a in (d.link_pos, d.link_rot, d.link_vel))
     for e, design in enumerate(env.designs):
         ref = reference(design, state, e)
         D = design.morphology.num_dofs
@@ -122,7 +124,8 @@ def test_mirrored_legs_are_mirror_images(env):
             assert len(da) == len(db)
             q[db + 1, e] = q[da + 1, e]
         pairs_per_env.append(pairs)
-    sim.state.root_pos.assign(np.column_stack([rng.uniform(0, 5, E), rng.uniform(-1, 1, E), np.ones(E)]).astype(np.float32))
+    root_pos = np.column_stack([rng.uniform(0, 5, E), rng.uniform(-1, 1, E), np.ones(E)])
+    sim.state.root_pos.assign(root_pos.astype(np.float32))
     sim.state.root_rot.assign(np.array([random_quat(rng) for _ in range(E)], np.float32))
     sim.state.root_vel.zero_()
     sim.state.joint_q.assign(q.astype(np.float32))

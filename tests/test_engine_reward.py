@@ -83,7 +83,8 @@ def run():
         rec = {"prev_root_pos": env.episode.prev_root_pos.numpy().astype(np.float64)}
         sim.step()  # VecEnv._control_step's stages, one by one, to record the scored state
         d, ep = sim.state, env.episode
-        rec.update({k: getattr(d, k).numpy().astype(np.float64) for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")})
+        rec.update({k: getattr(d, k).numpy().astype(np.float64)
+                    for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")})
         rec["status"] = d.env_status.numpy().copy()
         rewards(sim.model, d, ep, sim.grid, env.task)
         rec.update(reward=ep.reward.numpy().copy(), terms=ep.reward_terms.numpy().copy(), done=ep.done.numpy().copy(),
