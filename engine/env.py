@@ -1,8 +1,9 @@
 """A vectorised locomotion environment over torch tensors, every env holding its own design.
 
-``step(actions)`` runs the whole control step on the device: the substeps (contacts and
-articulated dynamics), reward and termination, resets of finished envs, observations and
-terrain sensing. On CUDA the sequence is captured once in a CUDA graph and replayed. Everything
+``step(actions)`` runs the whole control step on the device, as a list of stages (functions
+below and in :mod:`.simulator`, each launching its kernels on the typed model and state): the
+substeps (contacts and articulated dynamics), rewards and termination, resets of finished envs,
+observations and terrain sensing. On CUDA the sequence is captured once in a CUDA graph and replayed. Everything
 the learner reads (observations, rewards, dones, timeouts, info) is a torch view of a Warp
 array: zero-copy, and overwritten by the next step, so copy what you keep.
 

@@ -3,10 +3,9 @@
 Ours, per env count (a pool of ``--designs`` distinct random designs repeated over the envs, on
 ``--terrain``):
 
-- each stage of the control step on its own: contacts and the articulation step (one substep
-  each; a control step runs ``--substeps`` of both), reward/termination, reset (the
-  ``advance_counter`` + ``reset_envs`` launches), observations (body, geom, DOF and global
-  observation kernels) and terrain sensing;
+- each stage of the control step on its own, by calling its stage function (engine/simulator.py
+  ``contacts`` and ``articulation``, one substep each, a control step running ``--substeps`` of
+  both; engine/env.py ``rewards``, ``resets``, ``observations`` and ``sensing``);
 - the whole control step, ``VecEnv.step``: all substeps, reward, resets, observations and
   sensing (a CUDA graph on GPU, as in training), with fresh U(-1, 1) actions every step;
 - design swaps: ``set_designs`` of min(2048, envs) envs with designs already packed (cached),
