@@ -184,7 +184,7 @@ def resets(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task: 
                 float(task.joint_position_noise), float(task.joint_velocity_noise), int(task.seed), int(use_done),
                 ep.counter, ep.done, ep.force_reset, d.reduced, ep.totals, d.contact_anchored,
                 d.scratch.v, d.scratch.Rw],
-        outputs=[d.link_pos, d.link_rot, d.link_vel],
+        outputs=[d.links],
         device=dev,
     )
 

@@ -145,6 +145,8 @@ class State:
     """Gain of the contact force's implicit part (see kernels/contact.py), [S, E] mat33 [N s/m]."""
     contact_depth: wp.array = _derived()
     """Penetration depth of each sphere, [S, E] float [m] (0 out of contact)."""
+    links: dynamics.LinkPoses = _derived()
+    """link_pos, link_rot and link_vel as one Warp struct: the same arrays."""
     reduced: dynamics.ReducedState = _derived()
     """The reduced-state fields above (root_pos ... env_status) as one Warp struct: the same arrays."""
     scratch: dynamics.AbaScratch = _derived()
@@ -183,7 +185,7 @@ def forward_kinematics(m: PackedModel, d: State):
     wp.launch(
         dynamics.forward_kinematics, dim=d.root_pos.shape[0],
         inputs=[m.articulation, d.reduced, d.scratch.v, d.scratch.Rw],
-        outputs=[d.link_pos, d.link_rot, d.link_vel],
+        outputs=[d.links],
         device=d.root_pos.device,
     )
 
@@ -211,7 +213,7 @@ def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = No
                 int(opt.conserve_momentum),
                 d.env_fixed_base, d.actions, d.contact_force, d.contact_point, d.contact_gain,
                 d.reduced, d.scratch, d.rk_q, d.rk_qd, d.rk_dq, d.rk_dqd],
-        outputs=[d.link_pos, d.link_rot, d.link_vel],
+        outputs=[d.links],
         device=d.root_pos.device,
     )
 
@@ -263,6 +265,9 @@ class Simulator:
         self.state.reduced = dynamics.ReducedState()
         for name in dynamics.ReducedState.vars:
             setattr(self.state.reduced, name, getattr(self.state, name))
+        self.state.links = dynamics.LinkPoses()
+        for name in dynamics.LinkPoses.vars:
+            setattr(self.state.links, name, getattr(self.state, f"link_{name}"))
 
     # ---- designs and state ----------------------------------------------------------------
     def set_designs(self, env_ids, designs, packed=()):

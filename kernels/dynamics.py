@@ -98,16 +98,22 @@ def joint_torque(
     return tau, kd, ke
 
 
+@wp.struct
+class LinkPoses:
+    """World pose of every link, [link, env]: origin [m], orientation (link axes to world) and
+    twist (omega [rad/s], velocity of the link origin [m/s]), both in world axes."""
+
+    pos: wp.array2d(dtype=wp.vec3)
+    rot: wp.array2d(dtype=wp.quat)
+    vel: wp.array2d(dtype=wp.spatial_vector)
+
+
 @wp.func
-def write_link_world(
-    l: int, e: int, R_w: wp.mat33, x_w: wp.vec3, v_local: wp.spatial_vector,
-    link_pos_out: wp.array2d(dtype=wp.vec3), link_rot_out: wp.array2d(dtype=wp.quat),
-    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
-):
-    link_pos_out[l, e] = x_w
-    link_rot_out[l, e] = wp.quat_from_matrix(R_w)
+def write_link_world(l: int, e: int, R_w: wp.mat33, x_w: wp.vec3, v_local: wp.spatial_vector, links_out: LinkPoses):
+    links_out.pos[l, e] = x_w
+    links_out.rot[l, e] = wp.quat_from_matrix(R_w)
     # World-frame twist: (omega, velocity of the link origin), both in world axes.
-    link_vel_out[l, e] = wp.spatial_vector(R_w * wp.spatial_top(v_local), R_w * wp.spatial_bottom(v_local))
+    links_out.vel[l, e] = wp.spatial_vector(R_w * wp.spatial_top(v_local), R_w * wp.spatial_bottom(v_local))
 
 
 @wp.func
@@ -125,15 +131,13 @@ def propagate_kinematics(
     joint_qd: wp.array2d(dtype=float),
     scratch_v: wp.array2d(dtype=wp.spatial_vector),
     scratch_Rw: wp.array2d(dtype=wp.mat33),
-    link_pos_out: wp.array2d(dtype=wp.vec3),
-    link_rot_out: wp.array2d(dtype=wp.quat),
-    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+    links_out: LinkPoses,
 ):
     """World poses [m] and world twists of env e's links, root to leaves."""
     R0 = wp.quat_to_matrix(root_rot)
     scratch_v[0, e] = root_vel
     scratch_Rw[0, e] = R0
-    write_link_world(0, e, R0, root_pos, root_vel, link_pos_out, link_rot_out, link_vel_out)
+    write_link_world(0, e, R0, root_pos, root_vel, links_out)
     for l in range(1, n):
         p = int(link_parent[l, e])
         R, r = link_placement(link_joint_pos[l, e], link_joint_rot[l, e], link_axis[l, e], joint_q[l, e])
@@ -142,7 +146,7 @@ def propagate_kinematics(
         Rw = Rw_p * R
         scratch_v[l, e] = v
         scratch_Rw[l, e] = Rw
-        write_link_world(l, e, Rw, link_pos_out[p, e] + Rw_p * r, v, link_pos_out, link_rot_out, link_vel_out)
+        write_link_world(l, e, Rw, links_out.pos[p, e] + Rw_p * r, v, links_out)
 
 
 @wp.func
@@ -240,16 +244,14 @@ def forward_kinematics(
     # State out:
     scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
     scratch_Rw_out: wp.array2d(dtype=wp.mat33),
-    link_pos_out: wp.array2d(dtype=wp.vec3),
-    link_rot_out: wp.array2d(dtype=wp.quat),
-    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+    links_out: LinkPoses,
 ):
     """World poses [m] and twists of every link from the reduced state."""
     e = wp.tid()
     propagate_kinematics(
         e, model.env_num_links[e], model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis,
         state_in.root_pos[e], state_in.root_rot[e], state_in.root_vel[e], state_in.joint_q, state_in.joint_qd,
-        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
+        scratch_v_out, scratch_Rw_out, links_out,
     )
 
 
@@ -415,9 +417,7 @@ def step_articulations(
     stage_qd_out: wp.array2d(dtype=float),
     stage_dq_out: wp.array2d(dtype=float),
     stage_dqd_out: wp.array2d(dtype=float),
-    link_pos_out: wp.array2d(dtype=wp.vec3),
-    link_rot_out: wp.array2d(dtype=wp.quat),
-    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+    links_out: LinkPoses,
 ):
     """One substep of every env: contact and gravity forces in, ABA, integration, FK out.
 
@@ -527,7 +527,7 @@ def step_articulations(
     # Forward kinematics at the new state, for contacts, sensing and observations.
     propagate_kinematics(
         e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
-        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
+        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, links_out,
     )
     if conserve_momentum == 0 or fixed != 0:
         return
@@ -538,9 +538,9 @@ def step_articulations(
     h = wp.spatial_vector()
     I_sys = wp.spatial_matrix()
     for l in range(n):
-        Rw = wp.quat_to_matrix(link_rot_out[l, e])
-        xw = link_pos_out[l, e]
-        vw = link_vel_out[l, e]
+        Rw = wp.quat_to_matrix(links_out.rot[l, e])
+        xw = links_out.pos[l, e]
+        vw = links_out.vel[l, e]
         m = model.link_mass[l, e]
         h += link_momentum(m, model.link_com[l, e], model.link_inertia[l, e], Rw, xw, wp.spatial_top(vw), wp.spatial_bottom(vw), x_ref)
         I_sys += link_world_inertia(m, model.link_com[l, e], model.link_inertia[l, e], Rw, xw, x_ref)
@@ -554,5 +554,5 @@ def step_articulations(
     # a checkpoint then needs only the reduced state.
     propagate_kinematics(
         e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
-        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, link_pos_out, link_rot_out, link_vel_out,
+        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, links_out,
     )

@@ -3,7 +3,7 @@ raised where that noise would put a contact sphere inside the terrain."""
 
 import warp as wp
 
-from .dynamics import ArticulationModel, ReducedState, propagate_kinematics
+from .dynamics import ArticulationModel, LinkPoses, ReducedState, propagate_kinematics
 from .heightfield import terrain_top
 from .reward import EpisodeTotals
 
@@ -45,9 +45,7 @@ def reset_envs(
     contact_anchored_inout: wp.array2d(dtype=wp.int32),
     scratch_v_out: wp.array2d(dtype=wp.spatial_vector),
     scratch_Rw_out: wp.array2d(dtype=wp.mat33),
-    link_pos_out: wp.array2d(dtype=wp.vec3),
-    link_rot_out: wp.array2d(dtype=wp.quat),
-    link_vel_out: wp.array2d(dtype=wp.spatial_vector),
+    links_out: LinkPoses,
 ):
     """Launch over envs; resets those with force_reset, and the done ones if use_done (inside the
     control step). Joint angles get U(-noise, noise) [rad], clipped to the limits; speeds U(-noise, noise) [rad/s]."""
@@ -78,7 +76,7 @@ def reset_envs(
     propagate_kinematics(
         e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x, rot, vel,
         state_inout.joint_q, state_inout.joint_qd,
-        scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
+        scratch_v_out, scratch_Rw_out, links_out,
     )
     # The rest height holds for the straight rest pose only: the joint noise on body joints
     # tilts later segments, whose legs can then start up to ~0.19 m inside the ground, and the
@@ -88,7 +86,7 @@ def reset_envs(
     lift = float(0.0)
     for s in range(model.env_num_spheres[e]):
         l = int(model.sphere_link[s, e])
-        c = link_pos_out[l, e] + wp.quat_rotate(link_rot_out[l, e], model.sphere_pos[s, e])
+        c = links_out.pos[l, e] + wp.quat_rotate(links_out.rot[l, e], model.sphere_pos[s, e])
         r = sphere_radius[s, e]
         top = terrain_top(terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1], c, r, r)
         lift = wp.max(lift, top + r - c[2])
@@ -100,5 +98,5 @@ def reset_envs(
         propagate_kinematics(
             e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x, rot, vel,
         state_inout.joint_q, state_inout.joint_qd,
-            scratch_v_out, scratch_Rw_out, link_pos_out, link_rot_out, link_vel_out,
+            scratch_v_out, scratch_Rw_out, links_out,
         )
