@@ -492,7 +492,8 @@ def step_articulations(
             implicit_dt = dt
         a0, momentum_target = articulated_accelerations(
             e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
-            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0, state_inout.joint_q, state_inout.joint_qd, scratch_out,
+            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0,
+            state_inout.joint_q, state_inout.joint_qd, scratch_out,
         )
         # Semi-implicit Euler: velocities first, then positions with the new velocities.
         for l in range(1, n):

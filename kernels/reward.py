@@ -133,7 +133,8 @@ def reward_and_termination(
             a = wp.clamp(actions_in[e, d], -1.0, 1.0)
             action_sq += a * a
             energy += wp.abs(a * state_in.joint_qd[d + 1, e])
-            if wp.abs(scaled_position(state_in.joint_q[d + 1, e], dof_lower[d + 1, e], dof_upper[d + 1, e])) > weights.limit_fraction:
+            scaled = scaled_position(state_in.joint_q[d + 1, e], dof_lower[d + 1, e], dof_upper[d + 1, e])
+            if wp.abs(scaled) > weights.limit_fraction:
                 at_limit += 1.0
         terms[4] = -weights.action * action_sq
         terms[5] = -weights.energy * energy
