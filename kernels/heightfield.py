@@ -37,9 +37,7 @@ def sample(heights: wp.array3d(dtype=float), k: int, i: int, j: int) -> float:
 
 
 @wp.func
-def height_at(
-    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, x: float, y: float
-) -> float:
+def height_at(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, x: float, y: float) -> float:
     """Bilinear height [m] of terrain k at world (x, y) [m]; outside the grid the edge value extends.
 
     Needs nx, ny >= 2.
@@ -196,8 +194,8 @@ def sphere_heightfield_contact(
     best_n = wp.vec3(0.0, 0.0, 1.0)
     best_interior = int(0)
     origin = wp.vec3(0.0)
-    crossings = int(0)
-    crossing_sum = wp.vec3(0.0)
+    int(0)
+    wp.vec3(0.0)
     for i in range(i_lo, i_hi + 1):
         for j in range(j_lo, j_hi + 1):
             p00, p10, p01, p11 = cell_corners(heights, k, cell, i, j, u, v, center[2])
@@ -229,7 +227,6 @@ def sphere_heightfield_contact(
     if below:
         depth = radius + d
     return depth, normal, center + best_q
-
 
 
 @wp.func
@@ -444,9 +441,16 @@ def segment_heightfield_contact(
         normal = (best_s - best_t) / d
     return radius - d, normal, mid + best_t, mid + best_s
 
+
 @wp.func
 def terrain_top(
-    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, half_x: float,
+    heights: wp.array3d(dtype=float),
+    k: int,
+    cell: float,
+    x0: float,
+    y0: float,
+    center: wp.vec3,
+    half_x: float,
     half_y: float,
 ):
     """Highest sample under the box of half-widths half_x, half_y [m] around center: the mesh

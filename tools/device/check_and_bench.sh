@@ -8,6 +8,6 @@ start=$(date +%s)
 left() { echo $(( budget - ($(date +%s) - start) )); }
 source tools/device/setup.sh > "$OUT/cuda_tests.log" 2>&1
 timeout $(( $(left) - 20 )) bash tools/device/engine_old_new.sh 16384
-timeout $(( $(left) - 20 )) python3 -m pytest -q -m cuda tests/test_cuda.py -p no:cacheprovider 2>&1 | tee -a "$OUT/cuda_tests.log"
+timeout $(( $(left) - 20 )) python3 -m pytest -q -m cuda tests/engine/test_cuda.py -p no:cacheprovider 2>&1 | tee -a "$OUT/cuda_tests.log"
 timeout $(( $(left) - 20 )) python3 tools/bench_learner.py --device cuda --out "$OUT/learner.json" 2>&1 | tee "$OUT/learner.log"
 timeout $(( $(left) - 10 )) python3 tools/bench_learner.py --device cuda --act-graph on --out "$OUT/learner_actgraph.json" 2>&1 | tee -a "$OUT/learner.log"

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 KERNELS = sorted(p for p in (ROOT / "kernels").glob("*.py") if p.name != "__init__.py")
 LABELS = ("Model:", "State in:", "State out:")
 LAUNCH_SITES = [ROOT / d for d in ("engine", "kernels", "learn", "tools", "nlimb")]

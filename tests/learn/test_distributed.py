@@ -139,6 +139,7 @@ def _update_worker(ctx, out_dir):
     torch.save(result, Path(out_dir) / f"rank{ctx.rank}.pt")
 
 
+@pytest.mark.slow
 def test_update_matches_one_process_on_the_union(tmp_path):
     spawn(_update_worker, str(tmp_path))
     ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
@@ -184,6 +185,7 @@ def _design_worker(ctx, out_dir):
     torch.save({"params": dist.state_dict(), "returns": returns}, Path(out_dir) / f"rank{ctx.rank}.pt")
 
 
+@pytest.mark.slow
 def test_design_update_uses_every_rank(tmp_path):
     from nlimb.learn.design_dist import DerivationBatch
 
@@ -245,6 +247,7 @@ def _coopt_worker(ctx, grammar, out_dir):
     )
 
 
+@pytest.mark.slow
 def test_coopt_ranks_stay_identical(tmp_path, small_grammar):
     spawn(_coopt_worker, str(small_grammar), str(tmp_path))
     a, b = (torch.load(tmp_path / f"rank{r}.pt") for r in range(2))
@@ -299,6 +302,7 @@ def _metrics(run):
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_torchrun_train_and_resume_with_other_rank_counts(tmp_path, small_grammar):
     from nlimb.learn.checkpoint import load_checkpoint
 
@@ -375,6 +379,7 @@ def _wait_for_metrics(run, procs, lines=1, limit=240):
     pytest.fail("the ranks did not get going")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["kill", "hang"])
 def test_a_lost_rank_stops_the_job_with_one_line(tmp_path, small_grammar, how):
     run = tmp_path / "run"
@@ -399,6 +404,7 @@ def test_a_lost_rank_stops_the_job_with_one_line(tmp_path, small_grammar, how):
     assert elapsed < (30 if how == "kill" else timeout_s + 45)
 
 
+@pytest.mark.slow
 def test_sigterm_to_one_rank_stops_every_rank_with_a_checkpoint(tmp_path, small_grammar):
     from nlimb.learn.checkpoint import load_checkpoint
 
@@ -419,6 +425,7 @@ def test_sigterm_to_one_rank_stops_every_rank_with_a_checkpoint(tmp_path, small_
     assert "continue with --resume" in (tmp_path / "rank0.err").read_text()
 
 
+@pytest.mark.slow
 def test_torchrun_restart_resumes_the_run(tmp_path, small_grammar):
     """torchrun --max-restarts 1: a worker killed mid-run, the job restarted, the same command resumes.
     TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1: without it torch's restarted workers read the old ranks'

@@ -12,7 +12,7 @@ import pytest
 
 # tools/ is no package: the driver is loaded from its file (and registered, for its dataclasses).
 _spec = importlib.util.spec_from_file_location(
-    "nlimb_tool_experiments", Path(__file__).resolve().parent.parent / "tools" / "experiments.py"
+    "nlimb_tool_experiments", Path(__file__).resolve().parents[2] / "tools" / "experiments.py"
 )
 tool = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(tool)

@@ -28,7 +28,7 @@ from nlimb.learn import train
 from nlimb.learn.config import LIMITS
 
 CASES = 40  # per kind of input
-# Another seed explores other inputs: NLIMB_FUZZ_SEED=7 pytest tests/test_fuzz.py
+# Another seed explores other inputs: NLIMB_FUZZ_SEED=7 pytest tests/cli/test_fuzz.py
 SEED = int(os.environ.get("NLIMB_FUZZ_SEED", "0"))
 WEIRD_VALUES = [
     "-1",

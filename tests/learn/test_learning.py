@@ -9,6 +9,7 @@ are heavy-tailed (a robot that tumbles backwards loses hundreds), so the score i
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from nlimb.learn.config import build_config
@@ -18,6 +19,7 @@ from nlimb.learn.evaluate import evaluate_designs
 ENVS, ROLLOUT, ITERATIONS = 16, 32, 40
 
 
+@pytest.mark.slow
 def test_short_flat_run_beats_untrained_policy():
     cfg = build_config(
         preset="cpu",

@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from nlimb.learn.train import main
 
 # A tiny network and short rollouts: the point is the loop, not the final gait.
@@ -100,6 +102,7 @@ def test_progress_shows_the_design_entropy_from_the_first_iteration(tmp_path, ca
     assert len(metrics) == 4 and all(m["time/checkpoint_write_s"] > 0 for m in metrics[2:])
 
 
+@pytest.mark.slow
 def test_kill_and_resume_matches_uninterrupted(tmp_path):
     """A run killed with SIGKILL and resumed logs the same metrics as one that never stopped."""
     args = [
@@ -181,7 +184,7 @@ def test_learn_imports_point_one_way():
     training driver imports nothing inside its functions."""
     import ast
 
-    learn = Path(__file__).resolve().parent.parent / "learn"
+    learn = Path(__file__).resolve().parents[2] / "learn"
     imports, inner = {}, {}
     for path in learn.glob("*.py"):
         tree = ast.parse(path.read_text())

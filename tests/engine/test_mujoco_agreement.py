@@ -6,7 +6,7 @@ through the MJCF export, with the same engine settings (timestep, gravity, conta
 gains, friction; see :mod:`nlimb.engine.mjcf`). With zero torques a robot folds onto its
 passive springs and limits and comes to rest where friction holds it, so the settled pose
 checks the two engines' contact laws together with the robot. Many designs settle onto their
-body, where the pose hardly depends on joint parameters: tests/test_mjcf.py checks those one
+body, where the pose hardly depends on joint parameters: tests/engine/test_mjcf.py checks those one
 by one. Settling longer does not help: some designs rest on a slowly tipping balance and start
 to fall between 3 and 10 s in one engine or both. A design still moving in MuJoCo at 3 s (root
 faster than 1 cm/s) is left out, at most two of them (one of 32 today). Designs known to settle
@@ -20,6 +20,7 @@ import pytest
 mujoco = pytest.importorskip("mujoco")
 
 from engine_helpers import make_sim, set_state  # noqa: E402
+
 from nlimb.engine.mjcf import build_mjcf  # noqa: E402
 from nlimb.engine.simulator import SimConfig  # noqa: E402
 from nlimb.grammar import load_grammar  # noqa: E402
@@ -59,7 +60,9 @@ def settled():
     config = SimConfig()
     sim = make_sim(designs, config)
     morphs = [d.morphology for d in designs]
-    set_state(sim, root_pos=[[0.0, 0.0, m.rest_root_height] for m in morphs], root_rot=[m.body_joint_quat[0] for m in morphs])
+    set_state(
+        sim, root_pos=[[0.0, 0.0, m.rest_root_height] for m in morphs], root_rot=[m.body_joint_quat[0] for m in morphs]
+    )
     for _ in range(int(round(SETTLE_TIME / config.control_dt))):
         sim.step()
     ours_pos, ours_rot = sim.state.root_pos.numpy(), sim.state.root_rot.numpy()
@@ -70,14 +73,24 @@ def settled():
         for _ in range(int(round(SETTLE_TIME / model.opt.timestep))):
             mujoco.mj_step(model, data)
         assert np.all(np.isfinite(data.qpos)), f"MuJoCo diverged on design {d.id}"
-        rows.append((d.id, float(ours_pos[e, 2]), float(data.qpos[2]), float(ours_pos[e, 2] - data.qpos[2]),
-                     rotation_angle(ours_rot[e], data.qpos[3:7]), float(np.linalg.norm(data.qvel[:3]))))
+        rows.append(
+            (
+                d.id,
+                float(ours_pos[e, 2]),
+                float(data.qpos[2]),
+                float(ours_pos[e, 2] - data.qpos[2]),
+                rotation_angle(ours_rot[e], data.qpos[3:7]),
+                float(np.linalg.norm(data.qvel[:3])),
+            )
+        )
     return rows
 
 
 def report(rows) -> str:
-    return "\n".join(f"  {i}: nlimb {h:.3f} m, MuJoCo {hm:.3f} m, dz {dz * 1000:+.0f} mm, angle {a:.1f} deg"
-                     for i, h, hm, dz, a, _ in rows)
+    return "\n".join(
+        f"  {i}: nlimb {h:.3f} m, MuJoCo {hm:.3f} m, dz {dz * 1000:+.0f} mm, angle {a:.1f} deg"
+        for i, h, hm, dz, a, _ in rows
+    )
 
 
 def disagrees(row) -> bool:

@@ -6,7 +6,9 @@ import importlib.util
 import json
 from pathlib import Path
 
-TOOLS = Path(__file__).resolve().parent.parent / "tools"
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[2] / "tools"
 
 
 def load_tool(name: str):
@@ -58,6 +60,7 @@ def test_bench_learner_writes_its_numbers(tmp_path, capsys):
     assert "update" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_bench_resample_times_each_part_and_checks_the_fused_rows(tmp_path, capsys):
     tool = load_tool("bench_resample")
     out = tmp_path / "resample.json"

@@ -205,6 +205,7 @@ def test_autocast_bf16_cpu():
     (lp2.sum() + v2.sum()).backward()
 
 
+@pytest.mark.slow
 def test_torch_compile_fullgraph():
     """No graph breaks, forward and backward, dynamic batch size. The aot_eager backend checks
     what dynamo/AOTAutograd need without inductor's CPU codegen (~45 s here); inductor was

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from engine_helpers import body_morphology, make_sim, set_state
+from test_heightfield import cell_triangles_np, closest_on_triangle_np
+
 from nlimb.engine.simulator import SimConfig
 from nlimb.engine.terrain import TerrainBank, heightfield_from_array
-from test_heightfield import cell_triangles_np, closest_on_triangle_np
 
 CELL = 0.1
 ORIGIN = (-1.0, -0.5)
