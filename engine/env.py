@@ -162,35 +162,12 @@ class Task:
 def rewards(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task: Task):
     """This step's reward and terms, termination, episode totals and the finished episodes' records."""
     wp.launch(
-        reward_and_termination,
-        dim=d.root_pos.shape[0],
-        inputs=[
-            m.dof_lower,
-            m.dof_upper,
-            m.env_num_dofs,
-            grid.heights,
-            float(grid.cell),
-            grid.origin,
-            d.env_terrain,
-            task.spawn_ground,
-            task.weights,
-            task.target_xy,
-            float(task.control_dt),
-            int(task.max_episode_steps),
-            d.reduced,
-            d.actions,
-            ep.totals,
-        ],
-        outputs=[
-            ep.reward,
-            ep.reward_terms,
-            ep.done,
-            ep.timeout,
-            ep.finished_return,
-            ep.finished_length,
-            ep.finished_terms,
-            ep.counters,
-        ],
+        reward_and_termination, dim=d.root_pos.shape[0],
+        inputs=[m.dof_lower, m.dof_upper, m.env_num_dofs, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
+                task.spawn_ground, task.weights, task.target_xy, float(task.control_dt), int(task.max_episode_steps),
+                d.reduced, d.actions, ep.totals],
+        outputs=[ep.reward, ep.reward_terms, ep.done, ep.timeout, ep.finished_return, ep.finished_length,
+                 ep.finished_terms, ep.counters],
         device=d.root_pos.device,
     )
 
@@ -201,128 +178,42 @@ def resets(m: PackedModel, d: State, ep: EpisodeState, grid: TerrainGrid, task: 
     dev = d.root_pos.device
     wp.launch(advance_counter, dim=1, inputs=[ep.counter], device=dev)
     wp.launch(
-        reset_envs,
-        dim=d.root_pos.shape[0],
-        inputs=[
-            m.articulation,
-            m.env_rest_height,
-            m.sphere_radius,
-            grid.heights,
-            float(grid.cell),
-            grid.origin,
-            d.env_terrain,
-            task.spawn_ground,
-            task.spawn_xy,
-            float(task.joint_position_noise),
-            float(task.joint_velocity_noise),
-            int(task.seed),
-            int(use_done),
-            ep.counter,
-            ep.done,
-            ep.force_reset,
-            d.reduced,
-            ep.totals,
-            d.contact_anchored,
-            d.scratch.v,
-            d.scratch.Rw,
-        ],
+        reset_envs, dim=d.root_pos.shape[0],
+        inputs=[m.articulation, m.env_rest_height, m.sphere_radius,
+                grid.heights, float(grid.cell), grid.origin, d.env_terrain, task.spawn_ground, task.spawn_xy,
+                float(task.joint_position_noise), float(task.joint_velocity_noise), int(task.seed), int(use_done),
+                ep.counter, ep.done, ep.force_reset, d.reduced, ep.totals, d.contact_anchored,
+                d.scratch.v, d.scratch.Rw],
         outputs=[d.links],
         device=dev,
     )
 
 
-def observations(
-    m: PackedModel,
-    d: State,
-    grid: TerrainGrid,
-    task: Task,
-    body_out: wp.array,
-    geom_out: wp.array,
-    dof_out: wp.array,
-    global_out: wp.array,
-):
+def observations(m: PackedModel, d: State, grid: TerrainGrid, task: Task, body_out: wp.array, geom_out: wp.array,
+                 dof_out: wp.array, global_out: wp.array):
     """Per-body, per-geom, per-dof and global observations from the current state."""
     dev, E = d.root_pos.device, d.root_pos.shape[0]
-    wp.launch(
-        body_observations,
-        dim=(body_out.shape[1], E),
-        inputs=[
-            m.body_link,
-            m.link_mass,
-            m.link_com,
-            m.link_inertia,
-            m.env_num_bodies,
-            d.link_pos,
-            d.link_rot,
-            d.link_vel,
-        ],
-        outputs=[body_out],
-        device=dev,
-    )
-    wp.launch(
-        geom_observations,
-        dim=(geom_out.shape[1], E),
-        inputs=[
-            m.geom_link,
-            m.geom_from,
-            m.geom_to,
-            m.geom_radius,
-            m.geom_density,
-            m.geom_friction,
-            m.env_num_geoms,
-            d.link_pos,
-            d.link_rot,
-        ],
-        outputs=[geom_out],
-        device=dev,
-    )
+    wp.launch(body_observations, dim=(body_out.shape[1], E),
+              inputs=[m.body_link, m.link_mass, m.link_com, m.link_inertia, m.env_num_bodies,
+                      d.link_pos, d.link_rot, d.link_vel], outputs=[body_out], device=dev)
+    wp.launch(geom_observations, dim=(geom_out.shape[1], E),
+              inputs=[m.geom_link, m.geom_from, m.geom_to, m.geom_radius, m.geom_density, m.geom_friction,
+                      m.env_num_geoms, d.link_pos, d.link_rot], outputs=[geom_out], device=dev)
     if m.dof_body.shape[1] > 0:
-        wp.launch(
-            dof_observations,
-            dim=(m.dof_body.shape[1], E),
-            inputs=[
-                m.link_axis,
-                m.dof_lower,
-                m.dof_upper,
-                m.dof_gear,
-                m.dof_armature,
-                m.dof_stiffness,
-                m.dof_damping,
-                m.env_num_dofs,
-                d.joint_q,
-                d.joint_qd,
-                d.link_rot,
-            ],
-            outputs=[dof_out],
-            device=dev,
-        )
-    wp.launch(
-        global_observations,
-        dim=E,
-        inputs=[
-            grid.heights,
-            float(grid.cell),
-            grid.origin,
-            d.env_terrain,
-            task.target_xy,
-            d.root_pos,
-            d.root_rot,
-            d.root_vel,
-        ],
-        outputs=[global_out],
-        device=dev,
-    )
+        wp.launch(dof_observations, dim=(m.dof_body.shape[1], E),
+                  inputs=[m.link_axis, m.dof_lower, m.dof_upper, m.dof_gear, m.dof_armature, m.dof_stiffness,
+                          m.dof_damping, m.env_num_dofs, d.joint_q, d.joint_qd, d.link_rot],
+                  outputs=[dof_out], device=dev)
+    wp.launch(global_observations, dim=E,
+              inputs=[grid.heights, float(grid.cell), grid.origin, d.env_terrain, task.target_xy,
+                      d.root_pos, d.root_rot, d.root_vel], outputs=[global_out], device=dev)
 
 
 def sensing(d: State, grid: TerrainGrid, terrain_out: wp.array):
     """Terrain heights sampled around each root, in its heading frame."""
-    wp.launch(
-        terrain_sensing,
-        dim=(SENSE_COUNT, d.root_pos.shape[0]),
-        inputs=[grid.heights, float(grid.cell), grid.origin, d.env_terrain, d.root_pos, d.root_rot],
-        outputs=[terrain_out],
-        device=d.root_pos.device,
-    )
+    wp.launch(terrain_sensing, dim=(SENSE_COUNT, d.root_pos.shape[0]),
+              inputs=[grid.heights, float(grid.cell), grid.origin, d.env_terrain, d.root_pos, d.root_rot],
+              outputs=[terrain_out], device=d.root_pos.device)
 
 
 @dataclass
@@ -343,17 +234,8 @@ class BodyPoses:
 class VecEnv:
     """Locomotion envs of different designs. Build from a grammar (padding to its largest design)."""
 
-    def __init__(
-        self,
-        grammar: Grammar,
-        config: EnvConfig | None = None,
-        *,
-        device=None,
-        designs=None,
-        sizes: PaddedSizes | None = None,
-        terrain: TerrainBank | None = None,
-        host_pool=None,
-    ):
+    def __init__(self, grammar: Grammar, config: EnvConfig | None = None, *, device=None, designs=None,
+                 sizes: PaddedSizes | None = None, terrain: TerrainBank | None = None, host_pool=None):
         self.config = config or EnvConfig()
         self.config.validate()
         self.grammar = grammar
@@ -365,62 +247,35 @@ class VecEnv:
         self.sizes = sizes or PaddedSizes.for_grammar(grammar, cfg.sim.sphere_spacing)
         self.sim = Simulator(self.sizes, E, self.terrain, config=cfg.sim, device=self.device, host_pool=host_pool)
         dev = self.device
-
         def zeros(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
-
         B, G, D = self.sizes.bodies, self.sizes.geoms, max(self.sizes.dofs, 1)
         self.sim.state.env_terrain.assign(np.arange(E, dtype=np.int32) % self.terrain.count)
         spawn = self.terrain.spawn_xy
         w = RewardWeights()
-        for name in (
-            "progress",
-            "alive",
-            "upright",
-            "heading",
-            "action",
-            "energy",
-            "joint_limits",
-            "death",
-            "limit_fraction",
-            "termination_height",
-            "fall_depth",
-        ):
+        for name in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death",
+                     "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
         self.task = Task(
-            weights=w,
-            spawn_xy=wp.vec2(*spawn),
-            spawn_ground=wp.array(
-                self.terrain.height_at(np.arange(self.terrain.count), *spawn).astype(np.float32),
-                dtype=float,
-                device=dev,
-            ),
-            target_xy=wp.vec2(spawn[0] + cfg.target_distance, spawn[1]),
-            control_dt=float(cfg.sim.control_dt),
-            max_episode_steps=int(cfg.max_episode_steps),
-            joint_position_noise=float(cfg.joint_position_noise),
-            joint_velocity_noise=float(cfg.joint_velocity_noise),
-            seed=int(cfg.seed),
+            weights=w, spawn_xy=wp.vec2(*spawn),
+            spawn_ground=wp.array(self.terrain.height_at(np.arange(self.terrain.count), *spawn).astype(np.float32),
+                                  dtype=float, device=dev),
+            target_xy=wp.vec2(spawn[0] + cfg.target_distance, spawn[1]), control_dt=float(cfg.sim.control_dt),
+            max_episode_steps=int(cfg.max_episode_steps), joint_position_noise=float(cfg.joint_position_noise),
+            joint_velocity_noise=float(cfg.joint_velocity_noise), seed=int(cfg.seed),
         )
         # state_dict's derivations of the designs in use, as JSON, rebuilt when those change.
         self._derivation_ids: set[str] = set()
         self._derivations_json = "{}"
 
         self.episode = EpisodeState(
-            prev_root_pos=zeros(E, wp.vec3),
-            episode_step=zeros(E, wp.int32),
-            episode_return=zeros(E, float),
-            episode_terms=zeros((E, NUM_TERMS), float),
-            counter=zeros(1, wp.int32),
+            prev_root_pos=zeros(E, wp.vec3), episode_step=zeros(E, wp.int32), episode_return=zeros(E, float),
+            episode_terms=zeros((E, NUM_TERMS), float), counter=zeros(1, wp.int32),
             counters=zeros(NUM_COUNTERS, wp.int32),  # indexed by kernels.reward.EpisodeCounter
             force_reset=wp.array(np.ones(E, np.int32), dtype=wp.int32, device=dev),
-            done=zeros(E, wp.bool),
-            timeout=zeros(E, wp.bool),
-            reward=zeros(E, float),
-            reward_terms=zeros((E, NUM_TERMS), float),
-            finished_return=zeros(E, float),
-            finished_length=zeros(E, wp.int32),
-            finished_terms=zeros((E, NUM_TERMS), float),
+            done=zeros(E, wp.bool), timeout=zeros(E, wp.bool), reward=zeros(E, float),
+            reward_terms=zeros((E, NUM_TERMS), float), finished_return=zeros(E, float),
+            finished_length=zeros(E, wp.int32), finished_terms=zeros((E, NUM_TERMS), float),
         )
         self.episode.totals = EpisodeTotals()
         for name in EpisodeTotals.vars:
@@ -433,33 +288,22 @@ class VecEnv:
         self.obs_terrain = zeros((E, SENSE_COUNT), float)
 
         m = self.sim.model
-
         def t(a):
             return wp.to_torch(a)
-
         #: observation dict (see nlimb.learn.spaces): zero-copy torch views
         self.obs = {
-            "body": t(self.obs_body),
-            "geom": t(self.obs_geom),
-            "dof": t(self.obs_dof),
-            "global": t(self.obs_global),
-            "terrain": t(self.obs_terrain),
-            "geom_body": t(m.geom_body),
-            "dof_body": t(m.dof_body),
-            "body_parent": t(m.body_parent),
-            "body_mask": t(m.body_mask),
-            "geom_mask": t(m.geom_mask),
-            "dof_mask": t(m.dof_mask),
+            "body": t(self.obs_body), "geom": t(self.obs_geom), "dof": t(self.obs_dof),
+            "global": t(self.obs_global), "terrain": t(self.obs_terrain),
+            "geom_body": t(m.geom_body), "dof_body": t(m.dof_body), "body_parent": t(m.body_parent),
+            "body_mask": t(m.body_mask), "geom_mask": t(m.geom_mask), "dof_mask": t(m.dof_mask),
         }
         self.actions = t(self.sim.state.actions)
         self._root_pos_t = t(self.sim.state.root_pos)
         ep = self.episode
         self.reward_t, self.done_t, self.timeout_t = t(ep.reward), t(ep.done), t(ep.timeout)
         self.info = {
-            "reward_terms": t(ep.reward_terms),
-            "episode_return": t(ep.finished_return),
-            "episode_length": t(ep.finished_length),
-            "episode_terms": t(ep.finished_terms),
+            "reward_terms": t(ep.reward_terms), "episode_return": t(ep.finished_return),
+            "episode_length": t(ep.finished_length), "episode_terms": t(ep.finished_terms),
             "counters": t(ep.counters),
         }
         self.term_names = TERM_NAMES
@@ -489,9 +333,8 @@ class VecEnv:
         with self._on_stream():
             ids = self.sim.set_designs(env_ids, designs, packed)
             n = len(env_ids)
-            wp.launch(
-                scatter_env_values, dim=n, inputs=[ids, self._ones[:n], self.episode.force_reset], device=self.device
-            )
+            wp.launch(scatter_env_values, dim=n, inputs=[ids, self._ones[:n], self.episode.force_reset],
+                      device=self.device)
             self._reset_and_observe(use_done=False)
         self._sync_torch()
 
@@ -512,12 +355,8 @@ class VecEnv:
         links = np.where(used, body_link, 0)
         pos = np.where(used[..., None], link_pos[links, ids[None, :]], 0.0).transpose(1, 0, 2)
         rot = np.where(used[..., None], link_rot[links, ids[None, :]], 0.0).transpose(1, 0, 2)
-        return BodyPoses(
-            root_pos=root_pos[ids].copy(),
-            pos=np.ascontiguousarray(pos, np.float32),
-            rot=np.ascontiguousarray(rot, np.float32),
-            num_bodies=num_bodies.astype(np.int64),
-        )
+        return BodyPoses(root_pos=root_pos[ids].copy(), pos=np.ascontiguousarray(pos, np.float32),
+                         rot=np.ascontiguousarray(rot, np.float32), num_bodies=num_bodies.astype(np.int64))
 
     # ---- checkpoints -----------------------------------------------------------------------
     # A checkpoint keeps State's saved fields and all of EpisodeState; link poses, contacts and
@@ -537,16 +376,13 @@ class VecEnv:
         the writer thread while the training loop waited for it."""
         designs = self.designs
         unique = {d.id: d for d in designs}
-        replayable = {
-            i: d for i, d in unique.items() if d.derivation and d.grammar_fingerprint == self.grammar.fingerprint
-        }
+        replayable = {i: d for i, d in unique.items() if d.derivation and d.grammar_fingerprint == self.grammar.fingerprint}
         # One "path<TAB>rule" line per step, rebuilt only when the designs in use change (at
         # resamples): building 8192 texts took 22 ms of a 36 ms snapshot (CPU).
         if replayable.keys() != self._derivation_ids:
             self._derivation_ids = set(replayable)
             self._derivations_json = json.dumps(
-                {i: "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()}
-            )
+                {i: "\n".join(f"{path}\t{rule}" for path, rule in d.derivation) for i, d in replayable.items()})
         return {
             "derivations": self._derivations_json,
             "designs": {i: d.to_json() for i, d in unique.items() if i not in replayable},
@@ -591,10 +427,8 @@ class VecEnv:
     def _replay(self, design_id: str, derivation: str) -> Design:
         design = Design.from_derivation(self.grammar, [tuple(line.split("\t")) for line in derivation.splitlines()])
         if design.id != design_id:
-            raise ValueError(
-                f"design {design_id} of the checkpoint does not replay in grammar "
-                f"{self.grammar.name!r} (did the grammar or its parts change?)"
-            )
+            raise ValueError(f"design {design_id} of the checkpoint does not replay in grammar "
+                             f"{self.grammar.name!r} (did the grammar or its parts change?)")
         return design
 
     # ---- stepping --------------------------------------------------------------------------

@@ -141,9 +141,8 @@ class _GroundTexture:
         o, ex, ey = world(0, 0), world(1, 0) - world(0, 0), world(0, 1) - world(0, 0)
         k = self.k
         coeffs = (k * ex[0], k * ey[0], k * (o[0] - self.x0), -k * ex[1], -k * ey[1], k * (self.y1 - o[1]))
-        ground = self.image.transform(
-            image.size, Image.Transform.AFFINE, coeffs, Image.Resampling.NEAREST, fillcolor=SKY
-        )
+        ground = self.image.transform(image.size, Image.Transform.AFFINE, coeffs, Image.Resampling.NEAREST,
+                                      fillcolor=SKY)
         image.paste(ground)
 
 
@@ -216,9 +215,8 @@ def _ground_for(cam: _Camera, terrain, extra=None) -> _GroundTexture:
     return _GroundTexture((x0 - 0.5, x1 + 0.5, y0 - 0.5, y1 + 0.5), terrain, cam.scale / 2)
 
 
-def render_frame(
-    design, poses=None, *, size=(400, 300), terrain=None, caption=(), target=None, scale=None, ground=None
-) -> Image.Image:
+def render_frame(design, poses=None, *, size=(400, 300), terrain=None, caption=(), target=None,
+                 scale=None, ground=None) -> Image.Image:
     """One RGB picture of the design at body ``poses`` (B, 7), or at rest.
 
     Args:
@@ -241,17 +239,8 @@ def render_frame(
     return image
 
 
-def write_gait_gif(
-    design,
-    trajectory,
-    path: str | os.PathLike,
-    *,
-    control_dt: float,
-    caption=(),
-    terrain=None,
-    size=(400, 300),
-    max_frames: int = 150,
-) -> Path:
+def write_gait_gif(design, trajectory, path: str | os.PathLike, *, control_dt: float, caption=(), terrain=None,
+                   size=(400, 300), max_frames: int = 150) -> Path:
     """Write the trajectory (T, B, 7) as a looping GIF that plays in real time, atomically.
 
     The camera follows the bodies' centroid horizontally (its height stays that of the start,
@@ -269,41 +258,21 @@ def write_gait_gif(
     heights = None if terrain is None else terrain_parts(terrain)
     first = _Camera((*centre[0, :2], z), scale, size).ground_window()
     last = _Camera((*centre[-1, :2], z), scale, size).ground_window()
-    path_window = (
-        min(first[0], last[0], traj[:, 0, 0].min() - 1),
-        max(first[1], last[1], traj[:, 0, 0].max() + 1),
-        min(first[2], last[2], traj[:, 0, 1].min() - 1),
-        max(first[3], last[3], traj[:, 0, 1].max() + 1),
-    )
+    path_window = (min(first[0], last[0], traj[:, 0, 0].min() - 1), max(first[1], last[1], traj[:, 0, 0].max() + 1),
+                   min(first[2], last[2], traj[:, 0, 1].min() - 1), max(first[3], last[3], traj[:, 0, 1].max() + 1))
     ground = _ground_for(_Camera((*centre[0, :2], z), scale, size), heights, path_window)
     frames = []
     for t in range(0, len(traj), stride):
         root = traj[t, 0, :3]
         lines = [*caption, f"t {t * control_dt:5.2f} s   x {root[0] - traj[0, 0, 0]:+.2f} m"]
-        frames.append(
-            render_frame(
-                m,
-                traj[t],
-                size=size,
-                terrain=terrain,
-                caption=lines,
-                target=(*centre[t, :2], z),
-                scale=scale,
-                ground=ground,
-            )
-        )
+        frames.append(render_frame(m, traj[t], size=size, terrain=terrain, caption=lines,
+                                   target=(*centre[t, :2], z), scale=scale, ground=ground))
     buf = io.BytesIO()
     # One palette for every frame: fast, and no colour flicker between frames.
     palette = frames[0].quantize(colors=128, method=Image.Quantize.MEDIANCUT)
     frames = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
-    frames[0].save(
-        buf,
-        format="GIF",
-        save_all=True,
-        append_images=frames[1:],
-        loop=0,
-        duration=max(20, int(round(1000 * stride * control_dt))),
-    )
+    frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], loop=0,
+                   duration=max(20, int(round(1000 * stride * control_dt))))
     path = Path(path)
     write_atomic(path, buf.getvalue())
     return path

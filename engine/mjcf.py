@@ -81,19 +81,8 @@ from ..grammar.morphology import Morphology
 from .model import capsule_sphere_count
 from .simulator import SimConfig
 
-__all__ = [
-    "build_mjcf",
-    "export_mjcf",
-    "contact_solref",
-    "limit_solref",
-    "hinge_inertia",
-    "mass_matrix",
-    "geom_sphere_mass",
-    "IMPEDANCE",
-    "LIMIT_IMPEDANCE",
-    "body_name",
-    "joint_names",
-]
+__all__ = ["build_mjcf", "export_mjcf", "contact_solref", "limit_solref", "hinge_inertia", "mass_matrix", "geom_sphere_mass",
+           "IMPEDANCE", "LIMIT_IMPEDANCE", "body_name", "joint_names"]
 
 IMPEDANCE = 0.9  # solimp d of contacts (MuJoCo's default range); see the module docstring
 LIMIT_IMPEDANCE = 0.01  # solimp d of joint limits: small, so a limit holding a load gives the engine's deflection
@@ -159,12 +148,8 @@ def _direct_solref(stiffness, damping, load, timestep: float) -> np.ndarray:
 
 def geom_sphere_mass(m: Morphology, sphere_spacing: float) -> np.ndarray:
     """Each geom's contact-sphere mass [kg] (G,): its body's mass over the body's contact spheres."""
-    count = [
-        capsule_sphere_count(
-            float(np.linalg.norm(m.geom_to[g] - m.geom_from[g])), float(m.geom_radius[g]), sphere_spacing
-        )
-        for g in range(m.num_geoms)
-    ]
+    count = [capsule_sphere_count(float(np.linalg.norm(m.geom_to[g] - m.geom_from[g])), float(m.geom_radius[g]), sphere_spacing)
+             for g in range(m.num_geoms)]
     per_body = np.bincount(m.geom_body, weights=count, minlength=m.num_bodies)
     return m.body_mass[m.geom_body] / per_body[m.geom_body]
 
@@ -189,14 +174,8 @@ def _wxyz(q_xyzw) -> str:
     return _num(w, x, y, z)
 
 
-def build_mjcf(
-    design,
-    config: SimConfig | None = None,
-    *,
-    floor: bool = True,
-    noslip_iterations: int = NOSLIP_ITERATIONS,
-    timestep: float | None = None,
-) -> str:
+def build_mjcf(design, config: SimConfig | None = None, *, floor: bool = True,
+               noslip_iterations: int = NOSLIP_ITERATIONS, timestep: float | None = None) -> str:
     """The design as MJCF text (see the module docstring).
 
     Args:
@@ -216,27 +195,12 @@ def build_mjcf(
 
     root = ET.Element("mujoco", model=f"nlimb_{design_id}")
     ET.SubElement(root, "compiler", angle="radian", inertiafromgeom="false", autolimits="true")
-    ET.SubElement(
-        root,
-        "option",
-        timestep=repr(timestep),
-        gravity=_num(config.gravity),
-        integrator="implicitfast",
-        cone="elliptic",
-        noslip_iterations=str(int(noslip_iterations)),
-    )
+    ET.SubElement(root, "option", timestep=repr(timestep), gravity=_num(config.gravity),
+                  integrator="implicitfast", cone="elliptic", noslip_iterations=str(int(noslip_iterations)))
     world = ET.SubElement(root, "worldbody")
     if floor:
-        ET.SubElement(
-            world,
-            "geom",
-            name="floor",
-            type="plane",
-            size=_num(FLOOR_SIZE, FLOOR_SIZE, 0.1),
-            contype="0",
-            conaffinity="1",
-            friction=_num(config.terrain_friction, 0, 0),
-        )
+        ET.SubElement(world, "geom", name="floor", type="plane", size=_num(FLOOR_SIZE, FLOOR_SIZE, 0.1),
+                      contype="0", conaffinity="1", friction=_num(config.terrain_friction, 0, 0))
 
     solref = contact_solref(m, config, timestep)
     limit_ref = limit_solref(m, config, timestep)
@@ -248,71 +212,32 @@ def build_mjcf(
         body = ET.SubElement(parent, "body", name=body_name(m, b), pos=_num(pos), quat=_wxyz(m.body_joint_quat[b]))
         bodies.append(body)
         I = m.body_inertia[b]
-        ET.SubElement(
-            body,
-            "inertial",
-            pos=_num(m.body_com[b]),
-            mass=repr(float(m.body_mass[b])),
-            fullinertia=_num(I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]),
-        )
+        ET.SubElement(body, "inertial", pos=_num(m.body_com[b]), mass=repr(float(m.body_mass[b])),
+                      fullinertia=_num(I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]))
         if b == 0:
             ET.SubElement(body, "freejoint", name="root")
         for d in m.body_dofs(b):
-            ET.SubElement(
-                body,
-                "joint",
-                name=names[d],
-                type="hinge",
-                pos="0 0 0",
-                axis=_num(m.dof_axis[d]),
-                range=_num(m.dof_lower[d], m.dof_upper[d]),
-                limited="true",
-                damping=repr(float(m.dof_damping[d])),
-                armature=repr(float(m.dof_armature[d])),
-                stiffness=repr(float(m.dof_stiffness[d])),
-                springref="0",
-                solreflimit=_num(limit_ref[d]),
-                solimplimit=limit_imp,
-            )
+            ET.SubElement(body, "joint", name=names[d], type="hinge", pos="0 0 0", axis=_num(m.dof_axis[d]),
+                          range=_num(m.dof_lower[d], m.dof_upper[d]), limited="true",
+                          damping=repr(float(m.dof_damping[d])), armature=repr(float(m.dof_armature[d])),
+                          stiffness=repr(float(m.dof_stiffness[d])), springref="0",
+                          solreflimit=_num(limit_ref[d]), solimplimit=limit_imp)
         for g in np.flatnonzero(m.geom_body == b):
             a, c = m.geom_from[g], m.geom_to[g]
-            shape = (
-                dict(type="capsule", fromto=_num(a, c))
-                if np.linalg.norm(c - a) > 1e-9
-                else dict(type="sphere", pos=_num(a))
-            )
-            ET.SubElement(
-                body,
-                "geom",
-                name=f"g{g:02d}",
-                size=repr(float(m.geom_radius[g])),
-                **shape,
-                contype="1",
-                conaffinity="0",
-                priority="1",
-                condim="3",
-                friction=_num(m.geom_friction[g] * config.terrain_friction, 0, 0),
-                solref=_num(solref[g]),
-                solimp=imp,
-            )
+            shape = dict(type="capsule", fromto=_num(a, c)) if np.linalg.norm(c - a) > 1e-9 else dict(type="sphere", pos=_num(a))
+            ET.SubElement(body, "geom", name=f"g{g:02d}", size=repr(float(m.geom_radius[g])), **shape,
+                          contype="1", conaffinity="0", priority="1", condim="3",
+                          friction=_num(m.geom_friction[g] * config.terrain_friction, 0, 0),
+                          solref=_num(solref[g]), solimp=imp)
 
     actuators = ET.SubElement(root, "actuator")
     for d, name in enumerate(names):
-        ET.SubElement(
-            actuators,
-            "motor",
-            name=f"a_{name}",
-            joint=name,
-            gear=repr(float(m.dof_gear[d])),
-            ctrlrange="-1 1",
-            ctrllimited="true",
-        )
+        ET.SubElement(actuators, "motor", name=f"a_{name}", joint=name, gear=repr(float(m.dof_gear[d])),
+                      ctrlrange="-1 1", ctrllimited="true")
     if m.num_dofs:
         custom = ET.SubElement(root, "custom")
         for d, name in enumerate(names):
-            ET.SubElement(
-                custom, "numeric", name=f"nlimb_velocity_limit_{name}", data=repr(float(m.dof_velocity_limit[d]))
-            )
+            ET.SubElement(custom, "numeric", name=f"nlimb_velocity_limit_{name}", data=repr(float(m.dof_velocity_limit[d])))
     ET.indent(root)
     return ET.tostring(root, encoding="unicode") + "\n"
 

@@ -57,10 +57,8 @@ class PaddedSizes:
     def for_designs(cls, designs, sphere_spacing: float = DEFAULT_SPHERE_SPACING) -> "PaddedSizes":
         packed = [pack_design(d.morphology if isinstance(d, Design) else d, None, sphere_spacing) for d in designs]
         return cls(
-            links=max(p.num_links for p in packed),
-            bodies=max(p.num_bodies for p in packed),
-            dofs=max(p.num_links - 1 for p in packed),
-            geoms=max(p.num_geoms for p in packed),
+            links=max(p.num_links for p in packed), bodies=max(p.num_bodies for p in packed),
+            dofs=max(p.num_links - 1 for p in packed), geoms=max(p.num_geoms for p in packed),
             spheres=max(p.num_spheres for p in packed),
         )
 
@@ -214,9 +212,7 @@ class PackedDesign:
     total_mass: float
 
 
-def pack_design(
-    m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing: float = DEFAULT_SPHERE_SPACING
-) -> PackedDesign:
+def pack_design(m: Morphology, sizes: PaddedSizes | None = None, sphere_spacing: float = DEFAULT_SPHERE_SPACING) -> PackedDesign:
     """Turn a morphology into link, body, geom and sphere rows (padded when ``sizes`` is given)."""
     B = m.num_bodies
     body_link = np.zeros(B, np.int32)
@@ -236,9 +232,7 @@ def pack_design(
         return len(link_rows["link_parent"]) - 1
 
     identity = np.array([0.0, 0.0, 0.0, 1.0])
-    body_link[0] = add_link(
-        -1, np.zeros(3), identity, np.zeros(3), 0, m.body_mass[0], m.body_com[0], m.body_inertia[0], None
-    )
+    body_link[0] = add_link(-1, np.zeros(3), identity, np.zeros(3), 0, m.body_mass[0], m.body_com[0], m.body_inertia[0], None)
     for b in range(1, B):
         dofs = m.body_dofs(b)
         parent = body_link[m.body_parent[b]]
@@ -279,32 +273,13 @@ def pack_design(
 
     arrays = {k: np.asarray(v) for k, v in link_rows.items()}
     arrays["body_link"] = body_link
-    arrays.update(
-        geom_link=geom_link,
-        geom_from=m.geom_from,
-        geom_to=m.geom_to,
-        geom_radius=m.geom_radius,
-        geom_density=m.geom_density,
-        geom_friction=m.geom_friction,
-    )
+    arrays.update(geom_link=geom_link, geom_from=m.geom_from, geom_to=m.geom_to, geom_radius=m.geom_radius,
+                  geom_density=m.geom_density, geom_friction=m.geom_friction)
     arrays.update({k: np.asarray(v) for k, v in sphere_rows.items()})
-    arrays.update(
-        body_parent=m.body_parent,
-        geom_body=m.geom_body,
-        dof_body=m.dof_body,
-        body_mask=np.ones(B, bool),
-        geom_mask=np.ones(m.num_geoms, bool),
-        dof_mask=np.ones(m.num_dofs, bool),
-    )
-    packed = PackedDesign(
-        arrays,
-        len(link_rows["link_parent"]),
-        B,
-        m.num_geoms,
-        len(sphere_rows["sphere_link"]),
-        m.rest_root_height,
-        m.total_mass,
-    )
+    arrays.update(body_parent=m.body_parent, geom_body=m.geom_body, dof_body=m.dof_body,
+                  body_mask=np.ones(B, bool), geom_mask=np.ones(m.num_geoms, bool), dof_mask=np.ones(m.num_dofs, bool))
+    packed = PackedDesign(arrays, len(link_rows["link_parent"]), B, m.num_geoms, len(sphere_rows["sphere_link"]),
+                          m.rest_root_height, m.total_mass)
     if sizes is not None:
         packed.arrays = _pad(packed, sizes)
     return packed
@@ -334,20 +309,13 @@ class PackedRows:
             return cls([], {}, {}, packer)
         names = list(SLOT_FIELDS) + list(STRUCTURE_FIELDS)
         per_design = {
-            "env_num_links": [p.num_links for p in packed],
-            "env_num_bodies": [p.num_bodies for p in packed],
-            "env_num_dofs": [p.num_links - 1 for p in packed],
-            "env_num_geoms": [p.num_geoms for p in packed],
-            "env_num_spheres": [p.num_spheres for p in packed],
-            "env_rest_height": [p.rest_height for p in packed],
+            "env_num_links": [p.num_links for p in packed], "env_num_bodies": [p.num_bodies for p in packed],
+            "env_num_dofs": [p.num_links - 1 for p in packed], "env_num_geoms": [p.num_geoms for p in packed],
+            "env_num_spheres": [p.num_spheres for p in packed], "env_rest_height": [p.rest_height for p in packed],
             "env_total_mass": [p.total_mass for p in packed],
         }
-        return cls(
-            list(ids),
-            {n: np.stack([p.arrays[n] for p in packed]) for n in names},
-            {n: np.asarray(v) for n, v in per_design.items()},
-            packer,
-        )
+        return cls(list(ids), {n: np.stack([p.arrays[n] for p in packed]) for n in names},
+                   {n: np.asarray(v) for n, v in per_design.items()}, packer)
 
     @classmethod
     def concat(cls, parts: list["PackedRows"]) -> "PackedRows":
@@ -356,23 +324,17 @@ class PackedRows:
             raise ValueError("cannot concatenate rows packed for different models")
         if len(parts) <= 1:
             return parts[0] if parts else cls([], {}, {})
-        return cls(
-            [i for p in parts for i in p.ids],
-            {n: np.concatenate([p.arrays[n] for p in parts]) for n in parts[0].arrays},
-            {n: np.concatenate([p.per_design[n] for p in parts]) for n in parts[0].per_design},
-            parts[0].packer,
-        )
+        return cls([i for p in parts for i in p.ids],
+                   {n: np.concatenate([p.arrays[n] for p in parts]) for n in parts[0].arrays},
+                   {n: np.concatenate([p.per_design[n] for p in parts]) for n in parts[0].per_design},
+                   parts[0].packer)
 
     def take(self, index) -> "PackedRows":
         index = np.asarray(index, dtype=np.int64)
         if len(index) == len(self) and np.array_equal(index, np.arange(len(self))):
             return self  # all of them, in order (a resample's usual case): no copy
-        return PackedRows(
-            [self.ids[i] for i in index.tolist()],
-            {n: a[index] for n, a in self.arrays.items()},
-            {n: a[index] for n, a in self.per_design.items()},
-            self.packer,
-        )
+        return PackedRows([self.ids[i] for i in index.tolist()], {n: a[index] for n, a in self.arrays.items()},
+                          {n: a[index] for n, a in self.per_design.items()}, self.packer)
 
 
 @dataclass(frozen=True)
@@ -384,19 +346,12 @@ class DesignPacker:
     sphere_spacing: float = DEFAULT_SPHERE_SPACING
 
     def __call__(self, designs: list[Design]) -> PackedRows:
-        return PackedRows.stack(
-            [d.id for d in designs], [pack_design(d.morphology, self.sizes, self.sphere_spacing) for d in designs], self
-        )
+        return PackedRows.stack([d.id for d in designs],
+                                [pack_design(d.morphology, self.sizes, self.sphere_spacing) for d in designs], self)
 
 
 def _pad(p: PackedDesign, sizes: PaddedSizes) -> dict[str, np.ndarray]:
-    count = {
-        "links": sizes.links,
-        "bodies": sizes.bodies,
-        "geoms": sizes.geoms,
-        "spheres": sizes.spheres,
-        "dofs": sizes.dofs,
-    }
+    count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres, "dofs": sizes.dofs}
     out = {}
     for name, arr in p.arrays.items():
         if name in SLOT_FIELDS:
@@ -423,16 +378,8 @@ class PackedModel(Model):
     designs the table lacks, then gathers table rows into the envs' slots on the device.
     """
 
-    def __init__(
-        self,
-        sizes: PaddedSizes,
-        num_envs: int,
-        device=None,
-        *,
-        sphere_spacing: float = DEFAULT_SPHERE_SPACING,
-        table_size: int | None = None,
-        host_pool: HostPool | None = None,
-    ):
+    def __init__(self, sizes: PaddedSizes, num_envs: int, device=None, *, sphere_spacing: float = DEFAULT_SPHERE_SPACING,
+                 table_size: int | None = None, host_pool: HostPool | None = None):
         self.sizes = sizes
         self.num_envs = num_envs
         self.device = wp.get_device(device)
@@ -440,13 +387,8 @@ class PackedModel(Model):
         self.table_size = int(table_size or min(max(2 * num_envs, 1024), 65536))
         self._slot_of: OrderedDict[str, int] = OrderedDict()  # design id -> table row, LRU order
         self._free = list(range(self.table_size - 1, -1, -1))
-        self._count = {
-            "links": sizes.links,
-            "bodies": sizes.bodies,
-            "geoms": sizes.geoms,
-            "spheres": sizes.spheres,
-            "dofs": sizes.dofs,
-        }
+        self._count = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres,
+                       "dofs": sizes.dofs}
         dev, C = self.device, self.table_size
         self._table: dict[str, wp.array] = {}
         for name, (dtype, _, _) in SLOT_FIELDS.items():
@@ -483,9 +425,8 @@ class PackedModel(Model):
             dim = (columns, self.num_envs)
             if name in STRUCTURE_FIELDS:
                 dst = dst.transpose()  # env-major: its transposed view has the envs as columns
-        launch = wp.launch(
-            kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, dst], device=self.device, record_cmd=True
-        )
+        launch = wp.launch(kernel, dim=dim, inputs=[table, self._swap_slots, self._swap_ids, dst],
+                           device=self.device, record_cmd=True)
         return launch, columns
 
     @property
@@ -501,9 +442,7 @@ class PackedModel(Model):
         if any(rows.packer != self.packer for rows in packed):  # checked before anything is evicted
             raise ValueError(f"rows packed for another model were given; this one packs with {self.packer}")
         if len(wanted) > self.table_size:
-            raise ValueError(
-                f"{len(wanted)} distinct designs in one call exceed the design table ({self.table_size} rows)"
-            )
+            raise ValueError(f"{len(wanted)} distinct designs in one call exceed the design table ({self.table_size} rows)")
         for design_id in wanted:
             if design_id in self._slot_of:
                 self._slot_of.move_to_end(design_id)

@@ -142,20 +142,16 @@ def add_design(
             )
             for d in dofs
         ]
-        parent_xform = wp.transform(
-            wp.vec3(*map(float, m.body_joint_pos[b])), wp.quat(*map(float, m.body_joint_quat[b]))
-        )
+        parent_xform = wp.transform(wp.vec3(*map(float, m.body_joint_pos[b])), wp.quat(*map(float, m.body_joint_quat[b])))
         child_xform = wp.transform_identity()
         name = f"{label}/j{b:02d}_{m.body_joint[b]}"
         parent = bodies[int(m.body_parent[b])]
         if len(cfgs) == 1:
-            j = builder.add_joint_revolute(
-                parent, bodies[b], parent_xform=parent_xform, child_xform=child_xform, axis=cfgs[0], label=name
-            )
+            j = builder.add_joint_revolute(parent, bodies[b], parent_xform=parent_xform, child_xform=child_xform,
+                                           axis=cfgs[0], label=name)
         elif 1 < len(cfgs) <= 3:
-            j = builder.add_joint_d6(
-                parent, bodies[b], angular_axes=cfgs, parent_xform=parent_xform, child_xform=child_xform, label=name
-            )
+            j = builder.add_joint_d6(parent, bodies[b], angular_axes=cfgs, parent_xform=parent_xform,
+                                     child_xform=child_xform, label=name)
         else:
             raise ValueError(f"body {b}: a joint of {len(cfgs)} hinges has no Newton joint type")
         joints.append(j)
@@ -167,31 +163,18 @@ def add_design(
             a, c = np.asarray(m.geom_from[g], float), np.asarray(m.geom_to[g], float)
             length = float(np.linalg.norm(c - a))
             cfg = newton.ModelBuilder.ShapeConfig(
-                density=0.0,
-                ke=float(contact_ke),
-                kd=float(contact_kd),
-                mu=float(m.geom_friction[g] * friction_scale),
-                collision_group=-1,
+                density=0.0, ke=float(contact_ke), kd=float(contact_kd),
+                mu=float(m.geom_friction[g] * friction_scale), collision_group=-1,
             )
             centre = wp.vec3(*(0.5 * (a + c)))
             if length > 1e-9:
                 q = _matrix_to_quat(rotation_between(np.array([0.0, 0.0, 1.0]), (c - a) / length))
-                builder.add_shape_capsule(
-                    bodies[b],
-                    xform=wp.transform(centre, wp.quat(*q)),
-                    radius=float(m.geom_radius[g]),
-                    half_height=0.5 * length,
-                    cfg=cfg,
-                    label=f"{label}/g{g:02d}",
-                )
+                builder.add_shape_capsule(bodies[b], xform=wp.transform(centre, wp.quat(*q)),
+                                          radius=float(m.geom_radius[g]), half_height=0.5 * length, cfg=cfg,
+                                          label=f"{label}/g{g:02d}")
             else:
-                builder.add_shape_sphere(
-                    bodies[b],
-                    xform=wp.transform(centre, wp.quat_identity()),
-                    radius=float(m.geom_radius[g]),
-                    cfg=cfg,
-                    label=f"{label}/g{g:02d}",
-                )
+                builder.add_shape_sphere(bodies[b], xform=wp.transform(centre, wp.quat_identity()),
+                                         radius=float(m.geom_radius[g]), cfg=cfg, label=f"{label}/g{g:02d}")
     return bodies[0]
 
 
@@ -218,9 +201,7 @@ def add_terrain(builder, field, *, contact_ke: float = 2.0e4, contact_kd: float 
     nx, ny = h.shape
     hx, hy = 0.5 * (nx - 1) * field.cell, 0.5 * (ny - 1) * field.cell
     hf = newton.Heightfield(data=h.T, nrow=ny, ncol=nx, hx=hx, hy=hy)
-    cfg = newton.ModelBuilder.ShapeConfig(
-        ke=float(contact_ke), kd=float(contact_kd), mu=float(friction), collision_group=1
-    )
+    cfg = newton.ModelBuilder.ShapeConfig(ke=float(contact_ke), kd=float(contact_kd), mu=float(friction), collision_group=1)
     xform = wp.transform(wp.vec3(field.origin[0] + hx, field.origin[1] + hy, 0.0), wp.quat_identity())
     return builder.add_shape_heightfield(xform=xform, heightfield=hf, cfg=cfg, label="terrain")
 
@@ -246,27 +227,16 @@ def replicated_model(morphologies, counts, field=None, *, config=None, device=No
     # own, and the terrain's at the designs' mean, so a pair is near its design's value.
     kd = [design_contact_damping(m, cfg) for m in morphologies]
     if field is not None:
-        add_terrain(
-            main,
-            field,
-            contact_ke=cfg.contact_stiffness,
-            contact_kd=float(np.mean(kd)) if kd else 0.0,
-            friction=cfg.terrain_friction,
-        )
+        add_terrain(main, field, contact_ke=cfg.contact_stiffness, contact_kd=float(np.mean(kd)) if kd else 0.0,
+                    friction=cfg.terrain_friction)
         spawn = field.spawn_xy
         ground = float(field.height_at(*spawn))
     for m, count, design_kd in zip(morphologies, counts, kd):
         if count <= 0:
             continue
         xform = wp.transform(wp.vec3(spawn[0], spawn[1], ground + float(m.rest_root_height)), wp.quat_identity())
-        b = design_builder(
-            m,
-            root_xform=xform,
-            limit_ke=cfg.limit_stiffness,
-            limit_kd=cfg.limit_damping,
-            contact_ke=cfg.contact_stiffness,
-            contact_kd=design_kd,
-        )
+        b = design_builder(m, root_xform=xform, limit_ke=cfg.limit_stiffness, limit_kd=cfg.limit_damping,
+                           contact_ke=cfg.contact_stiffness, contact_kd=design_kd)
         main.replicate(b, int(count))
     return main.finalize(device=device)
 

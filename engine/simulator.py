@@ -82,22 +82,11 @@ class SimConfig:
             problems.append(f"control_dt must be positive, got {self.control_dt}")
         if int(self.substeps) != self.substeps or self.substeps < 1:
             problems.append(f"substeps must be a positive integer, got {self.substeps}")
-        for name in (
-            "contact_stiffness",
-            "contact_damping_ratio",
-            "slip_velocity",
-            "limit_stiffness",
-            "limit_damping",
-            "terrain_friction",
-            "sphere_spacing",
-            "friction_stiffness",
-            "friction_damping",
-        ):
+        for name in ("contact_stiffness", "contact_damping_ratio", "slip_velocity", "limit_stiffness", "limit_damping",
+                     "terrain_friction", "sphere_spacing", "friction_stiffness", "friction_damping"):
             v = getattr(self, name)
             if not (v >= 0) or (name in ("slip_velocity", "sphere_spacing") and v == 0):
-                problems.append(
-                    f"{name} must be {'positive' if name in ('slip_velocity', 'sphere_spacing') else 'non-negative'}, got {v}"
-                )
+                problems.append(f"{name} must be {'positive' if name in ('slip_velocity', 'sphere_spacing') else 'non-negative'}, got {v}")
         if self.integrator not in INTEGRATORS:
             problems.append(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
         if problems:
@@ -194,8 +183,7 @@ class TerrainGrid:
 def forward_kinematics(m: PackedModel, d: State):
     """World link poses and twists (``d.link_*``) from the reduced state."""
     wp.launch(
-        dynamics.forward_kinematics,
-        dim=d.root_pos.shape[0],
+        dynamics.forward_kinematics, dim=d.root_pos.shape[0],
         inputs=[m.articulation, d.reduced, d.scratch.v, d.scratch.Rw],
         outputs=[d.links],
         device=d.root_pos.device,
@@ -205,39 +193,13 @@ def forward_kinematics(m: PackedModel, d: State):
 def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
     """Every contact sphere against its env's terrain: forces, gains and depths of one substep."""
     wp.launch(
-        terrain_contacts,
-        dim=d.contact_force.shape,
-        inputs=[
-            m.sphere_link,
-            m.sphere_from,
-            m.sphere_to,
-            m.sphere_radius,
-            m.sphere_friction,
-            m.sphere_mass,
-            m.env_num_spheres,
-            grid.heights,
-            float(grid.cell),
-            grid.origin,
-            d.env_terrain,
-            float(opt.dt),
-            opt.contact_stiffness,
-            opt.contact_damping_ratio,
-            opt.slip_velocity,
-            opt.terrain_friction,
-            opt.friction_stiffness,
-            opt.friction_damping,
-            d.link_pos,
-            d.link_rot,
-            d.link_vel,
-        ],
-        outputs=[
-            d.contact_spring,
-            d.contact_anchored,
-            d.contact_force,
-            d.contact_point,
-            d.contact_gain,
-            d.contact_depth,
-        ],
+        terrain_contacts, dim=d.contact_force.shape,
+        inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass,
+                m.env_num_spheres, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
+                float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio, opt.slip_velocity,
+                opt.terrain_friction, opt.friction_stiffness, opt.friction_damping, d.link_pos, d.link_rot, d.link_vel],
+        outputs=[d.contact_spring, d.contact_anchored, d.contact_force, d.contact_point, d.contact_gain,
+                 d.contact_depth],
         device=d.root_pos.device,
     )
 
@@ -245,29 +207,12 @@ def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
 def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = None):
     """One substep of articulated dynamics under the held contact forces (``dt`` [s], default ``opt.dt``)."""
     wp.launch(
-        step_articulations,
-        dim=d.root_pos.shape[0],
-        inputs=[
-            m.articulation,
-            wp.vec3(*opt.gravity),
-            float(opt.dt if dt is None else dt),
-            opt.limit_stiffness,
-            opt.limit_damping,
-            int(opt.implicit_joints),
-            int(INTEGRATORS[opt.integrator]),
-            int(opt.conserve_momentum),
-            d.env_fixed_base,
-            d.actions,
-            d.contact_force,
-            d.contact_point,
-            d.contact_gain,
-            d.reduced,
-            d.scratch,
-            d.rk_q,
-            d.rk_qd,
-            d.rk_dq,
-            d.rk_dqd,
-        ],
+        step_articulations, dim=d.root_pos.shape[0],
+        inputs=[m.articulation, wp.vec3(*opt.gravity), float(opt.dt if dt is None else dt), opt.limit_stiffness,
+                opt.limit_damping, int(opt.implicit_joints), int(INTEGRATORS[opt.integrator]),
+                int(opt.conserve_momentum),
+                d.env_fixed_base, d.actions, d.contact_force, d.contact_point, d.contact_gain,
+                d.reduced, d.scratch, d.rk_q, d.rk_qd, d.rk_dq, d.rk_dqd],
         outputs=[d.links],
         device=d.root_pos.device,
     )
@@ -283,60 +228,38 @@ def physics_step(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
 class Simulator:
     """Envs of padded designs on a bank of terrains; ``step`` advances them by ``control_dt``."""
 
-    def __init__(
-        self,
-        sizes: PaddedSizes,
-        num_envs: int,
-        terrain: TerrainBank,
-        *,
-        config: SimConfig | None = None,
-        device=None,
-        host_pool=None,
-    ):
+    def __init__(self, sizes: PaddedSizes, num_envs: int, terrain: TerrainBank, *, config: SimConfig | None = None, device=None,
+                 host_pool=None):
         self.config = config or SimConfig()
         self.config.validate()
         self.device = wp.get_device(device)
         load_kernels(self.device)
         self.num_envs = num_envs
         self.sizes = sizes
-        self.model = PackedModel(
-            sizes, num_envs, self.device, sphere_spacing=self.config.sphere_spacing, host_pool=host_pool
-        )
+        self.model = PackedModel(sizes, num_envs, self.device, sphere_spacing=self.config.sphere_spacing, host_pool=host_pool)
         self.terrain = terrain
         dev = self.device
         L, S, E = sizes.links, sizes.spheres, num_envs
-
         def zeros(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
-
-        self.grid = TerrainGrid(
-            wp.array(terrain.heights, dtype=float, device=dev), float(terrain.cell), wp.vec2(*terrain.origin)
-        )
+        self.grid = TerrainGrid(wp.array(terrain.heights, dtype=float, device=dev), float(terrain.cell),
+                                wp.vec2(*terrain.origin))
         self.state = State(
             root_pos=zeros(E, wp.vec3),
             root_rot=wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (E, 1)), dtype=wp.quat, device=dev),
             root_vel=zeros(E, wp.spatial_vector),
-            joint_q=zeros((L, E), float),
-            joint_qd=zeros((L, E), float),
+            joint_q=zeros((L, E), float), joint_qd=zeros((L, E), float),
             env_status=zeros(E, wp.int32),
             actions=zeros((E, max(sizes.dofs, 1)), float),
-            env_terrain=zeros(E, wp.int32),
-            env_fixed_base=zeros(E, wp.int32),
-            contact_spring=zeros((S, E), wp.vec3),
-            contact_anchored=zeros((S, E), wp.int32),
-            link_pos=zeros((L, E), wp.vec3),
-            link_rot=zeros((L, E), wp.quat),
-            link_vel=zeros((L, E), wp.spatial_vector),
-            contact_force=zeros((S, E), wp.vec3),
-            contact_point=zeros((S, E), wp.vec3),
-            contact_gain=zeros((S, E), wp.mat33),
-            contact_depth=zeros((S, E), float),
+            env_terrain=zeros(E, wp.int32), env_fixed_base=zeros(E, wp.int32),
+            contact_spring=zeros((S, E), wp.vec3), contact_anchored=zeros((S, E), wp.int32),
+            link_pos=zeros((L, E), wp.vec3), link_rot=zeros((L, E), wp.quat), link_vel=zeros((L, E), wp.spatial_vector),
+            contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
+            contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
             scratch=dynamics.AbaScratch(),
             # Runge-Kutta work arrays: one column when the integrator has none
-            **{
-                k: zeros((L, E if self.config.integrator == "rk4" else 1), float)
-                for k in ("rk_q", "rk_qd", "rk_dq", "rk_dqd")
-            },
+            **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float)
+               for k in ("rk_q", "rk_qd", "rk_dq", "rk_dqd")},
         )
         for name, var in dynamics.AbaScratch.vars.items():
             setattr(self.state.scratch, name, zeros((L, E), var.type.dtype))

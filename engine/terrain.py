@@ -498,7 +498,8 @@ def _kind_key(kind) -> str:
     if Path(kind).suffix.lower() in ARRAY_SUFFIXES + IMAGE_SUFFIXES:
         return kind
     raise TerrainError(
-        f"unknown terrain '{kind}': expected one of {', '.join(TERRAIN_KINDS)}, or a path to a .npy or .png heightfield"
+        f"unknown terrain '{kind}': expected one of {', '.join(TERRAIN_KINDS)}, "
+        "or a path to a .npy or .png heightfield"
     )
 
 
@@ -544,10 +545,8 @@ def height_at_np(bank_heights, k, cell, origin, x, y):
 
 def _check_side_lengths(nx, ny, name):
     if max(nx, ny) > MAX_HEIGHTFIELD_SIDE:
-        raise TerrainError(
-            f"{name}: heightfield of {nx:.6g}x{ny:.6g} samples is larger than the limit of "
-            f"{MAX_HEIGHTFIELD_SIDE}x{MAX_HEIGHTFIELD_SIDE}; downsample it or use a coarser cell"
-        )
+        raise TerrainError(f"{name}: heightfield of {nx:.6g}x{ny:.6g} samples is larger than the limit of "
+                           f"{MAX_HEIGHTFIELD_SIDE}x{MAX_HEIGHTFIELD_SIDE}; downsample it or use a coarser cell")
 
 
 def _check_heights(h, name):

@@ -58,10 +58,8 @@ def _capsule_shapes(link: ET.Element, a: np.ndarray, c: np.ndarray, radius: floa
     pieces = [(a, None, ("sphere", dict(radius=repr(radius))))]
     if length > 1e-9:
         R = rotation_between(np.array([0.0, 0.0, 1.0]), (c - a) / length)  # URDF cylinders run along z
-        pieces += [
-            (0.5 * (a + c), R, ("cylinder", dict(radius=repr(radius), length=repr(length)))),
-            (c, None, ("sphere", dict(radius=repr(radius)))),
-        ]
+        pieces += [(0.5 * (a + c), R, ("cylinder", dict(radius=repr(radius), length=repr(length)))),
+                   (c, None, ("sphere", dict(radius=repr(radius))))]
     for kind in ("collision", "visual"):
         for center, R, (shape, attrs) in pieces:
             element = ET.SubElement(link, kind)
@@ -80,14 +78,8 @@ def build_urdf(design) -> str:
         _origin(inertial, m.body_com[b])
         ET.SubElement(inertial, "mass", value=repr(float(m.body_mass[b])))
         I = m.body_inertia[b]
-        ET.SubElement(
-            inertial,
-            "inertia",
-            **{
-                k: repr(float(I[i, j]))
-                for k, (i, j) in dict(ixx=(0, 0), ixy=(0, 1), ixz=(0, 2), iyy=(1, 1), iyz=(1, 2), izz=(2, 2)).items()
-            },
-        )
+        ET.SubElement(inertial, "inertia", **{k: repr(float(I[i, j])) for k, (i, j) in
+                                              dict(ixx=(0, 0), ixy=(0, 1), ixz=(0, 2), iyy=(1, 1), iyz=(1, 2), izz=(2, 2)).items()})
         for g in np.flatnonzero(m.geom_body == b):
             _capsule_shapes(link, m.geom_from[g], m.geom_to[g], float(m.geom_radius[g]))
         if b == 0:
@@ -111,14 +103,8 @@ def build_urdf(design) -> str:
             else:
                 _origin(joint, np.zeros(3))
             ET.SubElement(joint, "axis", xyz=_num(m.dof_axis[d]))
-            ET.SubElement(
-                joint,
-                "limit",
-                lower=repr(float(m.dof_lower[d])),
-                upper=repr(float(m.dof_upper[d])),
-                effort=repr(float(m.dof_gear[d])),
-                velocity=repr(float(m.dof_velocity_limit[d])),
-            )
+            ET.SubElement(joint, "limit", lower=repr(float(m.dof_lower[d])), upper=repr(float(m.dof_upper[d])),
+                          effort=repr(float(m.dof_gear[d])), velocity=repr(float(m.dof_velocity_limit[d])))
             ET.SubElement(joint, "dynamics", damping=repr(float(m.dof_damping[d])), friction="0.0")
             parent = child
     for b in range(m.num_bodies):

@@ -179,7 +179,6 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
 
     def f3(v):
         return Gf.Vec3f(*map(float, v))
-
     def quatf(q):
         return Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2]))
 
@@ -190,8 +189,7 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
     scene.CreateGravityMagnitudeAttr(g)
     scene.GetPrim().AddAppliedSchema("NewtonSceneAPI")
     scene.GetPrim().CreateAttribute("newton:timeStepsPerSecond", Sdf.ValueTypeNames.Int, custom=True).Set(
-        int(round(1.0 / config.dt))
-    )
+        int(round(1.0 / config.dt)))
 
     robot = UsdGeom.Xform.Define(stage, ROBOT_PATH)
     UsdPhysics.ArticulationRootAPI.Apply(robot.GetPrim())
@@ -215,12 +213,8 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
         api.CreateRestitutionAttr(0.0)
         # Newton's material schema: the contact spring-damper, and no torsional or rolling friction.
         mat.GetPrim().AddAppliedSchema("NewtonMaterialAPI")
-        for name, value in (
-            ("newton:contactStiffness", config.contact_stiffness),
-            ("newton:contactDamping", contact_damping),
-            ("newton:torsionalFriction", 0.0),
-            ("newton:rollingFriction", 0.0),
-        ):
+        for name, value in (("newton:contactStiffness", config.contact_stiffness), ("newton:contactDamping", contact_damping),
+                            ("newton:torsionalFriction", 0.0), ("newton:rollingFriction", 0.0)):
             mat.GetPrim().CreateAttribute(name, Sdf.ValueTypeNames.Float, custom=True).Set(float(value))
         materials[part] = mat
 
@@ -319,10 +313,8 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
 
         # Newton's joint schema: one value per joint, broadcast to its DOFs.
         prim.AddAppliedSchema("NewtonJointAPI")
-
         def float_attr(name, v):
             return prim.CreateAttribute(name, Sdf.ValueTypeNames.Float, custom=True).Set(float(v))
-
         float_attr("newton:armature", _joint_scalar(m.dof_armature[dofs], "armature", path))
         float_attr("newton:velocityLimit", _joint_scalar(m.dof_velocity_limit[dofs], "velocity limits", path) * deg)
         float_attr("newton:limitStiffness", config.limit_stiffness / deg)  # N m/deg, as USD angles
@@ -333,8 +325,9 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
 
         # Lossless per-hinge record in our own units.
         def farr(name, v):
-            return prim.CreateAttribute(name, Sdf.ValueTypeNames.DoubleArray, custom=True).Set([float(x) for x in v])
-
+            return prim.CreateAttribute(name, Sdf.ValueTypeNames.DoubleArray, custom=True).Set(
+                    [float(x) for x in v]
+                )
         prim.CreateAttribute("nlimb:dofIndex", Sdf.ValueTypeNames.IntArray, custom=True).Set([int(d) for d in dofs])
         prim.CreateAttribute("nlimb:dofSign", Sdf.ValueTypeNames.IntArray, custom=True).Set(signs)
         prim.CreateAttribute("nlimb:hingeAxis", Sdf.ValueTypeNames.Vector3dArray, custom=True).Set(
@@ -350,9 +343,8 @@ def build_stage(design, *, damping: Literal["drive", "passive"] = "drive", confi
     return stage
 
 
-def export_usd(
-    design, path: str | os.PathLike, *, damping: Literal["drive", "passive"] = "drive", config: SimConfig | None = None
-) -> Path:
+def export_usd(design, path: str | os.PathLike, *, damping: Literal["drive", "passive"] = "drive",
+               config: SimConfig | None = None) -> Path:
     """Write the design as a USD file, atomically; returns the path.
 
     ``.usda`` is written as text, ``.usd``/``.usdc`` as binary crate. See :func:`build_stage`.

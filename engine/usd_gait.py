@@ -64,9 +64,8 @@ def write_gait_usd(design, trajectory, path: str | os.PathLike, *, control_dt: f
     lo = frames[:, :, :2].min(axis=(0, 1)) - GROUND_MARGIN
     hi = frames[:, :, :2].max(axis=(0, 1)) + GROUND_MARGIN
     ground = UsdGeom.Mesh.Define(stage, GROUND_PATH)
-    ground.CreatePointsAttr(
-        [Gf.Vec3f(lo[0], lo[1], 0), Gf.Vec3f(hi[0], lo[1], 0), Gf.Vec3f(hi[0], hi[1], 0), Gf.Vec3f(lo[0], hi[1], 0)]
-    )
+    ground.CreatePointsAttr([Gf.Vec3f(lo[0], lo[1], 0), Gf.Vec3f(hi[0], lo[1], 0), Gf.Vec3f(hi[0], hi[1], 0),
+                             Gf.Vec3f(lo[0], hi[1], 0)])
     ground.CreateFaceVertexCountsAttr([4])
     ground.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
     ground.CreateExtentAttr([Gf.Vec3f(lo[0], lo[1], 0), Gf.Vec3f(hi[0], hi[1], 0)])

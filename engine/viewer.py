@@ -39,14 +39,7 @@ from ..grammar.morphology import Morphology, quat_to_matrix, rotation_between
 from .media import part_color, rest_poses, terrain_parts
 
 __all__ = [
-    "show",
-    "write_html",
-    "offline_visualizer",
-    "draw_design",
-    "draw_ground",
-    "close",
-    "body_node",
-    "part_color",
+    "show", "write_html", "offline_visualizer", "draw_design", "draw_ground", "close", "body_node", "part_color",
 ]
 
 GROUND_COLOR = 0xB8B8B0
@@ -130,7 +123,7 @@ def _embedded_terrain(heights: np.ndarray, cell: float, origin, around):
         hi = np.ceil((pts[:, :2].max(0) + TERRAIN_MARGIN - (ox, oy)) / cell).astype(int) + 1
         lo, hi = np.maximum(lo, 0), np.minimum(hi, heights.shape)
         if np.all(hi - lo >= 2):
-            heights = heights[lo[0] : hi[0], lo[1] : hi[1]]
+            heights = heights[lo[0]:hi[0], lo[1]:hi[1]]
             ox, oy = ox + lo[0] * cell, oy + lo[1] * cell
     step = max(1, -(-max(heights.shape) // MAX_TERRAIN_SAMPLES))
     return heights[::step, ::step], cell * step, (ox, oy)
@@ -274,9 +267,7 @@ class _OfflineWindow:
             page = page.replace("<title>MeshCat</title>", f"<title>{html.escape(self.title)}</title>", 1)
         if self.overlay or self.script:
             extra = self.overlay + (f"<script>{self.script}</script>" if self.script else "")
-            page = page.replace(
-                '<script id="embedded-json"></script>', extra + '<script id="embedded-json"></script>', 1
-            )
+            page = page.replace('<script id="embedded-json"></script>', extra + '<script id="embedded-json"></script>', 1)
         return page
 
 
@@ -358,24 +349,13 @@ _CAMERA_SCRIPT = """
     place();
 })();
 """
-_CAPTION_STYLE = (
-    "position:absolute;top:10px;left:10px;z-index:10;padding:6px 10px;border-radius:4px;"
-    "background:rgba(255,255,255,0.85);font:15px/1.4 sans-serif;color:#111;pointer-events:none"
-)
+_CAPTION_STYLE = ("position:absolute;top:10px;left:10px;z-index:10;padding:6px 10px;border-radius:4px;"
+                  "background:rgba(255,255,255,0.85);font:15px/1.4 sans-serif;color:#111;pointer-events:none")
 VIEW_OFFSET = np.array([-0.45, -1.0, 0.5])  # camera direction from the root, Z-up world
 
 
-def write_html(
-    design,
-    path: str | os.PathLike,
-    *,
-    trajectory=None,
-    fps=60,
-    terrain=None,
-    repetitions=1,
-    caption=(),
-    title: str | None = None,
-) -> Path:
+def write_html(design, path: str | os.PathLike, *, trajectory=None, fps=60, terrain=None, repetitions=1,
+               caption=(), title: str | None = None) -> Path:
     """Write a self-contained HTML viewer of the design, atomically; returns the path.
 
     Args:
@@ -395,19 +375,13 @@ def write_html(
     design_id = getattr(design, "id", None)
     window.title = title or (f"nlimb design {design_id}" if design_id else "nlimb design")
     if caption:
-        window.overlay = (
-            f'<div id="nlimb-caption" style="{_CAPTION_STYLE}">'
-            + "<br>".join(html.escape(line) for line in caption)
-            + "</div>"
-        )
+        window.overlay = (f'<div id="nlimb-caption" style="{_CAPTION_STYLE}">'
+                          + "<br>".join(html.escape(line) for line in caption) + "</div>")
     pos, _ = m.rest_transforms()
     size = float(np.ptp(pos, axis=0).max()) + 2 * float(m.geom_radius.max()) if m.num_bodies else 0.5
     x, y, z = VIEW_OFFSET / np.linalg.norm(VIEW_OFFSET) * max(1.0, 2.2 * size)
-    config = {
-        "root": ["meshcat", *body_node(m, 0).split("/")],
-        "offset": [x, z, -y],  # Z-up -> three.js Y-up
-        "follow": trajectory is not None,
-    }
+    config = {"root": ["meshcat", *body_node(m, 0).split("/")], "offset": [x, z, -y],  # Z-up -> three.js Y-up
+              "follow": trajectory is not None}
     window.script = _CAMERA_SCRIPT % json.dumps(config)
     path = Path(path)
     write_atomic(path, vis.static_html())

@@ -15,18 +15,6 @@ from .library import Capsule, Hinge, Joint, Library, Part, load_library
 from .morphology import Morphology
 
 __all__ = [
-    "Capsule",
-    "Design",
-    "Grammar",
-    "GrammarError",
-    "Hinge",
-    "Joint",
-    "Library",
-    "Morphology",
-    "Part",
-    "PartialDesign",
-    "Rule",
-    "Sizes",
-    "load_grammar",
-    "load_library",
+    "Capsule", "Design", "Grammar", "GrammarError", "Hinge", "Joint", "Library", "Morphology",
+    "Part", "PartialDesign", "Rule", "Sizes", "load_grammar", "load_library",
 ]

@@ -78,11 +78,8 @@ class _Values:
     def rule(self, r, budget: int) -> dict[int, int] | None:
         key = (r.id, budget)
         if key not in self.rule_memo:
-            self.rule_memo[key] = (
-                {self.intern(("j", WILDCARD if self.shapes else r.joint)): 1}
-                if r.is_edge_rule
-                else self.fragment(r.fragment, budget - 1)
-            )
+            self.rule_memo[key] = ({self.intern(("j", WILDCARD if self.shapes else r.joint)): 1} if r.is_edge_rule
+                                   else self.fragment(r.fragment, budget - 1))
         return self.rule_memo[key]
 
     def fragment(self, frag, budget: int) -> dict[int, int] | None:
@@ -96,22 +93,15 @@ class _Values:
             parts, size = [base], len(base)
             for e in frag.children(nid):
                 child = node(e.child)
-                joints = (
-                    {self.intern(("j", WILDCARD if self.shapes else e.symbol)): 1}
-                    if self.g.is_terminal(e.symbol)
-                    else self.symbol(e.symbol, budget)
-                )
+                joints = ({self.intern(("j", WILDCARD if self.shapes else e.symbol)): 1} if self.g.is_terminal(e.symbol)
+                          else self.symbol(e.symbol, budget))
                 if child is None or joints is None:
                     return None
                 size *= len(joints) * len(child)
                 if size > VALUE_LIMIT:  # before building anything of that size
                     return None
-                parts.append(
-                    {
-                        self.intern(("e", e.mount, e.mirror, j, c)): nj * nc
-                        for (j, nj), (c, nc) in itertools.product(joints.items(), child.items())
-                    }
-                )
+                parts.append({self.intern(("e", e.mount, e.mirror, j, c)): nj * nc
+                              for (j, nj), (c, nc) in itertools.product(joints.items(), child.items())})
             out: dict[int, int] = {}
             for combo in itertools.product(*(p.items() for p in parts)):
                 (v, n), edges = combo[0], combo[1:]
@@ -129,13 +119,9 @@ class _Values:
 def reached_pairs(grammar) -> list[tuple[str, int]]:
     """(nonterminal, levels left) of every element a complete derivation can hold, fewest
     levels first: the order in which each pair's values need only pairs already built."""
-
     def children(frag, budget):
-        return [
-            (s, budget)
-            for s in [n.symbol for n in frag.nodes] + [e.symbol for e in frag.edges]
-            if not grammar.is_terminal(s)
-        ]
+        return [(s, budget) for s in [n.symbol for n in frag.nodes] + [e.symbol for e in frag.edges]
+                if not grammar.is_terminal(s)]
 
     todo = children(grammar.start, grammar.max_depth)
     seen = set(todo)
@@ -187,7 +173,6 @@ class _Structure:
         self.memo: dict[tuple, str | None] = {}
         self.root_keys = self._root_keys()
         self.ambiguous: str | None = None  # two rules found to meet
-
     def edge_keys(self, e) -> set:
         """(mount, mirror, joint) an edge can end up as: edges whose sets are disjoint never swap."""
         joints = {e.symbol} if self.g.is_terminal(e.symbol) else {r.joint for r in self.g.rules_for(e.symbol)}
@@ -219,9 +204,7 @@ class _Structure:
             rules = [r for r in self.g.rules_for(s) if self.g.rule_fits(r, budget)]
             doubt = None
             for r in rules:
-                doubt = doubt or (
-                    self.fragment_doubt(r.fragment, budget - 1, f"rule '{r.name}'") if r.fragment else None
-                )
+                doubt = doubt or (self.fragment_doubt(r.fragment, budget - 1, f"rule '{r.name}'") if r.fragment else None)
             for a, b in itertools.combinations(rules, 2):
                 doubt = doubt or self.overlap_doubt(a, b, budget)
             self.memo[key] = doubt
@@ -233,10 +216,8 @@ class _Structure:
         for n in frag.nodes:
             keys = [self.root_keys.get(n.symbol, set())] + [self.edge_keys(e) for e in frag.children(n.id)]
             if any(a & b for a, b in itertools.combinations(keys, 2)):
-                return (
-                    f"{where}: children of node '{n.id}' can share a mount and joint, so their order may be all that "
-                    "tells two derivations apart, and there are too many designs to enumerate"
-                )
+                return (f"{where}: children of node '{n.id}' can share a mount and joint, so their order may be all that "
+                        "tells two derivations apart, and there are too many designs to enumerate")
             for sym in [n.symbol] + [e.symbol for e in frag.children(n.id)]:
                 if not self.g.is_terminal(sym):
                     doubt = self.symbol_doubt(sym, budget)
@@ -257,10 +238,8 @@ class _Structure:
         sa, sb = self.rule_roots(a), self.rule_roots(b)
         if sa is not None and sb is not None and not sa & sb:
             return None  # the roots differ in part or in which mounts they fill
-        return (
-            f"rules '{a.name}' and '{b.name}' of '{a.lhs}' have too many designs to compare and could give the "
-            "same subtree"
-        )
+        return (f"rules '{a.name}' and '{b.name}' of '{a.lhs}' have too many designs to compare and could give the "
+                "same subtree")
 
     def rule_roots(self, r) -> frozenset | None:
         """(part, sorted mounts filled) a node rule's root can end up as, at any depth (None: unknown)."""

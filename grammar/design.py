@@ -21,13 +21,7 @@ VERSION = 1
 class Design:
     """A robot from a grammar. ``id`` is canonical: the same robot always gets the same id."""
 
-    def __init__(
-        self,
-        morphology: Morphology,
-        derivation=(),
-        grammar_name: str | None = None,
-        grammar_fingerprint: str | None = None,
-    ):
+    def __init__(self, morphology: Morphology, derivation=(), grammar_name: str | None = None, grammar_fingerprint: str | None = None):
         self.morphology = morphology
         self.derivation: tuple[tuple[str, str], ...] = tuple(derivation)
         self.grammar_name = grammar_name
@@ -68,10 +62,8 @@ class Design:
         joints = {}
         for j in m.body_joint[1:]:
             joints[j] = joints.get(j, 0) + 1
-
         def fmt(d):
             return ", ".join(f"{v}x {k}" for k, v in d.items())
-
         return f"{m.num_bodies} bodies ({fmt(parts)}); {m.num_dofs} dofs ({fmt(joints)})"
 
     # ---- JSON -----------------------------------------------------------------------------
@@ -97,11 +89,9 @@ class Design:
         except json.JSONDecodeError as e:
             raise GrammarError(f"not valid JSON: {e.msg} at line {e.lineno}", file=source) from None
         if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise GrammarError(f'not an nlimb design file (expected "format": "{FORMAT}")', file=source)
+            raise GrammarError(f"not an nlimb design file (expected \"format\": \"{FORMAT}\")", file=source)
         if data.get("version") != VERSION:
-            raise GrammarError(
-                f"unsupported design format version {data.get('version')!r} (this nlimb reads {VERSION})", file=source
-            )
+            raise GrammarError(f"unsupported design format version {data.get('version')!r} (this nlimb reads {VERSION})", file=source)
         for key in ("id", "derivation", "morphology"):
             if key not in data:
                 raise GrammarError("missing field", file=source, field=key)
@@ -113,29 +103,16 @@ class Design:
             isinstance(p, list) and len(p) == 2 and all(isinstance(s, str) for s in p) for p in derivation
         ):
             raise GrammarError("must be a list of [path, rule] string pairs", file=source, field="derivation")
-        design = cls(
-            Morphology.from_dict(data["morphology"], source),
-            [tuple(p) for p in derivation],
-            data.get("grammar"),
-            data.get("grammar_fingerprint"),
-        )
+        design = cls(Morphology.from_dict(data["morphology"], source), [tuple(p) for p in derivation], data.get("grammar"), data.get("grammar_fingerprint"))
         if data.get("id") != design.id:
-            raise GrammarError(
-                f"id {data.get('id')!r} does not match the morphology (expected {design.id}); the file was edited or is corrupt",
-                file=source,
-                field="id",
-            )
+            raise GrammarError(f"id {data.get('id')!r} does not match the morphology (expected {design.id}); the file was edited or is corrupt", file=source, field="id")
         if grammar is not None:
             try:
                 replayed = cls.from_derivation(grammar, design.derivation)
             except GrammarError as e:
-                raise GrammarError(
-                    f"derivation does not replay in grammar '{grammar.name}': {e}", file=source
-                ) from None
+                raise GrammarError(f"derivation does not replay in grammar '{grammar.name}': {e}", file=source) from None
             if replayed.id != design.id:
-                raise GrammarError(
-                    f"derivation gives design {replayed.id} in grammar '{grammar.name}', not {design.id}", file=source
-                )
+                raise GrammarError(f"derivation gives design {replayed.id} in grammar '{grammar.name}', not {design.id}", file=source)
         return design
 
     def save(self, path: str | Path):

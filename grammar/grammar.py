@@ -123,9 +123,7 @@ class Sizes:
 class Grammar:
     """A validated graph grammar over a part library. Build with :func:`load_grammar`."""
 
-    def __init__(
-        self, *, name, library: Library, node_symbols, edge_symbols, start: Fragment, rules, max_depth, path, text
-    ):
+    def __init__(self, *, name, library: Library, node_symbols, edge_symbols, start: Fragment, rules, max_depth, path, text):
         self.name = name
         self.library = library
         self.node_symbols: tuple[str, ...] = tuple(node_symbols)
@@ -143,12 +141,8 @@ class Grammar:
         self.symbols: tuple[str, ...] = self.node_symbols + self.edge_symbols + tuple(terminals)
         self.symbol_id = {s: i for i, s in enumerate(self.symbols)}
         self.rule_by_name = {r.name: r for r in self.rules}
-        self._kind = {
-            **{p: PART for p in library.parts},
-            **{j: JOINT for j in library.joints},
-            **{s: NODE for s in self.node_symbols},
-            **{s: EDGE for s in self.edge_symbols},
-        }
+        self._kind = {**{p: PART for p in library.parts}, **{j: JOINT for j in library.joints},
+                      **{s: NODE for s in self.node_symbols}, **{s: EDGE for s in self.edge_symbols}}
         self._terminals = frozenset(library.parts) | frozenset(library.joints)
         self._rules_for = {s: tuple(r for r in self.rules if r.lhs == s) for s in self.nonterminals}
         self._validate_semantics()
@@ -208,9 +202,7 @@ class Grammar:
                 stack += r.child_symbols()
         for s in self.nonterminals:
             if s not in reachable:
-                self._fail(
-                    f"nonterminal '{s}' cannot be reached from the start graph", "[symbols]", self._declared_in(s)
-                )
+                self._fail(f"nonterminal '{s}' cannot be reached from the start graph", "[symbols]", self._declared_in(s))
         productive = set()
         changed = True
         while changed:
@@ -273,10 +265,7 @@ class Grammar:
                         )
 
     def _find_cycle(self) -> list[str] | None:
-        graph = {
-            s: {c for r in self.rules_for(s) for c in r.child_symbols() if not self.is_terminal(c)}
-            for s in self.nonterminals
-        }
+        graph = {s: {c for r in self.rules_for(s) for c in r.child_symbols() if not self.is_terminal(c)} for s in self.nonterminals}
         state = {}
 
         def visit(s, trail):
@@ -335,12 +324,8 @@ class Grammar:
             prev = table[-1]
             table.append({s: sum(self._rule_count(r, prev) for r in self.rules_for(s)) for s in self.nonterminals})
             if max(table[-1].values()).bit_length() > MAX_COUNT_BITS:
-                self._fail(
-                    f"more than 2**{MAX_COUNT_BITS} derivations fit in {b} of max_depth {self.max_depth} levels, "
-                    "too many to count or to sample uniformly; lower max_depth",
-                    "[grammar]",
-                    "max_depth",
-                )
+                self._fail(f"more than 2**{MAX_COUNT_BITS} derivations fit in {b} of max_depth {self.max_depth} levels, "
+                           "too many to count or to sample uniformly; lower max_depth", "[grammar]", "max_depth")
         return table
 
     def _rule_count(self, rule: Rule, child_counts: dict[str, int]) -> int:
@@ -371,9 +356,7 @@ class Grammar:
         """Whether some design has two derivations, and the exact number of designs where known
         (:mod:`.ambiguity`). Needs ``max_depth`` (or a grammar that does not recurse)."""
         if self.max_depth is None:
-            raise GrammarError(
-                "a recursive grammar without [grammar] max_depth has infinitely many designs", file=self.path
-            )
+            raise GrammarError("a recursive grammar without [grammar] max_depth has infinitely many designs", file=self.path)
         return check_ambiguity(self)
 
     def rule_count(self, rule: Rule, budget: int) -> int:
@@ -408,15 +391,10 @@ class Grammar:
     @cached_property
     def _rule_need(self) -> list[int]:
         """Fewest levels each rule needs to complete, itself included."""
-        return [
-            1 + max((self._min_levels[c] for c in r.child_symbols() if not self.is_terminal(c)), default=0)
-            for r in self.rules
-        ]
+        return [1 + max((self._min_levels[c] for c in r.child_symbols() if not self.is_terminal(c)), default=0) for r in self.rules]
 
     # ---- sizes ----------------------------------------------------------------------------
-    def extreme_total(
-        self, part_value: Callable[[Part], int], joint_value: Callable[[Joint], int], largest: bool = True
-    ) -> int:
+    def extreme_total(self, part_value: Callable[[Part], int], joint_value: Callable[[Joint], int], largest: bool = True) -> int:
         """Largest (or smallest) sum over a design's physical parts and joints, mirrors counted twice."""
         if self.max_depth is None:
             raise GrammarError(
@@ -474,32 +452,22 @@ class Grammar:
         if mode not in ("rules", "uniform"):
             raise ValueError(f"unknown sampling mode '{mode}' (expected 'rules' or 'uniform')")
         if mode == "uniform" and self.max_depth is None:
-            raise GrammarError(
-                "uniform sampling over designs needs a finite count; set [grammar] max_depth", file=self.path
-            )
+            raise GrammarError("uniform sampling over designs needs a finite count; set [grammar] max_depth", file=self.path)
         if mode == "uniform" and self.ambiguity.status == "ambiguous":
             # Uniform over derivations would favour the designs that have several.
-            raise GrammarError(
-                f"the grammar is ambiguous ({self.ambiguity.reason}), so uniform sampling over derivations "
-                "is not uniform over designs; use mode 'rules' or make each design derivable one way",
-                file=self.path,
-            )
+            raise GrammarError(f"the grammar is ambiguous ({self.ambiguity.reason}), so uniform sampling over derivations "
+                               "is not uniform over designs; use mode 'rules' or make each design derivable one way",
+                               file=self.path)
         if self.max_depth is None and self.growth_rate >= 1:
-            self._fail(
-                f"the grammar recurses with no max_depth and its rules make on average {self.growth_rate:.2f} "
-                "nonterminals per nonterminal they expand, so a sampled design may never finish; set max_depth",
-                "[grammar]",
-                "max_depth",
-            )
+            self._fail(f"the grammar recurses with no max_depth and its rules make on average {self.growth_rate:.2f} "
+                       "nonterminals per nonterminal they expand, so a sampled design may never finish; set max_depth",
+                       "[grammar]", "max_depth")
         rng = rng if rng is not None else np.random.default_rng(seed)
         pd = self.start_design()
         while not pd.is_complete():
             if len(pd.elements()) > MAX_DESIGN_ELEMENTS:
-                self._fail(
-                    f"a sampled design grew past {MAX_DESIGN_ELEMENTS} elements; set or lower max_depth",
-                    "[grammar]",
-                    "max_depth",
-                )
+                self._fail(f"a sampled design grew past {MAX_DESIGN_ELEMENTS} elements; set or lower max_depth",
+                           "[grammar]", "max_depth")
             index, options = pd.expansions()[0]
             if mode == "uniform":
                 budget = pd.budget(index)
@@ -512,9 +480,7 @@ class Grammar:
     def enumerate(self):
         """Every complete design, depth first (for small grammars and tests)."""
         if self.max_depth is None:
-            raise GrammarError(
-                "a recursive grammar has infinitely many designs; set [grammar] max_depth", file=self.path
-            )
+            raise GrammarError("a recursive grammar has infinitely many designs; set [grammar] max_depth", file=self.path)
 
         def walk(pd):
             if pd.is_complete():
@@ -585,31 +551,22 @@ def _parse_fragment(rd: _Reader, data: dict, where: str, kinds: Callable[[str], 
         if not isinstance(mirror, bool):
             rd.fail("must be true or false", ewhere, "mirror")
         edge = FragmentEdge(
-            rd.string(e, "parent", ewhere),
-            rd.string(e, "child", ewhere),
-            rd.string(e, "symbol", ewhere),
-            rd.string(e, "mount", ewhere),
-            mirror,
+            rd.string(e, "parent", ewhere), rd.string(e, "child", ewhere), rd.string(e, "symbol", ewhere),
+            rd.string(e, "mount", ewhere), mirror,
         )
         for end in ("parent", "child"):
             if getattr(edge, end) not in ids:
                 rd.fail(f"'{getattr(edge, end)}' is not one of the nodes ({', '.join(ids)})", ewhere, end)
         kind = kinds(edge.symbol)
         if kind is None:
-            rd.fail(
-                f"unknown symbol '{edge.symbol}' (not a declared edge nonterminal or a library joint)", ewhere, "symbol"
-            )
+            rd.fail(f"unknown symbol '{edge.symbol}' (not a declared edge nonterminal or a library joint)", ewhere, "symbol")
         if kind not in (EDGE, JOINT):
             rd.fail(f"'{edge.symbol}' is a {kind} symbol and cannot be an edge", ewhere, "symbol")
         edges.append(edge)
     parents = {}
     for e in edges:
         if e.child == root:
-            rd.fail(
-                f"edge {e.id} points into the root '{root}'; the fragment must be a tree hanging from its root",
-                where,
-                "edges",
-            )
+            rd.fail(f"edge {e.id} points into the root '{root}'; the fragment must be a tree hanging from its root", where, "edges")
         if e.child in parents:
             rd.fail(f"node '{e.child}' has two parent edges; the fragment must be a tree", where, "edges")
         parents[e.child] = e.parent
@@ -653,9 +610,8 @@ def load_grammar(name_or_path: str | Path) -> Grammar:
         rd.fail(f"library file '{lib_ref}' not found (looked in {path.parent})", "[grammar]", "library")
     library = load_library(lib_path)
     max_depth = head.get("max_depth")
-    if max_depth is not None and (
-        isinstance(max_depth, bool) or not isinstance(max_depth, int) or not 1 <= max_depth <= MAX_DESIGN_ELEMENTS
-    ):
+    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, int)
+                                  or not 1 <= max_depth <= MAX_DESIGN_ELEMENTS):
         # Deeper derivations make designs of more elements than a sampled design may have.
         rd.fail(f"must be an integer from 1 to {MAX_DESIGN_ELEMENTS}, got {max_depth!r}", "[grammar]", "max_depth")
 
@@ -670,9 +626,7 @@ def load_grammar(name_or_path: str | Path) -> Grammar:
             if v in declared:
                 rd.fail(f"symbol '{v}' is declared twice", "[symbols]", key)
             if v in library.parts or v in library.joints:
-                rd.fail(
-                    f"symbol '{v}' is also a library part or joint; nonterminals need their own names", "[symbols]", key
-                )
+                rd.fail(f"symbol '{v}' is also a library part or joint; nonterminals need their own names", "[symbols]", key)
             declared[v] = kind
     node_symbols = [s for s, k in declared.items() if k == NODE]
     edge_symbols = [s for s, k in declared.items() if k == EDGE]
@@ -724,13 +678,6 @@ def load_grammar(name_or_path: str | Path) -> Grammar:
                 rd.fail(f"'{lhs}' is a node symbol; only edge rules name a joint", where, "joint")
             rules.append(Rule(len(rules), rname, lhs, fragment=_parse_fragment(rd, r, where, kinds)))
     return Grammar(
-        name=name,
-        library=library,
-        node_symbols=node_symbols,
-        edge_symbols=edge_symbols,
-        start=start,
-        rules=rules,
-        max_depth=max_depth,
-        path=str(path),
-        text=path.read_text(encoding="utf-8"),
+        name=name, library=library, node_symbols=node_symbols, edge_symbols=edge_symbols, start=start,
+        rules=rules, max_depth=max_depth, path=str(path), text=path.read_text(encoding="utf-8"),
     )

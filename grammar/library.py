@@ -241,9 +241,7 @@ def load_library(path: str | Path) -> Library:
         if "class" in j:
             cname = rd.string(j, "class", where)
             if cname not in classes:
-                rd.fail(
-                    f"unknown joint class '{cname}' (known: {', '.join(sorted(classes)) or 'none'})", where, "class"
-                )
+                rd.fail(f"unknown joint class '{cname}' (known: {', '.join(sorted(classes)) or 'none'})", where, "class")
             base = classes[cname]
         values = {**base, **{k: j[k] for k in JOINT_FIELDS if k in j}}
         hinges_raw = j.get("hinges")
@@ -290,9 +288,7 @@ def load_library(path: str | Path) -> Library:
             if not isinstance(g, dict):
                 rd.fail("must be a table", gwhere)
             rd.unknown_keys(g, ("from", "to", "radius"), gwhere)
-            cap = Capsule(
-                rd.vec(g, "from", gwhere), rd.vec(g, "to", gwhere), rd.number(g, "radius", gwhere, positive=True)
-            )
+            cap = Capsule(rd.vec(g, "from", gwhere), rd.vec(g, "to", gwhere), rd.number(g, "radius", gwhere, positive=True))
             if cap.length <= 0:
                 rd.fail("capsule length must be positive ('from' and 'to' coincide)", gwhere, "to")
             geoms.append(cap)

@@ -164,31 +164,14 @@ class Morphology:
 
         def body_digest(b):
             g = geoms[b]
-            return digest(
-                self.body_mass[b],
-                self.body_com[b],
-                self.body_inertia[b],
-                self.geom_from[g],
-                self.geom_to[g],
-                self.geom_radius[g],
-                self.geom_density[g],
-                self.geom_friction[g],
-            )
+            return digest(self.body_mass[b], self.body_com[b], self.body_inertia[b], self.geom_from[g], self.geom_to[g],
+                          self.geom_radius[g], self.geom_density[g], self.geom_friction[g])
 
         def joint_digest(b):
             d = self.body_dofs(b)
-            return digest(
-                self.body_joint_pos[b],
-                self.body_joint_quat[b],
-                self.dof_axis[d],
-                self.dof_lower[d],
-                self.dof_upper[d],
-                self.dof_gear[d],
-                self.dof_damping[d],
-                self.dof_armature[d],
-                self.dof_stiffness[d],
-                self.dof_velocity_limit[d],
-            )
+            return digest(self.body_joint_pos[b], self.body_joint_quat[b], self.dof_axis[d], self.dof_lower[d],
+                          self.dof_upper[d], self.dof_gear[d], self.dof_damping[d], self.dof_armature[d],
+                          self.dof_stiffness[d], self.dof_velocity_limit[d])
 
         def canon(b):
             edges = sorted(
@@ -248,15 +231,8 @@ class Morphology:
             raise GrammarError(f"morphology is missing {', '.join(missing)}", file=source)
         kw = {}
         # Per-row shape of each array field; the first axis counts bodies, geoms or dofs.
-        row_shapes = {
-            "body_joint_pos": (3,),
-            "body_joint_quat": (4,),
-            "body_com": (3,),
-            "body_inertia": (3, 3),
-            "geom_from": (3,),
-            "geom_to": (3,),
-            "dof_axis": (3,),
-        }
+        row_shapes = {"body_joint_pos": (3,), "body_joint_quat": (4,), "body_com": (3,), "body_inertia": (3, 3),
+                      "geom_from": (3,), "geom_to": (3,), "dof_axis": (3,)}
         for n in names:
             v = data[n]
             if n in ("body_part", "body_mount", "body_joint"):
@@ -271,10 +247,8 @@ class Morphology:
                 # Check the JSON value's kind before converting: a dtype cast would silently turn
                 # 1.5 into a body index 1, and a lone number into a 0-d array that breaks len().
                 dtype, kinds, what = (
-                    (int, "iu", "integers")
-                    if n in ("body_parent", "geom_body", "dof_body")
-                    else (bool, "b", "booleans")
-                    if n == "body_mirrored"
+                    (int, "iu", "integers") if n in ("body_parent", "geom_body", "dof_body")
+                    else (bool, "b", "booleans") if n == "body_mirrored"
                     else (float, "iuf", "numbers")
                 )
                 row = row_shapes.get(n, ())
@@ -295,12 +269,9 @@ class Morphology:
         m.check(source)
         derived = m.derived_rest_root_height()
         if not math.isclose(m.rest_root_height, derived, rel_tol=1e-9, abs_tol=1e-9):
-            raise GrammarError(
-                f"is {m.rest_root_height!r} m, but the bodies and capsules put the lowest point "
-                f"{REST_CLEARANCE} m above the ground at {derived!r} m; the file was edited or is corrupt",
-                file=source,
-                field="morphology.rest_root_height",
-            )
+            raise GrammarError(f"is {m.rest_root_height!r} m, but the bodies and capsules put the lowest point "
+                               f"{REST_CLEARANCE} m above the ground at {derived!r} m; the file was edited or is corrupt",
+                               file=source, field="morphology.rest_root_height")
         return m
 
     def check(self, source: str = "design"):
@@ -314,16 +285,7 @@ class Morphology:
             bad("needs at least one body", "body_part")
         if G < 1:
             bad("needs at least one capsule", "geom_body")
-        for n in (
-            "body_parent",
-            "body_mount",
-            "body_joint",
-            "body_mirrored",
-            "body_joint_pos",
-            "body_joint_quat",
-            "body_mass",
-            "body_com",
-        ):
+        for n in ("body_parent", "body_mount", "body_joint", "body_mirrored", "body_joint_pos", "body_joint_quat", "body_mass", "body_com"):
             if len(getattr(self, n)) != B:
                 bad(f"has {len(getattr(self, n))} entries for {B} bodies", n)
         if self.body_inertia.shape != (B, 3, 3):
@@ -331,16 +293,7 @@ class Morphology:
         for n in ("geom_from", "geom_to", "geom_radius", "geom_density", "geom_friction"):
             if len(getattr(self, n)) != G:
                 bad(f"has {len(getattr(self, n))} entries for {G} geoms", n)
-        for n in (
-            "dof_axis",
-            "dof_lower",
-            "dof_upper",
-            "dof_gear",
-            "dof_damping",
-            "dof_armature",
-            "dof_stiffness",
-            "dof_velocity_limit",
-        ):
+        for n in ("dof_axis", "dof_lower", "dof_upper", "dof_gear", "dof_damping", "dof_armature", "dof_stiffness", "dof_velocity_limit"):
             if len(getattr(self, n)) != D:
                 bad(f"has {len(getattr(self, n))} entries for {D} dofs", n)
         if self.body_parent[0] != -1 or any(not (0 <= self.body_parent[b] < b) for b in range(1, B)):
@@ -389,23 +342,13 @@ def compile_tree(root, library) -> Morphology:
         Mp = MIRROR if parity else np.eye(3)
         mass, com, inertia = part.mass_properties()
         bodies.append(
-            dict(
-                part=part.name,
-                parent=parent,
-                mount=mount,
-                joint=joint_name,
-                mirrored=edge_mirror,
-                pos=pos,
-                quat=quat,
-                mass=mass,
-                com=Mp @ com,
-                inertia=Mp @ inertia @ Mp,
-            )
+            dict(part=part.name, parent=parent, mount=mount, joint=joint_name, mirrored=edge_mirror,
+                 pos=pos, quat=quat, mass=mass, com=Mp @ com, inertia=Mp @ inertia @ Mp)
         )
         for g in part.geoms:
             geoms.append((b, Mp @ np.asarray(g.start), Mp @ np.asarray(g.end), g.radius, part.density, part.friction))
         for edge in elem.children:
-            for mirror in (False, True) if edge.mirror else (False,):
+            for mirror in ((False, True) if edge.mirror else (False,)):
                 child_parity = parity ^ mirror
                 Mc = MIRROR if child_parity else np.eye(3)
                 m = part.mounts[edge.mount]
@@ -417,26 +360,13 @@ def compile_tree(root, library) -> Morphology:
                 # Axial vectors reflect as -M a, so both sides move mirror-symmetrically.
                 for h in joint.hinges:
                     axis = -Mc @ np.asarray(h.axis) if child_parity else np.asarray(h.axis)
-                    dofs.append(
-                        (
-                            child_b,
-                            axis,
-                            h.lower,
-                            h.upper,
-                            joint.gear,
-                            joint.damping,
-                            joint.armature,
-                            joint.stiffness,
-                            joint.velocity_limit,
-                        )
-                    )
+                    dofs.append((child_b, axis, h.lower, h.upper, joint.gear, joint.damping, joint.armature,
+                                 joint.stiffness, joint.velocity_limit))
 
     add(root, -1, "", "", False, False, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
     dofs.sort(key=lambda d: d[0])  # stable: keeps hinge order within a body
-
     def arr(seq, dtype=float):
         return np.array(seq, dtype=dtype)
-
     morph = Morphology(
         body_part=[b["part"] for b in bodies],
         body_parent=arr([b["parent"] for b in bodies], int),

@@ -65,14 +65,8 @@ def normal_force(depth: float, vn: float, stiffness: float, damping: float, dt: 
 
 @wp.func
 def stick_slip_friction(
-    fn: float,
-    vt: wp.vec3,
-    normal: wp.vec3,
-    mu: float,
-    friction_stiffness: float,
-    friction_damping: float,
-    spring: wp.vec3,
-    dt: float,
+    fn: float, vt: wp.vec3, normal: wp.vec3, mu: float, friction_stiffness: float, friction_damping: float,
+    spring: wp.vec3, dt: float,
 ):
     """Tangential spring-damper capped by Coulomb [N], and the spring's new elongation [m]."""
     s = spring + vt * dt
@@ -155,8 +149,7 @@ def terrain_contacts(
     half_y = r + 0.5 * wp.abs(seg_to[1] - seg_from[1])
     if wp.min(seg_from[2], seg_to[2]) - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y):
         depth, normal, surface, center = segment_heightfield_contact(
-            terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r
-        )
+            terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
         if depth > 0.0:
             twist = link_vel_in[l, e]
             mu = sphere_friction[s, e] * terrain_friction
@@ -183,17 +176,14 @@ def terrain_contacts(
             # moved out of the first face; what is still penetrated is the second face.
             moved = normal * depth
             depth2, normal2, surface2, center2 = segment_heightfield_contact(
-                terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r
-            )
+                terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r)
             if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
                 v2 = material_point_velocity(center2 - moved - normal2 * r, x, twist)
                 vn2 = wp.dot(v2, normal2)
                 fn2 = normal_force(depth2, vn2, stiffness, c, dt)
                 if fn2 > 0.0:
                     gain = gain + h * wp.outer(normal2, normal2)
-                force2 = normal2 * fn2 + viscous_friction(
-                    fn2, v2 - normal2 * vn2, mu, slip_velocity, sphere_mass[s, e], dt
-                )
+                force2 = normal2 * fn2 + viscous_friction(fn2, v2 - normal2 * vn2, mu, slip_velocity, sphere_mass[s, e], dt)
                 point2 = surface2 - normal * depth
                 # one force and point per sphere: apply the sum at the force-weighted mean point
                 w1 = wp.length(force)

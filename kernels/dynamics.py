@@ -41,7 +41,6 @@ from .spatial import (
 
 wp.set_module_options({"enable_backward": False})
 
-
 class EnvStatus(enum.IntEnum):
     """Bits of each env's status word, ``env_status``."""
 
@@ -72,17 +71,8 @@ def link_placement(joint_pos: wp.vec3, joint_rot: wp.quat, axis: wp.vec3, q: flo
 
 @wp.func
 def joint_torque(
-    action: float,
-    q: float,
-    qd: float,
-    lower: float,
-    upper: float,
-    gear: float,
-    damping: float,
-    stiffness: float,
-    velocity_limit: float,
-    limit_ke: float,
-    limit_kd: float,
+    action: float, q: float, qd: float, lower: float, upper: float, gear: float, damping: float,
+    stiffness: float, velocity_limit: float, limit_ke: float, limit_kd: float,
 ):
     """Generalised joint force [N m] and its implicit gains (kd, ke) for one hinge.
 
@@ -160,16 +150,7 @@ def propagate_kinematics(
 
 
 @wp.func
-def link_momentum(
-    m: float,
-    com: wp.vec3,
-    inertia: wp.mat33,
-    Rw: wp.mat33,
-    xw: wp.vec3,
-    w_world: wp.vec3,
-    v_origin_world: wp.vec3,
-    point: wp.vec3,
-):
+def link_momentum(m: float, com: wp.vec3, inertia: wp.mat33, Rw: wp.mat33, xw: wp.vec3, w_world: wp.vec3, v_origin_world: wp.vec3, point: wp.vec3):
     """Spatial momentum (angular about ``point``, linear) [kg m^2/s, kg m/s] of one link, world axes."""
     r = Rw * com
     v_com = v_origin_world + wp.cross(w_world, r)
@@ -268,20 +249,9 @@ def forward_kinematics(
     """World poses [m] and twists of every link from the reduced state."""
     e = wp.tid()
     propagate_kinematics(
-        e,
-        model.env_num_links[e],
-        model.link_parent,
-        model.link_joint_pos,
-        model.link_joint_rot,
-        model.link_axis,
-        state_in.root_pos[e],
-        state_in.root_rot[e],
-        state_in.root_vel[e],
-        state_in.joint_q,
-        state_in.joint_qd,
-        scratch_v_out,
-        scratch_Rw_out,
-        links_out,
+        e, model.env_num_links[e], model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis,
+        state_in.root_pos[e], state_in.root_rot[e], state_in.root_vel[e], state_in.joint_q, state_in.joint_qd,
+        scratch_v_out, scratch_Rw_out, links_out,
     )
 
 
@@ -326,9 +296,7 @@ def articulated_accelerations(
         xw = r
         if l > 0:
             p = int(model.link_parent[l, e])
-            R, r = link_placement(
-                model.link_joint_pos[l, e], model.link_joint_rot[l, e], model.link_axis[l, e], joint_q[l, e]
-            )
+            R, r = link_placement(model.link_joint_pos[l, e], model.link_joint_rot[l, e], model.link_axis[l, e], joint_q[l, e])
             vj = wp.spatial_vector(model.link_axis[l, e] * joint_qd[l, e], wp.vec3())
             v = motion_to_child(R, r, scratch.v[p, e]) + vj
             c = motion_cross(v, vj)
@@ -346,9 +314,7 @@ def articulated_accelerations(
         scratch.IA[l, e] = I
         scratch.pA[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
         g_world = gravity * m
-        momentum_target += link_momentum(
-            m, com, model.link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref
-        )
+        momentum_target += link_momentum(m, com, model.link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
         momentum_target += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
 
     # External contact forces (world force at a world point) into link coordinates, and the
@@ -377,17 +343,8 @@ def articulated_accelerations(
         pA = scratch.pA[l, e]
         U = IA * S
         tau, kd, ke = joint_torque(
-            actions_in[e, l - 1],
-            joint_q[l, e],
-            joint_qd[l, e],
-            model.dof_lower[l, e],
-            model.dof_upper[l, e],
-            model.dof_gear[l, e],
-            model.dof_damping[l, e],
-            model.dof_stiffness[l, e],
-            model.dof_velocity_limit[l, e],
-            limit_ke,
-            limit_kd,
+            actions_in[e, l - 1], joint_q[l, e], joint_qd[l, e], model.dof_lower[l, e], model.dof_upper[l, e], model.dof_gear[l, e],
+            model.dof_damping[l, e], model.dof_stiffness[l, e], model.dof_velocity_limit[l, e], limit_ke, limit_kd,
         )
         D = wp.dot(S, U) + model.dof_armature[l, e] + implicit_dt * kd + implicit_dt * implicit_dt * ke
         u = tau - wp.dot(S, pA)
@@ -493,25 +450,8 @@ def step_articulations(
             stage_dqd_out[l, e] = 0.0
         for k in range(4):
             a, target = articulated_accelerations(
-                e,
-                n,
-                model,
-                gravity,
-                dt,
-                0.0,
-                limit_ke,
-                limit_kd,
-                fixed,
-                actions_in,
-                contact_force_in,
-                contact_point_in,
-                contact_gain_in,
-                x,
-                q,
-                v,
-                stage_q_out,
-                stage_qd_out,
-                scratch_out,
+                e, n, model, gravity, dt, 0.0, limit_ke, limit_kd, fixed,
+                actions_in, contact_force_in, contact_point_in, contact_gain_in, x, q, v, stage_q_out, stage_qd_out, scratch_out,
             )
             if k == 0:
                 momentum_target = target
@@ -551,25 +491,9 @@ def step_articulations(
         if implicit_joints != 0:
             implicit_dt = dt
         a0, momentum_target = articulated_accelerations(
-            e,
-            n,
-            model,
-            gravity,
-            dt,
-            implicit_dt,
-            limit_ke,
-            limit_kd,
-            fixed,
-            actions_in,
-            contact_force_in,
-            contact_point_in,
-            contact_gain_in,
-            x0,
-            q0,
-            v0,
-            state_inout.joint_q,
-            state_inout.joint_qd,
-            scratch_out,
+            e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
+            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0,
+            state_inout.joint_q, state_inout.joint_qd, scratch_out,
         )
         # Semi-implicit Euler: velocities first, then positions with the new velocities.
         for l in range(1, n):
@@ -603,20 +527,8 @@ def step_articulations(
 
     # Forward kinematics at the new state, for contacts, sensing and observations.
     propagate_kinematics(
-        e,
-        n,
-        model.link_parent,
-        model.link_joint_pos,
-        model.link_joint_rot,
-        model.link_axis,
-        x0,
-        q0,
-        v0,
-        state_inout.joint_q,
-        state_inout.joint_qd,
-        scratch_out.v,
-        scratch_out.Rw,
-        links_out,
+        e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
+        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, links_out,
     )
     if conserve_momentum == 0 or fixed != 0:
         return
@@ -631,9 +543,7 @@ def step_articulations(
         xw = links_out.pos[l, e]
         vw = links_out.vel[l, e]
         m = model.link_mass[l, e]
-        h += link_momentum(
-            m, model.link_com[l, e], model.link_inertia[l, e], Rw, xw, wp.spatial_top(vw), wp.spatial_bottom(vw), x_ref
-        )
+        h += link_momentum(m, model.link_com[l, e], model.link_inertia[l, e], Rw, xw, wp.spatial_top(vw), wp.spatial_bottom(vw), x_ref)
         I_sys += link_world_inertia(m, model.link_com[l, e], model.link_inertia[l, e], Rw, xw, x_ref)
     dv = solve_spatial(I_sys, momentum_target - h)  # (omega, velocity at x_ref), world axes
     dw = wp.spatial_top(dv)
@@ -644,18 +554,6 @@ def step_articulations(
     # Kinematics again from the corrected state, so link arrays are always exactly FK(state):
     # a checkpoint then needs only the reduced state.
     propagate_kinematics(
-        e,
-        n,
-        model.link_parent,
-        model.link_joint_pos,
-        model.link_joint_rot,
-        model.link_axis,
-        x0,
-        q0,
-        v0,
-        state_inout.joint_q,
-        state_inout.joint_qd,
-        scratch_out.v,
-        scratch_out.Rw,
-        links_out,
+        e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x0, q0, v0,
+        state_inout.joint_q, state_inout.joint_qd, scratch_out.v, scratch_out.Rw, links_out,
     )

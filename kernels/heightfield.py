@@ -37,7 +37,9 @@ def sample(heights: wp.array3d(dtype=float), k: int, i: int, j: int) -> float:
 
 
 @wp.func
-def height_at(heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, x: float, y: float) -> float:
+def height_at(
+    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, x: float, y: float
+) -> float:
     """Bilinear height [m] of terrain k at world (x, y) [m]; outside the grid the edge value extends.
 
     Needs nx, ny >= 2.
@@ -227,6 +229,7 @@ def sphere_heightfield_contact(
     if below:
         depth = radius + d
     return depth, normal, center + best_q
+
 
 
 @wp.func
@@ -441,16 +444,9 @@ def segment_heightfield_contact(
         normal = (best_s - best_t) / d
     return radius - d, normal, mid + best_t, mid + best_s
 
-
 @wp.func
 def terrain_top(
-    heights: wp.array3d(dtype=float),
-    k: int,
-    cell: float,
-    x0: float,
-    y0: float,
-    center: wp.vec3,
-    half_x: float,
+    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, half_x: float,
     half_y: float,
 ):
     """Highest sample under the box of half-widths half_x, half_y [m] around center: the mesh

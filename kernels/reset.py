@@ -74,20 +74,9 @@ def reset_envs(
     for s in range(model.env_num_spheres[e]):
         contact_anchored_inout[s, e] = 0  # friction springs belong to the last episode's contacts
     propagate_kinematics(
-        e,
-        n,
-        model.link_parent,
-        model.link_joint_pos,
-        model.link_joint_rot,
-        model.link_axis,
-        x,
-        rot,
-        vel,
-        state_inout.joint_q,
-        state_inout.joint_qd,
-        scratch_v_out,
-        scratch_Rw_out,
-        links_out,
+        e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x, rot, vel,
+        state_inout.joint_q, state_inout.joint_qd,
+        scratch_v_out, scratch_Rw_out, links_out,
     )
     # The rest height holds for the straight rest pose only: the joint noise on body joints
     # tilts later segments, whose legs can then start up to ~0.19 m inside the ground, and the
@@ -107,18 +96,7 @@ def reset_envs(
         episode_inout.prev_root_pos[e] = x
         # FK again rather than shifting links, so link arrays stay exactly FK(state).
         propagate_kinematics(
-            e,
-            n,
-            model.link_parent,
-            model.link_joint_pos,
-            model.link_joint_rot,
-            model.link_axis,
-            x,
-            rot,
-            vel,
-            state_inout.joint_q,
-            state_inout.joint_qd,
-            scratch_v_out,
-            scratch_Rw_out,
-            links_out,
+            e, n, model.link_parent, model.link_joint_pos, model.link_joint_rot, model.link_axis, x, rot, vel,
+        state_inout.joint_q, state_inout.joint_qd,
+            scratch_v_out, scratch_Rw_out, links_out,
         )

@@ -73,29 +73,11 @@ def gather_env_values(
 # Declare every dtype the packed model uses up front, so the module compiles once.
 _SLOT_DTYPES = (wp.int32, wp.float32, wp.bool, wp.vec3, wp.quat, wp.mat33)
 for _dtype in _SLOT_DTYPES:
-    wp.overload(
-        scatter_env_rows,
-        {"rows": wp.array(dtype=wp.int32), "src_in": wp.array2d(dtype=_dtype), "dst_out": wp.array2d(dtype=_dtype)},
-    )
-    wp.overload(
-        scatter_env_values,
-        {"rows": wp.array(dtype=wp.int32), "src_in": wp.array(dtype=_dtype), "dst_out": wp.array(dtype=_dtype)},
-    )
-    wp.overload(
-        gather_env_columns,
-        {
-            "table": wp.array2d(dtype=_dtype),
-            "slots": wp.array(dtype=wp.int32),
-            "env_ids": wp.array(dtype=wp.int32),
-            "dst_out": wp.array2d(dtype=_dtype),
-        },
-    )
-    wp.overload(
-        gather_env_values,
-        {
-            "table": wp.array(dtype=_dtype),
-            "slots": wp.array(dtype=wp.int32),
-            "env_ids": wp.array(dtype=wp.int32),
-            "dst_out": wp.array(dtype=_dtype),
-        },
-    )
+    wp.overload(scatter_env_rows, {"rows": wp.array(dtype=wp.int32), "src_in": wp.array2d(dtype=_dtype),
+                                   "dst_out": wp.array2d(dtype=_dtype)})
+    wp.overload(scatter_env_values, {"rows": wp.array(dtype=wp.int32), "src_in": wp.array(dtype=_dtype),
+                                     "dst_out": wp.array(dtype=_dtype)})
+    wp.overload(gather_env_columns, {"table": wp.array2d(dtype=_dtype), "slots": wp.array(dtype=wp.int32),
+                                     "env_ids": wp.array(dtype=wp.int32), "dst_out": wp.array2d(dtype=_dtype)})
+    wp.overload(gather_env_values, {"table": wp.array(dtype=_dtype), "slots": wp.array(dtype=wp.int32),
+                                    "env_ids": wp.array(dtype=wp.int32), "dst_out": wp.array(dtype=_dtype)})

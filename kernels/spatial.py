@@ -89,9 +89,7 @@ def symmetric_spatial_matrix(top_left: wp.mat33, top_right: wp.mat33, bottom_rig
 def rigid_body_inertia(mass: float, com: wp.vec3, inertia_com: wp.mat33):
     """Spatial inertia at the frame origin of a body with mass [kg], COM [m], inertia about the COM [kg m^2]."""
     C = skew(com)
-    return symmetric_spatial_matrix(
-        inertia_com + mass * C * wp.transpose(C), mass * C, wp.identity(n=3, dtype=float) * mass
-    )
+    return symmetric_spatial_matrix(inertia_com + mass * C * wp.transpose(C), mass * C, wp.identity(n=3, dtype=float) * mass)
 
 
 @wp.func
@@ -129,3 +127,4 @@ def quat_integrate_body(q: wp.quat, w_body: wp.vec3, dt: float):
     if angle > 1.0e-12:
         dq = wp.quat_from_axis_angle(wp.normalize(w_body), angle)
     return wp.normalize(q * dq)
+

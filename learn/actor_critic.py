@@ -173,7 +173,11 @@ def masked_gaussian_kl(
     mask: torch.Tensor,
 ) -> torch.Tensor:
     """KL(N0 || N1) summed over real dofs. All (E,D), mask (E,D) bool -> (E,)."""
-    kl = torch.log(std1 / std0) + (std0.square() + (mean0 - mean1).square()) / (2.0 * std1.square()) - 0.5
+    kl = (
+        torch.log(std1 / std0)
+        + (std0.square() + (mean0 - mean1).square()) / (2.0 * std1.square())
+        - 0.5
+    )
     return torch.where(mask, kl, 0.0).sum(-1)
 
 
@@ -287,8 +291,12 @@ class ActorCritic(nn.Module):
         dof_e = self.joint_mlp(_zero_padded(obs["dof"], dof_mask))  # (E,D,C), reused by the head
         joint_e = _zero_padded(dof_e, dof_mask)
         C = geom_e.shape[-1]
-        geom_sum = geom_e.new_zeros(E, B, C).scatter_add(1, geom_body.unsqueeze(-1).expand(-1, -1, C), geom_e)
-        joint_sum = joint_e.new_zeros(E, B, C).scatter_add(1, dof_body.unsqueeze(-1).expand(-1, -1, C), joint_e)
+        geom_sum = geom_e.new_zeros(E, B, C).scatter_add(
+            1, geom_body.unsqueeze(-1).expand(-1, -1, C), geom_e
+        )
+        joint_sum = joint_e.new_zeros(E, B, C).scatter_add(
+            1, dof_body.unsqueeze(-1).expand(-1, -1, C), joint_e
+        )
         body_e = self.body_mlp(_zero_padded(obs["body"], body_mask))
         global_e = self.global_norm(self.global_mlp(obs["global"]))
         tokens = torch.cat(
@@ -326,7 +334,7 @@ class ActorCritic(nn.Module):
         v_hidden = self.value_head[1](_linear_blocks(self.value_head[0], d, x, terrain_e))
         a_body = _linear_blocks(self.action_head[0], d, x, terrain_e)
         a_pre = torch.gather(a_body, 1, dof_body.unsqueeze(-1).expand(-1, -1, a_body.shape[-1]))
-        a_pre = a_pre + F.linear(self.dof_norm(dof_e), self.action_head[0].weight[:, d + terrain_e.shape[-1] :])
+        a_pre = a_pre + F.linear(self.dof_norm(dof_e), self.action_head[0].weight[:, d + terrain_e.shape[-1]:])
         a_hidden = self.action_head[1](a_pre)
         mean = _linear_to_scalar_fp32(self.action_out, a_hidden)
         v_tok = _linear_to_scalar_fp32(self.value_out, v_hidden)
@@ -380,7 +388,9 @@ class ActorCritic(nn.Module):
         entropy = masked_gaussian_entropy(std, mask)
         return log_prob, entropy, value, mean, std
 
-    def evaluate(self, obs: Obs, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def evaluate(
+        self, obs: Obs, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """obs, actions (E,D) -> log_prob (E,), entropy (E,), value (E,); padded dofs excluded."""
         log_prob, entropy, value, _, _ = self.evaluate_with_dist(obs, actions)
         return log_prob, entropy, value

@@ -79,8 +79,7 @@ def split_budget(steps: int, parts: int, iteration_steps: int, eval_steps: int, 
             raise ConfigError(
                 f"a share of {share:,} env steps per candidate does not fit one PPO iteration "
                 f"({iteration_steps:,} = ppo.num_steps x env.num_envs) plus the candidate's evaluation "
-                f"({eval_steps:,} = run.eval_episodes x env.max_episode_steps); raise run.steps or lower {knob}"
-            )
+                f"({eval_steps:,} = run.eval_episodes x env.max_episode_steps); raise run.steps or lower {knob}")
         plan.append(iterations)
         steps -= iterations * iteration_steps + eval_steps
     return plan
@@ -101,15 +100,10 @@ def plan_budget(cfg: TrainConfig, algorithm: str) -> dict:
         raise ConfigError(
             f"ablation: {b.ablation_fraction:g} of run.steps = {total:,} gives the universal controller {universal} PPO "
             f"iterations and leaves {rest:,} env steps after screening {b.ablation_screen} designs "
-            f"({screen_steps:,} steps at env.max_episode_steps each); raise run.steps or lower baselines.ablation_screen"
-        )
-    return {
-        "universal": universal,
-        "screen_steps": screen_steps,
-        "candidates": split_budget(
-            rest, b.ablation_top, iteration_steps, eval_steps, "baselines.ablation_top or baselines.ablation_fraction"
-        ),
-    }
+            f"({screen_steps:,} steps at env.max_episode_steps each); raise run.steps or lower baselines.ablation_screen")
+    return {"universal": universal, "screen_steps": screen_steps,
+            "candidates": split_budget(rest, b.ablation_top, iteration_steps, eval_steps,
+                                       "baselines.ablation_top or baselines.ablation_fraction")}
 
 
 def initial_designs(grammar, n: int, seed: int) -> list[Design]:
@@ -128,9 +122,8 @@ class Search:
     continue from; it must be of the same algorithm and plan.
     """
 
-    def __init__(
-        self, cfg: TrainConfig, run_dir: Path, algorithm: str, plan: dict, total: int, state: dict | None = None
-    ):
+    def __init__(self, cfg: TrainConfig, run_dir: Path, algorithm: str, plan: dict, total: int,
+                 state: dict | None = None):
         self.cfg, self.run_dir, self.algorithm, self.total = cfg, Path(run_dir), algorithm, total
         self.wp_device, self.device = resolve_devices(cfg.run.device)
         self.grammar = load_grammar(cfg.grammar)
@@ -138,14 +131,10 @@ class Search:
         self.iteration_steps = cfg.ppo.num_steps * cfg.env.num_envs
         if state is not None:  # checked before anything in the folder is touched
             if state.get("algorithm", "nlimb") != algorithm:
-                raise CheckpointError(
-                    f"{state['path']} is from a {state.get('algorithm', 'nlimb')} run, not {algorithm}"
-                )
+                raise CheckpointError(f"{state['path']} is from a {state.get('algorithm', 'nlimb')} run, not {algorithm}")
             if state["ledger"]["plan"] != plan:
-                raise ConfigError(
-                    f"{run_dir} was planned as {state['ledger']['plan']}, its settings now give {plan}; "
-                    "resume it with its own budget settings, or start a new run"
-                )
+                raise ConfigError(f"{run_dir} was planned as {state['ledger']['plan']}, its settings now give {plan}; "
+                                  "resume it with its own budget settings, or start a new run")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         remove_orphans(self.run_dir)
         write_atomic(self.run_dir / "config.toml", to_toml(cfg))
@@ -159,9 +148,8 @@ class Search:
         stage_steps = self.stage["state"]["counters"]["env_steps"] if self.stage else 0
         progress = copy.deepcopy(cfg)
         progress.run.steps = total
-        logger = RunLogger(
-            self.run_dir, progress, start_steps=self.ledger["spent"] + stage_steps, resumed=state is not None
-        )
+        logger = RunLogger(self.run_dir, progress, start_steps=self.ledger["spent"] + stage_steps,
+                           resumed=state is not None)
         self.runner = Runner(self.run_dir, logger, keep_checkpoints=cfg.run.keep_checkpoints)
 
     def close(self) -> None:
@@ -176,13 +164,8 @@ class Search:
         """A checkpoint's content: the ledger, the best pair's and the universal controllers, and
         the stage in progress. "ppo" is the best pair's controller: what `nlimb evaluate` loads
         from any run folder."""
-        return {
-            "algorithm": self.algorithm,
-            "ledger": self.ledger,
-            "ppo": self.best,
-            "universal": self.universal,
-            "stage": stage,
-        }
+        return {"algorithm": self.algorithm, "ledger": self.ledger, "ppo": self.best, "universal": self.universal,
+                "stage": stage}
 
     def checkpoint(self) -> None:
         self.runner.writer.save(self.ledger["iterations"], self.state())
@@ -222,35 +205,19 @@ class Search:
             trainer.ppo.load_state_dict(copy.deepcopy(init))
         self.train(name, trainer, iterations, {"candidate": index})
         episodes = self.cfg.run.eval_episodes
-        returns, _ = evaluate_designs(
-            trainer.ppo,
-            self.grammar,
-            [design],
-            self.cfg.env,
-            device=self.wp_device,
-            episodes=episodes,
-            sizes=self.sizes,
-        )
+        returns, _ = evaluate_designs(trainer.ppo, self.grammar, [design], self.cfg.env, device=self.wp_device,
+                                      episodes=episodes, sizes=self.sizes)
         eval_steps = episodes * self.cfg.env.max_episode_steps
-        result = {
-            "design": design.to_json(),
-            "id": design.id,
-            "description": design.describe(),
-            "init": "universal" if init is not None else "fresh",
-            "iterations": iterations,
-            "train_steps": trainer.env_steps,
-            "eval_steps": eval_steps,
-            "returns": returns[0].tolist(),
-            "return": float(returns[0].mean()),
-        }
+        result = {"design": design.to_json(), "id": design.id, "description": design.describe(),
+                  "init": "universal" if init is not None else "fresh", "iterations": iterations,
+                  "train_steps": trainer.env_steps, "eval_steps": eval_steps,
+                  "returns": returns[0].tolist(), "return": float(returns[0].mean())}
         best = self.results.get(self.ledger["best"]) if self.ledger["best"] else None
         if best is None or result["return"] > best["return"]:
             self.best, self.ledger["best"] = trainer.ppo.state_dict(), name
         self.finish(name, result, iterations, trainer.env_steps + eval_steps)
-        print(
-            f"nlimb-train: {name}: design {design.id}, return {result['return']:.3f} after "
-            f"{trainer.env_steps:,} training steps ({self.ledger['spent']:,} of {self.total:,} env steps spent)"
-        )
+        print(f"nlimb-train: {name}: design {design.id}, return {result['return']:.3f} after "
+              f"{trainer.env_steps:,} training steps ({self.ledger['spent']:,} of {self.total:,} env steps spent)")
         return result
 
     def train_universal(self, iterations: int) -> dict:
@@ -259,9 +226,8 @@ class Search:
             trainer = CoOptimizer(self.stage_config(iterations), frozen_distribution=True)
             self.train("universal", trainer, iterations, {})
             self.universal = trainer.ppo.state_dict()
-            self.finish(
-                "universal", {"iterations": iterations, "train_steps": trainer.env_steps}, iterations, trainer.env_steps
-            )
+            self.finish("universal", {"iterations": iterations, "train_steps": trainer.env_steps}, iterations,
+                        trainer.env_steps)
             print(f"nlimb-train: universal controller trained for {trainer.env_steps:,} env steps")
         return self.universal
 
@@ -269,16 +235,11 @@ class Search:
         """One deterministic episode of each design under the universal controller."""
         if "screen" not in self.results:
             ppo = load_controller(self.cfg, universal, self.device)
-            returns, _ = evaluate_designs(
-                ppo, self.grammar, designs, self.cfg.env, device=self.wp_device, episodes=1, sizes=self.sizes
-            )
+            returns, _ = evaluate_designs(ppo, self.grammar, designs, self.cfg.env, device=self.wp_device, episodes=1,
+                                          sizes=self.sizes)
             steps = len(designs) * self.cfg.env.max_episode_steps
-            self.finish(
-                "screen",
-                {"ids": [d.id for d in designs], "returns": returns[:, 0].tolist(), "eval_steps": steps},
-                0,
-                steps,
-            )
+            self.finish("screen", {"ids": [d.id for d in designs], "returns": returns[:, 0].tolist(),
+                                   "eval_steps": steps}, 0, steps)
             print(f"nlimb-train: screened {len(designs)} designs with the universal controller")
         return np.array(self.results["screen"]["returns"])
 
@@ -352,10 +313,8 @@ def run_baseline(cfg: TrainConfig, run_dir: Path, state: dict | None, compare_wi
     plan = plan_budget(cfg, algorithm)  # a bad budget fails before anything is written
     search = Search(cfg, run_dir, algorithm, plan, cfg.run.steps, state)
     if state is not None:
-        print(
-            f"nlimb-train: resumed {run_dir}: {', '.join(search.results) or 'no stage'} done, "
-            f"{search.ledger['spent']:,} env steps spent"
-        )
+        print(f"nlimb-train: resumed {run_dir}: {', '.join(search.results) or 'no stage'} done, "
+              f"{search.ledger['spent']:,} env steps spent")
     try:
         names = (random_search if algorithm == "random-search" else ablation)(search)
         search.runner.writer.wait()
@@ -367,16 +326,11 @@ def run_baseline(cfg: TrainConfig, run_dir: Path, state: dict | None, compare_wi
         search.close()
     result = write_baseline_outputs(search, names)
     if compare_with is not None:
-        merge_baseline(
-            compare_with,
-            algorithm,
-            {k: result[k] for k in ("best_return", "best_design", "env_steps")} | {"run": str(run_dir)},
-        )
+        merge_baseline(compare_with, algorithm, {k: result[k] for k in ("best_return", "best_design", "env_steps")}
+                       | {"run": str(run_dir)})
         print(f"nlimb-train: added {algorithm} to {compare_with / 'baselines.json'} and its plot")
-    print(
-        f"nlimb-train: done, {algorithm}: best design {result['best_design']} (return {result['best_return']:.3f}): "
-        f"{result['best_description']}. {result['env_steps']:,} of {cfg.run.steps:,} env steps. Results in {run_dir}/"
-    )
+    print(f"nlimb-train: done, {algorithm}: best design {result['best_design']} (return {result['best_return']:.3f}): "
+          f"{result['best_description']}. {result['env_steps']:,} of {cfg.run.steps:,} env steps. Results in {run_dir}/")
     return 0
 
 
@@ -387,16 +341,8 @@ def write_baseline_outputs(search: Search, names: list[str]) -> dict:
     design = Design.from_json(best["design"])
     env = cfg.env
     terrain = make_bank(env.terrain, env.terrain_count, seed=env.terrain_seed, **env.terrain_params)[0]
-    files = write_design_outputs(
-        load_controller(cfg, search.best, search.device),
-        search.grammar,
-        design,
-        env,
-        search.run_dir,
-        device=search.wp_device,
-        sizes=search.sizes,
-        terrain=terrain,
-    )
+    files = write_design_outputs(load_controller(cfg, search.best, search.device), search.grammar, design, env,
+                                 search.run_dir, device=search.wp_device, sizes=search.sizes, terrain=terrain)
     candidates = [{"name": n, **{k: v for k, v in search.results[n].items() if k != "design"}} for n in names]
     eval_steps = sum(c["eval_steps"] for c in candidates) + search.results.get("screen", {}).get("eval_steps", 0)
     result = {
@@ -406,16 +352,10 @@ def write_baseline_outputs(search: Search, names: list[str]) -> dict:
         "best_description": best["description"],
         "best_candidate": ledger["best"],
         "env_steps": ledger["spent"],
-        "budget": {
-            "run_steps": cfg.run.steps,
-            "spent": ledger["spent"],
-            "unspent": cfg.run.steps - ledger["spent"],
-            "evaluation_steps": eval_steps,
-            "training_steps": ledger["spent"] - eval_steps,
-            "iteration_steps": search.iteration_steps,
-            "plan": ledger["plan"],
-            "evaluation": "every evaluation episode is charged env.max_episode_steps steps",
-        },
+        "budget": {"run_steps": cfg.run.steps, "spent": ledger["spent"], "unspent": cfg.run.steps - ledger["spent"],
+                   "evaluation_steps": eval_steps, "training_steps": ledger["spent"] - eval_steps,
+                   "iteration_steps": search.iteration_steps, "plan": ledger["plan"],
+                   "evaluation": "every evaluation episode is charged env.max_episode_steps steps"},
         "terrain": env.terrain,
         "grammar": cfg.grammar,
         "candidates": candidates,
@@ -445,10 +385,8 @@ def generalization_study(cfg: TrainConfig, run_dir: Path) -> int:
     search = Search(cfg, work, "generalization", plan, total, state)
     designs = initial_designs(search.grammar, g.designs, cfg.run.seed)
     try:
-        separate = [
-            search.train_design(f"design {i + 1}/{len(designs)}", d, plan["iterations"], i)["return"]
-            for i, d in enumerate(designs)
-        ]
+        separate = [search.train_design(f"design {i + 1}/{len(designs)}", d, plan["iterations"], i)["return"]
+                    for i, d in enumerate(designs)]
         search.runner.writer.wait()
     except Stopped as e:
         by, code = stop_status(e.signal)
@@ -461,34 +399,22 @@ def generalization_study(cfg: TrainConfig, run_dir: Path) -> int:
     for path, steps, ppo_state in points:
         # Scored like the separate controllers: run.eval_episodes deterministic episodes.
         universal = load_controller(cfg, ppo_state, search.device)
-        returns, _ = evaluate_designs(
-            universal,
-            search.grammar,
-            designs,
-            cfg.env,
-            device=search.wp_device,
-            episodes=cfg.run.eval_episodes,
-            sizes=search.sizes,
-        )
+        returns, _ = evaluate_designs(universal, search.grammar, designs, cfg.env, device=search.wp_device,
+                                      episodes=cfg.run.eval_episodes, sizes=search.sizes)
         returns = returns.mean(axis=1)
         ratios = [float(u / s) if s > 0 else None for u, s in zip(returns, separate)]
         valid = [r for r in ratios if r is not None]
-        checkpoints.append(
-            {
-                "env_steps": steps,
-                "fraction": float(np.mean(valid)) if valid else None,
-                "budget_fraction": steps / cfg.run.steps,
-                "designs_compared": len(valid),
-                "universal_returns": returns.tolist(),
-                "ratios": ratios,
-                "checkpoint": str(path.relative_to(run_dir)),
-            }
-        )
-        print(
-            f"nlimb-train: universal controller at {steps:,} steps: "
-            + (f"{checkpoints[-1]['fraction']:.3f}" if valid else "n/a")
-            + " of the separate controllers' return"
-        )
+        checkpoints.append({
+            "env_steps": steps,
+            "fraction": float(np.mean(valid)) if valid else None,
+            "budget_fraction": steps / cfg.run.steps,
+            "designs_compared": len(valid),
+            "universal_returns": returns.tolist(),
+            "ratios": ratios,
+            "checkpoint": str(path.relative_to(run_dir)),
+        })
+        print(f"nlimb-train: universal controller at {steps:,} steps: "
+              + (f"{checkpoints[-1]['fraction']:.3f}" if valid else "n/a") + " of the separate controllers' return")
     study = {
         "t0": cfg.coopt.t0,
         "run_steps": cfg.run.steps,
@@ -499,10 +425,8 @@ def generalization_study(cfg: TrainConfig, run_dir: Path) -> int:
     }
     write_atomic(run_dir / "generalization.json", json.dumps(study, indent=1))
     plotted = plot_generalization(study, run_dir / "generalization.png")
-    print(
-        f"nlimb-train: wrote {run_dir / 'generalization.json'}"
-        + (f" and {plotted}" if plotted else " (no plot: no design's separate controller has a positive return)")
-    )
+    print(f"nlimb-train: wrote {run_dir / 'generalization.json'}" + (f" and {plotted}" if plotted else
+          " (no plot: no design's separate controller has a positive return)"))
     return 0
 
 

@@ -59,9 +59,8 @@ class CheckpointWriter:
         # loop's own objects (its History) too.
         snapshot = copy.deepcopy(state)
         self.copy_s = time.perf_counter() - start
-        self._thread = threading.Thread(
-            target=self._run, args=(path, iteration, snapshot), name="nlimb-checkpoint", daemon=True
-        )
+        self._thread = threading.Thread(target=self._run, args=(path, iteration, snapshot),
+                                        name="nlimb-checkpoint", daemon=True)
         self._thread.start()
         return path
 
@@ -158,11 +157,8 @@ def _check_controllers_finite(state: dict, path: Path) -> None:
     """Refuse a checkpoint whose controller (the run's, a baseline's best, universal or stage
     one) has a non-finite weight or observation statistic: it came from a diverged run."""
     stage = state.get("stage")
-    controllers = {
-        "controller": state.get("ppo"),
-        "universal controller": state.get("universal"),
-        "stage controller": stage.get("state", {}).get("ppo") if isinstance(stage, dict) else None,
-    }
+    controllers = {"controller": state.get("ppo"), "universal controller": state.get("universal"),
+                   "stage controller": stage.get("state", {}).get("ppo") if isinstance(stage, dict) else None}
     for what, ppo in controllers.items():
         if not isinstance(ppo, dict):
             continue
@@ -170,9 +166,8 @@ def _check_controllers_finite(state: dict, path: Path) -> None:
             tensors = ppo.get(part)
             for name, t in tensors.items() if isinstance(tensors, dict) else ():
                 if torch.is_tensor(t) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
-                    raise CheckpointError(
-                        f"{path}: its {what} has non-finite values ({part} {name}); it comes from a run that diverged"
-                    )
+                    raise CheckpointError(f"{path}: its {what} has non-finite values ({part} {name}); "
+                                          "it comes from a run that diverged")
 
 
 def load_resumable(run_dir: str | Path, log=print) -> dict:

@@ -24,32 +24,20 @@ def parser() -> argparse.ArgumentParser:
         "nlimb-train --resume runs/gaps | nlimb-train --algorithm random-search --compare-with runs/gaps | "
         "nlimb-train --algorithm generalization --from runs/gaps --set generalization.designs=16",
     )
-    p.add_argument(
-        "--algorithm",
-        choices=["nlimb", "random-search", "ablation", "generalization"],
-        help="nlimb (default): co-optimise designs and the universal controller; random-search, "
-        "ablation: the paper's baselines on the same budget run.steps (training, screening and scoring "
-        "episodes all count, an evaluation episode at its full length), settings in [baselines]; generalization: "
-        "the universal controller of the run given with --from against controllers trained separately, "
-        "settings in [generalization]",
-    )
-    p.add_argument(
-        "--compare-with",
-        metavar="RUN_DIR",
-        help="for a baseline: add its best return to this N-LIMB run's baselines.json, plot and summary. "
-        "Unless --preset or --config is given, the baseline starts from that run's config.toml "
-        "(same terrain, budget, network), in RUN_DIR-<algorithm> unless --out is given",
-    )
-    p.add_argument(
-        "--from",
-        dest="study_run",
-        metavar="RUN_DIR",
-        help="for --algorithm generalization: the N-LIMB run to study (its config.toml, with --set changes)",
-    )
+    p.add_argument("--algorithm", choices=["nlimb", "random-search", "ablation", "generalization"],
+                   help="nlimb (default): co-optimise designs and the universal controller; random-search, "
+                   "ablation: the paper's baselines on the same budget run.steps (training, screening and scoring "
+                   "episodes all count, an evaluation episode at its full length), settings in [baselines]; generalization: "
+                   "the universal controller of the run given with --from against controllers trained separately, "
+                   "settings in [generalization]")
+    p.add_argument("--compare-with", metavar="RUN_DIR",
+                   help="for a baseline: add its best return to this N-LIMB run's baselines.json, plot and summary. "
+                   "Unless --preset or --config is given, the baseline starts from that run's config.toml "
+                   "(same terrain, budget, network), in RUN_DIR-<algorithm> unless --out is given")
+    p.add_argument("--from", dest="study_run", metavar="RUN_DIR",
+                   help="for --algorithm generalization: the N-LIMB run to study (its config.toml, with --set changes)")
     p.add_argument("--config", metavar="FILE", action="append", default=[], help="TOML config file (may repeat)")
-    p.add_argument(
-        "--preset", choices=preset_names(), help="a shipped configuration (default: cpu without a GPU, gpu with one)"
-    )
+    p.add_argument("--preset", choices=preset_names(), help="a shipped configuration (default: cpu without a GPU, gpu with one)")
     p.add_argument("--terrain", metavar="KIND", help="flat, gaps, walls, or a .npy/.png heightfield path")
     p.add_argument("--grammar", metavar="NAME_OR_FILE", help="grammar name (hexapod) or a grammar TOML file")
     p.add_argument("--envs", type=int, metavar="N", help="parallel environments (per process under torchrun)")
@@ -59,41 +47,22 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="auto: CUDA if present, else CPU")
     p.add_argument("--out", metavar="DIR", help="run folder (default: runs/<preset>-<terrain>-s<seed>)")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
-    p.add_argument(
-        "--force",
-        action="store_true",
-        help="write into a non-empty --out folder that holds no checkpoints (its files may be replaced)",
-    )
-    p.add_argument(
-        "--set",
-        metavar="KEY=VALUE",
-        action="append",
-        default=[],
-        help="override any config field, e.g. --set ppo.learning_rate=1e-4 --set env.sim.substeps=6",
-    )
+    p.add_argument("--force", action="store_true",
+                   help="write into a non-empty --out folder that holds no checkpoints (its files may be replaced)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override any config field, e.g. --set ppo.learning_rate=1e-4 --set env.sim.substeps=6")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
     p.add_argument("--dry-run", action="store_true", help="validate the configuration, print it and exit")
-    p.add_argument(
-        "--dist-timeout",
-        type=float,
-        default=600.0,
-        metavar="SECONDS",
-        help="under torchrun: how long a rank waits for the others in a collective before the job "
-        "stops with an error (a rank that died is noticed at once)",
-    )
+    p.add_argument("--dist-timeout", type=float, default=600.0, metavar="SECONDS",
+                   help="under torchrun: how long a rank waits for the others in a collective before the job "
+                   "stops with an error (a rank that died is noticed at once)")
     return p
 
 
 def overrides_from_args(args) -> dict:
     over: dict = {}
-    simple = {
-        "terrain": "env.terrain",
-        "grammar": "grammar",
-        "envs": "env.num_envs",
-        "seed": "run.seed",
-        "device": "run.device",
-        "out": "run.out",
-    }
+    simple = {"terrain": "env.terrain", "grammar": "grammar", "envs": "env.num_envs", "seed": "run.seed",
+              "device": "run.device", "out": "run.out"}
     for name, key in simple.items():
         value = getattr(args, name)
         if value is not None:

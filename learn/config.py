@@ -178,93 +178,41 @@ LEARNING_RATE = Limit(0, 1, lo_open=True)
 #: The range of every numeric setting, by dotted name (a tuple's items share its range; None,
 #: where a setting allows it, means "off"). Every value must also be finite.
 LIMITS: dict[str, Limit] = {
-    "run.seed": SEED,
-    "run.steps": COUNT,
-    "run.checkpoint_every": COUNT,
-    "run.keep_checkpoints": COUNT,
-    "run.eval_episodes": COUNT,
-    "run.host_workers": Limit(-1, 1024),
-    "env.num_envs": COUNT,
-    "env.terrain_count": Limit(1, 1024),
-    "env.terrain_seed": SEED,
-    "env.max_episode_steps": COUNT,
-    "env.joint_position_noise": Limit(0, math.pi),
-    "env.joint_velocity_noise": Limit(0, 100),
-    "env.target_distance": Limit(0, 1e6, lo_open=True),
-    "env.seed": SEED,
-    "env.sim.control_dt": Limit(0, 1, lo_open=True),
-    "env.sim.substeps": Limit(1, 1000),
-    "env.sim.gravity": Limit(-1000, 1000),
-    "env.sim.contact_stiffness": Limit(0, 1e9),
-    "env.sim.contact_damping_ratio": Limit(0, 1e3),
-    "env.sim.friction_stiffness": Limit(0, 1e9),
-    "env.sim.friction_damping": Limit(0, 1e9),
-    "env.sim.slip_velocity": Limit(0, 1e3, lo_open=True),
-    "env.sim.terrain_friction": Limit(0, 100),
-    "env.sim.limit_stiffness": Limit(0, 1e9),
-    "env.sim.limit_damping": Limit(0, 1e9),
-    "env.sim.sphere_spacing": Limit(0, 100, lo_open=True),
-    **{
-        f"env.reward.{k}": WEIGHT
-        for k in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death")
-    },
-    "env.reward.limit_fraction": Limit(0, 1, lo_open=True),
-    "env.reward.termination_height": Limit(-100, 100),
+    "run.seed": SEED, "run.steps": COUNT, "run.checkpoint_every": COUNT, "run.keep_checkpoints": COUNT,
+    "run.eval_episodes": COUNT, "run.host_workers": Limit(-1, 1024),
+    "env.num_envs": COUNT, "env.terrain_count": Limit(1, 1024), "env.terrain_seed": SEED,
+    "env.max_episode_steps": COUNT, "env.joint_position_noise": Limit(0, math.pi),
+    "env.joint_velocity_noise": Limit(0, 100), "env.target_distance": Limit(0, 1e6, lo_open=True), "env.seed": SEED,
+    "env.sim.control_dt": Limit(0, 1, lo_open=True), "env.sim.substeps": Limit(1, 1000),
+    "env.sim.gravity": Limit(-1000, 1000), "env.sim.contact_stiffness": Limit(0, 1e9),
+    "env.sim.contact_damping_ratio": Limit(0, 1e3), "env.sim.friction_stiffness": Limit(0, 1e9),
+    "env.sim.friction_damping": Limit(0, 1e9), "env.sim.slip_velocity": Limit(0, 1e3, lo_open=True),
+    "env.sim.terrain_friction": Limit(0, 100), "env.sim.limit_stiffness": Limit(0, 1e9),
+    "env.sim.limit_damping": Limit(0, 1e9), "env.sim.sphere_spacing": Limit(0, 100, lo_open=True),
+    **{f"env.reward.{k}": WEIGHT for k in ("progress", "alive", "upright", "heading", "action", "energy",
+                                             "joint_limits", "death")},
+    "env.reward.limit_fraction": Limit(0, 1, lo_open=True), "env.reward.termination_height": Limit(-100, 100),
     "env.reward.fall_depth": Limit(0, 1e3, lo_open=True),
-    "ppo.num_steps": Limit(1, 2**20),
-    "ppo.num_epochs": Limit(1, 1000),
-    "ppo.minibatch_size": COUNT,
-    "ppo.num_minibatches": COUNT,
-    "ppo.learning_rate": LEARNING_RATE,
-    "ppo.desired_kl": POSITIVE,
-    "ppo.lr_factor": Limit(1, 100),
-    "ppo.min_lr": LEARNING_RATE,
-    "ppo.max_lr": LEARNING_RATE,
-    "ppo.weight_decay": Limit(0, 1),
-    "ppo.adam_eps": Limit(0, 1, lo_open=True),
-    "ppo.gamma": PROBABILITY,
-    "ppo.lam": PROBABILITY,
-    "ppo.clip_param": POSITIVE,
-    "ppo.value_loss_coef": Limit(0, MAX_MAGNITUDE),
-    "ppo.entropy_coef": Limit(0, MAX_MAGNITUDE),
-    "ppo.bounds_loss_coef": Limit(0, MAX_MAGNITUDE),
-    "ppo.bounds_limit": POSITIVE,
-    "ppo.max_grad_norm": POSITIVE,
-    "ppo.reward_scale": Limit(0, MAX_MAGNITUDE, lo_open=True),
+    "ppo.num_steps": Limit(1, 2**20), "ppo.num_epochs": Limit(1, 1000), "ppo.minibatch_size": COUNT,
+    "ppo.num_minibatches": COUNT, "ppo.learning_rate": LEARNING_RATE, "ppo.desired_kl": POSITIVE,
+    "ppo.lr_factor": Limit(1, 100), "ppo.min_lr": LEARNING_RATE, "ppo.max_lr": LEARNING_RATE,
+    "ppo.weight_decay": Limit(0, 1), "ppo.adam_eps": Limit(0, 1, lo_open=True), "ppo.gamma": PROBABILITY,
+    "ppo.lam": PROBABILITY, "ppo.clip_param": POSITIVE, "ppo.value_loss_coef": Limit(0, MAX_MAGNITUDE),
+    "ppo.entropy_coef": Limit(0, MAX_MAGNITUDE), "ppo.bounds_loss_coef": Limit(0, MAX_MAGNITUDE),
+    "ppo.bounds_limit": POSITIVE, "ppo.max_grad_norm": POSITIVE, "ppo.reward_scale": Limit(0, MAX_MAGNITUDE, lo_open=True),
     "ppo.obs_clip": POSITIVE,
-    "design.learning_rate": LEARNING_RATE,
-    "design.num_epochs": Limit(1, 1000),
-    "design.num_minibatches": COUNT,
-    "design.clip_param": POSITIVE,
-    "design.entropy_coef": Limit(0, MAX_MAGNITUDE),
-    "design.max_grad_norm": POSITIVE,
-    "design.weight_decay": Limit(0, 1),
-    "design.adam_eps": Limit(0, 1, lo_open=True),
-    "design.return_eps": Limit(0, 1, lo_open=True),
-    "design.seed": SEED,
-    "design.length_buckets": Limit(1, 1024),
-    "coopt.t0": NON_NEGATIVE_COUNT,
-    "coopt.resample_every": COUNT,
-    "coopt.overlap_lead": COUNT,
-    "coopt.design_batch": COUNT,
-    "coopt.convergence_prob": Limit(0, 1, lo_open=True),
-    "coopt.top_designs": COUNT,
-    "model.embed_dim": WIDTH,
-    "model.num_heads": WIDTH,
-    "model.ff_dim": WIDTH,
-    "model.num_layers": Limit(1, 256),
-    "model.terrain_hidden": WIDTH,
-    "model.head_hidden": WIDTH,
-    "model.init_std": Limit(0, 100, lo_open=True),
-    "model.design_d_model": WIDTH,
-    "model.design_heads": WIDTH,
-    "model.design_layers": Limit(1, 256),
-    "baselines.candidates": COUNT,
-    "baselines.ablation_fraction": Limit(0, 1, True, True),
-    "baselines.ablation_screen": COUNT,
-    "baselines.ablation_top": COUNT,
-    "generalization.milestones": Limit(0, 1, lo_open=True),
-    "generalization.designs": COUNT,
+    "design.learning_rate": LEARNING_RATE, "design.num_epochs": Limit(1, 1000), "design.num_minibatches": COUNT,
+    "design.clip_param": POSITIVE, "design.entropy_coef": Limit(0, MAX_MAGNITUDE), "design.max_grad_norm": POSITIVE,
+    "design.weight_decay": Limit(0, 1), "design.adam_eps": Limit(0, 1, lo_open=True),
+    "design.return_eps": Limit(0, 1, lo_open=True), "design.seed": SEED, "design.length_buckets": Limit(1, 1024),
+    "coopt.t0": NON_NEGATIVE_COUNT, "coopt.resample_every": COUNT, "coopt.overlap_lead": COUNT, "coopt.design_batch": COUNT,
+    "coopt.convergence_prob": Limit(0, 1, lo_open=True), "coopt.top_designs": COUNT,
+    "model.embed_dim": WIDTH, "model.num_heads": WIDTH, "model.ff_dim": WIDTH, "model.num_layers": Limit(1, 256),
+    "model.terrain_hidden": WIDTH, "model.head_hidden": WIDTH, "model.init_std": Limit(0, 100, lo_open=True),
+    "model.design_d_model": WIDTH, "model.design_heads": WIDTH, "model.design_layers": Limit(1, 256),
+    "baselines.candidates": COUNT, "baselines.ablation_fraction": Limit(0, 1, True, True),
+    "baselines.ablation_screen": COUNT, "baselines.ablation_top": COUNT,
+    "generalization.milestones": Limit(0, 1, lo_open=True), "generalization.designs": COUNT,
     "generalization.budget_fraction": Limit(0, 100, lo_open=True),
 }
 
@@ -277,12 +225,8 @@ def numeric_fields(cfg, prefix: str = ""):
             yield from numeric_fields(value, f"{prefix}{f.name}.")
         elif isinstance(value, bool) or isinstance(value, (str, dict)):
             continue
-        elif (
-            value is None
-            or isinstance(value, (int, float))
-            or (
-                isinstance(value, tuple) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-            )
+        elif value is None or isinstance(value, (int, float)) or (
+            isinstance(value, tuple) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
         ):
             yield f"{prefix}{f.name}", value
 
@@ -326,20 +270,16 @@ class TrainConfig:
         for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
-        for name, value in (
-            ("run.act_graph", self.run.act_graph),
-            ("coopt.overlap_resample", self.coopt.overlap_resample),
-        ):
+        for name, value in (("run.act_graph", self.run.act_graph),
+                            ("coopt.overlap_resample", self.coopt.overlap_resample)):
             if value not in ("auto", "on", "off"):
                 problems.append(f"{name} must be auto, on or off, got {value!r}")
         if self.run.algorithm not in ALGORITHMS:
             problems.append(f"run.algorithm must be one of {', '.join(ALGORITHMS)}, got {self.run.algorithm!r}")
         b, m, ppo = self.baselines, self.model, self.ppo
         if b.ablation_top > b.ablation_screen:
-            problems.append(
-                f"baselines.ablation_top ({b.ablation_top}) is more than the screened designs "
-                f"(baselines.ablation_screen = {b.ablation_screen})"
-            )
+            problems.append(f"baselines.ablation_top ({b.ablation_top}) is more than the screened designs "
+                            f"(baselines.ablation_screen = {b.ablation_screen})")
         for heads, width in (("num_heads", "embed_dim"), ("design_heads", "design_d_model")):
             h, w = getattr(m, heads), getattr(m, width)
             if h >= 1 and w >= 1 and w % h:
@@ -348,17 +288,13 @@ class TrainConfig:
             problems.append(f"ppo.min_lr ({ppo.min_lr}) is above ppo.max_lr ({ppo.max_lr})")
         per_iteration = ppo.num_steps * self.env.num_envs
         if self.run.steps < per_iteration:
-            problems.append(
-                f"run.steps ({self.run.steps}) is less than one iteration "
-                f"(ppo.num_steps x env.num_envs = {per_iteration})"
-            )
+            problems.append(f"run.steps ({self.run.steps}) is less than one iteration "
+                            f"(ppo.num_steps x env.num_envs = {per_iteration})")
         minibatches = ppo.num_minibatches
         if minibatches is not None and minibatches >= 1 and per_iteration % minibatches:
             # The storage would drop the remainder of every epoch (or have empty minibatches).
-            problems.append(
-                f"ppo.num_minibatches ({minibatches}) must divide the samples of an iteration "
-                f"(ppo.num_steps x env.num_envs = {per_iteration})"
-            )
+            problems.append(f"ppo.num_minibatches ({minibatches}) must divide the samples of an iteration "
+                            f"(ppo.num_steps x env.num_envs = {per_iteration})")
         for name in ("env", "ppo"):
             try:
                 getattr(self, name).validate()
@@ -366,10 +302,8 @@ class TrainConfig:
                 problems.append(f"{name}: {e}")
         terrain = self.env.terrain
         if terrain.lower() not in TERRAIN_KINDS and not Path(terrain).is_file():
-            problems.append(
-                f"env.terrain: unknown terrain '{terrain}' (expected one of {', '.join(TERRAIN_KINDS)}, "
-                "or the path of a .npy or image heightfield)"
-            )
+            problems.append(f"env.terrain: unknown terrain '{terrain}' (expected one of {', '.join(TERRAIN_KINDS)}, "
+                            "or the path of a .npy or image heightfield)")
         if problems:
             raise ConfigError("; ".join(dict.fromkeys(problems)))
 
@@ -386,10 +320,8 @@ def validate_runtime(cfg: TrainConfig) -> None:
     and the start of a run alike."""
     grammar = load_grammar(cfg.grammar)
     if grammar.max_depth is None:
-        raise ConfigError(
-            f"grammar '{grammar.name}' ({grammar.path}) can recurse without bound, so its designs have "
-            "no largest size to pad the envs to; set [grammar] max_depth"
-        )
+        raise ConfigError(f"grammar '{grammar.name}' ({grammar.path}) can recurse without bound, so its designs have "
+                          "no largest size to pad the envs to; set [grammar] max_depth")
     device = check_device(cfg.run.device)
     env = cfg.env
     make_bank(env.terrain, env.terrain_count, seed=env.terrain_seed, **env.terrain_params)
@@ -400,8 +332,7 @@ def validate_runtime(cfg: TrainConfig) -> None:
         raise ConfigError(
             f"env.num_envs = {env.num_envs:,} needs at least {per_env * env.num_envs / 2**30:,.1f} GiB "
             f"({per_env / 2**10:,.0f} KiB per env for grammar '{grammar.name}' and ppo.num_steps = {cfg.ppo.num_steps}), "
-            f"more than the {memory / 2**30:,.1f} GiB of {device}; at most {memory // per_env:,} envs fit"
-        )
+            f"more than the {memory / 2**30:,.1f} GiB of {device}; at most {memory // per_env:,} envs fit")
 
 
 def check_device(name: str) -> torch.device:
@@ -431,9 +362,7 @@ def bytes_per_env(sizes: PaddedSizes, cfg: TrainConfig) -> int:
     (learn/storage.py: ``ppo.num_steps`` observations padded to ``sizes``, with actions,
     means, stds and six scalars). Network activations come on top."""
     slots = {"links": sizes.links, "bodies": sizes.bodies, "geoms": sizes.geoms, "spheres": sizes.spheres}
-    model = sum(
-        slots[SLOT_KIND[name]] * wp.types.type_size_in_bytes(dtype) for name, (dtype, _, _) in SLOT_FIELDS.items()
-    )
+    model = sum(slots[SLOT_KIND[name]] * wp.types.type_size_in_bytes(dtype) for name, (dtype, _, _) in SLOT_FIELDS.items())
     spec = ObsSpec()
     B, G, D = sizes.bodies, sizes.geoms, max(sizes.dofs, 1)
     features = B * spec.body_dim + G * spec.geom_dim + D * spec.dof_dim + spec.global_dim + spec.terrain_dim
@@ -517,9 +446,7 @@ def apply_dict(cfg, data: dict, where: str = "") -> None:
     for key, value in data.items():
         path = f"{where}{key}"
         if key not in names:
-            raise ConfigError(
-                f"unknown key '{path}' (known in {where.rstrip('.') or 'the top level'}: {', '.join(sorted(names))})"
-            )
+            raise ConfigError(f"unknown key '{path}' (known in {where.rstrip('.') or 'the top level'}: {', '.join(sorted(names))})")
         current = getattr(cfg, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
@@ -571,9 +498,7 @@ def set_dotted(data: dict, dotted: str, value) -> None:
         if i == len(keys) - 1:
             if is_section:
                 inside = ", ".join(typing.get_type_hints(hint))
-                raise ConfigError(
-                    f"'{here}' is a section, not a setting: set one of its keys ({inside}) as {here}.KEY=VALUE"
-                )
+                raise ConfigError(f"'{here}' is a section, not a setting: set one of its keys ({inside}) as {here}.KEY=VALUE")
         elif hint is not None and not is_section and typing.get_origin(hint) is not dict and hint is not dict:
             raise ConfigError(f"'{dotted}': '{here}' is a setting, not a section")
         section = hint if is_section else None
@@ -616,11 +541,7 @@ def to_toml(cfg: TrainConfig) -> str:
         return repr(v)
 
     def emit(obj, prefix):
-        scalars = [
-            (f.name, getattr(obj, f.name))
-            for f in dataclasses.fields(obj)
-            if not dataclasses.is_dataclass(getattr(obj, f.name))
-        ]
+        scalars = [(f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj) if not dataclasses.is_dataclass(getattr(obj, f.name))]
         if prefix:
             lines.append(f"\n[{prefix}]")
         for k, v in scalars:

@@ -76,9 +76,8 @@ class History:
     entropies: list = field(default_factory=list)  # (env_steps, entropy dict) per design update
 
 
-def build_controller(
-    cfg: TrainConfig, sizes, num_envs: int, device: torch.device, dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS
-) -> PPO:
+def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.device,
+                     dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS) -> PPO:
     """The universal controller (actor-critic and its PPO) for envs padded to ``sizes``.
 
     Everything that loads a run's controller builds it here, so its checkpoint always fits.
@@ -88,14 +87,8 @@ def build_controller(
     spec = ObsSpec(max_bodies=max(sizes.bodies, 1), max_dofs=max(sizes.dofs, 1))
     m = cfg.model
     model = ActorCritic(
-        spec,
-        embed_dim=m.embed_dim,
-        num_heads=m.num_heads,
-        ff_dim=m.ff_dim,
-        num_layers=m.num_layers,
-        terrain_hidden=m.terrain_hidden,
-        head_hidden=m.head_hidden,
-        init_std=m.init_std,
+        spec, embed_dim=m.embed_dim, num_heads=m.num_heads, ff_dim=m.ff_dim, num_layers=m.num_layers,
+        terrain_hidden=m.terrain_hidden, head_hidden=m.head_hidden, init_std=m.init_std,
     ).to(device)
     if setting_on(cfg.run.tf32, device):
         # Process-wide. It speeds the float32 matmuls: all of them without bf16, few with it
@@ -163,14 +156,8 @@ def autocast(cfg: TrainConfig, device: torch.device):
 class CoOptimizer:
     """Holds the env, controller, design distribution and counters of one N-LIMB run."""
 
-    def __init__(
-        self,
-        cfg: TrainConfig,
-        *,
-        frozen_distribution: bool = False,
-        designs=None,
-        dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS,
-    ):
+    def __init__(self, cfg: TrainConfig, *, frozen_distribution: bool = False, designs=None,
+                 dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS):
         """``designs``: the envs' first designs (one per env) instead of samples of p_φ, e.g. the
         baselines' single design; ``records`` is then None until the first resample."""
         self.cfg = cfg
@@ -308,9 +295,8 @@ class CoOptimizer:
         # is design/dist_entropy, estimated from fresh samples at the start and at each update).
         entropy = float(self.records.entropy.mean()) if self.records is not None else float("nan")
         with self.ctx.waiting("iteration stats all_reduce"):  # throughput and env counters summed over ranks
-            added = self.ctx.all_reduce(
-                torch.tensor(fps + counters + [entropy], dtype=torch.float64, device=dev)
-            ).tolist()
+            added = self.ctx.all_reduce(torch.tensor(fps + counters + [entropy], dtype=torch.float64,
+                                                     device=dev)).tolist()
             times = self.ctx.all_reduce(torch.tensor(times, dtype=torch.float64, device=dev), "max").tolist()  # slowest
         fps, counters, entropy = added[:2], [int(c) for c in added[2:-1]], added[-1] / self.world_size
         metrics.update(zip(resample_keys, times[4:]))
@@ -320,20 +306,13 @@ class CoOptimizer:
             start = self.entropy_estimate(torch.Generator(device=self.device).manual_seed(self.cfg.run.seed))
             self.history.entropies.append((0, start))
             metrics["design/dist_entropy"] = start["derivation"]
-        metrics.update(
-            {
-                "design/env_entropy": entropy,
-                "time/rollout_s": times[0],
-                "time/update_s": times[1],
-                "time/resample_s": times[2],
-                "time/iteration_s": times[3],
-                "fps/rollout": fps[0],
-                "fps/total": fps[1],
-                "env/falls": counters[EpisodeCounter.FALLS],
-                "env/timeouts": counters[EpisodeCounter.TIMEOUTS],
-                "env/explosions": counters[EpisodeCounter.EXPLOSIONS],
-            }
-        )
+        metrics.update({
+            "design/env_entropy": entropy,
+            "time/rollout_s": times[0], "time/update_s": times[1], "time/resample_s": times[2],
+            "time/iteration_s": times[3], "fps/rollout": fps[0], "fps/total": fps[1],
+            "env/falls": counters[EpisodeCounter.FALLS], "env/timeouts": counters[EpisodeCounter.TIMEOUTS],
+            "env/explosions": counters[EpisodeCounter.EXPLOSIONS],
+        })
         if count:
             self.history.iterations.append((self.env_steps, metrics["episode_return"]))
         return metrics
@@ -385,12 +364,8 @@ class CoOptimizer:
         r_all = torch.cat(self.ctx.all_gather_padded(r))  # every rank's designs
         if r_all.numel():
             self.history.design_rewards.append(
-                (
-                    self.env_steps,
-                    float(r_all.mean()),
-                    float(r_all.std()) if r_all.numel() > 1 else 0.0,
-                    int(r_all.numel()),
-                )
+                (self.env_steps, float(r_all.mean()), float(r_all.std()) if r_all.numel() > 1 else 0.0,
+                 int(r_all.numel()))
             )
             out["design/return_mean"] = self.history.design_rewards[-1][1]
             out["design/return_std"] = self.history.design_rewards[-1][2]
@@ -433,14 +408,8 @@ class CoOptimizer:
         self.history.entropies.append((self.env_steps, entropy))
         self.converged = top_prob >= self.cfg.coopt.convergence_prob
         stats.update({f"design/entropy_{k}": v for k, v in entropy.items()})
-        stats.update(
-            {
-                "design/dist_entropy": entropy["derivation"],
-                "design/updates": self.design_updates,
-                "design/top_probability": top_prob,
-                "design/greedy_log_prob": log_prob,
-            }
-        )
+        stats.update({"design/dist_entropy": entropy["derivation"], "design/updates": self.design_updates,
+                      "design/top_probability": top_prob, "design/greedy_log_prob": log_prob})
         return stats
 
     def entropy_estimate(self, generator: torch.Generator) -> dict:
@@ -457,38 +426,22 @@ class CoOptimizer:
 
     def top_probability(self) -> float:
         """Estimated probability of the most likely design."""
-        top = self.builder.top_designs(
-            self.dist, 1, num_samples=min(2048, 4 * self.envs_total), generator=self.generator
-        )
+        top = self.builder.top_designs(self.dist, 1, num_samples=min(2048, 4 * self.envs_total), generator=self.generator)
         return float(top[0][1]) if top else 0.0
 
     # ---- checkpoints -------------------------------------------------------------------------
     # Shared by every rank (identical there) / each rank's own (its envs, designs and generators).
     SHARED_KEYS = ("ppo", "dist", "design_ppo", "counters", "history")
-    RANK_KEYS = (
-        "env",
-        "records",
-        "next_records",
-        "buffer",
-        "design_return_sum",
-        "design_episodes",
-        "generator",
-        "torch_rng",
-        "cuda_rng",
-    )
+    RANK_KEYS = ("env", "records", "next_records", "buffer", "design_return_sum", "design_episodes", "generator",
+                 "torch_rng", "cuda_rng")
 
     def shared_state(self) -> dict:
         return {
             "ppo": self.ppo.state_dict(),
             "dist": self.dist.state_dict(),
             "design_ppo": self.design_ppo.state_dict(),
-            "counters": {
-                "env_steps": self.env_steps,
-                "iteration": self.iteration,
-                "design_updates": self.design_updates,
-                "steps_since_resample": self.steps_since_resample,
-                "converged": self.converged,
-            },
+            "counters": {"env_steps": self.env_steps, "iteration": self.iteration, "design_updates": self.design_updates,
+                         "steps_since_resample": self.steps_since_resample, "converged": self.converged},
             "history": self.history,
         }
 

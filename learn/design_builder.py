@@ -131,9 +131,8 @@ class DesignBuilder:
         return self.designs(rec)[0], float(rec.log_prob[0])
 
     @torch.no_grad()
-    def top_designs(
-        self, dist: DesignDistribution, k: int, num_samples: int = 4096, generator: torch.Generator | None = None
-    ):
+    def top_designs(self, dist: DesignDistribution, k: int, num_samples: int = 4096,
+                    generator: torch.Generator | None = None):
         """Sampling-based estimate of the ``k`` most probable designs of ``dist``.
 
         Samples ``num_samples`` designs and ranks the distinct ones by frequency. Returns a list of

@@ -311,17 +311,7 @@ class DesignDistribution(nn.Module):
     def _roll(self, num, generator=None, greedy=False, forced=None):
         tok, dep, par, length = self._start(num)
         R, dev = self.num_rules, self.device
-        names = (
-            "positions",
-            "rules",
-            "tokens",
-            "depth",
-            "parent",
-            "lengths",
-            "log_probs",
-            "entropies",
-            "position_entropies",
-        )
+        names = ("positions", "rules", "tokens", "depth", "parent", "lengths", "log_probs", "entropies", "position_entropies")
         rec = {k: [] for k in names}
         steps = torch.zeros(num, dtype=torch.long, device=dev)
         for t in range(self.max_steps + 1):
@@ -367,15 +357,11 @@ class DesignDistribution(nn.Module):
             elif k in ("tokens", "depth", "parent"):
                 out[k] = torch.zeros((num, 0, self.max_len), dtype=torch.long, device=dev)
             else:
-                out[k] = torch.zeros(
-                    (num, 0), dtype=torch.long if k in names[:2] + ("lengths",) else torch.float32, device=dev
-                )
+                out[k] = torch.zeros((num, 0), dtype=torch.long if k in names[:2] + ("lengths",) else torch.float32, device=dev)
         return DerivationBatch(num_steps=steps, final_tokens=tok, final_lengths=length, **out)
 
     @torch.no_grad()
-    def replay(
-        self, positions: torch.Tensor, rules: torch.Tensor, num_steps: torch.Tensor | None = None
-    ) -> DerivationBatch:
+    def replay(self, positions: torch.Tensor, rules: torch.Tensor, num_steps: torch.Tensor | None = None) -> DerivationBatch:
         """Rebuild full records from choices alone (e.g. after gathering (N, T) choices from other
         ranks), with log-probs and entropies under the current parameters."""
         positions, rules = positions.to(self.device), rules.to(self.device)
@@ -410,12 +396,8 @@ class DesignDistribution(nn.Module):
         for s in range(0, n_idx.numel(), chunk):
             n, t = n_idx[s : s + chunk], t_idx[s : s + chunk]
             lp, e = self.evaluate(
-                records.tokens[n, t],
-                records.depth[n, t],
-                records.parent[n, t],
-                records.lengths[n, t],
-                records.positions[n, t],
-                records.rules[n, t],
+                records.tokens[n, t], records.depth[n, t], records.parent[n, t], records.lengths[n, t],
+                records.positions[n, t], records.rules[n, t],
             )
             outs_l.append(lp)
             outs_e.append(e)

@@ -84,9 +84,7 @@ class DesignPPO:
         records = records.to(dev)
         returns = torch.as_tensor(returns)
         if returns.shape != (len(records),):
-            raise ValueError(
-                f"need one return per design: {len(records)} designs, returns of shape {tuple(returns.shape)}"
-            )
+            raise ValueError(f"need one return per design: {len(records)} designs, returns of shape {tuple(returns.shape)}")
         if generator is None:
             generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.num_updates)
         adv_design = self.advantages(returns)
@@ -125,14 +123,10 @@ class DesignPPO:
                     loss = (-surrogate.sum() - cfg.entropy_coef * ent.sum()) / i.numel()
                     loss.backward()
                     with torch.no_grad():
-                        acc += torch.stack(
-                            [
-                                -surrogate.sum(),
-                                ent.sum(),
-                                ((ratio - 1.0) - log_ratio).sum(),
-                                ((ratio - 1.0).abs() > cfg.clip_param).float().sum(),
-                            ]
-                        ).double()
+                        acc += torch.stack([
+                            -surrogate.sum(), ent.sum(), ((ratio - 1.0) - log_ratio).sum(),
+                            ((ratio - 1.0).abs() > cfg.clip_param).float().sum(),
+                        ]).double()
                 if cfg.max_grad_norm is not None:
                     gn = nn.utils.clip_grad_norm_(dist.parameters(), cfg.max_grad_norm)
                 else:

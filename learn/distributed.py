@@ -270,16 +270,13 @@ def init_from_env(timeout_s: float = DEFAULT_TIMEOUT_S) -> DistContext | SingleP
         rank = int(os.environ["RANK"])
         local_rank = int(os.environ.get("LOCAL_RANK", rank))
     except (KeyError, ValueError):
-        raise DistributedError(
-            f"WORLD_SIZE={world} but RANK/LOCAL_RANK are missing or not integers (launch with torchrun)"
-        ) from None
+        raise DistributedError(f"WORLD_SIZE={world} but RANK/LOCAL_RANK are missing or not integers "
+                               "(launch with torchrun)") from None
     cuda = torch.cuda.is_available()
     if cuda:
         if local_rank >= torch.cuda.device_count():
-            raise DistributedError(
-                f"LOCAL_RANK {local_rank} but this node has {torch.cuda.device_count()} "
-                "visible GPUs (lower --nproc-per-node or set CUDA_VISIBLE_DEVICES)"
-            )
+            raise DistributedError(f"LOCAL_RANK {local_rank} but this node has {torch.cuda.device_count()} "
+                                   "visible GPUs (lower --nproc-per-node or set CUDA_VISIBLE_DEVICES)")
         torch.cuda.set_device(local_rank)
     backend = "cpu:gloo,cuda:nccl" if cuda else "gloo"
     # The backend's threads start here and inherit this mask: SIGTERM and SIGINT then reach only
@@ -289,29 +286,18 @@ def init_from_env(timeout_s: float = DEFAULT_TIMEOUT_S) -> DistContext | SingleP
     try:
         dist.init_process_group(backend=backend, timeout=datetime.timedelta(seconds=timeout_s))
     except Exception as e:  # noqa: BLE001 - one line for any rendezvous failure
-        raise DistributedError(f"rank {rank} of {world}: could not join the process group ({_one_line(e)})") from None
+        raise DistributedError(f"rank {rank} of {world}: could not join the process group "
+                               f"({_one_line(e)})") from None
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
     watchdog = Watchdog(timeout_s + 30.0, f"rank {rank} of {world}")
-    return DistContext(
-        rank=rank, world_size=world, local_rank=local_rank, timeout_s=timeout_s, cuda=cuda, watchdog=watchdog
-    )
+    return DistContext(rank=rank, world_size=world, local_rank=local_rank, timeout_s=timeout_s, cuda=cuda,
+                       watchdog=watchdog)
 
 
 # ---- failures ------------------------------------------------------------------------------------
-_PEER_PATTERNS = (
-    "connection reset",
-    "connection closed",
-    "connection refused",
-    "timed out",
-    "timeout",
-    "gloo",
-    "nccl",
-    "processgroup",
-    "broken pipe",
-    "socket",
-    "peer",
-)
+_PEER_PATTERNS = ("connection reset", "connection closed", "connection refused", "timed out", "timeout",
+                  "gloo", "nccl", "processgroup", "broken pipe", "socket", "peer")
 
 
 def is_peer_failure(e: BaseException) -> bool:
@@ -326,10 +312,8 @@ def is_peer_failure(e: BaseException) -> bool:
 
 def peer_failure_message(ctx: DistContext, e: BaseException, run_dir=None) -> str:
     resume = f"; continue from the last checkpoint with --resume {run_dir}" if run_dir else ""
-    return (
-        f"nlimb-train: {ctx.where}: lost contact with the other ranks, one of them died or hangs "
-        f"({_one_line(e)}); stopping{resume}"
-    )
+    return (f"nlimb-train: {ctx.where}: lost contact with the other ranks, one of them died or hangs "
+            f"({_one_line(e)}); stopping{resume}")
 
 
 def _one_line(e: BaseException, limit: int = 240) -> str:
@@ -364,12 +348,8 @@ class Watchdog:
         while not self._stop.wait(1.0):
             since = self._since
             if since is not None and time.monotonic() - since > self.limit_s:
-                print(
-                    f"nlimb-train: {self.where}: waited {self.limit_s:.0f} s for the other ranks in "
-                    f"{self._what}; one of them died or hangs; stopping",
-                    file=sys.stderr,
-                    flush=True,
-                )
+                print(f"nlimb-train: {self.where}: waited {self.limit_s:.0f} s for the other ranks in "
+                      f"{self._what}; one of them died or hangs; stopping", file=sys.stderr, flush=True)
                 os._exit(EXIT_PEER_LOST)
 
 
@@ -424,9 +404,7 @@ class DistributedPPO(PPO):
         ids = [device.index] if device.type == "cuda" else None
         # Broadcasts rank 0's parameters at construction (the ActorCritic has no buffers). Every
         # parameter gets a gradient in evaluate_with_dist: no find_unused_parameters.
-        self.ddp = DistributedDataParallel(
-            TrainForward(actor_critic), device_ids=ids, output_device=ids[0] if ids else None
-        )
+        self.ddp = DistributedDataParallel(TrainForward(actor_critic), device_ids=ids, output_device=ids[0] if ids else None)
         self.train_forward = self.ddp
 
     @torch.no_grad()
@@ -503,9 +481,8 @@ def gather_derivations(ctx: DistContext, dist_model, records, returns):
     return rec, full[:, 5 * Tm + 1].to(torch.float32)
 
 
-def broadcast_module_state(
-    ctx: DistContext, module: nn.Module, optimizer: torch.optim.Optimizer | None = None, src: int = 0
-) -> None:
+def broadcast_module_state(ctx: DistContext, module: nn.Module, optimizer: torch.optim.Optimizer | None = None,
+                           src: int = 0) -> None:
     """Rank ``src``'s parameters, buffers (and optimizer state tensors) on every rank."""
     ctx.broadcast_(list(module.parameters()) + list(module.buffers()), src)
     if optimizer is not None:

@@ -29,9 +29,8 @@ def load_controller(cfg, ppo_state: dict, device: torch.device) -> PPO:
         ppo.load_state_dict(ppo_state)
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         detail = " ".join(str(e).split())[:300] or type(e).__name__  # one line
-        raise CheckpointError(
-            f"the checkpoint's controller does not fit the run's config (another nlimb version?): {detail}"
-        ) from None
+        raise CheckpointError(f"the checkpoint's controller does not fit the run's config (another nlimb version?): "
+                              f"{detail}") from None
     return ppo
 
 
@@ -125,83 +124,32 @@ def _finite(x) -> float | None:
 
 
 @torch.no_grad()
-def evaluate_designs(
-    ppo: PPO,
-    grammar,
-    designs,
-    env_config: EnvConfig,
-    *,
-    device: str,
-    episodes: int = 1,
-    deterministic: bool = True,
-    record: int | None = None,
-    sizes=None,
-    seed: int = 12345,
-):
+def evaluate_designs(ppo: PPO, grammar, designs, env_config: EnvConfig, *, device: str, episodes: int = 1,
+                     deterministic: bool = True, record: int | None = None, sizes=None, seed: int = 12345):
     """Each design's episode returns under ``ppo``'s controller: :func:`evaluate_episodes`'s
     ``(returns, trajectory)``."""
-    result = evaluate_episodes(
-        ppo,
-        grammar,
-        designs,
-        env_config,
-        device=device,
-        episodes=episodes,
-        deterministic=deterministic,
-        record=record,
-        sizes=sizes,
-        seed=seed,
-    )
+    result = evaluate_episodes(ppo, grammar, designs, env_config, device=device, episodes=episodes,
+                               deterministic=deterministic, record=record, sizes=sizes, seed=seed)
     return result.returns, result.trajectory
 
 
 @torch.no_grad()
-def evaluate_episodes(
-    ppo: PPO,
-    grammar,
-    designs,
-    env_config: EnvConfig,
-    *,
-    device: str,
-    episodes: int = 1,
-    deterministic: bool = True,
-    record: int | None = None,
-    sizes=None,
-    seed: int = 12345,
-) -> Evaluation:
+def evaluate_episodes(ppo: PPO, grammar, designs, env_config: EnvConfig, *, device: str, episodes: int = 1,
+                      deterministic: bool = True, record: int | None = None, sizes=None,
+                      seed: int = 12345) -> Evaluation:
     """Run ``episodes`` episodes of every design under ``ppo``'s controller, all in one batch.
 
     Each episode's return, forward distance and length; with ``record``, the trajectory (T, B, 7)
     of world body poses (position, quaternion x, y, z, w) of design ``record``'s first episode.
     """
-    return evaluate_controllers(
-        [ppo],
-        grammar,
-        designs,
-        env_config,
-        device=device,
-        episodes=episodes,
-        deterministic=deterministic,
-        record=() if record is None else (record,),
-        sizes=sizes,
-        seed=seed,
-    )[0]
+    return evaluate_controllers([ppo], grammar, designs, env_config, device=device, episodes=episodes,
+                                deterministic=deterministic, record=() if record is None else (record,), sizes=sizes,
+                                seed=seed)[0]
 
 
 @torch.no_grad()
-def evaluate_controllers(
-    controllers,
-    grammar,
-    designs,
-    env_config: EnvConfig,
-    *,
-    device: str,
-    episodes: int = 1,
-    deterministic: bool = True,
-    record=(),
-    sizes=None,
-    seed: int = 12345,
-) -> list[Evaluation]:
+def evaluate_controllers(controllers, grammar, designs, env_config: EnvConfig, *, device: str, episodes: int = 1,
+                         deterministic: bool = True, record=(), sizes=None, seed: int = 12345) -> list[Evaluation]:
     """:func:`evaluate_episodes` for several controllers at once: one env batch of every
     (controller, design, episode), each controller acting on its own envs, so the per-step
     cost is paid once. ``record``: indices of designs whose first episode under the first
@@ -212,13 +160,8 @@ def evaluate_controllers(
     cfg = copy.deepcopy(env_config)
     cfg.num_envs = n
     cfg.seed = seed
-    env = VecEnv(
-        grammar,
-        cfg,
-        device=device,
-        designs=[d for _ in controllers for d in designs for _ in range(episodes)],
-        sizes=sizes,
-    )
+    env = VecEnv(grammar, cfg, device=device, designs=[d for _ in controllers for d in designs for _ in range(episodes)],
+                 sizes=sizes)
     obs = env.reset()
     tdev = env.torch_device
     returns = torch.full((n,), float("nan"), device=tdev)
@@ -235,14 +178,8 @@ def evaluate_controllers(
         c.eval_mode()
     try:
         for _ in range(cfg.max_episode_steps):
-            actions = torch.cat(
-                [
-                    c.act_inference(
-                        {k: v[j * per : (j + 1) * per] for k, v in obs.items()}, deterministic=deterministic
-                    )
-                    for j, c in enumerate(controllers)
-                ]
-            )
+            actions = torch.cat([c.act_inference({k: v[j * per:(j + 1) * per] for k, v in obs.items()},
+                                                 deterministic=deterministic) for j, c in enumerate(controllers)])
             obs, reward, done, timeout, info = env.step(actions)
             first = done & ~finished
             returns = torch.where(first, info["episode_return"], returns)
@@ -266,14 +203,5 @@ def evaluate_controllers(
     shape = (len(controllers), len(designs), episodes)
     out = [returns.view(shape).cpu().numpy(), distance.view(shape).cpu().numpy(), lengths.view(shape).cpu().numpy()]
     trajectories = {i: np.stack(f) for i, f in frames.items() if f}
-    return [
-        Evaluation(
-            returns=out[0][j],
-            distance=out[1][j],
-            length=out[2][j],
-            control_dt=float(cfg.sim.control_dt),
-            time_limit_s=cfg.max_episode_steps * float(cfg.sim.control_dt),
-            trajectories=trajectories if j == 0 else {},
-        )
-        for j in range(len(controllers))
-    ]
+    return [Evaluation(returns=out[0][j], distance=out[1][j], length=out[2][j], control_dt=float(cfg.sim.control_dt),
+                       time_limit_s=cfg.max_episode_steps * float(cfg.sim.control_dt), trajectories=trajectories if j == 0 else {}) for j in range(len(controllers))]

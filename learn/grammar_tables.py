@@ -121,16 +121,7 @@ class GrammarTables:
         return total_l, total_s
 
     def to(self, device) -> dict[str, torch.Tensor]:
-        names = (
-            "frag_len",
-            "frag_tokens",
-            "frag_parent",
-            "depth_inc",
-            "valid",
-            "start_tokens",
-            "start_parent",
-            "start_depth",
-        )
+        names = ("frag_len", "frag_tokens", "frag_parent", "depth_inc", "valid", "start_tokens", "start_parent", "start_depth")
         return {n: getattr(self, n).to(device) for n in names}
 
 

@@ -21,15 +21,8 @@ class RunLogger:
     settings came from (e.g. "preset cpu"), for the first line; ``dist_entropy`` is the last
     estimate of the design distribution's entropy (a resumed run's), shown until the next."""
 
-    def __init__(
-        self,
-        run_dir: Path,
-        cfg: TrainConfig,
-        start_steps: int = 0,
-        resumed: bool = False,
-        source: str = "",
-        dist_entropy: float = float("nan"),
-    ):
+    def __init__(self, run_dir: Path, cfg: TrainConfig, start_steps: int = 0, resumed: bool = False,
+                 source: str = "", dist_entropy: float = float("nan")):
         # A fresh run's metrics replace any of an earlier run (a folder given with --force).
         self.jsonl = open(run_dir / "metrics.jsonl", "a" if resumed else "w")
         # purge_step: TensorBoard drops the events after the checkpoint (at start_steps, logged
@@ -40,12 +33,8 @@ class RunLogger:
         if cfg.run.progress and sys.stderr.isatty():
             self.bar = tqdm(total=cfg.run.steps, initial=start_steps, unit="step", unit_scale=True, dynamic_ncols=True)
         else:
-            print(
-                f"nlimb-train: run folder {run_dir}, {self.total:,} env steps"
-                + (f" from {start_steps:,}" if resumed else "")
-                + (f", {source}" if source else ""),
-                flush=True,
-            )
+            print(f"nlimb-train: run folder {run_dir}, {self.total:,} env steps"
+                  + (f" from {start_steps:,}" if resumed else "") + (f", {source}" if source else ""), flush=True)
         self.last = self.start_steps = start_steps
         self.dist_entropy = dist_entropy
         self.start = time.perf_counter()
@@ -62,22 +51,16 @@ class RunLogger:
             if k not in ("iteration", "env_steps") and is_number(v) and math.isfinite(v):
                 self.tb.add_scalar(k, v, step)
         self.dist_entropy = m.get("design/dist_entropy", self.dist_entropy)
-        text = {
-            "fps": f"{m['fps/total']:,.0f}",
-            "return": f"{m['episode_return']:.2f}",
-            "entropy": f"{self.dist_entropy:.2f}",
-        }
+        text = {"fps": f"{m['fps/total']:,.0f}", "return": f"{m['episode_return']:.2f}",
+                "entropy": f"{self.dist_entropy:.2f}"}
         if self.bar is not None:
             self.bar.update(step - self.last)
             self.bar.set_postfix(text)
         else:
             left = (self.total - step) / m["fps/loop"] if m["fps/loop"] > 0 else float("nan")
             eta = duration(left) if math.isfinite(left) else "?"
-            print(
-                f"iter {m['iteration']:5d} steps {step:>12,} {100 * step / max(self.total, 1):5.1f}% ETA {eta} "
-                + " ".join(f"{k} {v}" for k, v in text.items()),
-                flush=True,
-            )
+            print(f"iter {m['iteration']:5d} steps {step:>12,} {100 * step / max(self.total, 1):5.1f}% ETA {eta} "
+                  + " ".join(f"{k} {v}" for k, v in text.items()), flush=True)
         self.last = step
 
     def close(self) -> None:

@@ -33,14 +33,8 @@ class DivergenceError(ArithmeticError):
 
 
 # update()'s stats that must stay finite, in the order they are reported.
-_CHECKED_STATS = {
-    "policy_loss": "policy loss",
-    "value_loss": "value loss",
-    "entropy": "policy entropy",
-    "bounds_loss": "bounds loss",
-    "kl": "KL divergence",
-    "grad_norm": "gradient norm",
-}
+_CHECKED_STATS = {"policy_loss": "policy loss", "value_loss": "value loss", "entropy": "policy entropy",
+                  "bounds_loss": "bounds loss", "kl": "KL divergence", "grad_norm": "gradient norm"}
 
 
 @dataclass
@@ -140,7 +134,9 @@ class PPO:
             weight_decay=cfg.weight_decay,
             fused=True,
         )
-        self.storage = RolloutStorage(cfg.num_steps, num_envs, self.device, freeze_structure=cfg.freeze_structure)
+        self.storage = RolloutStorage(
+            cfg.num_steps, num_envs, self.device, freeze_structure=cfg.freeze_structure
+        )
         self.training = True
         self._pending: dict[str, torch.Tensor] | None = None
         # The training forward: obs, actions -> log_prob, entropy, value, mean, std. Under
@@ -220,7 +216,9 @@ class PPO:
         r = rewards.to(torch.float32) * cfg.reward_scale
         if timeouts is not None:
             r = r + cfg.gamma * p["value"] * timeouts.to(torch.float32)
-        self.storage.add_step(p["actions"], p["log_prob"], p["value"], p["mean"], p["std"], r, dones.to(torch.float32))
+        self.storage.add_step(
+            p["actions"], p["log_prob"], p["value"], p["mean"], p["std"], r, dones.to(torch.float32)
+        )
         self._pending = None
 
     @torch.no_grad()
@@ -291,7 +289,9 @@ class PPO:
             if cfg.use_clipped_value_loss:
                 old = batch["values"]
                 value_clipped = old + (value - old).clamp(-cfg.clip_param, cfg.clip_param)
-                value_loss = 0.5 * torch.max((value - returns).square(), (value_clipped - returns).square()).mean()
+                value_loss = 0.5 * torch.max(
+                    (value - returns).square(), (value_clipped - returns).square()
+                ).mean()
             else:
                 value_loss = 0.5 * (value - returns).square().mean()
 
@@ -348,11 +348,8 @@ class PPO:
                 raise DivergenceError(f"{name} is {stats[key]}")
         named = [(f"parameter {n}", p) for n, p in self.model.named_parameters()]
         if normalizer and self.normalizer is not None:
-            named += [
-                (f"observation normaliser {n}", t)
-                for n, t in self.normalizer.state_dict().items()
-                if torch.is_tensor(t) and t.is_floating_point()
-            ]
+            named += [(f"observation normaliser {n}", t) for n, t in self.normalizer.state_dict().items()
+                      if torch.is_tensor(t) and t.is_floating_point()]
         finite = torch.stack([torch.isfinite(t.detach()).all() for _, t in named]).tolist()
         for (name, t), ok in zip(named, finite):
             if not ok:

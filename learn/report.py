@@ -118,20 +118,8 @@ def _save_figure(fig, path: Path) -> Path:
     return path
 
 
-def write_design_outputs(
-    ppo,
-    grammar,
-    design,
-    env_config,
-    run_dir: Path,
-    *,
-    device,
-    sizes,
-    terrain,
-    log=print,
-    extra: dict | None = None,
-    recorded: tuple | None = None,
-) -> dict:
+def write_design_outputs(ppo, grammar, design, env_config, run_dir: Path, *, device, sizes, terrain,
+                         log=print, extra: dict | None = None, recorded: tuple | None = None) -> dict:
     """The outputs of ``design`` under ``ppo`` from one recorded deterministic episode:
     best_design.json (with that episode's return, distance, speed and length, and ``extra``),
     .usda, gait.html, gait.gif and best_gait.usda (animated). ``recorded``: ``(Evaluation, i)``
@@ -141,21 +129,17 @@ def write_design_outputs(
     Returns the files written, by kind, relative to ``run_dir``.
     """
     if recorded is None:
-        recorded = (
-            evaluate_episodes(ppo, grammar, [design], env_config, device=device, episodes=1, record=0, sizes=sizes),
-            0,
-        )
+        recorded = evaluate_episodes(ppo, grammar, [design], env_config, device=device, episodes=1, record=0,
+                                     sizes=sizes), 0
     episode, index = recorded
     stats = episode.design_stats(index, episode=0)
     files = {}
     record = {**json.loads(design.to_json()), **(extra or {}), "gait_episode": stats, "walking_rule": WALKING_RULE}
     write_atomic(run_dir / "best_design.json", json.dumps(record, indent=1))
     files["design"] = "best_design.json"
-    caption = [
-        f"design {design.id}",
-        f"return {fmt_return(stats['return'])}   speed {fmt_speed(stats['forward_speed_mps'])}"
-        f"{'' if stats['walking'] else '   (not walking)'}",
-    ]
+    caption = [f"design {design.id}",
+               f"return {fmt_return(stats['return'])}   speed {fmt_speed(stats['forward_speed_mps'])}"
+               f"{'' if stats['walking'] else '   (not walking)'}"]
     traj = episode.trajectories.get(index)
     try:
         from ..engine import export_usd
@@ -170,21 +154,14 @@ def write_design_outputs(
     try:
         from ..engine.viewer import write_html
 
-        write_html(
-            design,
-            run_dir / "gait.html",
-            trajectory=traj,
-            terrain=terrain,
-            caption=caption,
-            title=f"nlimb design {design.id}",
-        )
+        write_html(design, run_dir / "gait.html", trajectory=traj, terrain=terrain, caption=caption,
+                   title=f"nlimb design {design.id}")
         files["gait"] = "gait.html"
     except ImportError as e:
         log(f"skipping the gait animation: {e}")
     if traj is not None:
-        write_gait_gif(
-            design, traj, run_dir / "gait.gif", control_dt=episode.control_dt, caption=caption, terrain=terrain
-        )
+        write_gait_gif(design, traj, run_dir / "gait.gif", control_dt=episode.control_dt, caption=caption,
+                       terrain=terrain)
         files["gait_video"] = "gait.gif"
     return files
 
@@ -252,54 +229,26 @@ def write_run_outputs(coopt, run_dir: str | Path, log=None, interim: bool = Fals
     probability = {d.id: p for d, p, _ in top}
     episodes = cfg.run.eval_episodes
     # One batch for both controllers: on a CPU the per-step cost, not the env count, dominates.
-    progress(
-        f"evaluating {len(candidates)} designs x {episodes} episodes with the final controller and the "
-        "initial one (rebuilt from the run's seed), recording each design's first episode"
-    )
+    progress(f"evaluating {len(candidates)} designs x {episodes} episodes with the final controller and the "
+             "initial one (rebuilt from the run's seed), recording each design's first episode")
     final, initial = evaluate_controllers(
-        [coopt.ppo, initial_controller(cfg, coopt.env.sizes, coopt.device)],
-        coopt.grammar,
-        candidates,
-        cfg.env,
-        device=coopt.wp_device,
-        episodes=episodes,
-        record=range(len(candidates)),
-        sizes=coopt.env.sizes,
-    )
+        [coopt.ppo, initial_controller(cfg, coopt.env.sizes, coopt.device)], coopt.grammar, candidates, cfg.env,
+        device=coopt.wp_device, episodes=episodes, record=range(len(candidates)), sizes=coopt.env.sizes)
     mean_returns = final.returns.mean(axis=1)
     best_index = int(np.nanargmax(mean_returns)) if np.isfinite(mean_returns).any() else 0
     best = candidates[best_index]
-    rows = [
-        {
-            "id": d.id,
-            "probability": probability.get(d.id),
-            "description": d.describe(),
-            **final.design_stats(i),
-            "initial": initial.design_stats(i),
-        }
-        for i, d in enumerate(candidates)
-    ]
+    rows = [{"id": d.id, "probability": probability.get(d.id), "description": d.describe(),
+             **final.design_stats(i), "initial": initial.design_stats(i)} for i, d in enumerate(candidates)]
     best_row = rows[best_index]
     mode_design, mode_probability, _ = top[0]
-    entropy = (
-        coopt.history.entropies[-1][1]
-        if coopt.history.entropies
-        else coopt.dist.entropy(num_samples=512, generator=coopt.generator)
-    )
+    entropy = coopt.history.entropies[-1][1] if coopt.history.entropies else coopt.dist.entropy(
+        num_samples=512, generator=coopt.generator)
     progress(f"writing the gait of the best design {best.id} (HTML, GIF, animated USD)")
-    files = write_design_outputs(
-        coopt.ppo,
-        coopt.grammar,
-        best,
-        cfg.env,
-        run_dir,
-        device=coopt.wp_device,
-        sizes=coopt.env.sizes,
-        log=say,
-        terrain=coopt.env.terrain[best_index * episodes % coopt.env.terrain.count],  # its env's
-        extra={"interim": interim, "evaluation": best_row, "env_steps": coopt.env_steps},
-        recorded=(final, best_index),
-    )
+    files = write_design_outputs(coopt.ppo, coopt.grammar, best, cfg.env, run_dir, device=coopt.wp_device,
+                                 sizes=coopt.env.sizes, log=say,
+                                 terrain=coopt.env.terrain[best_index * episodes % coopt.env.terrain.count],  # its env's
+                                 extra={"interim": interim, "evaluation": best_row, "env_steps": coopt.env_steps},
+                                 recorded=(final, best_index))
     progress("drawing the designs and the plots")
     write_design_grid(candidates, [_design_caption(i, r) for i, r in enumerate(rows)], run_dir / "designs.png")
     files["designs_picture"] = "designs.png"
@@ -322,20 +271,13 @@ def write_run_outputs(coopt, run_dir: str | Path, log=None, interim: bool = Fals
         "converged": coopt.converged,
         "terrain": cfg.env.terrain,
         "grammar": cfg.grammar,
-        "wall_clock": {
-            "training_s": training_s,
-            "sessions": sessions,
-            "outputs_s": round(time.perf_counter() - start, 1),
-        },
+        "wall_clock": {"training_s": training_s, "sessions": sessions,
+                       "outputs_s": round(time.perf_counter() - start, 1)},
         "entropy": entropy,
         "walking_rule": WALKING_RULE,
         "eval_episodes": episodes,
-        "mode_design": {
-            "id": mode_design.id,
-            "probability": mode_probability,
-            "samples": samples,
-            "description": mode_design.describe(),
-        },
+        "mode_design": {"id": mode_design.id, "probability": mode_probability, "samples": samples,
+                        "description": mode_design.describe()},
         "best_design": best_row,
         "top_designs": rows,
         "verdict": verdict(rows, best_row, coopt.env_steps),
@@ -348,38 +290,30 @@ def write_run_outputs(coopt, run_dir: str | Path, log=None, interim: bool = Fals
     return summary
 
 
-WALKING_RULE = (
-    f"walking: the root travels forward (+x) more than {WALKING_SPEED} m/s x the episode time limit "
-    "in a deterministic episode (a fall within seconds does not count, however fast)"
-)
+WALKING_RULE = (f"walking: the root travels forward (+x) more than {WALKING_SPEED} m/s x the episode time limit "
+                "in a deterministic episode (a fall within seconds does not count, however fast)")
 MODE_SAMPLES = 1024  # designs sampled to find the most probable ones
 
 
 def verdict(rows: list, best: dict, env_steps: int) -> str:
     """One plain sentence or two: does anything walk, and did training help the best design."""
     walkers = [r for r in rows if r["walking"]]
-    gain = (
-        f"Under the initial controller the best design scored {fmt_return(best['initial']['return'])} "
-        f"at {fmt_speed(best['initial']['forward_speed_mps'])}; now {fmt_return(best['return'])} "
-        f"at {fmt_speed(best['forward_speed_mps'])}."
-    )
+    gain = (f"Under the initial controller the best design scored {fmt_return(best['initial']['return'])} "
+            f"at {fmt_speed(best['initial']['forward_speed_mps'])}; now {fmt_return(best['return'])} "
+            f"at {fmt_speed(best['forward_speed_mps'])}.")
     if not walkers:
         fastest = max((r["forward_speed_mps"] for r in rows if r["forward_speed_mps"] is not None), default=None)
         farthest = max((r["forward_distance_m"] for r in rows if r["forward_distance_m"] is not None), default=None)
-        return (
-            f"No design walks: none of the top designs keeps moving forward at {WALKING_SPEED} m/s over an "
-            f"episode (farthest {fmt_distance(farthest)}, fastest {fmt_speed(fastest)} before its episode "
-            f"ended). {env_steps:,} env steps did not teach a gait; the returns come from staying upright. "
-            f"Train longer (--steps) or on a GPU. {gain}"
-        )
-    travel = f"travels {fmt_distance(best['forward_distance_m'])} forward at {fmt_speed(best['forward_speed_mps'])}"
+        return (f"No design walks: none of the top designs keeps moving forward at {WALKING_SPEED} m/s over an "
+                f"episode (farthest {fmt_distance(farthest)}, fastest {fmt_speed(fastest)} before its episode "
+                f"ended). {env_steps:,} env steps did not teach a gait; the returns come from staying upright. "
+                f"Train longer (--steps) or on a GPU. {gain}")
+    travel = (f"travels {fmt_distance(best['forward_distance_m'])} forward at {fmt_speed(best['forward_speed_mps'])}")
     if best["walking"]:
         return f"{len(walkers)} of {len(rows)} top designs walk; the best design (by return) {travel}. {gain}"
-    return (
-        f"{len(walkers)} of {len(rows)} top designs walk, but not the best design by return, which only {travel} "
-        f"(the fastest: {max(walkers, key=lambda r: r['forward_speed_mps'])['id']} at "
-        f"{fmt_speed(max(r['forward_speed_mps'] for r in walkers))}). {gain}"
-    )
+    return (f"{len(walkers)} of {len(rows)} top designs walk, but not the best design by return, which only {travel} "
+            f"(the fastest: {max(walkers, key=lambda r: r['forward_speed_mps'])['id']} at "
+            f"{fmt_speed(max(r['forward_speed_mps'] for r in walkers))}). {gain}")
 
 
 def fmt_return(x) -> str:
@@ -405,11 +339,9 @@ def fmt_probability(x) -> str:
 
 
 def _design_caption(i: int, row: dict) -> list[str]:
-    return [
-        f"#{i + 1} {row['id']}  p {fmt_probability(row['probability'])}",
-        f"return {fmt_return(row['return'])}  {fmt_speed(row['forward_speed_mps'])}"
-        f"{'  walking' if row['walking'] else ''}",
-    ]
+    return [f"#{i + 1} {row['id']}  p {fmt_probability(row['probability'])}",
+            f"return {fmt_return(row['return'])}  {fmt_speed(row['forward_speed_mps'])}"
+            f"{'  walking' if row['walking'] else ''}"]
 
 
 def training_wall_clock(metrics_path: Path) -> tuple[float | None, int]:
@@ -439,11 +371,8 @@ def summary_markdown(s: dict) -> str:
     best, mode = s["best_design"], s["mode_design"]
     out = [f"# nlimb run: {s['grammar']} on {s['terrain']}", ""]
     if s["interim"]:
-        out += [
-            f"**Interim results**: the run stopped at {s['env_steps']:,} of {s['steps_budget']:,} env steps. "
-            "`nlimb-train --resume` on this folder finishes it and writes them again.",
-            "",
-        ]
+        out += [f"**Interim results**: the run stopped at {s['env_steps']:,} of {s['steps_budget']:,} env steps. "
+                "`nlimb-train --resume` on this folder finishes it and writes them again.", ""]
     out += [
         f"**{s['verdict']}**",
         "",
@@ -467,13 +396,11 @@ def summary_markdown(s: dict) -> str:
     ]
     for d in s["top_designs"]:
         i = d["initial"]
-        out.append(
-            f"| `{d['id']}` | {fmt_probability(d['probability'])} | {fmt_return(i['return'])} → "
-            f"{fmt_return(d['return'])} | {fmt_distance(i['forward_distance_m'])} → "
-            f"{fmt_distance(d['forward_distance_m'])} | {fmt_speed(i['forward_speed_mps'])} → "
-            f"{fmt_speed(d['forward_speed_mps'])} | {_fmt_length(i['episode_length'])} → "
-            f"{_fmt_length(d['episode_length'])} | {'yes' if d['walking'] else 'no'} | {d['description']} |"
-        )
+        out.append(f"| `{d['id']}` | {fmt_probability(d['probability'])} | {fmt_return(i['return'])} → "
+                   f"{fmt_return(d['return'])} | {fmt_distance(i['forward_distance_m'])} → "
+                   f"{fmt_distance(d['forward_distance_m'])} | {fmt_speed(i['forward_speed_mps'])} → "
+                   f"{fmt_speed(d['forward_speed_mps'])} | {_fmt_length(i['episode_length'])} → "
+                   f"{_fmt_length(d['episode_length'])} | {'yes' if d['walking'] else 'no'} | {d['description']} |")
     if s["baselines"]:
         out += ["", "Baselines (best return): " + ", ".join(f"{k} {fmt_return(v)}" for k, v in s["baselines"].items())]
     files = s["files"]

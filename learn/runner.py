@@ -53,15 +53,8 @@ class Runner:
     (env steps at which a checkpoint is kept for good) and the stop signals, which are handled
     from construction to :meth:`close`."""
 
-    def __init__(
-        self,
-        run_dir: Path,
-        logger: RunLogger | None,
-        *,
-        keep_checkpoints: int,
-        ctx: DistContext | SingleProcess = SINGLE_PROCESS,
-        milestones=(),
-    ):
+    def __init__(self, run_dir: Path, logger: RunLogger | None, *, keep_checkpoints: int,
+                 ctx: DistContext | SingleProcess = SINGLE_PROCESS, milestones=()):
         self.run_dir, self.logger, self.ctx = Path(run_dir), logger, ctx
         self.writer = CheckpointWriter(run_dir, keep=keep_checkpoints)
         self.milestones = sorted(milestones)
@@ -118,11 +111,8 @@ class Runner:
         except DivergenceError as e:
             self.writer.close()  # the last checkpoint, finite, lands on disk
             last = list_checkpoints(self.run_dir)
-            kept = (
-                f"the last finite checkpoint is {last[-1].relative_to(self.run_dir)}"
-                if last
-                else "no checkpoint was written before"
-            )
+            kept = f"the last finite checkpoint is {last[-1].relative_to(self.run_dir)}" if last else \
+                "no checkpoint was written before"
             raise TrainingDiverged(f"training diverged at iteration {self._current}: {e}; {kept}") from None
 
     def _learn(self, task: Task) -> bool:

@@ -162,15 +162,8 @@ def command(args, ctx: DistContext | SingleProcess) -> int:
         if ctx.is_main:
             sys.stdout.write(to_toml(cfg))
         return 0
-    return train(
-        cfg,
-        run_dir,
-        resuming,
-        Path(args.compare_with) if args.compare_with else None,
-        dist_ctx=ctx,
-        force=args.force,
-        source=settings_source(args),
-    )
+    return train(cfg, run_dir, resuming, Path(args.compare_with) if args.compare_with else None, dist_ctx=ctx,
+                 force=args.force, source=settings_source(args))
 
 
 def resolve_run(args, ctx: DistContext | SingleProcess) -> tuple[TrainConfig, Path, bool]:
@@ -196,22 +189,11 @@ def study(args) -> int:
     """--algorithm generalization --from RUN."""
     if not args.study_run:
         raise ConfigError("--algorithm generalization needs --from RUN_DIR, the N-LIMB run to study")
-    extra = [
-        name
-        for name, given in (
-            ("--resume", args.resume),
-            ("--preset", args.preset),
-            ("--config", args.config),
-            ("--compare-with", args.compare_with),
-            ("--out", args.out),
-        )
-        if given
-    ]
+    extra = [name for name, given in (("--resume", args.resume), ("--preset", args.preset), ("--config", args.config),
+                                      ("--compare-with", args.compare_with), ("--out", args.out)) if given]
     if extra:
-        raise ConfigError(
-            f"--algorithm generalization studies the --from run with its own config.toml and writes "
-            f"into it; {', '.join(extra)} cannot be used with it (give changes with --set)"
-        )
+        raise ConfigError(f"--algorithm generalization studies the --from run with its own config.toml and writes "
+                          f"into it; {', '.join(extra)} cannot be used with it (give changes with --set)")
     run_dir = Path(args.study_run)
     cfg = build_config(files=[nlimb_run_config(args.study_run, "--from")], overrides=overrides_from_args(args))
     validate_runtime(cfg)
@@ -240,15 +222,8 @@ def agree(ctx: DistContext | SingleProcess, fn, share: bool = True):
     return value
 
 
-def train(
-    cfg: TrainConfig,
-    run_dir: Path,
-    resuming: bool,
-    compare_with: Path | None = None,
-    dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS,
-    force: bool = False,
-    source: str = "",
-) -> int:
+def train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | None = None,
+          dist_ctx: DistContext | SingleProcess = SINGLE_PROCESS, force: bool = False, source: str = "") -> int:
     """One N-LIMB (or baseline) run. Under torchrun (``dist_ctx`` of several ranks) this is one
     rank of the job: every rank trains, rank 0 alone reads and writes the run folder
     (checkpoints gather every rank's envs to it) and logs. Nothing is written before the run
@@ -265,26 +240,16 @@ def train(
         raise
 
 
-def start_and_train(
-    cfg: TrainConfig,
-    run_dir: Path,
-    resuming: bool,
-    compare_with: Path | None,
-    ctx: DistContext | SingleProcess,
-    force: bool,
-    source: str,
-) -> int:
+def start_and_train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_with: Path | None,
+                    ctx: DistContext | SingleProcess, force: bool, source: str) -> int:
     """train()'s work, on a run folder it may have created."""
     state = agree(ctx, lambda: open_run_folder(cfg, run_dir, resuming, force), share=False)  # on rank 0; split below
     if cfg.run.algorithm != "nlimb":
         return run_baseline(cfg, run_dir, state, compare_with)
 
     if cfg.coopt.t0 >= cfg.run.steps and ctx.is_main:
-        print(
-            f"nlimb-train: warning: coopt.t0 = {cfg.coopt.t0:,} is at or above run.steps = {cfg.run.steps:,}: "
-            "the design distribution will never be updated",
-            file=sys.stderr,
-        )
+        print(f"nlimb-train: warning: coopt.t0 = {cfg.coopt.t0:,} is at or above run.steps = {cfg.run.steps:,}: "
+              "the design distribution will never be updated", file=sys.stderr)
     coopt = CoOptimizer(cfg, dist_ctx=ctx)
     if resuming:
         restore(coopt, state, ctx)
@@ -293,42 +258,25 @@ def start_and_train(
     if resuming and ctx.is_main:
         print(f"nlimb-train: resumed {run_dir} at iteration {coopt.iteration} ({coopt.env_steps:,} env steps)")
     entropies = coopt.history.entropies
-    logger = (
-        RunLogger(
-            run_dir,
-            cfg,
-            start_steps=coopt.env_steps,
-            resumed=resuming,
-            source=source,
-            dist_entropy=entropies[-1][1]["derivation"] if entropies else float("nan"),
-        )
-        if ctx.is_main
-        else None
-    )
-    with Runner(
-        run_dir, logger, keep_checkpoints=cfg.run.keep_checkpoints, ctx=ctx, milestones=milestone_steps(cfg)
-    ) as runner:
+    logger = RunLogger(run_dir, cfg, start_steps=coopt.env_steps, resumed=resuming, source=source,
+                       dist_entropy=entropies[-1][1]["derivation"] if entropies else float("nan")) if ctx.is_main else None
+    with Runner(run_dir, logger, keep_checkpoints=cfg.run.keep_checkpoints, ctx=ctx,
+                milestones=milestone_steps(cfg)) as runner:
         finished = runner.learn(coopt)
     if not finished:
         by, code = stop_status(runner.stop_signal)
         if ctx.is_main:
-            print(
-                f"nlimb-train: stopped by {by} at iteration {coopt.iteration}; checkpoint saved, continue with "
-                f"--resume {run_dir}. Writing the interim outputs of the best so far",
-                file=sys.stderr,
-                flush=True,
-            )
+            print(f"nlimb-train: stopped by {by} at iteration {coopt.iteration}; checkpoint saved, continue with "
+                  f"--resume {run_dir}. Writing the interim outputs of the best so far", file=sys.stderr, flush=True)
             write_run_outputs(coopt, run_dir, interim=True)
         return code
     if not ctx.is_main:
         return 0
     summary = write_run_outputs(coopt, run_dir)
     best = summary["best_design"]
-    print(
-        f"nlimb-train: done, {coopt.env_steps:,} env steps. Best design {best['id']} "
-        f"(return {'n/a' if best['return'] is None else format(best['return'], '.1f')}): {best['description']}. "
-        f"Results in {run_dir}/"
-    )
+    print(f"nlimb-train: done, {coopt.env_steps:,} env steps. Best design {best['id']} "
+          f"(return {'n/a' if best['return'] is None else format(best['return'], '.1f')}): {best['description']}. "
+          f"Results in {run_dir}/")
     return 0
 
 
@@ -342,15 +290,13 @@ def open_run_folder(cfg: TrainConfig, run_dir: Path, resuming: bool, force: bool
         check_resumable(cfg, state, run_dir)
         return state
     if list_checkpoints(run_dir):
-        raise ConfigError(
-            f"run folder {run_dir} already has checkpoints; resume it with --resume {run_dir} or choose another --out"
-        )
+        raise ConfigError(f"run folder {run_dir} already has checkpoints; resume it with --resume {run_dir} "
+                          "or choose another --out")
     entries = sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else []
     if entries and not force:
         shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
-        raise ConfigError(
-            f"run folder {run_dir} is not empty ({shown}); choose another --out, or give --force to write into it"
-        )
+        raise ConfigError(f"run folder {run_dir} is not empty ({shown}); choose another --out, "
+                          "or give --force to write into it")
     return None
 
 
@@ -376,26 +322,20 @@ def check_resumable(cfg: TrainConfig, state: dict, run_dir: Path) -> None:
     for key in [f"model.{f.name}" for f in fields(cfg.model)] + ["env.sim.sphere_spacing"]:
         old, new = (functools.reduce(getattr, key.split("."), c) for c in (saved, cfg))
         if old != new:
-            raise ConfigError(
-                f"--resume {run_dir}: the run has {key} = {old}, not {new}; its controller's shapes cannot change"
-            )
+            raise ConfigError(f"--resume {run_dir}: the run has {key} = {old}, not {new}; its controller's shapes "
+                              "cannot change")
     needed = CoOptimizer.SHARED_KEYS + CoOptimizer.RANK_KEYS if algorithm == "nlimb" else ("ledger", "ppo", "stage")
     missing = [k for k in needed if k not in state]
     if missing or (algorithm == "nlimb" and not all(isinstance(state[k], dict) for k in ("ppo", "dist", "counters"))):
-        raise CheckpointError(
-            f"{path} is not a whole {algorithm} checkpoint" + (f" (it lacks {', '.join(missing)})" if missing else "")
-        )
+        raise CheckpointError(f"{path} is not a whole {algorithm} checkpoint"
+                              + (f" (it lacks {', '.join(missing)})" if missing else ""))
     dist = state.get("dist") if algorithm == "nlimb" else None
     extra = dist.get("_extra_state") if isinstance(dist, dict) else None
-    old_print = (extra.get("fingerprint") if isinstance(extra, dict) else None) or load_grammar(
-        saved.grammar
-    ).fingerprint
+    old_print = (extra.get("fingerprint") if isinstance(extra, dict) else None) or load_grammar(saved.grammar).fingerprint
     new_print = load_grammar(cfg.grammar).fingerprint
     if old_print != new_print:
-        raise ConfigError(
-            f"--resume {run_dir}: the grammar {cfg.grammar} (fingerprint {new_print}) is not the run's "
-            f"{saved.grammar} (fingerprint {old_print})"
-        )
+        raise ConfigError(f"--resume {run_dir}: the grammar {cfg.grammar} (fingerprint {new_print}) is not the run's "
+                          f"{saved.grammar} (fingerprint {old_print})")
 
 
 @contextmanager
@@ -412,7 +352,6 @@ def checkpoint_fits(path: str):
 def restore(coopt: CoOptimizer, state: dict | None, ctx: DistContext | SingleProcess) -> None:
     """Load the checkpoint ``state`` (read on rank 0, None elsewhere): the shared learner state
     on every rank, and each rank its own envs where the layout fits."""
-
     def split():
         with checkpoint_fits(state["path"]):
             return CoOptimizer.split_checkpoint(state, ctx.world_size), state["path"]
@@ -426,10 +365,8 @@ def restore(coopt: CoOptimizer, state: dict | None, ctx: DistContext | SinglePro
     restored = ctx.gather_objects(restored)
     if ctx.is_main and not all(restored):
         fresh = [r for r, ok in enumerate(restored) if not ok]
-        print(
-            f"nlimb-train: ranks {fresh} start fresh envs and designs (the checkpoint has no envs of theirs "
-            f"with {coopt.cfg.env.num_envs} envs); the learner state is restored on every rank"
-        )
+        print(f"nlimb-train: ranks {fresh} start fresh envs and designs (the checkpoint has no envs of theirs "
+              f"with {coopt.cfg.env.num_envs} envs); the learner state is restored on every rank")
 
 
 def start_run_folder(cfg: TrainConfig, run_dir: Path, resuming: bool, iteration: int) -> None:

@@ -57,10 +57,8 @@ def designs_line(grammar, derivations: int) -> str:
         return format_count(derivations)
     if a.status == "ambiguous":
         designs = format_count(a.designs) if a.designs is not None else "fewer (too many to count exactly)"
-        return (
-            f"{designs}, from {format_count(derivations)} derivations: the grammar is ambiguous ({a.reason}); "
-            "uniform sampling is refused"
-        )
+        return (f"{designs}, from {format_count(derivations)} derivations: the grammar is ambiguous ({a.reason}); "
+                "uniform sampling is refused")
     return f"{format_count(derivations)} derivations, maybe fewer designs: {a.reason}"
 
 
@@ -82,10 +80,8 @@ def cmd_sample(args) -> int:
     # One generator for the whole run, so --n 10 starts with the same designs as --n 5.
     rng = np.random.default_rng(args.seed)
     if args.mode == "uniform" and grammar.max_depth is not None and grammar.ambiguity.status == "unknown":
-        print(
-            f"nlimb: warning: uniform over derivations, which may not be uniform over designs: {grammar.ambiguity.reason}",
-            file=sys.stderr,
-        )
+        print(f"nlimb: warning: uniform over derivations, which may not be uniform over designs: {grammar.ambiguity.reason}",
+              file=sys.stderr)
     for _ in range(args.n):
         design = grammar.sample(rng=rng, mode=args.mode)
         if args.out is not None:
@@ -142,9 +138,7 @@ def import_engine(what: str, module: str, names: tuple[str, ...]):
 
 def cmd_export(args) -> int:
     if args.usd is None and args.html is None and args.mjcf is None and args.urdf is None:
-        raise CommandError(
-            "nothing to export: give --usd OUT.usda, --html OUT.html, --mjcf OUT.xml and/or --urdf OUT.urdf"
-        )
+        raise CommandError("nothing to export: give --usd OUT.usda, --html OUT.html, --mjcf OUT.xml and/or --urdf OUT.urdf")
     if args.usd is not None and args.usd.suffix.lower() not in USD_SUFFIXES:
         raise CommandError(f"{args.usd}: a USD file must end in {', '.join(USD_SUFFIXES)}")
     for path, suffix in ((args.mjcf, ".xml"), (args.urdf, ".urdf")):
@@ -224,31 +218,21 @@ def cmd_evaluate(args) -> int:
     sizes = PaddedSizes.for_grammar(grammar, env.sim.sphere_spacing)
     for design in designs:
         need = PaddedSizes.for_designs([design], env.sim.sphere_spacing)
-        too_big = [
-            f"{getattr(need, k)} {k}"
-            for k in ("bodies", "dofs", "geoms", "spheres")
-            if getattr(need, k) > getattr(sizes, k)
-        ]
+        too_big = [f"{getattr(need, k)} {k}" for k in ("bodies", "dofs", "geoms", "spheres") if getattr(need, k) > getattr(sizes, k)]
         if too_big:
-            raise CommandError(
-                f"design {design.id} has {', '.join(too_big)}: more than the largest design of the run's "
-                f"grammar '{cfg.grammar}', which its controller is built for"
-            )
+            raise CommandError(f"design {design.id} has {', '.join(too_big)}: more than the largest design of the run's "
+                               f"grammar '{cfg.grammar}', which its controller is built for")
     mismatch = grammar_mismatch(designs[0], grammar) if args.design is not None else None
     if mismatch:  # after every error: bad input stays one line
-        print(
-            f"nlimb: warning: {args.design}: {mismatch}; the run's controller was trained on that grammar's designs",
-            file=sys.stderr,
-        )
+        print(f"nlimb: warning: {args.design}: {mismatch}; the run's controller was trained on that grammar's designs",
+              file=sys.stderr)
     episodes = args.episodes or cfg.run.eval_episodes
     if "ledger" in state:  # a baseline run: its controller is the best candidate's
         trained = f"controller of its best candidate, {state['ledger']['best']}"
     else:
         trained = f"controller after {state['counters']['env_steps']:,} env steps"
-    print(
-        f"run {args.run_dir} ({Path(state['path']).name}): {trained}; terrain {env.terrain}; "
-        f"{episodes} deterministic episode{'s' * (episodes > 1)} per design"
-    )
+    print(f"run {args.run_dir} ({Path(state['path']).name}): {trained}; terrain {env.terrain}; "
+          f"{episodes} deterministic episode{'s' * (episodes > 1)} per design")
     returns, _ = evaluate_designs(ppo, grammar, designs, env, device=device, episodes=episodes, sizes=sizes)
     for design, r in zip(designs, returns):
         print(f"{design.id}  return {r.mean():.3f} ± {r.std():.3f}  {design.describe()}")
@@ -257,13 +241,10 @@ def cmd_evaluate(args) -> int:
         print(f"best: {designs[best].id}  return {returns[best].mean():.3f}")
     if args.html is not None:
         (write_html,) = import_engine("the HTML viewer", "nlimb.engine.viewer", ("write_html",))
-        _, trajectory = evaluate_designs(
-            ppo, grammar, [designs[best]], env, device=device, episodes=1, record=0, sizes=sizes
-        )
-        print(
-            f"wrote {write_html(designs[best], args.html, trajectory=trajectory, terrain=terrain)} "
-            f"(gait of {designs[best].id})"
-        )
+        _, trajectory = evaluate_designs(ppo, grammar, [designs[best]], env, device=device, episodes=1, record=0,
+                                         sizes=sizes)
+        print(f"wrote {write_html(designs[best], args.html, trajectory=trajectory, terrain=terrain)} "
+              f"(gait of {designs[best].id})")
     return 0
 
 
@@ -272,10 +253,8 @@ def grammar_mismatch(design: Design, grammar) -> str | None:
     if design.grammar_fingerprint is None:
         return f"design {design.id} records no grammar fingerprint, so it may not be from grammar '{grammar.name}'"
     if design.grammar_fingerprint != grammar.fingerprint:
-        return (
-            f"design {design.id} is from grammar '{design.grammar_name}' (fingerprint {design.grammar_fingerprint}), "
-            f"not the run's grammar '{grammar.name}' (fingerprint {grammar.fingerprint})"
-        )
+        return (f"design {design.id} is from grammar '{design.grammar_name}' (fingerprint {design.grammar_fingerprint}), "
+                f"not the run's grammar '{grammar.name}' (fingerprint {grammar.fingerprint})")
     return None
 
 
@@ -309,9 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name, help, description, examples, run):
         # The raw formatter keeps the examples one per line; so wrap the description here.
         sub = commands.add_parser(
-            name,
-            help=help,
-            description=textwrap.fill(description, 80),
+            name, help=help, description=textwrap.fill(description, 80),
             epilog="examples:\n" + "\n".join(f"  {e}" for e in examples),
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
@@ -319,144 +296,93 @@ def build_parser() -> argparse.ArgumentParser:
         return sub
 
     count = command(
-        "count",
-        "count a grammar's designs and give its size bounds",
+        "count", "count a grammar's designs and give its size bounds",
         "Print the exact number of complete designs a grammar derives, and the largest and smallest "
         "design sizes (bodies, joints, hinge dofs, capsules); the engine pads batches to the largest.",
-        ["nlimb count", "nlimb count --grammar my_grammar.toml"],
-        cmd_count,
+        ["nlimb count", "nlimb count --grammar my_grammar.toml"], cmd_count,
     )
     count.add_argument("--grammar", default="hexapod", metavar="NAME_OR_FILE", help=GRAMMAR_HELP)
 
     sample = command(
-        "sample",
-        "sample random designs",
+        "sample", "sample random designs",
         "Sample designs from a grammar and print one line per design: its canonical id and a "
         "description. The same seed always gives the same designs.",
-        ["nlimb sample --n 5", "nlimb sample --n 100 --mode uniform --seed 3 --out designs/"],
-        cmd_sample,
+        ["nlimb sample --n 5", "nlimb sample --n 100 --mode uniform --seed 3 --out designs/"], cmd_sample,
     )
     sample.add_argument("--grammar", default="hexapod", metavar="NAME_OR_FILE", help=GRAMMAR_HELP)
+    sample.add_argument("--seed", type=seed_int, default=0, metavar="N", help="random seed, 0 or more (default: %(default)s)")
+    sample.add_argument("--n", type=positive_int, default=1, metavar="K", help="how many designs (default: %(default)s)")
     sample.add_argument(
-        "--seed", type=seed_int, default=0, metavar="N", help="random seed, 0 or more (default: %(default)s)"
-    )
-    sample.add_argument(
-        "--n", type=positive_int, default=1, metavar="K", help="how many designs (default: %(default)s)"
-    )
-    sample.add_argument(
-        "--mode",
-        choices=("rules", "uniform"),
-        default="rules",
+        "--mode", choices=("rules", "uniform"), default="rules",
         help="'rules': every nonterminal picks one of its rules uniformly (the initial design "
         "distribution of N-LIMB); 'uniform': every complete design is equally likely (default: %(default)s)",
     )
     sample.add_argument(
-        "--out",
-        type=Path,
-        metavar="DIR",
+        "--out", type=Path, metavar="DIR",
         help="also write each design to DIR/<id>.json (created if needed; files are written atomically)",
     )
 
     def design_argument(sub):
+        sub.add_argument("design", type=Path, metavar="DESIGN.json", help="a design file, e.g. from 'nlimb sample --out'")
         sub.add_argument(
-            "design", type=Path, metavar="DESIGN.json", help="a design file, e.g. from 'nlimb sample --out'"
-        )
-        sub.add_argument(
-            "--grammar",
-            metavar="NAME_OR_FILE",
+            "--grammar", metavar="NAME_OR_FILE",
             help="also replay the file's derivation in this grammar and check it gives the same robot",
         )
 
     show = command(
-        "show",
-        "print a readable summary of a design",
+        "show", "print a readable summary of a design",
         "Print a design's totals, one row per rigid body (parent, part, mass, joint, mount, dofs) "
         "and one row per hinge (body, axis, limits, gear).",
-        ["nlimb show designs/0123456789abcdef.json"],
-        cmd_show,
+        ["nlimb show designs/0123456789abcdef.json"], cmd_show,
     )
     design_argument(show)
 
     export = command(
-        "export",
-        "write a design as USD, MJCF, URDF and/or a self-contained HTML viewer",
+        "export", "write a design as USD, MJCF, URDF and/or a self-contained HTML viewer",
         "Write a design as a USD stage with UsdPhysics schemas (.usda text, .usd/.usdc binary), "
         "a MuJoCo model (.xml), a URDF (.urdf) and/or a single HTML file that shows it in a browser "
         "without a server.",
-        [
-            "nlimb export d.json --usd d.usda",
-            "nlimb export d.json --html d.html --usd d.usdc",
-            "nlimb export d.json --mjcf d.xml --urdf d.urdf",
-        ],
-        cmd_export,
+        ["nlimb export d.json --usd d.usda", "nlimb export d.json --html d.html --usd d.usdc",
+         "nlimb export d.json --mjcf d.xml --urdf d.urdf"], cmd_export,
     )
     design_argument(export)
     export.add_argument("--usd", type=Path, metavar="OUT.usda", help="write a USD file (.usda, .usd or .usdc)")
     export.add_argument("--html", type=Path, metavar="OUT.html", help="write an HTML viewer")
-    export.add_argument(
-        "--mjcf", type=Path, metavar="OUT.xml", help="write a MuJoCo model (MJCF) with the engine's contact parameters"
-    )
-    export.add_argument(
-        "--urdf",
-        type=Path,
-        metavar="OUT.urdf",
-        help="write a URDF (links, joints, limits, inertias, collision capsules)",
-    )
+    export.add_argument("--mjcf", type=Path, metavar="OUT.xml", help="write a MuJoCo model (MJCF) with the engine's contact parameters")
+    export.add_argument("--urdf", type=Path, metavar="OUT.urdf", help="write a URDF (links, joints, limits, inertias, collision capsules)")
 
     view = command(
-        "view",
-        "show a design in a meshcat viewer",
+        "view", "show a design in a meshcat viewer",
         "Draw a design in meshcat. Without --zmq-url this starts a meshcat server, prints the page "
         "to open in a browser and serves it until Ctrl-C; with --zmq-url it draws into that "
         "running server and exits.",
-        ["nlimb view d.json --open", "nlimb view d.json --zmq-url tcp://127.0.0.1:6000"],
-        cmd_view,
+        ["nlimb view d.json --open", "nlimb view d.json --zmq-url tcp://127.0.0.1:6000"], cmd_view,
     )
     design_argument(view)
     view.add_argument("--zmq-url", metavar="URL", help="a running meshcat server's ZMQ address")
     view.add_argument("--open", action="store_true", help="open the viewer page in a web browser")
 
     evaluate = command(
-        "evaluate",
-        "evaluate designs with a trained controller",
+        "evaluate", "evaluate designs with a trained controller",
         "Load the controller of a run folder of nlimb-train from its last checkpoint (for a baseline run, "
         "the best candidate's) and run deterministic episodes of a design file, or of designs sampled from "
         "the run's grammar, on the run's terrain or another. Prints each design's return, mean ± standard "
         "deviation over the episodes, and with --html writes the gait of the best design.",
-        [
-            "nlimb evaluate runs/flat --design d.json",
-            "nlimb evaluate runs/flat --sample 8 --seed 1 --episodes 2",
-            "nlimb evaluate runs/flat --design d.json --terrain gaps --html gait.html",
-        ],
-        cmd_evaluate,
+        ["nlimb evaluate runs/flat --design d.json", "nlimb evaluate runs/flat --sample 8 --seed 1 --episodes 2",
+         "nlimb evaluate runs/flat --design d.json --terrain gaps --html gait.html"], cmd_evaluate,
     )
     evaluate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder of nlimb-train")
     which = evaluate.add_mutually_exclusive_group(required=True)
     which.add_argument("--design", type=Path, metavar="FILE.json", help="a design file, e.g. from 'nlimb sample --out'")
-    which.add_argument(
-        "--sample",
-        type=positive_int,
-        metavar="N",
-        help="N designs from the run grammar's initial distribution (every rule uniform)",
-    )
-    evaluate.add_argument(
-        "--seed", type=seed_int, default=0, metavar="S", help="seed of --sample (default: %(default)s)"
-    )
-    evaluate.add_argument(
-        "--episodes", type=positive_int, metavar="K", help="episodes per design (default: the run's run.eval_episodes)"
-    )
-    evaluate.add_argument(
-        "--terrain", metavar="KIND", help="flat, gaps, walls or a .npy/.png heightfield (default: the run's)"
-    )
-    evaluate.add_argument(
-        "--device",
-        choices=("auto", "cpu", "cuda"),
-        default="auto",
-        help="auto: CUDA if present, else CPU (default: %(default)s)",
-    )
-    evaluate.add_argument(
-        "--html", type=Path, metavar="OUT.html", help="write the best design's gait as an HTML viewer"
-    )
+    which.add_argument("--sample", type=positive_int, metavar="N",
+                       help="N designs from the run grammar's initial distribution (every rule uniform)")
+    evaluate.add_argument("--seed", type=seed_int, default=0, metavar="S", help="seed of --sample (default: %(default)s)")
+    evaluate.add_argument("--episodes", type=positive_int, metavar="K",
+                          help="episodes per design (default: the run's run.eval_episodes)")
+    evaluate.add_argument("--terrain", metavar="KIND", help="flat, gaps, walls or a .npy/.png heightfield (default: the run's)")
+    evaluate.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                          help="auto: CUDA if present, else CPU (default: %(default)s)")
+    evaluate.add_argument("--html", type=Path, metavar="OUT.html", help="write the best design's gait as an HTML viewer")
     return parser
 
 

@@ -74,12 +74,8 @@ class HostPool:
             return TaskStream(fn, args, None, max(total, 1))
         if self._executor is None:
             # spawn: the parent holds CUDA contexts and library threads that a fork would copy.
-            self._executor = ProcessPoolExecutor(
-                self.workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_worker_init,
-                initargs=(os.getpid(),),
-            )
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_worker_init, initargs=(os.getpid(),))
         # Two chunks per worker even out their lengths.
         return TaskStream(fn, args, self._executor, -(-total // (2 * self.workers)))
 

@@ -33,26 +33,7 @@ def nlimb_run(tmp_path_factory, small_grammar):
     # Designs are resampled after 3 iterations (24 steps per env, more than an episode), so
     # every design has finished an episode and feeds the one update of p_phi.
     assert EPISODE < 3 * ROLLOUT
-    assert (
-        main(
-            [
-                "--out",
-                str(run),
-                "--grammar",
-                str(small_grammar),
-                "--steps",
-                str(3 * ITERATION),
-                "--t0",
-                str(2 * ITERATION),
-                "--set",
-                f"coopt.resample_every={3 * ROLLOUT}",
-                "--set",
-                "coopt.design_batch=4",
-                "--set",
-                "coopt.top_designs=1",
-                *TINY,
-            ]
-        )
-        == 0
-    )
+    assert main(["--out", str(run), "--grammar", str(small_grammar), "--steps", str(3 * ITERATION),
+                 "--t0", str(2 * ITERATION), "--set", f"coopt.resample_every={3 * ROLLOUT}",
+                 "--set", "coopt.design_batch=4", "--set", "coopt.top_designs=1", *TINY]) == 0
     return run

@@ -26,36 +26,11 @@ def body_morphology(bodies: list[dict]) -> Morphology:
     (1.0), ``hinges`` [(axis, lower, upper)] and per-joint ``damping``, ``armature``,
     ``stiffness``, ``gear``, ``velocity_limit``.
     """
-    fields = {
-        k: []
-        for k in (
-            "body_part",
-            "body_parent",
-            "body_mount",
-            "body_joint",
-            "body_mirrored",
-            "body_joint_pos",
-            "body_joint_quat",
-            "body_mass",
-            "body_com",
-            "body_inertia",
-            "geom_body",
-            "geom_from",
-            "geom_to",
-            "geom_radius",
-            "geom_density",
-            "geom_friction",
-            "dof_body",
-            "dof_axis",
-            "dof_lower",
-            "dof_upper",
-            "dof_gear",
-            "dof_damping",
-            "dof_armature",
-            "dof_stiffness",
-            "dof_velocity_limit",
-        )
-    }
+    fields = {k: [] for k in ("body_part", "body_parent", "body_mount", "body_joint", "body_mirrored", "body_joint_pos",
+                              "body_joint_quat", "body_mass", "body_com", "body_inertia", "geom_body", "geom_from",
+                              "geom_to", "geom_radius", "geom_density", "geom_friction", "dof_body", "dof_axis",
+                              "dof_lower", "dof_upper", "dof_gear", "dof_damping", "dof_armature", "dof_stiffness",
+                              "dof_velocity_limit")}
     for b, spec in enumerate(bodies):
         density, friction = spec.get("density", 1000.0), spec.get("friction", 1.0)
         part = Part(f"p{b}", tuple(Capsule(tuple(a), tuple(c), r) for a, c, r in spec["geoms"]), density, friction)
@@ -82,23 +57,12 @@ def body_morphology(bodies: list[dict]) -> Morphology:
             fields["dof_axis"].append(axis)
             fields["dof_lower"].append(lo)
             fields["dof_upper"].append(hi)
-            for name, default in (
-                ("gear", 10.0),
-                ("damping", 0.0),
-                ("armature", 0.0),
-                ("stiffness", 0.0),
-                ("velocity_limit", 100.0),
-            ):
+            for name, default in (("gear", 10.0), ("damping", 0.0), ("armature", 0.0), ("stiffness", 0.0),
+                                  ("velocity_limit", 100.0)):
                 fields[f"dof_{name}"].append(spec.get(name, default))
     ints = ("body_parent", "geom_body", "dof_body")
-    arrays = {
-        k: (
-            list(v)
-            if k in ("body_part", "body_mount", "body_joint")
-            else np.array(v, dtype=int if k in ints else bool if k == "body_mirrored" else float)
-        )
-        for k, v in fields.items()
-    }
+    arrays = {k: (list(v) if k in ("body_part", "body_mount", "body_joint") else
+                  np.array(v, dtype=int if k in ints else bool if k == "body_mirrored" else float)) for k, v in fields.items()}
     for k, shape in (("dof_axis", (-1, 3)), ("geom_from", (-1, 3)), ("geom_to", (-1, 3))):
         arrays[k] = arrays[k].reshape(shape)
     m = Morphology(**arrays, rest_root_height=0.0)
@@ -125,26 +89,12 @@ def build_design(grammar, choice: dict[str, str]) -> Design:
     return pd.to_design()
 
 
-LARGEST = dict(
-    START="three_segments",
-    BODY_PART="big_body",
-    BODY_JOINT="body_sphere",
-    SHOULDER_JOINT="shoulder_sphere",
-    FIRST_LIMB_PART="two_link_leg",
-    SECOND_LIMB_PART="second_limb",
-    LIMB_PART="big_limb",
-    LIMB_JOINT="limb_knee",
-)
-SMALLEST = dict(
-    START="two_segments",
-    BODY_PART="small_body",
-    BODY_JOINT="body_pitch",
-    SHOULDER_JOINT="shoulder_yaw",
-    FIRST_LIMB_PART="one_link_leg",
-    SECOND_LIMB_PART="second_limb",
-    LIMB_PART="small_limb",
-    LIMB_JOINT="limb_pitch",
-)
+LARGEST = dict(START="three_segments", BODY_PART="big_body", BODY_JOINT="body_sphere", SHOULDER_JOINT="shoulder_sphere",
+               FIRST_LIMB_PART="two_link_leg", SECOND_LIMB_PART="second_limb", LIMB_PART="big_limb",
+               LIMB_JOINT="limb_knee")
+SMALLEST = dict(START="two_segments", BODY_PART="small_body", BODY_JOINT="body_pitch", SHOULDER_JOINT="shoulder_yaw",
+                FIRST_LIMB_PART="one_link_leg", SECOND_LIMB_PART="second_limb", LIMB_PART="small_limb",
+                LIMB_JOINT="limb_pitch")
 
 
 def largest_hexapod(grammar) -> Design:
@@ -182,13 +132,8 @@ def make_sim(designs, config: SimConfig | None = None, terrain: TerrainBank | No
 
 def set_state(sim: Simulator, root_pos=None, root_rot=None, root_vel=None, joint_q=None, joint_qd=None):
     """Write state arrays from numpy (joint arrays are [link, env]) and recompute the link poses."""
-    for name, value in (
-        ("root_pos", root_pos),
-        ("root_rot", root_rot),
-        ("root_vel", root_vel),
-        ("joint_q", joint_q),
-        ("joint_qd", joint_qd),
-    ):
+    for name, value in (("root_pos", root_pos), ("root_rot", root_rot), ("root_vel", root_vel),
+                        ("joint_q", joint_q), ("joint_qd", joint_qd)):
         if value is not None:
             getattr(sim.state, name).assign(np.asarray(value, np.float32))
     sim.state.env_status.zero_()
@@ -240,13 +185,7 @@ def numpy_kinematics(m: Morphology, root_pos, root_R, q, qd=None, omega0=None, v
             axis = frame @ m.dof_axis[d]
             frame = frame @ axis_angle(m.dof_axis[d], q[d])
             w = w + axis * qd[d]
-            out["dof_axis"][d], out["dof_R"][d], out["dof_pos"][d], out["dof_w"][d], out["dof_v"][d] = (
-                axis,
-                frame,
-                pos,
-                w,
-                v,
-            )
+            out["dof_axis"][d], out["dof_R"][d], out["dof_pos"][d], out["dof_w"][d], out["dof_v"][d] = axis, frame, pos, w, v
         out["pos"][b], out["R"][b], out["w"][b], out["v"][b] = pos, frame, w, v
     return out
 
@@ -260,13 +199,8 @@ def mirror_pairs(m: Morphology) -> list[tuple[int, int]]:
     pairs = []
     for b in range(1, m.num_bodies):
         if m.body_mirrored[b]:
-            twin = max(
-                c
-                for c in range(b)
-                if m.body_parent[c] == m.body_parent[b]
-                and not m.body_mirrored[c]
-                and m.body_mount[c] == m.body_mount[b]
-            )
+            twin = max(c for c in range(b) if m.body_parent[c] == m.body_parent[b] and not m.body_mirrored[c]
+                       and m.body_mount[c] == m.body_mount[b])
             pairs += [(twin + k, b + k) for k in range(b - twin)]
     return pairs
 
@@ -274,20 +208,12 @@ def mirror_pairs(m: Morphology) -> list[tuple[int, int]]:
 def link_arrays(sim: Simulator, env: int) -> dict:
     """One env's link poses/twists and mass properties, as float64 numpy."""
     n = int(sim.model.env_num_links.numpy()[env])
-
     def col(a):
         return a.numpy()[:n, env].astype(np.float64)
-
     return dict(
-        n=n,
-        pos=col(sim.state.link_pos),
-        rot=col(sim.state.link_rot),
-        vel=col(sim.state.link_vel),
-        mass=col(sim.model.link_mass),
-        com=col(sim.model.link_com),
-        inertia=col(sim.model.link_inertia),
-        qd=col(sim.state.joint_qd),
-        armature=col(sim.model.dof_armature),
+        n=n, pos=col(sim.state.link_pos), rot=col(sim.state.link_rot), vel=col(sim.state.link_vel),
+        mass=col(sim.model.link_mass), com=col(sim.model.link_com), inertia=col(sim.model.link_inertia),
+        qd=col(sim.state.joint_qd), armature=col(sim.model.dof_armature),
     )
 
 
@@ -328,8 +254,8 @@ def body_momentum_energy(sim: Simulator, m: Morphology, env: int = 0, point=(0.0
     root_pos = sim.state.root_pos.numpy()[env].astype(np.float64)
     R0 = quat_xyzw_to_matrix(sim.state.root_rot.numpy()[env])
     twist = sim.state.root_vel.numpy()[env].astype(np.float64)  # root axes
-    q = sim.state.joint_q.numpy()[1 : m.num_dofs + 1, env].astype(np.float64)
-    qd = sim.state.joint_qd.numpy()[1 : m.num_dofs + 1, env].astype(np.float64)
+    q = sim.state.joint_q.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
+    qd = sim.state.joint_qd.numpy()[1:m.num_dofs + 1, env].astype(np.float64)
     k = numpy_kinematics(m, root_pos, R0, q, qd, omega0=R0 @ twist[:3], v0=R0 @ twist[3:])
     P, L = np.zeros(3), np.zeros(3)
     E = 0.5 * float(np.sum(m.dof_armature * qd**2))

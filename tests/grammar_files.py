@@ -288,17 +288,10 @@ def branching_grammar(max_depth: int | None = None) -> str:
     with no max_depth a rule-uniform derivation may never end. With depth budget d there are
     t(d) = 1 + t(d - 1)**3 designs, t(1) = 1."""
     depth = f"max_depth = {max_depth}" if max_depth is not None else ""
-    head = (
-        f'[grammar]\nname = "branching"\nlibrary = "parts.toml"\nstart = "TREE"\n{depth}\n[symbols]\nnodes = ["TREE"]\n'
-    )
-    children = ", ".join(
-        f'{{ parent = "l", child = "{c}", symbol = "{j}", mount = "end" }}'
-        for c, j in (("a", "hinge_y"), ("b", "hinge_z"), ("c", "ball"))
-    )
-    return (
-        head
-        + one_part_rule("leaf", "TREE", "limb_a")
-        + f"""
+    head = f'[grammar]\nname = "branching"\nlibrary = "parts.toml"\nstart = "TREE"\n{depth}\n[symbols]\nnodes = ["TREE"]\n'
+    children = ", ".join(f'{{ parent = "l", child = "{c}", symbol = "{j}", mount = "end" }}'
+                         for c, j in (("a", "hinge_y"), ("b", "hinge_z"), ("c", "ball")))
+    return head + one_part_rule("leaf", "TREE", "limb_a") + f"""
 [[rule]]
 name = "fork"
 lhs = "TREE"
@@ -307,4 +300,3 @@ nodes = [{{ id = "l", symbol = "limb_b" }}, {{ id = "a", symbol = "TREE" }}, {{ 
          {{ id = "c", symbol = "TREE" }}]
 edges = [{children}]
 """
-    )

@@ -56,9 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @wp.kernel
-def random_joint_f(
-    seed: int, counter: wp.array(dtype=wp.int32), gear: wp.array(dtype=float), joint_f: wp.array(dtype=float)
-):
+def random_joint_f(seed: int, counter: wp.array(dtype=wp.int32), gear: wp.array(dtype=float), joint_f: wp.array(dtype=float)):
     """Newton's actions: U(-1, 1) * gear per DOF, a fresh draw every control step (graph replays too)."""
     i = wp.tid()
     state = wp.rand_init(seed, counter[0] * joint_f.shape[0] + i)
@@ -71,58 +69,32 @@ def bump(counter: wp.array(dtype=wp.int32)):
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda", help="cpu or cuda (cuda:N)")
     p.add_argument("--envs", type=int, nargs="+", default=[2048, 8192, 16384], help="env counts to time")
     p.add_argument("--terrain", default="gaps", help="flat, gaps, walls or a .npy/.png heightfield")
-    p.add_argument(
-        "--terrain-count",
-        type=int,
-        default=1,
-        help="terrains in our bank (env e uses e %% count); Newton always gets terrain 0 only",
-    )
+    p.add_argument("--terrain-count", type=int, default=1,
+                   help="terrains in our bank (env e uses e %% count); Newton always gets terrain 0 only")
     p.add_argument("--designs", type=int, default=256, help="distinct random designs, repeated over the envs")
     p.add_argument("--grammar", default="hexapod")
     p.add_argument("--substeps", type=int, default=None, help="our substeps per control step (default: SimConfig's)")
-    p.add_argument(
-        "--newton-substeps",
-        type=int,
-        default=8,
-        help="Newton Featherstone substeps per control step (it needs ~8 at 60 Hz on these robots)",
-    )
+    p.add_argument("--newton-substeps", type=int, default=8,
+                   help="Newton Featherstone substeps per control step (it needs ~8 at 60 Hz on these robots)")
     p.add_argument("--steps", type=int, default=100, help="timed calls per repeat")
-    p.add_argument(
-        "--repeats",
-        type=int,
-        default=None,
-        help="repeats per measurement, the median is reported (default: 5 on CUDA, 3 on CPU)",
-    )
+    p.add_argument("--repeats", type=int, default=None,
+                   help="repeats per measurement, the median is reported (default: 5 on CUDA, 3 on CPU)")
     p.add_argument("--warmup", type=int, default=30, help="our control steps before timing (compile, capture, settle)")
     p.add_argument("--newton-warmup", type=int, default=10, help="Newton control steps before timing")
-    p.add_argument(
-        "--newton-steps",
-        type=int,
-        default=10,
-        help="timed Newton control steps per repeat (its steps take ~0.5-2 s on an H100 and vary <1%%)",
-    )
+    p.add_argument("--newton-steps", type=int, default=10,
+                   help="timed Newton control steps per repeat (its steps take ~0.5-2 s on an H100 and vary <1%%)")
     p.add_argument("--newton-repeats", type=int, default=3, help="repeats of the Newton timing (median)")
-    p.add_argument(
-        "--newton-collide",
-        choices=("substep", "step"),
-        default="substep",
-        help="run Newton's collision pipeline before every substep (as our contacts) or once per control step",
-    )
+    p.add_argument("--newton-collide", choices=("substep", "step"), default="substep",
+                   help="run Newton's collision pipeline before every substep (as our contacts) or once per control step")
     p.add_argument("--swap-envs", type=int, default=2048, help="envs whose designs one set_designs call swaps")
     p.add_argument("--skip-newton", action="store_true")
     p.add_argument("--newton-max-envs", type=int, default=16384, help="build Newton only up to this many envs")
-    p.add_argument(
-        "--newton-contacts-per-shape",
-        type=int,
-        default=12,
-        help="rigid contact capacity per robot shape (capsule-heightfield pairs make several each)",
-    )
+    p.add_argument("--newton-contacts-per-shape", type=int, default=12,
+                   help="rigid contact capacity per robot shape (capsule-heightfield pairs make several each)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON file to write (default: bench_<card>_<date>.json)")
     return p.parse_args(argv)
@@ -224,21 +196,15 @@ def bench_ours(args, grammar, pool, fresh, bank, E, device, log):
         "articulation": (lambda: articulation(m, d, sim_cfg), sim_cfg.substeps),
         "reward_termination": (lambda: rewards(m, d, ep, grid, task), 1),
         "reset": (lambda: resets(m, d, ep, grid, task), 1),
-        "observations": (
-            lambda: observations(m, d, grid, task, env.obs_body, env.obs_geom, env.obs_dof, env.obs_global),
-            1,
-        ),
+        "observations": (lambda: observations(m, d, grid, task, env.obs_body, env.obs_geom, env.obs_dof,
+                                              env.obs_global), 1),
         "sensing": (lambda: sensing(d, grid, env.obs_terrain), 1),
     }
     out = {"build_s": build_s, "substeps": sim_cfg.substeps, "stages": {}}
     for name, (fn, per_step) in stages.items():
         sec, reps = timer(fn, graph=True)
-        out["stages"][name] = {
-            "ms_per_call": sec * 1e3,
-            "calls_per_control_step": per_step,
-            "ms_per_control_step": sec * 1e3 * per_step,
-            "repeats_ms": [r * 1e3 for r in reps],
-        }
+        out["stages"][name] = {"ms_per_call": sec * 1e3, "calls_per_control_step": per_step,
+                               "ms_per_control_step": sec * 1e3 * per_step, "repeats_ms": [r * 1e3 for r in reps]}
         log(f"  ours {E:6d} envs  {name:18s} {sec * 1e3:9.3f} ms/call  x{per_step}")
     sec, reps = timer(control_step)
     out["control_step_ms"] = sec * 1e3
@@ -247,10 +213,8 @@ def bench_ours(args, grammar, pool, fresh, bank, E, device, log):
     out["stage_sum_ms"] = sum(s["ms_per_control_step"] for s in out["stages"].values())
     counters = env.info["counters"].cpu().numpy().tolist()
     out["counters_episodes_falls_timeouts_explosions"] = counters
-    log(
-        f"  ours {E:6d} envs  control step       {sec * 1e3:9.3f} ms  ({E / sec:,.0f} env-steps/s; stages sum "
-        f"{out['stage_sum_ms']:.3f} ms)"
-    )
+    log(f"  ours {E:6d} envs  control step       {sec * 1e3:9.3f} ms  ({E / sec:,.0f} env-steps/s; stages sum "
+        f"{out['stage_sum_ms']:.3f} ms)")
 
     # Design swaps. Each call swaps the first n envs and restarts them; timed one call at a time
     # between device syncs, after one untimed call.
@@ -316,13 +280,8 @@ def bench_newton(args, pool, field, E, device, log):
     states = [s0, s1]
 
     def control_step():
-        wp.launch(
-            random_joint_f,
-            dim=model.joint_dof_count,
-            inputs=[args.seed, counter, gear],
-            outputs=[control.joint_f],
-            device=device,
-        )
+        wp.launch(random_joint_f, dim=model.joint_dof_count, inputs=[args.seed, counter, gear], outputs=[control.joint_f],
+                  device=device)
         wp.launch(bump, dim=1, inputs=[counter], device=device)
         a, b = states
         for k in range(sub):
@@ -344,26 +303,15 @@ def bench_newton(args, pool, field, E, device, log):
     q = s0.joint_q.numpy()
     peak = int(contacts.rigid_contact_count.numpy()[0])
     out = {
-        "build_s": build_s,
-        "solver_pipeline_setup_s": setup_s,
-        "substeps": sub,
-        "bodies": model.body_count,
-        "shapes": model.shape_count,
-        "dofs": model.joint_dof_count,
-        "rigid_contact_max": contact_max,
-        "rigid_contacts_last_step": peak,
-        "contact_overflow": peak >= contact_max,
-        "finite": bool(np.all(np.isfinite(q))),
-        "control_step_ms": sec * 1e3,
-        "control_step_repeats_ms": [r * 1e3 for r in reps],
-        "env_steps_per_s": E / sec,
-        "terrain": "terrain 0 of our bank as a Newton heightfield",
-        "collide": f"once per {args.newton_collide}",
+        "build_s": build_s, "solver_pipeline_setup_s": setup_s, "substeps": sub,
+        "bodies": model.body_count, "shapes": model.shape_count, "dofs": model.joint_dof_count,
+        "rigid_contact_max": contact_max, "rigid_contacts_last_step": peak,
+        "contact_overflow": peak >= contact_max, "finite": bool(np.all(np.isfinite(q))),
+        "control_step_ms": sec * 1e3, "control_step_repeats_ms": [r * 1e3 for r in reps], "env_steps_per_s": E / sec,
+        "terrain": "terrain 0 of our bank as a Newton heightfield", "collide": f"once per {args.newton_collide}",
     }
-    log(
-        f"  newton {E:6d} envs control step     {sec * 1e3:9.3f} ms  ({E / sec:,.0f} env-steps/s; build {build_s:.1f} s, "
-        f"{peak}/{contact_max} contacts{', NOT FINITE' if not out['finite'] else ''})"
-    )
+    log(f"  newton {E:6d} envs control step     {sec * 1e3:9.3f} ms  ({E / sec:,.0f} env-steps/s; build {build_s:.1f} s, "
+        f"{peak}/{contact_max} contacts{', NOT FINITE' if not out['finite'] else ''})")
     solver = pipeline = contacts = model = snap = None  # frees the device arrays before the next size
     return out
 
@@ -382,9 +330,7 @@ def card_name(device) -> str:
 
 def git_commit() -> str | None:
     try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
-        ).stdout.strip()
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     except Exception:  # noqa: BLE001
         return None
 
@@ -420,26 +366,15 @@ def main(argv=None):
     except ImportError:
         newton, newton_version = None, None
     report = {
-        "card": card_name(device),
-        "device": str(device),
-        "date": datetime.datetime.now().astimezone().isoformat(),
+        "card": card_name(device), "device": str(device), "date": datetime.datetime.now().astimezone().isoformat(),
         "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
-        "versions": {
-            "python": platform.python_version(),
-            "warp": wp.config.version,
-            "newton": newton_version,
-            "torch": torch.__version__,
-            "numpy": np.__version__,
-        },
-        "git_commit": git_commit(),
-        "host": platform.node(),
-        "settings": {k: v for k, v in vars(args).items()},
-        "results": {},
+        "versions": {"python": platform.python_version(), "warp": wp.config.version, "newton": newton_version,
+                     "torch": torch.__version__, "numpy": np.__version__},
+        "git_commit": git_commit(), "host": platform.node(),
+        "settings": {k: v for k, v in vars(args).items()}, "results": {},
     }
-    log(
-        f"bench on {report['card']}: envs {args.envs}, {len(pool)} designs, terrain {args.terrain}, "
-        f"steps {args.steps} x {args.repeats} repeats (median)"
-    )
+    log(f"bench on {report['card']}: envs {args.envs}, {len(pool)} designs, terrain {args.terrain}, "
+        f"steps {args.steps} x {args.repeats} repeats (median)")
     for E in args.envs:
         row = {"ours": bench_ours(args, grammar, pool, fresh, bank, E, device, log)}
         if args.skip_newton or newton is None:
@@ -457,14 +392,10 @@ def main(argv=None):
     # The final lines: a short table (remote tools return only the tail).
     sub = report["results"][str(args.envs[0])]["ours"]["substeps"]
     log(f"\nwrote {out}")
-    log(
-        f"{report['card']} | ours {sub} substeps, Newton Featherstone {args.newton_substeps} substeps, collide per {args.newton_collide} | "
-        f"terrain {args.terrain} | {len(pool)} designs | 60 Hz env-steps/s (median of {args.repeats}, Newton {args.newton_repeats})"
-    )
-    log(
-        f"{'envs':>6} {'ours ms':>9} {'ours steps/s':>13} {'newton ms':>10} {'newton steps/s':>15} {'ratio':>7} "
-        f"{'swap cached/fresh ms':>21}"
-    )
+    log(f"{report['card']} | ours {sub} substeps, Newton Featherstone {args.newton_substeps} substeps, collide per {args.newton_collide} | "
+        f"terrain {args.terrain} | {len(pool)} designs | 60 Hz env-steps/s (median of {args.repeats}, Newton {args.newton_repeats})")
+    log(f"{'envs':>6} {'ours ms':>9} {'ours steps/s':>13} {'newton ms':>10} {'newton steps/s':>15} {'ratio':>7} "
+        f"{'swap cached/fresh ms':>21}")
     for E in args.envs:
         r = report["results"][str(E)]
         o, n = r["ours"], r["newton"]

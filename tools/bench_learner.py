@@ -54,18 +54,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dofs", type=int, default=30)
     defaults = RunConfig()
     for name in SWITCHES:
-        p.add_argument(
-            "--" + name.replace("_", "-"),
-            choices=("auto", "on", "off"),
-            default=getattr(defaults, name),
-            help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)",
-        )
-    p.add_argument(
-        "--act-graph",
-        choices=("auto", "on", "off"),
-        default=defaults.act_graph,
-        help=f"run.act_graph: the rollout's act() as CUDA graphs (default: {defaults.act_graph}, as nlimb-train)",
-    )
+        p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
+                       help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
+    p.add_argument("--act-graph", choices=("auto", "on", "off"), default=defaults.act_graph,
+                   help=f"run.act_graph: the rollout's act() as CUDA graphs "
+                        f"(default: {defaults.act_graph}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--flop-envs", type=int, default=64, help="envs of the eager iteration that counts FLOPs")
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
@@ -73,9 +66,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def count_flops(
-    cfg: TrainConfig, structure_args: argparse.Namespace, num_envs: int, steps: int, dev: torch.device
-) -> tuple[float, float]:
+def count_flops(cfg: TrainConfig, structure_args: argparse.Namespace, num_envs: int, steps: int,
+                dev: torch.device) -> tuple[float, float]:
     """(rollout, update) FLOPs per env step of the controller of ``cfg``: one eager iteration
     (``steps`` act calls on ``num_envs`` envs, then the returns and the PPO update) under
     FlopCounterMode, which counts the matmuls and attention of forward and backward passes."""
@@ -144,34 +136,22 @@ def main(argv=None) -> int:
     minibatches = ppo.config.minibatches_for(T * E) * args.epochs
     card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"
     result = {
-        "card": card,
-        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join(sys.argv),
-        "torch": torch.__version__,
-        "settings": vars(args),
-        "bf16": bf16,
-        "first_iteration_s": first,
-        "rollout_act_s": rollout,
-        "update_s": update,
+        "card": card, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join(sys.argv), "torch": torch.__version__, "settings": vars(args), "bf16": bf16,
+        "first_iteration_s": first, "rollout_act_s": rollout, "update_s": update,
         "update_minibatch_ms": update / minibatches * 1e3,
         "learner_env_steps_per_s": T * E / (rollout + update),
-        "rollout_mflop_per_env_step": rollout_flops / 1e6,
-        "update_mflop_per_env_step": update_flops / 1e6,
-        "rollout_tflops": rollout_flops * T * E / rollout / 1e12,
-        "update_tflops": update_flops * T * E / update / 1e12,
+        "rollout_mflop_per_env_step": rollout_flops / 1e6, "update_mflop_per_env_step": update_flops / 1e6,
+        "rollout_tflops": rollout_flops * T * E / rollout / 1e12, "update_tflops": update_flops * T * E / update / 1e12,
     }
-    print(
-        f"{card}, torch {torch.__version__}, compile {args.compile}, bf16 {bf16}, tf32 {args.tf32}, "
-        f"small matmuls {args.small_matmuls}: "
-        f"{T} x act at {E} envs {rollout * 1e3:.0f} ms, update {update * 1e3:.0f} ms "
-        f"({minibatches} minibatches, {result['update_minibatch_ms']:.1f} ms each), first iteration {first:.1f} s, "
-        f"learner alone {result['learner_env_steps_per_s']:,.0f} env-steps/s"
-    )
-    print(
-        f"FLOPs per env step: rollout {rollout_flops / 1e6:.1f} M, update {update_flops / 1e6:.1f} M "
-        f"({args.epochs} epochs); achieved: rollout {result['rollout_tflops']:.1f} TFLOP/s, "
-        f"update {result['update_tflops']:.1f} TFLOP/s"
-    )
+    print(f"{card}, torch {torch.__version__}, compile {args.compile}, bf16 {bf16}, tf32 {args.tf32}, "
+          f"small matmuls {args.small_matmuls}: "
+          f"{T} x act at {E} envs {rollout * 1e3:.0f} ms, update {update * 1e3:.0f} ms "
+          f"({minibatches} minibatches, {result['update_minibatch_ms']:.1f} ms each), first iteration {first:.1f} s, "
+          f"learner alone {result['learner_env_steps_per_s']:,.0f} env-steps/s")
+    print(f"FLOPs per env step: rollout {rollout_flops / 1e6:.1f} M, update {update_flops / 1e6:.1f} M "
+          f"({args.epochs} epochs); achieved: rollout {result['rollout_tflops']:.1f} TFLOP/s, "
+          f"update {result['update_tflops']:.1f} TFLOP/s")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 

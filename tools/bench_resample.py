@@ -57,19 +57,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--grammar", default="hexapod")
     p.add_argument("--envs", type=int, default=8192, help="designs per resample (the gpu preset's envs)")
     p.add_argument("--design-batch", type=int, default=4096, help="designs per p_φ update (coopt.design_batch)")
-    p.add_argument(
-        "--workers",
-        type=int,
-        nargs="+",
-        default=[0, max(0, min(8, (os.cpu_count() or 1) - 1))],
-        help="host worker processes to compare (0: the main process alone)",
-    )
-    p.add_argument(
-        "--estimate-samples",
-        type=int,
-        default=None,
-        help="samples for the entropy and top-design estimates (default: as nlimb-train, min(2048, 4 x envs))",
-    )
+    p.add_argument("--workers", type=int, nargs="+", default=[0, max(0, min(8, (os.cpu_count() or 1) - 1))],
+                   help="host worker processes to compare (0: the main process alone)")
+    p.add_argument("--estimate-samples", type=int, default=None,
+                   help="samples for the entropy and top-design estimates (default: as nlimb-train, min(2048, 4 x envs))")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None, help="JSON file for the numbers")
     return p.parse_args(argv)
@@ -162,13 +153,10 @@ def main(argv=None) -> int:
             r = result["workers"][str(workers)]
             r["overlapped"] = {k: statistics.median(v) for k, v in overlapped.items()}
             o = r["overlapped"]
-            print(
-                f"{workers:2d} workers, {args.envs} designs: sample {r['sample']['wall_s']:.3f} s; "
-                f"build then pack {r['two_pass']['wall_s']:.3f} s (main CPU {r['two_pass']['cpu_s']:.3f}); "
-                f"fused {r['fused']['wall_s']:.3f} s (main CPU {r['fused']['cpu_s']:.3f}); overlapped: "
-                f"{o['alone_s']:.3f} s of work took {o['work_s']:.3f} s, then waited {o['wait_s']:.3f} s",
-                flush=True,
-            )
+            print(f"{workers:2d} workers, {args.envs} designs: sample {r['sample']['wall_s']:.3f} s; "
+                  f"build then pack {r['two_pass']['wall_s']:.3f} s (main CPU {r['two_pass']['cpu_s']:.3f}); "
+                  f"fused {r['fused']['wall_s']:.3f} s (main CPU {r['fused']['cpu_s']:.3f}); overlapped: "
+                  f"{o['alone_s']:.3f} s of work took {o['work_s']:.3f} s, then waited {o['wait_s']:.3f} s", flush=True)
 
     n = min(args.design_batch, args.envs)
     num = args.estimate_samples or min(2048, 4 * args.envs)
@@ -181,35 +169,20 @@ def main(argv=None) -> int:
             records = dist.sample(n, torch.Generator(device=dev).manual_seed(next(seeds)))
             returns = torch.randn(n, device=dev, generator=torch.Generator(device=dev).manual_seed(repeat))
             update_s = timed(lambda: design_ppo.update(records, returns), sync)[1]
-            estimate_s = timed(
-                lambda: (
-                    dist.entropy(num_samples=num, generator=torch.Generator(device=dev).manual_seed(next(seeds))),
-                    builder.top_designs(
-                        dist, 1, num_samples=num, generator=torch.Generator(device=dev).manual_seed(next(seeds))
-                    ),
-                ),
-                sync,
-            )[1]
+            estimate_s = timed(lambda: (dist.entropy(num_samples=num, generator=torch.Generator(device=dev).manual_seed(next(seeds))),
+                                        builder.top_designs(dist, 1, num_samples=num,
+                                                            generator=torch.Generator(device=dev).manual_seed(next(seeds)))),
+                               sync)[1]
             if repeat:
                 updates.append(update_s)
                 estimates.append(estimate_s)
     result.update({"design_update_s": statistics.median(updates), "estimates_s": statistics.median(estimates)})
-    print(
-        f"p_φ update on {n} designs {result['design_update_s']:.3f} s; entropy and top design from {num} "
-        f"samples each {result['estimates_s']:.3f} s",
-        flush=True,
-    )
+    print(f"p_φ update on {n} designs {result['design_update_s']:.3f} s; entropy and top design from {num} "
+          f"samples each {result['estimates_s']:.3f} s", flush=True)
 
     card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"
-    result = {
-        "card": card,
-        "host_cpus": os.cpu_count(),
-        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join(sys.argv),
-        "torch": torch.__version__,
-        "settings": vars(args),
-        **result,
-    }
+    result = {"card": card, "host_cpus": os.cpu_count(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+              "command": " ".join(sys.argv), "torch": torch.__version__, "settings": vars(args), **result}
     if args.out:
         write_atomic(Path(args.out), json.dumps(result, indent=2) + "\n")
     return 0

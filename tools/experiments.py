@@ -95,54 +95,16 @@ PROFILES = {
     "gpu": Profile("gpu", 100_000_000, ("--set", "run.keep_checkpoints=1"), 200_000.0, 90.0, None, 120.0),
     # The bookkeeping, not the gait: a network of a few thousand weights, 4 envs x 8 steps per
     # iteration, 20-step episodes, and the baselines shrunk so that 320 steps fit their plans.
-    "tiny": Profile(
-        "cpu",
-        320,
-        (
-            "--device",
-            "cpu",
-            "--envs",
-            "4",
-            "--set",
-            "model.embed_dim=8",
-            "--set",
-            "model.ff_dim=32",
-            "--set",
-            "model.terrain_hidden=16",
-            "--set",
-            "model.head_hidden=16",
-            "--set",
-            "ppo.num_steps=8",
-            "--set",
-            "env.max_episode_steps=20",
-            "--set",
-            "env.terrain_count=1",
-            "--set",
-            "run.eval_episodes=1",
-            "--set",
-            "coopt.resample_every=24",
-            "--set",
-            "coopt.design_batch=4",
-            "--set",
-            "coopt.top_designs=1",
-            "--set",
-            "baselines.candidates=2",
-            "--set",
-            "baselines.ablation_screen=2",
-            "--set",
-            "baselines.ablation_top=1",
-            "--set",
-            "generalization.designs=2",
-            "--set",
-            "generalization.budget_fraction=0.2",
-            "--set",
-            "run.host_workers=0",
-        ),
-        60.0,
-        10.0,
-        1,
-        0.0,
-    ),
+    "tiny": Profile("cpu", 320, (
+        "--device", "cpu", "--envs", "4",
+        "--set", "model.embed_dim=8", "--set", "model.ff_dim=32", "--set", "model.terrain_hidden=16",
+        "--set", "model.head_hidden=16", "--set", "ppo.num_steps=8", "--set", "env.max_episode_steps=20",
+        "--set", "env.terrain_count=1", "--set", "run.eval_episodes=1", "--set", "coopt.resample_every=24",
+        "--set", "coopt.design_batch=4", "--set", "coopt.top_designs=1", "--set", "baselines.candidates=2",
+        "--set", "baselines.ablation_screen=2", "--set", "baselines.ablation_top=1",
+        "--set", "generalization.designs=2", "--set", "generalization.budget_fraction=0.2",
+        "--set", "run.host_workers=0",
+    ), 60.0, 10.0, 1, 0.0),
 }
 
 
@@ -163,16 +125,11 @@ def make_protocol(args, saved: dict | None) -> dict:
     state yet, the options given over the profile's defaults."""
     given = {name: getattr(args, name) for name in PROTOCOL_OPTIONS if getattr(args, name) is not None}
     if saved is not None:
-        differ = [
-            f"--{name} ({saved[name]!r} in the state file)"
-            for name, value in given.items()
-            if normalise(name, value) != saved[name]
-        ]
+        differ = [f"--{name} ({saved[name]!r} in the state file)" for name, value in given.items()
+                  if normalise(name, value) != saved[name]]
         if differ:
-            raise DriverError(
-                f"{args.dir}/state.json was planned with other settings: {', '.join(differ)}; "
-                "leave them out, or use another --dir"
-            )
+            raise DriverError(f"{args.dir}/state.json was planned with other settings: {', '.join(differ)}; "
+                              "leave them out, or use another --dir")
         return saved
     profile = given.get("profile", "gpu")
     budget = normalise("budget", given.get("budget", PROFILES[profile].budget))
@@ -192,14 +149,10 @@ def make_protocol(args, saved: dict | None) -> dict:
     if len(protocol["seeds"]) != len(set(protocol["seeds"])):
         raise DriverError(f"--seeds repeats a seed: {protocol['seeds']}")
     if "nlimb" not in protocol["methods"] and protocol["generalization"]:
-        raise DriverError(
-            "the generalisation study needs the nlimb method; add it to --methods or give --generalization none"
-        )
+        raise DriverError("the generalisation study needs the nlimb method; add it to --methods or give --generalization none")
     unknown = [t for t in protocol["generalization"] if t not in protocol["terrains"]]
     if unknown:
-        raise DriverError(
-            f"--generalization {' '.join(unknown)}: not among --terrains {' '.join(protocol['terrains'])}"
-        )
+        raise DriverError(f"--generalization {' '.join(unknown)}: not among --terrains {' '.join(protocol['terrains'])}")
     return protocol
 
 
@@ -227,26 +180,12 @@ def planned_runs(protocol: dict) -> list[dict]:
     for terrain in protocol["terrains"]:
         for seed in protocol["seeds"]:
             for method in protocol["methods"]:
-                runs.append(
-                    {
-                        "key": run_key(terrain, method, seed),
-                        "terrain": terrain,
-                        "method": method,
-                        "seed": seed,
-                        "dir": f"{terrain}/{method}-s{seed}",
-                    }
-                )
+                runs.append({"key": run_key(terrain, method, seed), "terrain": terrain, "method": method,
+                             "seed": seed, "dir": f"{terrain}/{method}-s{seed}"})
         if terrain in protocol["generalization"]:
             seed = protocol["seeds"][0]
-            runs.append(
-                {
-                    "key": run_key(terrain, STUDY, seed),
-                    "terrain": terrain,
-                    "method": STUDY,
-                    "seed": seed,
-                    "dir": f"{terrain}/nlimb-s{seed}/generalization",
-                }
-            )
+            runs.append({"key": run_key(terrain, STUDY, seed), "terrain": terrain, "method": STUDY, "seed": seed,
+                         "dir": f"{terrain}/nlimb-s{seed}/generalization"})
     return runs
 
 
@@ -263,7 +202,7 @@ def matches(key: str, patterns: list[str] | None) -> bool:
         want = [p for p in pattern.strip("/").split("/") if p]
         if len(want) == 3 and not want[2].startswith("s"):
             want[2] = f"s{want[2]}"
-        if want == parts[: len(want)]:
+        if want == parts[:len(want)]:
             return True
     return False
 
@@ -276,17 +215,11 @@ class Experiment:
         self.root, self.protocol = root, protocol
         self.profile = PROFILES[protocol["profile"]]
         self.runs = planned_runs(protocol)
-        self.state = state or {
-            "format": STATE_FORMAT,
-            "version": STATE_VERSION,
-            "created": now_utc(),
-            "protocol": protocol,
-            "runs": {},
-        }
+        self.state = state or {"format": STATE_FORMAT, "version": STATE_VERSION, "created": now_utc(),
+                               "protocol": protocol, "runs": {}}
         for run in self.runs:
-            self.state["runs"].setdefault(
-                run["key"], {"dir": run["dir"], "status": "pending", "env_steps": 0, "wall_s": 0.0, "chunks": []}
-            )
+            self.state["runs"].setdefault(run["key"], {"dir": run["dir"], "status": "pending", "env_steps": 0,
+                                                       "wall_s": 0.0, "chunks": []})
 
     @staticmethod
     def load_state(root: Path) -> dict | None:
@@ -315,28 +248,14 @@ class Experiment:
 
     def blocked(self, run: dict) -> bool:
         """The study waits for its N-LIMB run."""
-        return (
-            run["method"] == STUDY
-            and self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]["status"] != "done"
-        )
+        return run["method"] == STUDY and \
+            self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]["status"] != "done"
 
     # ---- commands of a run -----------------------------------------------------------------
     def fresh_command(self, run: dict) -> list[str]:
         p = self.protocol
-        argv = [
-            *common_options(self),
-            "--terrain",
-            run["terrain"],
-            "--steps",
-            str(p["budget"]),
-            "--t0",
-            str(p["t0"]),
-            "--seed",
-            str(run["seed"]),
-            "--out",
-            str(self.path(run["dir"])),
-            "--no-progress",
-        ]
+        argv = [*common_options(self), "--terrain", run["terrain"], "--steps", str(p["budget"]), "--t0", str(p["t0"]),
+                "--seed", str(run["seed"]), "--out", str(self.path(run["dir"])), "--no-progress"]
         if run["method"] != "nlimb":
             argv += ["--algorithm", run["method"]]
         return argv
@@ -390,13 +309,8 @@ class Experiment:
 def common_options(exp: Experiment) -> list[str]:
     """The nlimb-train options every run of the protocol shares."""
     p = exp.protocol
-    return [
-        "--preset",
-        exp.profile.preset,
-        *exp.profile.args,
-        *(["--grammar", p["grammar"]] if p["grammar"] else []),
-        *(item for s in p["sets"] for item in ("--set", s)),
-    ]
+    return ["--preset", exp.profile.preset, *exp.profile.args, *(["--grammar", p["grammar"]] if p["grammar"] else []),
+            *(item for s in p["sets"] for item in ("--set", s))]
 
 
 def last_metrics(path: Path) -> dict:
@@ -419,13 +333,8 @@ def git_commit() -> str:
     root = Path(__file__).resolve().parent.parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.TimeoutExpired):
         head = None
     if head is None or head.returncode != 0:
@@ -468,15 +377,8 @@ def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: 
     metrics_path = exp.path(run["dir"]) / "metrics.jsonl"
     before = 0 if start_kind == "fresh" else exp.progress(run)
     first_iteration = last_metrics(metrics_path).get("iteration", 0) if start_kind != "fresh" else 0
-    chunk = {
-        "index": len(record["chunks"]) + 1,
-        "started": now_utc(),
-        "start": start_kind,
-        "commit": commit,
-        "card": card,
-        "host": platform.node(),
-        "env_steps_before": before,
-    }
+    chunk = {"index": len(record["chunks"]) + 1, "started": now_utc(), "start": start_kind, "commit": commit,
+             "card": card, "host": platform.node(), "env_steps_before": before}
     record["status"], record["active"] = "running", chunk
     exp.save()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -487,17 +389,14 @@ def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: 
     with open(log_path, "a") as log:
         log.write(f"\n==== chunk {chunk['index']} {chunk['started']}: nlimb-train {' '.join(argv)}\n")
         log.flush()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "nlimb.learn.train", *argv], stdout=log, stderr=subprocess.STDOUT, env=env
-        )
+        proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", *argv], stdout=log,
+                                stderr=subprocess.STDOUT, env=env)
         signalled = killed = None
         while proc.poll() is None:
             at = time.monotonic()
             if signalled is None:
-                iterations = (
-                    args.chunk_iterations
-                    and last_metrics(metrics_path).get("iteration", 0) - first_iteration >= args.chunk_iterations
-                )
+                iterations = args.chunk_iterations and \
+                    last_metrics(metrics_path).get("iteration", 0) - first_iteration >= args.chunk_iterations
                 if at >= end or stop.signal is not None or iterations:
                     proc.send_signal(signal.SIGTERM)  # N-LIMB: stop at the iteration's end, checkpointed
                     signalled = at
@@ -509,13 +408,8 @@ def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: 
     code = proc.returncode
     if code == 0 and exp.done_marker(run).exists():
         ended = "finished"
-    elif (signalled is not None or stop.signal is not None) and code in (
-        143,
-        130,
-        -signal.SIGTERM,
-        -signal.SIGINT,
-        -signal.SIGKILL,
-    ):
+    elif (signalled is not None or stop.signal is not None) and \
+            code in (143, 130, -signal.SIGTERM, -signal.SIGINT, -signal.SIGKILL):
         # 143/130: stopped at an iteration's end with a checkpoint; -SIGTERM: a process without
         # a handler died, and resumes from its last checkpoint; -SIGKILL: the grace ran out.
         # (A Ctrl-C reaches the run as well as the driver, and may end it before the SIGTERM.)
@@ -534,11 +428,9 @@ def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: 
     record["env_steps"] = final_steps(exp, run) if ended == "finished" else after
     record["status"] = {"finished": "done", "failed": "failed"}.get(ended, "partial")
     exp.save()
-    print(
-        f"experiments: {run['key']} chunk {chunk['index']} {ended} after {wall:.0f} s at "
-        f"{record['env_steps']:,} env steps (exit {code})" + (f"; log: {log_path}" if ended == "failed" else ""),
-        flush=True,
-    )
+    print(f"experiments: {run['key']} chunk {chunk['index']} {ended} after {wall:.0f} s at "
+          f"{record['env_steps']:,} env steps (exit {code})" + (f"; log: {log_path}" if ended == "failed" else ""),
+          flush=True)
     return ended
 
 
@@ -573,14 +465,8 @@ def command_run(exp: Experiment, args) -> int:
     failed_now, chunks = set(), 0
     try:
         while stop.signal is None and (args.max_chunks is None or chunks < args.max_chunks):
-            todo = [
-                r
-                for r in exp.runs
-                if matches(r["key"], args.only)
-                and exp.record(r)["status"] != "done"
-                and r["key"] not in failed_now
-                and not exp.blocked(r)
-            ]
+            todo = [r for r in exp.runs if matches(r["key"], args.only) and exp.record(r)["status"] != "done"
+                    and r["key"] not in failed_now and not exp.blocked(r)]
             if not todo:
                 break
             now = time.monotonic()
@@ -607,18 +493,11 @@ def estimate_s(exp: Experiment, run: dict, chunk_s: float) -> tuple[int, float]:
     steps = run_steps(exp, run)
     if exp.record(run)["status"] == "done":
         return 0, 0.0
-    done_steps = sum(
-        max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"])
-        for key, rec in exp.state["runs"].items()
-        if key.split("/")[1] == run["method"]
-        for c in rec["chunks"]
-    )
-    done_wall = sum(
-        c.get("wall_s") or 0
-        for key, rec in exp.state["runs"].items()
-        if key.split("/")[1] == run["method"]
-        for c in rec["chunks"]
-    )
+    done_steps = sum(max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"])
+                     for key, rec in exp.state["runs"].items() if key.split("/")[1] == run["method"]
+                     for c in rec["chunks"])
+    done_wall = sum(c.get("wall_s") or 0 for key, rec in exp.state["runs"].items()
+                    if key.split("/")[1] == run["method"] for c in rec["chunks"])
     rate = done_steps / done_wall if done_steps > 0 and done_wall > 0 else exp.profile.steps_per_s
     left = max(0, steps - exp.record(run)["env_steps"])
     training_s = left / rate
@@ -638,11 +517,9 @@ def run_steps(exp: Experiment, run: dict) -> int:
 
 def command_plan(exp: Experiment, args) -> int:
     p = exp.protocol
-    print(
-        f"profile {p['profile']} (nlimb-train --preset {exp.profile.preset}), budget {p['budget']:,} env steps per "
-        f"run, design updates from T0 = {p['t0']:,}, seeds {', '.join(map(str, p['seeds']))}; chunks of at most "
-        f"{args.chunk_minutes:g} min"
-    )
+    print(f"profile {p['profile']} (nlimb-train --preset {exp.profile.preset}), budget {p['budget']:,} env steps per "
+          f"run, design updates from T0 = {p['t0']:,}, seeds {', '.join(map(str, p['seeds']))}; chunks of at most "
+          f"{args.chunk_minutes:g} min")
     print(f"{'run':<28} {'folder':<34} {'env steps':>14} {'left':>14} {'est. time':>10}")
     total_s = 0.0
     for run in exp.runs:
@@ -666,10 +543,8 @@ def print_status(exp: Experiment, only=None) -> None:
         counts[status] = counts.get(status, 0) + 1
         last = rec["chunks"][-1] if rec["chunks"] else None
         where = f"{last['ended']} ({last['commit'][:12]}, {last['card']})" if last else ""
-        print(
-            f"{run['key']:<28} {status:<9} {rec['env_steps']:>14,} {run_steps(exp, run):>14,} "
-            f"{len(rec['chunks']):>6} {rec['wall_s'] / 60:>7.1f} m  {where}"
-        )
+        print(f"{run['key']:<28} {status:<9} {rec['env_steps']:>14,} {run_steps(exp, run):>14,} "
+              f"{len(rec['chunks']):>6} {rec['wall_s'] / 60:>7.1f} m  {where}")
     print("runs: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
 
 
@@ -683,16 +558,8 @@ ENTROPY_KEYS = ("design/dist_entropy", "design/entropy_derivation", "design/entr
 # The run folder's plots, kept with the raw data but not shown as pictures of designs.
 PLOTS = ("design_rewards.png", "generalization.png")
 # Files of a run folder kept as raw data (checkpoints and TensorBoard logs are not).
-RAW_FILES = (
-    "config.toml",
-    "metrics.jsonl",
-    "summary.json",
-    "summary.md",
-    "baseline.json",
-    "baselines.json",
-    "generalization.json",
-    "best_design.json",
-)
+RAW_FILES = ("config.toml", "metrics.jsonl", "summary.json", "summary.md", "baseline.json", "baselines.json",
+             "generalization.json", "best_design.json")
 
 
 def best_return(exp: Experiment, run: dict) -> float | None:
@@ -720,9 +587,7 @@ def provenance(exp: Experiment, runs: list[dict]) -> str:
     if not commits:
         return "no chunk has run yet"
     text = f"commit {', '.join(c[:12] for c in commits)}; card {', '.join(cards)}"
-    return text + (
-        " (**mixed**: these runs are not all from one commit and card)" if len(commits) > 1 or len(cards) > 1 else ""
-    )
+    return text + (" (**mixed**: these runs are not all from one commit and card)" if len(commits) > 1 or len(cards) > 1 else "")
 
 
 def read_metrics(path: Path) -> list[dict]:
@@ -772,10 +637,8 @@ def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
             rows = [m for m in read_metrics(exp.path(run["dir"]) / "metrics.jsonl") if "design/return_mean" in m]
             if rows:
                 curves.append({m["env_steps"]: (m["design/return_mean"], m["design/return_std"]) for m in rows})
-    lines = {
-        m: [v for r in runs if r["method"] == m and (v := best_return(exp, r)) is not None]
-        for m in exp.protocol["methods"]
-    }
+    lines = {m: [v for r in runs if r["method"] == m and (v := best_return(exp, r)) is not None]
+             for m in exp.protocol["methods"]}
     if not curves and not any(lines.values()):
         return False
     fig, ax = figure_axes(f"{terrain}: returns of sampled designs over training", footer)
@@ -784,21 +647,12 @@ def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
         mean = [statistics.mean(c[s][0] for c in curves) * REFERENCE_SCALE for s in steps]
         std = [statistics.mean(c[s][1] for c in curves) * REFERENCE_SCALE for s in steps]
         ax.plot(steps, mean, color=COLOURS["nlimb"], label=f"N-LIMB: designs from p_phi ({len(curves)} seeds)")
-        ax.fill_between(
-            steps,
-            [m - s for m, s in zip(mean, std)],
-            [m + s for m, s in zip(mean, std)],
-            color=COLOURS["nlimb"],
-            alpha=0.2,
-        )
+        ax.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
+                        color=COLOURS["nlimb"], alpha=0.2)
     for method, values in lines.items():
         if values:
-            ax.axhline(
-                statistics.mean(values) * REFERENCE_SCALE,
-                color=COLOURS[method],
-                linestyle="--",
-                label=f"{method}: best pair (mean of {len(values)})",
-            )
+            ax.axhline(statistics.mean(values) * REFERENCE_SCALE, color=COLOURS[method], linestyle="--",
+                       label=f"{method}: best pair (mean of {len(values)})")
     finish_figure(fig, ax, exp, "episode return x 0.01", path)
     return True
 
@@ -813,9 +667,7 @@ def plot_entropy(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
         # p_phi's own entropy where logged; else the estimate at each design update; else the
         # mean derivation entropy of the envs' current designs.
         key = next((k for k in ENTROPY_KEYS if any(k in m for m in rows)), ENTROPY_KEYS[-1])
-        points = [
-            (m["env_steps"], m[key]) for m in rows if isinstance(m.get(key), (int, float)) and math.isfinite(m[key])
-        ]
+        points = [(m["env_steps"], m[key]) for m in rows if isinstance(m.get(key), (int, float)) and math.isfinite(m[key])]
         if not points:
             continue
         if fig is None:
@@ -853,11 +705,8 @@ def command_report(exp: Experiment, args) -> int:
     p = exp.protocol
     winners = set()
     for terrain in p["terrains"]:
-        scored = [
-            (v, r["key"])
-            for r in exp.runs
-            if r["terrain"] == terrain and r["method"] != STUDY and (v := best_return(exp, r)) is not None
-        ]
+        scored = [(v, r["key"]) for r in exp.runs if r["terrain"] == terrain and r["method"] != STUDY
+                  and (v := best_return(exp, r)) is not None]
         by_method = {}
         for value, key in scored:
             method = key.split("/")[1]
@@ -896,22 +745,14 @@ def command_report(exp: Experiment, args) -> int:
     for terrain in p["terrains"]:
         out += terrain_section(exp, terrain, docs, results, copied)
     out += claims_section(exp)
-    out += [
-        "## Runs",
-        "",
-        "Which runs are done, and their chunks (`python tools/experiments.py status` shows the same):",
-        "",
-        "| run | status | env steps | chunks | wall time | commit | card |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    out += ["## Runs", "", "Which runs are done, and their chunks (`python tools/experiments.py status` shows the same):", "",
+            "| run | status | env steps | chunks | wall time | commit | card |", "|---|---|---|---|---|---|---|"]
     for run in exp.runs:
         rec = exp.record(run)
         commits = sorted({c["commit"][:12] for c in rec["chunks"]})
         cards = sorted({c["card"] for c in rec["chunks"]})
-        out.append(
-            f"| {run['key']} | {rec['status']} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
-            f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(cards) or '-'} |"
-        )
+        out.append(f"| {run['key']} | {rec['status']} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
+                   f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(cards) or '-'} |")
     out.append("")
     write_atomic(docs / "RESULTS.md", "\n".join(out))
     print(f"experiments: wrote {docs / 'RESULTS.md'} and {results}/")
@@ -923,71 +764,45 @@ def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, co
     method_runs = [r for r in runs if r["method"] != STUDY]
     where = provenance(exp, method_runs)
     footer = f"nlimb {terrain}: {where.split(' (')[0]}"
-    out = [
-        f"## {terrain.capitalize()}",
-        "",
-        f"Reference (paper, N-LIMB at 1e9 env steps): "
-        f"{REFERENCE_RETURNS.get(terrain, float('nan')):.1f}. Provenance: {where}.",
-        "",
-        "| method | seeds done | best return x 0.01 (mean ± std) | per seed | env steps per run | wall time per run |",
-        "|---|---|---|---|---|---|",
-    ]
+    out = [f"## {terrain.capitalize()}", "", f"Reference (paper, N-LIMB at 1e9 env steps): "
+           f"{REFERENCE_RETURNS.get(terrain, float('nan')):.1f}. Provenance: {where}.", "",
+           "| method | seeds done | best return x 0.01 (mean ± std) | per seed | env steps per run | wall time per run |",
+           "|---|---|---|---|---|---|"]
     for method in exp.protocol["methods"]:
         mine = [r for r in method_runs if r["method"] == method]
         done = [r for r in mine if exp.record(r)["status"] == "done"]
         values = [best_return(exp, r) for r in done]
         values = [v for v in values if v is not None]
-        per_seed = (
-            ", ".join(f"s{r['seed']} {v * REFERENCE_SCALE:.2f}" for r in done if (v := best_return(exp, r)) is not None)
-            or "-"
-        )
+        per_seed = ", ".join(f"s{r['seed']} {v * REFERENCE_SCALE:.2f}" for r in done
+                             if (v := best_return(exp, r)) is not None) or "-"
         steps = ", ".join(sorted({f"{exp.record(r)['env_steps']:,}" for r in done})) or "-"
-        wall = f"{statistics.mean(exp.record(r)['wall_s'] for r in done) / 60:.1f} min" if done else "-"
+        wall = (f"{statistics.mean(exp.record(r)['wall_s'] for r in done) / 60:.1f} min" if done else "-")
         out.append(f"| {method} | {len(done)}/{len(mine)} | {mean_std(values)} | {per_seed} | {steps} | {wall} |")
     out.append("")
     figures = docs / "results" / "figures"
     if plot_returns(exp, terrain, figures / f"returns_{terrain}.png", footer):
-        out += [
-            f"![returns over training on {terrain}](results/figures/returns_{terrain}.png)",
-            "",
-            f"Returns of designs sampled from the design distribution over training ({where}).",
-            "",
-        ]
+        out += [f"![returns over training on {terrain}](results/figures/returns_{terrain}.png)", "",
+                f"Returns of designs sampled from the design distribution over training ({where}).", ""]
     if plot_entropy(exp, terrain, figures / f"entropy_{terrain}.png", footer):
-        out += [
-            f"![design-distribution entropy on {terrain}](results/figures/entropy_{terrain}.png)",
-            "",
-            f"Entropy of the design distribution over training ({where}).",
-            "",
-        ]
+        out += [f"![design-distribution entropy on {terrain}](results/figures/entropy_{terrain}.png)", "",
+                f"Entropy of the design distribution over training ({where}).", ""]
     out += designs_section(exp, method_runs, copied)
     for run in runs:
         if run["method"] != STUDY or exp.record(run)["status"] != "done":
             continue
         study = json.loads((exp.path(nlimb_dir(run)) / "generalization.json").read_text())
         study_where = provenance(exp, [run])
-        out += [
-            f"### Generalisation ({run['key']})",
-            "",
-            f"Universal controller against {len(study['designs'])} separately trained controllers "
-            f"({study['separate_steps']:,} env steps each); {study_where}.",
-            "",
-            "| env steps | fraction of budget | fraction of separate return | designs compared |",
-            "|---|---|---|---|",
-        ]
+        out += [f"### Generalisation ({run['key']})", "",
+                f"Universal controller against {len(study['designs'])} separately trained controllers "
+                f"({study['separate_steps']:,} env steps each); {study_where}.", "",
+                "| env steps | fraction of budget | fraction of separate return | designs compared |", "|---|---|---|---|"]
         for point in study["checkpoints"]:
             fraction = "n/a" if point["fraction"] is None else f"{point['fraction']:.3f}"
-            out.append(
-                f"| {point['env_steps']:,} | {point['budget_fraction']:.2f} | {fraction} | {point['designs_compared']} |"
-            )
+            out.append(f"| {point['env_steps']:,} | {point['budget_fraction']:.2f} | {fraction} | {point['designs_compared']} |")
         out.append("")
         if plot_generalization(study, figures / f"generalization_{terrain}.png"):
-            out += [
-                f"![generalisation on {terrain}](results/figures/generalization_{terrain}.png)",
-                "",
-                f"The universal controller's return as a fraction of the separately trained ones' ({study_where}).",
-                "",
-            ]
+            out += [f"![generalisation on {terrain}](results/figures/generalization_{terrain}.png)", "",
+                    f"The universal controller's return as a fraction of the separately trained ones' ({study_where}).", ""]
     return out
 
 
@@ -1002,33 +817,23 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
             best = data["best_design"]
             design, description = best["id"], best["description"]
             mode = data["mode_design"]
-            top = ", ".join(
-                f"`{d['id']}` p {'n/a' if d.get('probability') is None else format(d['probability'], '.3g')}"
-                for d in data.get("top_designs", [])[:3]
-            )
+            top = ", ".join(f"`{d['id']}` p {'n/a' if d.get('probability') is None else format(d['probability'], '.3g')}"
+                            for d in data.get("top_designs", [])[:3])
             speed = "" if best.get("forward_speed_mps") is None else f"; {best['forward_speed_mps']:.3f} m/s"
-            distribution = (
-                f"mode `{mode['id']}` p {mode['probability']:.3g}; top sampled: {top or '-'}; "
-                f"converged: {'yes' if data['converged'] else 'no'}{speed}"
-            )
+            distribution = (f"mode `{mode['id']}` p {mode['probability']:.3g}; top sampled: {top or '-'}; "
+                            f"converged: {'yes' if data['converged'] else 'no'}{speed}")
         else:
             design, description, distribution = data["best_design"], data["best_description"], "-"
         files = copied.get(run["key"], [])
-        pictures = " ".join(
-            f"![{run['key']}](results/{f})" for f in files if f.endswith(".png") and Path(f).name not in PLOTS
-        )
+        pictures = " ".join(f"![{run['key']}](results/{f})" for f in files
+                            if f.endswith(".png") and Path(f).name not in PLOTS)
         gait = " ".join(f"[{Path(f).name}](results/{f})" for f in files if "/gait" in f) or "-"
         rows.append(f"| {run['key']} | `{design}` | {description} | {distribution} | {gait} | {pictures or '-'} |")
     if not rows:
         return []
-    return [
-        "Best designs (the gait animation is kept for each method's winner on the terrain):",
-        "",
-        "| run | best design | description | design distribution | gait | pictures |",
-        "|---|---|---|---|---|---|",
-        *rows,
-        "",
-    ]
+    return ["Best designs (the gait animation is kept for each method's winner on the terrain):", "",
+            "| run | best design | description | design distribution | gait | pictures |",
+            "|---|---|---|---|---|---|", *rows, ""]
 
 
 def claims_section(exp: Experiment) -> list[str]:
@@ -1037,20 +842,15 @@ def claims_section(exp: Experiment) -> list[str]:
     for terrain in exp.protocol["terrains"]:
         means = {}
         for method in exp.protocol["methods"]:
-            values = [
-                v
-                for r in exp.runs
-                if r["terrain"] == terrain and r["method"] == method and (v := best_return(exp, r)) is not None
-            ]
+            values = [v for r in exp.runs if r["terrain"] == terrain and r["method"] == method
+                      and (v := best_return(exp, r)) is not None]
             if values:
                 means[method] = statistics.mean(values) * REFERENCE_SCALE
-
         def order(a, b):
             if a not in means or b not in means:
                 return f"{a} vs {b}: not all runs done"
             verdict = "holds" if means[a] > means[b] else "**fails**"
             return f"{a} {means[a]:.2f} > {b} {means[b]:.2f}: {verdict}"
-
         checks = [order("nlimb", "random-search"), order("ablation", "random-search")]
         if terrain != "flat":
             checks.append(order("nlimb", "ablation"))
@@ -1062,26 +862,17 @@ def claims_section(exp: Experiment) -> list[str]:
 # ---- the command line -------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tools/experiments.py", description=__doc__.splitlines()[0])
-    p.add_argument(
-        "command",
-        choices=["plan", "run", "status", "report"],
-        help="plan: fix the protocol in DIR/state.json and print its runs and estimated time; run: do "
-        "chunks; status: what is done; report: RESULTS.md and the raw data",
-    )
+    p.add_argument("command", choices=["plan", "run", "status", "report"],
+                   help="plan: fix the protocol in DIR/state.json and print its runs and estimated time; run: do "
+                   "chunks; status: what is done; report: RESULTS.md and the raw data")
     p.add_argument("--dir", default="runs/experiments", help="experiment folder: state.json, logs/, run folders")
-    p.add_argument(
-        "--profile", choices=sorted(PROFILES), help="gpu: the real protocol (default); tiny: on the CPU, for the test"
-    )
+    p.add_argument("--profile", choices=sorted(PROFILES), help="gpu: the real protocol (default); tiny: on the CPU, for the test")
     p.add_argument("--budget", type=float, help="env steps per run (gpu default 1e8)")
     p.add_argument("--seeds", type=int, nargs="+", help="seeds (default 0 1)")
     p.add_argument("--terrains", nargs="+", choices=TERRAINS, help="default: flat gaps walls")
     p.add_argument("--methods", nargs="+", choices=METHODS, help="default: nlimb random-search ablation")
-    p.add_argument(
-        "--generalization",
-        nargs="+",
-        metavar="TERRAIN",
-        help="terrains for the generalisation study (default: the first terrain; none: no study)",
-    )
+    p.add_argument("--generalization", nargs="+", metavar="TERRAIN",
+                   help="terrains for the generalisation study (default: the first terrain; none: no study)")
     p.add_argument("--grammar", help="nlimb-train --grammar for every run")
     p.add_argument("--set", dest="sets", action="append", metavar="KEY=VALUE", help="nlimb-train --set for every run")
     p.add_argument("--only", action="append", metavar="TERRAIN[/METHOD[/SEED]]", help="run/plan/status these runs only")
@@ -1089,12 +880,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-minutes", type=float, default=9.0, help="longest chunk of one run (default 9)")
     p.add_argument("--chunk-iterations", type=int, help="also end a chunk after this many iterations")
     p.add_argument("--max-chunks", type=int, help="run: at most this many chunks")
-    p.add_argument(
-        "--grace",
-        type=float,
-        default=60.0,
-        help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed",
-    )
+    p.add_argument("--grace", type=float, default=60.0,
+                   help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
     return p
 
@@ -1114,17 +901,14 @@ def main(argv=None) -> int:
             raise DriverError(f"no state file in {root}: nothing has run there (start with: run --dir {root})")
         unmatched = [pattern for pattern in args.only or [] if not any(matches(r["key"], [pattern]) for r in exp.runs)]
         if unmatched:
-            raise DriverError(
-                f"--only {' '.join(unmatched)} matches no run (runs are TERRAIN/METHOD/sSEED, "
-                f"e.g. {exp.runs[0]['key']})"
-            )
+            raise DriverError(f"--only {' '.join(unmatched)} matches no run (runs are TERRAIN/METHOD/sSEED, "
+                              f"e.g. {exp.runs[0]['key']})")
         if args.command in ("plan", "run"):  # the protocol is fixed from here on
             exp.validate()
             root.mkdir(parents=True, exist_ok=True)
             exp.save()
         return {"plan": command_plan, "run": command_run, "status": command_status, "report": command_report}[
-            args.command
-        ](exp, args)
+            args.command](exp, args)
     except DriverError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -51,44 +51,12 @@ POLICIES = ("uniform", "bang")
 # Named extremes of the hexapod grammar: rule preferences per nonterminal (first that applies wins).
 EXTREMES = {
     "smallest": ["two_segments", "small_body", "one_link_leg", "small_limb", "body_yaw", "shoulder_yaw"],
-    "largest": [
-        "three_segments",
-        "big_body",
-        "two_link_leg",
-        "big_limb",
-        "body_sphere",
-        "shoulder_sphere",
-        "limb_knee",
-    ],
-    "sphere_light_yaw": [
-        "three_segments",
-        "small_body",
-        "two_link_leg",
-        "small_limb",
-        "body_sphere",
-        "shoulder_sphere",
-        "limb_yaw",
-    ],
+    "largest": ["three_segments", "big_body", "two_link_leg", "big_limb", "body_sphere", "shoulder_sphere", "limb_knee"],
+    "sphere_light_yaw": ["three_segments", "small_body", "two_link_leg", "small_limb", "body_sphere", "shoulder_sphere", "limb_yaw"],
     "sphere_1link": ["two_segments", "big_body", "one_link_leg", "big_limb", "body_sphere", "shoulder_sphere"],
-    "quad_2link_elbow": [
-        "two_segments",
-        "big_body",
-        "two_link_leg",
-        "big_limb",
-        "body_roll",
-        "shoulder_yaw",
-        "limb_elbow",
-    ],
+    "quad_2link_elbow": ["two_segments", "big_body", "two_link_leg", "big_limb", "body_roll", "shoulder_yaw", "limb_elbow"],
     "hexa_1link": ["three_segments", "big_body", "one_link_leg", "small_limb", "body_pitch", "shoulder_yaw"],
-    "quad_light_knee": [
-        "two_segments",
-        "small_body",
-        "two_link_leg",
-        "small_limb",
-        "body_pitch",
-        "shoulder_sphere",
-        "limb_knee",
-    ],
+    "quad_light_knee": ["two_segments", "small_body", "two_link_leg", "small_limb", "body_pitch", "shoulder_sphere", "limb_knee"],
     "hexa_yaw": ["three_segments", "small_body", "two_link_leg", "big_limb", "body_yaw", "shoulder_yaw", "limb_yaw"],
 }
 
@@ -149,9 +117,9 @@ def feature_bank(kind, count, seed, reach=1.4):
         for i in range(back + 1, nx - ahead - 1):
             if not 5.0 < xs[i] < xs[-1] - 5.0 or (feature[i] and kind == "gaps"):
                 continue
-            if prof[i - back : i + 2].max() > prof[i] + 1e-6:
+            if prof[i - back: i + 2].max() > prof[i] + 1e-6:
                 continue
-            if feature[i + 2 : i + ahead + 1].any() if m % 2 == 0 else feature[i - back + 2 : i + 1].any():
+            if (feature[i + 2: i + ahead + 1].any() if m % 2 == 0 else feature[i - back + 2: i + 1].any()):
                 ok.append(i)
         if ok:
             i = ok[int(rng.integers(len(ok)))]
@@ -172,8 +140,8 @@ def policy_actions(policy, gen, E, D, env=None):
     if policy == "hold":  # joint-space PD to the rest pose, in action units (x gear)
         import warp as wp
 
-        q = wp.to_torch(env.sim.state.joint_q)[1 : D + 1].T
-        qd = wp.to_torch(env.sim.state.joint_qd)[1 : D + 1].T
+        q = wp.to_torch(env.sim.state.joint_q)[1: D + 1].T
+        qd = wp.to_torch(env.sim.state.joint_qd)[1: D + 1].T
         return torch.clamp(-2.0 * q - 0.05 * qd, -1.0, 1.0)
     raise ValueError(policy)
 
@@ -181,9 +149,8 @@ def policy_actions(policy, gen, E, D, env=None):
 def make_env(grammar, designs, kind, sim_cfg, device, seed, terrain_count=8):
     from nlimb.engine.env import EnvConfig, VecEnv
 
-    cfg = EnvConfig(
-        num_envs=len(designs), terrain=kind, terrain_count=terrain_count, seed=seed, sim=sim_cfg, cuda_graph=True
-    )
+    cfg = EnvConfig(num_envs=len(designs), terrain=kind, terrain_count=terrain_count, seed=seed, sim=sim_cfg,
+                    cuda_graph=True)
     return VecEnv(grammar, cfg, device=device, designs=designs, terrain=feature_bank(kind, terrain_count, seed))
 
 
@@ -226,17 +193,12 @@ def run_episodes(env, policy, steps, seed):
         launched[t] = (depth_max[t] <= 0) & (low - top > 0.3)
     c = (env.info["counters"].cpu() - counters0).tolist()
     return dict(
-        episodes=c[EpisodeCounter.FINISHED],
-        falls=c[EpisodeCounter.FALLS],
-        timeouts=c[EpisodeCounter.TIMEOUTS],
+        episodes=c[EpisodeCounter.FINISHED], falls=c[EpisodeCounter.FALLS], timeouts=c[EpisodeCounter.TIMEOUTS],
         explosions=c[EpisodeCounter.EXPLOSIONS],
-        depth_max=float(depth_max.max()),
-        depth_p999=float(np.quantile(depth_max, 0.999)),
+        depth_max=float(depth_max.max()), depth_p999=float(np.quantile(depth_max, 0.999)),
         depth_p99=float(np.quantile(depth_max, 0.99)),
-        speed_max=float(speed.max()),
-        speed_p999=float(np.quantile(speed, 0.999)),
-        launched=float(launched.mean()),
-        steps_per_s=steps * E / t_step,
+        speed_max=float(speed.max()), speed_p999=float(np.quantile(speed, 0.999)),
+        launched=float(launched.mean()), steps_per_s=steps * E / t_step,
     )
 
 
@@ -290,15 +252,10 @@ def run_rest(env, policy, settle, measure):
                 jitter[e] = max(jitter[e], float(np.linalg.norm(vel[ls, e, 3:], axis=1).max()))
     status = sim.state.env_status.numpy()
     creep = np.linalg.norm(sim.state.root_pos.numpy()[:, :2] - xy0, axis=1) / (measure * sim.config.control_dt)
-    return dict(
-        rest_depth_max=float(depth.max()),
-        rest_depth_mean=float(depth.mean()),
-        rest_jitter_max=float(jitter.max()),
-        rest_jitter_mean=float(jitter.mean()),
-        rest_creep_max=float(creep.max()),
-        rest_chatter=flips / max(touching_pairs, 1),
-        rest_exploded=int((status != 0).sum()),
-    )
+    return dict(rest_depth_max=float(depth.max()), rest_depth_mean=float(depth.mean()),
+                rest_jitter_max=float(jitter.max()), rest_jitter_mean=float(jitter.mean()),
+                rest_creep_max=float(creep.max()), rest_chatter=flips / max(touching_pairs, 1),
+                rest_exploded=int((status != 0).sum()))
 
 
 def _worker_init():
@@ -352,9 +309,7 @@ def run_timing(substeps, opts, steps=200):
     for s in substeps:
         env = make_env(grammar, designs, "flat", replace(SimConfig(), substeps=s), opts["device"], opts["seed"])
         gen = torch.Generator().manual_seed(0)
-        actions = [
-            policy_actions("uniform", gen, env.num_envs, env.sizes.dofs).to(env.torch_device) for _ in range(steps)
-        ]
+        actions = [policy_actions("uniform", gen, env.num_envs, env.sizes.dofs).to(env.torch_device) for _ in range(steps)]
         for a in actions[:20]:  # warm up (CUDA graph capture)
             env.step(a)
         best = 0.0
@@ -374,10 +329,8 @@ def summarize(res):
     """One row per setting: worst case over terrains and random policies, plus the rest tests."""
     rand = [r for r in res["runs"] if r["policy"] in POLICIES]
     rest = {r["policy"][5:]: r for r in res["runs"] if r["policy"].startswith("rest_")}
-
     def worst(key, runs, f=max):
         return f([r[key] for r in runs]) if runs else float("nan")
-
     loco = [r for r in rand if r["terrain"] != "walls"]
     walls = [r for r in rand if r["terrain"] == "walls"]
     flat = [r for r in rand if r["terrain"] == "flat"]
@@ -386,11 +339,9 @@ def summarize(res):
         explosions=sum(r["explosions"] for r in rand),
         explosions_bang=sum(r["explosions"] for r in rand if r["policy"] == "bang"),
         falls=sum(r["falls"] for r in rand),
-        depth_p999=worst("depth_p999", loco),
-        depth_p999_walls=worst("depth_p999", walls),
+        depth_p999=worst("depth_p999", loco), depth_p999_walls=worst("depth_p999", walls),
         depth_max=worst("depth_max", rand),
-        speed_max_flat=worst("speed_max", flat),
-        speed_max=worst("speed_max", rand),
+        speed_max_flat=worst("speed_max", flat), speed_max=worst("speed_max", rand),
         launched=worst("launched", rand),
         rest_depth=max(r["rest_depth_max"] for r in rest.values()) if rest else float("nan"),
         rest_chatter=max(r["rest_chatter"] for r in rest.values()) if rest else float("nan"),
@@ -411,11 +362,7 @@ def failures(row, bounds=BOUNDS):
         why.append("explodes")
     if not row["depth_p999"] < bounds["impact"]:
         why.append("depth")
-    if (
-        "walls" in bounds
-        and row["depth_p999_walls"] == row["depth_p999_walls"]
-        and not row["depth_p999_walls"] < bounds["walls"]
-    ):
+    if "walls" in bounds and row["depth_p999_walls"] == row["depth_p999_walls"] and not row["depth_p999_walls"] < bounds["walls"]:
         why.append("walls")
     if not row["rest_depth"] < bounds["rest"]:
         why.append("rest")
@@ -437,9 +384,8 @@ def recommend(rows, bounds=BOUNDS):
         def robust(r):
             k = r["contact_stiffness"]
             near = [o for o in same if k <= o["contact_stiffness"] <= 1.5 * k * (1 + 1e-9)]
-            return any(math.isclose(o["contact_stiffness"], 1.5 * k) for o in near) and all(
-                o["explosions"] == 0 and o["rest_exploded"] == 0 for o in near
-            )
+            return (any(math.isclose(o["contact_stiffness"], 1.5 * k) for o in near)
+                    and all(o["explosions"] == 0 and o["rest_exploded"] == 0 for o in near))
 
         ok = [r for r in same if not failures(r, bounds) and robust(r)]
         if ok:
@@ -449,12 +395,10 @@ def recommend(rows, bounds=BOUNDS):
 
 def table(rows, timing, ref_substeps, bounds=BOUNDS):
     ref = timing.get(ref_substeps) if timing else None
-    head = (
-        "| substeps | k [N/m] | zeta | v_slip [m/s] | explosions (bang) | depth p99.9 flat+gaps / walls [mm] | "
-        "depth max [mm] | rest depth [mm] | rest chatter | rest jitter [m/s] | rest creep [mm/s] | max root speed flat [m/s] | "
-        "launched | "
-        "cost | fails |"
-    )
+    head = ("| substeps | k [N/m] | zeta | v_slip [m/s] | explosions (bang) | depth p99.9 flat+gaps / walls [mm] | "
+            "depth max [mm] | rest depth [mm] | rest chatter | rest jitter [m/s] | rest creep [mm/s] | max root speed flat [m/s] | "
+            "launched | "
+            "cost | fails |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         cost = f"{ref / timing[r['substeps']]:.2f}" if ref and r["substeps"] in timing else "-"
@@ -485,14 +429,9 @@ def grid(substeps, contact, slip_velocity):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="The full grid (the study in docs/STABILITY.md): python tools/stability.py --jobs 2",
-    )
-    p.add_argument(
-        "--quick", action="store_true", help="smoke test: 12 envs, 200 steps, substeps 3 6, two contact pairs"
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="The full grid (the study in docs/STABILITY.md): python tools/stability.py --jobs 2")
+    p.add_argument("--quick", action="store_true", help="smoke test: 12 envs, 200 steps, substeps 3 6, two contact pairs")
     p.add_argument("--device", default="cpu", help="warp device: cpu, cuda, cuda:1")
     p.add_argument("--grammar", default="hexapod")
     p.add_argument("--envs", type=int, default=48, help="designs (envs) per run")
@@ -500,19 +439,11 @@ def main(argv=None):
     p.add_argument("--settle", type=int, default=300, help="rest test: control steps to settle")
     p.add_argument("--measure", type=int, default=60, help="rest test: control steps measured after settling")
     p.add_argument("--substeps", type=int, nargs="+", default=None, help="default 2 3 4 6 8")
-    p.add_argument(
-        "--contact",
-        nargs="+",
-        default=None,
-        metavar="K:C",
-        help=f"contact stiffness [N/m] : damping ratio pairs; default {' '.join(CONTACT_PAIRS)}",
-    )
+    p.add_argument("--contact", nargs="+", default=None, metavar="K:C",
+                   help=f"contact stiffness [N/m] : damping ratio pairs; default {' '.join(CONTACT_PAIRS)}")
     p.add_argument("--slip-velocity", type=float, nargs="+", default=None, help=f"default {MAIN_SLIP}")
-    p.add_argument(
-        "--no-slip-sweep",
-        action="store_true",
-        help=f"skip the slip sweep ({SLIP_SWEEP}), which is added to the default grid",
-    )
+    p.add_argument("--no-slip-sweep", action="store_true",
+                   help=f"skip the slip sweep ({SLIP_SWEEP}), which is added to the default grid")
     p.add_argument("--terrains", nargs="+", default=list(TERRAINS))
     p.add_argument("--policies", nargs="+", default=list(POLICIES))
     p.add_argument("--seed", type=int, default=0)
@@ -520,9 +451,7 @@ def main(argv=None):
     p.add_argument("--ref-substeps", type=int, default=4, help="the cost column is relative to this substep count")
     p.add_argument("--out", default="stability_results.json", help="JSON: per-run metrics, summary rows, timing")
     p.add_argument("--table", default=None, help="also write the markdown table here")
-    p.add_argument(
-        "--from-json", default=None, metavar="FILE", help="only re-render the table of an earlier --out file"
-    )
+    p.add_argument("--from-json", default=None, metavar="FILE", help="only re-render the table of an earlier --out file")
     args = p.parse_args(argv)
     if args.from_json:
         saved = json.loads(Path(args.from_json).read_text())
@@ -541,23 +470,10 @@ def main(argv=None):
     settings = grid(substeps, contact, args.slip_velocity or MAIN_SLIP)
     if not (custom or args.quick or args.no_slip_sweep):
         settings += grid(SLIP_SWEEP["substeps"], SLIP_SWEEP["contact"], SLIP_SWEEP["slip_velocity"])
-    opts = dict(
-        grammar=args.grammar,
-        envs=args.envs,
-        steps=args.steps,
-        settle=args.settle,
-        measure=args.measure,
-        terrains=args.terrains,
-        policies=args.policies,
-        seed=args.seed,
-        device=args.device,
-    )
-    print(
-        f"{len(settings)} settings x {len(args.terrains)} terrains x {len(args.policies)} policies, "
-        f"{args.envs} envs x {args.steps} steps, device {args.device}, {args.jobs} jobs",
-        file=sys.stderr,
-        flush=True,
-    )
+    opts = dict(grammar=args.grammar, envs=args.envs, steps=args.steps, settle=args.settle, measure=args.measure,
+                terrains=args.terrains, policies=args.policies, seed=args.seed, device=args.device)
+    print(f"{len(settings)} settings x {len(args.terrains)} terrains x {len(args.policies)} policies, "
+          f"{args.envs} envs x {args.steps} steps, device {args.device}, {args.jobs} jobs", file=sys.stderr, flush=True)
     t0 = time.time()
     work = [(s, opts) for s in settings]
     if args.jobs > 1:
@@ -574,12 +490,8 @@ def main(argv=None):
     text = table(rows, timing, args.ref_substeps)
     text += "\n\nthroughput [env-steps/s]: " + ", ".join(f"{s} substeps {v:.0f}" for s, v in sorted(timing.items()))
     text += f"\nbounds: {BOUNDS}\nrecommended: {best}"
-    Path(args.out).write_text(
-        json.dumps(
-            dict(args=vars(args), bounds=BOUNDS, timing=timing, results=results, summary=rows, recommended=best),
-            indent=1,
-        )
-    )
+    Path(args.out).write_text(json.dumps(dict(args=vars(args), bounds=BOUNDS, timing=timing, results=results,
+                                              summary=rows, recommended=best), indent=1))
     if args.table:
         Path(args.table).write_text(text + "\n")
     print(text)

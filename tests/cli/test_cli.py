@@ -111,26 +111,21 @@ def test_count_beyond_python_int_printing(capsys, tmp_path):
 
 def test_count_of_a_runaway_depth_is_refused(capsys, tmp_path):
     # t(d) = 1 + t(d-1)**3: max_depth 40 would take 3**40 bits; counting stops with one line
-    assert_bad_input(
-        *run(capsys, "count", "--grammar", write_files(tmp_path, branching_grammar(40))),
-        "field 'max_depth'",
-        "lower max_depth",
-    )
+    assert_bad_input(*run(capsys, "count", "--grammar", write_files(tmp_path, branching_grammar(40))),
+                     "field 'max_depth'", "lower max_depth")
 
 
 def test_count_of_a_non_utf8_grammar(capsys, tmp_path):
     path = tmp_path / "g.toml"
-    path.write_bytes(b'[grammar]\nname = "\xff"\n')
+    path.write_bytes(b"[grammar]\nname = \"\xff\"\n")
     assert_bad_input(*run(capsys, "count", "--grammar", path), str(path), "not UTF-8")
 
 
 # ---- sample -----------------------------------------------------------------------------
 def test_uniform_sampling_past_float_range(capsys, tmp_path):
     # the chain with a second growing rule: c(d) = 2 + 6 c(d - 1), past 2**1024 at d = 400
-    grow_a = (
-        '[[rule]]\nname = "grow_a"\nlhs = "CHAIN"\nroot = "l"\nnodes = [{ id = "l", symbol = "limb_a" }, '
-        '{ id = "c", symbol = "CHAIN" }]\nedges = [{ parent = "l", child = "c", symbol = "J", mount = "end" }]\n'
-    )
+    grow_a = '[[rule]]\nname = "grow_a"\nlhs = "CHAIN"\nroot = "l"\nnodes = [{ id = "l", symbol = "limb_a" }, ' \
+             '{ id = "c", symbol = "CHAIN" }]\nedges = [{ parent = "l", child = "c", symbol = "J", mount = "end" }]\n'
     grammar = write_files(tmp_path, recursive_grammar(400) + grow_a)
     assert load_grammar(grammar).count() > 2**1024  # the float weights of rule counts were inf, the draw NaN
     status, out, err = run(capsys, "sample", "--grammar", grammar, "--mode", "uniform", "--n", "2", "--seed", "1")
@@ -139,12 +134,8 @@ def test_uniform_sampling_past_float_range(capsys, tmp_path):
 
 def test_sampling_a_grammar_that_may_never_finish_is_refused(capsys, tmp_path):
     # 1.5 TREEs per TREE expanded and no max_depth: rule sampling ran forever
-    assert_bad_input(
-        *run(capsys, "sample", "--grammar", write_files(tmp_path, branching_grammar()), "--n", "5"),
-        "field 'max_depth'",
-        "1.50 nonterminals per nonterminal",
-        "may never finish",
-    )
+    assert_bad_input(*run(capsys, "sample", "--grammar", write_files(tmp_path, branching_grammar()), "--n", "5"),
+                     "field 'max_depth'", "1.50 nonterminals per nonterminal", "may never finish")
 
 
 def test_sampled_designs_are_bounded_in_size(capsys, tmp_path):
@@ -218,11 +209,7 @@ def test_design_file_is_a_directory(capsys, tmp_path):
 
 @pytest.mark.parametrize("command", [["show"], ["export", "--html", "x.html"], ["view"]], ids=lambda c: c[0])
 @pytest.mark.parametrize(
-    "text, message",
-    [
-        ("{not json", "not valid JSON"),
-        ('{"format": "nlimb-design", "version": 9}', "unsupported design format version 9"),
-    ],
+    "text, message", [("{not json", "not valid JSON"), ('{"format": "nlimb-design", "version": 9}', "unsupported design format version 9")]
 )
 def test_corrupt_design_file(capsys, tmp_path, command, text, message):
     path = tmp_path / "bad.json"
@@ -247,9 +234,7 @@ def test_malformed_grammar(capsys, tmp_path):
 
 
 def test_invalid_grammar(capsys, tmp_path):
-    grammar = write_files(
-        tmp_path, SMALL_GRAMMAR.replace('symbol = "J", mount = "end"', 'symbol = "J", mount = "ankle"')
-    )
+    grammar = write_files(tmp_path, SMALL_GRAMMAR.replace('symbol = "J", mount = "end"', 'symbol = "J", mount = "ankle"'))
     assert_bad_input(*run(capsys, "count", "--grammar", grammar), "rule 'long_leg'", "field 'mount'")
 
 
@@ -267,15 +252,12 @@ def test_export_needs_an_output(capsys, design_file):
 
 
 def test_export_rejects_a_non_usd_name(capsys, design_file, tmp_path):
-    assert_bad_input(
-        *run(capsys, "export", design_file, "--usd", tmp_path / "robot.obj"), "robot.obj", ".usda, .usd, .usdc"
-    )
+    assert_bad_input(*run(capsys, "export", design_file, "--usd", tmp_path / "robot.obj"), "robot.obj", ".usda, .usd, .usdc")
     assert not (tmp_path / "robot.obj").exists()
 
 
 @pytest.mark.skipif(
-    not all(importlib.util.find_spec(m) for m in ("pxr", "meshcat")),
-    reason="USD export needs usd-core, HTML needs meshcat",
+    not all(importlib.util.find_spec(m) for m in ("pxr", "meshcat")), reason="USD export needs usd-core, HTML needs meshcat"
 )
 def test_export_writes_usd_and_html(capsys, design_file, tmp_path):
     usd, html = tmp_path / "out" / "robot.usda", tmp_path / "out" / "robot.html"
@@ -287,12 +269,7 @@ def test_export_writes_usd_and_html(capsys, design_file, tmp_path):
 def test_missing_engine_feature(capsys, design_file, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "nlimb.engine.viewer", None)  # makes the import fail
     status, out, err = run(capsys, "export", design_file, "--html", tmp_path / "x.html")
-    assert (
-        status == 1
-        and out == ""
-        and err.startswith("nlimb: error: the HTML viewer is not available")
-        and err.count("\n") == 1
-    )
+    assert status == 1 and out == "" and err.startswith("nlimb: error: the HTML viewer is not available") and err.count("\n") == 1
 
 
 class FakeVisualizer:
@@ -340,9 +317,7 @@ def test_console_script_help():
 
 def test_console_script_bad_grammar_path(tmp_path):
     grammar = write_files(tmp_path, "this is = not [valid toml")
-    result = subprocess.run(
-        [console_script(), "count", "--grammar", str(grammar)], capture_output=True, text=True, timeout=60
-    )
+    result = subprocess.run([console_script(), "count", "--grammar", str(grammar)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and result.stdout == ""
     assert result.stderr.startswith(f"nlimb: error: {grammar}: not valid TOML") and result.stderr.count("\n") == 1
     assert "Traceback" not in result.stderr

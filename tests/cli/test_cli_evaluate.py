@@ -31,17 +31,8 @@ def assert_bad_input(status, out, err, *fragments):
 def test_evaluate_design_file_with_gait(nlimb_run, small_grammar, tmp_path, capsys):
     design = load_grammar(small_grammar).sample(seed=5)
     design.save(tmp_path / "d.json")
-    status, out, _ = run(
-        capsys,
-        "evaluate",
-        nlimb_run,
-        "--design",
-        tmp_path / "d.json",
-        "--episodes",
-        2,
-        "--html",
-        tmp_path / "gait.html",
-    )
+    status, out, _ = run(capsys, "evaluate", nlimb_run, "--design", tmp_path / "d.json", "--episodes", 2,
+                         "--html", tmp_path / "gait.html")
     assert status == 0, out
     lines = out.splitlines()
     assert "controller after 96 env steps" in lines[0] and "2 deterministic episodes" in lines[0]
@@ -74,23 +65,16 @@ def test_evaluate_bad_input(nlimb_run, tmp_path, capsys):
     assert_bad_input(*run(capsys, "evaluate", nlimb_run, "--design", tmp_path / "none.json"), "file not found")
     hexapod = load_grammar("hexapod").sample(seed=0)  # larger than the run grammar's largest design
     hexapod.save(tmp_path / "hexapod.json")
-    assert_bad_input(
-        *run(capsys, "evaluate", nlimb_run, "--design", tmp_path / "hexapod.json"), "more than the largest"
-    )
-    assert_bad_input(
-        *run(capsys, "evaluate", nlimb_run, "--sample", 1, "--terrain", "hills"), "unknown terrain 'hills'"
-    )
+    assert_bad_input(*run(capsys, "evaluate", nlimb_run, "--design", tmp_path / "hexapod.json"), "more than the largest")
+    assert_bad_input(*run(capsys, "evaluate", nlimb_run, "--sample", 1, "--terrain", "hills"), "unknown terrain 'hills'")
 
 
-@pytest.mark.parametrize(
-    "argv, message",
-    [
-        (["evaluate"], "required: RUN_DIR"),
-        (["evaluate", "run"], "one of the arguments --design --sample is required"),
-        (["evaluate", "run", "--sample", "2", "--design", "d.json"], "not allowed with argument"),
-        (["evaluate", "run", "--sample", "0"], "argument --sample: must be at least 1"),
-    ],
-)
+@pytest.mark.parametrize("argv, message", [
+    (["evaluate"], "required: RUN_DIR"),
+    (["evaluate", "run"], "one of the arguments --design --sample is required"),
+    (["evaluate", "run", "--sample", "2", "--design", "d.json"], "not allowed with argument"),
+    (["evaluate", "run", "--sample", "0"], "argument --sample: must be at least 1"),
+])
 def test_evaluate_usage_errors(capsys, argv, message):
     status, out, err = run(capsys, *argv)
     assert status == 2 and out == "" and "usage: nlimb evaluate" in err and message in err

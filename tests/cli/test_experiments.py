@@ -12,8 +12,7 @@ import pytest
 
 # tools/ is no package: the driver is loaded from its file (and registered, for its dataclasses).
 _spec = importlib.util.spec_from_file_location(
-    "nlimb_tool_experiments", Path(__file__).resolve().parents[2] / "tools" / "experiments.py"
-)
+    "nlimb_tool_experiments", Path(__file__).resolve().parents[2] / "tools" / "experiments.py")
 tool = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(tool)
 
@@ -38,36 +37,23 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
     exp = tmp_path / "exp"
     assert tool.main(["status", "--dir", str(exp)]) == 2  # nothing planned there
     assert "no state file" in one_error_line(capsys)
-    for argv in (
-        ["--budget", "0"],
-        ["--budget", "1e3", "--generalization", "gaps", "--terrains", "flat"],
-        ["--seeds", "1", "1"],
-        ["--methods", "ablation"],
-        ["--chunk-minutes", "-1"],
-        ["--budget", "100"],
-    ):  # a budget the baselines' plans cannot split
+    for argv in (["--budget", "0"], ["--budget", "1e3", "--generalization", "gaps", "--terrains", "flat"],
+                 ["--seeds", "1", "1"], ["--methods", "ablation"], ["--chunk-minutes", "-1"],
+                 ["--budget", "100"]):  # a budget the baselines' plans cannot split
         assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", *argv]) == 2, argv
         one_error_line(capsys)
     assert not exp.exists()  # bad input writes nothing
 
     exp = tmp_path / "planned"
-    assert (
-        tool.main(["plan", "--dir", str(exp), "--profile", "tiny", "--terrains", "gaps", "walls", "--seeds", "3"]) == 0
-    )
+    assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", "--terrains", "gaps", "walls", "--seeds", "3"]) == 0
     out = capsys.readouterr().out
     assert "T0 = 32" in out and "gaps/ablation/s3" in out and "walls/nlimb/s3" in out
     assert "gaps/generalization/s3" in out and "walls/generalization" not in out  # the first terrain's study
     state = read_json(exp / "state.json")
     assert state["protocol"]["budget"] == 320 and state["protocol"]["t0"] == 32
-    assert list(state["runs"]) == [
-        "gaps/nlimb/s3",
-        "gaps/random-search/s3",
-        "gaps/ablation/s3",
-        "gaps/generalization/s3",
-        "walls/nlimb/s3",
-        "walls/random-search/s3",
-        "walls/ablation/s3",
-    ]
+    assert list(state["runs"]) == ["gaps/nlimb/s3", "gaps/random-search/s3", "gaps/ablation/s3",
+                                   "gaps/generalization/s3", "walls/nlimb/s3", "walls/random-search/s3",
+                                   "walls/ablation/s3"]
     assert all(r["status"] == "pending" for r in state["runs"].values())
     # The protocol is the state file's now: a contradicting option is refused, a matching one is fine.
     assert tool.main(["run", "--dir", str(exp), "--seeds", "0", "1"]) == 2
@@ -91,32 +77,14 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     base = ["--dir", str(exp)]
     first_chunk = ["--chunk-iterations", "3", "--max-chunks", "1"]
     # N-LIMB seed 0 and the ablation seed 0 each get a first chunk that ends after 3 iterations.
-    assert (
-        tool.main(
-            [
-                "run",
-                *base,
-                "--profile",
-                "tiny",
-                "--terrains",
-                "flat",
-                "--grammar",
-                str(small_grammar),
-                "--only",
-                "flat/nlimb/0",
-                *first_chunk,
-            ]
-        )
-        == 0
-    )
+    assert tool.main(["run", *base, "--profile", "tiny", "--terrains", "flat", "--grammar", str(small_grammar),
+                      "--only", "flat/nlimb/0", *first_chunk]) == 0
     assert tool.main(["run", *base, "--only", "flat/ablation/s0", *first_chunk]) == 0
     state = read_json(exp / "state.json")
     for key in ("flat/nlimb/s0", "flat/ablation/s0"):
         record = state["runs"][key]
         [chunk] = record["chunks"]
-        assert (
-            record["status"] == "partial" and chunk["start"] == "fresh" and chunk["card"] == "CPU" and chunk["commit"]
-        )
+        assert record["status"] == "partial" and chunk["start"] == "fresh" and chunk["card"] == "CPU" and chunk["commit"]
         # SIGTERM lands after the 3rd iteration is logged: the run stops at the end of the 3rd or 4th.
         assert chunk["env_steps_after"] in (3 * ITERATION, 4 * ITERATION) and chunk["wall_s"] > 0
     # N-LIMB stops at an iteration's end with a checkpoint; a process without a SIGTERM handler
@@ -128,21 +96,16 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     # N-LIMB seed 0 to its end, then the first chunk of its generalisation study, stopped inside
     # the first separately trained design (2 iterations each): its checkpoint is kept.
     assert tool.main(["run", *base, "--only", "flat/nlimb/s0"]) == 0
-    assert (
-        tool.main(["run", *base, "--only", "flat/generalization", "--chunk-iterations", "2", "--max-chunks", "1"]) == 0
-    )
+    assert tool.main(["run", *base, "--only", "flat/generalization", "--chunk-iterations", "2", "--max-chunks", "1"]) == 0
     study = read_json(exp / "state.json")["runs"]["flat/generalization/s0"]
-    assert study["status"] == "partial" and list(
-        (exp / "flat" / "nlimb-s0" / "generalization" / "checkpoints").glob("ckpt_*")
-    )
+    assert study["status"] == "partial" and list((exp / "flat" / "nlimb-s0" / "generalization" / "checkpoints").glob("ckpt_*"))
 
     # The rest: the partial runs resume, the others run whole.
     assert tool.main(["run", *base]) == 0
     state = read_json(exp / "state.json")
     assert {k: r["status"] for k, r in state["runs"].items()} == dict.fromkeys(
         [f"flat/{m}/s{s}" for s in (0, 1) for m in ("nlimb", "random-search", "ablation")] + ["flat/generalization/s0"],
-        "done",
-    )
+        "done")
     for key in ("flat/nlimb/s0", "flat/ablation/s0"):
         chunks = state["runs"][key]["chunks"]
         assert [c["start"] for c in chunks] == ["fresh", "resume"] and chunks[1]["ended"] == "finished"
@@ -160,10 +123,8 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     # Equal budgets, and the baselines' results joined their N-LIMB run (--compare-with).
     for seed in (0, 1):
         assert set(read_json(run / f"nlimb-s{seed}" / "baselines.json")) == {"random-search", "ablation"}
-        assert {
-            read_json(run / f"{m}-s{seed}" / "baseline.json")["budget"]["run_steps"]
-            for m in ("random-search", "ablation")
-        } == {320}
+        assert {read_json(run / f"{m}-s{seed}" / "baseline.json")["budget"]["run_steps"]
+                for m in ("random-search", "ablation")} == {320}
     assert (run / "nlimb-s0" / "generalization.json").exists()
 
     capsys.readouterr()

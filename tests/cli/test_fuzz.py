@@ -30,26 +30,8 @@ from nlimb.learn.config import LIMITS
 CASES = 40  # per kind of input
 # Another seed explores other inputs: NLIMB_FUZZ_SEED=7 pytest tests/cli/test_fuzz.py
 SEED = int(os.environ.get("NLIMB_FUZZ_SEED", "0"))
-WEIRD_VALUES = [
-    "-1",
-    "0",
-    "nan",
-    "inf",
-    "-inf",
-    "1e400",
-    "99999999999999999999",
-    '"x"',
-    '""',
-    "[]",
-    "{}",
-    "true",
-    '[1, "a"]',
-    "-0.0",
-    "1e-320",
-    "{ a = 1 }",
-    "[[1, 2], [3]]",
-    '"\\u0000"',
-]
+WEIRD_VALUES = ["-1", "0", "nan", "inf", "-inf", "1e400", "99999999999999999999", '"x"', '""', "[]", "{}", "true",
+                "[1, \"a\"]", "-0.0", "1e-320", "{ a = 1 }", "[[1, 2], [3]]", '"\\u0000"']
 JSON_VALUES = [None, True, -1, 0, 1e308, -1e308, 2**70, "x", "", [], {}, [[1, 2], [3]], {"a": 1}, [None], 0.5]
 
 
@@ -67,7 +49,7 @@ def mutate_text(rng: np.random.Generator, text: str) -> bytes:
     if kind == 2:  # a line dropped or doubled
         lines = text.splitlines(keepends=True)
         i = int(rng.integers(len(lines)))
-        lines[i : i + 1] = [] if rng.integers(2) else [lines[i], lines[i]]
+        lines[i:i + 1] = [] if rng.integers(2) else [lines[i], lines[i]]
         return "".join(lines).encode()
     if kind == 3:  # bytes that are not UTF-8
         i = int(rng.integers(len(data)))
@@ -75,7 +57,7 @@ def mutate_text(rng: np.random.Generator, text: str) -> bytes:
     # a value replaced by one of the wrong type or range
     values = list(re.finditer(r"(?<=[=:] )[^,\n}\]]+", text))
     m = values[int(rng.integers(len(values)))]
-    return (text[: m.start()] + WEIRD_VALUES[int(rng.integers(len(WEIRD_VALUES)))] + text[m.end() :]).encode()
+    return (text[: m.start()] + WEIRD_VALUES[int(rng.integers(len(WEIRD_VALUES)))] + text[m.end():]).encode()
 
 
 def mutate_json(rng: np.random.Generator, data) -> bytes:
@@ -100,11 +82,8 @@ def mutate_json(rng: np.random.Generator, data) -> bytes:
 
 
 def snapshot(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
-    }
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
 
 
 def check(capsys, main, argv, prefix, folder: Path) -> int:
@@ -125,13 +104,8 @@ def run_nlimb(capsys, argv, folder):
 
 
 def run_train(capsys, argv, folder):
-    status = check(
-        capsys,
-        train.main,
-        [*argv, "--dry-run", "--device", "cpu", "--out", folder / "run"],
-        "nlimb-train: error: ",
-        folder,
-    )
+    status = check(capsys, train.main, [*argv, "--dry-run", "--device", "cpu", "--out", folder / "run"],
+                   "nlimb-train: error: ", folder)
     assert not (folder / "run").exists()  # a dry run writes nothing
     return status
 
@@ -217,19 +191,8 @@ def test_fuzz_config_files(capsys, inputs):
 
 def test_fuzz_set_overrides(capsys, inputs):
     rng = np.random.default_rng([SEED, 4])
-    names = sorted(LIMITS) + [
-        "run",
-        "env.sim",
-        "nope",
-        "run.seed.x",
-        "ppo.",
-        ".",
-        "env.terrain_params.depth",
-        "run.device",
-        "run.compile",
-        "grammar",
-        "env.terrain",
-    ]
+    names = sorted(LIMITS) + ["run", "env.sim", "nope", "run.seed.x", "ppo.", ".", "env.terrain_params.depth",
+                              "run.device", "run.compile", "grammar", "env.terrain"]
     values = [v.strip('"') for v in WEIRD_VALUES] + ["1,2", "a=b", "cuda:7", "hexapod", "/nonexistent.npy"]
     statuses = []
     for _ in range(CASES * 2):
@@ -242,17 +205,12 @@ def test_fuzz_set_overrides(capsys, inputs):
 
 def png_bytes(width: int, height: int, pixels: bytes | None = None) -> bytes:
     """A greyscale 8-bit PNG, built by hand so that its header can claim any size."""
-
     def chunk(kind, body):
         return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
 
     rows = pixels if pixels is not None else b"".join(b"\x00" + bytes(width) for _ in range(min(height, 64)))
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
-        + chunk(b"IDAT", zlib.compress(rows))
-        + chunk(b"IEND", b"")
-    )
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
 
 
 def npy_bytes(array) -> bytes:
@@ -266,25 +224,15 @@ def heightfields(rng: np.random.Generator):
     good_npy = npy_bytes(rng.normal(size=(20, 10)).astype(np.float32))
     good_png = png_bytes(10, 20)
     fixed = [
-        (".npy", npy_bytes(np.full((20, 10), np.nan))),
-        (".npy", npy_bytes(np.full((20, 10), np.inf))),
+        (".npy", npy_bytes(np.full((20, 10), np.nan))), (".npy", npy_bytes(np.full((20, 10), np.inf))),
         (".npy", npy_bytes(np.full((20, 10), 1e39))),  # finite, but not in float32
-        (".npy", npy_bytes(np.zeros((20, 10), complex))),
-        (".npy", npy_bytes(np.array([["a"] * 10] * 20))),
-        (".npy", npy_bytes(np.array([[object()]] * 4))),
-        (".npy", npy_bytes(np.zeros((4, 4, 4)))),
-        (".npy", npy_bytes(np.zeros((1, 1)))),
-        (".npy", npy_bytes(np.zeros(7))),
-        (".npy", npy_bytes(np.float64(3))),
+        (".npy", npy_bytes(np.zeros((20, 10), complex))), (".npy", npy_bytes(np.array([["a"] * 10] * 20))),
+        (".npy", npy_bytes(np.array([[object()]] * 4))), (".npy", npy_bytes(np.zeros((4, 4, 4)))),
+        (".npy", npy_bytes(np.zeros((1, 1)))), (".npy", npy_bytes(np.zeros(7))), (".npy", npy_bytes(np.float64(3))),
         (".npy", npy_bytes(np.zeros((5000, 2), np.float32))),  # past the size limit
         (".npy", good_npy.replace(b"(20, 10)", b"(99999, 99999)")),  # a header that lies
-        (".png", png_bytes(8000, 8000)),
-        (".png", png_bytes(1, 1)),
-        (".png", png_bytes(4097, 2)),
-        (".npy", b""),
-        (".png", b""),
-        (".npy", good_npy),
-        (".png", good_png),
+        (".png", png_bytes(8000, 8000)), (".png", png_bytes(1, 1)), (".png", png_bytes(4097, 2)),
+        (".npy", b""), (".png", b""), (".npy", good_npy), (".png", good_png),
     ]
     for suffix, data in fixed:
         yield suffix, data
@@ -314,11 +262,7 @@ def test_fuzz_design_files(capsys, inputs, tmp_path):
     for k in range(CASES * 2):
         path = inputs / f"d{k}.json"
         path.write_bytes(mutate_json(rng, design))
-        argv = [
-            ["show", path],
-            ["show", path, "--grammar", "hexapod"],
-            ["export", path, "--usd", out / f"d{k}.usda"],
-            ["export", path, "--html", out / f"d{k}.html"],
-        ][k % 4]
+        argv = [["show", path], ["show", path, "--grammar", "hexapod"], ["export", path, "--usd", out / f"d{k}.usda"],
+                ["export", path, "--html", out / f"d{k}.html"]][k % 4]
         statuses.append(run_nlimb(capsys, argv, inputs))
     expect_mostly_refused(statuses)

@@ -11,14 +11,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 # Folder -> package, as pyproject.toml maps them.
-PACKAGES = {
-    "nlimb": "nlimb",
-    "grammar": "nlimb.grammar",
-    "engine": "nlimb.engine",
-    "kernels": "nlimb.kernels",
-    "learn": "nlimb.learn",
-    "assets": "nlimb.assets",
-}
+PACKAGES = {"nlimb": "nlimb", "grammar": "nlimb.grammar", "engine": "nlimb.engine", "kernels": "nlimb.kernels",
+            "learn": "nlimb.learn", "assets": "nlimb.assets"}
 FORBIDDEN = {
     "nlimb.kernels": ("nlimb.",),  # any of ours but kernels itself
     "nlimb.grammar": ("nlimb.engine", "nlimb.kernels", "nlimb.learn"),
@@ -67,8 +61,7 @@ def test_imports_point_one_way(package):
     own = package + "."
     bad = sorted(
         f"{name} imports {target}"
-        for name, targets in GRAPH.items()
-        if name == package or name.startswith(own)
+        for name, targets in GRAPH.items() if name == package or name.startswith(own)
         for target in targets
         if not (target == package or target.startswith(own)) and target.startswith(FORBIDDEN[package])
     )
@@ -85,7 +78,7 @@ def test_no_import_cycles():
         state[node] = "open"
         for target in sorted(graph.get(node, ())):
             if state.get(target) == "open":
-                cycles.append(" -> ".join(stack[stack.index(target) :] + [target]))
+                cycles.append(" -> ".join(stack[stack.index(target):] + [target]))
             elif target not in state:
                 visit(target, stack + [target])
         state[node] = "done"

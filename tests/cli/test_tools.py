@@ -21,32 +21,9 @@ def load_tool(name: str):
 def test_bench_learner_writes_its_numbers(tmp_path, capsys):
     tool = load_tool("bench_learner")
     out, table = tmp_path / "learner.json", tmp_path / "profile.txt"
-    argv = [
-        "--device",
-        "cpu",
-        "--envs",
-        "8",
-        "--steps",
-        "4",
-        "--minibatch",
-        "16",
-        "--epochs",
-        "2",
-        "--bodies",
-        "4",
-        "--geoms",
-        "6",
-        "--dofs",
-        "5",
-        "--compile",
-        "off",
-        "--repeats",
-        "1",
-        "--out",
-        str(out),
-        "--profile",
-        str(table),
-    ]
+    argv = ["--device", "cpu", "--envs", "8", "--steps", "4", "--minibatch", "16", "--epochs", "2",
+            "--bodies", "4", "--geoms", "6", "--dofs", "5", "--compile", "off", "--repeats", "1",
+            "--out", str(out), "--profile", str(table)]
     assert tool.main(argv) == 0
     result = json.loads(out.read_text())
     assert result["settings"]["envs"] == 8 and result["bf16"] is False
@@ -64,23 +41,8 @@ def test_bench_learner_writes_its_numbers(tmp_path, capsys):
 def test_bench_resample_times_each_part_and_checks_the_fused_rows(tmp_path, capsys):
     tool = load_tool("bench_resample")
     out = tmp_path / "resample.json"
-    argv = [
-        "--device",
-        "cpu",
-        "--envs",
-        "300",
-        "--workers",
-        "0",
-        "1",
-        "--design-batch",
-        "32",
-        "--estimate-samples",
-        "32",
-        "--repeats",
-        "1",
-        "--out",
-        str(out),
-    ]
+    argv = ["--device", "cpu", "--envs", "300", "--workers", "0", "1", "--design-batch", "32",
+            "--estimate-samples", "32", "--repeats", "1", "--out", str(out)]
     assert tool.main(argv) == 0  # exits non-zero if the fused rows differ from the two-pass ones
     result = json.loads(out.read_text())
     for workers in ("0", "1"):
@@ -94,28 +56,8 @@ def test_bench_resample_times_each_part_and_checks_the_fused_rows(tmp_path, caps
 def test_bench_times_ours_and_newton_on_the_same_designs(tmp_path, capsys):
     tool = load_tool("bench")
     out = tmp_path / "bench.json"
-    argv = [
-        "--device",
-        "cpu",
-        "--envs",
-        "4",
-        "--steps",
-        "2",
-        "--repeats",
-        "1",
-        "--warmup",
-        "2",
-        "--designs",
-        "2",
-        "--newton-steps",
-        "1",
-        "--newton-repeats",
-        "1",
-        "--newton-warmup",
-        "1",
-        "--out",
-        str(out),
-    ]
+    argv = ["--device", "cpu", "--envs", "4", "--steps", "2", "--repeats", "1", "--warmup", "2", "--designs", "2",
+            "--newton-steps", "1", "--newton-repeats", "1", "--newton-warmup", "1", "--out", str(out)]
     report = tool.main(argv)
     assert json.loads(out.read_text()) == json.loads(json.dumps(report))  # the file holds what main returned
     assert report["settings"]["envs"] == [4] and set(report["results"]) == {"4"}

@@ -73,24 +73,18 @@ def test_designs_built_and_packed_by_one_worker_set_the_same_envs(pool):
     # Rows packed for other padded sizes or sphere spacings are refused before anything moves:
     # they would scatter out of bounds, or put spheres where this model has none.
     fresh = [grammar.sample(rng=np.random.default_rng(5))]
-    for other in (
-        DesignPacker(dataclasses.replace(given.sizes, links=given.sizes.links + 1), given.packer.sphere_spacing),
-        DesignPacker(given.sizes, given.packer.sphere_spacing * 2.0),
-    ):
+    for other in (DesignPacker(dataclasses.replace(given.sizes, links=given.sizes.links + 1), given.packer.sphere_spacing),
+                  DesignPacker(given.sizes, given.packer.sphere_spacing * 2.0)):
         with pytest.raises(ValueError, match="another model"):
             given.set_designs([0], fresh, packed=[other(fresh)])
     given.sim.model.host_pool = HostPool(0)
     for env in (plain, given):  # and the refused design was not taken for uploaded
         env.set_designs([0], fresh)
-    np.testing.assert_array_equal(
-        plain.sim.model.arrays["link_mass"].numpy(), given.sim.model.arrays["link_mass"].numpy()
-    )
+    np.testing.assert_array_equal(plain.sim.model.arrays["link_mass"].numpy(), given.sim.model.arrays["link_mass"].numpy())
     # Already in the table: nothing to upload, and the given rows are not needed.
     given.set_designs(np.arange(24), designs[::-1])
     plain.set_designs(np.arange(24), designs[::-1])
-    np.testing.assert_array_equal(
-        plain.sim.model.arrays["link_mass"].numpy(), given.sim.model.arrays["link_mass"].numpy()
-    )
+    np.testing.assert_array_equal(plain.sim.model.arrays["link_mass"].numpy(), given.sim.model.arrays["link_mass"].numpy())
 
 
 def test_envs_swapped_through_a_pool_match(pool):

@@ -31,15 +31,8 @@ def test_cuda_graph_step_matches_the_plain_step():
     give the same observations, rewards and resets, bit for bit, over episode ends."""
     grammar = load_grammar("hexapod")
     designs = [grammar.sample(seed=s) for s in range(16)]
-    envs = [
-        VecEnv(
-            grammar,
-            EnvConfig(num_envs=len(designs), cuda_graph=graph, max_episode_steps=40, seed=3),
-            device="cuda",
-            designs=designs,
-        )
-        for graph in (True, False)
-    ]
+    envs = [VecEnv(grammar, EnvConfig(num_envs=len(designs), cuda_graph=graph, max_episode_steps=40, seed=3),
+                   device="cuda", designs=designs) for graph in (True, False)]
     for env in envs:
         env.reset()
     rng = np.random.default_rng(0)

@@ -42,12 +42,10 @@ def test_pendulum_period():
     below that, so the measured error must be far smaller than the tolerance.
     """
     L, r, rho, armature, q0 = 0.3, 0.03, 1000.0, 0.01, 0.02
-    pendulum = body_morphology(
-        [
-            dict(geoms=[((0, 0, 0), (0.1, 0, 0), 0.03)]),
-            dict(geoms=[((0, 0, 0), (0, 0, -L), r)], density=rho, hinges=[((0, 1, 0), -3.0, 3.0)], armature=armature),
-        ]
-    )
+    pendulum = body_morphology([
+        dict(geoms=[((0, 0, 0), (0.1, 0, 0), 0.03)]),
+        dict(geoms=[((0, 0, 0), (0, 0, -L), r)], density=rho, hinges=[((0, 1, 0), -3.0, 3.0)], armature=armature),
+    ])
     dt = 1.0 / 240.0
     sim = make_sim([pendulum], SimConfig(control_dt=dt, substeps=1))
     sim.state.env_fixed_base.assign(np.array([1], np.int32))
@@ -69,7 +67,7 @@ def test_pendulum_period():
     assert len(t_cross) >= 7
     assert abs(measured / period - 1) < 5e-3, (measured, period)
     # no damping, no stiffness: the amplitude stays (within 1% over 8 periods)
-    assert abs(np.abs(qs[-int(period / dt) :]).max() / q0 - 1) < 1e-2
+    assert abs(np.abs(qs[-int(period / dt):]).max() / q0 - 1) < 1e-2
     # the fixed root stays where it was put
     np.testing.assert_allclose(sim.state.root_pos.numpy()[0], [0.0, 0.0, 2.0], atol=1e-6)
 
@@ -81,15 +79,8 @@ def sled(friction: float = 1.0, density: float = 3000.0, r: float = 0.04):
     Density 3000 gives ~1.07 kg per contact sphere: a heavy, well-resolved contact
     (k dt^2 / m = 4e4 / 360^2 / 1.07 = 0.29 at the default dt).
     """
-    return body_morphology(
-        [
-            dict(
-                geoms=[((0.15, 0.1, 0), (-0.15, 0.1, 0), r), ((0.15, -0.1, 0), (-0.15, -0.1, 0), r)],
-                friction=friction,
-                density=density,
-            )
-        ]
-    )
+    return body_morphology([dict(geoms=[((0.15, 0.1, 0), (-0.15, 0.1, 0), r), ((0.15, -0.1, 0), (-0.15, -0.1, 0), r)],
+                                 friction=friction, density=density)])
 
 
 @pytest.mark.parametrize("conserve_momentum", [True, False])
@@ -219,7 +210,6 @@ def test_slope_creep_with_viscous_friction():
     creep = np.polyfit(t[t > 0.5], s[t > 0.5], 1)[0]
     expected = cfg.slip_velocity * math.tan(THETA) / mu
     assert abs(creep / expected - 1) < 0.05, (creep, expected)
-
 
 # ---- 1e: impacts and rolling -----------------------------------------------------------------
 def per_substep(config: SimConfig | None = None) -> SimConfig:

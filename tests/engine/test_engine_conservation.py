@@ -154,14 +154,12 @@ def test_energy_drift_shrinks_with_dt_chain_in_gravity():
     configuration-dependent mass matrix), first order in dt, as expected."""
     tilt = (math.sin(math.radians(15)), 0.0, 0.0, math.cos(math.radians(15)))
     link = [((0, 0, 0), (0, 0, -0.25), 0.03)]
-    chain = body_morphology(
-        [
-            dict(geoms=[((0, 0, 0), (0.1, 0, 0), 0.03)]),
-            dict(geoms=link, hinges=[((0, 1, 0), -100.0, 100.0)], armature=0.01),
-            dict(geoms=link, pos=(0, 0, -0.25), quat=tilt, hinges=[((1, 0, 0), -100.0, 100.0)], armature=0.005),
-            dict(geoms=link, pos=(0, 0, -0.25), hinges=[((0, 1, 0), -100.0, 100.0)], armature=0.005),
-        ]
-    )
+    chain = body_morphology([
+        dict(geoms=[((0, 0, 0), (0.1, 0, 0), 0.03)]),
+        dict(geoms=link, hinges=[((0, 1, 0), -100.0, 100.0)], armature=0.01),
+        dict(geoms=link, pos=(0, 0, -0.25), quat=tilt, hinges=[((1, 0, 0), -100.0, 100.0)], armature=0.005),
+        dict(geoms=link, pos=(0, 0, -0.25), hinges=[((0, 1, 0), -100.0, 100.0)], armature=0.005),
+    ])
     q0 = np.array([1.0, 0.6, -0.8])
     g = (0.0, 0.0, -9.81)
     drifts = []

@@ -94,15 +94,10 @@ def test_state_dict_round_trip(grammar, designs):
 
     # Checkpoints from before the packed form (a dict, a list and numpy arrays) load the same.
     older = make_env(grammar, [designs[3]] * 4)
-    older.load_state_dict(
-        {
-            **state,
-            "derivations": json.loads(state["derivations"]),
-            "env_design": state["env_design"].split("\n"),
-            "sim": {k: v.numpy() for k, v in state["sim"].items()},
-            "env": {k: v.numpy() for k, v in state["env"].items()},
-        }
-    )
+    older.load_state_dict({**state, "derivations": json.loads(state["derivations"]),
+                           "env_design": state["env_design"].split("\n"),
+                           "sim": {k: v.numpy() for k, v in state["sim"].items()},
+                           "env": {k: v.numpy() for k, v in state["env"].items()}})
     older.step(actions)
     assert_same(real(env), real(older))
 
@@ -157,17 +152,9 @@ def test_torch_views_are_zero_copy(grammar, designs):
     m = env.sim.model
     obs = env.reset()
     views = {
-        "body": env.obs_body,
-        "geom": env.obs_geom,
-        "dof": env.obs_dof,
-        "global": env.obs_global,
-        "terrain": env.obs_terrain,
-        "geom_body": m.geom_body,
-        "dof_body": m.dof_body,
-        "body_parent": m.body_parent,
-        "body_mask": m.body_mask,
-        "geom_mask": m.geom_mask,
-        "dof_mask": m.dof_mask,
+        "body": env.obs_body, "geom": env.obs_geom, "dof": env.obs_dof, "global": env.obs_global,
+        "terrain": env.obs_terrain, "geom_body": m.geom_body, "dof_body": m.dof_body, "body_parent": m.body_parent,
+        "body_mask": m.body_mask, "geom_mask": m.geom_mask, "dof_mask": m.dof_mask,
     }
     assert set(obs) == set(views)
     for k, arr in views.items():
@@ -177,17 +164,10 @@ def test_torch_views_are_zero_copy(grammar, designs):
     o, r, d, t, info = env.step(actions)
     assert o is obs and o["global"] is global_before
     ep = env.episode
-    for tensor, arr in (
-        (r, ep.reward),
-        (d, ep.done),
-        (t, ep.timeout),
-        (env.actions, env.sim.state.actions),
-        (info["reward_terms"], ep.reward_terms),
-        (info["episode_return"], ep.finished_return),
-        (info["episode_length"], ep.finished_length),
-        (info["episode_terms"], ep.finished_terms),
-        (info["counters"], ep.counters),
-    ):
+    for tensor, arr in ((r, ep.reward), (d, ep.done), (t, ep.timeout), (env.actions, env.sim.state.actions),
+                        (info["reward_terms"], ep.reward_terms), (info["episode_return"], ep.finished_return),
+                        (info["episode_length"], ep.finished_length), (info["episode_terms"], ep.finished_terms),
+                        (info["counters"], ep.counters)):
         assert tensor.data_ptr() == arr.ptr
     # the view held from before the step shows the step's values
     np.testing.assert_array_equal(global_before.numpy(), env.obs_global.numpy())
@@ -241,20 +221,12 @@ def check_padding(env):
     for e, d in enumerate(env.designs):
         m = d.morphology
         B, G, D = m.num_bodies, m.num_geoms, m.num_dofs
-        for key, n, size in (
-            ("body_mask", B, env.sizes.bodies),
-            ("geom_mask", G, env.sizes.geoms),
-            ("dof_mask", D, env.sizes.dofs),
-        ):
+        for key, n, size in (("body_mask", B, env.sizes.bodies), ("geom_mask", G, env.sizes.geoms),
+                             ("dof_mask", D, env.sizes.dofs)):
             np.testing.assert_array_equal(obs[key][e], np.arange(size) < n, err_msg=key)
-        for key, values, size in (
-            ("body_parent", m.body_parent, env.sizes.bodies),
-            ("geom_body", m.geom_body, env.sizes.geoms),
-            ("dof_body", m.dof_body, env.sizes.dofs),
-        ):
-            np.testing.assert_array_equal(
-                obs[key][e], np.concatenate([values, -np.ones(size - len(values))]), err_msg=key
-            )
+        for key, values, size in (("body_parent", m.body_parent, env.sizes.bodies), ("geom_body", m.geom_body, env.sizes.geoms),
+                                  ("dof_body", m.dof_body, env.sizes.dofs)):
+            np.testing.assert_array_equal(obs[key][e], np.concatenate([values, -np.ones(size - len(values))]), err_msg=key)
         for key, n in (("body", B), ("geom", G), ("dof", D)):
             assert not obs[key][e, n:].any(), (e, key)
             assert np.abs(obs[key][e, :n]).sum(-1).min() > 0, (e, key)  # real slots are not empty
@@ -303,9 +275,8 @@ def test_fall_termination_above_the_terrain_under_the_root(grammar, designs):
     """termination_height = 0.5 m on the gaps terrain: a robot at its rest height (< 0.5 m) falls;
     one 3 m up does not; one 0.3 m above the rim of a 3 m deep gap does not (the height counts
     from the terrain under the root). A fall is done, not a timeout, and scores the death term."""
-    env = make_env(
-        grammar, designs[:3], terrain="gaps", terrain_count=1, reward=RewardConfig(termination_height=0.5), **NO_NOISE
-    )
+    env = make_env(grammar, designs[:3], terrain="gaps", terrain_count=1,
+                   reward=RewardConfig(termination_height=0.5), **NO_NOISE)
     bank = env.terrain
     gap_x = bank.origin[0] + bank.cell * np.flatnonzero(bank.heights[0, :, 0] < -1.0)
     gap_x = gap_x[np.flatnonzero(np.diff(gap_x) < 1.5 * bank.cell)[2]]  # a sample inside a gap

@@ -18,17 +18,11 @@ DT = 1.0 / 240.0  # the default substep
 
 def hinge(**joint):
     """A capsule of length L along x on a hinge about z at the fixed root."""
-    return body_morphology(
-        [
-            dict(geoms=[((0, 0, 0), (0, 0.1, 0), 0.03)]),
-            dict(
-                geoms=[((0, 0, 0), (L, 0, 0), R)],
-                density=RHO,
-                hinges=[((0, 0, 1), *joint.pop("limits", (-100.0, 100.0)))],
-                **joint,
-            ),
-        ]
-    )
+    return body_morphology([
+        dict(geoms=[((0, 0, 0), (0, 0.1, 0), 0.03)]),
+        dict(geoms=[((0, 0, 0), (L, 0, 0), R)], density=RHO, hinges=[((0, 0, 1), *joint.pop("limits", (-100.0, 100.0)))],
+             **joint),
+    ])
 
 
 def inertia_about_hinge(m) -> float:
@@ -108,4 +102,4 @@ def test_drive_velocity_limit():
     n_accel = int(math.ceil(vlim / (gear / I * DT)))
     np.testing.assert_allclose(qd[: n_accel - 2], gear / I * DT * np.arange(1, n_accel - 1), rtol=1e-4)
     assert vlim <= qd[-1] <= vlim + gear / I * DT
-    assert np.all(qd[n_accel + 1 :] == qd[-1])
+    assert np.all(qd[n_accel + 1:] == qd[-1])

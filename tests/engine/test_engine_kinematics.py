@@ -50,8 +50,8 @@ def random_state(env, seed):
     q, qd = np.zeros((L, E)), np.zeros((L, E))
     for e, d in enumerate(env.designs):
         m = d.morphology
-        q[1 : m.num_dofs + 1, e] = rng.uniform(m.dof_lower, m.dof_upper)
-        qd[1 : m.num_dofs + 1, e] = rng.uniform(-3.0, 3.0, m.num_dofs)
+        q[1:m.num_dofs + 1, e] = rng.uniform(m.dof_lower, m.dof_upper)
+        qd[1:m.num_dofs + 1, e] = rng.uniform(-3.0, 3.0, m.num_dofs)
     for name, value in (("root_pos", pos), ("root_rot", rot), ("root_vel", twist), ("joint_q", q), ("joint_qd", qd)):
         getattr(sim.state, name).assign(value.astype(np.float32))
     sim.forward_kinematics()
@@ -60,10 +60,8 @@ def random_state(env, seed):
 
 def read_state(sim):
     """The state as float64 numpy, from what is stored (float32), so the reference sees the same inputs."""
-
     def f(a):
         return a.numpy().astype(np.float64)
-
     d = sim.state
     return dict(pos=f(d.root_pos), rot=f(d.root_rot), twist=f(d.root_vel), q=f(d.joint_q), qd=f(d.joint_qd))
 
@@ -72,15 +70,8 @@ def reference(design, state, e):
     m = design.morphology
     R0 = quat_xyzw_to_matrix(state["rot"][e])
     D = m.num_dofs
-    return numpy_kinematics(
-        m,
-        state["pos"][e],
-        R0,
-        state["q"][1 : D + 1, e],
-        state["qd"][1 : D + 1, e],
-        R0 @ state["twist"][e][:3],
-        R0 @ state["twist"][e][3:],
-    )
+    return numpy_kinematics(m, state["pos"][e], R0, state["q"][1:D + 1, e], state["qd"][1:D + 1, e],
+                            R0 @ state["twist"][e][:3], R0 @ state["twist"][e][3:])
 
 
 def check_links(env, state):
@@ -95,10 +86,10 @@ def check_links(env, state):
         R = np.concatenate([ref["R"][:1], ref["dof_R"]])
         w = np.vstack([ref["w"][:1], ref["dof_w"]])
         v = np.vstack([ref["v"][:1], ref["dof_v"]])
-        np.testing.assert_allclose(link_pos[: D + 1, e], pos, **POS_TOL)
-        np.testing.assert_allclose(np.array([quat_xyzw_to_matrix(x) for x in link_rot[: D + 1, e]]), R, **ROT_TOL)
-        np.testing.assert_allclose(link_vel[: D + 1, e, :3], w, **VEL_TOL)
-        np.testing.assert_allclose(link_vel[: D + 1, e, 3:], v, **VEL_TOL)
+        np.testing.assert_allclose(link_pos[:D + 1, e], pos, **POS_TOL)
+        np.testing.assert_allclose(np.array([quat_xyzw_to_matrix(x) for x in link_rot[:D + 1, e]]), R, **ROT_TOL)
+        np.testing.assert_allclose(link_vel[:D + 1, e, :3], w, **VEL_TOL)
+        np.testing.assert_allclose(link_vel[:D + 1, e, 3:], v, **VEL_TOL)
         # every body's own frame is its last hinge's link (or the root)
         body_link = sim.model.body_link.numpy()[:, e]
         B = design.morphology.num_bodies
@@ -133,7 +124,7 @@ def test_mirrored_legs_are_mirror_images(env):
     pairs_per_env = []
     for e, d in enumerate(env.designs):
         m = d.morphology
-        q[1 : m.num_dofs + 1, e] = rng.uniform(m.dof_lower, m.dof_upper)
+        q[1:m.num_dofs + 1, e] = rng.uniform(m.dof_lower, m.dof_upper)
         pairs = mirror_pairs(m)
         for a, b in pairs:
             da, db = m.body_dofs(a), m.body_dofs(b)
@@ -158,10 +149,8 @@ def test_mirrored_legs_are_mirror_images(env):
         for a, b in pairs:
             lc = body_link[carrier[b], e]
             Rc = quat_xyzw_to_matrix(link_rot[lc, e])
-
             def local(l):
                 return (Rc.T @ (link_pos[l, e] - link_pos[lc, e]), Rc.T @ quat_xyzw_to_matrix(link_rot[l, e]))
-
             (pa, Ra), (pb, Rb) = local(body_link[a, e]), local(body_link[b, e])
             np.testing.assert_allclose(pb, M @ pa, atol=1e-5)
             np.testing.assert_allclose(Rb, M @ Ra @ M, atol=2e-6)
@@ -188,21 +177,10 @@ def test_observations_match_numpy(env, seed):
         R = ref["R"]
         com = np.einsum("bij,bj->bi", R, m.body_com)
         I = R @ m.body_inertia @ R.transpose(0, 2, 1)
-        body = np.column_stack(
-            [
-                m.body_mass,
-                1.0 / m.body_mass,
-                ref["pos"] + com - root,
-                I[:, 0, 0],
-                I[:, 1, 1],
-                I[:, 2, 2],
-                I[:, 0, 1],
-                I[:, 0, 2],
-                I[:, 1, 2],
-                ref["v"] + np.cross(ref["w"], com),
-                ref["w"],
-            ]
-        )
+        body = np.column_stack([
+            m.body_mass, 1.0 / m.body_mass, ref["pos"] + com - root, I[:, 0, 0], I[:, 1, 1], I[:, 2, 2],
+            I[:, 0, 1], I[:, 0, 2], I[:, 1, 2], ref["v"] + np.cross(ref["w"], com), ref["w"],
+        ])
         np.testing.assert_allclose(obs["body"][e, :B, :2], body[:, :2], rtol=1e-6)
         np.testing.assert_allclose(obs["body"][e, :B, 2:11], body[:, 2:11], **POS_TOL)
         np.testing.assert_allclose(obs["body"][e, :B, 11:], body[:, 11:], **VEL_TOL)
@@ -211,42 +189,22 @@ def test_observations_match_numpy(env, seed):
         gb = m.geom_body
         ends = [ref["pos"][gb] + np.einsum("gij,gj->gi", R[gb], x) - root for x in (m.geom_from, m.geom_to)]
         np.testing.assert_allclose(obs["geom"][e, :G, :6], np.hstack(ends), **POS_TOL)
-        np.testing.assert_allclose(
-            obs["geom"][e, :G, 6:], np.column_stack([m.geom_radius, m.geom_density, m.geom_friction]), rtol=1e-6
-        )
+        np.testing.assert_allclose(obs["geom"][e, :G, 6:], np.column_stack([m.geom_radius, m.geom_density, m.geom_friction]),
+                                   rtol=1e-6)
 
         # DOFs: q, qd, world axis, lower, upper, gear, armature, stiffness, damping, q scaled by its limits
-        q, qd = state["q"][1 : D + 1, e], state["qd"][1 : D + 1, e]
+        q, qd = state["q"][1:D + 1, e], state["qd"][1:D + 1, e]
         mid, half = (m.dof_upper + m.dof_lower) / 2, (m.dof_upper - m.dof_lower) / 2
-        dof = np.column_stack(
-            [
-                q,
-                qd,
-                ref["dof_axis"],
-                m.dof_lower,
-                m.dof_upper,
-                m.dof_gear,
-                m.dof_armature,
-                m.dof_stiffness,
-                m.dof_damping,
-                (q - mid) / half,
-            ]
-        )
+        dof = np.column_stack([q, qd, ref["dof_axis"], m.dof_lower, m.dof_upper, m.dof_gear, m.dof_armature,
+                               m.dof_stiffness, m.dof_damping, (q - mid) / half])
         np.testing.assert_allclose(obs["dof"][e, :D], dof, atol=2e-6, rtol=1e-6)
 
         # global: height above the terrain (bilinear), quaternion, root-axes twist (v, omega), target direction
         ground = height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, root[0], root[1])
         assert e != 0 or ground > 0.4
         to_target = np.array([target[0] - root[0], target[1] - root[1], 0.0])
-        glob = np.concatenate(
-            [
-                [root[2] - ground],
-                state["rot"][e],
-                state["twist"][e][3:],
-                state["twist"][e][:3],
-                R0.T @ to_target / np.linalg.norm(to_target),
-            ]
-        )
+        glob = np.concatenate([[root[2] - ground], state["rot"][e], state["twist"][e][3:], state["twist"][e][:3],
+                               R0.T @ to_target / np.linalg.norm(to_target)])
         np.testing.assert_allclose(obs["global"][e], glob, atol=2e-6, rtol=1e-6)
 
         # padding

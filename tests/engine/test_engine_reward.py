@@ -30,10 +30,8 @@ def recompute(rec, designs, w: RewardConfig, target, dt, bank, env_terrain):
         D = m.num_dofs
         x, xp = rec["root_pos"][e], rec["prev_root_pos"][e]
         R = quat_xyzw_to_matrix(rec["root_rot"][e])
-
         def dist(p):
             return np.hypot(target[0] - p[0], target[1] - p[1])
-
         terms[e, 0] = w.progress * (dist(xp) - dist(x)) / dt
         terms[e, 1] = w.alive
         terms[e, 2] = max(0.0, w.upright * R[2, 2])
@@ -41,7 +39,7 @@ def recompute(rec, designs, w: RewardConfig, target, dt, bank, env_terrain):
         to_target = (target - x[:2]) / np.linalg.norm(target - x[:2])
         terms[e, 3] = max(0.0, w.heading * heading @ to_target)
         a = np.clip(rec["actions"][e, :D], -1.0, 1.0)
-        q, qd = rec["joint_q"][1 : D + 1, e], rec["joint_qd"][1 : D + 1, e]
+        q, qd = rec["joint_q"][1:D + 1, e], rec["joint_qd"][1:D + 1, e]
         terms[e, 4] = -w.action * np.sum(a * a)
         terms[e, 5] = -w.energy * np.sum(np.abs(a * qd))
         scaled = (q - (m.dof_upper + m.dof_lower) / 2) / ((m.dof_upper - m.dof_lower) / 2)
@@ -71,7 +69,7 @@ def run():
         m = d.morphology
         span = m.dof_upper - m.dof_lower
         near = np.where(np.arange(m.num_dofs) % 4 == 0, m.dof_upper - 0.005 * span, m.dof_lower + 0.005 * span)
-        q[1 : m.num_dofs + 1, e] = np.where(np.arange(m.num_dofs) % 2 == 0, near, q[1 : m.num_dofs + 1, e])
+        q[1:m.num_dofs + 1, e] = np.where(np.arange(m.num_dofs) % 2 == 0, near, q[1:m.num_dofs + 1, e])
     sim.state.joint_q.assign(q)
     pos = sim.state.root_pos.numpy()
     pos[:, 2] += 0.3
@@ -86,21 +84,12 @@ def run():
         rec = {"prev_root_pos": env.episode.prev_root_pos.numpy().astype(np.float64)}
         sim.step()  # VecEnv._control_step's stages, one by one, to record the scored state
         d, ep = sim.state, env.episode
-        rec.update(
-            {
-                k: getattr(d, k).numpy().astype(np.float64)
-                for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")
-            }
-        )
+        rec.update({k: getattr(d, k).numpy().astype(np.float64)
+                    for k in ("root_pos", "root_rot", "joint_q", "joint_qd", "actions")})
         rec["status"] = d.env_status.numpy().copy()
         rewards(sim.model, d, ep, sim.grid, env.task)
-        rec.update(
-            reward=ep.reward.numpy().copy(),
-            terms=ep.reward_terms.numpy().copy(),
-            done=ep.done.numpy().copy(),
-            timeout=ep.timeout.numpy().copy(),
-            finished_return=ep.finished_return.numpy().copy(),
-        )
+        rec.update(reward=ep.reward.numpy().copy(), terms=ep.reward_terms.numpy().copy(), done=ep.done.numpy().copy(),
+                   timeout=ep.timeout.numpy().copy(), finished_return=ep.finished_return.numpy().copy())
         resets(sim.model, d, ep, sim.grid, env.task)
         env.observe()
         records.append(rec)
@@ -118,9 +107,7 @@ def test_reward_terms_match_numpy(run):
         assert not rec["status"].any()
         terms, fell = recompute(rec, designs, w, target, env.config.sim.control_dt, env.terrain, env_terrain)
         for k, name in enumerate(env.term_names):
-            np.testing.assert_allclose(
-                rec["terms"][:, k], terms[:, k], atol=1e-5, rtol=0, err_msg=f"step {step} {name}"
-            )
+            np.testing.assert_allclose(rec["terms"][:, k], terms[:, k], atol=1e-5, rtol=0, err_msg=f"step {step} {name}")
         np.testing.assert_allclose(rec["reward"], terms.sum(1), atol=1e-5, rtol=0, err_msg=f"step {step} total")
         np.testing.assert_array_equal(rec["done"], fell, err_msg=f"step {step}")
         assert not rec["timeout"].any()
@@ -139,7 +126,7 @@ def test_run_exercises_every_term(run):
     for rec in records:
         for e, d in enumerate(designs):
             m = d.morphology
-            q = rec["joint_q"][1 : m.num_dofs + 1, e]
+            q = rec["joint_q"][1:m.num_dofs + 1, e]
             scaled = (q - (m.dof_upper + m.dof_lower) / 2) / ((m.dof_upper - m.dof_lower) / 2)
             disagree += np.count_nonzero((np.abs(scaled) > w.limit_fraction) != (np.abs(q) > 0.99))
     assert disagree >= 20

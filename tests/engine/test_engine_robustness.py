@@ -31,27 +31,13 @@ def corrupt(env, e, what):
 
 def snapshot(env):
     d, ep = env.sim.state, env.episode
-    arrays = dict(
-        root_pos=d.root_pos,
-        root_rot=d.root_rot,
-        root_vel=d.root_vel,
-        env_status=d.env_status,
-        reward=ep.reward,
-        reward_terms=ep.reward_terms,
-        done=ep.done,
-        timeout=ep.timeout,
-        episode_step=ep.episode_step,
-        obs_body=env.obs_body,
-        obs_dof=env.obs_dof,
-        obs_global=env.obs_global,
-        obs_terrain=env.obs_terrain,
-    )
+    arrays = dict(root_pos=d.root_pos, root_rot=d.root_rot, root_vel=d.root_vel, env_status=d.env_status,
+                  reward=ep.reward, reward_terms=ep.reward_terms, done=ep.done, timeout=ep.timeout,
+                  episode_step=ep.episode_step, obs_body=env.obs_body, obs_dof=env.obs_dof, obs_global=env.obs_global,
+                  obs_terrain=env.obs_terrain)
     out = {k: a.numpy().copy() for k, a in arrays.items()}
-    out.update(
-        joint_q=d.joint_q.numpy().T.copy(),
-        joint_qd=d.joint_qd.numpy().T.copy(),
-        link_pos=d.link_pos.numpy().transpose(1, 0, 2).copy(),
-    )
+    out.update(joint_q=d.joint_q.numpy().T.copy(), joint_qd=d.joint_qd.numpy().T.copy(),
+               link_pos=d.link_pos.numpy().transpose(1, 0, 2).copy())
     return out
 
 
@@ -95,10 +81,8 @@ def test_exploding_env_is_reset_counted_and_isolated():
                 assert np.isfinite(b[k][e]).all(), k
             assert np.abs(b["root_vel"][e]).max() < 1.0  # a fresh episode, not the 1000 m/s state
         assert cb[EpisodeCounter.EXPLOSIONS] == explosions
-        assert (
-            cb[EpisodeCounter.FALLS] + cb[EpisodeCounter.TIMEOUTS] + cb[EpisodeCounter.EXPLOSIONS]
-            == cb[EpisodeCounter.FINISHED]
-        )  # every finished episode is a fall, a timeout or an explosion
+        assert (cb[EpisodeCounter.FALLS] + cb[EpisodeCounter.TIMEOUTS] + cb[EpisodeCounter.EXPLOSIONS]
+                == cb[EpisodeCounter.FINISHED])  # every finished episode is a fall, a timeout or an explosion
         assert not b["env_status"].any()  # nothing stays flagged past its step
 
 
@@ -128,10 +112,8 @@ def test_kernel_flags_and_freezes_exploded_env():
     np.testing.assert_array_equal(trio.state.root_pos.numpy()[1:], frozen[0])
     np.testing.assert_array_equal(trio.state.joint_q.numpy()[:, 1:], frozen[1])
     for name in ("root_pos", "root_rot", "root_vel"):
-        np.testing.assert_array_equal(
-            getattr(alone.state, name).numpy()[0], getattr(trio.state, name).numpy()[0], err_msg=name
-        )
+        np.testing.assert_array_equal(getattr(alone.state, name).numpy()[0], getattr(trio.state, name).numpy()[0],
+                                      err_msg=name)
     for name in ("joint_q", "joint_qd", "link_pos", "link_vel", "contact_force"):
-        np.testing.assert_array_equal(
-            getattr(alone.state, name).numpy()[:, 0], getattr(trio.state, name).numpy()[:, 0], err_msg=name
-        )
+        np.testing.assert_array_equal(getattr(alone.state, name).numpy()[:, 0], getattr(trio.state, name).numpy()[:, 0],
+                                      err_msg=name)

@@ -110,7 +110,9 @@ def cell_triangles_np(h, k, cell, origin, i, j):
     ya = origin[1] + j * cell
 
     def v(di, dj):
-        return np.stack(np.broadcast_arrays(xa + di * cell, ya + dj * cell, sample_np(h, k, i + di, j + dj)), axis=-1)
+        return np.stack(
+            np.broadcast_arrays(xa + di * cell, ya + dj * cell, sample_np(h, k, i + di, j + dj)), axis=-1
+        )
 
     p00, p10, p01, p11 = v(0, 0), v(1, 0), v(0, 1), v(1, 1)
     return np.stack([np.stack([p00, p10, p11], -2), np.stack([p00, p11, p01], -2)], -3)
@@ -196,9 +198,7 @@ def test_height_at_matches_numpy(field):
     n = 600
     k = rng.integers(0, 3, n)
     # inside, on samples and well beyond the edges
-    xy = np.stack(
-        [rng.uniform(origin[0] - 0.5, origin[0] + 1.6, n), rng.uniform(origin[1] - 0.5, origin[1] + 1.3, n)], 1
-    )
+    xy = np.stack([rng.uniform(origin[0] - 0.5, origin[0] + 1.6, n), rng.uniform(origin[1] - 0.5, origin[1] + 1.3, n)], 1)
     xy[:20, 0] = origin[0] + rng.integers(0, 12, 20) * cell
     xy[:20, 1] = origin[1] + rng.integers(0, 9, 20) * cell
     b, s = run_heights(h, cell, origin, k, xy)

@@ -28,8 +28,7 @@ LAUNCH_SITES = [ROOT / d for d in ("engine", "kernels", "learn", "tools", "nlimb
 def is_kernel(node) -> bool:
     return isinstance(node, ast.FunctionDef) and any(
         (isinstance(d, ast.Attribute) and d.attr == "kernel") or (isinstance(d, ast.Name) and d.id == "kernel")
-        for d in node.decorator_list
-    )
+        for d in node.decorator_list)
 
 
 def kernels(path: Path):
@@ -38,11 +37,7 @@ def kernels(path: Path):
 
 def comments(path: Path) -> dict[int, str]:
     with open(path, "rb") as f:
-        return {
-            t.start[0]: t.string.lstrip("#").strip()
-            for t in tokenize.tokenize(f.readline)
-            if t.type == tokenize.COMMENT
-        }
+        return {t.start[0]: t.string.lstrip("#").strip() for t in tokenize.tokenize(f.readline) if t.type == tokenize.COMMENT}
 
 
 def argument_groups(path: Path, fn: ast.FunctionDef) -> dict[str, str | None]:
@@ -81,14 +76,8 @@ def test_argument_groups_and_suffixes(path, fn):
 
 @pytest.mark.parametrize("path,fn", all_kernels(), ids=lambda x: getattr(x, "name", None))
 def test_thread_id_order(path, fn):
-    tids = [
-        n
-        for n in ast.walk(fn)
-        if isinstance(n, ast.Assign)
-        and isinstance(n.value, ast.Call)
-        and isinstance(n.value.func, ast.Attribute)
-        and n.value.func.attr == "tid"
-    ]
+    tids = [n for n in ast.walk(fn) if isinstance(n, ast.Assign) and isinstance(n.value, ast.Call)
+            and isinstance(n.value.func, ast.Attribute) and n.value.func.attr == "tid"]
     assert len(tids) <= 1, f"{fn.name}: one wp.tid() call"
     if not tids:  # a single-thread kernel
         return
@@ -108,29 +97,16 @@ def test_backward_disabled(path):
 def test_no_private_imports_across_modules():
     for path in [p for d in LAUNCH_SITES + [ROOT / "tests"] for p in d.rglob("*.py")]:
         for node in ast.walk(ast.parse(path.read_text())):
-            if (
-                isinstance(node, ast.ImportFrom)
-                and node.module
-                and "kernels" in (node.module or "")
-                or (isinstance(node, ast.ImportFrom) and path.parent.name == "kernels" and node.level)
-            ):
+            if isinstance(node, ast.ImportFrom) and node.module and "kernels" in (node.module or "") or (
+                    isinstance(node, ast.ImportFrom) and path.parent.name == "kernels" and node.level):
                 private = [a.name for a in node.names if a.name.startswith("_")]
                 assert not private, f"{path.relative_to(ROOT)} imports private {private} from {node.module}"
 
 
 def test_every_kernel_is_launched():
     """Each kernel is named on some line that launches it or picks it for a launch."""
-    lines = [
-        line
-        for d in LAUNCH_SITES
-        for p in d.rglob("*.py")
-        for line in p.read_text().splitlines()
-        if not line.lstrip().startswith(("def ", "from ", "import ", "wp.overload", "#"))
-    ]
+    lines = [line for d in LAUNCH_SITES for p in d.rglob("*.py") for line in p.read_text().splitlines()
+             if not line.lstrip().startswith(("def ", "from ", "import ", "wp.overload", "#"))]
     for path, fn in all_kernels():
-        used = [
-            line
-            for line in lines
-            if re.search(r"\b%s\b" % fn.name, line) and any(w in line for w in ("launch", "kernel", "dim="))
-        ]
+        used = [line for line in lines if re.search(r"\b%s\b" % fn.name, line) and any(w in line for w in ("launch", "kernel", "dim="))]
         assert used, f"{path.name}: kernel {fn.name} is never launched"

@@ -63,17 +63,13 @@ def test_bodies_masses_and_inertias(designs):
         np.testing.assert_allclose(model.body_mass[b], m.body_mass, rtol=1e-12)
         np.testing.assert_allclose(model.body_ipos[b], m.body_com, atol=1e-12)
         # MuJoCo diagonalises the tensor: principal moments in body_inertia, axes in body_iquat.
-        full = [
-            wxyz_to_matrix(q) @ np.diag(i) @ wxyz_to_matrix(q).T
-            for q, i in zip(model.body_iquat[b], model.body_inertia[b])
-        ]
+        full = [wxyz_to_matrix(q) @ np.diag(i) @ wxyz_to_matrix(q).T for q, i in zip(model.body_iquat[b], model.body_inertia[b])]
         np.testing.assert_allclose(full, m.body_inertia, atol=1e-9)
         np.testing.assert_array_equal(model.body_parentid[b[1:]], b[m.body_parent[1:]])
         np.testing.assert_allclose(model.body_pos[b[1:]], m.body_joint_pos[1:], atol=1e-12)
         np.testing.assert_allclose(model.body_pos[b[0]], m.body_joint_pos[0] + [0, 0, m.rest_root_height], atol=1e-12)
-        np.testing.assert_allclose(
-            [wxyz_to_matrix(q) for q in model.body_quat[b]], [quat_to_matrix(q) for q in m.body_joint_quat], atol=1e-12
-        )
+        np.testing.assert_allclose([wxyz_to_matrix(q) for q in model.body_quat[b]],
+                                   [quat_to_matrix(q) for q in m.body_joint_quat], atol=1e-12)
         assert model.jnt_type[model.body_jntadr[b[0]]] == mujoco.mjtJoint.mjJNT_FREE
 
 
@@ -87,9 +83,7 @@ def test_joints_actuators_and_passive_parameters(designs):
         assert np.all(j > 0) and model.njnt == m.num_dofs + 1 and model.nv == m.num_dofs + 6
         dof = model.jnt_dofadr[j]
         assert np.all(model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE)
-        np.testing.assert_array_equal(
-            model.jnt_bodyid[j], ids(model, NAME.mjOBJ_BODY, [body_name(m, b) for b in m.dof_body])
-        )
+        np.testing.assert_array_equal(model.jnt_bodyid[j], ids(model, NAME.mjOBJ_BODY, [body_name(m, b) for b in m.dof_body]))
         np.testing.assert_allclose(model.jnt_axis[j], m.dof_axis, atol=1e-12)
         np.testing.assert_allclose(model.jnt_pos[j], 0.0)
         assert np.all(model.jnt_limited[j] == 1)
@@ -172,12 +166,7 @@ def test_contact_and_limit_mapping_follow_the_config(designs):
     np.testing.assert_allclose(mass_matrix(m)[6:, 6:], M[np.ix_(hinges, hinges)], atol=1e-12)  # the hinge block
     # The penalty law per unit load: k = K / m, b = c / m, m = the geom's contact-sphere mass.
     config = SimConfig(contact_stiffness=2.0e4, limit_stiffness=100.0, limit_damping=1.0)
-    count = np.array(
-        [
-            capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g])
-            for g in range(m.num_geoms)
-        ]
-    )
+    count = np.array([capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g]) for g in range(m.num_geoms)])
     load = m.body_mass[m.geom_body] / np.array([count[m.geom_body == m.geom_body[g]].sum() for g in range(m.num_geoms)])
     np.testing.assert_allclose(geom_sphere_mass(m, config.sphere_spacing), load, rtol=1e-12)
     packed = pack_design(m, sphere_spacing=config.sphere_spacing).arrays  # the engine's own sphere masses
@@ -186,14 +175,9 @@ def test_contact_and_limit_mapping_follow_the_config(designs):
     # b passes the 1/dt cap unless the step is short, so none binds at dt/64.
     fine = config.dt / 64
     zeta = config.contact_damping_ratio
-    np.testing.assert_allclose(
-        contact_solref(m, config, fine),
-        -np.column_stack([2.0e4 / load, 2.0 * zeta * np.sqrt(2.0e4 / load)]),
-        rtol=1e-12,
-    )
-    np.testing.assert_allclose(
-        limit_solref(m, config, fine), -np.column_stack([100.0 / hinge_inertia(m), 1.0 / hinge_inertia(m)])
-    )
+    np.testing.assert_allclose(contact_solref(m, config, fine),
+                               -np.column_stack([2.0e4 / load, 2.0 * zeta * np.sqrt(2.0e4 / load)]), rtol=1e-12)
+    np.testing.assert_allclose(limit_solref(m, config, fine), -np.column_stack([100.0 / hinge_inertia(m), 1.0 / hinge_inertia(m)]))
     # Capped at MuJoCo's stable rate: time constant >= 2 steps.
     stiff = SimConfig(contact_stiffness=1.0e9)
     capped = -contact_solref(m, stiff)
@@ -250,12 +234,10 @@ def test_cli_writes_mjcf(capsys, designs, tmp_path):
 def test_loaded_limit_deflects_as_the_engine():
     """An arm held level by its upper limit against gravity deflects past it by tau / K, the
     engine's penalty limit (K = limit_stiffness), within MuJoCo's (1 - d)."""
-    m = body_morphology(
-        [
-            dict(geoms=[((-0.2, 0, 0), (0.2, 0, 0), 0.05)]),
-            dict(geoms=[((0, 0, 0), (0.3, 0, 0), 0.02)], pos=(0.2, 0, 0), hinges=[((0, 1, 0), -1.0, 0.0)]),
-        ]
-    )
+    m = body_morphology([
+        dict(geoms=[((-0.2, 0, 0), (0.2, 0, 0), 0.05)]),
+        dict(geoms=[((0, 0, 0), (0.3, 0, 0), 0.02)], pos=(0.2, 0, 0), hinges=[((0, 1, 0), -1.0, 0.0)]),
+    ])
     config = SimConfig()
     timestep = config.dt / 4  # no cap on the limit's stiffness
     model = compile_mjcf(m, config, timestep=timestep)

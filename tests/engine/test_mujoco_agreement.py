@@ -60,9 +60,7 @@ def settled():
     config = SimConfig()
     sim = make_sim(designs, config)
     morphs = [d.morphology for d in designs]
-    set_state(
-        sim, root_pos=[[0.0, 0.0, m.rest_root_height] for m in morphs], root_rot=[m.body_joint_quat[0] for m in morphs]
-    )
+    set_state(sim, root_pos=[[0.0, 0.0, m.rest_root_height] for m in morphs], root_rot=[m.body_joint_quat[0] for m in morphs])
     for _ in range(int(round(SETTLE_TIME / config.control_dt))):
         sim.step()
     ours_pos, ours_rot = sim.state.root_pos.numpy(), sim.state.root_rot.numpy()
@@ -73,24 +71,14 @@ def settled():
         for _ in range(int(round(SETTLE_TIME / model.opt.timestep))):
             mujoco.mj_step(model, data)
         assert np.all(np.isfinite(data.qpos)), f"MuJoCo diverged on design {d.id}"
-        rows.append(
-            (
-                d.id,
-                float(ours_pos[e, 2]),
-                float(data.qpos[2]),
-                float(ours_pos[e, 2] - data.qpos[2]),
-                rotation_angle(ours_rot[e], data.qpos[3:7]),
-                float(np.linalg.norm(data.qvel[:3])),
-            )
-        )
+        rows.append((d.id, float(ours_pos[e, 2]), float(data.qpos[2]), float(ours_pos[e, 2] - data.qpos[2]),
+                     rotation_angle(ours_rot[e], data.qpos[3:7]), float(np.linalg.norm(data.qvel[:3]))))
     return rows
 
 
 def report(rows) -> str:
-    return "\n".join(
-        f"  {i}: nlimb {h:.3f} m, MuJoCo {hm:.3f} m, dz {dz * 1000:+.0f} mm, angle {a:.1f} deg"
-        for i, h, hm, dz, a, _ in rows
-    )
+    return "\n".join(f"  {i}: nlimb {h:.3f} m, MuJoCo {hm:.3f} m, dz {dz * 1000:+.0f} mm, angle {a:.1f} deg"
+                     for i, h, hm, dz, a, _ in rows)
 
 
 def disagrees(row) -> bool:

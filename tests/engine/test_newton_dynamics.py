@@ -114,11 +114,8 @@ def morphologies():
     }
     big = out["largest_15b_30dof"]
     assert (big.num_bodies, big.num_dofs) == (15, 30)
-    sphere_dofs = sum(
-        len(out["seed10_sphere_heavy"].body_dofs(b))
-        for b in range(1, out["seed10_sphere_heavy"].num_bodies)
-        if len(out["seed10_sphere_heavy"].body_dofs(b)) == 3
-    )
+    sphere_dofs = sum(len(out["seed10_sphere_heavy"].body_dofs(b)) for b in range(1, out["seed10_sphere_heavy"].num_bodies)
+                      if len(out["seed10_sphere_heavy"].body_dofs(b)) == 3)
     assert sphere_dofs >= 18
     return {k: lift_velocity_limits(m) for k, m in out.items()}
 
@@ -153,13 +150,8 @@ def scenario(morphologies):
 # ---- the two simulators ---------------------------------------------------------------------
 def run_ours(morphs, init, actions, substeps, *, implicit_joints, conserve_momentum):
     """Body world positions (T, E, B, 3), quaternions (T, E, B, 4), joint angles per env (T, D)."""
-    cfg = SimConfig(
-        control_dt=CONTROL_DT,
-        substeps=substeps,
-        gravity=GRAVITY,
-        implicit_joints=implicit_joints,
-        conserve_momentum=conserve_momentum,
-    )
+    cfg = SimConfig(control_dt=CONTROL_DT, substeps=substeps, gravity=GRAVITY,
+                    implicit_joints=implicit_joints, conserve_momentum=conserve_momentum)
     E = len(morphs)
     sizes = PaddedSizes.for_designs(morphs)
     sim = Simulator(sizes, E, make_bank("flat", 1), config=cfg, device="cpu")
@@ -179,11 +171,8 @@ def run_ours(morphs, init, actions, substeps, *, implicit_joints, conserve_momen
 
     def sample():
         lp, lr, q_now = sim.state.link_pos.numpy(), sim.state.link_rot.numpy(), sim.state.joint_q.numpy()
-        return (
-            [lp[links[e], e].copy() for e in range(E)],
-            [lr[links[e], e].copy() for e in range(E)],
-            [q_now[1 : m.num_dofs + 1, e].copy() for e, m in enumerate(morphs)],
-        )
+        return ([lp[links[e], e].copy() for e in range(E)], [lr[links[e], e].copy() for e in range(E)],
+                [q_now[1 : m.num_dofs + 1, e].copy() for e, m in enumerate(morphs)])
 
     sim.forward_kinematics()
     out = [sample()]
@@ -214,9 +203,7 @@ def run_newton(morphs, init, actions, substeps, solver_cls=None):
     joint_q, joint_qd = model.joint_q.numpy().copy(), model.joint_qd.numpy().copy()
     for e, m in enumerate(morphs):
         joint_q[root_q[e] : root_q[e] + 7] = [*root_pos[e], *root_rot[e]]
-        joint_qd[root_qd[e] : root_qd[e] + 6] = nb.root_qd_to_newton(
-            quat_to_matrix(root_rot[e]), m.body_com[0], root_vel[e]
-        )
+        joint_qd[root_qd[e] : root_qd[e] + 6] = nb.root_qd_to_newton(quat_to_matrix(root_rot[e]), m.body_com[0], root_vel[e])
         joint_q[hinge_q[e]] = q[e]
         joint_qd[hinge_qd[e]] = qd[e]
     s0.joint_q.assign(joint_q)
@@ -226,11 +213,9 @@ def run_newton(morphs, init, actions, substeps, solver_cls=None):
 
     def sample(s):
         bq, jq_now = s.body_q.numpy(), s.joint_q.numpy()
-        return (
-            [bq[start[e] : start[e + 1], :3].copy() for e in range(len(morphs))],
-            [bq[start[e] : start[e + 1], 3:].copy() for e in range(len(morphs))],
-            [jq_now[hinge_q[e]].copy() for e in range(len(morphs))],
-        )
+        return ([bq[start[e] : start[e + 1], :3].copy() for e in range(len(morphs))],
+                [bq[start[e] : start[e + 1], 3:].copy() for e in range(len(morphs))],
+                [jq_now[hinge_q[e]].copy() for e in range(len(morphs))])
 
     out = [sample(s0)]
     dt = CONTROL_DT / substeps
@@ -273,25 +258,16 @@ def compare(ours, theirs):
             scale["pos"] = max(scale["pos"], np.linalg.norm(xn[e] - x0 - 0.5 * g * t * t, axis=1).max())
             scale["rot"] = max(scale["rot"], quat_angle(r0, rn[e]).max())
             scale["q"] = max(scale["q"], np.abs(qn[e] - q0).max(initial=0.0))
-        res.append(
-            {
-                **{f"{k}_abs": v for k, v in err.items()},
-                **{k: err[k] / scale[k] for k in err},
-                **{f"{k}_scale": v for k, v in scale.items()},
-            }
-        )
+        res.append({**{f"{k}_abs": v for k, v in err.items()}, **{k: err[k] / scale[k] for k in err},
+                    **{f"{k}_scale": v for k, v in scale.items()}})
     return res
 
 
 def report(title, names, rows):
     print(f"\n{title}")
-    print(
-        f"  {'design':28s} {'pos rel':>9s} {'rot rel':>9s} {'q rel':>9s} {'pos [m]':>9s} {'rot [rad]':>9s} {'q [rad]':>9s}"
-    )
+    print(f"  {'design':28s} {'pos rel':>9s} {'rot rel':>9s} {'q rel':>9s} {'pos [m]':>9s} {'rot [rad]':>9s} {'q [rad]':>9s}")
     for n, r in zip(names, rows):
-        print(
-            f"  {n:28s} {r['pos']:9.2e} {r['rot']:9.2e} {r['q']:9.2e} {r['pos_abs']:9.2e} {r['rot_abs']:9.2e} {r['q_abs']:9.2e}"
-        )
+        print(f"  {n:28s} {r['pos']:9.2e} {r['rot']:9.2e} {r['q']:9.2e} {r['pos_abs']:9.2e} {r['rot_abs']:9.2e} {r['q_abs']:9.2e}")
 
 
 @pytest.fixture(scope="module")
@@ -328,9 +304,7 @@ def test_builder_is_the_usd_import(morphologies, tmp_path):
         stage = Usd.Stage.Open(str(path))
         to_ours = np.array([stage.GetPrimAtPath(lbl).GetAttribute("nlimb:bodyIndex").Get() for lbl in usd.body_label])
         for field in ("body_mass", "body_com", "body_inertia"):
-            np.testing.assert_allclose(
-                getattr(usd, field).numpy(), getattr(ours, field).numpy()[to_ours], atol=1e-6, err_msg=field
-            )
+            np.testing.assert_allclose(getattr(usd, field).numpy(), getattr(ours, field).numpy()[to_ours], atol=1e-6, err_msg=field)
         # Per DOF, in our order on both sides (USD joints are matched by their child body).
         child, qd_start = usd.joint_child.numpy(), usd.joint_qd_start.numpy()
         usd_dof = np.zeros(m.num_dofs, int)
@@ -339,17 +313,8 @@ def test_builder_is_the_usd_import(morphologies, tmp_path):
             if b_ours > 0:
                 usd_dof[m.body_dofs(b_ours)] = qd_start[j] + np.arange(len(m.body_dofs(b_ours)))
         _, _, _, hinge_qd = nb.dof_maps(ours, [m.num_dofs])
-        for field in (
-            "joint_limit_lower",
-            "joint_limit_upper",
-            "joint_armature",
-            "joint_damping",
-            "joint_stiffness",
-            "joint_effort_limit",
-            "joint_velocity_limit",
-            "joint_target_ke",
-            "joint_target_kd",
-        ):
+        for field in ("joint_limit_lower", "joint_limit_upper", "joint_armature", "joint_damping", "joint_stiffness",
+                      "joint_effort_limit", "joint_velocity_limit", "joint_target_ke", "joint_target_kd"):
             a, c = getattr(usd, field).numpy()[usd_dof], getattr(ours, field).numpy()[hinge_qd[0]]
             np.testing.assert_allclose(a, c, rtol=2e-5, atol=1e-6, err_msg=field)
         # Same kinematics: random angles within the limits give the same body poses.
@@ -379,9 +344,7 @@ def test_explicit_matches_featherstone(scenario, newton_runs):
     names, morphs, init, actions = scenario
     ours = run_ours(morphs, init, actions, FINE_SUBSTEPS, implicit_joints=False, conserve_momentum=False)
     rows = compare(ours, newton_runs(FINE_SUBSTEPS))
-    report(
-        f"explicit joints, no projection, both at {FINE_SUBSTEPS} substeps (dt = 1/{60 * FINE_SUBSTEPS} s)", names, rows
-    )
+    report(f"explicit joints, no projection, both at {FINE_SUBSTEPS} substeps (dt = 1/{60 * FINE_SUBSTEPS} s)", names, rows)
     for n, r in zip(names, rows):
         assert r["pos"] < POSITION_TOLERANCE and r["rot"] < TOLERANCE and r["q"] < TOLERANCE, (n, r)
         assert r["pos_scale"] > 0.1 and r["rot_scale"] > 0.3 and r["q_scale"] > 0.5, (n, r)  # the robots really move
@@ -391,14 +354,10 @@ def test_explicit_converges_at_first_order(scenario, newton_runs):
     """At our default dt orientations and angles already agree; positions differ O(dt): ~32x less at dt/32."""
     names, morphs, init, actions = scenario
     coarse = SimConfig().substeps
-    rows = compare(
-        run_ours(morphs, init, actions, coarse, implicit_joints=False, conserve_momentum=False), newton_runs(coarse)
-    )
+    rows = compare(run_ours(morphs, init, actions, coarse, implicit_joints=False, conserve_momentum=False), newton_runs(coarse))
     report(f"explicit joints, no projection, both at {coarse} substeps (dt = 1/{60 * coarse} s)", names, rows)
-    fine = compare(
-        run_ours(morphs, init, actions, FINE_SUBSTEPS, implicit_joints=False, conserve_momentum=False),
-        newton_runs(FINE_SUBSTEPS),
-    )
+    fine = compare(run_ours(morphs, init, actions, FINE_SUBSTEPS, implicit_joints=False, conserve_momentum=False),
+                   newton_runs(FINE_SUBSTEPS))
     ratio = FINE_SUBSTEPS / coarse
     for n, r, f in zip(names, rows, fine):
         assert r["rot"] < TOLERANCE and r["q"] < TOLERANCE, (n, r)
@@ -418,9 +377,7 @@ def test_default_settings_converge_to_newton(scenario, newton_runs):
     counts = (4, 16, 64)
     errs = {}
     for n in counts:
-        errs[n] = compare(
-            run_ours(morphs, init, actions, n, implicit_joints=True, conserve_momentum=True), newton_runs(n)
-        )
+        errs[n] = compare(run_ours(morphs, init, actions, n, implicit_joints=True, conserve_momentum=True), newton_runs(n))
         report(f"our defaults vs Newton Featherstone, both at {n} substeps (dt = 1/{60 * n} s)", names, errs[n])
     for e, name in enumerate(names):
         for key in ("pos", "rot", "q"):
@@ -460,8 +417,4 @@ def test_mujoco_solver(morphologies):
     for e, name in enumerate(names):
         for n in rows:
             assert rows[n][e]["q"] < 1e-3 and rows[n][e]["rot"] < 3e-3, (name, n, rows[n][e])
-        assert rows[16][e]["pos"] / rows[64][e]["pos"] > 2.5 and rows[64][e]["pos"] < 4e-2, (
-            name,
-            rows[16][e],
-            rows[64][e],
-        )
+        assert rows[16][e]["pos"] / rows[64][e]["pos"] > 2.5 and rows[64][e]["pos"] < 4e-2, (name, rows[16][e], rows[64][e])

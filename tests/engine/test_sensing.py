@@ -94,9 +94,7 @@ def test_pitch_and_roll_do_not_move_samples(field):
     pos = np.stack([rng.uniform(-0.5, 2.5, e), rng.uniform(-0.5, 1.0, e), np.full(e, 0.4)], 1)
     yaw = rng.uniform(-np.pi, np.pi, e)
     level = run(heights, cell, origin, np.zeros(e), pos, quat_xyzw(yaw, 0 * yaw, 0 * yaw))
-    tilted = run(
-        heights, cell, origin, np.zeros(e), pos, quat_xyzw(yaw, rng.uniform(-1.3, 1.3, e), rng.uniform(-3, 3, e))
-    )
+    tilted = run(heights, cell, origin, np.zeros(e), pos, quat_xyzw(yaw, rng.uniform(-1.3, 1.3, e), rng.uniform(-3, 3, e)))
     np.testing.assert_allclose(tilted, level, atol=2e-5)
 
 

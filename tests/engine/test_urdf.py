@@ -45,9 +45,7 @@ def test_links_joints_and_limits(loaded):
             joint = urdf.joint_map[name]
             assert joint.type == "revolute"
             np.testing.assert_allclose(joint.axis, m.dof_axis[d_], atol=1e-12)
-            assert (joint.limit.lower, joint.limit.upper) == pytest.approx(
-                (m.dof_lower[d_], m.dof_upper[d_]), abs=1e-12
-            )
+            assert (joint.limit.lower, joint.limit.upper) == pytest.approx((m.dof_lower[d_], m.dof_upper[d_]), abs=1e-12)
             assert joint.limit.effort == pytest.approx(m.dof_gear[d_], rel=1e-12)
             assert joint.limit.velocity == pytest.approx(m.dof_velocity_limit[d_], rel=1e-12)
             assert float(joint.dynamics.damping) == pytest.approx(m.dof_damping[d_], rel=1e-12)
@@ -70,9 +68,8 @@ def test_inertias(loaded):
             inertial = urdf.link_map[body_name(m, b)].inertial
             assert inertial.mass == pytest.approx(m.body_mass[b], rel=1e-12)
             np.testing.assert_allclose(inertial.origin[:3, 3], m.body_com[b], atol=1e-12)
-            np.testing.assert_allclose(
-                inertial.origin[:3, :3] @ inertial.inertia @ inertial.origin[:3, :3].T, m.body_inertia[b], atol=1e-12
-            )
+            np.testing.assert_allclose(inertial.origin[:3, :3] @ inertial.inertia @ inertial.origin[:3, :3].T,
+                                       m.body_inertia[b], atol=1e-12)
         hinge_links = [l for l in urdf.robot.links if "_hinge" in l.name]
         assert all(l.inertial is None for l in hinge_links)  # massless links between hinges
 
@@ -83,18 +80,11 @@ def test_collision_capsules(loaded):
         m = d.morphology
         for b in range(m.num_bodies):
             collisions = urdf.link_map[body_name(m, b)].collisions
-            spheres = sorted(
-                (round(float(c.geometry.sphere.radius), 9), tuple(np.round(c.origin[:3, 3], 9)))
-                for c in collisions
-                if c.geometry.sphere is not None
-            )
+            spheres = sorted((round(float(c.geometry.sphere.radius), 9), tuple(np.round(c.origin[:3, 3], 9)))
+                             for c in collisions if c.geometry.sphere is not None)
             cylinders = [c for c in collisions if c.geometry.cylinder is not None]
             geoms = np.flatnonzero(m.geom_body == b)
-            want = sorted(
-                (round(float(m.geom_radius[g]), 9), tuple(np.round(p, 9)))
-                for g in geoms
-                for p in (m.geom_from[g], m.geom_to[g])
-            )
+            want = sorted((round(float(m.geom_radius[g]), 9), tuple(np.round(p, 9))) for g in geoms for p in (m.geom_from[g], m.geom_to[g]))
             assert spheres == want
             assert len(cylinders) == len(geoms) == len(collisions) // 3
             ends = []
@@ -102,9 +92,7 @@ def test_collision_capsules(loaded):
                 axis, half = c.origin[:3, 2], c.geometry.cylinder.length / 2
                 ends.append(sorted(tuple(np.round(c.origin[:3, 3] + s * half * axis, 9)) for s in (-1, 1)))
                 assert c.geometry.cylinder.radius in [pytest.approx(r) for r in m.geom_radius[geoms]]
-            assert sorted(ends) == sorted(
-                sorted(tuple(np.round(p, 9)) for p in (m.geom_from[g], m.geom_to[g])) for g in geoms
-            )
+            assert sorted(ends) == sorted(sorted(tuple(np.round(p, 9)) for p in (m.geom_from[g], m.geom_to[g])) for g in geoms)
 
 
 def test_forward_kinematics_match(loaded):

@@ -4,6 +4,7 @@ Newton is matched to our morphology by path (body prims carry ``nlimb:bodyIndex`
 ``nlimb:dofIndex``), never by relying on both orders coinciding.
 """
 
+
 import numpy as np
 import pytest
 
@@ -196,10 +197,7 @@ def test_newton_joints_dof_by_dof(exported):
         parent, qd_start = model.joint_parent.numpy(), model.joint_qd_start.numpy()
         axis, X_p, X_c = model.joint_axis.numpy(), model.joint_X_p.numpy(), model.joint_X_c.numpy()
         lower, upper = model.joint_limit_lower.numpy(), model.joint_limit_upper.numpy()
-        arrays = {
-            k: getattr(model, f"joint_{k}").numpy()
-            for k in ("effort_limit", "armature", "velocity_limit", "target_kd", "damping")
-        }
+        arrays = {k: getattr(model, f"joint_{k}").numpy() for k in ("effort_limit", "armature", "velocity_limit", "target_kd", "damping")}
         seen = []
         for j in range(model.joint_count):
             b = body_map[child[j]]
@@ -279,10 +277,7 @@ def test_newton_rest_pose_and_colliders(exported):
         assert mu[s] == pytest.approx(1.5)
     for b in range(m.num_bodies):
         geoms = np.flatnonzero(m.geom_body == b)
-        want = sorted(
-            (round(float(m.geom_radius[g]), 6), np.round(np.concatenate([m.geom_from[g], m.geom_to[g]]), 5).tolist())
-            for g in geoms
-        )
+        want = sorted((round(float(m.geom_radius[g]), 6), np.round(np.concatenate([m.geom_from[g], m.geom_to[g]]), 5).tolist()) for g in geoms)
         assert sorted(ends[b]) == want
 
 
@@ -317,11 +312,7 @@ def test_left_handed_hinge_triple_flips_one_coordinate(designs, tmp_path):
     path = tmp_path / "left.usda"
     export_usd(m, path)
     stage = Usd.Stage.Open(str(path))
-    joint = next(
-        p
-        for p in stage.Traverse()
-        if p.IsA(UsdPhysics.Joint) and list(p.GetAttribute("nlimb:dofIndex").Get() or []) == list(dofs)
-    )
+    joint = next(p for p in stage.Traverse() if p.IsA(UsdPhysics.Joint) and list(p.GetAttribute("nlimb:dofIndex").Get() or []) == list(dofs))
     assert list(joint.GetAttribute("nlimb:dofSign").Get()) == [1, 1, -1]
     model = load_newton(path)
     body_map = newton_to_ours(model, path)
@@ -369,14 +360,8 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
     from nlimb.engine.model import capsule_sphere_count
     from nlimb.engine.simulator import SimConfig
 
-    config = SimConfig(
-        limit_stiffness=321.0,
-        limit_damping=3.5,
-        contact_stiffness=3.0e4,
-        terrain_friction=0.8,
-        substeps=5,
-        gravity=(0.0, 0.0, -9.0),
-    )
+    config = SimConfig(limit_stiffness=321.0, limit_damping=3.5, contact_stiffness=3.0e4, terrain_friction=0.8, substeps=5,
+                       gravity=(0.0, 0.0, -9.0))
     for d in designs[-2:]:
         m = d.morphology
         path = export_usd(d, tmp_path / f"{d.id}.usda", config=config)
@@ -387,23 +372,9 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
         np.testing.assert_allclose(model.gravity.numpy()[0], config.gravity, rtol=1e-6)
         body_map = newton_to_ours(model, path)
         q_start = model.joint_q_start.numpy()
-        arrays = {
-            k: getattr(model, f"joint_{k}").numpy()
-            for k in (
-                "target_ke",
-                "target_kd",
-                "target_q",
-                "limit_ke",
-                "limit_kd",
-                "limit_lower",
-                "limit_upper",
-                "armature",
-                "effort_limit",
-                "velocity_limit",
-                "stiffness",
-                "damping",
-            )
-        }
+        arrays = {k: getattr(model, f"joint_{k}").numpy() for k in
+                  ("target_ke", "target_kd", "target_q", "limit_ke", "limit_kd", "limit_lower", "limit_upper", "armature",
+                   "effort_limit", "velocity_limit", "stiffness", "damping")}
         assert len(arrays["target_q"]) == model.joint_coord_count  # per coordinate, like joint_q
         for j, ours, theirs in hinge_joints(model, body_map, m):
             np.testing.assert_allclose(arrays["target_ke"][theirs], m.dof_stiffness[ours], rtol=1e-5)  # the spring
@@ -421,16 +392,12 @@ def test_newton_default_import_reads_every_engine_parameter(designs, tmp_path):
         # Shapes: friction, contact spring-damper, no torsional/rolling friction, no restitution.
         shape_body = model.shape_body.numpy()
         # One damping per design: the engine's law at the design's mass over its contact spheres.
-        spheres = sum(
-            capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g], config.sphere_spacing)
-            for g in range(m.num_geoms)
-        )
+        spheres = sum(capsule_sphere_count(np.linalg.norm(m.geom_to[g] - m.geom_from[g]), m.geom_radius[g], config.sphere_spacing)
+                      for g in range(m.num_geoms))
         damping = 2.0 * config.contact_damping_ratio * np.sqrt(config.contact_stiffness * m.total_mass / spheres)
         for s in range(model.shape_count):
             g = np.flatnonzero(m.geom_body == body_map[shape_body[s]])[0]  # a part's geoms share one material
-            assert model.shape_material_mu.numpy()[s] == pytest.approx(
-                m.geom_friction[g] * config.terrain_friction, rel=1e-6
-            )
+            assert model.shape_material_mu.numpy()[s] == pytest.approx(m.geom_friction[g] * config.terrain_friction, rel=1e-6)
             assert model.shape_material_kd.numpy()[s] == pytest.approx(damping, rel=1e-6)
         np.testing.assert_allclose(model.shape_material_ke.numpy(), config.contact_stiffness, rtol=1e-6)
         np.testing.assert_allclose(model.shape_material_mu_torsional.numpy(), 0.0)

@@ -172,9 +172,8 @@ def test_flat_ground_reaches_past_the_view(design, tmp_path):
 
     traj = walking(design.morphology)
     for terrain in (None, make_terrain("flat")):
-        verts, faces = ground_mesh(
-            viewer.write_html(design, tmp_path / "flat.html", trajectory=traj, terrain=terrain).read_text()
-        )
+        verts, faces = ground_mesh(viewer.write_html(design, tmp_path / "flat.html", trajectory=traj,
+                                                     terrain=terrain).read_text())
         assert len(faces) == 2
         assert verts[:, 0].min() <= traj[..., 0].min() - 20 and verts[:, 0].max() >= traj[..., 0].max() + 20
 
@@ -211,8 +210,7 @@ def test_gait_page_names_the_design_and_follows_it(design, tmp_path):
         node = f"/meshcat/{viewer.body_node(m, int(m.geom_body[g]))}/geom_{g:02d}"
         if f"{node}/cylinder" in objects:
             assert objects[f"{node}/cap_to"]["radius"] < objects[f"{node}/cylinder"]["radiusTop"] * np.cos(
-                np.pi / viewer._CAPSULE_SEGMENTS
-            )
+                np.pi / viewer._CAPSULE_SEGMENTS)
 
 
 def _start_server_or_skip():
@@ -270,12 +268,8 @@ def test_nlimb_view_stops_its_server_on_a_signal(design, tmp_path, signum):
     probe = _start_server_or_skip()
     viewer.close(probe)
     design.save(tmp_path / "d.json")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "nlimb.cli", "view", str(tmp_path / "d.json")],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = subprocess.Popen([sys.executable, "-m", "nlimb.cli", "view", str(tmp_path / "d.json")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         lines = []
         while not (lines and lines[-1].startswith("press Ctrl-C")):  # meshcat prints its URL too

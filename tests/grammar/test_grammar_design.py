@@ -54,9 +54,7 @@ def test_start_design_tokens(hexapod):
     pd = hexapod.start_design()
     assert pd.tokens() == [hexapod.symbol_id["START"]]
     assert pd.token_parents() == [-1]
-    assert pd.expansions() == [
-        (0, [hexapod.rule_by_name["two_segments"].id, hexapod.rule_by_name["three_segments"].id])
-    ]
+    assert pd.expansions() == [(0, [hexapod.rule_by_name["two_segments"].id, hexapod.rule_by_name["three_segments"].id])]
     assert not pd.is_complete()
 
 
@@ -111,11 +109,7 @@ def test_copy_is_independent(hexapod):
 def test_ids_are_stable(hexapod):
     """Design files, checkpoints and USD exports name designs by id: it must not drift between
     versions (these are the ids before the digests were memoised)."""
-    assert [hexapod.sample(seed=s).id for s in (0, 1, 2)] == [
-        "2c2fb72d877ca39e",
-        "f0456f81fb368b2d",
-        "8bc3fbceb2465d66",
-    ]
+    assert [hexapod.sample(seed=s).id for s in (0, 1, 2)] == ["2c2fb72d877ca39e", "f0456f81fb368b2d", "8bc3fbceb2465d66"]
 
 
 ORDERS = {
@@ -234,55 +228,22 @@ CORRUPTIONS = {
     "derivation not pairs": (put("derivation", [["START"]]), "derivation", "list of [path, rule] string pairs"),
     "grammar name not a string": (put("grammar", 5), "grammar", "must be a string or null"),
     "scalar instead of an array": (put_morphology("body_mass", 5.0), "morphology.body_mass", "must have shape (N)"),
-    "fractional body index": (
-        put_morphology("geom_body", [0] * 7 + [1.5]),
-        "morphology.geom_body",
-        "array of integers",
-    ),
+    "fractional body index": (put_morphology("geom_body", [0] * 7 + [1.5]), "morphology.geom_body", "array of integers"),
     "ragged array": (put_morphology("geom_from", [[0, 0, 0], [0, 0]]), "morphology.geom_from", "array of numbers"),
     "strings in an array": (put_morphology("dof_gear", ["a"]), "morphology.dof_gear", "array of numbers"),
-    "wrong row shape": (
-        put_morphology("body_inertia", [[0.0] * 3] * 3),
-        "morphology.body_inertia",
-        "must have shape (N, 3, 3)",
-    ),
+    "wrong row shape": (put_morphology("body_inertia", [[0.0] * 3] * 3), "morphology.body_inertia", "must have shape (N, 3, 3)"),
     "wrong length": (lambda d: d["morphology"]["dof_gear"].pop(), "morphology.dof_gear", "entries for"),
-    "parent after child": (
-        lambda d: d["morphology"]["body_parent"].__setitem__(1, 5),
-        "morphology.body_parent",
-        "earlier body",
-    ),
-    "negative mass": (
-        lambda d: d["morphology"]["body_mass"].__setitem__(0, -1.0),
-        "morphology.body_mass",
-        "must be positive",
-    ),
-    "non-unit axis": (
-        lambda d: d["morphology"]["dof_axis"].__setitem__(0, [0, 0, 2]),
-        "morphology.dof_axis",
-        "unit vectors",
-    ),
-    "limits swapped": (
-        lambda d: d["morphology"]["dof_lower"].__setitem__(0, 10.0),
-        "morphology.dof_lower",
-        "above its upper",
-    ),
-    "non-finite value": (
-        lambda d: d["morphology"]["body_com"].__setitem__(0, [0, 0, None]),
-        "morphology.body_com",
-        "array of numbers",
-    ),
+    "parent after child": (lambda d: d["morphology"]["body_parent"].__setitem__(1, 5), "morphology.body_parent", "earlier body"),
+    "negative mass": (lambda d: d["morphology"]["body_mass"].__setitem__(0, -1.0), "morphology.body_mass", "must be positive"),
+    "non-unit axis": (lambda d: d["morphology"]["dof_axis"].__setitem__(0, [0, 0, 2]), "morphology.dof_axis", "unit vectors"),
+    "limits swapped": (lambda d: d["morphology"]["dof_lower"].__setitem__(0, 10.0), "morphology.dof_lower", "above its upper"),
+    "non-finite value": (lambda d: d["morphology"]["body_com"].__setitem__(0, [0, 0, None]), "morphology.body_com", "array of numbers"),
     "bad rest height": (put_morphology("rest_root_height", True), "morphology.rest_root_height", "must be a number"),
     # Not covered by the id (which digests only the bodies, joints and capsules): derived instead.
     "edited rest height": (put_morphology("rest_root_height", -50.0), "morphology.rest_root_height", "was edited"),
-    "no capsules": (
-        lambda d: [
-            d["morphology"].__setitem__(k, [])
-            for k in ("geom_body", "geom_from", "geom_to", "geom_radius", "geom_density", "geom_friction")
-        ],
-        "morphology.geom_body",
-        "at least one capsule",
-    ),
+    "no capsules": (lambda d: [d["morphology"].__setitem__(k, []) for k in ("geom_body", "geom_from", "geom_to", "geom_radius",
+                                                                             "geom_density", "geom_friction")],
+                    "morphology.geom_body", "at least one capsule"),
 }
 
 
@@ -301,12 +262,7 @@ def test_corrupt_design_file(tmp_path, design_data, name):
 
 @pytest.mark.parametrize(
     "content, message",
-    [
-        ("{", "not valid JSON"),
-        ("", "not valid JSON"),
-        ("[1, 2]", "not an nlimb design file"),
-        (b"\xff\xfe\x00", "cannot read"),
-    ],
+    [("{", "not valid JSON"), ("", "not valid JSON"), ("[1, 2]", "not an nlimb design file"), (b"\xff\xfe\x00", "cannot read")],
 )
 def test_unreadable_design_file(tmp_path, content, message):
     path = tmp_path / "design.json"
@@ -332,14 +288,8 @@ def swap_body_sizes(data):
     "edit, message",
     [
         (lambda d: d["derivation"].pop(), "does not replay in grammar 'hexapod': design is not complete"),
-        (
-            lambda d: d["derivation"].__setitem__(0, ["START", "walk"]),
-            "does not replay in grammar 'hexapod': unknown rule 'walk'",
-        ),
-        (
-            lambda d: d["derivation"].__setitem__(1, ["START/nowhere", "big_body"]),
-            "no nonterminal at path 'START/nowhere'",
-        ),
+        (lambda d: d["derivation"].__setitem__(0, ["START", "walk"]), "does not replay in grammar 'hexapod': unknown rule 'walk'"),
+        (lambda d: d["derivation"].__setitem__(1, ["START/nowhere", "big_body"]), "no nonterminal at path 'START/nowhere'"),
         # A valid derivation of another robot: the stored morphology and id no longer match it.
         (swap_body_sizes, "derivation gives design"),
     ],

@@ -174,11 +174,7 @@ def test_dofs_come_from_the_library(hexapod):
         for d, hinge in zip(dofs, joint.hinges):
             assert (m.dof_lower[d], m.dof_upper[d]) == (hinge.lower, hinge.upper)
             assert (m.dof_gear[d], m.dof_damping[d], m.dof_armature[d], m.dof_stiffness[d]) == (
-                joint.gear,
-                joint.damping,
-                joint.armature,
-                joint.stiffness,
-            )
+                joint.gear, joint.damping, joint.armature, joint.stiffness)
             assert m.dof_velocity_limit[d] == pytest.approx(2 * math.pi)
     sphere = m.body_dofs(m.body_joint.index("body_sphere"))
     assert m.dof_gear[sphere] == pytest.approx([45.0] * 3)
@@ -259,11 +255,7 @@ def test_mirror_copies_are_reflected_arrays(hexapod, small, grammar_name):
         m = design.morphology
         assert m.body_mirrored.sum() > 0
         for o, c in twin_pairs(m):
-            assert (m.body_part[c], m.body_mount[c], m.body_joint[c]) == (
-                m.body_part[o],
-                m.body_mount[o],
-                m.body_joint[o],
-            )
+            assert (m.body_part[c], m.body_mount[c], m.body_joint[c]) == (m.body_part[o], m.body_mount[o], m.body_joint[o])
             assert m.body_joint_pos[c] == pytest.approx(M @ m.body_joint_pos[o])
             assert quat_matrix(m.body_joint_quat[c]) == pytest.approx(M @ quat_matrix(m.body_joint_quat[o]) @ M)
             # Axial vectors reflect as -M a, so equal angles move both sides as mirror images.

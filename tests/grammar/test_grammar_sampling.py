@@ -70,18 +70,13 @@ def test_depth_limit_on_the_reference_grammar(tmp_path):
 # Two children at one mount with one joint: swapping their subtrees is another derivation.
 TWINS = branching_grammar(3).replace('symbol = "hinge_z"', 'symbol = "hinge_y"')
 # CHAIN -> limb_a directly, or through an extra nonterminal: two derivations of one limb.
-DETOUR = (
-    recursive_grammar(3).replace('nodes = ["CHAIN"]', 'nodes = ["CHAIN", "DETOUR"]')
-    + one_part_rule("detour", "CHAIN", "DETOUR")
-    + one_part_rule("detour_end", "DETOUR", "limb_a")
-)
+DETOUR = (recursive_grammar(3).replace('nodes = ["CHAIN"]', 'nodes = ["CHAIN", "DETOUR"]')
+          + one_part_rule("detour", "CHAIN", "DETOUR") + one_part_rule("detour_end", "DETOUR", "limb_a"))
 
 
-@pytest.mark.parametrize(
-    "text",
-    [SMALL_GRAMMAR, LOPSIDED_GRAMMAR, recursive_grammar(4), start_graph_grammar(), branching_grammar(3), TWINS, DETOUR],
-    ids=["small", "lopsided", "chain", "start-graph", "branching", "twins", "detour"],
-)
+@pytest.mark.parametrize("text", [SMALL_GRAMMAR, LOPSIDED_GRAMMAR, recursive_grammar(4), start_graph_grammar(),
+                                  branching_grammar(3), TWINS, DETOUR],
+                         ids=["small", "lopsided", "chain", "start-graph", "branching", "twins", "detour"])
 def test_ambiguity_counts_designs_exactly(tmp_path, text):
     g = load_text(tmp_path, text)
     designs = {d.id for d in g.enumerate()}
@@ -158,9 +153,7 @@ def sample_counts(grammar, designs, n, mode, seed):
     return np.array([counts[d.id] for d in designs], float)
 
 
-@pytest.mark.parametrize(
-    "text, n_designs, n", [(LOPSIDED_GRAMMAR, LOPSIDED_COUNT, 2500), (recursive_grammar(3), chain_count(3), 1500)]
-)
+@pytest.mark.parametrize("text, n_designs, n", [(LOPSIDED_GRAMMAR, LOPSIDED_COUNT, 2500), (recursive_grammar(3), chain_count(3), 1500)])
 def test_uniform_mode_is_uniform_over_designs(tmp_path, text, n_designs, n):
     g = load_text(tmp_path, text)
     designs = enumerate_checked(g)

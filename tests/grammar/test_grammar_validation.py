@@ -66,9 +66,7 @@ def test_rule_for_a_terminal(tmp_path):
 
 
 def test_nonterminal_without_rule(tmp_path):
-    text = replaced(
-        SMALL_GRAMMAR, 'nodes = ["START", "TORSO", "LEG", "SEG"]', 'nodes = ["START", "TORSO", "LEG", "SEG", "TAIL"]'
-    )
+    text = replaced(SMALL_GRAMMAR, 'nodes = ["START", "TORSO", "LEG", "SEG"]', 'nodes = ["START", "TORSO", "LEG", "SEG", "TAIL"]')
     text = replaced(text, '{ id = "r", symbol = "TORSO" }, { id = "l"', '{ id = "r", symbol = "TAIL" }, { id = "l"')
     expect_error(tmp_path, text, "[symbols]", "field 'nodes'", "nonterminal 'TAIL' has no rule")
 
@@ -81,11 +79,7 @@ def test_unreachable_symbol(tmp_path):
 
 def test_no_finite_derivation(tmp_path):
     # Every LEG rule contains another LEG: no derivation ever ends.
-    text = replaced(
-        SMALL_GRAMMAR,
-        '{ id = "s", symbol = "SEG" }]',
-        '{ id = "s", symbol = "SEG" }, { id = "t", symbol = "LEG" }]\nroot = "s"\nedges = [{ parent = "s", child = "t", symbol = "J", mount = "end" }]',
-    )
+    text = replaced(SMALL_GRAMMAR, '{ id = "s", symbol = "SEG" }]', '{ id = "s", symbol = "SEG" }, { id = "t", symbol = "LEG" }]\nroot = "s"\nedges = [{ parent = "s", child = "t", symbol = "J", mount = "end" }]')
     text = replaced(text, '{ id = "lower", symbol = "SEG" }', '{ id = "lower", symbol = "LEG" }')
     # START is stuck only because LEG is: both are named.
     expect_error(tmp_path, text, "[symbols]", "field 'nodes'", "no finite derivation for 'START', 'LEG'")
@@ -128,9 +122,7 @@ LONG_LEG_EDGES = 'edges = [{ parent = "upper", child = "lower", symbol = "J", mo
 def long_leg_with(edges: str, extra_node: str = "") -> str:
     text = replaced(SMALL_GRAMMAR, LONG_LEG_EDGES, edges)
     if extra_node:
-        text = replaced(
-            text, '{ id = "lower", symbol = "SEG" }]', '{ id = "lower", symbol = "SEG" }, ' + extra_node + "]"
-        )
+        text = replaced(text, '{ id = "lower", symbol = "SEG" }]', '{ id = "lower", symbol = "SEG" }, ' + extra_node + "]")
     return text
 
 
@@ -182,18 +174,14 @@ def test_fragment_duplicate_node_id(tmp_path):
 def test_fragment_node_id_with_path_separator(tmp_path, bad_id):
     # '/' and '>' build element paths; an id holding them could make two elements share a path.
     text = replaced(SMALL_GRAMMAR, '{ id = "lower", symbol = "SEG" }', f'{{ id = "{bad_id}", symbol = "SEG" }}')
-    text = replaced(
-        text, 'child = "lower", symbol = "J", mount = "end"', f'child = "{bad_id}", symbol = "J", mount = "end"'
-    )
+    text = replaced(text, 'child = "lower", symbol = "J", mount = "end"', f'child = "{bad_id}", symbol = "J", mount = "end"')
     expect_error(tmp_path, text, "rule 'long_leg'", "field 'id'")
 
 
 # ---- mounts -----------------------------------------------------------------------------
 def test_edge_uses_missing_mount(tmp_path):
     text = replaced(SMALL_GRAMMAR, 'symbol = "J", mount = "end"', 'symbol = "J", mount = "ankle"')
-    expect_error(
-        tmp_path, text, "rule 'long_leg'", "field 'mount'", "mount 'ankle'", "part 'limb_a'", "its mounts: end"
-    )
+    expect_error(tmp_path, text, "rule 'long_leg'", "field 'mount'", "mount 'ankle'", "part 'limb_a'", "its mounts: end")
 
 
 def test_mount_missing_on_one_of_the_possible_parts(tmp_path):
@@ -205,16 +193,8 @@ def test_mount_missing_on_one_of_the_possible_parts(tmp_path):
 def test_mirror_edge_at_a_mount_on_the_mirror_plane(tmp_path):
     # torso_small's side mount moved onto y = 0: the mirrored leg and its copy would coincide
     library = replaced(LIBRARY, "side = { pos = [-0.15, 0.1, 0]", "side = { pos = [-0.15, 0, 0]")
-    expect_error(
-        tmp_path,
-        SMALL_GRAMMAR,
-        "rule 'single'",
-        "field 'mirror'",
-        "edge t>l",
-        "mount 'side' of part 'torso_small'",
-        "mirror plane",
-        library_text=library,
-    )
+    expect_error(tmp_path, SMALL_GRAMMAR, "rule 'single'", "field 'mirror'", "edge t>l", "mount 'side' of part 'torso_small'",
+                 "mirror plane", library_text=library)
 
 
 @pytest.mark.parametrize(
@@ -238,63 +218,25 @@ def test_bad_mount_definition(tmp_path, mount, field, message):
 @pytest.mark.parametrize(
     "old, new, where, field, message",
     [
-        (
-            "radius = 0.03 }]\nmounts = { end = { pos = [0, 0, -0.15]",
-            "radius = 0.0 }]\nmounts = { end = { pos = [0, 0, -0.15]",
-            "part 'limb_b' geom 0",
-            "radius",
-            "must be positive",
-        ),
-        (
-            "radius = 0.03 }]\nmounts = { end = { pos = [0, 0, -0.15]",
-            "radius = -0.03 }]\nmounts = { end = { pos = [0, 0, -0.15]",
-            "part 'limb_b' geom 0",
-            "radius",
-            "must be positive",
-        ),
+        ("radius = 0.03 }]\nmounts = { end = { pos = [0, 0, -0.15]", "radius = 0.0 }]\nmounts = { end = { pos = [0, 0, -0.15]",
+         "part 'limb_b' geom 0", "radius", "must be positive"),
+        ("radius = 0.03 }]\nmounts = { end = { pos = [0, 0, -0.15]", "radius = -0.03 }]\nmounts = { end = { pos = [0, 0, -0.15]",
+         "part 'limb_b' geom 0", "radius", "must be positive"),
         ("to = [0, 0, -0.15]", "to = [0, 0, 0]", "part 'limb_b' geom 0", "to", "length must be positive"),
-        (
-            "density = 800.0\ngeoms = [{ from = [0, 0, 0], to = [0, 0, -0.15]",
-            "density = 0\ngeoms = [{ from = [0, 0, 0], to = [0, 0, -0.15]",
-            "part 'limb_b'",
-            "density",
-            "must be positive",
-        ),
-        (
-            "density = 800.0\nfriction = 0.9",
-            "density = -1.0\nfriction = 0.9",
-            "part 'limb_a'",
-            "density",
-            "must be positive",
-        ),
+        ("density = 800.0\ngeoms = [{ from = [0, 0, 0], to = [0, 0, -0.15]", "density = 0\ngeoms = [{ from = [0, 0, 0], to = [0, 0, -0.15]",
+         "part 'limb_b'", "density", "must be positive"),
+        ("density = 800.0\nfriction = 0.9", "density = -1.0\nfriction = 0.9", "part 'limb_a'", "density", "must be positive"),
         ("friction = 0.9", "friction = -0.1", "part 'limb_a'", "friction", "must not be negative"),
         ("gear = 20.0", "gear = 0.0", "joint 'ball'", "gear", "must be positive"),
         ("gear = 10.0", "gear = -5", "joint 'hinge_y'", "gear", "must be positive"),
-        (
-            "limits = [-45, 30]",
-            "limits = [45, 30]",
-            "joint 'hinge_z' hinge 0",
-            "limits",
-            "lower limit 45.0 is above the upper limit 30.0",
-        ),
+        ("limits = [-45, 30]", "limits = [45, 30]", "joint 'hinge_z' hinge 0", "limits", "lower limit 45.0 is above the upper limit 30.0"),
         ("limits = [-45, 30]", "limits = [-45]", "joint 'hinge_z' hinge 0", "limits", "list of 2 finite numbers"),
-        (
-            "axis = [0, 0, 1], limits = [-45, 30]",
-            "axis = [0, 0, 0], limits = [-45, 30]",
-            "joint 'hinge_z' hinge 0",
-            "axis",
-            "must not be zero",
-        ),
+        ("axis = [0, 0, 1], limits = [-45, 30]", "axis = [0, 0, 0], limits = [-45, 30]", "joint 'hinge_z' hinge 0", "axis", "must not be zero"),
         ("damping = 1.0", "damping = -1.0", "joint 'hinge_y'", "damping", "must not be negative"),
         ("stiffness = 2.0", "stiffness = inf", "joint 'hinge_y'", "stiffness", "finite number"),
         ("gear = 10.0", 'gear = "10"', "joint 'hinge_y'", "gear", "finite number"),
-        (
-            'class = "small"\nhinges = [{ axis = [0, 1, 0]',
-            'class = "large"\nhinges = [{ axis = [0, 1, 0]',
-            "joint 'hinge_y'",
-            "class",
-            "unknown joint class 'large'",
-        ),
+        ('class = "small"\nhinges = [{ axis = [0, 1, 0]', 'class = "large"\nhinges = [{ axis = [0, 1, 0]',
+         "joint 'hinge_y'", "class", "unknown joint class 'large'"),
     ],
 )
 def test_bad_physical_value(tmp_path, old, new, where, field, message):
@@ -337,9 +279,7 @@ def test_malformed_grammar_toml(tmp_path):
 
 
 def test_malformed_library_toml(tmp_path):
-    expect_error(
-        tmp_path, SMALL_GRAMMAR, "not valid TOML", library_text=LIBRARY + "\n[part.broken\n", file="parts.toml"
-    )
+    expect_error(tmp_path, SMALL_GRAMMAR, "not valid TOML", library_text=LIBRARY + "\n[part.broken\n", file="parts.toml")
 
 
 def test_missing_library_file(tmp_path):

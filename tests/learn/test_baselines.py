@@ -49,14 +49,9 @@ def test_split_budget_is_exact_or_leaves_less_than_an_iteration():
 
 
 def test_ablation_plan():
-    cfg = build_config(
-        overrides={
-            "run": {"steps": 10_000, "eval_episodes": 2},
-            "env": {"num_envs": 4, "max_episode_steps": 50},
-            "ppo": {"num_steps": 8},
-            "baselines": {"ablation_fraction": 0.5, "ablation_screen": 10, "ablation_top": 3},
-        }
-    )
+    cfg = build_config(overrides={"run": {"steps": 10_000, "eval_episodes": 2}, "env": {"num_envs": 4, "max_episode_steps": 50},
+                                  "ppo": {"num_steps": 8},
+                                  "baselines": {"ablation_fraction": 0.5, "ablation_screen": 10, "ablation_top": 3}})
     plan = plan_budget(cfg, "ablation")
     assert plan["universal"] == 5000 // 32 and plan["screen_steps"] == 10 * 50
     spent = plan["universal"] * 32 + plan["screen_steps"] + sum(i * 32 + 2 * 50 for i in plan["candidates"])
@@ -71,31 +66,13 @@ def test_random_search_spends_the_budget_and_joins_the_nlimb_plot(nlimb_run, tmp
     out = tmp_path / "random"
     steps = 2 * (2 * ITERATION + EPISODE)  # 2 candidates x (2 iterations + 1 scoring episode)
     # --compare-with: the baseline takes the N-LIMB run's config (grammar, network, envs) as its own.
-    assert (
-        main(
-            [
-                "--algorithm",
-                "random-search",
-                "--compare-with",
-                str(nlimb_run),
-                "--out",
-                str(out),
-                "--steps",
-                str(steps),
-                "--set",
-                "baselines.candidates=2",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    assert main(["--algorithm", "random-search", "--compare-with", str(nlimb_run), "--out", str(out),
+                 "--steps", str(steps), "--set", "baselines.candidates=2", "--no-progress"]) == 0
     result = read_json(out / "baseline.json")
     assert result["algorithm"] == "random-search"
     assert result["budget"]["spent"] == result["env_steps"] == steps and result["budget"]["unspent"] == 0
     assert result["budget"]["evaluation_steps"] == 2 * EPISODE
-    assert [(c["train_steps"], c["eval_steps"], c["init"]) for c in result["candidates"]] == [
-        (2 * ITERATION, EPISODE, "fresh")
-    ] * 2
+    assert [(c["train_steps"], c["eval_steps"], c["init"]) for c in result["candidates"]] == [(2 * ITERATION, EPISODE, "fresh")] * 2
     assert len({c["id"] for c in result["candidates"]}) == 2
     assert result["best_return"] == max(c["return"] for c in result["candidates"])
     assert read_json(out / "best_design.json")["id"] == result["best_design"]
@@ -119,14 +96,12 @@ def test_random_search_spends_the_budget_and_joins_the_nlimb_plot(nlimb_run, tmp
 def test_baseline_bad_input_is_one_line(nlimb_run, tmp_path, capsys):
     run = tmp_path / "run"
     config = (nlimb_run / "config.toml").read_text()
-    for argv in (
-        ["--algorithm", "random-search", "--compare-with", str(tmp_path)],  # no run there
-        ["--algorithm", "ablation", "--resume", str(nlimb_run)],  # an N-LIMB run
-        ["--algorithm", "random-search", "--compare-with", str(nlimb_run), "--steps", "100"],  # budget too small
-        ["--compare-with", str(nlimb_run)],  # not a baseline
-        ["--algorithm", "generalization"],  # no --from
-        ["--from", str(nlimb_run)],
-    ):  # --from without the study
+    for argv in (["--algorithm", "random-search", "--compare-with", str(tmp_path)],  # no run there
+                 ["--algorithm", "ablation", "--resume", str(nlimb_run)],  # an N-LIMB run
+                 ["--algorithm", "random-search", "--compare-with", str(nlimb_run), "--steps", "100"],  # budget too small
+                 ["--compare-with", str(nlimb_run)],  # not a baseline
+                 ["--algorithm", "generalization"],  # no --from
+                 ["--from", str(nlimb_run)]):  # --from without the study
         assert main(argv + ["--out", str(run)]) == 2, argv
         one_error_line(capsys)
     assert not run.exists() and (nlimb_run / "config.toml").read_text() == config
@@ -135,22 +110,10 @@ def test_baseline_bad_input_is_one_line(nlimb_run, tmp_path, capsys):
 def test_killed_random_search_resumes_without_redoing_candidates(small_grammar, tmp_path, monkeypatch, capsys):
     run = tmp_path / "killed"
     steps = 3 * (2 * ITERATION + EPISODE)
-    args = [
-        "--algorithm",
-        "random-search",
-        "--grammar",
-        str(small_grammar),
-        "--out",
-        str(run),
-        "--steps",
-        str(steps),
-        "--set",
-        "baselines.candidates=3",
-        *TINY,
-    ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "nlimb.learn.train", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    args = ["--algorithm", "random-search", "--grammar", str(small_grammar), "--out", str(run), "--steps", str(steps),
+            "--set", "baselines.candidates=3", *TINY]
+    proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:  # kill inside the second candidate
         metrics = (run / "metrics.jsonl").read_text().splitlines() if (run / "metrics.jsonl").exists() else []
@@ -174,9 +137,8 @@ def test_killed_random_search_resumes_without_redoing_candidates(small_grammar, 
     assert "resumed" in capsys.readouterr().out
     assert len(built) == 2  # candidates 2 and 3 only
     result = read_json(run / "baseline.json")
-    assert {k: v for k, v in result["candidates"][0].items() if k != "name"} == {
-        k: v for k, v in first.items() if k != "design"
-    }
+    assert {k: v for k, v in result["candidates"][0].items() if k != "name"} == \
+        {k: v for k, v in first.items() if k != "design"}
     assert result["budget"]["spent"] == steps
     assert [m["iteration"] for m in read_metrics(run)] == [1, 2, 3, 4, 5, 6]  # nothing logged twice
 
@@ -187,17 +149,8 @@ def test_sigterm_stops_a_search_at_the_end_of_an_iteration(small_grammar, tmp_pa
     from nlimb.learn import ppo as ppo_module
 
     steps = 2 * (2 * ITERATION + EPISODE)
-    args = [
-        "--algorithm",
-        "random-search",
-        "--grammar",
-        str(small_grammar),
-        "--steps",
-        str(steps),
-        "--set",
-        "baselines.candidates=2",
-        *TINY,
-    ]
+    args = ["--algorithm", "random-search", "--grammar", str(small_grammar), "--steps", str(steps),
+            "--set", "baselines.candidates=2", *TINY]
     assert main([*args, "--out", str(tmp_path / "straight")]) == 0
     update, calls = ppo_module.PPO.update, []
 
@@ -216,10 +169,7 @@ def test_sigterm_stops_a_search_at_the_end_of_an_iteration(small_grammar, tmp_pa
     assert main(["--resume", str(run)]) == 0
     untimed = lambda ms: [{k: v for k, v in m.items() if not k.startswith(("time/", "fps/"))} for m in ms]  # noqa: E731
     assert untimed(read_metrics(run)) == untimed(read_metrics(tmp_path / "straight"))
-    assert (
-        read_json(run / "baseline.json")["best_return"]
-        == read_json(tmp_path / "straight" / "baseline.json")["best_return"]
-    )
+    assert read_json(run / "baseline.json")["best_return"] == read_json(tmp_path / "straight" / "baseline.json")["best_return"]
 
 
 # ---- the ablation -----------------------------------------------------------------------
@@ -245,36 +195,12 @@ def test_ablation_spends_the_budget(small_grammar, tmp_path, monkeypatch):
     # Universal controller 2 iterations (0.3 of the budget, rounded down to iterations),
     # 4 screening episodes, then 2 designs fine-tuned for 1 iteration and scored with 1 episode.
     steps = 2 * ITERATION + 4 * EPISODE + 2 * (ITERATION + EPISODE)
-    assert (
-        main(
-            [
-                "--algorithm",
-                "ablation",
-                "--grammar",
-                str(small_grammar),
-                "--out",
-                str(out),
-                "--steps",
-                str(steps),
-                "--set",
-                "baselines.ablation_fraction=0.3",
-                "--set",
-                "baselines.ablation_screen=4",
-                "--set",
-                "baselines.ablation_top=2",
-                "--set",
-                "coopt.resample_every=8",
-                *TINY,
-            ]
-        )
-        == 0
-    )
+    assert main(["--algorithm", "ablation", "--grammar", str(small_grammar), "--out", str(out), "--steps", str(steps),
+                 "--set", "baselines.ablation_fraction=0.3", "--set", "baselines.ablation_screen=4",
+                 "--set", "baselines.ablation_top=2", "--set", "coopt.resample_every=8", *TINY]) == 0
     result = read_json(out / "baseline.json")
-    assert result["budget"]["spent"] == steps and result["budget"]["plan"] == {
-        "universal": 2,
-        "screen_steps": 4 * EPISODE,
-        "candidates": [1, 1],
-    }
+    assert result["budget"]["spent"] == steps and result["budget"]["plan"] == \
+        {"universal": 2, "screen_steps": 4 * EPISODE, "candidates": [1, 1]}
     assert result["universal"]["train_steps"] == 2 * ITERATION
     screen = result["screen"]
     assert screen["eval_steps"] == 4 * EPISODE and len(screen["returns"]) == 4
@@ -291,16 +217,8 @@ def test_ablation_spends_the_budget(small_grammar, tmp_path, monkeypatch):
 def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsys):
     milestones = sorted(load_checkpoint(p)["counters"]["env_steps"] for p in list_milestones(nlimb_run))
     assert milestones == [ITERATION, 2 * ITERATION, 3 * ITERATION]  # 0.05 and 0.25 of the budget; 0.5 and T0; the end
-    argv = [
-        "--algorithm",
-        "generalization",
-        "--from",
-        str(nlimb_run),
-        "--set",
-        "generalization.designs=2",
-        "--set",
-        "generalization.budget_fraction=0.34",
-    ]
+    argv = ["--algorithm", "generalization", "--from", str(nlimb_run), "--set", "generalization.designs=2",
+            "--set", "generalization.budget_fraction=0.34"]
     capsys.readouterr()
     assert main(argv) == 0
     out = capsys.readouterr().out

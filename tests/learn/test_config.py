@@ -31,30 +31,27 @@ def test_every_numeric_setting_has_a_range():
     TrainConfig().validate()  # the defaults are inside their ranges
 
 
-@pytest.mark.parametrize(
-    "setting, fragment",
-    [
-        ("run.checkpoint_every=0", "run.checkpoint_every must be in [1,"),
-        ("ppo.num_minibatches=0", "ppo.num_minibatches must be in [1,"),
-        ("ppo.num_minibatches=3", "ppo.num_minibatches (3) must divide"),
-        ("ppo.learning_rate=-1", "ppo.learning_rate must be in (0, 1]"),
-        ("model.num_heads=3", "model.num_heads (3) must divide model.embed_dim (16)"),
-        ("model.embed_dim=0", "model.embed_dim must be in [1,"),
-        ("run.eval_episodes=0", "run.eval_episodes must be in [1,"),
-        ("ppo.learning_rate=nan", "ppo.learning_rate must be a finite number, got nan"),
-        ("ppo.gamma=inf", "ppo.gamma must be a finite number, got inf"),
-        ("ppo.gamma=1.5", "ppo.gamma must be in [0, 1]"),
-        ("ppo.lam=-0.1", "ppo.lam must be in [0, 1]"),
-        ("coopt.t0=-5", "coopt.t0 must be in [0,"),
-        ("env.reward.progress=1e38", "env.reward.progress must be in [-1e+06, 1e+06]"),
-        ("ppo.reward_scale=1e38", "ppo.reward_scale must be in (0, 1e+06]"),
-        ("env.sim.gravity=0,0,nan", "env.sim.gravity must be a finite number"),
-        ("generalization.milestones=0.5,inf", "generalization.milestones must be a finite number"),
-        ("design.max_grad_norm=-1", "design.max_grad_norm must be above 0"),
-        ("ppo.min_lr=0.01", "ppo.min_lr (0.01) is above ppo.max_lr (0.001)"),
-        ("run.device=cuda:x", "run.device must be auto, cpu, cuda or cuda:N"),
-    ],
-)
+@pytest.mark.parametrize("setting, fragment", [
+    ("run.checkpoint_every=0", "run.checkpoint_every must be in [1,"),
+    ("ppo.num_minibatches=0", "ppo.num_minibatches must be in [1,"),
+    ("ppo.num_minibatches=3", "ppo.num_minibatches (3) must divide"),
+    ("ppo.learning_rate=-1", "ppo.learning_rate must be in (0, 1]"),
+    ("model.num_heads=3", "model.num_heads (3) must divide model.embed_dim (16)"),
+    ("model.embed_dim=0", "model.embed_dim must be in [1,"),
+    ("run.eval_episodes=0", "run.eval_episodes must be in [1,"),
+    ("ppo.learning_rate=nan", "ppo.learning_rate must be a finite number, got nan"),
+    ("ppo.gamma=inf", "ppo.gamma must be a finite number, got inf"),
+    ("ppo.gamma=1.5", "ppo.gamma must be in [0, 1]"),
+    ("ppo.lam=-0.1", "ppo.lam must be in [0, 1]"),
+    ("coopt.t0=-5", "coopt.t0 must be in [0,"),
+    ("env.reward.progress=1e38", "env.reward.progress must be in [-1e+06, 1e+06]"),
+    ("ppo.reward_scale=1e38", "ppo.reward_scale must be in (0, 1e+06]"),
+    ("env.sim.gravity=0,0,nan", "env.sim.gravity must be a finite number"),
+    ("generalization.milestones=0.5,inf", "generalization.milestones must be a finite number"),
+    ("design.max_grad_norm=-1", "design.max_grad_norm must be above 0"),
+    ("ppo.min_lr=0.01", "ppo.min_lr (0.01) is above ppo.max_lr (0.001)"),
+    ("run.device=cuda:x", "run.device must be auto, cpu, cuda or cuda:N"),
+])
 def test_out_of_range_settings_fail_dry_run_in_one_line(capsys, tmp_path, setting, fragment):
     status, _, err = dry_run(capsys, tmp_path, "--set", setting)
     assert_one_line(status, err, fragment)
@@ -68,7 +65,7 @@ def test_a_seed_out_of_the_generators_range_is_one_line(capsys, tmp_path):
 
 def just_outside(limit, end: float, integer: bool) -> float:
     """The nearest value beyond ``end`` of ``limit`` (``end`` itself where that end is open)."""
-    if limit.lo_open if end == limit.lo else limit.hi_open:
+    if (limit.lo_open if end == limit.lo else limit.hi_open):
         return end
     step = 1 if integer else max(1.0, abs(end)) * 1e-3
     return end - step if end == limit.lo else end + step
@@ -133,16 +130,13 @@ def test_dry_run_checks_the_heightfield(capsys, tmp_path):
     assert_one_line(status, err, "5000x4 samples is larger than the limit of 4096x4096")
 
 
-@pytest.mark.parametrize(
-    "argv, fragment",
-    [
-        (["--set", "run=5"], "'run' is a section, not a setting"),
-        (["--set", "run=5", "--set", "run.seed=5"], "'run' is a section, not a setting"),
-        (["--set", "run.seed=5", "--set", "run=5"], "'run' is a section, not a setting"),
-        (["--set", "env.sim=3"], "'env.sim' is a section"),
-        (["--set", "run.seed.x=1"], "'run.seed' is a setting, not a section"),
-    ],
-)
+@pytest.mark.parametrize("argv, fragment", [
+    (["--set", "run=5"], "'run' is a section, not a setting"),
+    (["--set", "run=5", "--set", "run.seed=5"], "'run' is a section, not a setting"),
+    (["--set", "run.seed=5", "--set", "run=5"], "'run' is a section, not a setting"),
+    (["--set", "env.sim=3"], "'env.sim' is a section"),
+    (["--set", "run.seed.x=1"], "'run.seed' is a setting, not a section"),
+])
 def test_set_names_the_key_that_is_wrong(capsys, tmp_path, argv, fragment):
     status, _, err = dry_run(capsys, tmp_path, *argv)
     assert_one_line(status, err, fragment)

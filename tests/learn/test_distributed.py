@@ -38,14 +38,8 @@ def free_port() -> int:
 
 
 def dist_env(rank: int, world: int, port: int) -> dict:
-    return {
-        "MASTER_ADDR": "127.0.0.1",
-        "MASTER_PORT": str(port),
-        "WORLD_SIZE": str(world),
-        "RANK": str(rank),
-        "LOCAL_RANK": str(rank),
-        "OMP_NUM_THREADS": "1",
-    }
+    return {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "WORLD_SIZE": str(world), "RANK": str(rank),
+            "LOCAL_RANK": str(rank), "OMP_NUM_THREADS": "1"}
 
 
 def spawn(fn, *args, world: int = 2):
@@ -81,9 +75,8 @@ def _make_ppo(num_envs, ctx=None):
     from nlimb.learn.spaces import ObsSpec
 
     torch.manual_seed(0)
-    model = ActorCritic(
-        ObsSpec(max_bodies=6, max_dofs=8), embed_dim=8, mlp_hidden=16, ff_dim=32, terrain_hidden=16, head_hidden=16
-    )
+    model = ActorCritic(ObsSpec(max_bodies=6, max_dofs=8), embed_dim=8, mlp_hidden=16, ff_dim=32, terrain_hidden=16,
+                        head_hidden=16)
     return PPO(model, num_envs, _ppo_config()) if ctx is None else DistributedPPO(model, num_envs, _ppo_config(), ctx)
 
 
@@ -95,12 +88,8 @@ def _rollout_data(num_envs):
     g = torch.Generator().manual_seed(1)
     spec = ObsSpec(max_bodies=6, max_dofs=8)
     obs = [random_obs(random_structure(num_envs, 6, 8, 8, generator=g), spec, generator=g) for _ in range(T + 1)]
-    return {
-        "obs": obs,
-        "noise": torch.randn(T, num_envs, 8, generator=g),
-        "rewards": torch.randn(T, num_envs, generator=g),
-        "dones": torch.rand(T, num_envs, generator=g) < 0.3,
-    }
+    return {"obs": obs, "noise": torch.randn(T, num_envs, 8, generator=g), "rewards": torch.randn(T, num_envs, generator=g),
+            "dones": torch.rand(T, num_envs, generator=g) < 0.3}
 
 
 def _controlled_update(ppo, data, envs: slice):
@@ -125,9 +114,7 @@ def _controlled_update(ppo, data, envs: slice):
     return {
         "params": {k: v.detach().clone() for k, v in ppo.model.named_parameters()},
         "grads": {k: v.grad.detach().clone() for k, v in ppo.model.named_parameters()},
-        "normalizer": {
-            k: torch.stack([s[0].expand(s[1].shape), s[1], s[2]]) for k, s in ppo.normalizer.stats().items()
-        },
+        "normalizer": {k: torch.stack([s[0].expand(s[1].shape), s[1], s[2]]) for k, s in ppo.normalizer.stats().items()},
         "learning_rate": ppo.learning_rate,
         "stats": stats,
     }
@@ -205,16 +192,12 @@ def test_design_update_uses_every_rank(tmp_path):
 def _coopt_config(grammar):
     from nlimb.learn.config import build_config
 
-    return build_config(
-        overrides={
-            "grammar": grammar,
-            "run": {"device": "cpu", "steps": 10_000, "seed": 5},
-            "env": {"num_envs": 2, "max_episode_steps": 6, "terrain_count": 1},
-            "model": {"embed_dim": 8, "ff_dim": 32, "terrain_hidden": 16, "head_hidden": 16},
-            "ppo": {"num_steps": 8, "num_minibatches": 2},
-            "coopt": {"t0": 32, "resample_every": 8, "design_batch": 4},
-        }
-    )
+    return build_config(overrides={
+        "grammar": grammar, "run": {"device": "cpu", "steps": 10_000, "seed": 5},
+        "env": {"num_envs": 2, "max_episode_steps": 6, "terrain_count": 1},
+        "model": {"embed_dim": 8, "ff_dim": 32, "terrain_hidden": 16, "head_hidden": 16},
+        "ppo": {"num_steps": 8, "num_minibatches": 2}, "coopt": {"t0": 32, "resample_every": 8, "design_batch": 4},
+    })
 
 
 def _fingerprint(coopt) -> torch.Tensor:
@@ -234,17 +217,9 @@ def _coopt_worker(ctx, grammar, out_dir):
 
     coopt = CoOptimizer(_coopt_config(grammar), dist_ctx=ctx)
     metrics = [coopt.run_iteration() for _ in range(4)]
-    torch.save(
-        {
-            "fingerprint": _fingerprint(coopt),
-            "designs": [d.id for d in coopt.env.designs],
-            "env_steps": coopt.env_steps,
-            "design_updates": coopt.design_updates,
-            "metrics": metrics,
-            "counters": coopt.env.info["counters"].tolist(),
-        },
-        Path(out_dir) / f"rank{ctx.rank}.pt",
-    )
+    torch.save({"fingerprint": _fingerprint(coopt), "designs": [d.id for d in coopt.env.designs],
+                "env_steps": coopt.env_steps, "design_updates": coopt.design_updates, "metrics": metrics,
+                "counters": coopt.env.info["counters"].tolist()}, Path(out_dir) / f"rank{ctx.rank}.pt")
 
 
 @pytest.mark.slow
@@ -262,38 +237,13 @@ def test_coopt_ranks_stay_identical(tmp_path, small_grammar):
 
 # ---- nlimb-train under torchrun -----------------------------------------------------------------
 def _args(grammar, out, steps):
-    return [
-        *TINY,
-        "--out",
-        str(out),
-        "--grammar",
-        str(grammar),
-        "--steps",
-        str(steps),
-        "--t0",
-        "16",
-        "--envs",
-        "2",
-        "--set",
-        "env.max_episode_steps=6",
-        "--set",
-        "coopt.resample_every=8",
-        "--set",
-        "coopt.design_batch=4",
-    ]
+    return [*TINY, "--out", str(out), "--grammar", str(grammar), "--steps", str(steps), "--t0", "16", "--envs", "2",
+            "--set", "env.max_episode_steps=6", "--set", "coopt.resample_every=8", "--set", "coopt.design_batch=4"]
 
 
 def torchrun(nproc: int, args, timeout=300) -> subprocess.CompletedProcess:
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        f"--nproc-per-node={nproc}",
-        "-m",
-        "nlimb.learn.train",
-        *args,
-    ]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
+           "-m", "nlimb.learn.train", *args]
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
 
@@ -309,12 +259,8 @@ def test_torchrun_train_and_resume_with_other_rank_counts(tmp_path, small_gramma
     # Bad input: rank 0 says why in one line, every rank exits 2 (torchrun itself then exits 1).
     procs = _launch_ranks(_args(small_grammar, tmp_path / "bad", 64) + ["--terrain", "hills"], 60, tmp_path)
     assert [p.wait(timeout=120) for p in procs] == [2, 2]
-    errors = [
-        line
-        for r in range(2)
-        for line in (tmp_path / f"rank{r}.err").read_text().splitlines()
-        if line.startswith("nlimb-train:")
-    ]
+    errors = [line for r in range(2) for line in (tmp_path / f"rank{r}.err").read_text().splitlines()
+              if line.startswith("nlimb-train:")]
     assert len(errors) == 1 and "terrain" in errors[0], errors
 
     run, straight = tmp_path / "run", tmp_path / "straight"
@@ -357,14 +303,8 @@ def _launch_ranks(args, timeout_s: int, logs: Path):
     for rank in range(2):
         env = {**os.environ, **dist_env(rank, 2, port)}
         with open(logs / f"rank{rank}.err", "w") as err:
-            procs.append(
-                subprocess.Popen(
-                    [sys.executable, "-m", "nlimb.learn.train", *args, "--dist-timeout", str(timeout_s)],
-                    env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=err,
-                )
-            )
+            procs.append(subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", *args, "--dist-timeout",
+                                           str(timeout_s)], env=env, stdout=subprocess.DEVNULL, stderr=err))
     return procs
 
 
@@ -432,17 +372,8 @@ def test_torchrun_restart_resumes_the_run(tmp_path, small_grammar):
     addresses from the shared rendezvous store and cannot connect (pytorch/pytorch#135712)."""
     run = tmp_path / "run"
     per_iteration = 2 * 8 * 2
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        "--nproc-per-node=2",
-        "--max-restarts=1",
-        "-m",
-        "nlimb.learn.train",
-        *_args(small_grammar, run, 12 * per_iteration),
-    ]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "--max-restarts=1",
+           "-m", "nlimb.learn.train", *_args(small_grammar, run, 12 * per_iteration)]
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     env["TORCH_DISABLE_SHARE_RDZV_TCP_STORE"] = "1"
     with open(tmp_path / "torchrun.log", "w") as log:
@@ -465,15 +396,10 @@ def test_torchrun_restart_resumes_the_run(tmp_path, small_grammar):
 
 def test_watchdog_ends_a_wait_that_outlasts_its_limit():
     """The backstop for host waits no backend timeout covers: one line, exit 3."""
-    code = (
-        "import time; from nlimb.learn.distributed import Watchdog; "
-        "w = Watchdog(1.0, 'rank 1 of 2'); w.enter('all_gather shapes'); time.sleep(30)"
-    )
+    code = ("import time; from nlimb.learn.distributed import Watchdog; "
+            "w = Watchdog(1.0, 'rank 1 of 2'); w.enter('all_gather shapes'); time.sleep(30)")
     t = time.time()
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 3 and time.time() - t < 20
-    assert (
-        done.stderr.strip()
-        .splitlines()[-1]
-        .startswith("nlimb-train: rank 1 of 2: waited 1 s for the other ranks in all_gather shapes")
-    )
+    assert done.stderr.strip().splitlines()[-1].startswith("nlimb-train: rank 1 of 2: waited 1 s for the other ranks in "
+                                                           "all_gather shapes")

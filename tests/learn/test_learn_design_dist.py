@@ -24,6 +24,8 @@ SMALL_TEXTS = {
 }
 
 
+
+
 @pytest.fixture(scope="module")
 def hexapod():
     return load_grammar("hexapod")
@@ -131,9 +133,7 @@ def analytic_init_prob(grammar, design):
     pd = grammar.start_design()
     p = 1.0
     for path, rule in design.derivation:
-        i = next(
-            k for k, e in enumerate(pd.elements()) if "/".join(e.path) == path and not grammar.is_terminal(e.symbol)
-        )
+        i = next(k for k, e in enumerate(pd.elements()) if "/".join(e.path) == path and not grammar.is_terminal(e.symbol))
         options = dict(pd.expansions())[i]
         p /= len(options)
         pd.apply(i, grammar.rule_by_name[rule].id)

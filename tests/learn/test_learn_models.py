@@ -59,11 +59,9 @@ def pad_entities(obs, kind: str, extra: int, seed: int = 2):
     """Add ``extra`` padding slots of ``kind`` ('body' at the end; 'geom'/'dof' interleaved
     at random positions) filled with garbage. Returns new obs and the new slot of each old one."""
     g = torch.Generator().manual_seed(seed)
-    feat, mask_key, idx_key = {
-        "body": ("body", "body_mask", "body_parent"),
-        "geom": ("geom", "geom_mask", "geom_body"),
-        "dof": ("dof", "dof_mask", "dof_body"),
-    }[kind]
+    feat, mask_key, idx_key = {"body": ("body", "body_mask", "body_parent"),
+                               "geom": ("geom", "geom_mask", "geom_body"),
+                               "dof": ("dof", "dof_mask", "dof_body")}[kind]
     E, n = obs[mask_key].shape
     n_new = n + extra
     if kind == "body":  # real bodies keep their indices (other entities refer to them)
@@ -249,15 +247,8 @@ def test_encoder_layer_matches_the_stock_layer_with_exact_gradients():
     from nlimb.learn.actor_critic import EncoderLayer, _AddBias
 
     torch.manual_seed(0)
-    kwargs = dict(
-        d_model=16,
-        nhead=4,
-        dim_feedforward=32,
-        dropout=0.0,
-        activation=torch.nn.functional.elu,
-        batch_first=True,
-        norm_first=True,
-    )
+    kwargs = dict(d_model=16, nhead=4, dim_feedforward=32, dropout=0.0, activation=torch.nn.functional.elu,
+                  batch_first=True, norm_first=True)
     stock = torch.nn.TransformerEncoder(torch.nn.TransformerEncoderLayer(**kwargs), 2, enable_nested_tensor=False)
     ours = torch.nn.TransformerEncoder(EncoderLayer(**kwargs), 2, enable_nested_tensor=False)
     ours.load_state_dict(stock.state_dict())

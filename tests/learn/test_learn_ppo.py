@@ -96,16 +96,8 @@ def test_process_env_step_and_returns_match_numpy_with_timeouts():
     np.testing.assert_allclose(st.returns.numpy(), ret_np, rtol=1e-4, atol=1e-5)
 
     stats = ppo.update()
-    assert set(stats) >= {
-        "policy_loss",
-        "value_loss",
-        "entropy",
-        "approx_kl",
-        "kl",
-        "clip_fraction",
-        "learning_rate",
-        "grad_norm",
-    }
+    assert set(stats) >= {"policy_loss", "value_loss", "entropy", "approx_kl", "kl",
+                          "clip_fraction", "learning_rate", "grad_norm"}
     assert all(isinstance(v, float) and np.isfinite(v) for v in stats.values())
     assert ppo.storage.step == 0  # cleared for the next rollout
 
@@ -176,7 +168,8 @@ def test_ppo_learns_dof_target_bandit():
     torch.manual_seed(0)
     E = 64
     env = DofTargetBandit(E, seed=1)
-    cfg = PPOConfig(num_steps=8, num_minibatches=4, num_epochs=4, learning_rate=1e-3, reward_scale=1.0)
+    cfg = PPOConfig(num_steps=8, num_minibatches=4, num_epochs=4, learning_rate=1e-3,
+                    reward_scale=1.0)
     ppo = PPO(small_model(init_std=0.5), E, cfg)
 
     def greedy_reward(agent, n=4):
@@ -212,9 +205,8 @@ def test_learning_rate_schedules(schedule):
     'adaptive_update' once per update, 'fixed' never; always within [min_lr, max_lr]."""
     torch.manual_seed(0)
     env = ScriptedEnv(8)
-    cfg = PPOConfig(
-        num_steps=4, num_minibatches=2, num_epochs=2, schedule=schedule, desired_kl=1e3, learning_rate=1e-4, max_lr=1e-3
-    )
+    cfg = PPOConfig(num_steps=4, num_minibatches=2, num_epochs=2, schedule=schedule,
+                    desired_kl=1e3, learning_rate=1e-4, max_lr=1e-3)
     ppo = PPO(small_model(), 8, cfg)
     obs = env.obs()
     for _ in range(cfg.num_steps):
@@ -237,18 +229,8 @@ def test_adaptive_schedule_runs_on_the_device_without_host_reads(monkeypatch):
     ppo = PPO(small_model(), 8, PPOConfig(desired_kl=0.01, learning_rate=1e-4, min_lr=2e-5, max_lr=2e-4))
     lr = ppo.optimizer.param_groups[0]["lr"]
     monkeypatch.setattr(torch.Tensor, "item", lambda self: pytest.fail("host read in the schedule"))
-    steps = [
-        (0.03, 1e-4 / 1.5),
-        (0.03, 1e-4 / 1.5**2),
-        (0.03, 1e-4 / 1.5**3),
-        (0.03, 2e-5),  # down to min_lr
-        (0.001, 3e-5),
-        (0.01, 3e-5),
-        (0.0, 3e-5),
-        (float("nan"), 3e-5),
-        (0.001, 4.5e-5),
-        (0.001, 6.75e-5),
-    ]
+    steps = [(0.03, 1e-4 / 1.5), (0.03, 1e-4 / 1.5**2), (0.03, 1e-4 / 1.5**3), (0.03, 2e-5),  # down to min_lr
+             (0.001, 3e-5), (0.01, 3e-5), (0.0, 3e-5), (float("nan"), 3e-5), (0.001, 4.5e-5), (0.001, 6.75e-5)]
     for kl, expected in steps:
         ppo._adapt_learning_rate(torch.tensor(kl))
         assert ppo.optimizer.param_groups[0]["lr"] is lr

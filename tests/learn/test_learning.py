@@ -21,30 +21,19 @@ ENVS, ROLLOUT, ITERATIONS = 16, 32, 40
 
 @pytest.mark.slow
 def test_short_flat_run_beats_untrained_policy():
-    cfg = build_config(
-        preset="cpu",
-        overrides={
-            "run": {"device": "cpu", "seed": 1, "steps": ENVS * ROLLOUT * ITERATIONS},
-            "env": {"num_envs": ENVS, "terrain_count": 1, "max_episode_steps": 300},
-            "ppo": {"num_steps": ROLLOUT},
-            "coopt": {"resample_every": 10 * ROLLOUT * ITERATIONS},  # fixed designs: measure the controller
-        },
-    )
+    cfg = build_config(preset="cpu", overrides={
+        "run": {"device": "cpu", "seed": 1, "steps": ENVS * ROLLOUT * ITERATIONS},
+        "env": {"num_envs": ENVS, "terrain_count": 1, "max_episode_steps": 300},
+        "ppo": {"num_steps": ROLLOUT},
+        "coopt": {"resample_every": 10 * ROLLOUT * ITERATIONS},  # fixed designs: measure the controller
+    })
     coopt = CoOptimizer(cfg, frozen_distribution=True)
     designs = coopt.env.designs
 
     def score():
         torch.manual_seed(0)
-        returns, _ = evaluate_designs(
-            coopt.ppo,
-            coopt.grammar,
-            designs,
-            cfg.env,
-            device="cpu",
-            episodes=4,
-            sizes=coopt.env.sizes,
-            deterministic=False,
-        )
+        returns, _ = evaluate_designs(coopt.ppo, coopt.grammar, designs, cfg.env, device="cpu", episodes=4,
+                                      sizes=coopt.env.sizes, deterministic=False)
         return float(np.median(returns))
 
     before = score()

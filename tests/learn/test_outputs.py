@@ -35,16 +35,12 @@ def design():
 def tiny_config(grammar):
     from nlimb.learn.config import build_config
 
-    return build_config(
-        overrides={
-            "grammar": str(grammar),
-            "run": {"device": "cpu", "steps": 10_000, "seed": 5},
-            "env": {"num_envs": 2, "max_episode_steps": 12, "terrain_count": 1},
-            "model": {"embed_dim": 8, "ff_dim": 32, "terrain_hidden": 16, "head_hidden": 16},
-            "ppo": {"num_steps": 8, "num_minibatches": 2},
-            "coopt": {"t0": 32, "resample_every": 8, "design_batch": 4},
-        }
-    )
+    return build_config(overrides={
+        "grammar": str(grammar), "run": {"device": "cpu", "steps": 10_000, "seed": 5},
+        "env": {"num_envs": 2, "max_episode_steps": 12, "terrain_count": 1},
+        "model": {"embed_dim": 8, "ff_dim": 32, "terrain_hidden": 16, "head_hidden": 16},
+        "ppo": {"num_steps": 8, "num_minibatches": 2}, "coopt": {"t0": 32, "resample_every": 8, "design_batch": 4},
+    })
 
 
 # ---- honest metrics --------------------------------------------------------------------------
@@ -63,9 +59,7 @@ def test_run_summary_gives_distance_speed_walking_and_the_gain(nlimb_run):
     assert mode["samples"] >= 256 and 0 < mode["probability"] <= 1
     assert mode["probability"] == max(d["probability"] for d in summary["top_designs"])
     assert summary["verdict"] and str(WALKING_SPEED) in summary["walking_rule"]
-    assert {"gait.gif", "designs.png", "best_gait.usda", "design_entropy.png", "gait.html"} <= set(
-        summary["files"].values()
-    )
+    assert {"gait.gif", "designs.png", "best_gait.usda", "design_entropy.png", "gait.html"} <= set(summary["files"].values())
     for name in summary["files"].values():
         assert (nlimb_run / name).exists(), name
 
@@ -74,30 +68,21 @@ def test_run_summary_gives_distance_speed_walking_and_the_gain(nlimb_run):
     assert "![design entropy plot](design_entropy.png)" in md and "best_gait.usda" in md
     assert "m/s" in md and "forward distance" in md and "wall-clock" in md
     # One format for returns throughout: one decimal, never an exponent.
-    returns = re.findall(r"return (-?\d[\d.e+]*\d)", md) + [
-        x for pair in re.findall(r"\| (-?\d[\d.e+]*\d) → (-?\d[\d.e+]*\d) \| (?:-?[\d.]+|n/a) m", md) for x in pair
-    ]
+    returns = re.findall(r"return (-?\d[\d.e+]*\d)", md) + [x for pair in re.findall(
+        r"\| (-?\d[\d.e+]*\d) → (-?\d[\d.e+]*\d) \| (?:-?[\d.]+|n/a) m", md) for x in pair]
     assert len(returns) >= 3
     for r in returns:
         assert re.fullmatch(r"-?\d+\.\d", r), r
 
     best = json.loads((nlimb_run / "best_design.json").read_text())
     assert Design.load(nlimb_run / "best_design.json").id == best["id"] == summary["best_design"]["id"]
-    assert (
-        best["interim"] is False
-        and best["evaluation"]["forward_speed_mps"] == summary["best_design"]["forward_speed_mps"]
-    )
+    assert best["interim"] is False and best["evaluation"]["forward_speed_mps"] == summary["best_design"]["forward_speed_mps"]
     assert set(best["gait_episode"]) >= {"return", "forward_distance_m", "forward_speed_mps", "episode_length"}
 
 
 def test_verdict_says_plainly_when_nothing_walks():
-    still = {
-        "return": 1038.6,
-        "forward_distance_m": 0.002,
-        "forward_speed_mps": 0.0001,
-        "episode_length": 1000.0,
-        "walking": False,
-    }
+    still = {"return": 1038.6, "forward_distance_m": 0.002, "forward_speed_mps": 0.0001, "episode_length": 1000.0,
+             "walking": False}
     row = {**still, "id": "abc", "initial": dict(still, **{"return": 900.0})}
     text = report.verdict([row], row, 250_000)
     assert text.startswith("No design walks") and "did not teach a gait" in text and "250,000" in text
@@ -116,10 +101,8 @@ def test_number_formats():
 def test_training_wall_clock_sums_sessions(tmp_path):
     path = tmp_path / "metrics.jsonl"
     loops = [10.0, 20.0, 30.0, 5.0, 12.0]  # a resumed session restarts the loop clock
-    path.write_text(
-        "".join(json.dumps({"iteration": i, "time/loop_s": s}) + "\n" for i, s in enumerate(loops))
-        + '{"iteration": 9, "time/lo'
-    )  # a line a kill cut short
+    path.write_text("".join(json.dumps({"iteration": i, "time/loop_s": s}) + "\n" for i, s in enumerate(loops))
+                    + '{"iteration": 9, "time/lo')  # a line a kill cut short
     assert report.training_wall_clock(path) == (42.0, 2)
     assert report.training_wall_clock(tmp_path / "none.jsonl") == (None, 0)
 
@@ -136,9 +119,8 @@ def test_episode_distance_is_the_roots_travel_and_initial_controller_is_the_runs
             assert torch.equal(v, rebuilt.state_dict()[k]), k
     assert torch.equal(torch.get_rng_state(), state)  # and the global generator is left alone
     designs = coopt.env.designs[:2]
-    result = evaluate_episodes(
-        coopt.ppo, coopt.grammar, designs, cfg.env, device="cpu", episodes=2, record=0, sizes=coopt.env.sizes
-    )
+    result = evaluate_episodes(coopt.ppo, coopt.grammar, designs, cfg.env, device="cpu", episodes=2, record=0,
+                               sizes=coopt.env.sizes)
     assert result.returns.shape == result.distance.shape == result.length.shape == (2, 2)
     traj = result.trajectory
     # The root's travel up to the episode's last step (the trajectory starts one step in).
@@ -182,9 +164,8 @@ def robot_columns(frame: Image.Image) -> np.ndarray:
 
 def test_gait_gif_follows_the_robot(design, tmp_path):
     traj = glide(design.morphology, frames=240)  # 2.4 m in 4 s
-    path = media.write_gait_gif(
-        design, traj, tmp_path / "gait.gif", control_dt=1 / 60, caption=["design x"], max_frames=40
-    )
+    path = media.write_gait_gif(design, traj, tmp_path / "gait.gif", control_dt=1 / 60, caption=["design x"],
+                                max_frames=40)
     gif = Image.open(path)
     assert gif.n_frames == 40 and gif.size == (400, 300)
     assert gif.info["duration"] == pytest.approx(1000 * 6 / 60, abs=10)  # real time: every 6th step
@@ -202,9 +183,8 @@ def test_gait_gif_follows_the_robot(design, tmp_path):
 def test_design_grid_has_a_tile_per_design(tmp_path):
     g = load_grammar("hexapod")
     designs = [g.sample(seed=s) for s in range(4)]
-    path = media.write_design_grid(
-        designs, [[d.id] for d in designs], tmp_path / "designs.png", columns=3, tile=(200, 150)
-    )
+    path = media.write_design_grid(designs, [[d.id] for d in designs], tmp_path / "designs.png", columns=3,
+                                   tile=(200, 150))
     sheet = Image.open(path)
     assert sheet.size == (600, 300)
     for k in range(4):  # every tile shows a robot; the empty sixth is blank
@@ -230,18 +210,14 @@ def test_animated_usd_has_time_samples(design, tmp_path):
     path = write_gait_usd(design, traj, tmp_path / "best_gait.usda", control_dt=1 / 60, max_frames=45)
     stage = pxr.Usd.Stage.Open(str(path))
     assert (stage.GetStartTimeCode(), stage.GetEndTimeCode(), stage.GetTimeCodesPerSecond()) == (0, 44, 30)
-    prims = {
-        int(p.GetAttribute("nlimb:bodyIndex").Get()): p
-        for p in stage.GetPrimAtPath("/World/Robot").GetChildren()
-        if p.GetAttribute("nlimb:bodyIndex").HasValue()
-    }
+    prims = {int(p.GetAttribute("nlimb:bodyIndex").Get()): p for p in stage.GetPrimAtPath("/World/Robot").GetChildren()
+             if p.GetAttribute("nlimb:bodyIndex").HasValue()}
     assert sorted(prims) == list(range(m.num_bodies))
     for b in (0, m.num_bodies - 1):
         xf = pxr.UsdGeom.Xformable(prims[b])
         for t in (0, 20, 44):
-            np.testing.assert_allclose(
-                xf.ComputeLocalToWorldTransform(t).ExtractTranslation(), traj[2 * t, b, :3], atol=1e-6
-            )
+            np.testing.assert_allclose(xf.ComputeLocalToWorldTransform(t).ExtractTranslation(), traj[2 * t, b, :3],
+                                       atol=1e-6)
     ground = pxr.UsdGeom.Mesh(stage.GetPrimAtPath(GROUND_PATH))
     xs = [p[0] for p in ground.GetPointsAttr().Get()]
     assert min(xs) < traj[..., 0].min() and max(xs) > traj[..., 0].max()
@@ -253,9 +229,8 @@ def test_entropy_plot_reads_dist_entropy_from_metrics(tmp_path):
     from nlimb.learn.coopt import History
 
     metrics = tmp_path / "metrics.jsonl"
-    metrics.write_text(
-        "".join(json.dumps({"env_steps": s, "design/dist_entropy": 30.0 - s / 100}) + "\n" for s in (32, 64, 96))
-    )
+    metrics.write_text("".join(json.dumps({"env_steps": s, "design/dist_entropy": 30.0 - s / 100}) + "\n"
+                               for s in (32, 64, 96)))
     assert report.plot_design_entropy(metrics, History(), tmp_path / "e.png", t0=50) == tmp_path / "e.png"
     assert Image.open(tmp_path / "e.png").size[0] > 300
     # No such key and no estimates: no plot.

@@ -23,21 +23,8 @@ UPDATE_DELAY = 0.7  # [s] a slow controller update
 
 
 def run(path, grammar, overlap, *extra, steps=5 * ITERATION):
-    return main(
-        [
-            "--out",
-            str(path),
-            "--grammar",
-            str(grammar),
-            "--steps",
-            str(steps),
-            *TINY,
-            *SCHEDULE,
-            "--set",
-            f"coopt.overlap_resample={overlap}",
-            *extra,
-        ]
-    )
+    return main(["--out", str(path), "--grammar", str(grammar), "--steps", str(steps), *TINY, *SCHEDULE,
+                 "--set", f"coopt.overlap_resample={overlap}", *extra])
 
 
 def metrics(path) -> list[dict]:
@@ -93,28 +80,16 @@ def test_overlapped_resample_waits_less_than_its_build(small_grammar, tmp_path, 
 @pytest.mark.slow
 def test_a_longer_lead_retires_designs_that_many_iterations_before_the_resample(small_grammar, tmp_path):
     # Resample every 6 iterations, retire 2 before: after 4 iterations (32 steps per env).
-    assert (
-        run(
-            tmp_path / "run",
-            small_grammar,
-            "on",
-            "--set",
-            "coopt.resample_every=48",
-            "--set",
-            "coopt.overlap_lead=2",
-            steps=6 * ITERATION,
-        )
-        == 0
-    )
+    assert run(tmp_path / "run", small_grammar, "on", "--set", "coopt.resample_every=48",
+               "--set", "coopt.overlap_lead=2", steps=6 * ITERATION) == 0
     m = metrics(tmp_path / "run")
     assert [x["iteration"] for x in m if "design/return_mean" in x] == [4]
     assert [x["iteration"] for x in m if "time/resample_wait_s" in x] == [6]
 
 
 @pytest.mark.slow
-def test_ctrl_c_with_a_build_in_flight_then_resume_equals_an_uninterrupted_run(
-    small_grammar, tmp_path, monkeypatch, capsys
-):
+def test_ctrl_c_with_a_build_in_flight_then_resume_equals_an_uninterrupted_run(small_grammar, tmp_path,
+                                                                               monkeypatch, capsys):
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
     assert run(straight, small_grammar, "on") == 0
     update, calls = ppo_module.PPO.update, []
@@ -145,13 +120,10 @@ def test_ctrl_c_with_a_build_in_flight_then_resume_equals_an_uninterrupted_run(
     assert untimed(short) == untimed(straight)
 
 
-@pytest.mark.parametrize(
-    "setting, message",
-    [
-        ("run.act_graph=on", "run.act_graph=on needs a CUDA device (it replays CUDA graphs), not cpu"),
-        ("coopt.overlap_resample=maybe", "coopt.overlap_resample must be auto, on or off, got 'maybe'"),
-    ],
-)
+@pytest.mark.parametrize("setting, message", [
+    ("run.act_graph=on", "run.act_graph=on needs a CUDA device (it replays CUDA graphs), not cpu"),
+    ("coopt.overlap_resample=maybe", "coopt.overlap_resample must be auto, on or off, got 'maybe'"),
+])
 def test_impossible_settings_are_one_line(small_grammar, tmp_path, capsys, setting, message):
     assert run(tmp_path / "run", small_grammar, "auto", "--set", setting) == 2
     err = [line for line in capsys.readouterr().err.strip().splitlines() if "warning" not in line]

@@ -103,10 +103,8 @@ def test_divergence_keeps_the_last_finite_checkpoint(run_copy, capsys, diverge_a
     """Late divergence, keep_checkpoints=2: the checkpoints before it stay as they were."""
     before = snapshot(run_copy)
     diverge_at(1, "parameter")  # the resumed run's first update: iteration 4
-    assert (
-        main(["--resume", str(run_copy), "--set", f"run.steps={6 * ITERATION}", "--set", "run.keep_checkpoints=2"])
-        == EXIT_DIVERGED
-    )
+    assert main(["--resume", str(run_copy), "--set", f"run.steps={6 * ITERATION}",
+                 "--set", "run.keep_checkpoints=2"]) == EXIT_DIVERGED
     line = error_line(capsys)
     assert "training diverged at iteration 4: " in line and "checkpoints/ckpt_0000003.pt" in line, line
     after = snapshot(run_copy)
@@ -145,10 +143,8 @@ def test_check_finite_names_the_first_bad_quantity():
 
 
 # ---- --resume and --out never damage a run folder ----------------------------------------------
-@pytest.mark.parametrize(
-    "change, named",
-    [(["--grammar", "hexapod"], "grammar hexapod"), (["--set", "model.embed_dim=16"], "model.embed_dim = 8, not 16")],
-)
+@pytest.mark.parametrize("change, named", [(["--grammar", "hexapod"], "grammar hexapod"),
+                                           (["--set", "model.embed_dim=16"], "model.embed_dim = 8, not 16")])
 def test_incompatible_resume_is_refused_before_anything_is_written(run_copy, capsys, change, named):
     before = snapshot(run_copy)
     assert main(["--resume", str(run_copy), *change]) == 2
@@ -263,37 +259,13 @@ def damaged_checkpoints(good: bytes):
         data = bytearray(good)
         data[start + rng.randrange(info.compress_size)] ^= 1 << rng.randrange(8)
         yield f"a bit flipped in {info.filename}", bytes(data)
-    for what, state in (
-        ("a list", [1, 2]),
-        ("another format", {"format": "zip", "version": VERSION}),
-        ("an empty checkpoint", {"format": FORMAT, "version": VERSION, "algorithm": "nlimb"}),
-        (
-            "strings for state dicts",
-            {
-                "format": FORMAT,
-                "version": VERSION,
-                "algorithm": "nlimb",
-                **{
-                    k: "x"
-                    for k in (
-                        "ppo",
-                        "dist",
-                        "design_ppo",
-                        "counters",
-                        "history",
-                        "env",
-                        "records",
-                        "buffer",
-                        "design_return_sum",
-                        "design_episodes",
-                        "generator",
-                        "torch_rng",
-                        "cuda_rng",
-                    )
-                },
-            },
-        ),
-    ):
+    for what, state in (("a list", [1, 2]), ("another format", {"format": "zip", "version": VERSION}),
+                        ("an empty checkpoint", {"format": FORMAT, "version": VERSION, "algorithm": "nlimb"}),
+                        ("strings for state dicts", {"format": FORMAT, "version": VERSION, "algorithm": "nlimb",
+                                                     **{k: "x" for k in ("ppo", "dist", "design_ppo", "counters",
+                                                                         "history", "env", "records", "buffer",
+                                                                         "design_return_sum", "design_episodes",
+                                                                         "generator", "torch_rng", "cuda_rng")}})):
         buffer = io.BytesIO()
         torch.save(state, buffer)
         yield what, buffer.getvalue()

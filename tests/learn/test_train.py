@@ -17,22 +17,9 @@ from nlimb.learn.train import main
 
 # A tiny network and short rollouts: the point is the loop, not the final gait.
 TINY = [
-    "--set",
-    "model.embed_dim=8",
-    "--set",
-    "model.ff_dim=32",
-    "--set",
-    "model.terrain_hidden=16",
-    "--set",
-    "model.head_hidden=16",
-    "--set",
-    "ppo.num_steps=16",
-    "--set",
-    "env.max_episode_steps=200",
-    "--set",
-    "run.eval_episodes=1",
-    "--set",
-    "env.terrain_count=1",
+    "--set", "model.embed_dim=8", "--set", "model.ff_dim=32", "--set", "model.terrain_hidden=16",
+    "--set", "model.head_hidden=16", "--set", "ppo.num_steps=16", "--set", "env.max_episode_steps=200",
+    "--set", "run.eval_episodes=1", "--set", "env.terrain_count=1",
 ]
 
 
@@ -41,15 +28,8 @@ def read_metrics(run: Path) -> list[dict]:
 
 
 def test_bad_input_is_one_line(tmp_path, capsys):
-    for argv in (
-        ["--terrain", "hills"],
-        ["--envs", "0"],
-        ["--set", "nope.x=1"],
-        ["--grammar", str(tmp_path / "missing.toml")],
-        ["--resume", str(tmp_path)],
-        ["--steps", "1e2"],
-        ["--set", "run.tf32=maybe"],
-    ):
+    for argv in (["--terrain", "hills"], ["--envs", "0"], ["--set", "nope.x=1"], ["--grammar", str(tmp_path / "missing.toml")],
+                 ["--resume", str(tmp_path)], ["--steps", "1e2"], ["--set", "run.tf32=maybe"]):
         assert main(argv + ["--out", str(tmp_path / "run"), "--device", "cpu"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("nlimb-train: error: "), err
@@ -105,35 +85,15 @@ def test_progress_shows_the_design_entropy_from_the_first_iteration(tmp_path, ca
 @pytest.mark.slow
 def test_kill_and_resume_matches_uninterrupted(tmp_path):
     """A run killed with SIGKILL and resumed logs the same metrics as one that never stopped."""
-    args = [
-        "--device",
-        "cpu",
-        "--envs",
-        "6",
-        "--steps",
-        str(6 * 16 * 8),
-        "--t0",
-        "96",
-        "--seed",
-        "3",
-        "--set",
-        "coopt.resample_every=32",
-        "--set",
-        "coopt.design_batch=6",
-        *TINY,
-        "--no-progress",
-    ]
+    args = ["--device", "cpu", "--envs", "6", "--steps", str(6 * 16 * 8), "--t0", "96", "--seed", "3",
+            "--set", "coopt.resample_every=32", "--set", "coopt.design_batch=6", *TINY, "--no-progress"]
     straight = tmp_path / "straight"
     assert main(["--out", str(straight), *args]) == 0
     killed = tmp_path / "killed"
     # The same intra-op thread count as this process (conftest pins it to one), so float sums agree.
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "nlimb.learn.train", "--out", str(killed), *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env=env,
-    )
+    proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", "--out", str(killed), *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
         if (killed / "metrics.jsonl").exists() and len((killed / "metrics.jsonl").read_text().splitlines()) >= 4:
@@ -153,10 +113,8 @@ def test_kill_and_resume_matches_uninterrupted(tmp_path):
         for key in ("env_steps", "episode_return", "ppo/policy_loss", "ppo/value_loss", "design/return_mean"):
             if key in x:
                 assert x[key] == y[key] or (x[key] != x[key] and y[key] != y[key]), (x["iteration"], key)
-    assert (
-        json.loads((straight / "summary.json").read_text())["best_design"]["id"]
-        == json.loads((killed / "summary.json").read_text())["best_design"]["id"]
-    )
+    assert json.loads((straight / "summary.json").read_text())["best_design"]["id"] == \
+        json.loads((killed / "summary.json").read_text())["best_design"]["id"]
 
 
 def test_tensorboard_keeps_every_step_once_across_a_resume(tmp_path, small_grammar):
@@ -188,9 +146,8 @@ def test_learn_imports_point_one_way():
     imports, inner = {}, {}
     for path in learn.glob("*.py"):
         tree = ast.parse(path.read_text())
-        nested = {
-            id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef)) for n in ast.walk(f)
-        }
+        nested = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
+                  for n in ast.walk(f)}
         found = set()
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and node.level == 1:
