@@ -323,6 +323,41 @@ def segment_crosses_triangle(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: 
 
 
 @wp.func
+def nearer_point_on_triangle(
+    a: wp.vec3, b: wp.vec3, c: wp.vec3, point: wp.vec3,
+    best_d2: float, best_t: wp.vec3, best_n: wp.vec3, best_interior: int,
+):
+    """Triangle abc's closest point to ``point``, and the closest so far (squared distance, point,
+    face normal, inside the face) replaced by it where it is nearer."""
+    m, inside = closest_point_triangle(a, b, c, point)
+    if wp.length_sq(m - point) < best_d2:
+        return m, wp.length_sq(m - point), m, wp.normalize(wp.cross(b - a, c - a)), inside
+    return m, best_d2, best_t, best_n, best_interior
+
+
+@wp.func
+def count_crossing(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, crossings: int, total: wp.vec3):
+    """(crossings, sum of crossing points) with segment pq's crossing of triangle abc added, if any."""
+    hit, x = segment_crosses_triangle(p, q, a, b, c)
+    if hit != 0:
+        return crossings + 1, total + x
+    return crossings, total
+
+
+@wp.func
+def nearer_on_triangle(
+    p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3,
+    best_d2: float, best_s: wp.vec3, best_t: wp.vec3, best_n: wp.vec3, best_interior: int,
+):
+    """The closest approach so far (squared distance, point on pq, point on the mesh, face normal,
+    inside the face), replaced by segment pq's to triangle abc where that is nearer."""
+    s, t, inside = closest_points_segment_triangle(p, q, a, b, c)
+    if wp.length_sq(t - s) < best_d2:
+        return wp.length_sq(t - s), s, t, wp.normalize(wp.cross(b - a, c - a)), inside
+    return best_d2, best_s, best_t, best_n, best_interior
+
+
+@wp.func
 def segment_heightfield_contact(
     heights: wp.array3d(dtype=float),
     k: int,
@@ -379,18 +414,10 @@ def segment_heightfield_contact(
     for i in range(i_lo, i_hi + 1):
         for j in range(j_lo, j_hi + 1):
             p00, p10, p01, p11 = cell_corners(heights, k, cell, i, j, u, v, mid[2])
-            m1, im1 = closest_point_triangle(p00, p10, p11, origin)
-            if wp.length_sq(m1) < mid_d2:
-                mid_d2 = wp.length_sq(m1)
-                mid_t = m1
-                mid_n = wp.normalize(wp.cross(p10 - p00, p11 - p00))
-                mid_interior = im1
-            m2, im2 = closest_point_triangle(p00, p11, p01, origin)
-            if wp.length_sq(m2) < mid_d2:
-                mid_d2 = wp.length_sq(m2)
-                mid_t = m2
-                mid_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
-                mid_interior = im2
+            m1, mid_d2, mid_t, mid_n, mid_interior = nearer_point_on_triangle(
+                p00, p10, p11, origin, mid_d2, mid_t, mid_n, mid_interior)
+            m2, mid_d2, mid_t, mid_n, mid_interior = nearer_point_on_triangle(
+                p00, p11, p01, origin, mid_d2, mid_t, mid_n, mid_interior)
             # No point of the piece is nearer a triangle than its middle's distance minus the
             # half-length: skip the exact search where that bound is beyond the radius or the
             # best so far, and the crossing test where it is positive.
@@ -398,31 +425,15 @@ def segment_heightfield_contact(
             lower1 = wp.length(m1) - half
             lower2 = wp.length(m2) - half
             if lower1 <= 0.0:
-                hit1, x1 = segment_crosses_triangle(p, q, p00, p10, p11)
-                if hit1 != 0:
-                    crossings = crossings + 1
-                    crossing_sum = crossing_sum + x1
+                crossings, crossing_sum = count_crossing(p, q, p00, p10, p11, crossings, crossing_sum)
             if lower2 <= 0.0:
-                hit2, x2 = segment_crosses_triangle(p, q, p00, p11, p01)
-                if hit2 != 0:
-                    crossings = crossings + 1
-                    crossing_sum = crossing_sum + x2
+                crossings, crossing_sum = count_crossing(p, q, p00, p11, p01, crossings, crossing_sum)
             if lower1 < bound:
-                s1, t1, in1 = closest_points_segment_triangle(p, q, p00, p10, p11)
-                if wp.length_sq(t1 - s1) < best_d2:
-                    best_d2 = wp.length_sq(t1 - s1)
-                    best_s = s1
-                    best_t = t1
-                    best_n = wp.normalize(wp.cross(p10 - p00, p11 - p00))
-                    best_interior = in1
+                best_d2, best_s, best_t, best_n, best_interior = nearer_on_triangle(
+                    p, q, p00, p10, p11, best_d2, best_s, best_t, best_n, best_interior)
             if lower2 < wp.min(radius, wp.sqrt(best_d2)):
-                s2, t2, in2 = closest_points_segment_triangle(p, q, p00, p11, p01)
-                if wp.length_sq(t2 - s2) < best_d2:
-                    best_d2 = wp.length_sq(t2 - s2)
-                    best_s = s2
-                    best_t = t2
-                    best_n = wp.normalize(wp.cross(p11 - p00, p01 - p00))
-                    best_interior = in2
+                best_d2, best_s, best_t, best_n, best_interior = nearer_on_triangle(
+                    p, q, p00, p11, p01, best_d2, best_s, best_t, best_n, best_interior)
     if crossings > 0:
         # The segment passes through the surface between its middle and ends (a steep face or a
         # sharp ridge), so part of it is deeper than the radius: the sphere query at the mean
