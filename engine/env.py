@@ -371,14 +371,14 @@ class VecEnv:
         checkpoints every iteration, and serialising thousands of morphologies each time cost
         seconds. Others (e.g. loaded from a file) are stored as design JSON. The derivations
         and the envs' design ids are one string each, and the arrays CPU tensors: torch.save
-        runs a Python hook for every object it pickles, and 8192 strings and two dozen numpy
-        arrays took 180 of the 200 ms of a checkpoint's serialisation (CPU), holding the GIL on
-        the writer thread while the training loop waited for it."""
+        runs a Python hook for every object it pickles, and thousands of strings and small numpy
+        arrays made most of a checkpoint's serialisation, holding the GIL on the writer thread
+        while the training loop waited for it (docs/PERFORMANCE.md)."""
         designs = self.designs
         unique = {d.id: d for d in designs}
         replayable = {i: d for i, d in unique.items() if d.derivation and d.grammar_fingerprint == self.grammar.fingerprint}
         # One "path<TAB>rule" line per step, rebuilt only when the designs in use change (at
-        # resamples): building 8192 texts took 22 ms of a 36 ms snapshot (CPU).
+        # resamples): building thousands of texts was most of a snapshot.
         if replayable.keys() != self._derivation_ids:
             self._derivation_ids = set(replayable)
             self._derivations_json = json.dumps(

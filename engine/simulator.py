@@ -30,10 +30,9 @@ _loaded_on: set[str] = set()
 def load_kernels(device) -> None:
     """Compile (or load from Warp's cache) every kernel module of the step at once, in threads.
 
-    Warp would compile each module at its first launch, one after another: with a cold cache,
-    ~50 s of a fresh H200 machine's start, and 13.7 s of an 8-env CPU start here (8.8 s with
-    two threads). In parallel the largest module, dynamics, sets the time. A no-op after the
-    first call per device.
+    Warp would compile each module at its first launch, one after another, which with a cold
+    cache is a large part of a start (docs/PERFORMANCE.md). In parallel the largest module,
+    dynamics, sets the time. A no-op after the first call per device.
     """
     device = wp.get_device(device)
     if device.alias in _loaded_on:

@@ -92,19 +92,18 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     ).to(device)
     if setting_on(cfg.run.tf32, device):
         # Process-wide. It speeds the float32 matmuls: all of them without bf16, few with it
-        # (TF32 saved 9 ms an iteration of 1.19 s when the positional product was float32;
-        # H100, docs/PERFORMANCE.md).
+        # (docs/PERFORMANCE.md).
         torch.backends.cuda.matmul.allow_tf32 = True
     if setting_on(cfg.run.compile, device):
         # In place: state_dict keys and checkpoints stay those of the plain model. Static shapes:
         # the rollout's and the update's batch sizes each get their own kernels; dynamic ones
-        # made the update 7% slower (H100, docs/PERFORMANCE.md).
+        # made the update slower (docs/PERFORMANCE.md).
         options = {}
         if setting_on(cfg.run.small_matmuls, device):
             # Inductor's pass for memory-bound matmuls: a bmm with two of m, n, k under 32 becomes
             # a fused product-and-sum. On the plain-maths attention (15x64 @ 64x15 per env and
-            # head) it made the update 42% slower (H100), hence off by default; on CUDA the
-            # attention is now one fused kernel, which this pass leaves alone.
+            # head) it made the update slower (docs/PERFORMANCE.md), hence off by default; on
+            # CUDA the attention is one fused kernel, which this pass leaves alone.
             options["post_grad_fusion_options"] = {"decompose_mm_pass": {}}
         model.compile(dynamic=False, options=options or None)
     if act_graph_on(cfg.run.act_graph, device):
@@ -143,7 +142,7 @@ def overlap_on(cfg: TrainConfig, host_workers: int) -> bool:
 
 
 def setting_on(setting: str, device: torch.device) -> bool:
-    """run.compile / bf16 / tf32 / small_matmuls: "auto" pays off on CUDA only (measured on an H100, docs/PERFORMANCE.md)."""
+    """run.compile / bf16 / tf32 / small_matmuls: "auto" pays off on CUDA only (docs/PERFORMANCE.md)."""
     return setting == "on" or (setting == "auto" and device.type == "cuda")
 
 

@@ -1,6 +1,6 @@
 """The N-LIMB design distribution: an autoregressive transformer over grammar expansions.
 
-Paper IV-C and NLIMB-REFERENCE.md ("Networks" -> design distribution). A derivation state is
+Paper IV-C and the authors' design-distribution network. A derivation state is
 the partial graph flattened depth first into symbol tokens (:meth:`PartialDesign.tokens`).
 Each token is embedded as
 

@@ -1,4 +1,4 @@
-"""PPO for the design distribution (NLIMB-REFERENCE.md, "Training" -> design updates).
+"""PPO for the design distribution (the paper, section IV; the authors' settings for the design updates).
 
 Each design gets one return (an episode under the current controller). Returns are normalised
 over the batch, ``A_n = (R_n - mean) / (std + eps)``, and the design's advantage is applied to

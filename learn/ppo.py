@@ -4,13 +4,13 @@ Use, per iteration (E envs, T = ``config.num_steps``)::
 
     for _ in range(T):
         actions = ppo.act(obs)                  # (E,D), clipped to [-1, 1] for the engine
-        obs, rewards, dones, timeouts = env.step(actions)
+        obs, rewards, dones, timeouts, info = env.step(actions)
         ppo.process_env_step(rewards, dones, timeouts)
     ppo.compute_returns(obs)
     stats = ppo.update()                        # dict of python floats
 
-``act`` and ``process_env_step`` stay on the device (no host syncs); ``update`` syncs once
-per minibatch for the adaptive learning rate and once at the end for the stats.
+``act`` and ``process_env_step`` stay on the device (no host syncs); ``update`` adapts the
+learning rate on the device and syncs once, at the end, for the stats.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ _CHECKED_STATS = {"policy_loss": "policy loss", "value_loss": "value loss", "ent
 
 @dataclass
 class PPOConfig:
-    """PPO settings; defaults are the reference's (NLIMB-REFERENCE.md, "Training")."""
+    """PPO settings; the defaults are the authors' training settings (N-LIMB paper, section V)."""
 
     num_steps: int = 128  # rollout length per iteration
     num_epochs: int = 4
@@ -56,7 +56,7 @@ class PPOConfig:
     min_lr: float = 1e-5
     # The reference code capped at 1e-3. With 1e-2 the value function (absent from the KL, so
     # the schedule keeps raising lr while the policy is slow to move) diverged in bf16 on a
-    # synthetic task, on CPU and on an H100.
+    # synthetic task, on CPU and on a GPU.
     max_lr: float = 1e-3
     weight_decay: float = 0.018  # reference AdamW
     adam_eps: float = 1e-5  # reference AdamW

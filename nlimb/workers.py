@@ -1,8 +1,8 @@
 """Worker processes for the host-side bursts of a training run.
 
 Resampling thousands of designs is pure Python and numpy: replaying each derivation into a
-Design (about 0.8 ms) and packing it for the engine (about 0.4 ms). At 8192 envs one resample
-took 21 s on an H200 machine's host, between iterations of 1.7 s (docs/PERFORMANCE.md). A
+Design and packing it for the engine, seconds for a batch on one core, long beside an
+iteration (docs/PERFORMANCE.md). A
 :class:`HostPool` spreads such a batch over spawned processes. The functions it maps are pure,
 so results do not depend on the number of workers.
 
