@@ -19,3 +19,5 @@ timeout $(( $(left) - 20 )) python3 tools/bench_learner.py --device cuda --profi
 echo "== learner done at $(( $(date +%s) - start )) s" | tee -a "$log"
 timeout $(( $(left) - 10 )) python3 tools/bench_learner.py --device cuda --act-graph on --out "$OUT/learner_actgraph.json" 2>&1 | tee -a "$log"
 echo "== learner act-graph done at $(( $(date +%s) - start )) s" | tee -a "$log"
+# Kept on the machine for the next call ($OUT is emptied before each command).
+mkdir -p /tmp/c1 && cp "$OUT"/*.json /tmp/c1/ 2>/dev/null

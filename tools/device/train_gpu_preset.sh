@@ -1,13 +1,25 @@
 #!/usr/bin/env bash
 # On the GPU machine (after setup.sh): `nlimb-train --preset gpu` (50M steps on Flat), stopped
 # by SIGTERM before the call's limit if it runs long (it then writes interim outputs), and its
-# run folder without checkpoints as $OUT/run_gpu_preset.tgz.
+# run folder without checkpoints as $OUT/run_gpu_preset.tgz. With run.act_graph on when the
+# learner bench of an earlier call on this machine (/tmp/c1) found the graphed act faster by 5%.
 set -uo pipefail
 limit=${1:-540}
 rm -rf /tmp/runs && mkdir -p /tmp/runs
 start=$(date +%s)
-timeout -s TERM -k 30 "$limit" python3 -m nlimb.learn.train --preset gpu --out /tmp/runs/flat --no-progress \
-    2>&1 | tee "$OUT/train_gpu_preset.log"
+extra=()
+if python3 - <<'PY'
+import json, sys
+try:
+    a, b = (json.load(open(f"/tmp/c1/{n}.json")) for n in ("learner", "learner_actgraph"))
+except OSError:
+    sys.exit(1)
+sys.exit(0 if b["rollout_act_s"] < 0.95 * a["rollout_act_s"] else 1)
+PY
+then extra=(--set run.act_graph=on); fi
+echo "extra settings: ${extra[*]:-none}" | tee "$OUT/train_gpu_preset.log"
+timeout -s TERM -k 30 "$limit" python3 -m nlimb.learn.train --preset gpu --out /tmp/runs/flat --no-progress "${extra[@]}" \
+    2>&1 | tee -a "$OUT/train_gpu_preset.log"
 echo "exit ${PIPESTATUS[0]} after $(( $(date +%s) - start )) s" | tee -a "$OUT/train_gpu_preset.log"
 tar czf "$OUT/run_gpu_preset.tgz" -C /tmp/runs --exclude=checkpoints flat
 ls -la /tmp/runs/flat | tee -a "$OUT/train_gpu_preset.log"
