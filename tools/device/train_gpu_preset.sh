@@ -2,17 +2,20 @@
 # On the GPU machine (after setup.sh): `nlimb-train --preset gpu` (50M steps on Flat), stopped
 # by SIGTERM before the call's limit if it runs long (it then writes interim outputs), and its
 # run folder without checkpoints as $OUT/run_gpu_preset.tgz. With run.act_graph on when the
-# learner bench of an earlier call on this machine (/tmp/c1) found the graphed act faster by 5%.
+# learner bench of an earlier call on this machine (/tmp/c1) found the graphed act faster by 5%
+# and the CUDA test lane passed there.
 set -uo pipefail
 limit=${1:-540}
 rm -rf /tmp/runs && mkdir -p /tmp/runs
 start=$(date +%s)
 extra=()
 if python3 - <<'PY'
-import json, sys
+import json, os, sys
 try:
     a, b = (json.load(open(f"/tmp/c1/{n}.json")) for n in ("learner", "learner_actgraph"))
 except OSError:
+    sys.exit(1)
+if not os.path.exists("/tmp/c1/cuda_ok"):
     sys.exit(1)
 sys.exit(0 if b["rollout_act_s"] < 0.95 * a["rollout_act_s"] else 1)
 PY
