@@ -4,12 +4,7 @@
 # lane, and the learner with the graph-captured act, most needed first, each bounded so the call
 # returns its logs. Every step writes under $OUT as it goes (six files: four JSON, a profile
 # table and device.log). Usage: check_and_bench.sh [SECONDS]
-budget=${1:-540}
-start=$(date +%s)
-left() { echo $(( budget - ($(date +%s) - start) )); }
-log="$OUT/device.log"
-source tools/device/setup.sh > "$log" 2>&1
-echo "== setup done at $(( $(date +%s) - start )) s" | tee -a "$log"
+source tools/device/begin.sh "${1:-540}"
 timeout $(( $(left) - 20 )) bash tools/device/engine_old_new.sh 16384 2>&1 | tee -a "$log"
 echo "== engine done at $(( $(date +%s) - start )) s" | tee -a "$log"
 timeout $(( $(left) - 20 )) python3 tools/bench_learner.py --device cuda --profile "$OUT/learner_profile.txt" \

@@ -2,12 +2,7 @@
 # On the GPU machine, when there is time for one call only: set up, the engine at this commit
 # against .base/ with Newton, then the gpu preset's training run for what is left of the call
 # (stopped by SIGTERM with interim outputs if it runs long). Usage: engine_and_train.sh [SECONDS]
-budget=${1:-560}
-start=$(date +%s)
-left() { echo $(( budget - ($(date +%s) - start) )); }
-log="$OUT/device.log"
-source tools/device/setup.sh > "$log" 2>&1
-echo "== setup done at $(( $(date +%s) - start )) s" | tee -a "$log"
+source tools/device/begin.sh "${1:-560}"
 timeout 240 bash tools/device/engine_old_new.sh 16384 2>&1 | tee -a "$log"
 echo "== engine done at $(( $(date +%s) - start )) s" | tee -a "$log"
 bash tools/device/train_gpu_preset.sh $(( $(left) - 30 ))
