@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
 # On the GPU machine, after .devpayload/a was copied to /opt/nlimb-stash by an earlier call:
 # installs warp+newton (payload half b), meshcat's wheels if carried (.whl/mc), usd-core if an
-# earlier call unpacked it to /opt/nlimb-usd, and an import tree for nlimb at /opt/nlimb-src
-# (the package maps nlimb.engine -> engine/ etc.; symlinks do the same without pip).
+# earlier call unpacked it to /opt/nlimb-usd, and symlinks that map nlimb.engine -> engine/ etc.
+# as the package does, without pip.
 # Source it: `source tools/device/setup.sh`.
 set -e
 [ -d /opt/nlimb-site/warp ] || bash .devpayload/b/install.sh
 if [ -d .whl/mc ]; then python3 -m pip install -q --no-index --no-deps --no-compile --target /opt/nlimb-site .whl/mc/*.whl; fi
-rm -rf /opt/nlimb-src && mkdir -p /opt/nlimb-src/nlimb
-cp nlimb/*.py /opt/nlimb-src/nlimb/
-for d in grammar engine kernels learn assets; do ln -s "$PWD/$d" /opt/nlimb-src/nlimb/$d; done
-export PYTHONPATH=/opt/nlimb-site:/opt/nlimb-usd:/opt/nlimb-src:$PWD
+# In the working tree itself: `python3 -m` and `-c` put the cwd first on sys.path, where nlimb/
+# would otherwise shadow any import tree elsewhere.
+for d in grammar engine kernels learn assets; do ln -sfn "../$d" "nlimb/$d"; done
+export PYTHONPATH=/opt/nlimb-site:/opt/nlimb-usd:$PWD
 export PYTHONUNBUFFERED=1
 python3 -c "import warp, newton, torch, nlimb.engine, nlimb.learn; print('warp', warp.__version__, 'newton', newton.__version__, 'torch', torch.__version__, torch.cuda.get_device_name())"
 set +e
