@@ -22,7 +22,8 @@ from ..kernels.dynamics import step_articulations
 from .model import DEFAULT_SPHERE_SPACING, PackedModel, PaddedSizes
 from .terrain import TerrainBank
 
-INTEGRATORS = {"euler": dynamics.Integrator.SEMI_IMPLICIT_EULER, "rk4": dynamics.Integrator.RK4}
+INTEGRATORS = {"euler": dynamics.Integrator.SEMI_IMPLICIT_EULER, "rk4": dynamics.Integrator.RK4,
+               "verlet": dynamics.Integrator.VERLET}
 KERNEL_MODULES = (contact, dynamics, observation, reset, reward, scatter, sensing)
 _loaded_on: set[str] = set()
 
@@ -120,6 +121,12 @@ class State:
     """Hinge speed of link l >= 1, [L, E] float [rad/s] (row 0 unused)."""
     env_status: wp.array = _saved()
     """Bits of :class:`~nlimb.kernels.dynamics.EnvStatus`, [E] int32 (0: healthy)."""
+    root_acc: wp.array = _saved()
+    """Root accelerations of the last two substeps (0: the latest), root coordinates, [2, E]
+    spatial_vector ([rad/s^2], [m/s^2]): the Verlet integrator's memory (zero after a reset)."""
+    joint_qdd: wp.array = _saved()
+    """Hinge accelerations of the last two substeps, [2, L, E] float [rad/s^2] (row 0 of L unused):
+    the Verlet integrator's memory."""
     actions: wp.array = _saved()
     """Actions in [-1, 1] held over the control step, [E, max(D, 1)] float (times ``dof_gear``: torque)."""
     env_terrain: wp.array = _saved()
@@ -147,13 +154,14 @@ class State:
     links: dynamics.LinkPoses = _derived()
     """link_pos, link_rot and link_vel as one Warp struct: the same arrays."""
     reduced: dynamics.ReducedState = _derived()
-    """The reduced-state fields above (root_pos ... env_status) as one Warp struct: the same arrays."""
+    """The reduced-state fields above (root_pos ... joint_qdd) as one Warp struct: the same arrays."""
     scratch: dynamics.AbaScratch = _derived()
     """Work arrays of forward kinematics and the dynamics, [L, E] each (nothing kept between steps)."""
     rk_q: wp.array = _derived()
     """Runge-Kutta work: joint angles at the substep's start, [L, E] float [rad] ([L, 1] unless rk4)."""
     rk_qd: wp.array = _derived()
-    """Runge-Kutta work: joint speeds at the substep's start, [L, E] float [rad/s] ([L, 1] unless rk4)."""
+    """Runge-Kutta work: joint speeds at the stage; Verlet work: the midpoint speed estimate, [L, E]
+    float [rad/s] ([L, 1] unless rk4 or verlet)."""
     rk_dq: wp.array = _derived()
     """Runge-Kutta work: weighted sum of the angle slopes, [L, E] float [rad/s] ([L, 1] unless rk4)."""
     rk_dqd: wp.array = _derived()
@@ -249,6 +257,7 @@ class Simulator:
             root_vel=zeros(E, wp.spatial_vector),
             joint_q=zeros((L, E), float), joint_qd=zeros((L, E), float),
             env_status=zeros(E, wp.int32),
+            root_acc=zeros((2, E), wp.spatial_vector), joint_qdd=zeros((2, L, E), float),
             actions=zeros((E, max(sizes.dofs, 1)), float),
             env_terrain=zeros(E, wp.int32), env_fixed_base=zeros(E, wp.int32),
             contact_spring=zeros((S, E), wp.vec3), contact_anchored=zeros((S, E), wp.int32),
@@ -256,9 +265,9 @@ class Simulator:
             contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
             contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
             scratch=dynamics.AbaScratch(),
-            # Runge-Kutta work arrays: one column when the integrator has none
-            **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float)
-               for k in ("rk_q", "rk_qd", "rk_dq", "rk_dqd")},
+            # Runge-Kutta (and Verlet: rk_qd) work arrays: one column when the integrator has none
+            **{k: zeros((L, E if self.config.integrator in uses else 1), float)
+               for k, uses in (("rk_q", ("rk4",)), ("rk_qd", ("rk4", "verlet")), ("rk_dq", ("rk4",)), ("rk_dqd", ("rk4",)))},
         )
         for name, var in dynamics.AbaScratch.vars.items():
             setattr(self.state.scratch, name, zeros((L, E), var.type.dtype))

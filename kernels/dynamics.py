@@ -24,6 +24,7 @@ acceleration in those coordinates, so it integrates directly.
 """
 
 import enum
+from typing import Any
 
 import warp as wp
 
@@ -52,10 +53,12 @@ class Integrator(enum.IntEnum):
 
     SEMI_IMPLICIT_EULER = 0  # implicit joint and contact gains, the momentum projection
     RK4 = 1  # fourth order, all forces explicit: accurate where nothing is stiff
+    VERLET = 2  # position Verlet: second order, one ABA, implicit joint and contact gains
 
 
 STATUS_EXPLODED = wp.constant(int(EnvStatus.EXPLODED))
 INTEGRATOR_RK4 = wp.constant(int(Integrator.RK4))
+INTEGRATOR_VERLET = wp.constant(int(Integrator.VERLET))
 
 #: An env whose speeds pass these is reported as exploded and reset.
 MAX_ROOT_SPEED = 50.0  # m/s
@@ -204,8 +207,10 @@ class ArticulationModel:
 @wp.struct
 class ReducedState:
     """Each env's reduced-coordinate state: root pose [m] and twist (root coordinates, omega
-    [rad/s], v [m/s]), hinge angles [rad] and speeds [rad/s] as [link, env], and the status bits
-    (:class:`EnvStatus`)."""
+    [rad/s], v [m/s]), hinge angles [rad] and speeds [rad/s] as [link, env], the status bits
+    (:class:`EnvStatus`), and the Verlet integrator's memory: the root's acceleration (root
+    coordinates, [rad/s^2, m/s^2]) as [substep, env] and the hinges' [rad/s^2] as [substep, link,
+    env], of the last two substeps (0: the latest; zero after a reset)."""
 
     root_pos: wp.array(dtype=wp.vec3)
     root_rot: wp.array(dtype=wp.quat)
@@ -213,6 +218,8 @@ class ReducedState:
     joint_q: wp.array2d(dtype=float)
     joint_qd: wp.array2d(dtype=float)
     env_status: wp.array(dtype=wp.int32)
+    root_acc: wp.array2d(dtype=wp.spatial_vector)
+    joint_qdd: wp.array3d(dtype=float)
 
 
 @wp.struct
@@ -275,17 +282,26 @@ def articulated_accelerations(
     root_vel: wp.spatial_vector,
     joint_q: wp.array2d(dtype=float),
     joint_qd: wp.array2d(dtype=float),
+    joint_qd_torque: wp.array2d(dtype=float),
+    x_ref: wp.vec3,
+    transport_contacts: int,
+    links_in: LinkPoses,
     scratch: AbaScratch,
 ):
     """The ABA at one state of env e: writes the joint accelerations [rad/s^2] to ``scratch.qdd``
-    and returns the root's spatial acceleration (root coordinates) and the momentum plus the
-    external impulse over ``dt`` about the root's origin, world axes (the projection's target).
+    and returns the root's spatial acceleration (root coordinates), the momentum at this state and
+    the external impulse over ``dt``, both about ``x_ref`` in world axes (the projection's target
+    is their sum, taken at the substep's start).
 
-    ``implicit_dt`` is the step the joint and contact gains are implicit over (0: explicit).
+    ``joint_qd`` gives the velocity-product terms, ``joint_qd_torque`` the joint torques (damping
+    and limits: the speeds their implicit gains start from). ``implicit_dt`` is the step the joint
+    and contact gains are implicit over (0: explicit). With ``transport_contacts`` the contact
+    forces, computed at the poses ``links_in``, act at the same material points of links now at
+    the state given: the force and gain are world vectors and stay, the point moves with its link.
     """
     # Pass 1, root to leaves: placements, velocities, velocity-product terms, bias forces.
-    x_ref = root_pos
-    momentum_target = wp.spatial_vector()
+    momentum = wp.spatial_vector()
+    impulse = wp.spatial_vector()
     R0 = wp.quat_to_matrix(root_rot)
     for l in range(n):
         R = R0
@@ -314,8 +330,8 @@ def articulated_accelerations(
         scratch.IA[l, e] = I
         scratch.pA[l, e] = force_cross(v, I * v) - wp.spatial_vector(wp.cross(com, g_local), g_local)
         g_world = gravity * m
-        momentum_target += link_momentum(m, com, model.link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
-        momentum_target += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
+        momentum += link_momentum(m, com, model.link_inertia[l, e], Rw, xw, Rw * wp.spatial_top(v), Rw * wp.spatial_bottom(v), x_ref)
+        impulse += dt * wp.spatial_vector(wp.cross(xw + Rw * com - x_ref, g_world), g_world)
 
     # External contact forces (world force at a world point) into link coordinates, and the
     # contacts' implicit part: a force -dt G a_p against the contact point's acceleration is
@@ -325,9 +341,12 @@ def articulated_accelerations(
         f = contact_force_in[s, e]
         Rw = scratch.Rw[l, e]
         RwT = wp.transpose(Rw)
-        moment = wp.cross(contact_point_in[s, e] - scratch.xw[l, e], f)
+        point = contact_point_in[s, e]
+        if transport_contacts != 0:
+            point = scratch.xw[l, e] + Rw * wp.quat_rotate_inv(links_in.rot[l, e], point - links_in.pos[l, e])
+        moment = wp.cross(point - scratch.xw[l, e], f)
         scratch.pA[l, e] = scratch.pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
-        momentum_target += dt * wp.spatial_vector(wp.cross(contact_point_in[s, e] - x_ref, f), f)
+        impulse += dt * wp.spatial_vector(wp.cross(point - x_ref, f), f)
         G = contact_gain_in[s, e]
         if implicit_dt > 0.0 and G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
             I_c, f_c = contact_implicit_terms(model.sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch.v[l, e])
@@ -343,7 +362,7 @@ def articulated_accelerations(
         pA = scratch.pA[l, e]
         U = IA * S
         tau, kd, ke = joint_torque(
-            actions_in[e, l - 1], joint_q[l, e], joint_qd[l, e], model.dof_lower[l, e], model.dof_upper[l, e], model.dof_gear[l, e],
+            actions_in[e, l - 1], joint_q[l, e], joint_qd_torque[l, e], model.dof_lower[l, e], model.dof_upper[l, e], model.dof_gear[l, e],
             model.dof_damping[l, e], model.dof_stiffness[l, e], model.dof_velocity_limit[l, e], limit_ke, limit_kd,
         )
         D = wp.dot(S, U) + model.dof_armature[l, e] + implicit_dt * kd + implicit_dt * implicit_dt * ke
@@ -383,14 +402,44 @@ def articulated_accelerations(
                 f_local = -(I_c * scratch.a[l, e] + f_c)
                 f = Rw * wp.spatial_bottom(f_local)
                 moment = Rw * wp.spatial_top(f_local) + wp.cross(scratch.xw[l, e] - x_ref, f)
-                momentum_target += dt * wp.spatial_vector(moment, f)
-    return a0, momentum_target
+                impulse += dt * wp.spatial_vector(moment, f)
+    return a0, momentum, impulse
 
 
 @wp.func
 def quat_rate(q: wp.quat, w_body: wp.vec3):
     """dq/dt [1/s] of an orientation turning at body-frame angular velocity ``w_body`` [rad/s]."""
     return 0.5 * (q * wp.quat(w_body[0], w_body[1], w_body[2], 0.0))
+
+
+@wp.func
+def midpoint_velocity_step(a_last: Any, a_before: Any, dt: float):
+    """v(t + dt/2) - v(t) from the accelerations of the last two substeps, taken at t - dt/2 and
+    t - 3 dt/2: the linear extrapolation of a, integrated over [t, t + dt/2]."""
+    return dt * (0.875 * a_last - 0.375 * a_before)
+
+
+@wp.func
+def drift_root(x: wp.vec3, q: wp.quat, v: wp.spatial_vector, com: wp.vec3, h: float):
+    """The root pose [m] after ``h`` [s] at the constant body twist ``v``: the exact turn, and
+    the centre of mass moved by its body-frame velocity seen in the turn's midpoint orientation
+    (the screw motion's position to O(h^3), as a Verlet drift needs)."""
+    w = wp.spatial_top(v)
+    v_com = wp.spatial_bottom(v) + wp.cross(w, com)
+    com_world = x + wp.quat_rotate(q, com) + wp.quat_rotate(quat_integrate_body(q, w, 0.5 * h), v_com) * h
+    q_new = quat_integrate_body(q, w, h)
+    return com_world - wp.quat_rotate(q_new, com), q_new
+
+
+@wp.func
+def tree_momentum(e: int, n: int, model: ArticulationModel, links_in: LinkPoses, point: wp.vec3):
+    """Spatial momentum of env e's tree about ``point`` [m], world axes, from its link poses."""
+    h = wp.spatial_vector()
+    for l in range(n):
+        vw = links_in.vel[l, e]
+        h += link_momentum(model.link_mass[l, e], model.link_com[l, e], model.link_inertia[l, e],
+                           wp.quat_to_matrix(links_in.rot[l, e]), links_in.pos[l, e], wp.spatial_top(vw), wp.spatial_bottom(vw), point)
+    return h
 
 
 @wp.kernel
@@ -449,12 +498,13 @@ def step_articulations(
             stage_dq_out[l, e] = 0.0
             stage_dqd_out[l, e] = 0.0
         for k in range(4):
-            a, target = articulated_accelerations(
+            a, momentum, impulse = articulated_accelerations(
                 e, n, model, gravity, dt, 0.0, limit_ke, limit_kd, fixed,
-                actions_in, contact_force_in, contact_point_in, contact_gain_in, x, q, v, stage_q_out, stage_qd_out, scratch_out,
+                actions_in, contact_force_in, contact_point_in, contact_gain_in, x, q, v, stage_q_out, stage_qd_out,
+                stage_qd_out, x0, 0, links_out, scratch_out,
             )
             if k == 0:
-                momentum_target = target
+                momentum_target = momentum + impulse
             weight = 1.0 / 6.0
             step = 0.5 * dt
             if k == 1 or k == 2:
@@ -486,15 +536,59 @@ def step_articulations(
             x0 = x0 + dt * dx
             q0 = wp.normalize(q0 + dt * dquat)
             v0 = v0 + dt * dv
+    elif integrator == INTEGRATOR_VERLET:
+        # Position Verlet (drift, kick, drift): half a substep of positions at the old velocities,
+        # one ABA there, a full kick of the velocities, half a substep at the new ones. Second
+        # order with one force evaluation; the kick keeps the implicit gains (backward Euler in
+        # the stiff terms). The velocity-product terms need the midpoint velocity: the start
+        # velocity plus the last two substeps' accelerations extrapolated to the midpoint, good to
+        # O(dt^3) (half a step of the last one alone left a momentum drift 9x larger). Torques
+        # take the start speeds, from which the implicit damping is measured: the estimate there
+        # would make stiff damping ring.
+        half = 0.5 * dt
+        implicit_dt = float(0.0)
+        if implicit_joints != 0:
+            implicit_dt = dt
+        if conserve_momentum != 0 and fixed == 0:
+            momentum_target = tree_momentum(e, n, model, links_out, x0)
+        a_last = state_inout.root_acc[0, e]
+        v_mid = v0 + midpoint_velocity_step(a_last, state_inout.root_acc[1, e], dt)
+        state_inout.root_acc[1, e] = a_last
+        for l in range(1, n):
+            qd = state_inout.joint_qd[l, e]
+            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + half * qd
+            qdd_last = state_inout.joint_qdd[0, l, e]
+            stage_qd_out[l, e] = qd + midpoint_velocity_step(qdd_last, state_inout.joint_qdd[1, l, e], dt)
+            state_inout.joint_qdd[1, l, e] = qdd_last
+        com = model.link_com[0, e]
+        x_half, q_half = drift_root(x0, q0, v0, com, half)
+        a0, momentum, impulse = articulated_accelerations(
+            e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
+            actions_in, contact_force_in, contact_point_in, contact_gain_in, x_half, q_half, v_mid,
+            state_inout.joint_q, stage_qd_out, state_inout.joint_qd, x0, 1, links_out, scratch_out,
+        )
+        momentum_target += impulse
+        state_inout.root_acc[0, e] = a0
+        for l in range(1, n):
+            qdd = scratch_out.qdd[l, e]
+            state_inout.joint_qdd[0, l, e] = qdd
+            qd = state_inout.joint_qd[l, e] + qdd * dt
+            state_inout.joint_qd[l, e] = qd
+            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + half * qd
+            if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
+                ok = 0
+        v0 = v0 + a0 * dt
+        x0, q0 = drift_root(x_half, q_half, v0, com, half)
     else:
         implicit_dt = float(0.0)
         if implicit_joints != 0:
             implicit_dt = dt
-        a0, momentum_target = articulated_accelerations(
+        a0, momentum, impulse = articulated_accelerations(
             e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
             actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0,
-            state_inout.joint_q, state_inout.joint_qd, scratch_out,
+            state_inout.joint_q, state_inout.joint_qd, state_inout.joint_qd, x0, 0, links_out, scratch_out,
         )
+        momentum_target = momentum + impulse
         # Semi-implicit Euler: velocities first, then positions with the new velocities.
         for l in range(1, n):
             qd = state_inout.joint_qd[l, e] + scratch_out.qdd[l, e] * dt

@@ -173,16 +173,18 @@ def test_energy_drift_shrinks_with_dt_chain_in_gravity():
 
 
 @pytest.mark.parametrize("conserve_momentum", [False, True])
-def test_rk4_conserves_without_projection(largest, conserve_momentum):
+@pytest.mark.parametrize("integrator", ["rk4", "verlet"])
+def test_conserves_without_projection(largest, integrator, conserve_momentum):
     """Zero gravity, 20 m up (no contact), no damping, springs or limits, no torques: the largest
-    design with joint speeds U(-2, 2) rad/s and a root twist, 1000 control steps (6000 substeps)
-    with ``integrator="rk4"``. Linear and angular momentum (about the world origin) stay within
-    1e-3 relative and kinetic energy within 1%, with the projection off and on. Momentum and
-    energy come from the reduced state and the Morphology alone (numpy kinematics), not from
-    the engine's link arrays. Measured: off 1.7e-5, 1.6e-5, 2.6e-5; on 3.2e-5, 3.1e-5, 1.5e-4
-    (semi-implicit Euler, off: 0.40, 0.44, 0.79: first order in dt, see the test above)."""
+    design with joint speeds U(-2, 2) rad/s and a root twist, 1000 control steps (6000 substeps).
+    Linear and angular momentum (about the world origin) stay within 1e-3 relative and kinetic
+    energy within 1%, with the projection off and on. Momentum and energy come from the reduced
+    state and the Morphology alone (numpy kinematics), not from the engine's link arrays.
+    Measured, P / L / E: rk4 off 1.7e-5, 1.6e-5, 2.6e-5, on 3.2e-5, 3.1e-5, 1.5e-4; verlet off
+    2.0e-4, 1.7e-4, 9.8e-5, on 1.2e-5, 9.9e-6, 5.9e-5 (semi-implicit Euler, off: 0.40, 0.44,
+    0.79: first order in dt)."""
     m = free_hexapod(largest)
-    cfg = SimConfig(gravity=(0.0, 0.0, 0.0), conserve_momentum=conserve_momentum, integrator="rk4")
+    cfg = SimConfig(gravity=(0.0, 0.0, 0.0), conserve_momentum=conserve_momentum, integrator=integrator)
     sim = make_sim([m], cfg)
     qd = np.zeros((m.num_dofs + 1, 1))
     qd[1:, 0] = np.random.default_rng(1).uniform(-2.0, 2.0, m.num_dofs)
