@@ -160,8 +160,8 @@ class State:
     rk_q: wp.array = _derived()
     """Runge-Kutta work: joint angles at the substep's start, [L, E] float [rad] ([L, 1] unless rk4)."""
     rk_qd: wp.array = _derived()
-    """Runge-Kutta work: joint speeds at the stage; Verlet work: the midpoint speed estimate, [L, E]
-    float [rad/s] ([L, 1] unless rk4 or verlet)."""
+    """Joint speeds the ABA's velocity-product terms use: the Runge-Kutta stage's, Verlet's
+    midpoint estimate or Euler's start speeds, [L, E] float [rad/s]."""
     rk_dq: wp.array = _derived()
     """Runge-Kutta work: weighted sum of the angle slopes, [L, E] float [rad/s] ([L, 1] unless rk4)."""
     rk_dqd: wp.array = _derived()
@@ -265,9 +265,9 @@ class Simulator:
             contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
             contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
             scratch=dynamics.AbaScratch(),
-            # Runge-Kutta (and Verlet: rk_qd) work arrays: one column when the integrator has none
-            **{k: zeros((L, E if self.config.integrator in uses else 1), float)
-               for k, uses in (("rk_q", ("rk4",)), ("rk_qd", ("rk4", "verlet")), ("rk_dq", ("rk4",)), ("rk_dqd", ("rk4",)))},
+            # Runge-Kutta work arrays: one column when the integrator has none
+            **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float) for k in ("rk_q", "rk_dq", "rk_dqd")},
+            rk_qd=zeros((L, E), float),
         )
         for name, var in dynamics.AbaScratch.vars.items():
             setattr(self.state.scratch, name, zeros((L, E), var.type.dtype))

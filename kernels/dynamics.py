@@ -53,7 +53,7 @@ class Integrator(enum.IntEnum):
 
     SEMI_IMPLICIT_EULER = 0  # implicit joint and contact gains, the momentum projection
     RK4 = 1  # fourth order, all forces explicit: accurate where nothing is stiff
-    VERLET = 2  # position Verlet: second order, one ABA, implicit joint and contact gains
+    VERLET = 2  # position Verlet, second order, one ABA; semi-implicit Euler where stiff
 
 
 STATUS_EXPLODED = wp.constant(int(EnvStatus.EXPLODED))
@@ -284,8 +284,6 @@ def articulated_accelerations(
     joint_qd: wp.array2d(dtype=float),
     joint_qd_torque: wp.array2d(dtype=float),
     x_ref: wp.vec3,
-    transport_contacts: int,
-    links_in: LinkPoses,
     scratch: AbaScratch,
 ):
     """The ABA at one state of env e: writes the joint accelerations [rad/s^2] to ``scratch.qdd``
@@ -295,9 +293,7 @@ def articulated_accelerations(
 
     ``joint_qd`` gives the velocity-product terms, ``joint_qd_torque`` the joint torques (damping
     and limits: the speeds their implicit gains start from). ``implicit_dt`` is the step the joint
-    and contact gains are implicit over (0: explicit). With ``transport_contacts`` the contact
-    forces, computed at the poses ``links_in``, act at the same material points of links now at
-    the state given: the force and gain are world vectors and stay, the point moves with its link.
+    and contact gains are implicit over (0: explicit).
     """
     # Pass 1, root to leaves: placements, velocities, velocity-product terms, bias forces.
     momentum = wp.spatial_vector()
@@ -342,8 +338,6 @@ def articulated_accelerations(
         Rw = scratch.Rw[l, e]
         RwT = wp.transpose(Rw)
         point = contact_point_in[s, e]
-        if transport_contacts != 0:
-            point = scratch.xw[l, e] + Rw * wp.quat_rotate_inv(links_in.rot[l, e], point - links_in.pos[l, e])
         moment = wp.cross(point - scratch.xw[l, e], f)
         scratch.pA[l, e] = scratch.pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
         impulse += dt * wp.spatial_vector(wp.cross(point - x_ref, f), f)
@@ -432,6 +426,23 @@ def drift_root(x: wp.vec3, q: wp.quat, v: wp.spatial_vector, com: wp.vec3, h: fl
 
 
 @wp.func
+def stiff_contact_or_limit(
+    e: int, n: int, model: ArticulationModel, contact_force_in: wp.array2d(dtype=wp.vec3),
+    contact_gain_in: wp.array2d(dtype=wp.mat33), joint_q: wp.array2d(dtype=float),
+):
+    """Whether env e has a contact pushing or a joint past a limit this substep."""
+    for s in range(model.env_num_spheres[e]):
+        G = contact_gain_in[s, e]
+        if G[0, 0] + G[1, 1] + G[2, 2] > 0.0 or wp.length_sq(contact_force_in[s, e]) > 0.0:
+            return True
+    for l in range(1, n):
+        q = joint_q[l, e]
+        if q > model.dof_upper[l, e] or q < model.dof_lower[l, e]:
+            return True
+    return False
+
+
+@wp.func
 def tree_momentum(e: int, n: int, model: ArticulationModel, links_in: LinkPoses, point: wp.vec3):
     """Spatial momentum of env e's tree about ``point`` [m], world axes, from its link poses."""
     h = wp.spatial_vector()
@@ -501,7 +512,7 @@ def step_articulations(
             a, momentum, impulse = articulated_accelerations(
                 e, n, model, gravity, dt, 0.0, limit_ke, limit_kd, fixed,
                 actions_in, contact_force_in, contact_point_in, contact_gain_in, x, q, v, stage_q_out, stage_qd_out,
-                stage_qd_out, x0, 0, links_out, scratch_out,
+                stage_qd_out, x0, scratch_out,
             )
             if k == 0:
                 momentum_target = momentum + impulse
@@ -536,77 +547,82 @@ def step_articulations(
             x0 = x0 + dt * dx
             q0 = wp.normalize(q0 + dt * dquat)
             v0 = v0 + dt * dv
-    elif integrator == INTEGRATOR_VERLET:
-        # Position Verlet (drift, kick, drift): half a substep of positions at the old velocities,
-        # one ABA there, a full kick of the velocities, half a substep at the new ones. Second
-        # order with one force evaluation; the kick keeps the implicit gains (backward Euler in
-        # the stiff terms). The velocity-product terms need the midpoint velocity: the start
-        # velocity plus the last two substeps' accelerations extrapolated to the midpoint, good to
-        # O(dt^3) (half a step of the last one alone left a momentum drift 9x larger). Torques
-        # take the start speeds, from which the implicit damping is measured: the estimate there
-        # would make stiff damping ring.
+    else:
+        # Semi-implicit Euler, or position Verlet (drift, kick, drift) where nothing stiff acts:
+        # half a substep of positions at the old velocities, one ABA there, a full kick of the
+        # velocities, half a substep at the new ones; second order with one force evaluation.
+        # A touching contact or a joint past its limit is a stiff, overdamped spring whose fast
+        # mode dt does not resolve: Verlet's first half-drift runs into it at the old speed, and
+        # the deeper spring then pushes back out (restitution 0.11 where Euler gives 0.02), so
+        # such substeps take semi-implicit Euler, which damps that mode in one step.
+        # Velocity-product terms take the midpoint velocity: the start velocity plus the last two
+        # substeps' accelerations extrapolated to the midpoint, good to O(dt^3) (half a step of
+        # the last one alone left a momentum drift 9x larger). Torques take the start speeds,
+        # from which the implicit damping is measured: the estimate there makes stiff damping ring.
         half = 0.5 * dt
         implicit_dt = float(0.0)
         if implicit_joints != 0:
             implicit_dt = dt
-        if conserve_momentum != 0 and fixed == 0:
-            momentum_target = tree_momentum(e, n, model, links_out, x0)
-        a_last = state_inout.root_acc[0, e]
-        v_mid = v0 + midpoint_velocity_step(a_last, state_inout.root_acc[1, e], dt)
-        state_inout.root_acc[1, e] = a_last
+        keep_history = integrator == INTEGRATOR_VERLET  # Euler itself needs no memory
+        verlet = int(0)
+        if keep_history and not stiff_contact_or_limit(e, n, model, contact_force_in, contact_gain_in, state_inout.joint_q):
+            verlet = 1
+        com = model.link_com[0, e]
+        x_eval = x0
+        q_eval = q0
+        v_eval = v0
+        if verlet != 0:
+            if conserve_momentum != 0 and fixed == 0:
+                momentum_target = tree_momentum(e, n, model, links_out, x0)
+            v_eval = v0 + midpoint_velocity_step(state_inout.root_acc[0, e], state_inout.root_acc[1, e], dt)
+            x_eval, q_eval = drift_root(x0, q0, v0, com, half)
+        if keep_history:
+            state_inout.root_acc[1, e] = state_inout.root_acc[0, e]
         for l in range(1, n):
             qd = state_inout.joint_qd[l, e]
-            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + half * qd
-            qdd_last = state_inout.joint_qdd[0, l, e]
-            stage_qd_out[l, e] = qd + midpoint_velocity_step(qdd_last, state_inout.joint_qdd[1, l, e], dt)
-            state_inout.joint_qdd[1, l, e] = qdd_last
-        com = model.link_com[0, e]
-        x_half, q_half = drift_root(x0, q0, v0, com, half)
+            qd_eval = qd
+            if verlet != 0:
+                state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + half * qd
+                qd_eval = qd + midpoint_velocity_step(state_inout.joint_qdd[0, l, e], state_inout.joint_qdd[1, l, e], dt)
+            if keep_history:
+                state_inout.joint_qdd[1, l, e] = state_inout.joint_qdd[0, l, e]
+            stage_qd_out[l, e] = qd_eval
         a0, momentum, impulse = articulated_accelerations(
             e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
-            actions_in, contact_force_in, contact_point_in, contact_gain_in, x_half, q_half, v_mid,
-            state_inout.joint_q, stage_qd_out, state_inout.joint_qd, x0, 1, links_out, scratch_out,
+            actions_in, contact_force_in, contact_point_in, contact_gain_in, x_eval, q_eval, v_eval,
+            state_inout.joint_q, stage_qd_out, state_inout.joint_qd, x0, scratch_out,
         )
+        if verlet == 0:
+            momentum_target = momentum  # at the start state, as the ABA saw it
         momentum_target += impulse
-        state_inout.root_acc[0, e] = a0
+        # Velocities first, then positions with the new velocities (Verlet: the second half).
+        if keep_history:
+            state_inout.root_acc[0, e] = a0
+        position_step = dt
+        if verlet != 0:
+            position_step = half
         for l in range(1, n):
             qdd = scratch_out.qdd[l, e]
-            state_inout.joint_qdd[0, l, e] = qdd
+            if keep_history:
+                state_inout.joint_qdd[0, l, e] = qdd
             qd = state_inout.joint_qd[l, e] + qdd * dt
             state_inout.joint_qd[l, e] = qd
-            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + half * qd
+            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + position_step * qd
             if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
                 ok = 0
         v0 = v0 + a0 * dt
-        x0, q0 = drift_root(x_half, q_half, v0, com, half)
-    else:
-        implicit_dt = float(0.0)
-        if implicit_joints != 0:
-            implicit_dt = dt
-        a0, momentum, impulse = articulated_accelerations(
-            e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
-            actions_in, contact_force_in, contact_point_in, contact_gain_in, x0, q0, v0,
-            state_inout.joint_q, state_inout.joint_qd, state_inout.joint_qd, x0, 0, links_out, scratch_out,
-        )
-        momentum_target = momentum + impulse
-        # Semi-implicit Euler: velocities first, then positions with the new velocities.
-        for l in range(1, n):
-            qd = state_inout.joint_qd[l, e] + scratch_out.qdd[l, e] * dt
-            state_inout.joint_qd[l, e] = qd
-            state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + qd * dt
-            if not (wp.abs(qd) < MAX_JOINT_SPEED):  # also catches NaN
-                ok = 0
-        v0 = v0 + a0 * dt
-        # In world axes: the root's centre of mass moves with its new world velocity (the new
-        # body-frame velocity seen in the new orientation), and the origin follows the turned
-        # body. Moving the origin along the old orientation's axes instead turned its velocity
-        # by omega dt, which lifted a rolling wheel by r (1 - cos(omega dt)) a step.
-        com = model.link_com[0, e]
-        com_old = x0 + wp.quat_rotate(q0, com)
-        q0 = quat_integrate_body(q0, wp.spatial_top(v0), dt)
-        R_new = wp.quat_to_matrix(q0)
-        v_com = R_new * (wp.spatial_bottom(v0) + wp.cross(wp.spatial_top(v0), com))
-        x0 = com_old + v_com * dt - R_new * com
+        if verlet != 0:
+            x0, q0 = drift_root(x_eval, q_eval, v0, com, half)
+        else:
+            # In world axes: the root's centre of mass moves with its new world velocity (the new
+            # body-frame velocity seen in the new orientation), and the origin follows the turned
+            # body. Moving the origin along the old orientation's axes instead turned its velocity
+            # by omega dt, which lifted a rolling wheel by r (1 - cos(omega dt)) a step.
+            com_old = x0 + wp.quat_rotate(q0, com)
+            q0 = quat_integrate_body(q0, wp.spatial_top(v0), dt)
+            R_new = wp.quat_to_matrix(q0)
+            v_com = R_new * (wp.spatial_bottom(v0) + wp.cross(wp.spatial_top(v0), com))
+            x0 = com_old + v_com * dt - R_new * com
     x_ref = state_inout.root_pos[e]
     state_inout.root_vel[e] = v0
     state_inout.root_pos[e] = x0

@@ -83,12 +83,14 @@ def sled(friction: float = 1.0, density: float = 3000.0, r: float = 0.04):
                                  friction=friction, density=density)])
 
 
+@pytest.mark.parametrize("integrator", ["verlet", "euler"])
 @pytest.mark.parametrize("conserve_momentum", [True, False])
-def test_free_fall(conserve_momentum):
+def test_free_fall(conserve_momentum, integrator):
     """A floating body without hinges dropped from rest at z0 = 10 m with a horizontal speed.
 
-    Semi-implicit Euler gives v_n = -g n dt and z_n = z0 - g dt^2 n(n+1)/2 exactly, i.e.
-    z0 - g t^2/2 - g t dt/2: an O(dt) lag of g t dt / 2 = 14 mm after 1 s at dt = 1/360 s.
+    Position Verlet (the default) is exact under a constant force: z_n = z0 - g t^2/2 and
+    v_n = -g t. Semi-implicit Euler gives v_n = -g n dt and z_n = z0 - g dt^2 n(n+1)/2 exactly,
+    i.e. z0 - g t^2/2 - g t dt/2: an O(dt) lag of g t dt / 2 = 14 mm after 1 s at dt = 1/360 s.
     Asserted: the exact discrete values within float32 round-off (1e-4 m, 1e-4 m/s), hence the
     continuous law within g t dt / 2 + 1e-4 m; x = vx t.
 
@@ -97,7 +99,7 @@ def test_free_fall(conserve_momentum):
     which the projection answers with a spurious spin of ~1e-3 rad/s (it grows with the speed,
     10 m/s here); bounded here by 5e-3.
     """
-    cfg = SimConfig(conserve_momentum=conserve_momentum)
+    cfg = SimConfig(conserve_momentum=conserve_momentum, integrator=integrator)
     sim = make_sim([sled()], cfg)
     z0, vx = 10.0, 1.0
     set_state(sim, root_pos=[[0.0, 0.0, z0]], root_vel=[[0, 0, 0, vx, 0, 0]])
@@ -110,7 +112,8 @@ def test_free_fall(conserve_momentum):
     quat = sim.state.root_rot.numpy()[0].astype(np.float64)
     twist = sim.state.root_vel.numpy()[0].astype(np.float64)
     v = quat_xyzw_to_matrix(quat) @ twist[3:]  # root twist is in root axes
-    assert abs(z - (z0 - G * dt * dt * n * (n + 1) / 2)) < 1e-4
+    lag = G * dt * dt * n / 2 if integrator == "euler" else 0.0
+    assert abs(z - (z0 - G * t * t / 2 - lag)) < 1e-4
     assert abs(z - (z0 - G * t * t / 2)) < G * t * dt / 2 + 1e-4
     assert abs(v[2] + G * t) < 1e-4 and abs(v[0] - vx) < 1e-4 and abs(v[1]) < 1e-6
     assert abs(x - vx * t) < 1e-4 and abs(y) < 1e-6

@@ -11,7 +11,9 @@ import math
 
 import numpy as np
 import pytest
+import torch
 from engine_helpers import (
+    DEVICE,
     body_momentum_energy,
     body_morphology,
     energy,
@@ -22,6 +24,7 @@ from engine_helpers import (
     with_joint_params,
 )
 
+from nlimb.engine.env import EnvConfig, VecEnv
 from nlimb.engine.model import PaddedSizes
 from nlimb.engine.simulator import SimConfig
 from nlimb.grammar import Morphology, load_grammar
@@ -199,3 +202,36 @@ def test_conserves_without_projection(largest, integrator, conserve_momentum):
             worst = np.maximum(worst, [drift(P0, P), drift(L0, L), abs(E - E0) / E0])
     assert not sim.state.env_status.numpy().any()
     assert worst[0] < 1e-3 and worst[1] < 1e-3 and worst[2] < 1e-2, worst
+
+
+def test_verlet_takes_euler_steps_in_contact():
+    """Where a contact pushes, ``integrator="verlet"`` takes semi-implicit Euler steps (Verlet's
+    first half-drift would run into the stiff contact at the old speed): a body put down 1 mm
+    deep and left to settle for 0.5 s, touching throughout, follows Euler's trajectory exactly."""
+    body = body_morphology([dict(geoms=[((0.15, 0, 0), (-0.15, 0, 0), 0.03)])])
+    states = []
+    for integrator in ("verlet", "euler"):
+        sim = make_sim([body], SimConfig(integrator=integrator))
+        set_state(sim, root_pos=[[0.0, 0.0, 0.029]], root_vel=[[0.0, 0.2, 0.0, 0.1, 0.0, 0.0]])
+        for _ in range(30):
+            sim.step()
+            assert sim.state.contact_depth.numpy().max() > 0
+        states.append([getattr(sim.state, k).numpy() for k in ("root_pos", "root_rot", "root_vel")])
+    for verlet, euler in zip(*states):
+        np.testing.assert_array_equal(verlet, euler)
+
+
+def test_verlet_memory_is_saved_and_cleared_at_reset(grammar):
+    """Verlet's memory (the last two substeps' accelerations) is checkpointed state, and a reset
+    clears it, so a restarted episode does not extrapolate from the last one's motion."""
+    design = grammar.sample(seed=3)
+    env = VecEnv(grammar, EnvConfig(num_envs=2, sim=SimConfig(integrator="verlet")), device=DEVICE, designs=[design] * 2)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        env.step(torch.from_numpy(rng.uniform(-1, 1, (2, env.sizes.dofs)).astype(np.float32)))
+    assert {"root_acc", "joint_qdd"} <= set(env.state_dict()["sim"])
+    st = env.sim.state
+    assert np.abs(st.joint_qdd.numpy()).max() > 0 and np.abs(st.root_acc.numpy()).max() > 0
+    env.reset()
+    assert not st.joint_qdd.numpy().any() and not st.root_acc.numpy().any()
