@@ -18,9 +18,10 @@ Joint damping, passive stiffness and limit springs are integrated linearly-impli
 form): it is stable for any gain and, being internal, keeps momentum. ``implicit_joints = 0``
 switches that off for comparisons with explicit integrators.
 
-Integration is semi-implicit Euler: velocities first, then positions with the new velocities.
-The root's twist is in root-body coordinates, whose time derivative equals the spatial
-acceleration in those coordinates, so it integrates directly.
+Integration (``Integrator``) is semi-implicit Euler by default: velocities first, then positions
+with the new velocities. Position Verlet is second order at one ABA a substep where nothing stiff
+acts, and RK4 fourth order at four. The root's twist is in root-body coordinates, whose time
+derivative equals the spatial acceleration in those coordinates, so it integrates directly.
 """
 
 import enum

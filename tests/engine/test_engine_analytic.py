@@ -88,7 +88,7 @@ def sled(friction: float = 1.0, density: float = 3000.0, r: float = 0.04):
 def test_free_fall(conserve_momentum, integrator):
     """A floating body without hinges dropped from rest at z0 = 10 m with a horizontal speed.
 
-    Position Verlet (the default) is exact under a constant force: z_n = z0 - g t^2/2 and
+    Position Verlet (``integrator="verlet"``) is exact under a constant force: z_n = z0 - g t^2/2 and
     v_n = -g t. Semi-implicit Euler gives v_n = -g n dt and z_n = z0 - g dt^2 n(n+1)/2 exactly,
     i.e. z0 - g t^2/2 - g t dt/2: an O(dt) lag of g t dt / 2 = 14 mm after 1 s at dt = 1/360 s.
     Asserted: the exact discrete values within float32 round-off (1e-4 m, 1e-4 m/s), hence the
