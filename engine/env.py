@@ -363,6 +363,9 @@ class VecEnv:
     # observations are functions of them, recomputed on load.
     _EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeState) if not f.metadata.get("derived"))
     _RETIRED_SIM_FIELDS = ("contact_anchor",)  # older checkpoints' friction anchors: the springs restart at rest
+    # Verlet's memory, [0, ...] under the other integrators: a checkpoint of another integrator
+    # (or from before it existed) leaves the reset's zeros, from which Verlet starts as after a reset.
+    _INTEGRATOR_MEMORY = ("root_acc", "joint_qdd")
 
     def state_dict(self) -> dict:
         """Everything needed to continue bit-for-bit: designs, physics state, episode state.
@@ -415,9 +418,14 @@ class VecEnv:
             raise ValueError(f"checkpoint has state this env does not know: {', '.join(sorted(unknown))}")
         self.set_designs(np.arange(self.num_envs), designs)
         with self._on_stream():
+            # A field missing from an older checkpoint keeps the reset's value; retired ones are dropped.
             for k, v in state["sim"].items():
-                if k in saved:  # a field missing from an older checkpoint keeps the reset's value
-                    getattr(self.sim.state, k).assign(np.asarray(v))
+                if k not in saved:
+                    continue
+                array, v = getattr(self.sim.state, k), np.asarray(v)
+                if k in self._INTEGRATOR_MEMORY and v.shape[:array.ndim] != array.shape:
+                    continue  # another integrator's memory
+                array.assign(v)
             for k, v in state["env"].items():
                 getattr(self.episode, k).assign(np.asarray(v))
             self.sim.forward_kinematics()

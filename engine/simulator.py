@@ -123,10 +123,11 @@ class State:
     """Bits of :class:`~nlimb.kernels.dynamics.EnvStatus`, [E] int32 (0: healthy)."""
     root_acc: wp.array = _saved()
     """Root accelerations of the last two substeps (0: the latest), root coordinates, [2, E]
-    spatial_vector ([rad/s^2], [m/s^2]): the Verlet integrator's memory (zero after a reset)."""
+    spatial_vector ([rad/s^2], [m/s^2]): the Verlet integrator's memory (zero after a reset;
+    [0, E] under the other integrators, which keep none)."""
     joint_qdd: wp.array = _saved()
     """Hinge accelerations of the last two substeps, [2, L, E] float [rad/s^2] (row 0 of L unused):
-    the Verlet integrator's memory."""
+    the Verlet integrator's memory ([0, L, E] under the others)."""
     actions: wp.array = _saved()
     """Actions in [-1, 1] held over the control step, [E, max(D, 1)] float (times ``dof_gear``: torque)."""
     env_terrain: wp.array = _saved()
@@ -160,8 +161,8 @@ class State:
     rk_q: wp.array = _derived()
     """Runge-Kutta work: joint angles at the substep's start, [L, E] float [rad] ([L, 1] unless rk4)."""
     rk_qd: wp.array = _derived()
-    """Joint speeds the ABA's velocity-product terms use: the Runge-Kutta stage's, Verlet's
-    midpoint estimate or Euler's start speeds, [L, E] float [rad/s]."""
+    """Joint speeds the ABA's velocity-product terms use: the Runge-Kutta stage's or Verlet's
+    midpoint estimate, [L, E] float [rad/s] ([L, 1] under Euler, which uses joint_qd itself)."""
     rk_dq: wp.array = _derived()
     """Runge-Kutta work: weighted sum of the angle slopes, [L, E] float [rad/s] ([L, 1] unless rk4)."""
     rk_dqd: wp.array = _derived()
@@ -247,6 +248,7 @@ class Simulator:
         self.terrain = terrain
         dev = self.device
         L, S, E = sizes.links, sizes.spheres, num_envs
+        memory = 2 if self.config.integrator == "verlet" else 0
         def zeros(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
         self.grid = TerrainGrid(wp.array(terrain.heights, dtype=float, device=dev), float(terrain.cell),
@@ -257,7 +259,9 @@ class Simulator:
             root_vel=zeros(E, wp.spatial_vector),
             joint_q=zeros((L, E), float), joint_qd=zeros((L, E), float),
             env_status=zeros(E, wp.int32),
-            root_acc=zeros((2, E), wp.spatial_vector), joint_qdd=zeros((2, L, E), float),
+            # Verlet's memory: empty under the other integrators, so their checkpoints and resets
+            # carry none of it
+            root_acc=zeros((memory, E), wp.spatial_vector), joint_qdd=zeros((memory, L, E), float),
             actions=zeros((E, max(sizes.dofs, 1)), float),
             env_terrain=zeros(E, wp.int32), env_fixed_base=zeros(E, wp.int32),
             contact_spring=zeros((S, E), wp.vec3), contact_anchored=zeros((S, E), wp.int32),
@@ -265,9 +269,9 @@ class Simulator:
             contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
             contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
             scratch=dynamics.AbaScratch(),
-            # Runge-Kutta work arrays: one column when the integrator has none
+            # Runge-Kutta work arrays: one column when the integrator has none (Verlet uses rk_qd)
             **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float) for k in ("rk_q", "rk_dq", "rk_dqd")},
-            rk_qd=zeros((L, E), float),
+            rk_qd=zeros((L, E if self.config.integrator in ("rk4", "verlet") else 1), float),
         )
         for name, var in dynamics.AbaScratch.vars.items():
             setattr(self.state.scratch, name, zeros((L, E), var.type.dtype))

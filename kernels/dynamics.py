@@ -211,7 +211,7 @@ class ReducedState:
     [rad/s], v [m/s]), hinge angles [rad] and speeds [rad/s] as [link, env], the status bits
     (:class:`EnvStatus`), and the Verlet integrator's memory: the root's acceleration (root
     coordinates, [rad/s^2, m/s^2]) as [substep, env] and the hinges' [rad/s^2] as [substep, link,
-    env], of the last two substeps (0: the latest; zero after a reset)."""
+    env], of the last two substeps (0: the latest; zero after a reset; no rows unless Verlet)."""
 
     root_pos: wp.array(dtype=wp.vec3)
     root_rot: wp.array(dtype=wp.quat)
@@ -579,19 +579,20 @@ def step_articulations(
             x_eval, q_eval = drift_root(x0, q0, v0, com, half)
         if keep_history:
             state_inout.root_acc[1, e] = state_inout.root_acc[0, e]
-        for l in range(1, n):
-            qd = state_inout.joint_qd[l, e]
-            qd_eval = qd
-            if verlet != 0:
-                state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + half * qd
-                qd_eval = qd + midpoint_velocity_step(state_inout.joint_qdd[0, l, e], state_inout.joint_qdd[1, l, e], dt)
-            if keep_history:
+        qd_eval = state_inout.joint_qd  # Euler's velocity-product speeds: the start speeds themselves
+        if verlet != 0:
+            qd_eval = stage_qd_out
+        if keep_history:
+            for l in range(1, n):
+                if verlet != 0:
+                    qd = state_inout.joint_qd[l, e]
+                    state_inout.joint_q[l, e] = state_inout.joint_q[l, e] + half * qd
+                    stage_qd_out[l, e] = qd + midpoint_velocity_step(state_inout.joint_qdd[0, l, e], state_inout.joint_qdd[1, l, e], dt)
                 state_inout.joint_qdd[1, l, e] = state_inout.joint_qdd[0, l, e]
-            stage_qd_out[l, e] = qd_eval
         a0, momentum, impulse = articulated_accelerations(
             e, n, model, gravity, dt, implicit_dt, limit_ke, limit_kd, fixed,
             actions_in, contact_force_in, contact_point_in, contact_gain_in, x_eval, q_eval, v_eval,
-            state_inout.joint_q, stage_qd_out, state_inout.joint_qd, x0, scratch_out,
+            state_inout.joint_q, qd_eval, state_inout.joint_qd, x0, scratch_out,
         )
         if verlet == 0:
             momentum_target = momentum  # at the start state, as the ABA saw it

@@ -66,7 +66,7 @@ def reset_envs(
     state_inout.root_rot[e] = rot
     state_inout.root_vel[e] = vel
     state_inout.env_status[e] = 0
-    for k in range(state_inout.root_acc.shape[0]):  # the integrator's memory is of the last episode
+    for k in range(state_inout.root_acc.shape[0]):  # Verlet's memory (no rows otherwise) is of the last episode
         state_inout.root_acc[k, e] = wp.spatial_vector()
         for l in range(n):
             state_inout.joint_qdd[k, l, e] = 0.0

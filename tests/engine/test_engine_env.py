@@ -13,7 +13,7 @@ from engine_helpers import DEVICE, largest_hexapod, smallest_quadruped
 
 from nlimb.engine.env import EnvConfig, EpisodeState, RewardConfig, VecEnv
 from nlimb.engine.model import ENV_FIELDS, SLOT_FIELDS, STRUCTURE_FIELDS, pack_design
-from nlimb.engine.simulator import State
+from nlimb.engine.simulator import SimConfig, State
 from nlimb.grammar import Design, load_grammar
 
 NO_NOISE = dict(joint_position_noise=0.0, joint_velocity_noise=0.0)
@@ -124,6 +124,38 @@ def test_checkpoint_holds_the_typed_state(grammar, designs):
     np.testing.assert_array_equal(older.sim.state.root_pos.numpy(), env.sim.state.root_pos.numpy())
     with pytest.raises(ValueError, match="does not know: bogus"):
         older.load_state_dict({**state, "env": {**state["env"], "bogus": state["env"]["counter"]}})
+
+
+def test_checkpoints_load_across_integrators(grammar, designs):
+    """Verlet's memory (root_acc, joint_qdd) has no rows under the other integrators, so their
+    checkpoints carry none. Checkpoints of Euler, of Verlet and from before the memory existed
+    load into an env of either integrator; where the saved memory does not fit, it restarts
+    from the reset's zeros. Verlet's own checkpoint continues bit for bit."""
+    rng = np.random.default_rng(0)
+    states = {}
+    for integrator in ("euler", "verlet"):
+        env = make_env(grammar, designs[:2], sim=SimConfig(integrator=integrator))
+        for _ in range(2):
+            env.step(random_actions(env, rng))
+        states[integrator] = env.state_dict()
+    assert states["euler"]["sim"]["joint_qdd"].numel() == 0 and states["verlet"]["sim"]["joint_qdd"].abs().max() > 0
+    older = {**states["euler"], "sim": {k: v for k, v in states["euler"]["sim"].items() if k not in ("root_acc", "joint_qdd")}}
+    actions = random_actions(env, rng)
+    env.step(actions)  # the Verlet env, past its checkpoint
+    for integrator in ("euler", "verlet"):
+        for source, state in (("euler", states["euler"]), ("older", older), ("verlet", states["verlet"])):
+            loaded = make_env(grammar, designs[:2], sim=SimConfig(integrator=integrator))
+            loaded.load_state_dict(state)
+            st = loaded.sim.state
+            np.testing.assert_array_equal(st.root_pos.numpy(), state["sim"]["root_pos"].numpy())
+            assert st.joint_qdd.shape[0] == (2 if integrator == "verlet" else 0)
+            if integrator == source == "verlet":
+                np.testing.assert_array_equal(st.joint_qdd.numpy(), state["sim"]["joint_qdd"].numpy())
+                loaded.step(actions)
+                np.testing.assert_array_equal(st.root_pos.numpy(), env.sim.state.root_pos.numpy())
+            else:
+                assert not st.joint_qdd.numpy().any() and not st.root_acc.numpy().any()
+                loaded.step(actions)
 
 
 def test_body_poses_are_the_bodies_links(grammar, designs):
