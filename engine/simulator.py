@@ -63,7 +63,11 @@ class SimConfig:
     implicit_joints: bool = True  # joint damping, stiffness and limits linearly implicit
     # "euler": semi-implicit Euler with implicit joint and contact gains (stable with contacts and
     # limits: the default). "rk4": fourth order with every force explicit, for contact-free accuracy:
-    # it conserves momentum and energy without the projection (docs/STABILITY.md).
+    # it conserves momentum and energy without the projection (docs/STABILITY.md). "verlet": second
+    # order at about Euler's cost in flight (it too conserves a free, unactuated robot without the
+    # projection), Euler wherever a contact pushes or a joint is past a limit. Under random full-gear
+    # torques redrawn every control step, with the joints' damping and springs, its momentum drifts
+    # no less than Euler's (more on the largest design), so the projection stays needed: not the default.
     integrator: str = "euler"
     conserve_momentum: bool = True  # project each substep onto momentum + external impulse
     sphere_spacing: float = DEFAULT_SPHERE_SPACING  # contact spheres per capsule, in radii
