@@ -35,7 +35,7 @@ out per sphere and the dynamics kernel sums them per link, so no atomics are nee
 
 import warp as wp
 
-from .heightfield import segment_heightfield_contact, terrain_top
+from .heightfield import segment_heightfield_contact, segment_level_contact, terrain_span
 
 wp.set_module_options({"enable_backward": False})
 
@@ -144,12 +144,22 @@ def terrain_contacts(
     depth = float(0.0)
     anchored = int(0)
     spring = wp.vec3()
-    # Most spheres are well clear of the ground: skip the triangle search for them.
+    # Most spheres are well clear of the ground: skip the triangle search for them. Most of the
+    # rest touch level ground (Flat, a gap's rim, a wall's top), where the answer is closed-form
+    # and there is no second face.
     half_x = r + 0.5 * wp.abs(seg_to[0] - seg_from[0])
     half_y = r + 0.5 * wp.abs(seg_to[1] - seg_from[1])
-    if wp.min(seg_from[2], seg_to[2]) - r < terrain_top(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y):
-        depth, normal, surface, center = segment_heightfield_contact(
-            terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
+    bottom, top = terrain_span(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y)
+    if wp.min(seg_from[2], seg_to[2]) - r < top:
+        level = bottom == top
+        normal = wp.vec3(0.0, 0.0, 1.0)
+        surface = mid
+        center = mid
+        if level:
+            depth, normal, surface, center = segment_level_contact(seg_from, seg_to, r, top)
+        else:
+            depth, normal, surface, center = segment_heightfield_contact(
+                terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
         if depth > 0.0:
             twist = link_vel_in[l, e]
             mu = sphere_friction[s, e] * terrain_friction
@@ -175,8 +185,13 @@ def terrain_contacts(
             # other, next substep back, gaining energy each time. Query again from the centre
             # moved out of the first face; what is still penetrated is the second face.
             moved = normal * depth
-            depth2, normal2, surface2, center2 = segment_heightfield_contact(
-                terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r)
+            depth2 = float(0.0)
+            normal2 = normal
+            surface2 = surface
+            center2 = center
+            if not level:
+                depth2, normal2, surface2, center2 = segment_heightfield_contact(
+                    terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r)
             if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
                 v2 = material_point_velocity(center2 - moved - normal2 * r, x, twist)
                 vn2 = wp.dot(v2, normal2)

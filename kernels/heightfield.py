@@ -456,16 +456,51 @@ def segment_heightfield_contact(
     return radius - d, normal, mid + best_t, mid + best_s
 
 @wp.func
+def terrain_span(
+    heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, half_x: float,
+    half_y: float,
+):
+    """Lowest and highest sample [m] of the cells under the box of half-widths half_x, half_y [m]
+    around center (the window the contact queries search): the mesh there lies between them,
+    and is the level plane at that height where they are equal."""
+    i_lo, i_hi = cell_window((center[0] - x0) / cell, half_x / cell)
+    j_lo, j_hi = cell_window((center[1] - y0) / cell, half_y / cell)
+    top = float(-1.0e30)
+    bottom = float(1.0e30)
+    for i in range(i_lo, i_hi + 2):
+        for j in range(j_lo, j_hi + 2):
+            h = sample(heights, k, i, j)
+            top = wp.max(top, h)
+            bottom = wp.min(bottom, h)
+    return bottom, top
+
+
+@wp.func
 def terrain_top(
     heights: wp.array3d(dtype=float), k: int, cell: float, x0: float, y0: float, center: wp.vec3, half_x: float,
     half_y: float,
 ):
     """Highest sample under the box of half-widths half_x, half_y [m] around center: the mesh
     there is never higher."""
-    i_lo, i_hi = cell_window((center[0] - x0) / cell, half_x / cell)
-    j_lo, j_hi = cell_window((center[1] - y0) / cell, half_y / cell)
-    top = float(-1.0e30)
-    for i in range(i_lo, i_hi + 2):
-        for j in range(j_lo, j_hi + 2):
-            top = wp.max(top, sample(heights, k, i, j))
+    bottom, top = terrain_span(heights, k, cell, x0, y0, center, half_x, half_y)
     return top
+
+
+@wp.func
+def segment_level_contact(seg_from: wp.vec3, seg_to: wp.vec3, radius: float, level: float):
+    """:func:`segment_heightfield_contact` where the whole search window is the level plane
+    z = ``level`` [m]: the same answer (the lower end, or the middle where the piece lies within
+    PIECE_TIE_TOLERANCE of level or an end is no lower than it) without the triangle search.
+    Returns ``(depth, normal, point, center)``."""
+    mid = 0.5 * (seg_from + seg_to)
+    lower = seg_from
+    if seg_to[2] < seg_from[2]:
+        lower = seg_to
+    center = mid
+    if lower[2] < level:
+        # an end below the surface: the deepest of the ends and the middle, the middle on a tie
+        if lower[2] < mid[2]:
+            center = lower
+    elif mid[2] - lower[2] >= PIECE_TIE_TOLERANCE:
+        center = lower
+    return radius - (center[2] - level), wp.vec3(0.0, 0.0, 1.0), wp.vec3(center[0], center[1], level), center

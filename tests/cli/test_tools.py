@@ -66,3 +66,13 @@ def test_bench_times_ours_and_newton_on_the_same_designs(tmp_path, capsys):
     assert result["ours"]["env_steps_per_s"] > 0 and result["newton"]["env_steps_per_s"] > 0
     assert result["newton"]["finite"] and result["ours_over_newton"] > 0
     assert "ratio" in capsys.readouterr().out
+
+
+def test_contact_census_counts_every_sphere_and_level_ground_takes_the_closed_form(capsys):
+    """On Flat every touching piece takes the closed form (no triangle search); the census's
+    touching pieces include every penetrating one the contact kernel reports."""
+    tool = load_tool("contact_census")
+    counts = tool.main(["--terrain", "flat", "--envs", "4", "--designs", "2", "--steps", "40"])
+    assert counts["search"] == 0 and counts["level"] > 0
+    assert counts["level"] >= counts["penetrating"] > 0
+    assert "closed form" in capsys.readouterr().out

@@ -363,3 +363,59 @@ def test_large_sphere_window_is_capped():
     d, nrm, p = run_contact(h, 0.1, (0.0, 0.0), 0, [[1.5, 1.5, 0.3]], 0.5)
     np.testing.assert_allclose(d, [0.2], atol=1e-5)
     np.testing.assert_allclose(nrm[0], [0, 0, 1], atol=1e-5)
+
+
+@wp.kernel
+def _segment_kernel(
+    heights: wp.array3d(dtype=float),
+    cell: float,
+    x0: float,
+    y0: float,
+    from_in: wp.array(dtype=wp.vec3),
+    to_in: wp.array(dtype=wp.vec3),
+    radius: float,
+    level: float,
+    mesh_out: wp.array2d(dtype=wp.vec3),
+    level_out: wp.array2d(dtype=wp.vec3),
+):
+    t = wp.tid()
+    d, n, p, c = hf.segment_heightfield_contact(heights, 0, cell, x0, y0, from_in[t], to_in[t], radius)
+    mesh_out[t, 0] = wp.vec3(d, 0.0, 0.0)
+    mesh_out[t, 1] = n
+    mesh_out[t, 2] = p
+    mesh_out[t, 3] = c
+    d, n, p, c = hf.segment_level_contact(from_in[t], to_in[t], radius, level)
+    level_out[t, 0] = wp.vec3(d, 0.0, 0.0)
+    level_out[t, 1] = n
+    level_out[t, 2] = p
+    level_out[t, 3] = c
+
+
+def test_segment_level_contact_matches_the_mesh_search():
+    """On level ground the closed-form capsule-piece contact (the contact kernel's fast path)
+    gives the triangle search's depth, normal, surface point and centre wherever it touches: pieces lying flat,
+    tilted, with an end below the surface, with both ends below, and just under or over the
+    tie tolerance that keeps the contact at the middle."""
+    level, cell, r = 0.25, 0.1, 0.035
+    h = np.full((1, 12, 12), level)
+    rng = np.random.default_rng(4)
+    n = 400
+    mid = np.c_[rng.uniform(0.3, 0.8, (n, 2)), level + rng.uniform(-0.03, 0.08, n)]
+    half = rng.uniform(0.0, 0.04, n)[:, None] * np.c_[rng.normal(size=(n, 2)), np.zeros(n)]
+    dz = rng.choice([0.0, 1e-4, 1.9e-4, 2.1e-4, 5e-3, 0.03], n) * rng.choice([-1, 1], n)
+    half[:, 2] = dz / 2
+    a, b = mid - half, mid + half
+    out = [wp.zeros((n, 4), dtype=wp.vec3, device=DEVICE) for _ in range(2)]
+    wp.launch(_segment_kernel, dim=n, device=DEVICE, outputs=out, inputs=[
+        wp.array(h.astype(np.float32), dtype=float, device=DEVICE), cell, 0.0, 0.0,
+        wp.array(a.astype(np.float32), dtype=wp.vec3, device=DEVICE),
+        wp.array(b.astype(np.float32), dtype=wp.vec3, device=DEVICE), r, level])
+    mesh, flat = (o.numpy() for o in out)
+    lower = np.minimum(a[:, 2], b[:, 2])
+    assert (lower < level).sum() > n // 10 and (mesh[:, 0, 0] > 0).sum() > n // 3 and (mesh[:, 0, 0] <= 0).sum() > n // 4
+    # Where the piece touches: the same answer, to the mesh search's float32 round-off (far below
+    # the tie tolerance, 2e-4 m). Farther than the radius, the mesh search stops refining (its
+    # answer is unused): both only say "separated" there.
+    touching = np.maximum(mesh[:, 0, 0], flat[:, 0, 0]) > 0
+    np.testing.assert_allclose(flat[touching], mesh[touching], atol=2e-5)
+    assert (flat[~touching, 0, 0] <= 0).all()

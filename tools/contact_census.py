@@ -1,0 +1,112 @@
+"""Which path each contact sphere takes in the contact kernel, counted over a random-action run
+on the bench's set-up (the same designs, terrain and actions as ``tools/bench.py``): clear of the
+ground (the early-out), touching level ground (the closed form) or the exact triangle search.
+The shares are properties of the workload, not of the machine, so they say on any device how
+much of the contact work the closed form takes. Usage:
+
+    python tools/contact_census.py --terrain gaps --envs 256 --steps 60
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from nlimb.kernels import heightfield as hf  # noqa: E402
+
+wp.set_module_options({"enable_backward": False})
+
+CLEAR, LEVEL, SEARCH = 0, 1, 2
+
+
+@wp.kernel
+def contact_path(
+    # Model:
+    sphere_link: wp.array2d(dtype=wp.int32),
+    sphere_from: wp.array2d(dtype=wp.vec3),
+    sphere_to: wp.array2d(dtype=wp.vec3),
+    sphere_radius: wp.array2d(dtype=float),
+    env_num_spheres: wp.array(dtype=wp.int32),
+    terrain_heights: wp.array3d(dtype=float),
+    terrain_cell: float,
+    terrain_origin: wp.vec2,
+    env_terrain: wp.array(dtype=wp.int32),
+    # State in:
+    link_pos_in: wp.array2d(dtype=wp.vec3),
+    link_rot_in: wp.array2d(dtype=wp.quat),
+    # State out:
+    counts_out: wp.array(dtype=wp.int32),
+):
+    """The contact kernel's branch for sphere (s, e), counted into counts_out[CLEAR/LEVEL/SEARCH]."""
+    s, e = wp.tid()
+    if s >= env_num_spheres[e]:
+        return
+    l = int(sphere_link[s, e])
+    x = link_pos_in[l, e]
+    rot = link_rot_in[l, e]
+    a = x + wp.quat_rotate(rot, sphere_from[s, e])
+    b = x + wp.quat_rotate(rot, sphere_to[s, e])
+    r = sphere_radius[s, e]
+    half_x = r + 0.5 * wp.abs(b[0] - a[0])
+    half_y = r + 0.5 * wp.abs(b[1] - a[1])
+    bottom, top = hf.terrain_span(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0],
+                                  terrain_origin[1], 0.5 * (a + b), half_x, half_y)
+    path = CLEAR
+    if wp.min(a[2], b[2]) - r < top:
+        path = SEARCH
+        if bottom == top:
+            path = LEVEL
+    wp.atomic_add(counts_out, path, 1)
+
+
+def main(argv=None):
+    import torch
+    from bench import distinct_designs  # the bench's own design pool
+
+    from nlimb.engine.env import EnvConfig, VecEnv
+    from nlimb.engine.terrain import make_bank
+    from nlimb.grammar import load_grammar
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--terrain", default="gaps")
+    p.add_argument("--envs", type=int, default=256)
+    p.add_argument("--designs", type=int, default=64)
+    p.add_argument("--steps", type=int, default=60, help="control steps, counted after each")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args(argv)
+    grammar = load_grammar("hexapod")
+    pool = distinct_designs(grammar, args.designs, np.random.default_rng(args.seed))
+    env = VecEnv(grammar, EnvConfig(num_envs=args.envs, terrain=args.terrain, seed=args.seed), device=args.device,
+                 designs=[pool[e % len(pool)] for e in range(args.envs)], terrain=make_bank(args.terrain, 1, seed=0))
+    m, d, grid = env.sim.model, env.sim.state, env.sim.grid
+    counts = wp.zeros(3, dtype=wp.int32, device=args.device)
+    gen = torch.Generator(device=env.torch_device).manual_seed(args.seed)
+    actions = torch.empty((args.envs, env.sizes.dofs), device=env.torch_device)
+    env.reset()
+    in_contact = 0
+    for _ in range(args.steps):
+        actions.uniform_(-1.0, 1.0, generator=gen)
+        env.step(actions)
+        # the poses after the control step's last substep: a sample of what the kernel sees
+        wp.launch(contact_path, dim=d.contact_force.shape, device=args.device,
+                  inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.env_num_spheres,
+                          grid.heights, float(grid.cell), grid.origin, d.env_terrain, d.link_pos, d.link_rot],
+                  outputs=[counts])
+        in_contact += int((d.contact_depth.numpy() > 0.0).sum())
+    c = counts.numpy().astype(np.int64)
+    touching = c[LEVEL] + c[SEARCH]
+    print(f"{args.terrain}, {args.envs} envs, {args.steps} control steps: {c.sum():,} sphere-steps; "
+          f"clear {c[CLEAR] / c.sum():.1%}, touching {touching / c.sum():.1%}, of which level ground "
+          f"(closed form) {c[LEVEL] / max(touching, 1):.1%} and the triangle search {c[SEARCH] / max(touching, 1):.1%}; "
+          f"penetrating (contact depth > 0) {in_contact / c.sum():.1%}")
+    return {"clear": int(c[CLEAR]), "level": int(c[LEVEL]), "search": int(c[SEARCH]), "penetrating": in_contact}
+
+
+if __name__ == "__main__":
+    main()
+    sys.exit(0)
