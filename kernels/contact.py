@@ -90,6 +90,33 @@ def viscous_friction(fn: float, vt: wp.vec3, mu: float, slip_velocity: float, ma
     return -vt * slope
 
 
+# The three paths a sphere's contact query takes (the census tool counts them).
+PATH_CLEAR = wp.constant(0)  # well clear of the ground: no query
+PATH_LEVEL = wp.constant(1)  # touching ground whose whole search window is one height: closed form
+PATH_SEARCH = wp.constant(2)  # the exact segment-triangle search
+
+
+@wp.func
+def piece_query(
+    terrain_heights: wp.array3d(dtype=float), k: int, terrain_cell: float, x0: float, y0: float,
+    x: wp.vec3, rot: wp.quat, local_from: wp.vec3, local_to: wp.vec3, r: float,
+):
+    """A sphere's capsule piece in world coordinates [m] (ends, as its link at x, rot carries the
+    link-frame ends), the path its query takes, and the height of its window's highest sample."""
+    seg_from = x + wp.quat_rotate(rot, local_from)
+    seg_to = x + wp.quat_rotate(rot, local_to)
+    mid = 0.5 * (seg_from + seg_to)
+    half_x = r + 0.5 * wp.abs(seg_to[0] - seg_from[0])
+    half_y = r + 0.5 * wp.abs(seg_to[1] - seg_from[1])
+    bottom, top = terrain_span(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y)
+    path = PATH_CLEAR
+    if wp.min(seg_from[2], seg_to[2]) - r < top:
+        path = PATH_SEARCH
+        if bottom == top:
+            path = PATH_LEVEL
+    return seg_from, seg_to, path, top
+
+
 @wp.kernel
 def terrain_contacts(
     # Model:
@@ -131,27 +158,24 @@ def terrain_contacts(
     l = int(sphere_link[s, e])
     x = link_pos_in[l, e]
     rot = link_rot_in[l, e]
-    seg_from = x + wp.quat_rotate(rot, sphere_from[s, e])
-    seg_to = x + wp.quat_rotate(rot, sphere_to[s, e])
-    mid = 0.5 * (seg_from + seg_to)
     r = sphere_radius[s, e]
     k = env_terrain[e]
     x0 = terrain_origin[0]
     y0 = terrain_origin[1]
+    # Most spheres are well clear of the ground: skip the triangle search for them. Most of the
+    # rest touch level ground (Flat, a gap's rim, a wall's top), where the answer is closed-form
+    # and there is no second face.
+    seg_from, seg_to, path, top = piece_query(
+        terrain_heights, k, terrain_cell, x0, y0, x, rot, sphere_from[s, e], sphere_to[s, e], r)
+    mid = 0.5 * (seg_from + seg_to)
     force = wp.vec3()
     point = mid
     gain = wp.mat33()
     depth = float(0.0)
     anchored = int(0)
     spring = wp.vec3()
-    # Most spheres are well clear of the ground: skip the triangle search for them. Most of the
-    # rest touch level ground (Flat, a gap's rim, a wall's top), where the answer is closed-form
-    # and there is no second face.
-    half_x = r + 0.5 * wp.abs(seg_to[0] - seg_from[0])
-    half_y = r + 0.5 * wp.abs(seg_to[1] - seg_from[1])
-    bottom, top = terrain_span(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y)
-    if wp.min(seg_from[2], seg_to[2]) - r < top:
-        level = bottom == top
+    if path != PATH_CLEAR:
+        level = path == PATH_LEVEL
         normal = wp.vec3(0.0, 0.0, 1.0)
         surface = mid
         center = mid

@@ -16,11 +16,9 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from nlimb.kernels import heightfield as hf  # noqa: E402
+from nlimb.kernels.contact import PATH_CLEAR, PATH_LEVEL, PATH_SEARCH, piece_query  # noqa: E402
 
 wp.set_module_options({"enable_backward": False})
-
-CLEAR, LEVEL, SEARCH = 0, 1, 2
 
 
 @wp.kernel
@@ -41,25 +39,15 @@ def contact_path(
     # State out:
     counts_out: wp.array(dtype=wp.int32),
 ):
-    """The contact kernel's branch for sphere (s, e), counted into counts_out[CLEAR/LEVEL/SEARCH]."""
+    """The contact kernel's path for sphere (s, e) (its own query function), counted into
+    counts_out[PATH_CLEAR / PATH_LEVEL / PATH_SEARCH]."""
     s, e = wp.tid()
     if s >= env_num_spheres[e]:
         return
     l = int(sphere_link[s, e])
-    x = link_pos_in[l, e]
-    rot = link_rot_in[l, e]
-    a = x + wp.quat_rotate(rot, sphere_from[s, e])
-    b = x + wp.quat_rotate(rot, sphere_to[s, e])
-    r = sphere_radius[s, e]
-    half_x = r + 0.5 * wp.abs(b[0] - a[0])
-    half_y = r + 0.5 * wp.abs(b[1] - a[1])
-    bottom, top = hf.terrain_span(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0],
-                                  terrain_origin[1], 0.5 * (a + b), half_x, half_y)
-    path = CLEAR
-    if wp.min(a[2], b[2]) - r < top:
-        path = SEARCH
-        if bottom == top:
-            path = LEVEL
+    seg_from, seg_to, path, top = piece_query(
+        terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1],
+        link_pos_in[l, e], link_rot_in[l, e], sphere_from[s, e], sphere_to[s, e], sphere_radius[s, e])
     wp.atomic_add(counts_out, path, 1)
 
 
@@ -99,12 +87,12 @@ def main(argv=None):
                   outputs=[counts])
         in_contact += int((d.contact_depth.numpy() > 0.0).sum())
     c = counts.numpy().astype(np.int64)
-    touching = c[LEVEL] + c[SEARCH]
+    touching = c[PATH_LEVEL] + c[PATH_SEARCH]
     print(f"{args.terrain}, {args.envs} envs, {args.steps} control steps: {c.sum():,} sphere-steps; "
-          f"clear {c[CLEAR] / c.sum():.1%}, touching {touching / c.sum():.1%}, of which level ground "
-          f"(closed form) {c[LEVEL] / max(touching, 1):.1%} and the triangle search {c[SEARCH] / max(touching, 1):.1%}; "
+          f"clear {c[PATH_CLEAR] / c.sum():.1%}, touching {touching / c.sum():.1%}, of which level ground "
+          f"(closed form) {c[PATH_LEVEL] / max(touching, 1):.1%} and the triangle search {c[PATH_SEARCH] / max(touching, 1):.1%}; "
           f"penetrating (contact depth > 0) {in_contact / c.sum():.1%}")
-    return {"clear": int(c[CLEAR]), "level": int(c[LEVEL]), "search": int(c[SEARCH]), "penetrating": in_contact}
+    return {"clear": int(c[PATH_CLEAR]), "level": int(c[PATH_LEVEL]), "search": int(c[PATH_SEARCH]), "penetrating": in_contact}
 
 
 if __name__ == "__main__":
