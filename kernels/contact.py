@@ -92,7 +92,7 @@ def viscous_friction(fn: float, vt: wp.vec3, mu: float, slip_velocity: float, ma
 
 # The three paths a sphere's contact query takes (the census tool counts them).
 PATH_CLEAR = wp.constant(0)  # well clear of the ground: no query
-PATH_LEVEL = wp.constant(1)  # touching ground whose whole search window is one height: closed form
+PATH_LEVEL = wp.constant(1)  # touching ground whose whole (uncapped) search window is one height: closed form
 PATH_SEARCH = wp.constant(2)  # the exact segment-triangle search
 
 
@@ -108,11 +108,11 @@ def piece_query(
     mid = 0.5 * (seg_from + seg_to)
     half_x = r + 0.5 * wp.abs(seg_to[0] - seg_from[0])
     half_y = r + 0.5 * wp.abs(seg_to[1] - seg_from[1])
-    bottom, top = terrain_span(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y)
+    bottom, top, capped = terrain_span(terrain_heights, k, terrain_cell, x0, y0, mid, half_x, half_y)
     path = PATH_CLEAR
     if wp.min(seg_from[2], seg_to[2]) - r < top:
         path = PATH_SEARCH
-        if bottom == top:
+        if bottom == top and capped == 0:
             path = PATH_LEVEL
     return seg_from, seg_to, path, top
 

@@ -137,6 +137,13 @@ def cell_window(u: float, r: float):
 
 
 @wp.func
+def window_is_capped(u: float, r: float) -> bool:
+    """Whether :func:`cell_window` (u, r) drops cells: the exact search then still reads samples
+    outside the window (the sphere query around a buried end), so a level window proves nothing."""
+    return int(wp.floor(u + r)) - int(wp.floor(u - r)) + 1 > CONTACT_MAX_CELLS
+
+
+@wp.func
 def cell_corners(heights: wp.array3d(dtype=float), k: int, cell: float, i: int, j: int, u: float, v: float, z: float):
     """Cell (i, j)'s four mesh vertices relative to the point at (u, v) cells and height z [m]
     (world coordinates, tens of metres, would cost float32 digits): p00, p10, p01, p11."""
@@ -462,9 +469,15 @@ def terrain_span(
 ):
     """Lowest and highest sample [m] of the cells under the box of half-widths half_x, half_y [m]
     around center (the window the contact queries search): the mesh there lies between them,
-    and is the level plane at that height where they are equal."""
-    i_lo, i_hi = cell_window((center[0] - x0) / cell, half_x / cell)
-    j_lo, j_hi = cell_window((center[1] - y0) / cell, half_y / cell)
+    and is the level plane at that height where they are equal. The third value is 1 where
+    either axis of the window is capped (:func:`window_is_capped`)."""
+    u = (center[0] - x0) / cell
+    v = (center[1] - y0) / cell
+    i_lo, i_hi = cell_window(u, half_x / cell)
+    j_lo, j_hi = cell_window(v, half_y / cell)
+    capped = int(0)
+    if window_is_capped(u, half_x / cell) or window_is_capped(v, half_y / cell):
+        capped = 1
     top = float(-1.0e30)
     bottom = float(1.0e30)
     for i in range(i_lo, i_hi + 2):
@@ -472,7 +485,7 @@ def terrain_span(
             h = sample(heights, k, i, j)
             top = wp.max(top, h)
             bottom = wp.min(bottom, h)
-    return bottom, top
+    return bottom, top, capped
 
 
 @wp.func
@@ -482,16 +495,16 @@ def terrain_top(
 ):
     """Highest sample under the box of half-widths half_x, half_y [m] around center: the mesh
     there is never higher."""
-    bottom, top = terrain_span(heights, k, cell, x0, y0, center, half_x, half_y)
+    bottom, top, capped = terrain_span(heights, k, cell, x0, y0, center, half_x, half_y)
     return top
 
 
 @wp.func
 def segment_level_contact(seg_from: wp.vec3, seg_to: wp.vec3, radius: float, level: float):
-    """:func:`segment_heightfield_contact` where the whole search window is the level plane
-    z = ``level`` [m]: the same answer (the lower end, or the middle where the piece lies within
-    PIECE_TIE_TOLERANCE of level or an end is no lower than it) without the triangle search.
-    Returns ``(depth, normal, point, center)``."""
+    """:func:`segment_heightfield_contact` where the whole search window, uncapped, is the level
+    plane z = ``level`` [m]: the same answer to float round-off (the lower end, or the middle
+    where the piece lies within PIECE_TIE_TOLERANCE of level or an end is no lower than it)
+    without the triangle search. Returns ``(depth, normal, point, center)``."""
     mid = 0.5 * (seg_from + seg_to)
     lower = seg_from
     if seg_to[2] < seg_from[2]:

@@ -69,8 +69,8 @@ def test_bench_times_ours_and_newton_on_the_same_designs(tmp_path, capsys):
 
 
 def test_contact_census_counts_every_sphere_and_level_ground_takes_the_closed_form(capsys):
-    """On Flat every touching piece takes the closed form (no triangle search); the census's
-    touching pieces include every penetrating one the contact kernel reports."""
+    """On Flat every touching piece takes the closed form (no triangle search), and some of them
+    penetrate (the census's depth, at the same pose, is the kernel's query's)."""
     tool = load_tool("contact_census")
     counts = tool.main(["--terrain", "flat", "--envs", "4", "--designs", "2", "--steps", "40"])
     assert counts["search"] == 0 and counts["level"] > 0

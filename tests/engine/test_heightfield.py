@@ -5,6 +5,7 @@ import pytest
 import warp as wp
 
 from nlimb.engine.terrain import height_at_np
+from nlimb.kernels import contact
 from nlimb.kernels import heightfield as hf
 
 wp.init()
@@ -402,7 +403,7 @@ def test_segment_level_contact_matches_the_mesh_search():
     n = 400
     mid = np.c_[rng.uniform(0.3, 0.8, (n, 2)), level + rng.uniform(-0.03, 0.08, n)]
     half = rng.uniform(0.0, 0.04, n)[:, None] * np.c_[rng.normal(size=(n, 2)), np.zeros(n)]
-    dz = rng.choice([0.0, 1e-4, 1.9e-4, 2.1e-4, 5e-3, 0.03], n) * rng.choice([-1, 1], n)
+    dz = rng.choice([0.0, 1e-4, 3.9e-4, 4.1e-4, 5e-3, 0.03], n)  # |dz| / 2 = mid - lower: 1.95, 2.05e-4 straddle * rng.choice([-1, 1], n)
     half[:, 2] = dz / 2
     a, b = mid - half, mid + half
     out = [wp.zeros((n, 4), dtype=wp.vec3, device=DEVICE) for _ in range(2)]
@@ -419,3 +420,49 @@ def test_segment_level_contact_matches_the_mesh_search():
     touching = np.maximum(mesh[:, 0, 0], flat[:, 0, 0]) > 0
     np.testing.assert_allclose(flat[touching], mesh[touching], atol=2e-5)
     assert (flat[~touching, 0, 0] <= 0).all()
+
+
+@wp.kernel
+def _piece_path_kernel(
+    heights: wp.array3d(dtype=float),
+    cell: float,
+    from_in: wp.array(dtype=wp.vec3),
+    to_in: wp.array(dtype=wp.vec3),
+    radius: float,
+    path_out: wp.array(dtype=int),
+):
+    t = wp.tid()
+    a, b, path, top = contact.piece_query(heights, 0, cell, 0.0, 0.0, wp.vec3(0.0), wp.quat_identity(),
+                                          from_in[t], to_in[t], radius)
+    path_out[t] = path
+
+
+def piece_paths(h, cell, pieces, radius):
+    pieces = np.asarray(pieces, np.float32)
+    out = wp.zeros(len(pieces), dtype=int, device=DEVICE)
+    wp.launch(_piece_path_kernel, dim=len(pieces), device=DEVICE, outputs=[out], inputs=[
+        wp.array(np.asarray(h, np.float32), dtype=float, device=DEVICE), cell,
+        wp.array(pieces[:, 0], dtype=wp.vec3, device=DEVICE), wp.array(pieces[:, 1], dtype=wp.vec3, device=DEVICE),
+        radius])
+    return out.numpy().tolist()
+
+
+def test_piece_query_takes_the_closed_form_only_on_an_uncapped_level_window():
+    """The contact kernel's path choice: clear above the window's highest sample; the closed form
+    only where every sample of the window has one height; the triangle search where a step is
+    inside the window (even one the piece is not above) or where the window is capped, so that
+    samples the exact search reads lie outside it."""
+    r = 0.035
+    h = np.zeros((1, 20, 20))
+    h[0, 10:, :] = 0.1  # a step at x = 1.0 (cell 0.1)
+    z = r - 0.001  # touching the floor
+    piece = lambda x, z=z, half=0.03: ((x - half, 0.5, z), (x + half, 0.5, z))  # noqa: E731
+    # x = 0.5: level around; 0.93: the step's samples in the window, not under the piece; high up: clear
+    assert piece_paths(h, 0.1, [piece(0.5), piece(0.93), piece(0.5, z=0.2)], r) == [
+        contact.PATH_LEVEL, contact.PATH_SEARCH, contact.PATH_CLEAR]
+    # a fine grid (2 cm): a long piece's window spans 9 cells along x, capped to 4; a short one's
+    # 4 at most, uncapped
+    flat = np.zeros((1, 60, 60))
+    assert piece_paths(flat, 0.02, [piece(0.5, half=0.045), piece(0.5, half=0.0)], r) == [
+        contact.PATH_SEARCH, contact.PATH_LEVEL]
+    assert piece_paths(flat, 0.1, [piece(0.5, half=0.045)], r) == [contact.PATH_LEVEL]
