@@ -5,16 +5,16 @@
 # returns its logs. Every step writes under $OUT as it goes (six files: four JSON, a profile
 # table and device.log). Usage: check_and_bench.sh [SECONDS]
 source tools/device/begin.sh "${1:-540}"
-timeout $(( $(left) - 20 )) bash tools/device/engine_old_new.sh 16384 2>&1 | tee -a "$log"
+timeout $(limit 20) bash tools/device/engine_old_new.sh 16384 2>&1 | tee -a "$log"
 echo "== engine done at $(( $(date +%s) - start )) s" | tee -a "$log"
-timeout $(( $(left) - 20 )) python3 tools/bench_learner.py --device cuda --profile "$OUT/learner_profile.txt" \
+timeout $(limit 20) python3 tools/bench_learner.py --device cuda --profile "$OUT/learner_profile.txt" \
     --out "$OUT/learner.json" 2>&1 | tee -a "$log"
 echo "== learner done at $(( $(date +%s) - start )) s" | tee -a "$log"
 mkdir -p /tmp/c1 && rm -f /tmp/c1/cuda_ok
-timeout $(( $(left) - 20 )) python3 -m pytest -q -m cuda tests/engine/test_cuda.py -p no:cacheprovider 2>&1 | tee -a "$log"
+timeout $(limit 20) python3 -m pytest -q -m cuda tests/engine/test_cuda.py -p no:cacheprovider 2>&1 | tee -a "$log"
 [ "${PIPESTATUS[0]}" = 0 ] && touch /tmp/c1/cuda_ok
 echo "== cuda tests done at $(( $(date +%s) - start )) s" | tee -a "$log"
-timeout $(( $(left) - 10 )) python3 tools/bench_learner.py --device cuda --act-graph on --out "$OUT/learner_actgraph.json" 2>&1 | tee -a "$log"
+timeout $(limit 10) python3 tools/bench_learner.py --device cuda --act-graph on --out "$OUT/learner_actgraph.json" 2>&1 | tee -a "$log"
 echo "== learner act-graph done at $(( $(date +%s) - start )) s" | tee -a "$log"
 # Kept on the machine for the next call ($OUT is emptied before each command).
 cp "$OUT"/*.json /tmp/c1/ 2>/dev/null
