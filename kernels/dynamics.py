@@ -554,11 +554,11 @@ def step_articulations(
         # velocities, half a substep at the new ones; second order with one force evaluation.
         # A touching contact or a joint past its limit is a stiff, overdamped spring whose fast
         # mode dt does not resolve: Verlet's first half-drift runs into it at the old speed, and
-        # the deeper spring then pushes back out (restitution 0.11 where Euler gives 0.02), so
-        # such substeps take semi-implicit Euler, which damps that mode in one step.
+        # the deeper spring then pushes back out (a bounce, docs/STABILITY.md), so such substeps
+        # take semi-implicit Euler, which damps that mode in one step.
         # Velocity-product terms take the midpoint velocity: the start velocity plus the last two
         # substeps' accelerations extrapolated to the midpoint, good to O(dt^3) (half a step of
-        # the last one alone left a momentum drift 9x larger). Torques take the start speeds,
+        # the last one alone is only O(dt^2)). Torques take the start speeds,
         # from which the implicit damping is measured: the estimate there makes stiff damping ring.
         half = 0.5 * dt
         implicit_dt = float(0.0)
