@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import contact, dynamics, observation, reset, reward, scatter, sensing
-from ..kernels.contact import terrain_contacts
+from ..kernels.contact import terrain_contacts, terrain_contacts_search
 from ..kernels.dynamics import step_articulations
 from .model import DEFAULT_SPHERE_SPACING, PackedModel, PaddedSizes
 from .terrain import TerrainBank
@@ -156,6 +156,9 @@ class State:
     """Gain of the contact force's implicit part (see kernels/contact.py), [S, E] mat33 [N s/m]."""
     contact_depth: wp.array = _derived()
     """Penetration depth of each sphere, [S, E] float [m] (0 out of contact)."""
+    contact_path: wp.array = _derived()
+    """The path each sphere's contact query took this substep, [S, E] int32: ``PATH_CLEAR``,
+    ``PATH_LEVEL`` or ``PATH_SEARCH`` of :mod:`nlimb.kernels.contact`."""
     links: dynamics.LinkPoses = _derived()
     """link_pos, link_rot and link_vel as one Warp struct: the same arrays."""
     reduced: dynamics.ReducedState = _derived()
@@ -203,17 +206,17 @@ def forward_kinematics(m: PackedModel, d: State):
 
 
 def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
-    """Every contact sphere against its env's terrain: forces, gains and depths of one substep."""
-    wp.launch(
-        terrain_contacts, dim=d.contact_force.shape,
-        inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass,
-                m.env_num_spheres, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
-                float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio, opt.slip_velocity,
-                opt.terrain_friction, opt.friction_stiffness, opt.friction_damping, d.link_pos, d.link_rot, d.link_vel],
-        outputs=[d.contact_spring, d.contact_anchored, d.contact_force, d.contact_point, d.contact_gain,
-                 d.contact_depth],
-        device=d.root_pos.device,
-    )
+    """Every contact sphere against its env's terrain: forces, gains and depths of one substep
+    (the clear and level-ground spheres, then those that need the triangle search)."""
+    model_args = [m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass,
+                  m.env_num_spheres, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
+                  float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio, opt.slip_velocity,
+                  opt.terrain_friction, opt.friction_stiffness, opt.friction_damping]
+    outputs = [d.contact_spring, d.contact_anchored, d.contact_force, d.contact_point, d.contact_gain, d.contact_depth]
+    wp.launch(terrain_contacts, dim=d.contact_force.shape, device=d.root_pos.device,
+              inputs=[*model_args, d.link_pos, d.link_rot, d.link_vel], outputs=[*outputs, d.contact_path])
+    wp.launch(terrain_contacts_search, dim=d.contact_force.shape, device=d.root_pos.device,
+              inputs=[*model_args, d.link_pos, d.link_rot, d.link_vel, d.contact_path], outputs=outputs)
 
 
 def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = None):
@@ -272,6 +275,7 @@ class Simulator:
             link_pos=zeros((L, E), wp.vec3), link_rot=zeros((L, E), wp.quat), link_vel=zeros((L, E), wp.spatial_vector),
             contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
             contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
+            contact_path=zeros((S, E), wp.int32),
             scratch=dynamics.AbaScratch(),
             # Runge-Kutta work arrays: one column when the integrator has none (Verlet uses rk_qd)
             **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float) for k in ("rk_q", "rk_dq", "rk_dqd")},

@@ -117,6 +117,34 @@ def piece_query(
     return seg_from, seg_to, path, top
 
 
+@wp.func
+def face_response(
+    depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
+    sphere_mass: float, anchored_in: int, spring_in: wp.vec3, dt: float, stiffness: float, damping_ratio: float,
+    slip_velocity: float, friction_stiffness: float, friction_damping: float,
+):
+    """A penetrating piece's response at its first face: the explicit force [N] (normal law and
+    friction), the implicit gain [N s/m], and the friction spring [m] and anchor after it."""
+    c = contact_damping(stiffness, damping_ratio, sphere_mass)
+    v = material_point_velocity(center - normal * r, x, twist)
+    vn = wp.dot(v, normal)
+    vt = v - normal * vn
+    fn = normal_force(depth, vn, stiffness, c, dt)
+    gain = wp.mat33()
+    if fn > 0.0:
+        gain = (c + stiffness * dt) * wp.outer(normal, normal)
+    spring = wp.vec3()
+    anchored = int(0)
+    if friction_stiffness > 0.0:
+        if anchored_in != 0:
+            spring = spring_in
+        ft, spring = stick_slip_friction(fn, vt, normal, mu, friction_stiffness, friction_damping, spring, dt)
+        anchored = 1
+    else:
+        ft = viscous_friction(fn, vt, mu, slip_velocity, sphere_mass, dt)
+    return normal * fn + ft, gain, spring, anchored
+
+
 @wp.kernel
 def terrain_contacts(
     # Model:
@@ -149,87 +177,135 @@ def terrain_contacts(
     contact_point_out: wp.array2d(dtype=wp.vec3),
     contact_gain_out: wp.array2d(dtype=wp.mat33),
     contact_depth_out: wp.array2d(dtype=float),
+    contact_path_out: wp.array2d(dtype=wp.int32),
 ):
-    """Launch over (spheres, envs): per sphere its explicit world force [N], the world point it
-    acts at [m], its implicit gain [N s/m] and its depth [m]; the friction spring is state."""
+    """Launch over (spheres, envs): each sphere's query path, and, for those clear of the ground
+    or on level ground, its explicit world force [N], the world point it acts at [m], its
+    implicit gain [N s/m] and its depth [m]; the friction spring is state. Spheres that need the
+    triangle search are left to :func:`terrain_contacts_search`, launched next: the search's
+    registers would otherwise lower the occupancy of every thread, and its work stall the warps
+    of the few touching ones."""
     s, e = wp.tid()
     if s >= env_num_spheres[e]:
         return
     l = int(sphere_link[s, e])
     x = link_pos_in[l, e]
-    rot = link_rot_in[l, e]
     r = sphere_radius[s, e]
-    k = env_terrain[e]
-    x0 = terrain_origin[0]
-    y0 = terrain_origin[1]
-    # Most spheres are well clear of the ground: skip the triangle search for them. Most of the
-    # rest touch level ground (Flat, a gap's rim, a wall's top), where the answer is closed-form
-    # and there is no second face.
+    # Most spheres are well clear of the ground; most of the rest touch level ground (Flat, a
+    # gap's rim, a wall's top), where the answer is closed-form and there is no second face.
     seg_from, seg_to, path, top = piece_query(
-        terrain_heights, k, terrain_cell, x0, y0, x, rot, sphere_from[s, e], sphere_to[s, e], r)
-    mid = 0.5 * (seg_from + seg_to)
+        terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], x, link_rot_in[l, e],
+        sphere_from[s, e], sphere_to[s, e], r)
+    contact_path_out[s, e] = path
+    if path == PATH_SEARCH:
+        return
     force = wp.vec3()
-    point = mid
+    point = 0.5 * (seg_from + seg_to)
     gain = wp.mat33()
     depth = float(0.0)
     anchored = int(0)
     spring = wp.vec3()
-    if path != PATH_CLEAR:
-        level = path == PATH_LEVEL
-        normal = wp.vec3(0.0, 0.0, 1.0)
-        surface = mid
-        center = mid
-        if level:
-            depth, normal, surface, center = segment_level_contact(seg_from, seg_to, r, top)
-        else:
-            depth, normal, surface, center = segment_heightfield_contact(
-                terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
+    if path == PATH_LEVEL:
+        depth, normal, surface, center = segment_level_contact(seg_from, seg_to, r, top)
         if depth > 0.0:
-            twist = link_vel_in[l, e]
-            mu = sphere_friction[s, e] * terrain_friction
-            c = contact_damping(stiffness, damping_ratio, sphere_mass[s, e])
-            h = c + stiffness * dt
-            v = material_point_velocity(center - normal * r, x, twist)
-            vn = wp.dot(v, normal)
-            vt = v - normal * vn
-            fn = normal_force(depth, vn, stiffness, c, dt)
-            if fn > 0.0:
-                gain = h * wp.outer(normal, normal)
-            if friction_stiffness > 0.0:
-                if contact_anchored_inout[s, e] != 0:
-                    spring = contact_spring_inout[s, e]
-                ft, spring = stick_slip_friction(fn, vt, normal, mu, friction_stiffness, friction_damping, spring, dt)
-                anchored = 1
-            else:
-                ft = viscous_friction(fn, vt, mu, slip_velocity, sphere_mass[s, e], dt)
-            force = normal * fn + ft
+            force, gain, spring, anchored = face_response(
+                depth, normal, center, r, x, link_vel_in[l, e], sphere_friction[s, e] * terrain_friction,
+                sphere_mass[s, e], contact_anchored_inout[s, e], contact_spring_inout[s, e], dt, stiffness,
+                damping_ratio, slip_velocity, friction_stiffness, friction_damping)
             point = surface
-            # An inside corner (a wall's foot, a gap's floor) touches two faces, but the query
-            # reports the nearer one only: alone, the sphere is pushed out of one face into the
-            # other, next substep back, gaining energy each time. Query again from the centre
-            # moved out of the first face; what is still penetrated is the second face.
-            moved = normal * depth
-            depth2 = float(0.0)
-            normal2 = normal
-            surface2 = surface
-            center2 = center
-            if not level:
-                depth2, normal2, surface2, center2 = segment_heightfield_contact(
-                    terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r)
-            if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
-                v2 = material_point_velocity(center2 - moved - normal2 * r, x, twist)
-                vn2 = wp.dot(v2, normal2)
-                fn2 = normal_force(depth2, vn2, stiffness, c, dt)
-                if fn2 > 0.0:
-                    gain = gain + h * wp.outer(normal2, normal2)
-                force2 = normal2 * fn2 + viscous_friction(fn2, v2 - normal2 * vn2, mu, slip_velocity, sphere_mass[s, e], dt)
-                point2 = surface2 - normal * depth
-                # one force and point per sphere: apply the sum at the force-weighted mean point
-                w1 = wp.length(force)
-                w2 = wp.length(force2)
-                if w1 + w2 > 0.0:
-                    point = (surface * w1 + point2 * w2) / (w1 + w2)
-                force = force + force2
+    contact_anchored_inout[s, e] = anchored
+    contact_spring_inout[s, e] = spring
+    contact_force_out[s, e] = force
+    contact_point_out[s, e] = point
+    contact_gain_out[s, e] = gain
+    contact_depth_out[s, e] = wp.max(depth, 0.0)
+
+
+@wp.kernel
+def terrain_contacts_search(
+    # Model:
+    sphere_link: wp.array2d(dtype=wp.int32),
+    sphere_from: wp.array2d(dtype=wp.vec3),
+    sphere_to: wp.array2d(dtype=wp.vec3),
+    sphere_radius: wp.array2d(dtype=float),
+    sphere_friction: wp.array2d(dtype=float),
+    sphere_mass: wp.array2d(dtype=float),
+    env_num_spheres: wp.array(dtype=wp.int32),
+    terrain_heights: wp.array3d(dtype=float),
+    terrain_cell: float,
+    terrain_origin: wp.vec2,
+    env_terrain: wp.array(dtype=wp.int32),
+    dt: float,
+    stiffness: float,
+    damping_ratio: float,
+    slip_velocity: float,
+    terrain_friction: float,
+    friction_stiffness: float,
+    friction_damping: float,
+    # State in:
+    link_pos_in: wp.array2d(dtype=wp.vec3),
+    link_rot_in: wp.array2d(dtype=wp.quat),
+    link_vel_in: wp.array2d(dtype=wp.spatial_vector),
+    contact_path_in: wp.array2d(dtype=wp.int32),
+    # State out:
+    contact_spring_inout: wp.array2d(dtype=wp.vec3),
+    contact_anchored_inout: wp.array2d(dtype=wp.int32),
+    contact_force_out: wp.array2d(dtype=wp.vec3),
+    contact_point_out: wp.array2d(dtype=wp.vec3),
+    contact_gain_out: wp.array2d(dtype=wp.mat33),
+    contact_depth_out: wp.array2d(dtype=float),
+):
+    """Launch over (spheres, envs) after :func:`terrain_contacts`: the spheres it left to the
+    exact triangle search (``contact_path_in == PATH_SEARCH``) get their outputs, as it gives
+    the others; every other thread returns at once."""
+    s, e = wp.tid()
+    if s >= env_num_spheres[e] or contact_path_in[s, e] != PATH_SEARCH:
+        return
+    l = int(sphere_link[s, e])
+    x = link_pos_in[l, e]
+    r = sphere_radius[s, e]
+    k = env_terrain[e]
+    x0 = terrain_origin[0]
+    y0 = terrain_origin[1]
+    seg_from, seg_to, path, top = piece_query(
+        terrain_heights, k, terrain_cell, x0, y0, x, link_rot_in[l, e], sphere_from[s, e], sphere_to[s, e], r)
+    force = wp.vec3()
+    point = 0.5 * (seg_from + seg_to)
+    gain = wp.mat33()
+    anchored = int(0)
+    spring = wp.vec3()
+    depth, normal, surface, center = segment_heightfield_contact(
+        terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
+    if depth > 0.0:
+        twist = link_vel_in[l, e]
+        mu = sphere_friction[s, e] * terrain_friction
+        force, gain, spring, anchored = face_response(
+            depth, normal, center, r, x, twist, mu, sphere_mass[s, e], contact_anchored_inout[s, e],
+            contact_spring_inout[s, e], dt, stiffness, damping_ratio, slip_velocity, friction_stiffness,
+            friction_damping)
+        point = surface
+        # An inside corner (a wall's foot, a gap's floor) touches two faces, but the query
+        # reports the nearer one only: alone, the sphere is pushed out of one face into the
+        # other, next substep back, gaining energy each time. Query again from the centre
+        # moved out of the first face; what is still penetrated is the second face.
+        moved = normal * depth
+        depth2, normal2, surface2, center2 = segment_heightfield_contact(
+            terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r)
+        if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
+            c = contact_damping(stiffness, damping_ratio, sphere_mass[s, e])
+            v2 = material_point_velocity(center2 - moved - normal2 * r, x, twist)
+            vn2 = wp.dot(v2, normal2)
+            fn2 = normal_force(depth2, vn2, stiffness, c, dt)
+            if fn2 > 0.0:
+                gain = gain + (c + stiffness * dt) * wp.outer(normal2, normal2)
+            force2 = normal2 * fn2 + viscous_friction(fn2, v2 - normal2 * vn2, mu, slip_velocity, sphere_mass[s, e], dt)
+            point2 = surface2 - normal * depth
+            # one force and point per sphere: apply the sum at the force-weighted mean point
+            w1 = wp.length(force)
+            w2 = wp.length(force2)
+            if w1 + w2 > 0.0:
+                point = (surface * w1 + point2 * w2) / (w1 + w2)
+            force = force + force2
     contact_anchored_inout[s, e] = anchored
     contact_spring_inout[s, e] = spring
     contact_force_out[s, e] = force

@@ -14,57 +14,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from nlimb.kernels.contact import PATH_CLEAR, PATH_LEVEL, PATH_SEARCH, piece_query  # noqa: E402
-from nlimb.kernels.heightfield import segment_heightfield_contact, segment_level_contact  # noqa: E402
-
-PENETRATING = 3  # the counter of touching pieces whose contact depth is positive
-
-wp.set_module_options({"enable_backward": False})
-
-
-@wp.kernel
-def contact_path(
-    # Model:
-    sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_from: wp.array2d(dtype=wp.vec3),
-    sphere_to: wp.array2d(dtype=wp.vec3),
-    sphere_radius: wp.array2d(dtype=float),
-    env_num_spheres: wp.array(dtype=wp.int32),
-    terrain_heights: wp.array3d(dtype=float),
-    terrain_cell: float,
-    terrain_origin: wp.vec2,
-    env_terrain: wp.array(dtype=wp.int32),
-    # State in:
-    link_pos_in: wp.array2d(dtype=wp.vec3),
-    link_rot_in: wp.array2d(dtype=wp.quat),
-    # State out:
-    counts_out: wp.array(dtype=wp.int32),
-):
-    """The contact kernel's path for sphere (s, e) (its own query function), counted into
-    counts_out[PATH_CLEAR / PATH_LEVEL / PATH_SEARCH], and into counts_out[PENETRATING] where
-    that path's contact depth, at the same pose, is positive."""
-    s, e = wp.tid()
-    if s >= env_num_spheres[e]:
-        return
-    l = int(sphere_link[s, e])
-    k = env_terrain[e]
-    r = sphere_radius[s, e]
-    seg_from, seg_to, path, top = piece_query(
-        terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1],
-        link_pos_in[l, e], link_rot_in[l, e], sphere_from[s, e], sphere_to[s, e], r)
-    wp.atomic_add(counts_out, path, 1)
-    depth = float(0.0)
-    if path == PATH_LEVEL:
-        depth, normal, point, center = segment_level_contact(seg_from, seg_to, r, top)
-    elif path == PATH_SEARCH:
-        depth, normal, point, center = segment_heightfield_contact(
-            terrain_heights, k, terrain_cell, terrain_origin[0], terrain_origin[1], seg_from, seg_to, r)
-    if depth > 0.0:
-        wp.atomic_add(counts_out, PENETRATING, 1)
+from nlimb.kernels.contact import PATH_CLEAR, PATH_LEVEL, PATH_SEARCH  # noqa: E402
 
 
 def main(argv=None):
@@ -87,30 +40,27 @@ def main(argv=None):
     pool = distinct_designs(grammar, args.designs, np.random.default_rng(args.seed))
     env = VecEnv(grammar, EnvConfig(num_envs=args.envs, terrain=args.terrain, seed=args.seed), device=args.device,
                  designs=[pool[e % len(pool)] for e in range(args.envs)], terrain=make_bank(args.terrain, 1, seed=0))
-    m, d, grid = env.sim.model, env.sim.state, env.sim.grid
-    counts = wp.zeros(4, dtype=wp.int32, device=args.device)
-    c = np.zeros(4, np.int64)  # summed per step on the host: a long run would overflow int32
+    m, d = env.sim.model, env.sim.state
+    c = np.zeros(4, np.int64)  # clear, level, search, and those penetrating
     gen = torch.Generator(device=env.torch_device).manual_seed(args.seed)
     actions = torch.empty((args.envs, env.sizes.dofs), device=env.torch_device)
     env.reset()
+    real = np.arange(d.contact_path.shape[0])[:, None] < m.env_num_spheres.numpy()[None, :]  # not padding
     for _ in range(args.steps):
         actions.uniform_(-1.0, 1.0, generator=gen)
         env.step(actions)
-        # the poses after the control step's last substep: a sample of what the kernel sees
-        counts.zero_()
-        wp.launch(contact_path, dim=d.contact_force.shape, device=args.device,
-                  inputs=[m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.env_num_spheres,
-                          grid.heights, float(grid.cell), grid.origin, d.env_terrain, d.link_pos, d.link_rot],
-                  outputs=[counts])
-        c += counts.numpy()
-    spheres = c[:PENETRATING].sum()
+        # the engine's own record of its last substep's query paths and depths
+        path = d.contact_path.numpy()[real]
+        c[:3] += np.bincount(path, minlength=3)[:3]
+        c[3] += int((d.contact_depth.numpy()[real] > 0.0).sum())
+    spheres = c[:3].sum()
     touching = c[PATH_LEVEL] + c[PATH_SEARCH]
     print(f"{args.terrain}, {args.envs} envs, {args.steps} control steps: {spheres:,} sphere-steps; "
           f"clear {c[PATH_CLEAR] / spheres:.1%}, touching {touching / spheres:.1%}, of which level ground "
           f"(closed form) {c[PATH_LEVEL] / max(touching, 1):.1%} and the triangle search {c[PATH_SEARCH] / max(touching, 1):.1%}; "
-          f"penetrating (contact depth > 0) {c[PENETRATING] / spheres:.1%}")
+          f"penetrating (contact depth > 0) {c[3] / spheres:.1%}")
     return {"clear": int(c[PATH_CLEAR]), "level": int(c[PATH_LEVEL]), "search": int(c[PATH_SEARCH]),
-            "penetrating": int(c[PENETRATING])}
+            "penetrating": int(c[3])}
 
 
 if __name__ == "__main__":

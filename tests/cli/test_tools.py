@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -76,3 +77,22 @@ def test_contact_census_counts_every_sphere_and_level_ground_takes_the_closed_fo
     assert counts["search"] == 0 and counts["level"] > 0
     assert counts["level"] >= counts["penetrating"] > 0
     assert "closed form" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("ptxas") is None, reason="ptxas (CUDA toolkit) not on PATH")
+def test_kernel_registers_reads_ptxas_for_each_kernel(capsys):
+    """The contact kernel for clear and level-ground spheres keeps its registers low and never
+    spills (the triangle search has a kernel of its own for that reason)."""
+    tool = load_tool("kernel_registers")
+    found = tool.kernel_resources("nlimb.kernels.contact", 90)
+    assert set(found) == {"terrain_contacts", "terrain_contacts_search"}
+    assert found["terrain_contacts"]["registers"] < 128 and found["terrain_contacts"]["spill_stores"] == 0
+    assert found["terrain_contacts_search"]["registers"] > found["terrain_contacts"]["registers"]
+
+
+def test_kernel_registers_without_ptxas_says_so_in_one_line(monkeypatch, capsys):
+    tool = load_tool("kernel_registers")
+    monkeypatch.setattr(tool.shutil, "which", lambda name: None)
+    assert tool.main(["nlimb.kernels.contact"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "ptxas not found" in err and len(err.splitlines()) == 1
