@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from ..grammar import Design, Grammar, Morphology, Sizes
+from ..kernels.contact import ContactSpheres
 from ..kernels.dynamics import ArticulationModel
 from ..kernels.scatter import gather_env_columns, gather_env_values, scatter_env_rows, scatter_env_values
 from ..workers import HostPool
@@ -405,6 +406,10 @@ class PackedModel(Model):
         self.articulation = ArticulationModel()
         for name in ArticulationModel.vars:
             setattr(self.articulation, name, getattr(self, name))
+        #: The fields the contact kernels read, as one Warp struct (the same arrays).
+        self.contact_spheres = ContactSpheres()
+        for name in ContactSpheres.vars:
+            setattr(self.contact_spheres, name, getattr(self, name))
         self.designs: list[Design | None] = [None] * num_envs
         self.host_pool = host_pool or HostPool(0)  # packs designs off the main process where given workers
         self.packer = DesignPacker(sizes, sphere_spacing)

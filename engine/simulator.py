@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import contact, dynamics, observation, reset, reward, scatter, sensing
-from ..kernels.contact import terrain_contacts, terrain_contacts_search
+from ..kernels.contact import ContactLaw, ContactOutputs, TerrainHeights, terrain_contacts, terrain_contacts_search
 from ..kernels.dynamics import step_articulations
 from .model import DEFAULT_SPHERE_SPACING, PackedModel, PaddedSizes
 from .terrain import TerrainBank
@@ -159,6 +159,8 @@ class State:
     contact_path: wp.array = _derived()
     """The path each sphere's contact query took this substep, [S, E] int32: ``PATH_CLEAR``,
     ``PATH_LEVEL`` or ``PATH_SEARCH`` of :mod:`nlimb.kernels.contact`."""
+    contacts: ContactOutputs = _derived()
+    """contact_spring ... contact_depth as one Warp struct: the same arrays."""
     links: dynamics.LinkPoses = _derived()
     """link_pos, link_rot and link_vel as one Warp struct: the same arrays."""
     reduced: dynamics.ReducedState = _derived()
@@ -208,15 +210,17 @@ def forward_kinematics(m: PackedModel, d: State):
 def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
     """Every contact sphere against its env's terrain: forces, gains and depths of one substep
     (the clear and level-ground spheres, then those that need the triangle search)."""
-    model_args = [m.sphere_link, m.sphere_from, m.sphere_to, m.sphere_radius, m.sphere_friction, m.sphere_mass,
-                  m.env_num_spheres, grid.heights, float(grid.cell), grid.origin, d.env_terrain,
-                  float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio, opt.slip_velocity,
-                  opt.terrain_friction, opt.friction_stiffness, opt.friction_damping]
-    outputs = [d.contact_spring, d.contact_anchored, d.contact_force, d.contact_point, d.contact_gain, d.contact_depth]
+    law = ContactLaw()
+    law.dt, law.stiffness, law.damping_ratio = float(opt.dt), opt.contact_stiffness, opt.contact_damping_ratio
+    law.slip_velocity, law.terrain_friction = opt.slip_velocity, opt.terrain_friction
+    law.friction_stiffness, law.friction_damping = opt.friction_stiffness, opt.friction_damping
+    terrain = TerrainHeights()
+    terrain.heights, terrain.cell, terrain.origin = grid.heights, float(grid.cell), grid.origin
+    model = [m.contact_spheres, terrain, d.env_terrain, law]
     wp.launch(terrain_contacts, dim=d.contact_force.shape, device=d.root_pos.device,
-              inputs=[*model_args, d.link_pos, d.link_rot, d.link_vel], outputs=[*outputs, d.contact_path])
+              inputs=[*model, d.links], outputs=[d.contacts, d.contact_path])
     wp.launch(terrain_contacts_search, dim=d.contact_force.shape, device=d.root_pos.device,
-              inputs=[*model_args, d.link_pos, d.link_rot, d.link_vel, d.contact_path], outputs=outputs)
+              inputs=[*model, d.links, d.contact_path], outputs=[d.contacts])
 
 
 def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = None):
@@ -289,6 +293,9 @@ class Simulator:
         self.state.links = dynamics.LinkPoses()
         for name in dynamics.LinkPoses.vars:
             setattr(self.state.links, name, getattr(self.state, f"link_{name}"))
+        self.state.contacts = ContactOutputs()
+        for name in ContactOutputs.vars:
+            setattr(self.state.contacts, name, getattr(self.state, f"contact_{name}"))
 
     # ---- designs and state ----------------------------------------------------------------
     def set_designs(self, env_ids, designs, packed=()):

@@ -35,6 +35,7 @@ out per sphere and the dynamics kernel sums them per link, so no atomics are nee
 
 import warp as wp
 
+from .dynamics import LinkPoses
 from .heightfield import segment_heightfield_contact, segment_level_contact, terrain_span
 
 wp.set_module_options({"enable_backward": False})
@@ -117,66 +118,110 @@ def piece_query(
     return seg_from, seg_to, path, top
 
 
+@wp.struct
+class ContactSpheres:
+    """The packed model's contact spheres, [sphere, env] (engine/model.py): each one's link, the
+    link-frame ends of its capsule piece [m], radius [m], friction coefficient and share of its
+    link's mass [kg]; and each env's sphere count."""
+
+    sphere_link: wp.array2d(dtype=wp.int32)
+    sphere_from: wp.array2d(dtype=wp.vec3)
+    sphere_to: wp.array2d(dtype=wp.vec3)
+    sphere_radius: wp.array2d(dtype=float)
+    sphere_friction: wp.array2d(dtype=float)
+    sphere_mass: wp.array2d(dtype=float)
+    env_num_spheres: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class TerrainHeights:
+    """The bank of terrains: heights [m] as (terrain, nx, ny), sample (i, j) at world
+    ``origin + (i, j) * cell`` [m]."""
+
+    heights: wp.array3d(dtype=float)
+    cell: float
+    origin: wp.vec2
+
+
+@wp.struct
+class ContactLaw:
+    """The contact law's parameters (SimConfig): substep [s], normal stiffness [N/m] and damping
+    ratio, viscous slip velocity [m/s], terrain friction factor, friction spring [N/m] and
+    damper [N s/m] (spring 0: viscous friction)."""
+
+    dt: float
+    stiffness: float
+    damping_ratio: float
+    slip_velocity: float
+    terrain_friction: float
+    friction_stiffness: float
+    friction_damping: float
+
+
+@wp.struct
+class ContactOutputs:
+    """Per sphere and substep, [sphere, env]: the friction spring's elongation [m] and whether it
+    is anchored (state kept across substeps), the explicit world force [N], the world point it
+    acts at [m], the implicit gain [N s/m] and the depth [m] (0 out of contact)."""
+
+    spring: wp.array2d(dtype=wp.vec3)
+    anchored: wp.array2d(dtype=wp.int32)
+    force: wp.array2d(dtype=wp.vec3)
+    point: wp.array2d(dtype=wp.vec3)
+    gain: wp.array2d(dtype=wp.mat33)
+    depth: wp.array2d(dtype=float)
+
+
+@wp.func
+def write_contact(s: int, e: int, force: wp.vec3, point: wp.vec3, gain: wp.mat33, depth: float, spring: wp.vec3,
+                  anchored: int, contact_out: ContactOutputs):
+    contact_out.anchored[s, e] = anchored
+    contact_out.spring[s, e] = spring
+    contact_out.force[s, e] = force
+    contact_out.point[s, e] = point
+    contact_out.gain[s, e] = gain
+    contact_out.depth[s, e] = wp.max(depth, 0.0)
+
+
 @wp.func
 def face_response(
     depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
-    sphere_mass: float, anchored_in: int, spring_in: wp.vec3, dt: float, stiffness: float, damping_ratio: float,
-    slip_velocity: float, friction_stiffness: float, friction_damping: float,
+    sphere_mass: float, anchored_in: int, spring_in: wp.vec3, law: ContactLaw,
 ):
     """A penetrating piece's response at its first face: the explicit force [N] (normal law and
     friction), the implicit gain [N s/m], and the friction spring [m] and anchor after it."""
-    c = contact_damping(stiffness, damping_ratio, sphere_mass)
+    c = contact_damping(law.stiffness, law.damping_ratio, sphere_mass)
     v = material_point_velocity(center - normal * r, x, twist)
     vn = wp.dot(v, normal)
     vt = v - normal * vn
-    fn = normal_force(depth, vn, stiffness, c, dt)
+    fn = normal_force(depth, vn, law.stiffness, c, law.dt)
     gain = wp.mat33()
     if fn > 0.0:
-        gain = (c + stiffness * dt) * wp.outer(normal, normal)
+        gain = (c + law.stiffness * law.dt) * wp.outer(normal, normal)
     spring = wp.vec3()
     anchored = int(0)
-    if friction_stiffness > 0.0:
+    if law.friction_stiffness > 0.0:
         if anchored_in != 0:
             spring = spring_in
-        ft, spring = stick_slip_friction(fn, vt, normal, mu, friction_stiffness, friction_damping, spring, dt)
+        ft, spring = stick_slip_friction(fn, vt, normal, mu, law.friction_stiffness, law.friction_damping, spring,
+                                         law.dt)
         anchored = 1
     else:
-        ft = viscous_friction(fn, vt, mu, slip_velocity, sphere_mass, dt)
+        ft = viscous_friction(fn, vt, mu, law.slip_velocity, sphere_mass, law.dt)
     return normal * fn + ft, gain, spring, anchored
 
 
 @wp.kernel
 def terrain_contacts(
     # Model:
-    sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_from: wp.array2d(dtype=wp.vec3),
-    sphere_to: wp.array2d(dtype=wp.vec3),
-    sphere_radius: wp.array2d(dtype=float),
-    sphere_friction: wp.array2d(dtype=float),
-    sphere_mass: wp.array2d(dtype=float),
-    env_num_spheres: wp.array(dtype=wp.int32),
-    terrain_heights: wp.array3d(dtype=float),
-    terrain_cell: float,
-    terrain_origin: wp.vec2,
+    spheres: ContactSpheres,
+    terrain: TerrainHeights,
     env_terrain: wp.array(dtype=wp.int32),
-    dt: float,
-    stiffness: float,
-    damping_ratio: float,
-    slip_velocity: float,
-    terrain_friction: float,
-    friction_stiffness: float,
-    friction_damping: float,
+    law: ContactLaw,
     # State in:
-    link_pos_in: wp.array2d(dtype=wp.vec3),
-    link_rot_in: wp.array2d(dtype=wp.quat),
-    link_vel_in: wp.array2d(dtype=wp.spatial_vector),
+    links_in: LinkPoses,
     # State out:
-    contact_spring_inout: wp.array2d(dtype=wp.vec3),
-    contact_anchored_inout: wp.array2d(dtype=wp.int32),
-    contact_force_out: wp.array2d(dtype=wp.vec3),
-    contact_point_out: wp.array2d(dtype=wp.vec3),
-    contact_gain_out: wp.array2d(dtype=wp.mat33),
-    contact_depth_out: wp.array2d(dtype=float),
+    contact_inout: ContactOutputs,
     contact_path_out: wp.array2d(dtype=wp.int32),
 ):
     """Launch over (spheres, envs): each sphere's query path, and, for those clear of the ground
@@ -186,16 +231,16 @@ def terrain_contacts(
     registers would otherwise lower the occupancy of every thread, and its work stall the warps
     of the few touching ones."""
     s, e = wp.tid()
-    if s >= env_num_spheres[e]:
+    if s >= spheres.env_num_spheres[e]:
         return
-    l = int(sphere_link[s, e])
-    x = link_pos_in[l, e]
-    r = sphere_radius[s, e]
+    l = int(spheres.sphere_link[s, e])
+    x = links_in.pos[l, e]
+    r = spheres.sphere_radius[s, e]
     # Most spheres are well clear of the ground; most of the rest touch level ground (Flat, a
     # gap's rim, a wall's top), where the answer is closed-form and there is no second face.
     seg_from, seg_to, path, top = piece_query(
-        terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], x, link_rot_in[l, e],
-        sphere_from[s, e], sphere_to[s, e], r)
+        terrain.heights, env_terrain[e], terrain.cell, terrain.origin[0], terrain.origin[1], x, links_in.rot[l, e],
+        spheres.sphere_from[s, e], spheres.sphere_to[s, e], r)
     contact_path_out[s, e] = path
     if path == PATH_SEARCH:
         return
@@ -209,80 +254,52 @@ def terrain_contacts(
         depth, normal, surface, center = segment_level_contact(seg_from, seg_to, r, top)
         if depth > 0.0:
             force, gain, spring, anchored = face_response(
-                depth, normal, center, r, x, link_vel_in[l, e], sphere_friction[s, e] * terrain_friction,
-                sphere_mass[s, e], contact_anchored_inout[s, e], contact_spring_inout[s, e], dt, stiffness,
-                damping_ratio, slip_velocity, friction_stiffness, friction_damping)
+                depth, normal, center, r, x, links_in.vel[l, e], spheres.sphere_friction[s, e] * law.terrain_friction,
+                spheres.sphere_mass[s, e], contact_inout.anchored[s, e], contact_inout.spring[s, e], law)
             point = surface
-    contact_anchored_inout[s, e] = anchored
-    contact_spring_inout[s, e] = spring
-    contact_force_out[s, e] = force
-    contact_point_out[s, e] = point
-    contact_gain_out[s, e] = gain
-    contact_depth_out[s, e] = wp.max(depth, 0.0)
+    write_contact(s, e, force, point, gain, depth, spring, anchored, contact_inout)
 
 
 @wp.kernel
 def terrain_contacts_search(
     # Model:
-    sphere_link: wp.array2d(dtype=wp.int32),
-    sphere_from: wp.array2d(dtype=wp.vec3),
-    sphere_to: wp.array2d(dtype=wp.vec3),
-    sphere_radius: wp.array2d(dtype=float),
-    sphere_friction: wp.array2d(dtype=float),
-    sphere_mass: wp.array2d(dtype=float),
-    env_num_spheres: wp.array(dtype=wp.int32),
-    terrain_heights: wp.array3d(dtype=float),
-    terrain_cell: float,
-    terrain_origin: wp.vec2,
+    spheres: ContactSpheres,
+    terrain: TerrainHeights,
     env_terrain: wp.array(dtype=wp.int32),
-    dt: float,
-    stiffness: float,
-    damping_ratio: float,
-    slip_velocity: float,
-    terrain_friction: float,
-    friction_stiffness: float,
-    friction_damping: float,
+    law: ContactLaw,
     # State in:
-    link_pos_in: wp.array2d(dtype=wp.vec3),
-    link_rot_in: wp.array2d(dtype=wp.quat),
-    link_vel_in: wp.array2d(dtype=wp.spatial_vector),
+    links_in: LinkPoses,
     contact_path_in: wp.array2d(dtype=wp.int32),
     # State out:
-    contact_spring_inout: wp.array2d(dtype=wp.vec3),
-    contact_anchored_inout: wp.array2d(dtype=wp.int32),
-    contact_force_out: wp.array2d(dtype=wp.vec3),
-    contact_point_out: wp.array2d(dtype=wp.vec3),
-    contact_gain_out: wp.array2d(dtype=wp.mat33),
-    contact_depth_out: wp.array2d(dtype=float),
+    contact_inout: ContactOutputs,
 ):
     """Launch over (spheres, envs) after :func:`terrain_contacts`: the spheres it left to the
     exact triangle search (``contact_path_in == PATH_SEARCH``) get their outputs, as it gives
     the others; every other thread returns at once."""
     s, e = wp.tid()
-    if s >= env_num_spheres[e] or contact_path_in[s, e] != PATH_SEARCH:
+    if s >= spheres.env_num_spheres[e] or contact_path_in[s, e] != PATH_SEARCH:
         return
-    l = int(sphere_link[s, e])
-    x = link_pos_in[l, e]
-    r = sphere_radius[s, e]
+    l = int(spheres.sphere_link[s, e])
+    x = links_in.pos[l, e]
+    r = spheres.sphere_radius[s, e]
     k = env_terrain[e]
-    x0 = terrain_origin[0]
-    y0 = terrain_origin[1]
+    x0 = terrain.origin[0]
+    y0 = terrain.origin[1]
     seg_from, seg_to, path, top = piece_query(
-        terrain_heights, k, terrain_cell, x0, y0, x, link_rot_in[l, e], sphere_from[s, e], sphere_to[s, e], r)
+        terrain.heights, k, terrain.cell, x0, y0, x, links_in.rot[l, e], spheres.sphere_from[s, e], spheres.sphere_to[s, e], r)
     force = wp.vec3()
     point = 0.5 * (seg_from + seg_to)
     gain = wp.mat33()
     anchored = int(0)
     spring = wp.vec3()
     depth, normal, surface, center = segment_heightfield_contact(
-        terrain_heights, k, terrain_cell, x0, y0, seg_from, seg_to, r)
+        terrain.heights, k, terrain.cell, x0, y0, seg_from, seg_to, r)
     if depth > 0.0:
-        twist = link_vel_in[l, e]
-        mu = sphere_friction[s, e] * terrain_friction
+        twist = links_in.vel[l, e]
+        mu = spheres.sphere_friction[s, e] * law.terrain_friction
         force, gain, spring, anchored = face_response(
-            depth, normal, center, r, x, twist, mu, sphere_mass[s, e], contact_anchored_inout[s, e],
-            contact_spring_inout[s, e], dt, stiffness, damping_ratio, slip_velocity, friction_stiffness,
-            friction_damping)
+            depth, normal, center, r, x, twist, mu, spheres.sphere_mass[s, e], contact_inout.anchored[s, e],
+            contact_inout.spring[s, e], law)
         point = surface
         # An inside corner (a wall's foot, a gap's floor) touches two faces, but the query
         # reports the nearer one only: alone, the sphere is pushed out of one face into the
@@ -290,15 +307,16 @@ def terrain_contacts_search(
         # moved out of the first face; what is still penetrated is the second face.
         moved = normal * depth
         depth2, normal2, surface2, center2 = segment_heightfield_contact(
-            terrain_heights, k, terrain_cell, x0, y0, seg_from + moved, seg_to + moved, r)
+            terrain.heights, k, terrain.cell, x0, y0, seg_from + moved, seg_to + moved, r)
         if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
-            c = contact_damping(stiffness, damping_ratio, sphere_mass[s, e])
+            c = contact_damping(law.stiffness, law.damping_ratio, spheres.sphere_mass[s, e])
             v2 = material_point_velocity(center2 - moved - normal2 * r, x, twist)
             vn2 = wp.dot(v2, normal2)
-            fn2 = normal_force(depth2, vn2, stiffness, c, dt)
+            fn2 = normal_force(depth2, vn2, law.stiffness, c, law.dt)
             if fn2 > 0.0:
-                gain = gain + (c + stiffness * dt) * wp.outer(normal2, normal2)
-            force2 = normal2 * fn2 + viscous_friction(fn2, v2 - normal2 * vn2, mu, slip_velocity, sphere_mass[s, e], dt)
+                gain = gain + (c + law.stiffness * law.dt) * wp.outer(normal2, normal2)
+            force2 = normal2 * fn2 + viscous_friction(
+                fn2, v2 - normal2 * vn2, mu, law.slip_velocity, spheres.sphere_mass[s, e], law.dt)
             point2 = surface2 - normal * depth
             # one force and point per sphere: apply the sum at the force-weighted mean point
             w1 = wp.length(force)
@@ -306,9 +324,4 @@ def terrain_contacts_search(
             if w1 + w2 > 0.0:
                 point = (surface * w1 + point2 * w2) / (w1 + w2)
             force = force + force2
-    contact_anchored_inout[s, e] = anchored
-    contact_spring_inout[s, e] = spring
-    contact_force_out[s, e] = force
-    contact_point_out[s, e] = point
-    contact_gain_out[s, e] = gain
-    contact_depth_out[s, e] = wp.max(depth, 0.0)
+    write_contact(s, e, force, point, gain, depth, spring, anchored, contact_inout)
