@@ -96,3 +96,30 @@ def test_kernel_registers_without_ptxas_says_so_in_one_line(monkeypatch, capsys)
     assert tool.main(["nlimb.kernels.contact"]) == 2
     err = capsys.readouterr().err.strip()
     assert "ptxas not found" in err and len(err.splitlines()) == 1
+
+
+def test_edge_terrains_put_edges_under_the_feet(tmp_path, capsys):
+    """The bench's edge heightfields load as terrains, start the robot on solid ground, and make
+    the contact census take the triangle search, which the generated terrains' start never does."""
+    import numpy as np
+
+    from nlimb.engine.terrain import make_bank
+
+    assert load_tool("edge_terrains").main(["--out", str(tmp_path)]) == 0
+    gaps, steps = tmp_path / "gaps_at_spawn.npy", tmp_path / "steps_at_spawn.npy"
+    for path in (gaps, steps):
+        bank = make_bank(str(path), 1)
+        assert bank.heights.shape[1:] == (121, 81)
+    heights = np.load(gaps)
+    assert np.all(heights[18:23] == 0.0) and heights.min() == pytest.approx(-0.3)
+    assert len(np.unique(np.load(steps))) == 4
+    counts = load_tool("contact_census").main(["--terrain", str(steps), "--envs", "4", "--designs", "2", "--steps", "20"])
+    assert counts["search"] > 0
+
+
+def test_edge_terrains_bad_folder_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert load_tool("edge_terrains").main(["--out", str(blocker / "sub")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot create" in err and len(err.splitlines()) == 1
