@@ -159,6 +159,11 @@ class State:
     contact_path: wp.array = _derived()
     """The path each sphere's contact query took this substep, [S, E] int32: ``PATH_CLEAR``,
     ``PATH_LEVEL`` or ``PATH_SEARCH`` of :mod:`nlimb.kernels.contact`."""
+    contact_search_queue: wp.array = _derived()
+    """The spheres whose query took ``PATH_SEARCH`` this substep, as ``s * E + e``, in the first
+    ``contact_search_count[0]`` entries, in no set order, [S * E] int32."""
+    contact_search_count: wp.array = _derived()
+    """How many spheres ``contact_search_queue`` holds, [1] int32."""
     contacts: ContactOutputs = _derived()
     """contact_spring ... contact_depth as one Warp struct: the same arrays."""
     links: dynamics.LinkPoses = _derived()
@@ -217,10 +222,11 @@ def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
     terrain = TerrainHeights()
     terrain.heights, terrain.cell, terrain.origin = grid.heights, float(grid.cell), grid.origin
     model = [m.contact_spheres, terrain, d.env_terrain, law]
+    d.contact_search_count.zero_()
     wp.launch(terrain_contacts, dim=d.contact_force.shape, device=d.root_pos.device,
-              inputs=[*model, d.links], outputs=[d.contacts, d.contact_path])
+              inputs=[*model, d.links], outputs=[d.contacts, d.contact_path, d.contact_search_queue, d.contact_search_count])
     wp.launch(terrain_contacts_search, dim=d.contact_force.shape, device=d.root_pos.device,
-              inputs=[*model, d.links, d.contact_path], outputs=[d.contacts])
+              inputs=[*model, d.links, d.contact_search_queue, d.contact_search_count], outputs=[d.contacts])
 
 
 def articulation(m: PackedModel, d: State, opt: SimConfig, dt: float | None = None):
@@ -280,6 +286,7 @@ class Simulator:
             contact_force=zeros((S, E), wp.vec3), contact_point=zeros((S, E), wp.vec3),
             contact_gain=zeros((S, E), wp.mat33), contact_depth=zeros((S, E), float),
             contact_path=zeros((S, E), wp.int32),
+            contact_search_queue=zeros(S * E, wp.int32), contact_search_count=zeros(1, wp.int32),
             scratch=dynamics.AbaScratch(),
             # Runge-Kutta work arrays: one column when the integrator has none (Verlet uses rk_qd)
             **{k: zeros((L, E if self.config.integrator == "rk4" else 1), float) for k in ("rk_q", "rk_dq", "rk_dqd")},

@@ -223,13 +223,17 @@ def terrain_contacts(
     # State out:
     contact_inout: ContactOutputs,
     contact_path_out: wp.array2d(dtype=wp.int32),
+    search_queue_out: wp.array(dtype=wp.int32),
+    search_count_out: wp.array(dtype=wp.int32),
 ):
-    """Launch over (spheres, envs): each sphere's query path, and, for those clear of the ground
-    or on level ground, its explicit world force [N], the world point it acts at [m], its
-    implicit gain [N s/m] and its depth [m]; the friction spring is state. Spheres that need the
-    triangle search are left to :func:`terrain_contacts_search`, launched next: the search's
-    registers would otherwise lower the occupancy of every thread, and its work stall the warps
-    of the few touching ones."""
+    """Launch over (spheres, envs), ``search_count_out`` zeroed: each sphere's query path, and,
+    for those clear of the ground or on level ground, its explicit world force [N], the world
+    point it acts at [m], its implicit gain [N s/m] and its depth [m]; the friction spring is
+    state. Spheres that need the triangle search are queued, as ``s * E + e`` in the first
+    ``search_count_out[0]`` entries of ``search_queue_out`` (in no set order), for
+    :func:`terrain_contacts_search`: in a kernel of its own the search's registers do not lower
+    the occupancy of every thread, and packed into a queue the few searching spheres fill whole
+    warps instead of stalling one thread in each of many."""
     s, e = wp.tid()
     if s >= spheres.env_num_spheres[e]:
         return
@@ -243,6 +247,7 @@ def terrain_contacts(
         spheres.sphere_from[s, e], spheres.sphere_to[s, e], r)
     contact_path_out[s, e] = path
     if path == PATH_SEARCH:
+        search_queue_out[wp.atomic_add(search_count_out, 0, 1)] = s * env_terrain.shape[0] + e
         return
     force = wp.vec3()
     point = 0.5 * (seg_from + seg_to)
@@ -269,16 +274,24 @@ def terrain_contacts_search(
     law: ContactLaw,
     # State in:
     links_in: LinkPoses,
-    contact_path_in: wp.array2d(dtype=wp.int32),
+    search_queue_in: wp.array(dtype=wp.int32),
+    search_count_in: wp.array(dtype=wp.int32),
     # State out:
     contact_inout: ContactOutputs,
 ):
-    """Launch over (spheres, envs) after :func:`terrain_contacts`: the spheres it left to the
-    exact triangle search (``contact_path_in == PATH_SEARCH``) get their outputs, as it gives
-    the others; every other thread returns at once."""
+    """Launch over (spheres, envs) after :func:`terrain_contacts`: thread ``s * E + e`` (launch
+    order, so the queue fills whole warps) gives the queue's entry of that index, a sphere left
+    to the exact triangle search, its outputs, as the first kernel gives the others; threads
+    past the queue's length return at once. Each queued sphere writes only its own outputs, so
+    the queue's order does not change the results."""
     s, e = wp.tid()
-    if s >= spheres.env_num_spheres[e] or contact_path_in[s, e] != PATH_SEARCH:
+    num_envs = env_terrain.shape[0]
+    item = s * num_envs + e
+    if item >= search_count_in[0]:
         return
+    entry = search_queue_in[item]
+    s = entry // num_envs
+    e = entry % num_envs
     l = int(spheres.sphere_link[s, e])
     x = links_in.pos[l, e]
     r = spheres.sphere_radius[s, e]

@@ -69,3 +69,34 @@ def test_capsule_depth_is_exact_between_spheres(feature):
     expected = exact_depth(h, a, b)
     assert expected > 0.003, expected  # the case really penetrates
     assert abs(measured - expected) < 1e-3, (measured, expected)
+
+
+def test_search_queue_holds_each_searching_sphere_once_and_company_does_not_matter():
+    """The first contact kernel queues exactly the spheres whose query needs the triangle search,
+    once each, and the second gives each the outputs it gets alone: neither the queue's order
+    nor the other envs change a sphere's contact."""
+    from nlimb.kernels.contact import PATH_CLEAR, PATH_LEVEL, PATH_SEARCH
+
+    h = terrain("step")
+    bank = TerrainBank.from_heightfields([heightfield_from_array(h, cell=CELL, origin=ORIGIN, name="step")])
+    m = body_morphology([dict(geoms=[((-HALF, 0.0, 0.0), (HALF, 0.0, 0.0), R)])])
+    (cx, cy, cz), tilt = CASES["step"]
+    level = [0.0, 0.0, 0.0, 1.0]
+    tilted = [0.0, np.sin(tilt / 2), 0.0, np.cos(tilt / 2)]
+    poses = [((cx, cy, cz), tilted), ((cx, cy + 0.2, cz), tilted), ((-0.6, 0.0, R - 0.002), level), ((0.0, 0.0, 1.0), level)]
+    sim = make_sim([m] * len(poses), SimConfig(), terrain=bank)
+    set_state(sim, root_pos=[p for p, _ in poses], root_rot=[q for _, q in poses])
+    sim.contacts()
+    d = sim.state
+    E = len(poses)
+    path = d.contact_path.numpy()
+    queued = d.contact_search_queue.numpy()[: int(d.contact_search_count.numpy()[0])]
+    assert sorted(queued) == sorted(s * E + e for s, e in np.argwhere(path == PATH_SEARCH))
+    assert np.any(path[:, :2] == PATH_SEARCH) and np.all(path[:, 2] == PATH_LEVEL) and np.all(path[:, 3] == PATH_CLEAR)
+    for e, (pos, quat) in enumerate(poses):
+        alone = make_sim([m], SimConfig(), terrain=bank)
+        set_state(alone, root_pos=[pos], root_rot=[quat])
+        alone.contacts()
+        for name in ("contact_force", "contact_point", "contact_gain", "contact_depth"):
+            np.testing.assert_allclose(getattr(d, name).numpy()[:, e], getattr(alone.state, name).numpy()[:, 0],
+                                       rtol=1e-6, atol=1e-9, err_msg=f"env {e} {name}")
