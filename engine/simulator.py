@@ -199,6 +199,8 @@ class TerrainGrid:
     """Grid spacing [m]."""
     origin: wp.vec2
     """World xy of cell (0, 0) [m]."""
+    top: wp.array
+    """Each terrain's highest sample, [K] float [m]: a contact piece above it is clear."""
 
 
 # ---- stages: each launches its kernel on the typed model and state ------------------------------
@@ -220,7 +222,7 @@ def contacts(m: PackedModel, d: State, grid: TerrainGrid, opt: SimConfig):
     law.slip_velocity, law.terrain_friction = opt.slip_velocity, opt.terrain_friction
     law.friction_stiffness, law.friction_damping = opt.friction_stiffness, opt.friction_damping
     terrain = TerrainHeights()
-    terrain.heights, terrain.cell, terrain.origin = grid.heights, float(grid.cell), grid.origin
+    terrain.heights, terrain.top, terrain.cell, terrain.origin = grid.heights, grid.top, float(grid.cell), grid.origin
     model = [m.contact_spheres, terrain, d.env_terrain, law]
     d.contact_search_count.zero_()
     wp.launch(terrain_contacts, dim=d.contact_force.shape, device=d.root_pos.device,
@@ -269,7 +271,9 @@ class Simulator:
         def zeros(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
         self.grid = TerrainGrid(wp.array(terrain.heights, dtype=float, device=dev), float(terrain.cell),
-                                wp.vec2(*terrain.origin))
+                                wp.vec2(*terrain.origin),
+                                wp.array(np.asarray(terrain.heights, np.float32).reshape(terrain.count, -1).max(axis=1), dtype=float,
+                                         device=dev))
         self.state = State(
             root_pos=zeros(E, wp.vec3),
             root_rot=wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (E, 1)), dtype=wp.quat, device=dev),

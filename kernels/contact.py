@@ -99,13 +99,17 @@ PATH_SEARCH = wp.constant(2)  # the exact segment-triangle search
 
 @wp.func
 def piece_query(
-    terrain_heights: wp.array3d(dtype=float), k: int, terrain_cell: float, x0: float, y0: float,
+    terrain_heights: wp.array3d(dtype=float), terrain_top: float, k: int, terrain_cell: float, x0: float, y0: float,
     x: wp.vec3, rot: wp.quat, local_from: wp.vec3, local_to: wp.vec3, r: float,
 ):
     """A sphere's capsule piece in world coordinates [m] (ends, as its link at x, rot carries the
-    link-frame ends), the path its query takes, and the height of its window's highest sample."""
+    link-frame ends), the path its query takes, and the height of its window's highest sample
+    (``terrain_top``, terrain k's highest sample [m], for a piece above it)."""
     seg_from = x + wp.quat_rotate(rot, local_from)
     seg_to = x + wp.quat_rotate(rot, local_to)
+    if wp.min(seg_from[2], seg_to[2]) - r >= terrain_top:
+        # Above the whole terrain, as most pieces are on Flat and Gaps: clear, whatever its window holds.
+        return seg_from, seg_to, PATH_CLEAR, terrain_top
     mid = 0.5 * (seg_from + seg_to)
     half_x = r + 0.5 * wp.abs(seg_to[0] - seg_from[0])
     half_y = r + 0.5 * wp.abs(seg_to[1] - seg_from[1])
@@ -136,9 +140,10 @@ class ContactSpheres:
 @wp.struct
 class TerrainHeights:
     """The bank of terrains: heights [m] as (terrain, nx, ny), sample (i, j) at world
-    ``origin + (i, j) * cell`` [m]."""
+    ``origin + (i, j) * cell`` [m], and each terrain's highest sample [m]."""
 
     heights: wp.array3d(dtype=float)
+    top: wp.array(dtype=float)
     cell: float
     origin: wp.vec2
 
@@ -242,8 +247,9 @@ def terrain_contacts(
     r = spheres.sphere_radius[s, e]
     # Most spheres are well clear of the ground; most of the rest touch level ground (Flat, a
     # gap's rim, a wall's top), where the answer is closed-form and there is no second face.
+    k = env_terrain[e]
     seg_from, seg_to, path, top = piece_query(
-        terrain.heights, env_terrain[e], terrain.cell, terrain.origin[0], terrain.origin[1], x, links_in.rot[l, e],
+        terrain.heights, terrain.top[k], k, terrain.cell, terrain.origin[0], terrain.origin[1], x, links_in.rot[l, e],
         spheres.sphere_from[s, e], spheres.sphere_to[s, e], r)
     contact_path_out[s, e] = path
     if path == PATH_SEARCH:
@@ -299,7 +305,8 @@ def terrain_contacts_search(
     x0 = terrain.origin[0]
     y0 = terrain.origin[1]
     seg_from, seg_to, path, top = piece_query(
-        terrain.heights, k, terrain.cell, x0, y0, x, links_in.rot[l, e], spheres.sphere_from[s, e], spheres.sphere_to[s, e], r)
+        terrain.heights, terrain.top[k], k, terrain.cell, x0, y0, x, links_in.rot[l, e], spheres.sphere_from[s, e],
+        spheres.sphere_to[s, e], r)
     force = wp.vec3()
     point = 0.5 * (seg_from + seg_to)
     gain = wp.mat33()

@@ -425,6 +425,7 @@ def test_segment_level_contact_matches_the_mesh_search():
 @wp.kernel
 def _piece_path_kernel(
     heights: wp.array3d(dtype=float),
+    top: float,
     cell: float,
     from_in: wp.array(dtype=wp.vec3),
     to_in: wp.array(dtype=wp.vec3),
@@ -432,7 +433,7 @@ def _piece_path_kernel(
     path_out: wp.array(dtype=int),
 ):
     t = wp.tid()
-    a, b, path, top = contact.piece_query(heights, 0, cell, 0.0, 0.0, wp.vec3(0.0), wp.quat_identity(),
+    a, b, path, top = contact.piece_query(heights, top, 0, cell, 0.0, 0.0, wp.vec3(0.0), wp.quat_identity(),
                                           from_in[t], to_in[t], radius)
     path_out[t] = path
 
@@ -441,7 +442,7 @@ def piece_paths(h, cell, pieces, radius):
     pieces = np.asarray(pieces, np.float32)
     out = wp.zeros(len(pieces), dtype=int, device=DEVICE)
     wp.launch(_piece_path_kernel, dim=len(pieces), device=DEVICE, outputs=[out], inputs=[
-        wp.array(np.asarray(h, np.float32), dtype=float, device=DEVICE), cell,
+        wp.array(np.asarray(h, np.float32), dtype=float, device=DEVICE), float(np.max(h)), cell,
         wp.array(pieces[:, 0], dtype=wp.vec3, device=DEVICE), wp.array(pieces[:, 1], dtype=wp.vec3, device=DEVICE),
         radius])
     return out.numpy().tolist()
@@ -457,9 +458,10 @@ def test_piece_query_takes_the_closed_form_only_on_an_uncapped_level_window():
     h[0, 10:, :] = 0.1  # a step at x = 1.0 (cell 0.1)
     z = r - 0.001  # touching the floor
     piece = lambda x, z=z, half=0.03: ((x - half, 0.5, z), (x + half, 0.5, z))  # noqa: E731
-    # x = 0.5: level around; 0.93: the step's samples in the window, not under the piece; high up: clear
-    assert piece_paths(h, 0.1, [piece(0.5), piece(0.93), piece(0.5, z=0.2)], r) == [
-        contact.PATH_LEVEL, contact.PATH_SEARCH, contact.PATH_CLEAR]
+    # x = 0.5: level around; 0.93: the step's samples in the window, not under the piece; high up:
+    # clear (above the whole terrain); below the step's top but above its own window: clear too
+    assert piece_paths(h, 0.1, [piece(0.5), piece(0.93), piece(0.5, z=0.2), piece(0.5, z=0.05)], r) == [
+        contact.PATH_LEVEL, contact.PATH_SEARCH, contact.PATH_CLEAR, contact.PATH_CLEAR]
     # a fine grid (2 cm): a long piece's window spans 9 cells along x, capped to 4; a short one's
     # 4 at most, uncapped
     flat = np.zeros((1, 60, 60))
