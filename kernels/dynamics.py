@@ -181,6 +181,15 @@ def contact_implicit_terms(center: wp.vec3, H: wp.mat33, v: wp.spatial_vector):
     return point_inertia(center, H), wp.spatial_vector(wp.cross(center, f), f)
 
 
+@wp.func
+def has_gain(contact_force: wp.vec3):
+    """Whether a sphere may have an implicit contact gain: only a pushing face gives one, and
+    then the sphere's explicit force is non-zero (its normal part is; an inside corner's two
+    faces would have to cancel to the last bit). Testing the force, already read, spares
+    loading the 36-byte gain of every sphere in the air."""
+    return contact_force[0] != 0.0 or contact_force[1] != 0.0 or contact_force[2] != 0.0
+
+
 @wp.struct
 class ArticulationModel:
     """The packed model's arrays the articulated-body algorithm reads, [slot, env] (engine/model.py)."""
@@ -342,8 +351,8 @@ def articulated_accelerations(
         moment = wp.cross(point - scratch.xw[l, e], f)
         scratch.pA[l, e] = scratch.pA[l, e] - wp.spatial_vector(RwT * moment, RwT * f)
         impulse += dt * wp.spatial_vector(wp.cross(point - x_ref, f), f)
-        G = contact_gain_in[s, e]
-        if implicit_dt > 0.0 and G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
+        if implicit_dt > 0.0 and has_gain(f):
+            G = contact_gain_in[s, e]
             I_c, f_c = contact_implicit_terms(model.sphere_pos[s, e], RwT * (G * implicit_dt) * Rw, scratch.v[l, e])
             scratch.IA[l, e] = scratch.IA[l, e] + I_c
             scratch.pA[l, e] = scratch.pA[l, e] + f_c
@@ -388,8 +397,8 @@ def articulated_accelerations(
     if implicit_dt > 0.0 and fixed == 0:
         # The contacts' implicit impulses, -dt^2 G a_p, are external too.
         for s in range(model.env_num_spheres[e]):
-            G = contact_gain_in[s, e]
-            if G[0, 0] + G[1, 1] + G[2, 2] > 0.0:
+            if has_gain(contact_force_in[s, e]):
+                G = contact_gain_in[s, e]
                 l = int(model.sphere_link[s, e])
                 Rw = scratch.Rw[l, e]
                 RwT = wp.transpose(Rw)

@@ -100,3 +100,30 @@ def test_search_queue_holds_each_searching_sphere_once_and_company_does_not_matt
         for name in ("contact_force", "contact_point", "contact_gain", "contact_depth"):
             np.testing.assert_allclose(getattr(d, name).numpy()[:, e], getattr(alone.state, name).numpy()[:, 0],
                                        rtol=1e-6, atol=1e-9, err_msg=f"env {e} {name}")
+
+
+def test_every_implicit_gain_comes_with_a_force():
+    """The dynamics loads a sphere's implicit gain only where its explicit force is non-zero
+    (kernels/dynamics.py, has_gain): robots landing on and walking over steps and a gap's inside
+    corners, under random torques, never have a gain without a force."""
+    from nlimb.grammar import load_grammar
+
+    rng = np.random.default_rng(0)
+    h = np.zeros((60, 30))
+    h[20:23, :] = -0.3  # a gap with inside corners at its floor
+    h[30:, :] = 0.1  # a step up
+    h[40:, 10:20] = 0.2  # and a block on it
+    bank = TerrainBank.from_heightfields([heightfield_from_array(h, cell=CELL, origin=(-2.5, -1.5), name="edges")])
+    designs = [load_grammar("hexapod").sample(seed=s) for s in range(6)]
+    sim = make_sim(designs, SimConfig(), terrain=bank)
+    starts = [(-0.4 + 0.4 * k, 0.0, 0.6) for k in range(len(designs))]  # over the gap, the step and the block
+    set_state(sim, root_pos=starts)
+    touching = 0
+    for _ in range(90):
+        sim.state.actions.assign(rng.uniform(-1, 1, sim.state.actions.shape).astype(np.float32))
+        sim.step()
+        gain = np.abs(sim.state.contact_gain.numpy()).sum(axis=(2, 3))
+        force = np.abs(sim.state.contact_force.numpy()).sum(axis=2)
+        assert not np.any((gain > 0) & (force == 0))
+        touching += int((gain > 0).sum())
+    assert touching > 100 and np.all(sim.state.env_status.numpy() == 0)
