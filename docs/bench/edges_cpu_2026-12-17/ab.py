@@ -8,7 +8,9 @@ procs = {
 for p in procs.values():
     while p.stdout.readline().strip() != "ready":
         pass
-for what, n in (("articulation", 10), ("contacts", 10), ("step", 3)):
+STAGES = {"articulation": 10, "contacts": 10, "step": 3}
+for what in (sys.argv[3].split(",") if len(sys.argv) > 3 else STAGES):
+    n = STAGES[what]
     res = {k: [] for k in procs}
     ratios = []
     for rnd in range(int(sys.argv[2])):
