@@ -270,10 +270,9 @@ class Simulator:
         memory = 2 if self.config.integrator == "verlet" else 0
         def zeros(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
-        self.grid = TerrainGrid(wp.array(terrain.heights, dtype=float, device=dev), float(terrain.cell),
-                                wp.vec2(*terrain.origin),
-                                wp.array(np.asarray(terrain.heights, np.float32).reshape(terrain.count, -1).max(axis=1), dtype=float,
-                                         device=dev))
+        heights = np.asarray(terrain.heights, np.float32)
+        self.grid = TerrainGrid(wp.array(heights, dtype=float, device=dev), float(terrain.cell), wp.vec2(*terrain.origin),
+                                wp.array(heights.reshape(terrain.count, -1).max(axis=1), dtype=float, device=dev))
         self.state = State(
             root_pos=zeros(E, wp.vec3),
             root_rot=wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (E, 1)), dtype=wp.quat, device=dev),

@@ -98,15 +98,21 @@ PATH_SEARCH = wp.constant(2)  # the exact segment-triangle search
 
 
 @wp.func
+def piece_ends(x: wp.vec3, rot: wp.quat, local_from: wp.vec3, local_to: wp.vec3):
+    """A sphere's capsule piece in world coordinates [m]: its link-frame ends carried by the
+    link at ``x``, ``rot``."""
+    return x + wp.quat_rotate(rot, local_from), x + wp.quat_rotate(rot, local_to)
+
+
+@wp.func
 def piece_query(
     terrain_heights: wp.array3d(dtype=float), terrain_top: float, k: int, terrain_cell: float, x0: float, y0: float,
     x: wp.vec3, rot: wp.quat, local_from: wp.vec3, local_to: wp.vec3, r: float,
 ):
-    """A sphere's capsule piece in world coordinates [m] (ends, as its link at x, rot carries the
-    link-frame ends), the path its query takes, and the height of its window's highest sample
-    (``terrain_top``, terrain k's highest sample [m], for a piece above it)."""
-    seg_from = x + wp.quat_rotate(rot, local_from)
-    seg_to = x + wp.quat_rotate(rot, local_to)
+    """A sphere's capsule piece in world coordinates [m] (:func:`piece_ends`), the path its
+    query takes, and the height of its window's highest sample (``terrain_top``, terrain k's
+    highest sample [m], for a piece above it)."""
+    seg_from, seg_to = piece_ends(x, rot, local_from, local_to)
     if wp.min(seg_from[2], seg_to[2]) - r >= terrain_top:
         # Above the whole terrain, as most pieces are on Flat and Gaps: clear, whatever its window holds.
         return seg_from, seg_to, PATH_CLEAR, terrain_top
@@ -189,20 +195,27 @@ def write_contact(s: int, e: int, force: wp.vec3, point: wp.vec3, gain: wp.mat33
 
 
 @wp.func
+def normal_law(depth: float, vn: float, normal: wp.vec3, sphere_mass: float, law: ContactLaw):
+    """One face's normal force magnitude [N] and implicit gain [N s/m] (zero unless it pushes)."""
+    c = contact_damping(law.stiffness, law.damping_ratio, sphere_mass)
+    fn = normal_force(depth, vn, law.stiffness, c, law.dt)
+    gain = wp.mat33()
+    if fn > 0.0:
+        gain = (c + law.stiffness * law.dt) * wp.outer(normal, normal)
+    return fn, gain
+
+
+@wp.func
 def face_response(
     depth: float, normal: wp.vec3, center: wp.vec3, r: float, x: wp.vec3, twist: wp.spatial_vector, mu: float,
     sphere_mass: float, anchored_in: int, spring_in: wp.vec3, law: ContactLaw,
 ):
     """A penetrating piece's response at its first face: the explicit force [N] (normal law and
     friction), the implicit gain [N s/m], and the friction spring [m] and anchor after it."""
-    c = contact_damping(law.stiffness, law.damping_ratio, sphere_mass)
     v = material_point_velocity(center - normal * r, x, twist)
     vn = wp.dot(v, normal)
     vt = v - normal * vn
-    fn = normal_force(depth, vn, law.stiffness, c, law.dt)
-    gain = wp.mat33()
-    if fn > 0.0:
-        gain = (c + law.stiffness * law.dt) * wp.outer(normal, normal)
+    fn, gain = normal_law(depth, vn, normal, sphere_mass, law)
     spring = wp.vec3()
     anchored = int(0)
     if law.friction_stiffness > 0.0:
@@ -304,9 +317,7 @@ def terrain_contacts_search(
     k = env_terrain[e]
     x0 = terrain.origin[0]
     y0 = terrain.origin[1]
-    seg_from, seg_to, path, top = piece_query(
-        terrain.heights, terrain.top[k], k, terrain.cell, x0, y0, x, links_in.rot[l, e], spheres.sphere_from[s, e],
-        spheres.sphere_to[s, e], r)
+    seg_from, seg_to = piece_ends(x, links_in.rot[l, e], spheres.sphere_from[s, e], spheres.sphere_to[s, e])
     force = wp.vec3()
     point = 0.5 * (seg_from + seg_to)
     gain = wp.mat33()
@@ -329,12 +340,10 @@ def terrain_contacts_search(
         depth2, normal2, surface2, center2 = segment_heightfield_contact(
             terrain.heights, k, terrain.cell, x0, y0, seg_from + moved, seg_to + moved, r)
         if depth2 > CORNER_MIN_DEPTH and wp.dot(normal, normal2) < CORNER_MAX_COS:
-            c = contact_damping(law.stiffness, law.damping_ratio, spheres.sphere_mass[s, e])
             v2 = material_point_velocity(center2 - moved - normal2 * r, x, twist)
             vn2 = wp.dot(v2, normal2)
-            fn2 = normal_force(depth2, vn2, law.stiffness, c, law.dt)
-            if fn2 > 0.0:
-                gain = gain + (c + law.stiffness * law.dt) * wp.outer(normal2, normal2)
+            fn2, gain2 = normal_law(depth2, vn2, normal2, spheres.sphere_mass[s, e], law)
+            gain = gain + gain2
             force2 = normal2 * fn2 + viscous_friction(
                 fn2, v2 - normal2 * vn2, mu, law.slip_velocity, spheres.sphere_mass[s, e], law.dt)
             point2 = surface2 - normal * depth

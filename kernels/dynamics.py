@@ -438,12 +438,12 @@ def drift_root(x: wp.vec3, q: wp.quat, v: wp.spatial_vector, com: wp.vec3, h: fl
 @wp.func
 def stiff_contact_or_limit(
     e: int, n: int, model: ArticulationModel, contact_force_in: wp.array2d(dtype=wp.vec3),
-    contact_gain_in: wp.array2d(dtype=wp.mat33), joint_q: wp.array2d(dtype=float),
+    joint_q: wp.array2d(dtype=float),
 ):
-    """Whether env e has a contact pushing or a joint past a limit this substep."""
+    """Whether env e has a contact pushing (a force, which every gain comes with: :func:`has_gain`)
+    or a joint past a limit this substep."""
     for s in range(model.env_num_spheres[e]):
-        G = contact_gain_in[s, e]
-        if G[0, 0] + G[1, 1] + G[2, 2] > 0.0 or wp.length_sq(contact_force_in[s, e]) > 0.0:
+        if has_gain(contact_force_in[s, e]):
             return True
     for l in range(1, n):
         q = joint_q[l, e]
@@ -575,7 +575,7 @@ def step_articulations(
             implicit_dt = dt
         keep_history = integrator == INTEGRATOR_VERLET  # Euler itself needs no memory
         verlet = int(0)
-        if keep_history and not stiff_contact_or_limit(e, n, model, contact_force_in, contact_gain_in, state_inout.joint_q):
+        if keep_history and not stiff_contact_or_limit(e, n, model, contact_force_in, state_inout.joint_q):
             verlet = 1
         com = model.link_com[0, e]
         x_eval = x0
