@@ -403,7 +403,8 @@ def test_segment_level_contact_matches_the_mesh_search():
     n = 400
     mid = np.c_[rng.uniform(0.3, 0.8, (n, 2)), level + rng.uniform(-0.03, 0.08, n)]
     half = rng.uniform(0.0, 0.04, n)[:, None] * np.c_[rng.normal(size=(n, 2)), np.zeros(n)]
-    dz = rng.choice([0.0, 1e-4, 3.9e-4, 4.1e-4, 5e-3, 0.03], n)  # |dz| / 2 = mid - lower: 1.95, 2.05e-4 straddle * rng.choice([-1, 1], n)
+    # |dz| / 2 = mid - lower: 1.95e-4 and 2.05e-4 straddle the tie tolerance; either end may be the lower
+    dz = rng.choice([0.0, 1e-4, 3.9e-4, 4.1e-4, 5e-3, 0.03], n) * rng.choice([-1, 1], n)
     half[:, 2] = dz / 2
     a, b = mid - half, mid + half
     out = [wp.zeros((n, 4), dtype=wp.vec3, device=DEVICE) for _ in range(2)]
@@ -433,8 +434,8 @@ def _piece_path_kernel(
     path_out: wp.array(dtype=int),
 ):
     t = wp.tid()
-    a, b, path, top = contact.piece_query(heights, top, 0, cell, 0.0, 0.0, wp.vec3(0.0), wp.quat_identity(),
-                                          from_in[t], to_in[t], radius)
+    a, b, path, window_top = contact.piece_query(heights, top, 0, cell, 0.0, 0.0, wp.vec3(0.0), wp.quat_identity(),
+                                                 from_in[t], to_in[t], radius)
     path_out[t] = path
 
 
