@@ -98,16 +98,71 @@ class _AddBias(torch.autograd.Function):
         return grad, (ones @ rows).reshape(-1).to(ctx.bias_dtype)
 
 
+# The memory-efficient attention kernel works in 64-token tiles; a design has at most a
+# dozen or so body tokens, so one env's sequence leaves most of each tile empty.
+ATTENTION_TILE = 64
+
+
+def envs_per_sequence(num_envs: int, tokens: int, device: torch.device) -> int:
+    """How many envs' token sequences :func:`packed_attention` joins into one: as many as
+    fill one kernel tile, and a divisor of ``num_envs``. One on the CPU, whose plain-maths
+    attention would only do more work on the longer sequences."""
+    if device.type != "cuda":
+        return 1
+    pack = max(ATTENTION_TILE // tokens, 1)
+    while num_envs % pack:
+        pack -= 1
+    return pack
+
+
+def packed_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_padding: torch.Tensor,
+                     pack: int) -> torch.Tensor:
+    """Scaled dot-product attention of each env's tokens over its own unpadded tokens.
+
+    q, k, v (E, L, h, d/h) (any strides), key_padding (E, L) bool, True where a key is
+    padding; every env keeps at least one key -> (E, L, h, d/h).
+
+    ``pack`` envs share one sequence of pack * L tokens, in which a block-diagonal mask keeps
+    every query to its own env's keys (the other envs' weights are exactly zero), so each
+    kernel tile holds several envs instead of one mostly empty env. The result is the same
+    maths for any ``pack`` that divides E.
+    """
+    E, L, heads, dh = q.shape
+    n, S = E // pack, pack * L
+    # (E, L) -> (E/pack, pack*L) is a view: the envs' sequences lie end to end.
+    q, k, v = (t.reshape(n, S, heads, dh).transpose(1, 2) for t in (q, k, v))  # (n,h,S,dh)
+    if pack == 1:
+        mask = torch.where(key_padding, float("-inf"), 0.0).to(q.dtype).view(n, 1, 1, S)
+    else:
+        env_of_token = torch.arange(S, device=q.device) // L
+        same_env = env_of_token.unsqueeze(1) == env_of_token.unsqueeze(0)  # (S,S)
+        allowed = same_env & ~key_padding.reshape(n, 1, 1, S)  # (n,1,S,S)
+        # The mask's rows padded to a multiple of 8 elements: the kernel wants aligned strides
+        # and would otherwise copy the mask into such a buffer itself.
+        width = -(-S // 8) * 8
+        mask = torch.full((n, 1, S, width), float("-inf"), dtype=q.dtype, device=q.device)
+        mask[..., :S].masked_fill_(allowed, 0.0)
+        mask = mask[..., :S]
+    # cuDNN's fused kernel is slow for a few dozen tokens and flash attention takes no mask;
+    # memory-efficient or plain maths are left.
+    with sdpa_kernel([SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]):
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    return out.transpose(1, 2).reshape(E, L, heads, dh)
+
+
 class EncoderLayer(nn.TransformerEncoderLayer):
     """``nn.TransformerEncoderLayer`` (pre-norm, batch first) whose self-attention block is
     written out with the layer's own parameters, so state dicts are those of the stock layer.
 
-    Two things differ from ``nn.MultiheadAttention``'s path, both for speed on a GPU: the
+    Three things differ from ``nn.MultiheadAttention``'s path, all for speed on a GPU: the
     attention runs in PyTorch's memory-efficient kernel where the device has it (plain maths
-    elsewhere; faster than plain maths, docs/PERFORMANCE.md), and the
-    in-projection's bias gradient is a matmul (:class:`_AddBias`). A key padding mask is
-    required; other masks are not supported.
+    elsewhere; faster than plain maths, docs/PERFORMANCE.md), several envs share one of its
+    sequences (:func:`packed_attention`), and the in-projection's bias gradient is a matmul
+    (:class:`_AddBias`). A key padding mask is required; other masks are not supported.
+    ``envs_per_sequence`` overrides the packing (None: :func:`envs_per_sequence`).
     """
+
+    envs_per_sequence: int | None = None
 
     def _sa_block(self, x, attn_mask, key_padding_mask, is_causal=False):
         if attn_mask is not None or is_causal or key_padding_mask is None:
@@ -116,14 +171,12 @@ class EncoderLayer(nn.TransformerEncoderLayer):
         E, L, d = x.shape
         heads = mha.num_heads
         qkv = _AddBias.apply(F.linear(x, mha.in_proj_weight), mha.in_proj_bias)
-        q, k, v = qkv.view(E, L, 3, heads, d // heads).permute(2, 0, 3, 1, 4).unbind(0)  # (E,h,L,d/h)
+        q, k, v = qkv.view(E, L, 3, heads, d // heads).unbind(2)  # (E,L,h,d/h)
         # TransformerEncoder made the mask additive (0 or -inf, one row per env).
-        mask = key_padding_mask.to(q.dtype).view(E, 1, 1, L)
-        # cuDNN's fused kernel is slow for a dozen tokens and flash attention takes no mask;
-        # memory-efficient or plain maths are left.
-        with sdpa_kernel([SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]):
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.dropout1(mha.out_proj(out.transpose(1, 2).reshape(E, L, d)))
+        padding = key_padding_mask != 0
+        pack = self.envs_per_sequence or envs_per_sequence(E, L, x.device)
+        out = packed_attention(q, k, v, padding, pack)
+        return self.dropout1(mha.out_proj(out.reshape(E, L, d)))
 
 
 def _linear_to_scalar_fp32(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:

@@ -95,3 +95,34 @@ def test_graphed_act_matches_the_plain_act_and_trains():
         assert all(np.isfinite(v) for v in stats.values())
     finally:
         torch.backends.cuda.matmul.allow_tf32 = tf32
+
+
+def test_packed_attention_matches_one_env_per_sequence_on_cuda():
+    """The controller on a GPU joins envs into shared attention sequences (memory-efficient
+    kernel, block-diagonal mask). Outputs and gradients must be those of one env per sequence,
+    in float32 and under bf16 autocast."""
+    from nlimb.learn.actor_critic import envs_per_sequence
+
+    E, bodies, dofs = 512, 15, 30
+    g = torch.Generator().manual_seed(0)
+    obs = {k: v.cuda() for k, v in random_obs(random_structure(E, bodies, 18, dofs, generator=g), generator=g).items()}
+    assert envs_per_sequence(E, bodies, torch.device("cuda")) == 4
+    cfg = TrainConfig()
+    cfg.run.compile, cfg.run.tf32 = "off", "off"
+    torch.manual_seed(0)
+    model = build_controller(cfg, SimpleNamespace(bodies=bodies, dofs=dofs), E, torch.device("cuda")).model
+    for dtype, tol in ((torch.float32, 1e-4), (torch.bfloat16, 3e-2)):
+        results = []
+        for pack in (None, 1):
+            for layer in model.encoder.layers:
+                layer.envs_per_sequence = pack
+            model.zero_grad()
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+                mean, value = model(obs)
+            (mean.square().sum() + value.square().sum()).backward()
+            results.append((mean, value, [p.grad.clone() for p in model.parameters()]))
+        (m0, v0, g0), (m1, v1, g1) = results
+        torch.testing.assert_close(m0, m1, rtol=tol, atol=tol)
+        torch.testing.assert_close(v0, v1, rtol=tol, atol=tol)
+        for a, b in zip(g0, g1):
+            torch.testing.assert_close(a, b, rtol=tol, atol=tol * max(1.0, b.abs().max().item()))

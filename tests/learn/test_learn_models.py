@@ -266,8 +266,46 @@ def test_encoder_layer_matches_the_stock_layer_with_exact_gradients():
     for g_ours, g_stock in zip(outs[1][1], outs[0][1]):
         torch.testing.assert_close(g_ours, g_stock)
 
+    # Several envs to one attention sequence (as on a GPU): the same outputs and gradients.
+    for pack in (5,):
+        for layer in ours.layers:
+            layer.envs_per_sequence = pack
+        ours.zero_grad()
+        out = ours(x, src_key_padding_mask=padding)
+        out.square().sum().backward()
+        torch.testing.assert_close(out, outs[0][0])
+        for p, g_stock in zip(ours.parameters(), outs[0][1]):
+            torch.testing.assert_close(p.grad, g_stock)
+
     y = torch.randn(3, 4, 6, dtype=torch.float64, requires_grad=True)
     bias = torch.randn(6, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(_AddBias.apply, (y, bias))
     with pytest.raises(ValueError, match="key padding mask only"):
         ours(x)
+
+
+def test_packed_attention_keeps_each_env_to_its_own_keys():
+    """Envs joined into one attention sequence: for every pack that divides the env count,
+    the result equals each env's attention alone, padded keys get no weight, and the
+    packing chosen for a GPU fills the kernel's tile with whole envs."""
+    from nlimb.learn.actor_critic import ATTENTION_TILE, envs_per_sequence, packed_attention
+
+    torch.manual_seed(1)
+    E, L, heads, dh = 12, 5, 2, 4
+    q, k, v = (torch.randn(E, L, heads, dh, dtype=torch.float64) for _ in range(3))
+    padding = torch.rand(E, L) < 0.4
+    padding[:, 0] = False
+    # Garbage in padded values must not reach any output.
+    v = torch.where(padding[..., None, None], torch.full_like(v, 1e30), v)
+    scores = torch.einsum("elhc,emhc->ehlm", q, k) / dh**0.5
+    scores = scores.masked_fill(padding[:, None, None, :], float("-inf"))
+    v_clean = torch.where(padding[..., None, None], 0.0, v)
+    expected = torch.einsum("ehlm,emhc->elhc", scores.softmax(-1), v_clean)
+    for pack in (1, 2, 3, 4, 6, 12):
+        out = packed_attention(q, k, v, padding, pack)
+        torch.testing.assert_close(out, expected, msg=f"pack {pack}")
+    cuda = torch.device("cuda")
+    assert envs_per_sequence(32768, 15, cuda) == ATTENTION_TILE // 15 == 4
+    assert envs_per_sequence(30, 15, cuda) == 3  # a divisor of the env count
+    assert envs_per_sequence(7, 15, cuda) == 1
+    assert envs_per_sequence(32768, 15, torch.device("cpu")) == 1

@@ -2,8 +2,8 @@
 # On the GPU machine (after setup.sh): `nlimb-train --preset gpu` (50M steps on Flat), stopped
 # by SIGTERM before the call's limit if it runs long (it then writes interim outputs), and its
 # run folder without checkpoints as $OUT/run_gpu_preset.tgz. With run.act_graph on when the
-# learner bench of an earlier call on this machine (/tmp/c1) found the graphed act faster by 5%
-# and the CUDA test lane passed there.
+# CUDA test lane of an earlier call on this machine (/tmp/c1) passed, and its learner bench, if it
+# got that far, found the graphed act faster by 5%.
 set -uo pipefail
 limit=${1:-540}
 rm -rf /tmp/runs && mkdir -p /tmp/runs
@@ -14,15 +14,21 @@ import json, os, sys
 try:
     a, b = (json.load(open(f"/tmp/c1/{n}.json")) for n in ("learner", "learner_actgraph"))
 except OSError:
-    sys.exit(1)
+    a = b = None  # not timed in this machine's earlier call: as measured before (docs/PERFORMANCE.md)
 if not os.path.exists("/tmp/c1/cuda_ok"):
     sys.exit(1)
-sys.exit(0 if b["rollout_act_s"] < 0.95 * a["rollout_act_s"] else 1)
+sys.exit(0 if a is None or b["rollout_act_s"] < 0.95 * a["rollout_act_s"] else 1)
 PY
 then extra=(--set run.act_graph=on); fi
 echo "extra settings: ${extra[*]:-none}" | tee "$OUT/train_gpu_preset.log"
+# The loop's clock and the return curve live in metrics.jsonl: copied out as the run goes, so
+# they come back even if the call ends while the interim outputs are written.
+( while sleep 15; do cp /tmp/runs/flat/metrics.jsonl "$OUT/metrics_gpu_preset.jsonl" 2>/dev/null; done ) &
+copier=$!
 timeout -s TERM -k 30 "$limit" python3 -m nlimb.learn.train --preset gpu --out /tmp/runs/flat --no-progress "${extra[@]}" \
     2>&1 | tee -a "$OUT/train_gpu_preset.log"
 echo "exit ${PIPESTATUS[0]} after $(( $(date +%s) - start )) s" | tee -a "$OUT/train_gpu_preset.log"
+kill $copier 2>/dev/null
+cp /tmp/runs/flat/metrics.jsonl "$OUT/metrics_gpu_preset.jsonl" 2>/dev/null
 tar czf "$OUT/run_gpu_preset.tgz" -C /tmp/runs --exclude=checkpoints flat
 ls -la /tmp/runs/flat | tee -a "$OUT/train_gpu_preset.log"
