@@ -5,6 +5,6 @@
 # fresh machine: Newton's kernels compile for minutes, and bench_new.json is written after them.
 # Usage: engine_and_train.sh [SECONDS]
 source tools/device/begin.sh "${1:-560}"
-timeout 330 bash tools/device/engine_old_new.sh 16384 2>&1 | tee -a "$log"
+timeout 330 bash tools/device/engine_old_new.sh 16384 gaps 2>&1 | tee -a "$log"
 echo "== engine done at $(( $(date +%s) - start )) s" | tee -a "$log"
 bash tools/device/train_gpu_preset.sh $(limit 30)

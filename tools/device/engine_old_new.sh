@@ -4,16 +4,21 @@
 # and this tree, on Gaps with Newton, then on the two edge heightfields of tools/edge_terrains.py
 # (no Newton), one run. Writes $OUT/bench_{base,new}.json (Gaps) and
 # $OUT/bench_{base,new}_{gaps,steps}_at_spawn.json; the log goes to stdout.
+# Usage: engine_old_new.sh [ENVS] [all|gaps|edges]
 set -uo pipefail
 envs=${1:-16384}
+part=${2:-all}
 src=/opt/nlimb-src-base
 rm -rf $src && mkdir -p $src/nlimb && cp .base/nlimb/*.py $src/nlimb/
 for d in grammar engine kernels learn assets; do ln -s "$PWD/.base/$d" $src/nlimb/$d; done
 common="--device cuda --envs $envs --designs 256 --steps 10 --repeats 3 --warmup 10"
+if [ "$part" != edges ]; then
 PYTHONPATH=/opt/nlimb-site:$src python3 .base/tools/bench.py $common --terrain gaps --skip-newton \
     --out "$OUT/bench_base.json" 2>&1
 python3 tools/bench.py $common --terrain gaps --newton-max-envs $envs --newton-steps 2 --newton-repeats 1 \
     --newton-warmup 1 --out "$OUT/bench_new.json" 2>&1
+fi
+[ "$part" = gaps ] && exit 0
 python3 tools/edge_terrains.py --out /tmp/edge
 for name in gaps_at_spawn steps_at_spawn; do
   PYTHONPATH=/opt/nlimb-site:$src python3 .base/tools/bench.py $common --terrain /tmp/edge/$name.npy --skip-newton \
