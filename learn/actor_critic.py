@@ -156,13 +156,14 @@ class EncoderLayer(nn.TransformerEncoderLayer):
 
     Three things differ from ``nn.MultiheadAttention``'s path, all for speed on a GPU: the
     attention runs in PyTorch's memory-efficient kernel where the device has it (plain maths
-    elsewhere; faster than plain maths, docs/PERFORMANCE.md), several envs share one of its
+    elsewhere; faster than plain maths, docs/PERFORMANCE.md), several envs may share one of its
     sequences (:func:`packed_attention`), and the in-projection's bias gradient is a matmul
     (:class:`_AddBias`). A key padding mask is required; other masks are not supported.
-    ``envs_per_sequence`` overrides the packing (None: :func:`envs_per_sequence`).
+    ``envs_per_sequence``: envs to one attention sequence; None chooses by
+    :func:`envs_per_sequence` (run.pack_attention sets it).
     """
 
-    envs_per_sequence: int | None = None
+    envs_per_sequence: int | None = 1
 
     def _sa_block(self, x, attn_mask, key_padding_mask, is_causal=False):
         if attn_mask is not None or is_causal or key_padding_mask is None:

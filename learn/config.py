@@ -75,6 +75,10 @@ class RunConfig:
     # The rollout's act() forward as CUDA graphs (torch.compile mode="reduce-overhead"): auto
     # (off for now), on (CUDA only), off
     act_graph: str = "auto"
+    # Several envs to one attention sequence of the controller's encoder, so the GPU kernel's
+    # tiles hold whole envs (learn/actor_critic.py: packed_attention): auto (off for now),
+    # on (CUDA only; the CPU's plain maths would only do more work), off
+    pack_attention: str = "auto"
 
 
 @dataclass
@@ -270,7 +274,7 @@ class TrainConfig:
         for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
-        for name, value in (("run.act_graph", self.run.act_graph),
+        for name, value in (("run.act_graph", self.run.act_graph), ("run.pack_attention", self.run.pack_attention),
                             ("coopt.overlap_resample", self.coopt.overlap_resample)):
             if value not in ("auto", "on", "off"):
                 problems.append(f"{name} must be auto, on or off, got {value!r}")

@@ -94,6 +94,8 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         # Process-wide. It speeds the float32 matmuls: all of them without bf16, few with it
         # (docs/PERFORMANCE.md).
         torch.backends.cuda.matmul.allow_tf32 = True
+    for layer in model.encoder.layers:
+        layer.envs_per_sequence = None if pack_attention_on(cfg.run.pack_attention, device) else 1
     if setting_on(cfg.run.compile, device):
         # In place: state_dict keys and checkpoints stay those of the plain model. Static shapes:
         # the rollout's and the update's batch sizes each get their own kernels; dynamic ones
@@ -109,6 +111,12 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     if act_graph_on(cfg.run.act_graph, device):
         model.act = graphed(model.act)  # an instance attribute: state_dict and checkpoints unchanged
     return dist_ctx.controller(model, num_envs, cfg.ppo)
+
+
+def pack_attention_on(setting: str, device: torch.device) -> bool:
+    """run.pack_attention: "auto" is off until measured; "on" packs on CUDA only (the CPU's plain
+    maths attention would only do more work on the longer sequences)."""
+    return setting == "on" and device.type == "cuda"
 
 
 def act_graph_on(setting: str, device: torch.device) -> bool:

@@ -59,9 +59,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--act-graph", choices=("auto", "on", "off"), default=defaults.act_graph,
                    help=f"run.act_graph: the rollout's act() as CUDA graphs "
                         f"(default: {defaults.act_graph}, as nlimb-train)")
-    p.add_argument("--envs-per-sequence", type=int, default=None,
-                   help="envs joined into one attention sequence (default: as nlimb-train chooses; "
-                        "1 gives every env its own)")
+    p.add_argument("--pack-attention", choices=("auto", "on", "off"), default=defaults.pack_attention,
+                   help=f"run.pack_attention: several envs to one attention sequence "
+                        f"(default: {defaults.pack_attention}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--flop-envs", type=int, default=64, help="envs of the eager iteration that counts FLOPs")
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
@@ -76,14 +76,13 @@ def count_flops(cfg: TrainConfig, structure_args: argparse.Namespace, num_envs: 
     FlopCounterMode, which counts the matmuls and attention of forward and backward passes."""
     counted = TrainConfig(model=cfg.model, ppo=cfg.ppo)
     counted.run.compile = "off"
+    counted.run.pack_attention = "off"  # the model's FLOPs, not those of the packed attention's padding
     counted.ppo = PPOConfig(**{**vars(cfg.ppo), "num_steps": steps, "num_minibatches": 1, "minibatch_size": 1})
     g = torch.Generator().manual_seed(1)
     a = structure_args
     structure = random_structure(num_envs, a.bodies, a.geoms, a.dofs, generator=g)
     obs = {k: v.to(dev) for k, v in random_obs(structure, generator=g).items()}
     ppo = build_controller(counted, SimpleNamespace(bodies=a.bodies, dofs=a.dofs), num_envs, dev)
-    for layer in ppo.model.encoder.layers:
-        layer.envs_per_sequence = 1  # the model's FLOPs, not those of the packed attention's padding
     zeros = torch.zeros(num_envs, device=dev)
     with FlopCounterMode(display=False) as rollout:
         for _ in range(steps):
@@ -109,14 +108,12 @@ def main(argv=None) -> int:
     cfg = TrainConfig()
     for name in SWITCHES:
         setattr(cfg.run, name, getattr(args, name))
-    cfg.run.act_graph = args.act_graph
+    cfg.run.act_graph, cfg.run.pack_attention = args.act_graph, args.pack_attention
     cfg.ppo = PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs)
     torch.manual_seed(0)
     if args.act_graph == "on" and dev.type != "cuda":
         raise SystemExit("bench_learner: --act-graph on needs a CUDA device (it replays CUDA graphs)")
     ppo = build_controller(cfg, SimpleNamespace(bodies=args.bodies, dofs=args.dofs), E, dev)
-    for layer in ppo.model.encoder.layers:
-        layer.envs_per_sequence = args.envs_per_sequence
     bf16 = setting_on(cfg.run.bf16, dev)
 
     def iteration() -> tuple[float, float]:

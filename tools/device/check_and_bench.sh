@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # On the GPU machine, in one call after the payload's first half is in place: set up, the engine
 # at this commit against .base/ on Gaps with Newton, the CUDA test lane, the learner bench (with
-# a profile), the learner without the attention's env packing, the engine of both trees on the
+# a profile), the learner with the attention's env packing, the engine of both trees on the
 # edge terrains, and the learner with the graph-captured act, most needed first, each bounded so the call returns its logs. Every step
 # writes under $OUT as it goes (JSON files, a profile table and device.log).
 # Usage: check_and_bench.sh [SECONDS]
@@ -15,10 +15,10 @@ echo "== cuda tests done at $(( $(date +%s) - start )) s" | tee -a "$log"
 timeout $(limit 20) python3 tools/bench_learner.py --device cuda --profile "$OUT/learner_profile.txt" \
     --out "$OUT/learner.json" 2>&1 | tee -a "$log"
 echo "== learner done at $(( $(date +%s) - start )) s" | tee -a "$log"
-# The same without joining envs into shared attention sequences: the baseline of the packing.
-timeout $(limit 15) python3 tools/bench_learner.py --device cuda --envs-per-sequence 1 --repeats 2 \
-    --out "$OUT/learner_unpacked.json" 2>&1 | tee -a "$log"
-echo "== learner unpacked done at $(( $(date +%s) - start )) s" | tee -a "$log"
+# The same with several envs to one attention sequence, against the run above as its baseline.
+timeout $(limit 15) python3 tools/bench_learner.py --device cuda --pack-attention on --repeats 2 \
+    --out "$OUT/learner_packed.json" --profile "$OUT/learner_profile_packed.txt" 2>&1 | tee -a "$log"
+echo "== learner packed done at $(( $(date +%s) - start )) s" | tee -a "$log"
 timeout $(limit 15) bash tools/device/engine_old_new.sh 16384 edges 2>&1 | tee -a "$log"
 echo "== engine on the edge terrains done at $(( $(date +%s) - start )) s" | tee -a "$log"
 timeout $(limit 10) python3 tools/bench_learner.py --device cuda --act-graph on --repeats 2 \
