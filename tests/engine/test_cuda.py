@@ -120,8 +120,10 @@ def test_packed_attention_matches_one_env_per_sequence_on_cuda():
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
                 mean, value = model(obs)
             (mean.square().sum() + value.square().sum()).backward()
-            results.append((mean, value, [p.grad.clone() for p in model.parameters()]))
+            # The forward leaves some parameters alone (log_std: only the distribution reads it).
+            results.append((mean, value, [p.grad.clone() for p in model.parameters() if p.grad is not None]))
         (m0, v0, g0), (m1, v1, g1) = results
+        assert len(g0) == len(g1) > 10
         torch.testing.assert_close(m0, m1, rtol=tol, atol=tol)
         torch.testing.assert_close(v0, v1, rtol=tol, atol=tol)
         for a, b in zip(g0, g1):

@@ -309,3 +309,29 @@ def test_packed_attention_keeps_each_env_to_its_own_keys():
     assert envs_per_sequence(30, 15, cuda) == 3  # a divisor of the env count
     assert envs_per_sequence(7, 15, cuda) == 1
     assert envs_per_sequence(32768, 15, torch.device("cpu")) == 1
+
+
+def test_controller_with_packed_attention_matches_one_env_per_sequence():
+    """The whole controller with four envs to an attention sequence (as run.pack_attention does
+    on a GPU; here on the CPU's plain maths): the same means, values and gradients."""
+    E, B, G, D = 12, 6, 8, 9
+    g = torch.Generator().manual_seed(3)
+    obs = random_obs(random_structure(E, B, G, D, generator=g), generator=g)
+    torch.manual_seed(0)
+    model = ActorCritic(ObsSpec(max_bodies=B, max_dofs=D), embed_dim=8, mlp_hidden=16, ff_dim=32,
+                        terrain_hidden=16, head_hidden=16).double()
+    obs = {k: v.double() if v.is_floating_point() else v for k, v in obs.items()}
+    results = []
+    for pack in (1, 4):
+        for layer in model.encoder.layers:
+            layer.envs_per_sequence = pack
+        model.zero_grad()
+        mean, value = model(obs)
+        (mean.square().sum() + value.square().sum()).backward()
+        results.append((mean, value, [p.grad for p in model.parameters() if p.grad is not None]))
+    (m1, v1, g1), (m4, v4, g4) = results
+    torch.testing.assert_close(m4, m1)
+    torch.testing.assert_close(v4, v1)
+    assert len(g4) == len(g1) > 10
+    for a, b in zip(g4, g1):
+        torch.testing.assert_close(a, b)
