@@ -1,0 +1,79 @@
+"""The GPU machine's scripts (tools/device/*.sh), checked here because a mistake found there
+costs scarce device time: each parses as bash, names scripts that exist, and passes the
+benchmark tools only arguments they accept."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from test_tools import load_tool
+
+DEVICE = Path(__file__).resolve().parents[2] / "tools" / "device"
+SCRIPTS = sorted(DEVICE.glob("*.sh"))
+CHECKED_TOOLS = ("bench", "bench_learner", "bench_resample")
+
+
+def logical_lines(script: Path) -> list[str]:
+    """The script's lines with backslash continuations joined and comments dropped."""
+    text = re.sub(r"\\\n\s*", " ", script.read_text())
+    return [line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+
+
+def tool_calls(script: Path) -> list[tuple[str, list[str]]]:
+    """(tool, argv) of every `python[3] tools/NAME.py ...` in ``script``, with the script's
+    simple variables (name=..., name=(...), a for loop's first value) and ${N:-default}
+    expanded, other expansions replaced by a placeholder, cut at the first redirection or pipe."""
+    variables: dict[str, str] = {}
+
+    def expand(text: str) -> str:
+        text = text.replace('"$@"', "")  # the caller's own extra arguments
+        text = re.sub(r'"?\$\{(\w+)\[@\]\}"?', lambda v: variables.get(v.group(1), ""), text)
+        text = re.sub(r"\$\{\w+:-([^}]*)\}", r"\1", text)
+        text = re.sub(r"\$\{?(\w+)\}?", lambda v: variables.get(v.group(1), "X"), text)
+        return re.sub(r"\$\([^)]*\)", "X", text)
+
+    calls = []
+    for line in logical_lines(script):
+        m = re.fullmatch(r'\s*(\w+)=(\(.*\)|".*"|\S*)\s*', line)
+        if m:
+            variables[m.group(1)] = expand(m.group(2).strip('()"'))
+        m = re.match(r"\s*for (\w+) in (\S+)", line)  # a loop's variable: its first value
+        if m:
+            variables[m.group(1)] = m.group(2)
+        m = re.search(r"(?<![./\w])python3? tools/(\w+)\.py(.*)", line)
+        if not m or m.group(1) not in CHECKED_TOOLS:
+            continue  # (.base/tools/: the older tree's own tool, with that commit's arguments)
+        argv = []
+        for token in shlex.split(expand(m.group(2))):
+            if token.startswith(("2>", ">", "|")):
+                break
+            argv.append(token)
+        calls.append((m.group(1), argv))
+    return calls
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
+def test_device_script_parses_and_names_existing_scripts(script):
+    bash = shutil.which("bash")
+    assert bash, "bash is needed"
+    subprocess.run([bash, "-n", str(script)], check=True)
+    root = DEVICE.parents[1]
+    for named in re.findall(r"\btools/device/[\w.]+\.sh", script.read_text()):
+        assert (root / named).is_file(), f"{script.name} runs {named}, which does not exist"
+
+
+def test_device_scripts_pass_the_tools_only_arguments_they_accept():
+    calls = [(script.name, tool, argv) for script in SCRIPTS for tool, argv in tool_calls(script)]
+    # The scripts do call the tools: a parser that finds nothing would pass anything.
+    assert {"bench", "bench_learner"} <= {tool for _, tool, _ in calls}
+    assert any("--pack-attention" in argv for _, _, argv in calls)
+    for name, tool, argv in calls:
+        try:
+            load_tool(tool).parse_args(argv)
+        except SystemExit as exc:
+            pytest.fail(f"{name}: tools/{tool}.py rejects {' '.join(argv)} (exit {exc.code})")
