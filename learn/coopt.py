@@ -95,7 +95,7 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         # (docs/PERFORMANCE.md).
         torch.backends.cuda.matmul.allow_tf32 = True
     for layer in model.encoder.layers:
-        layer.envs_per_sequence = None if pack_attention_on(cfg.run.pack_attention, device) else 1
+        layer.envs_per_sequence = None if cuda_opt_in(cfg.run.pack_attention, device) else 1
     if setting_on(cfg.run.compile, device):
         # In place: state_dict keys and checkpoints stay those of the plain model. Static shapes:
         # the rollout's and the update's batch sizes each get their own kernels; dynamic ones
@@ -108,20 +108,16 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
             # CUDA the attention is one fused kernel, which this pass leaves alone.
             options["post_grad_fusion_options"] = {"decompose_mm_pass": {}}
         model.compile(dynamic=False, options=options or None)
-    if act_graph_on(cfg.run.act_graph, device):
+    if cuda_opt_in(cfg.run.act_graph, device):
         model.act = graphed(model.act)  # an instance attribute: state_dict and checkpoints unchanged
     return dist_ctx.controller(model, num_envs, cfg.ppo)
 
 
-def pack_attention_on(setting: str, device: torch.device) -> bool:
-    """run.pack_attention: "auto" is off until measured; "on" packs on CUDA only (the CPU's plain
-    maths attention would only do more work on the longer sequences)."""
-    return setting == "on" and device.type == "cuda"
-
-
-def act_graph_on(setting: str, device: torch.device) -> bool:
-    """run.act_graph: "auto" is off until measured; "on" is for CUDA only (a training run refuses
-    it elsewhere, see CoOptimizer; a controller loaded elsewhere, e.g. to evaluate, runs plain)."""
+def cuda_opt_in(setting: str, device: torch.device) -> bool:
+    """A GPU-only speed-up switch (run.act_graph, run.pack_attention): "auto" is off until
+    measured; "on" is for CUDA only. A training run refuses act_graph=on elsewhere (see
+    CoOptimizer); a controller loaded elsewhere, e.g. to evaluate, runs plain, and the CPU never
+    packs the attention (its plain maths would only do more work on the longer sequences)."""
     return setting == "on" and device.type == "cuda"
 
 

@@ -2,9 +2,9 @@
 # On the GPU machine, in one call after the payload's first half is in place: set up, the engine
 # at this commit against .base/ on Gaps with Newton, the CUDA test lane, the learner bench (with
 # a profile), the learner with the attention's env packing, the engine of both trees on the
-# edge terrains, and the learner with the graph-captured act, most needed first, each bounded so the call returns its logs. Every step
-# writes under $OUT as it goes (JSON files, a profile table and device.log).
-# Usage: check_and_bench.sh [SECONDS]
+# edge terrains, and the learner with the graph-captured act, most needed first, each bounded
+# so the call returns its logs. Every step writes under $OUT as it goes (JSON files, profile
+# tables and device.log). Usage: check_and_bench.sh [SECONDS]
 source tools/device/begin.sh "${1:-540}"
 timeout $(limit 20) bash tools/device/engine_old_new.sh 16384 gaps 2>&1 | tee -a "$log"
 echo "== engine done at $(( $(date +%s) - start )) s" | tee -a "$log"
