@@ -76,6 +76,19 @@ def duration(seconds: float) -> str:
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
+def read_metrics(path: Path) -> list[dict]:
+    """Every whole line of a metrics.jsonl, in order ([] if there is none)."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # the line a kill cut short
+            pass
+    return rows
+
+
 def drop_metrics_after(path: Path, iteration: int) -> None:
     """Forget metrics of iterations past the checkpoint: a resumed run logs them again."""
     if not path.exists():

@@ -20,6 +20,7 @@ from ..engine.media import write_design_grid, write_gait_gif
 from ..engine.usd_gait import write_gait_usd
 from ..files import write_atomic
 from .evaluate import WALKING_SPEED, evaluate_controllers, evaluate_episodes, initial_controller
+from .logger import read_metrics
 
 
 def plot_design_rewards(history, path: Path, baselines: dict | None = None, t0: int | None = None) -> Path | None:
@@ -70,15 +71,8 @@ def plot_generalization(study: dict, path: Path) -> Path | None:
 def plot_design_entropy(metrics_path: Path, history, path: Path, t0: int | None = None) -> Path | None:
     """Figure: the design distribution's own entropy over training (``design/dist_entropy`` in
     metrics.jsonl; the checkpointed estimates where a run logged none), PNG, atomically."""
-    points = []
-    if metrics_path.exists():
-        for line in metrics_path.read_text().splitlines():
-            try:
-                m = json.loads(line)
-            except json.JSONDecodeError:  # the line a kill cut short
-                continue
-            if isinstance(m.get("design/dist_entropy"), (int, float)):
-                points.append((m["env_steps"], m["design/dist_entropy"]))
+    points = [(m["env_steps"], m["design/dist_entropy"]) for m in read_metrics(metrics_path)
+              if isinstance(m.get("design/dist_entropy"), (int, float))]
     if not points:
         points = [(step, e["derivation"]) for step, e in history.entropies if "derivation" in e]
     if not points:
@@ -347,14 +341,9 @@ def _design_caption(i: int, row: dict) -> list[str]:
 def training_wall_clock(metrics_path: Path) -> tuple[float | None, int]:
     """(seconds, sessions) of training loop time in metrics.jsonl: each session's last
     ``time/loop_s`` (it restarts from 0 in a resumed session), summed."""
-    if not metrics_path.exists():
-        return None, 0
     total, last, sessions = 0.0, None, 0
-    for line in metrics_path.read_text().splitlines():
-        try:
-            loop_s = json.loads(line).get("time/loop_s")
-        except json.JSONDecodeError:  # the line a kill cut short
-            continue
+    for m in read_metrics(metrics_path):
+        loop_s = m.get("time/loop_s")
         if loop_s is None:
             continue
         if last is None or loop_s < last:

@@ -60,6 +60,7 @@ from nlimb.learn import cli
 from nlimb.learn.baselines import plan_budget
 from nlimb.learn.checkpoint import list_checkpoints, load_checkpoint
 from nlimb.learn.config import ConfigError
+from nlimb.learn.logger import read_metrics
 from nlimb.learn.report import plot_generalization
 
 EXIT_BAD_INPUT = 2
@@ -588,18 +589,6 @@ def provenance(exp: Experiment, runs: list[dict]) -> str:
         return "no chunk has run yet"
     text = f"commit {', '.join(c[:12] for c in commits)}; card {', '.join(cards)}"
     return text + (" (**mixed**: these runs are not all from one commit and card)" if len(commits) > 1 or len(cards) > 1 else "")
-
-
-def read_metrics(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass
-    return rows
 
 
 def png_bytes(fig) -> bytes:

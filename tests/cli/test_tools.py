@@ -123,3 +123,52 @@ def test_edge_terrains_bad_folder_is_one_line(tmp_path, capsys):
     assert load_tool("edge_terrains").main(["--out", str(blocker / "sub")]) == 2
     err = capsys.readouterr().err.strip()
     assert "cannot create" in err and len(err.splitlines()) == 1
+
+
+def _write_metrics(path: Path, sessions: list[list[tuple[int, float]]]) -> None:
+    """metrics.jsonl of (env_steps, loop_s) rows, one list a session (its clock restarts)."""
+    rows = []
+    for session in sessions:
+        for steps, loop_s in session:
+            rows.append({"iteration": len(rows) + 1, "env_steps": steps, "time/loop_s": loop_s,
+                         "time/rollout_s": 0.25, "time/update_s": 0.5, "episode_return": steps / 1000})
+    rows[-1].update({"design/return_mean": 40.0, "design/return_std": 5.0})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"iteration": 99, "env_st')  # a cut line
+
+
+def test_compare_runs_reads_the_loop_clock_across_sessions_and_plots_the_curves(tmp_path, capsys):
+    tool = load_tool("compare_runs")
+    # 1000 steps an iteration; the first run's second session restarts its clock at 0.
+    _write_metrics(tmp_path / "a" / "metrics.jsonl", [[(1000, 10.0), (2000, 11.0), (3000, 12.0)],
+                                                      [(4000, 9.0), (5000, 9.5)]])
+    (tmp_path / "a" / "summary.json").write_text(json.dumps({"best_design": {"return": 123.0}}))
+    _write_metrics(tmp_path / "b.jsonl", [[(1000, 5.0), (2000, 7.0), (3000, 9.0)]])
+    out, png = tmp_path / "compare.json", tmp_path / "curves.png"
+    argv = [f"a={tmp_path / 'a'}", f"b={tmp_path / 'b.jsonl'}", "--plot", str(png), "--out", str(out)]
+    assert tool.main(argv) == 0
+    a, b = json.loads(out.read_text())["runs"]
+    # a: iterations 2, 3 at 1000 steps/s and the second session's second at 2000; its first is left out.
+    assert a["loop_clock"]["iterations_timed"] == 3 and a["loop_clock"]["median_env_steps_per_s"] == 1000
+    assert a["loop_clock"]["mean_env_steps_per_s"] == pytest.approx(3000 / 2.5)
+    assert a["first_iteration_loop_s"] == 10.0 and a["best_design_return"] == 123.0
+    assert a["last_design_return"] == {"env_steps": 5000, "mean": 40.0, "std": 5.0}
+    assert b["loop_clock"]["median_env_steps_per_s"] == 500 and b["best_design_return"] is None
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert "| a | 5 | 1,000 |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["nolabel"], "expected LABEL=PATH"),
+    (["x=/no/such/run"], "no metrics.jsonl"),
+    (["x={short}"], "1 timed iteration"),
+    (["x={short2}", "x={short2}"], "labels must differ"),
+])
+def test_compare_runs_names_bad_input_in_one_line(tmp_path, capsys, args, message):
+    tool = load_tool("compare_runs")
+    _write_metrics(tmp_path / "short" / "metrics.jsonl", [[(1000, 1.0)]])
+    _write_metrics(tmp_path / "short2" / "metrics.jsonl", [[(1000, 1.0), (2000, 2.0)]])
+    argv = [a.format(short=tmp_path / "short", short2=tmp_path / "short2") for a in args]
+    assert tool.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
