@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # On the GPU machine, after .devpayload/a was copied to /opt/nlimb-stash by an earlier call:
-# installs warp+newton (payload half b), meshcat's wheels if carried (.whl/mc), usd-core if an
+# installs warp+newton (payload half b), meshcat's wheels if carried (.whl/mc, from download_wheels.sh), usd-core if an
 # earlier call unpacked it to /opt/nlimb-usd, and symlinks that map nlimb.engine -> engine/ etc.
 # as the package does, without pip.
 # Source it: `source tools/device/setup.sh`.
@@ -13,4 +13,6 @@ for d in grammar engine kernels learn assets; do ln -sfn "../$d" "nlimb/$d"; don
 export PYTHONPATH=/opt/nlimb-site:/opt/nlimb-usd:$PWD
 export PYTHONUNBUFFERED=1
 python3 -c "import warp, newton, torch, nlimb.engine, nlimb.learn; print('warp', warp.__version__, 'newton', newton.__version__, 'torch', torch.__version__, torch.cuda.get_device_name())"
+# Without meshcat (or IPython, which it imports) a run skips its gait's HTML animation.
+python3 -c "import meshcat.animation; print('meshcat', meshcat.__file__)" 2>&1 | tail -1
 set +e
