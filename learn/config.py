@@ -73,11 +73,11 @@ class RunConfig:
     # needs an `if __name__ == "__main__":` guard (workers are spawned).
     host_workers: int = -1
     # The rollout's act() forward as CUDA graphs (torch.compile mode="reduce-overhead"): auto
-    # (off for now), on (CUDA only), off
+    # (CUDA only), on (CUDA only; refused elsewhere), off
     act_graph: str = "auto"
     # Several envs to one attention sequence of the controller's encoder, so the GPU kernel's
-    # tiles hold whole envs (learn/actor_critic.py: packed_attention): auto (off for now),
-    # on (CUDA only; the CPU's plain maths would only do more work), off
+    # tiles hold whole envs (learn/actor_critic.py: packed_attention): auto and on (CUDA only;
+    # the CPU's plain maths would only do more work), off
     pack_attention: str = "auto"
 
 

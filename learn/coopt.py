@@ -114,11 +114,12 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
 
 
 def cuda_opt_in(setting: str, device: torch.device) -> bool:
-    """A GPU-only speed-up switch (run.act_graph, run.pack_attention): "auto" is off until
-    measured; "on" is for CUDA only. A training run refuses act_graph=on elsewhere (see
-    CoOptimizer); a controller loaded elsewhere, e.g. to evaluate, runs plain, and the CPU never
-    packs the attention (its plain maths would only do more work on the longer sequences)."""
-    return setting == "on" and device.type == "cuda"
+    """A GPU-only speed-up switch (run.act_graph, run.pack_attention): "auto" and "on" mean on
+    with CUDA and off elsewhere (both were measured faster, docs/PERFORMANCE.md). A training run
+    refuses act_graph=on elsewhere (see CoOptimizer); a controller loaded elsewhere, e.g. to
+    evaluate, runs plain, and the CPU never packs the attention (its plain maths would only do
+    more work on the longer sequences)."""
+    return setting != "off" and device.type == "cuda"
 
 
 def graphed(act):

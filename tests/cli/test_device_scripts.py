@@ -42,9 +42,9 @@ def tool_calls(script: Path) -> list[tuple[str, list[str]]]:
         m = re.fullmatch(r'\s*(\w+)=(\(.*\)|".*"|\S*)\s*', line)
         if m:
             variables[m.group(1)] = expand(m.group(2).strip('()"'))
-        m = re.match(r"\s*for (\w+) in (\S+)", line)  # a loop's variable: its first value
+        m = re.match(r'\s*for (\w+) in ("[^"]*"|\S+)', line)  # a loop's variable: its first value
         if m:
-            variables[m.group(1)] = m.group(2)
+            variables[m.group(1)] = m.group(2).strip('"')
         m = re.search(r"(?<![./\w])python3? tools/(\w+)\.py(.*)", line)
         if not m or m.group(1) not in CHECKED_TOOLS:
             continue  # (.base/tools/: the older tree's own tool, with that commit's arguments)

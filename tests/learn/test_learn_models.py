@@ -311,6 +311,24 @@ def test_packed_attention_keeps_each_env_to_its_own_keys():
     assert envs_per_sequence(32768, 15, torch.device("cpu")) == 1
 
 
+def test_gpu_only_switches_are_on_with_cuda_by_default_and_never_elsewhere():
+    """run.act_graph and run.pack_attention: auto and on mean on with CUDA only; off is off. A
+    controller built for the CPU keeps one env to a sequence and the plain act."""
+    from nlimb.engine.model import PaddedSizes
+    from nlimb.learn.config import TrainConfig
+    from nlimb.learn.coopt import build_controller, cuda_opt_in
+
+    cuda, cpu = torch.device("cuda"), torch.device("cpu")
+    assert cuda_opt_in("auto", cuda) and cuda_opt_in("on", cuda) and not cuda_opt_in("off", cuda)
+    assert not any(cuda_opt_in(setting, cpu) for setting in ("auto", "on", "off"))
+    cfg = TrainConfig()
+    assert (cfg.run.act_graph, cfg.run.pack_attention) == ("auto", "auto")
+    cfg.run.compile = "off"
+    ppo = build_controller(cfg, PaddedSizes(links=4, bodies=4, dofs=6, geoms=5, spheres=10), num_envs=8, device=cpu)
+    assert all(layer.envs_per_sequence == 1 for layer in ppo.model.encoder.layers)
+    assert "act" not in vars(ppo.model)  # graphed() would set it on the instance
+
+
 def test_controller_with_packed_attention_matches_one_env_per_sequence():
     """The whole controller with four envs to an attention sequence (as run.pack_attention does
     on a GPU; here on the CPU's plain maths): the same means, values and gradients."""

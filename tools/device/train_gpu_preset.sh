@@ -1,25 +1,18 @@
 #!/usr/bin/env bash
 # On the GPU machine (after setup.sh): `nlimb-train --preset gpu` (50M steps on Flat), stopped
 # by SIGTERM before the call's limit if it runs long (it then writes interim outputs), and its
-# run folder without checkpoints as $OUT/run_gpu_preset.tgz. With run.act_graph on when the
-# CUDA test lane of an earlier call on this machine (/tmp/c1) passed, and its learner bench, if it
-# got that far, found the graphed act faster by 5%.
+# run folder without checkpoints as $OUT/run_gpu_preset.tgz. `plain` as the second argument
+# turns the GPU-only switches off (the graphed act, the packed attention) for a baseline run; so
+# does a CUDA test lane that failed in an earlier call on this machine (/tmp/c1).
+# Usage: train_gpu_preset.sh [SECONDS] [plain]
 set -uo pipefail
 limit=${1:-540}
 rm -rf /tmp/runs && mkdir -p /tmp/runs
 start=$(date +%s)
 extra=()
-if python3 - <<'PY'
-import json, os, sys
-try:
-    a, b = (json.load(open(f"/tmp/c1/{n}.json")) for n in ("learner", "learner_actgraph"))
-except OSError:
-    a = b = None  # not timed in this machine's earlier call: as measured before (docs/PERFORMANCE.md)
-if not os.path.exists("/tmp/c1/cuda_ok"):
-    sys.exit(1)
-sys.exit(0 if a is None or b["rollout_act_s"] < 0.95 * a["rollout_act_s"] else 1)
-PY
-then extra=(--set run.act_graph=on); fi
+if [ "${2:-}" = plain ] || { [ -d /tmp/c1 ] && [ ! -e /tmp/c1/cuda_ok ]; }; then
+  extra=(--set run.act_graph=off --set run.pack_attention=off)
+fi
 echo "extra settings: ${extra[*]:-none}" | tee "$OUT/train_gpu_preset.log"
 # The loop's clock and the return curve live in metrics.jsonl: copied out as the run goes, so
 # they come back even if the call ends while the interim outputs are written.
