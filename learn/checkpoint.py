@@ -92,9 +92,18 @@ class CheckpointWriter:
             raise error
 
 
+# What the generalisation study reads of a milestone (learn/baselines.py: study_checkpoints). The
+# envs' state and the optimiser's are most of a checkpoint at the gpu preset, and milestones
+# travel with their run between GPU slots.
+MILESTONE_KEYS = ("algorithm", "counters", "ppo")
+
+
 def save_milestone(run_dir: str | Path, iteration: int, state: dict) -> Path:
-    """A checkpoint kept for good (the generalisation study's), in checkpoints/milestones/."""
-    return _write(Path(run_dir) / "checkpoints" / "milestones" / f"ckpt_{iteration:07d}.pt", iteration, state)
+    """A checkpoint kept for good (the generalisation study's), in checkpoints/milestones/: the
+    controller (without its optimiser) and the counters; not resumable."""
+    kept = {key: state[key] for key in MILESTONE_KEYS if key in state}
+    kept["ppo"] = {key: value for key, value in kept["ppo"].items() if key != "optimizer"}
+    return _write(Path(run_dir) / "checkpoints" / "milestones" / f"ckpt_{iteration:07d}.pt", iteration, kept)
 
 
 def _write(path: Path, iteration: int, state: dict) -> Path:

@@ -16,8 +16,9 @@ from .ppo import PPO
 
 
 def load_controller(cfg, ppo_state: dict, device: torch.device) -> PPO:
-    """A run's controller, rebuilt from its config the way its trainer built it, with a
-    checkpoint's ``ppo_state`` loaded. Raises CheckpointError if the two do not fit."""
+    """A run's controller for acting, rebuilt from its config the way its trainer built it,
+    with a checkpoint's ``ppo_state`` loaded (its optimiser, if any, is not: nothing here
+    trains it). Raises CheckpointError if the two do not fit."""
     from ..engine.model import PaddedSizes
     from ..grammar import load_grammar
     from .checkpoint import CheckpointError
@@ -26,7 +27,7 @@ def load_controller(cfg, ppo_state: dict, device: torch.device) -> PPO:
     sizes = PaddedSizes.for_grammar(load_grammar(cfg.grammar), cfg.env.sim.sphere_spacing)
     ppo = build_controller(cfg, sizes, 1, device)
     try:
-        ppo.load_state_dict(ppo_state)
+        ppo.load_policy_state(ppo_state)
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         detail = " ".join(str(e).split())[:300] or type(e).__name__  # one line
         raise CheckpointError(f"the checkpoint's controller does not fit the run's config (another nlimb version?): "

@@ -357,6 +357,13 @@ class PPO:
                 raise DivergenceError(f"{name} is {bad}")
 
     # -- checkpoints ----------------------------------------------------------------------------
+    def load_policy_state(self, state: Mapping[str, Any]) -> None:
+        """The network and observation normaliser of a :meth:`state_dict`, no optimiser: what
+        acting needs (a milestone checkpoint keeps only this much)."""
+        self.model.load_state_dict(state["model"])
+        if self.normalizer is not None and state.get("normalizer") is not None:
+            self.normalizer.load_state_dict(state["normalizer"])
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "model": self.model.state_dict(),
@@ -367,8 +374,6 @@ class PPO:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self.model.load_state_dict(state["model"])
-        if self.normalizer is not None and state.get("normalizer") is not None:
-            self.normalizer.load_state_dict(state["normalizer"])
+        self.load_policy_state(state)
         self.optimizer.load_state_dict(state["optimizer"])
         self.learning_rate = state["learning_rate"]

@@ -217,6 +217,11 @@ def test_ablation_spends_the_budget(small_grammar, tmp_path, monkeypatch):
 def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsys):
     milestones = sorted(load_checkpoint(p)["counters"]["env_steps"] for p in list_milestones(nlimb_run))
     assert milestones == [ITERATION, 2 * ITERATION, 3 * ITERATION]  # 0.05 and 0.25 of the budget; 0.5 and T0; the end
+    # A milestone is the controller without its optimiser, and no env state: it travels with its run.
+    last = load_checkpoint(list_milestones(nlimb_run)[-1])
+    assert set(last) - {"format", "version", "iteration", "path"} <= {"algorithm", "counters", "ppo"}
+    assert "optimizer" not in last["ppo"] and {"model", "normalizer"} <= set(last["ppo"])
+    assert same_tensors(last["ppo"]["model"], load_checkpoint(nlimb_run)["ppo"]["model"])
     argv = ["--algorithm", "generalization", "--from", str(nlimb_run), "--set", "generalization.designs=2",
             "--set", "generalization.budget_fraction=0.34"]
     capsys.readouterr()
