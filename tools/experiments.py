@@ -22,6 +22,13 @@ whichever run is unfinished.
     python tools/experiments.py status
     python tools/experiments.py report                    # docs/results/ and docs/RESULTS.md
 
+Between GPU slots, each a fresh machine, the folder travels in part (tools/device/experiments_chunk.sh):
+
+    python tools/experiments.py export --to .exp/experiments   # here: what later chunks read
+    python tools/experiments.py run --dir .exp/experiments --max-minutes 7   # there
+    python tools/experiments.py pack --dir .exp/experiments --archive $OUT/experiments.tgz  # there
+    python tools/experiments.py unpack --archive /work/.device/N/experiments.tgz           # here
+
 Each chunk records ``git rev-parse HEAD`` (``+dirty`` with uncommitted changes; where the tree
 travels without its .git, as to the GPU machine, give it as ``NLIMB_COMMIT=<hash>``) and the
 card (``torch.cuda.get_device_name()``, or CPU). The run folders must survive between slots:
@@ -37,6 +44,7 @@ env steps, for the test.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import io
 import json
 import math
@@ -47,6 +55,7 @@ import signal
 import statistics
 import subprocess
 import sys
+import tarfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -554,6 +563,158 @@ def command_status(exp: Experiment, args) -> int:
     return 0
 
 
+# ---- moving an experiment between machines ----------------------------------------------------
+# A GPU slot is a fresh machine that takes at most 64 MiB in and returns at most 8 files of at most
+# 16 MiB (64 MiB together). `export` copies here what later chunks read; the slot runs chunks in
+# that copy and `pack`s what changed, results included, in parts; `unpack` lays them in here.
+CARRIED = ".carried.json"  # in an exported copy: each file it was given and its SHA-256
+CHANGES = ".changes.json"  # first in a packed archive: the files it holds, and those deleted
+RESULT_SUFFIXES = (".gif", ".png", ".usda", ".html")  # outputs that no later chunk reads
+PART_BYTES = 15 * 2**20
+
+
+def file_role(exp: Experiment, rel: Path) -> str | None:
+    """What ``rel`` (relative to the experiment folder) is to a slot: "carry" (a later chunk
+    reads it), "result" (written there, needed here only) or None (left behind). Checkpoints are
+    carried while their run is unfinished, milestones while their run's study is."""
+    parts = rel.parts
+    if rel.name in (CARRIED, CHANGES) or rel.name.endswith(".tmp") or "tb" in parts:
+        return None  # tb/: TensorBoard's copy of metrics.jsonl
+    if "checkpoints" in parts:
+        run_dir = "/".join(parts[:parts.index("checkpoints")])
+        if "milestones" in parts:
+            waiting = {nlimb_dir(r) for r in exp.runs if r["method"] == STUDY and exp.record(r)["status"] != "done"}
+            return "carry" if run_dir in waiting else None
+        done = {r["dir"] for r in exp.runs if exp.record(r)["status"] == "done"}
+        return None if run_dir in done else "carry"
+    return "result" if rel.suffix in RESULT_SUFFIXES else "carry"
+
+
+def experiment_files(root: Path) -> list[Path]:
+    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def replace_folder(tmp: Path, dest: Path) -> None:
+    """``tmp`` becomes ``dest``; an earlier ``dest`` goes only once the new one is in place."""
+    old = dest.with_name(f"{dest.name}.old-{os.getpid()}")
+    if dest.exists():
+        dest.rename(old)
+    tmp.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def command_export(exp: Experiment, args) -> int:
+    if not args.to:
+        raise DriverError("export needs --to FOLDER (where the copy for a GPU slot goes)")
+    dest = Path(args.to)
+    if dest.resolve() == exp.root.resolve() or exp.root.resolve() in dest.resolve().parents:
+        raise DriverError(f"--to {dest} is inside the experiment folder {exp.root}")
+    if dest.exists() and any(dest.iterdir()) and not (dest / CARRIED).exists():
+        raise DriverError(f"--to {dest} holds something other than an exported experiment; not replaced")
+    files = [rel for rel in experiment_files(exp.root) if file_role(exp, rel) == "carry"]
+    size = sum((exp.root / rel).stat().st_size for rel in files)
+    if size > args.max_mib * 2**20:
+        biggest = sorted(files, key=lambda rel: -(exp.root / rel).stat().st_size)[:3]
+        raise DriverError(f"the copy would be {size / 2**20:.1f} MiB, over --max-mib {args.max_mib:g} "
+                          f"(largest: {', '.join(str(r) for r in biggest)})")
+    tmp = dest.with_name(f"{dest.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    carried = {}
+    for rel in files:
+        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(exp.root / rel, tmp / rel)
+        carried[str(rel)] = digest(tmp / rel)
+    (tmp / CARRIED).write_text(json.dumps({"from": str(exp.root.resolve()), "files": carried}, indent=1))
+    replace_folder(tmp, dest)
+    print(f"experiments: exported {len(files)} files, {size / 2**20:.1f} MiB, to {dest}")
+    return 0
+
+
+def command_pack(exp: Experiment, args) -> int:
+    if not args.archive:
+        raise DriverError("pack needs --archive PATH (its parts are PATH.part00, PATH.part01, ...)")
+    carried_path = exp.root / CARRIED
+    carried = json.loads(carried_path.read_text())["files"] if carried_path.exists() else {}
+    changed = [rel for rel in experiment_files(exp.root) if file_role(exp, rel) is not None
+               and carried.get(str(rel)) != digest(exp.root / rel)]
+    deleted = [rel for rel in carried if not (exp.root / rel).exists()]
+    manifest = {"experiment_created": exp.state["created"], "state_updated": exp.state.get("updated"),
+                "packed": now_utc(), "changed": [str(r) for r in changed], "deleted": deleted}
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
+        data = json.dumps(manifest, indent=1).encode()
+        info = tarfile.TarInfo(CHANGES)
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+        for rel in changed:
+            tar.add(exp.root / rel, arcname=str(rel), recursive=False)
+    blob = buffer.getvalue()
+    archive = Path(args.archive)
+    for stale in archive.parent.glob(f"{archive.name}.part*"):
+        stale.unlink()
+    parts = [blob[i:i + PART_BYTES] for i in range(0, len(blob), PART_BYTES)] or [b""]
+    for n, part in enumerate(parts):
+        write_atomic(archive.with_name(f"{archive.name}.part{n:02d}"), part)
+    print(f"experiments: packed {len(changed)} changed files ({len(deleted)} deleted) in {len(parts)} part(s), "
+          f"{len(blob) / 2**20:.1f} MiB, as {archive}.part*")
+    if len(parts) > args.max_parts:
+        raise DriverError(f"{len(parts)} parts are more than --max-parts {args.max_parts}: the rest will not come back")
+    return 0
+
+
+def read_archive(archive: Path) -> tuple[dict, dict[str, bytes]]:
+    """(manifest, {path: bytes}) of ``archive``'s parts, checked whole and safe to lay out."""
+    parts = sorted(archive.parent.glob(f"{archive.name}.part*"))
+    if not parts:
+        raise DriverError(f"no parts at {archive}.part00 ...")
+    numbers = [p.name.rsplit(".part", 1)[1] for p in parts]
+    if numbers != [f"{n:02d}" for n in range(len(parts))]:
+        raise DriverError(f"the parts of {archive} are not .part00 to .part{len(parts) - 1:02d} without a gap: "
+                          f"{', '.join(numbers)}")
+    try:
+        with tarfile.open(fileobj=io.BytesIO(b"".join(p.read_bytes() for p in parts)), mode="r:gz") as tar:
+            files = {m.name: tar.extractfile(m).read() for m in tar.getmembers() if m.isfile()}
+    except (tarfile.TarError, EOFError, OSError) as e:
+        raise DriverError(f"{archive}: not a whole archive (a part missing or cut short?): {e}") from None
+    if CHANGES not in files:
+        raise DriverError(f"{archive}: no {CHANGES} in it (not made by `experiments.py pack`)")
+    manifest = json.loads(files.pop(CHANGES))
+    for name in [*files, *manifest["deleted"]]:
+        if Path(name).is_absolute() or ".." in Path(name).parts:
+            raise DriverError(f"{archive}: refusing the path {name!r}")
+    if "state.json" not in files:
+        raise DriverError(f"{archive}: no state.json in it")
+    return manifest, files
+
+
+def command_unpack(root: Path, args) -> int:
+    if not args.archive:
+        raise DriverError("unpack needs --archive PATH (the PATH of PATH.part00 ...)")
+    archive = Path(args.archive.removesuffix(".part00"))
+    manifest, files = read_archive(archive)
+    incoming = json.loads(files["state.json"])
+    local = Experiment.load_state(root)
+    if local is not None:
+        if local["created"] != incoming.get("created"):
+            raise DriverError(f"{archive} is of another experiment (created {incoming.get('created')}) than "
+                              f"{root} (created {local['created']})")
+        if (local.get("updated") or "") > (incoming.get("updated") or ""):
+            raise DriverError(f"{root}/state.json ({local.get('updated')}) is newer than the archive's "
+                              f"({incoming.get('updated')}): unpacking it would lose progress")
+    for name, data in sorted(files.items(), key=lambda item: item[0] == "state.json"):  # the state last
+        write_atomic(root / name, data)
+    for name in manifest["deleted"]:
+        if name not in files:
+            (root / name).unlink(missing_ok=True)
+    print(f"experiments: unpacked {len(files)} files ({len(manifest['deleted'])} deleted) from {archive} "
+          f"into {root}, state of {incoming.get('updated')}")
+    return 0
+
+
 # ---- the report -------------------------------------------------------------------------------
 ENTROPY_KEYS = ("design/dist_entropy", "design/entropy_derivation", "design/entropy")
 # The run folder's plots, kept with the raw data but not shown as pictures of designs.
@@ -851,9 +1012,11 @@ def claims_section(exp: Experiment) -> list[str]:
 # ---- the command line -------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tools/experiments.py", description=__doc__.splitlines()[0])
-    p.add_argument("command", choices=["plan", "run", "status", "report"],
+    p.add_argument("command", choices=["plan", "run", "status", "report", "export", "pack", "unpack"],
                    help="plan: fix the protocol in DIR/state.json and print its runs and estimated time; run: do "
-                   "chunks; status: what is done; report: RESULTS.md and the raw data")
+                   "chunks; status: what is done; report: RESULTS.md and the raw data; export: copy what later "
+                   "chunks read to --to, for a GPU slot; pack (there): what changed, as --archive's parts; "
+                   "unpack (here): lay those parts into DIR")
     p.add_argument("--dir", default="runs/experiments", help="experiment folder: state.json, logs/, run folders")
     p.add_argument("--profile", choices=sorted(PROFILES), help="gpu: the real protocol (default); tiny: on the CPU, for the test")
     p.add_argument("--budget", type=float, help="env steps per run (gpu default 1e8)")
@@ -872,21 +1035,28 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--grace", type=float, default=60.0,
                    help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
+    p.add_argument("--to", help="export: the folder of the copy (replaced if it is an earlier export)")
+    p.add_argument("--max-mib", type=float, default=56.0,
+                   help="export: refuse a copy larger than this (a GPU call carries 64 MiB, the tree included)")
+    p.add_argument("--archive", help="pack/unpack: PATH of the parts PATH.part00, PATH.part01, ...")
+    p.add_argument("--max-parts", type=int, default=7, help="pack: fail if it takes more parts (a call returns 8 files)")
     return p
 
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
-        for name in ("max_minutes", "chunk_minutes", "chunk_iterations", "max_chunks", "grace"):
+        for name in ("max_minutes", "chunk_minutes", "chunk_iterations", "max_chunks", "grace", "max_mib", "max_parts"):
             value = getattr(args, name)
             if value is not None and not value > 0:
                 raise DriverError(f"--{name.replace('_', '-')} must be positive, got {value}")
         root = Path(args.dir)
+        if args.command == "unpack":  # into a folder that may hold no experiment yet
+            return command_unpack(root, args)
         saved = Experiment.load_state(root)
         protocol = make_protocol(args, saved["protocol"] if saved else None)
         exp = Experiment(root, protocol, saved)
-        if saved is None and args.command in ("status", "report"):
+        if saved is None and args.command in ("status", "report", "export", "pack"):
             raise DriverError(f"no state file in {root}: nothing has run there (start with: run --dir {root})")
         unmatched = [pattern for pattern in args.only or [] if not any(matches(r["key"], [pattern]) for r in exp.runs)]
         if unmatched:
@@ -896,7 +1066,8 @@ def main(argv=None) -> int:
             exp.validate()
             root.mkdir(parents=True, exist_ok=True)
             exp.save()
-        return {"plan": command_plan, "run": command_run, "status": command_status, "report": command_report}[
+        return {"plan": command_plan, "run": command_run, "status": command_status, "report": command_report,
+                "export": command_export, "pack": command_pack}[
             args.command](exp, args)
     except DriverError as e:
         print(f"experiments: error: {e}", file=sys.stderr)

@@ -100,9 +100,30 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     study = read_json(exp / "state.json")["runs"]["flat/generalization/s0"]
     assert study["status"] == "partial" and list((exp / "flat" / "nlimb-s0" / "generalization" / "checkpoints").glob("ckpt_*"))
 
-    # The rest: the partial runs resume, the others run whole.
-    assert tool.main(["run", *base]) == 0
+    # The rest on another machine, as a GPU slot runs it: an exported copy (what later chunks
+    # read: the study's checkpoints and its run's milestones, no finished run's checkpoints, no
+    # pictures), the partial runs resume there and the others run whole, and what changed
+    # comes back in parts.
+    slot, archive = tmp_path / "slot" / "experiments", tmp_path / "out" / "experiments.tgz"
+    assert tool.main(["export", *base, "--to", str(slot)]) == 0
+    carried = {p.relative_to(slot) for p in slot.rglob("*") if p.is_file()}
+    in_checkpoints = [p for p in carried if "checkpoints" in p.parts]
+    assert {p.parts[:3] for p in in_checkpoints} == {("flat", "nlimb-s0", "checkpoints"),
+                                                      ("flat", "nlimb-s0", "generalization"),
+                                                      ("flat", "ablation-s0", "checkpoints")}
+    assert all("milestones" in p.parts for p in in_checkpoints if p.parts[2] == "checkpoints" and p.parts[1] == "nlimb-s0")
+    assert not any(p.suffix in (".gif", ".png", ".html", ".usda") or "tb" in p.parts for p in carried)
+    assert tool.main(["run", "--dir", str(slot)]) == 0
+    assert tool.main(["pack", "--dir", str(slot), "--archive", str(archive)]) == 0
+    assert tool.main(["unpack", *base, "--archive", str(archive) + ".part00"]) == 0
+    assert read_json(exp / "state.json") == read_json(slot / "state.json")
+    assert tool.main(["unpack", *base, "--archive", str(tmp_path / "out" / "nothing")]) == 2
+    assert "no parts" in one_error_line(capsys)
     state = read_json(exp / "state.json")
+    # The ablation finished in the slot: its checkpoints did not come back, and the one it
+    # resumed from, deleted there, is deleted here.
+    assert list((slot / "flat" / "ablation-s0" / "checkpoints").glob("ckpt_*"))
+    assert not list((exp / "flat" / "ablation-s0" / "checkpoints").glob("ckpt_*"))
     assert {k: r["status"] for k, r in state["runs"].items()} == dict.fromkeys(
         [f"flat/{m}/s{s}" for s in (0, 1) for m in ("nlimb", "random-search", "ablation")] + ["flat/generalization/s0"],
         "done")
@@ -144,3 +165,61 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert read_json(docs / "results" / "state.json") == state
     assert (docs / "results" / "flat" / "ablation-s1" / "metrics.jsonl").exists()
     assert sum(1 for _ in (docs / "results").rglob("gait.html")) == 3  # each method's winner only
+
+
+def test_export_pack_unpack_move_only_what_changed_and_refuse_what_would_lose_work(tmp_path, capsys):
+    exp, slot, archive = tmp_path / "exp", tmp_path / "slot", tmp_path / "out" / "exp.tgz"
+    assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", "--terrains", "flat"]) == 0
+    run = exp / "flat" / "nlimb-s0"
+    (run / "checkpoints" / "milestones").mkdir(parents=True)
+    (run / "checkpoints" / "ckpt_0000002.pt").write_bytes(b"rolling")
+    (run / "checkpoints" / "milestones" / "ckpt_0000001.pt").write_bytes(b"milestone")
+    (run / "metrics.jsonl").write_text('{"iteration": 1}\n')
+    (run / "gait.gif").write_bytes(b"GIF")
+    assert tool.main(["export", "--dir", str(exp), "--to", str(slot), "--max-mib", "1e-6"]) == 2
+    assert "over --max-mib" in one_error_line(capsys) and not slot.exists()
+    assert tool.main(["export", "--dir", str(exp), "--to", str(exp / "copy")]) == 2
+    assert "inside the experiment folder" in one_error_line(capsys)
+    assert tool.main(["export", "--dir", str(exp), "--to", str(slot)]) == 0
+    assert sorted(str(p.relative_to(slot)) for p in slot.rglob("*") if p.is_file()) == [
+        ".carried.json", "flat/nlimb-s0/checkpoints/ckpt_0000002.pt",
+        "flat/nlimb-s0/checkpoints/milestones/ckpt_0000001.pt", "flat/nlimb-s0/metrics.jsonl", "state.json"]
+
+    # In the slot: a new checkpoint replaces the old, the metrics grow, a picture is drawn.
+    (slot / "flat" / "nlimb-s0" / "checkpoints" / "ckpt_0000002.pt").unlink()
+    (slot / "flat" / "nlimb-s0" / "checkpoints" / "ckpt_0000003.pt").write_bytes(b"rolling 3")
+    (slot / "flat" / "nlimb-s0" / "metrics.jsonl").write_text('{"iteration": 1}\n{"iteration": 2}\n')
+    (slot / "flat" / "nlimb-s0" / "designs.png").write_bytes(b"PNG")
+    state = read_json(slot / "state.json")
+    state["updated"] = "9999-01-01T00:00:00Z"
+    (slot / "state.json").write_text(json.dumps(state))
+    capsys.readouterr()
+    assert tool.main(["pack", "--dir", str(slot), "--archive", str(archive)]) == 0
+    assert "packed 4 changed files (1 deleted) in 1 part(s)" in capsys.readouterr().out
+
+    # A part cut short, and an archive of another experiment, are refused; nothing here changes.
+    whole = (tmp_path / "out" / "exp.tgz.part00").read_bytes()
+    (tmp_path / "out" / "exp.tgz.part00").write_bytes(whole[:len(whole) // 2])
+    assert tool.main(["unpack", "--dir", str(exp), "--archive", str(archive)]) == 2
+    assert "not a whole archive" in one_error_line(capsys)
+    (tmp_path / "out" / "exp.tgz.part00").write_bytes(whole)
+    other = tmp_path / "other"
+    assert tool.main(["plan", "--dir", str(other), "--profile", "tiny", "--terrains", "gaps"]) == 0
+    state_other = read_json(other / "state.json")
+    state_other["created"] = "2000-01-01T00:00:00Z"
+    (other / "state.json").write_text(json.dumps(state_other))
+    assert tool.main(["unpack", "--dir", str(other), "--archive", str(archive)]) == 2
+    assert "another experiment" in one_error_line(capsys)
+    assert (run / "checkpoints" / "ckpt_0000002.pt").exists()
+
+    assert tool.main(["unpack", "--dir", str(exp), "--archive", str(archive)]) == 0
+    assert read_json(exp / "state.json")["updated"] == "9999-01-01T00:00:00Z"
+    assert sorted(p.name for p in (run / "checkpoints").glob("ckpt_*")) == ["ckpt_0000003.pt"]
+    assert (run / "metrics.jsonl").read_text().count("iteration") == 2
+    assert (run / "designs.png").read_bytes() == b"PNG" and (run / "gait.gif").read_bytes() == b"GIF"
+    # The same archive again is fine (same state); an older one than the state here is refused.
+    assert tool.main(["unpack", "--dir", str(exp), "--archive", str(archive)]) == 0
+    state["updated"] = "9999-12-31T00:00:00Z"
+    (exp / "state.json").write_text(json.dumps(state))
+    assert tool.main(["unpack", "--dir", str(exp), "--archive", str(archive)]) == 2
+    assert "would lose progress" in one_error_line(capsys)

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# On the GPU machine, after setup (payload half b installed by an earlier call on this machine):
+# chunks of issue 20's protocol in the copy that `tools/experiments.py export --to .exp/experiments`
+# made here (carry [".exp"]), until the call's time is nearly spent, then what changed packed as
+# $OUT/experiments.tgz.part00... for `tools/experiments.py unpack` here. Usage: experiments_chunk.sh [SECONDS]
+source tools/device/begin.sh "${1:-560}"
+dir=.exp/experiments
+if [ ! -f "$dir/state.json" ]; then
+  echo "no experiment in $dir: plan and export it here first (tools/experiments.py plan, then export)" | tee -a "$log"
+  exit 2
+fi
+# The driver stops starting chunks after --max-minutes and gives a stopping run --grace (60 s);
+# the rest of the margin is the pack and the transfer.
+minutes=$(python3 -c "print(max(0.1, ($(left) - 150) / 60))")
+timeout -s TERM -k 30 $(limit 40) python3 tools/experiments.py run --dir "$dir" --max-minutes "$minutes" 2>&1 | tee -a "$log"
+python3 tools/experiments.py pack --dir "$dir" --archive "$OUT/experiments.tgz" 2>&1 | tee -a "$log"
+python3 tools/experiments.py status --dir "$dir" 2>&1 | tee -a "$log"
