@@ -1044,8 +1044,12 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_args(argv=None) -> argparse.Namespace:
+    return parser().parse_args(argv)
+
+
 def main(argv=None) -> int:
-    args = parser().parse_args(argv)
+    args = parse_args(argv)
     try:
         for name in ("max_minutes", "chunk_minutes", "chunk_iterations", "max_chunks", "grace", "max_mib", "max_parts"):
             value = getattr(args, name)

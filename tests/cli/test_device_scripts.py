@@ -15,7 +15,7 @@ from test_tools import load_tool
 
 DEVICE = Path(__file__).resolve().parents[2] / "tools" / "device"
 SCRIPTS = sorted(DEVICE.glob("*.sh"))
-CHECKED_TOOLS = ("bench", "bench_learner", "bench_resample")
+CHECKED_TOOLS = ("bench", "bench_learner", "bench_resample", "experiments")
 
 
 def logical_lines(script: Path) -> list[str]:
@@ -27,7 +27,7 @@ def logical_lines(script: Path) -> list[str]:
 def tool_calls(script: Path) -> list[tuple[str, list[str]]]:
     """(tool, argv) of every `python[3] tools/NAME.py ...` in ``script``, with the script's
     simple variables (name=..., name=(...), a for loop's first value) and ${N:-default}
-    expanded, other expansions replaced by a placeholder, cut at the first redirection or pipe."""
+    expanded, other expansions replaced by a placeholder (1 for a command's output), cut at the first redirection or pipe."""
     variables: dict[str, str] = {}
 
     def expand(text: str) -> str:
@@ -35,13 +35,16 @@ def tool_calls(script: Path) -> list[tuple[str, list[str]]]:
         text = re.sub(r'"?\$\{(\w+)\[@\]\}"?', lambda v: variables.get(v.group(1), ""), text)
         text = re.sub(r"\$\{\w+:-([^}]*)\}", r"\1", text)
         text = re.sub(r"\$\{?(\w+)\}?", lambda v: variables.get(v.group(1), "X"), text)
-        return re.sub(r"\$\([^)]*\)", "X", text)
+        return re.sub(r"\$\([^)]*\)", "1", text)  # a command's output: a number where the scripts use one
 
     calls = []
     for line in logical_lines(script):
         m = re.fullmatch(r'\s*(\w+)=(\(.*\)|".*"|\S*)\s*', line)
         if m:
             variables[m.group(1)] = expand(m.group(2).strip('()"'))
+        m = re.fullmatch(r"\s*(\w+)=\$\(.*", line)  # name=$(command or arithmetic): a number
+        if m:
+            variables[m.group(1)] = "1"
         m = re.match(r'\s*for (\w+) in ("[^"]*"|\S+)', line)  # a loop's variable: its first value
         if m:
             variables[m.group(1)] = m.group(2).strip('"')
@@ -70,7 +73,7 @@ def test_device_script_parses_and_names_existing_scripts(script):
 def test_device_scripts_pass_the_tools_only_arguments_they_accept():
     calls = [(script.name, tool, argv) for script in SCRIPTS for tool, argv in tool_calls(script)]
     # The scripts do call the tools: a parser that finds nothing would pass anything.
-    assert {"bench", "bench_learner"} <= {tool for _, tool, _ in calls}
+    assert {"bench", "bench_learner", "experiments"} <= {tool for _, tool, _ in calls}
     assert any("--pack-attention" in argv for _, _, argv in calls)
     for name, tool, argv in calls:
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,8 +14,12 @@ TOOLS = Path(__file__).resolve().parents[2] / "tools"
 
 
 def load_tool(name: str):
-    spec = importlib.util.spec_from_file_location(f"nlimb_tool_{name}", TOOLS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
+    """tools/NAME.py as a module (tools/ is no package), registered once, for its dataclasses."""
+    key = f"nlimb_tool_{name}"
+    if key in sys.modules:
+        return sys.modules[key]
+    spec = importlib.util.spec_from_file_location(key, TOOLS / f"{name}.py")
+    module = sys.modules[key] = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
