@@ -10,3 +10,11 @@ limit() { local t=$(( $(left) - $1 )); echo $(( t < 1 ? 1 : t )); }
 log="$OUT/device.log"
 source tools/device/setup.sh > "$log" 2>&1
 echo "== setup done at $(( $(date +%s) - start )) s" | tee -a "$log"
+# A call returns at most 8 files. bundle moves the steps' files from $OUT into /tmp/c1/raw and
+# rewrites $OUT/results.tgz from it whole, so a call cut short returns every step done before.
+rm -rf /tmp/c1/raw
+bundle() {
+  mkdir -p /tmp/c1/raw
+  find "$OUT" -maxdepth 1 -type f ! -name device.log ! -name 'results.tgz*' -exec mv {} /tmp/c1/raw/ \;
+  tar czf "$OUT/results.tgz.tmp" -C /tmp/c1 raw && mv "$OUT/results.tgz.tmp" "$OUT/results.tgz"
+}
