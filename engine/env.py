@@ -9,7 +9,7 @@ array: zero-copy, and overwritten by the next step, so copy what you keep.
 
 Finished envs are reset inside the step; the observation returned for them is the first of
 their next episode, and ``info["episode_return"]`` etc. hold the finished episode's totals
-where ``done`` is set.
+where ``done`` is set; ``info["running_return"]`` is every env's current episode's return so far.
 """
 
 from __future__ import annotations
@@ -303,6 +303,7 @@ class VecEnv:
         self.reward_t, self.done_t, self.timeout_t = t(ep.reward), t(ep.done), t(ep.timeout)
         self.info = {
             "reward_terms": t(ep.reward_terms), "episode_return": t(ep.finished_return),
+            "running_return": t(ep.episode_return),
             "episode_length": t(ep.finished_length), "episode_terms": t(ep.finished_terms),
             "counters": t(ep.counters),
         }

@@ -4,7 +4,8 @@ Each iteration rolls out every env for ``ppo.num_steps`` control steps and updat
 controller θ with PPO. Every ``coopt.resample_every`` control steps per env the envs get fresh
 designs from the distribution p_φ, written into the envs in place. Once ``coopt.t0`` env steps
 have passed, the designs that were just retired feed the distribution's update: each design's
-return is the mean return of the episodes it finished, and every ``coopt.design_batch``
+return is the mean return of the episodes it finished, or, for a design still in its first
+episode at the retirement (it has not fallen), that episode's return so far; every ``coopt.design_batch``
 designs p_φ takes a PPO step toward the better ones. The run stops at the step budget, or
 when p_φ has converged (its most likely design is ``coopt.convergence_prob`` probable).
 
@@ -363,6 +364,13 @@ class CoOptimizer:
         out = {}
         finished = self.design_episodes > 0
         returns = self.design_return_sum / self.design_episodes.clamp(min=1)
+        if self.steps_since_resample > 0:
+            # A design still in its first episode has not fallen since the swap: it is scored by
+            # that episode so far. Left out, the designs that walk longest would teach p_φ
+            # nothing whenever the window is under an episode's time limit (the overlap's
+            # retirement comes L iterations early: 992 of the gpu preset's 1024 steps).
+            returns = torch.where(finished, returns, self.env.info["running_return"])
+            finished = torch.ones_like(finished)
         valid = finished.nonzero().squeeze(-1)
         r = returns[valid]
         r_all = torch.cat(self.ctx.all_gather_padded(r))  # every rank's designs

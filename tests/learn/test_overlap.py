@@ -128,3 +128,29 @@ def test_impossible_settings_are_one_line(small_grammar, tmp_path, capsys, setti
     assert run(tmp_path / "run", small_grammar, "auto", "--set", setting) == 2
     err = [line for line in capsys.readouterr().err.strip().splitlines() if "warning" not in line]
     assert err == [f"nlimb-train: error: {message}"]
+
+
+def test_a_design_still_in_its_first_episode_is_scored_by_its_return_so_far(small_grammar):
+    """Retired designs all feed p_φ: those that finished episodes with their mean, and those still
+    in their first (they have not fallen since the swap) with that episode's return so far. Left
+    out, the longest walkers would be left out whenever the window is under the time limit."""
+    from nlimb.learn.config import build_config
+    from nlimb.learn.coopt import CoOptimizer
+
+    cfg = build_config(overrides={
+        "grammar": str(small_grammar), "run": {"device": "cpu", "steps": 10_000, "seed": 3},
+        "env": {"num_envs": 6, "max_episode_steps": 12, "terrain_count": 1},
+        "model": {"embed_dim": 8, "ff_dim": 32, "terrain_hidden": 16, "head_hidden": 16},
+        "ppo": {"num_steps": 8, "num_minibatches": 2},
+        "coopt": {"t0": 0, "resample_every": 64, "design_batch": 10_000, "overlap_resample": "off"},
+    })
+    coopt = CoOptimizer(cfg)
+    coopt.run_iteration()  # 8 of a 12-step limit: some designs have fallen, some have not
+    episodes, sums = coopt.design_episodes.clone(), coopt.design_return_sum.clone()
+    running = coopt.env.info["running_return"].clone()
+    assert (episodes == 0).any() and (running != 0).any()
+    coopt.retire_designs()
+    [(records, returns)] = coopt.buffer
+    assert len(records) == cfg.env.num_envs  # every env's design, not only those that finished
+    expected = torch.where(episodes > 0, sums / episodes.clamp(min=1), running)
+    torch.testing.assert_close(returns, expected)
