@@ -540,7 +540,27 @@ def command_plan(exp: Experiment, args) -> int:
         total_s += seconds
         print(f"{run['key']:<28} {run['dir']:<34} {run_steps(exp, run):>14,} {left:>14,} {seconds / 60:>8.1f} m")
     print(f"estimated time left: {total_s / 3600:.2f} h, start-up of every chunk included")
+    print(design_update_schedule(exp))
     return 0
+
+
+def design_update_schedule(exp: Experiment) -> str:
+    """How often an N-LIMB run of the protocol resamples and updates p_φ (learn/coopt.py): every
+    retired design counts, and an update takes the buffer once it holds coopt.design_batch."""
+    first = next(r for r in exp.runs if r["method"] == "nlimb")
+    cfg, _, _ = cli.resolve_config(cli.parser().parse_args(exp.fresh_command(first)))
+    c, envs = cfg.coopt, cfg.env.num_envs
+    window = c.resample_every * envs
+    resamples = [k * window for k in range(1, cfg.run.steps // window + 1)]
+    buffered, updates = 0, 0
+    for at in resamples:
+        if at >= c.t0:
+            buffered += envs
+            if buffered >= c.design_batch:
+                updates, buffered = updates + 1, 0
+    return (f"N-LIMB: designs resampled every {window:,} env steps ({c.resample_every} per env), "
+            f"{len(resamples)} resamples, about {updates} design-distribution updates of "
+            f"{max(envs, c.design_batch):,} designs or more after T0")
 
 
 def print_status(exp: Experiment, only=None) -> None:
@@ -885,6 +905,8 @@ def command_report(exp: Experiment, args) -> int:
         "final evaluation of the top designs is not charged (learn/baselines.py).",
         f"- Seeds: {', '.join(map(str, p['seeds']))}. Methods: {', '.join(p['methods'])}. Generalisation study on: "
         f"{', '.join(p['generalization']) or 'none'}.",
+        f"- {design_update_schedule(exp)}; the reference updated p_φ every 4,096 designs of 2048 envs "
+        "resampled every ~3000 steps, about 80 updates in 1e9 steps.",
         "- Returns are the episode return of the best design-control pair (mean over `run.eval_episodes` "
         "deterministic episodes), mean ± std over seeds, **multiplied by 0.01**: our `episode_return` sums the "
         "unscaled per-step reward, while the reference reported returns of rewards scaled by 0.01 (its PPO's "

@@ -49,6 +49,8 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "T0 = 32" in out and "gaps/ablation/s3" in out and "walls/nlimb/s3" in out
     assert "gaps/generalization/s3" in out and "walls/generalization" not in out  # the first terrain's study
+    # 320 steps in windows of 4 envs x 24 steps: resamples at 96, 192 and 288, all after T0 = 32.
+    assert "3 resamples, about 3 design-distribution updates" in out
     state = read_json(exp / "state.json")
     assert state["protocol"]["budget"] == 320 and state["protocol"]["t0"] == 32
     assert list(state["runs"]) == ["gaps/nlimb/s3", "gaps/random-search/s3", "gaps/ablation/s3",
@@ -153,7 +155,7 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert "runs: 7 done" in capsys.readouterr().out
     assert tool.main(["report", *base, "--docs", str(docs)]) == 0
     text = (docs / "RESULTS.md").read_text()
-    assert "## Flat" in text and "170.1" in text and "card CPU" in text
+    assert "## Flat" in text and "170.1" in text and "card CPU" in text and "design-distribution updates" in text
     for method in ("nlimb", "random-search", "ablation"):
         assert f"| {method} | 2/2 | " in text
     assert "### Generalisation (flat/generalization/s0)" in text and "## The paper's claims, checked" in text
