@@ -47,8 +47,9 @@ class ConfigError(ValueError):
     """An invalid configuration: unknown key, wrong type or impossible value."""
 
 
-# RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on).
-SWITCHES = ("compile", "bf16", "tf32", "small_matmuls")
+# RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on; the last
+# two never run elsewhere, learn/coopt.py cuda_opt_in).
+SWITCHES = ("compile", "bf16", "tf32", "small_matmuls", "act_graph", "pack_attention")
 
 
 @dataclass
@@ -274,10 +275,8 @@ class TrainConfig:
         for name in SWITCHES:
             if getattr(self.run, name) not in ("auto", "on", "off"):
                 problems.append(f"run.{name} must be auto, on or off, got {getattr(self.run, name)!r}")
-        for name, value in (("run.act_graph", self.run.act_graph), ("run.pack_attention", self.run.pack_attention),
-                            ("coopt.overlap_resample", self.coopt.overlap_resample)):
-            if value not in ("auto", "on", "off"):
-                problems.append(f"{name} must be auto, on or off, got {value!r}")
+        if self.coopt.overlap_resample not in ("auto", "on", "off"):
+            problems.append(f"coopt.overlap_resample must be auto, on or off, got {self.coopt.overlap_resample!r}")
         if self.run.algorithm not in ALGORITHMS:
             problems.append(f"run.algorithm must be one of {', '.join(ALGORITHMS)}, got {self.run.algorithm!r}")
         b, m, ppo = self.baselines, self.model, self.ppo

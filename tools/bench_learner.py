@@ -56,12 +56,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in SWITCHES:
         p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
                        help=f"run.{name} (default: {getattr(defaults, name)}, as nlimb-train)")
-    p.add_argument("--act-graph", choices=("auto", "on", "off"), default=defaults.act_graph,
-                   help=f"run.act_graph: the rollout's act() as CUDA graphs "
-                        f"(default: {defaults.act_graph}, as nlimb-train)")
-    p.add_argument("--pack-attention", choices=("auto", "on", "off"), default=defaults.pack_attention,
-                   help=f"run.pack_attention: several envs to one attention sequence "
-                        f"(default: {defaults.pack_attention}, as nlimb-train)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--flop-envs", type=int, default=64, help="envs of the eager iteration that counts FLOPs")
     p.add_argument("--profile", default=None, help="write a torch.profiler table of one more iteration here")
@@ -108,7 +102,6 @@ def main(argv=None) -> int:
     cfg = TrainConfig()
     for name in SWITCHES:
         setattr(cfg.run, name, getattr(args, name))
-    cfg.run.act_graph, cfg.run.pack_attention = args.act_graph, args.pack_attention
     cfg.ppo = PPOConfig(num_steps=T, minibatch_size=args.minibatch, num_epochs=args.epochs)
     torch.manual_seed(0)
     if args.act_graph == "on" and dev.type != "cuda":
