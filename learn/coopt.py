@@ -362,17 +362,12 @@ class CoOptimizer:
         are sampled from p_φ into :attr:`next_records`."""
         cfg = self.cfg
         out = {}
-        finished = self.design_episodes > 0
-        returns = self.design_return_sum / self.design_episodes.clamp(min=1)
-        if self.steps_since_resample > 0:
-            # A design still in its first episode has not fallen since the swap: it is scored by
-            # that episode so far. Left out, the designs that walk longest would teach p_φ
-            # nothing whenever the window is under an episode's time limit (the overlap's
-            # retirement comes L iterations early: 992 of the gpu preset's 1024 steps).
-            returns = torch.where(finished, returns, self.env.info["running_return"])
-            finished = torch.ones_like(finished)
-        valid = finished.nonzero().squeeze(-1)
-        r = returns[valid]
+        # A design still in its first episode has not fallen since the swap: it is scored by that
+        # episode so far. Left out, the designs that walk longest would teach p_φ nothing
+        # whenever the window is under an episode's time limit (the overlap's retirement comes L
+        # iterations early: 992 of the gpu preset's 1024 steps). So every env's design counts.
+        r = torch.where(self.design_episodes > 0, self.design_return_sum / self.design_episodes.clamp(min=1),
+                        self.env.info["running_return"])
         r_all = torch.cat(self.ctx.all_gather_padded(r))  # every rank's designs
         if r_all.numel():
             self.history.design_rewards.append(
@@ -382,8 +377,8 @@ class CoOptimizer:
             out["design/return_mean"] = self.history.design_rewards[-1][1]
             out["design/return_std"] = self.history.design_rewards[-1][2]
         if self.design_updates_active and r_all.numel():
-            if valid.numel() and self.records is not None:  # designs not drawn from p_φ teach it nothing
-                self.buffer.append((self.records.select(valid), r))
+            if self.records is not None:  # designs not drawn from p_φ teach it nothing
+                self.buffer.append((self.records, r))
             if self.buffered_designs() >= cfg.coopt.design_batch:
                 out.update(self.update_distribution())
         self.next_records = self.dist.sample(self.env.num_envs, self.generator)
