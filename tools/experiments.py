@@ -594,25 +594,25 @@ RESULT_SUFFIXES = (".gif", ".png", ".usda", ".html")  # outputs that no later ch
 PART_BYTES = 15 * 2**20
 
 
-def file_role(exp: Experiment, rel: Path) -> str | None:
-    """What ``rel`` (relative to the experiment folder) is to a slot: "carry" (a later chunk
-    reads it), "result" (written there, needed here only) or None (left behind). Checkpoints are
-    carried while their run is unfinished, milestones while their run's study is."""
-    parts = rel.parts
-    if rel.name in (CARRIED, CHANGES) or rel.name.endswith(".tmp") or "tb" in parts:
-        return None  # tb/: TensorBoard's copy of metrics.jsonl
-    if "checkpoints" in parts:
-        run_dir = "/".join(parts[:parts.index("checkpoints")])
-        if "milestones" in parts:
-            waiting = {nlimb_dir(r) for r in exp.runs if r["method"] == STUDY and exp.record(r)["status"] != "done"}
-            return "carry" if run_dir in waiting else None
-        done = {r["dir"] for r in exp.runs if exp.record(r)["status"] == "done"}
-        return None if run_dir in done else "carry"
-    return "result" if rel.suffix in RESULT_SUFFIXES else "carry"
-
-
-def experiment_files(root: Path) -> list[Path]:
-    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+def file_roles(exp: Experiment) -> dict[Path, str]:
+    """Every file of the experiment folder (relative paths) that a slot deals with, and its role:
+    "carry" (a later chunk reads it) or "result" (written there, needed here only); the rest is
+    left behind. Checkpoints are carried while their run is unfinished, milestones while their
+    run's study is."""
+    done = {r["dir"] for r in exp.runs if exp.record(r)["status"] == "done"}
+    waiting = {nlimb_dir(r) for r in exp.runs if r["method"] == STUDY and exp.record(r)["status"] != "done"}
+    roles = {}
+    for rel in sorted(p.relative_to(exp.root) for p in exp.root.rglob("*") if p.is_file()):
+        parts = rel.parts
+        if rel.name in (CARRIED, CHANGES) or rel.name.endswith(".tmp") or "tb" in parts:
+            continue  # tb/: TensorBoard's copy of metrics.jsonl
+        if "checkpoints" in parts:
+            run_dir = "/".join(parts[:parts.index("checkpoints")])
+            if (run_dir in waiting) if "milestones" in parts else (run_dir not in done):
+                roles[rel] = "carry"
+        else:
+            roles[rel] = "result" if rel.suffix in RESULT_SUFFIXES else "carry"
+    return roles
 
 
 def digest(path: Path) -> str:
@@ -636,7 +636,7 @@ def command_export(exp: Experiment, args) -> int:
         raise DriverError(f"--to {dest} is inside the experiment folder {exp.root}")
     if dest.exists() and any(dest.iterdir()) and not (dest / CARRIED).exists():
         raise DriverError(f"--to {dest} holds something other than an exported experiment; not replaced")
-    files = [rel for rel in experiment_files(exp.root) if file_role(exp, rel) == "carry"]
+    files = [rel for rel, role in file_roles(exp).items() if role == "carry"]
     size = sum((exp.root / rel).stat().st_size for rel in files)
     if size > args.max_mib * 2**20:
         biggest = sorted(files, key=lambda rel: -(exp.root / rel).stat().st_size)[:3]
@@ -660,8 +660,7 @@ def command_pack(exp: Experiment, args) -> int:
         raise DriverError("pack needs --archive PATH (its parts are PATH.part00, PATH.part01, ...)")
     carried_path = exp.root / CARRIED
     carried = json.loads(carried_path.read_text())["files"] if carried_path.exists() else {}
-    changed = [rel for rel in experiment_files(exp.root) if file_role(exp, rel) is not None
-               and carried.get(str(rel)) != digest(exp.root / rel)]
+    changed = [rel for rel in file_roles(exp) if carried.get(str(rel)) != digest(exp.root / rel)]
     deleted = [rel for rel in carried if not (exp.root / rel).exists()]
     manifest = {"experiment_created": exp.state["created"], "state_updated": exp.state.get("updated"),
                 "packed": now_utc(), "changed": [str(r) for r in changed], "deleted": deleted}
