@@ -3,18 +3,12 @@ with SIGTERM and resume, its state file, and the report it writes."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from test_tools import load_tool
 
-# tools/ is no package: the driver is loaded from its file (and registered, for its dataclasses).
-_spec = importlib.util.spec_from_file_location(
-    "nlimb_tool_experiments", Path(__file__).resolve().parents[2] / "tools" / "experiments.py")
-tool = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tool)
+tool = load_tool("experiments")
 
 ITERATION = 4 * 8  # the tiny profile's env steps per PPO iteration
 
