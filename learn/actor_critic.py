@@ -14,6 +14,10 @@ Data flow for E envs with B body slots, G geom slots, D dof slots (C = ``embed_d
     (h and the joins are never built: the heads' first layers apply their weights in blocks)
     (the heads' output layers are float32 reductions, also under autocast)
 
+With a :class:`TokenPacking` (PPO's update passes one) the per-token layers -- the encoder's
+projections, feed-forward and norms, and the heads -- run on the real bodies and dofs only,
+gathered into (capacity, ...) rows; only the attention itself sees the padded (E,B) layout.
+
 Padding never changes an output: padded inputs are replaced by zeros before any layer (so
 NaN/inf garbage cannot leak, not even into gradients), padded geom/dof embeddings are zeroed
 before the scatter-add, padded bodies are masked as attention keys, and every reduction is
@@ -23,7 +27,7 @@ masked. Compile-friendly: no data-dependent Python control flow, no ``.item()``.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 import torch.nn as nn
@@ -43,13 +47,15 @@ def _zero_padded(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
 
 
-def _linear_blocks(layer: nn.Linear, d: int, tokens: torch.Tensor, per_env: torch.Tensor) -> torch.Tensor:
-    """``layer`` on [tokens (E,B,d) || per_env (E,T) broadcast to every token], without the
-    concatenation: the per-env block and the bias once per env. Columns past d + T are left
-    to the caller."""
+def _linear_blocks(layer: nn.Linear, d: int, tokens: torch.Tensor, per_env: torch.Tensor,
+                   env_of_token: torch.Tensor | None = None) -> torch.Tensor:
+    """``layer`` on [tokens || per_env (E,T) of each token's env], without the concatenation:
+    the per-env block and the bias once per env. tokens (E,B,d), or packed rows (N,d) with
+    ``env_of_token`` (N,). Columns past d + T are left to the caller."""
     T = per_env.shape[-1]
     env_part = F.linear(per_env, layer.weight[:, d : d + T], layer.bias)
-    return F.linear(tokens, layer.weight[:, :d]) + env_part.unsqueeze(1)
+    env_part = env_part.unsqueeze(1) if env_of_token is None else env_part[env_of_token]
+    return F.linear(tokens, layer.weight[:, :d]) + env_part
 
 
 class _ScalarLinearFP32(torch.autograd.Function):
@@ -150,6 +156,46 @@ def packed_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_padd
     return out.transpose(1, 2).reshape(E, L, heads, dh)
 
 
+class TokenPacking(NamedTuple):
+    """Where a minibatch's real body tokens and dofs go when packed (:func:`plan_packing`).
+
+    ``body_rows`` (Cb,): flat body slots ``e * B + b``, the real ones first in order, then
+    padded ones as filler up to the capacity; ``body_slot`` (E*B,): each real slot's row in
+    the packed tensor (meaningless at padding). ``dof_rows`` (Cd,) and ``dof_slot`` (E*D,)
+    likewise for dof slots ``e * D + j``.
+    """
+
+    body_rows: torch.Tensor
+    body_slot: torch.Tensor
+    dof_rows: torch.Tensor
+    dof_slot: torch.Tensor
+
+
+def _pack_index(mask: torch.Tensor, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """mask (N,) bool, at most ``capacity`` True -> (rows (capacity,), slot (N,)) as in
+    :class:`TokenPacking`. A stable sort keeps the real rows in order; the filler rows are
+    padding, whose inputs are zeros, so everything computed from them is finite."""
+    rows = torch.argsort((~mask).to(torch.uint8), stable=True)[:capacity]
+    slot = (torch.cumsum(mask, 0) - 1).clamp(0, capacity - 1)
+    return rows, slot
+
+
+def plan_packing(body_mask: torch.Tensor, dof_mask: torch.Tensor, body_capacity: int,
+                 dof_capacity: int) -> TokenPacking:
+    """The packing of body_mask (E,B) and dof_mask (E,D) into rows of the given capacities,
+    each at least its mask's number of real entries (a smaller one drops tokens silently:
+    the caller counts, as PPO.update does once per update)."""
+    body_rows, body_slot = _pack_index(body_mask.reshape(-1), body_capacity)
+    dof_rows, dof_slot = _pack_index(dof_mask.reshape(-1), dof_capacity)
+    return TokenPacking(body_rows, body_slot, dof_rows, dof_slot)
+
+
+def _unpack(packed: torch.Tensor, slot: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """packed (C, ...) rows -> (N, ...) in the padded layout, zero at padding (mask (N,))."""
+    mask = mask.reshape(mask.shape[0], *([1] * (packed.dim() - 1)))
+    return torch.where(mask, packed[slot], torch.zeros((), dtype=packed.dtype, device=packed.device))
+
+
 class EncoderLayer(nn.TransformerEncoderLayer):
     """``nn.TransformerEncoderLayer`` (pre-norm, batch first) whose self-attention block is
     written out with the layer's own parameters, so state dicts are those of the stock layer.
@@ -165,19 +211,35 @@ class EncoderLayer(nn.TransformerEncoderLayer):
 
     envs_per_sequence: int | None = 1
 
+    def _attend(self, qkv: torch.Tensor, padding: torch.Tensor) -> torch.Tensor:
+        """qkv (E,L,3d) projected, padding (E,L) bool -> attention output (E,L,d), before
+        the out-projection."""
+        E, L, d3 = qkv.shape
+        heads = self.self_attn.num_heads
+        q, k, v = qkv.view(E, L, 3, heads, d3 // (3 * heads)).unbind(2)  # (E,L,h,d/h)
+        pack = self.envs_per_sequence or envs_per_sequence(E, L, qkv.device)
+        return packed_attention(q, k, v, padding, pack).reshape(E, L, d3 // 3)
+
+    def _in_projection(self, x: torch.Tensor) -> torch.Tensor:
+        mha = self.self_attn
+        return _AddBias.apply(F.linear(x, mha.in_proj_weight), mha.in_proj_bias)
+
     def _sa_block(self, x, attn_mask, key_padding_mask, is_causal=False):
         if attn_mask is not None or is_causal or key_padding_mask is None:
             raise ValueError("EncoderLayer takes a key padding mask only")
-        mha = self.self_attn
-        E, L, d = x.shape
-        heads = mha.num_heads
-        qkv = _AddBias.apply(F.linear(x, mha.in_proj_weight), mha.in_proj_bias)
-        q, k, v = qkv.view(E, L, 3, heads, d // heads).unbind(2)  # (E,L,h,d/h)
         # TransformerEncoder made the mask additive (0 or -inf, one row per env).
-        padding = key_padding_mask != 0
-        pack = self.envs_per_sequence or envs_per_sequence(E, L, x.device)
-        out = packed_attention(q, k, v, padding, pack)
-        return self.dropout1(mha.out_proj(out.reshape(E, L, d)))
+        out = self._attend(self._in_projection(x), key_padding_mask != 0)
+        return self.dropout1(self.self_attn.out_proj(out))
+
+    def forward_packed(self, x: torch.Tensor, padding: torch.Tensor, body_mask: torch.Tensor,
+                       packing: TokenPacking) -> torch.Tensor:
+        """The layer (pre-norm, as ``forward``) on packed body tokens x (Cb,d); padding (E,B)
+        bool keys to mask, body_mask (E,B). Only the attention sees the padded layout."""
+        E, B = padding.shape
+        qkv = _unpack(self._in_projection(self.norm1(x)), packing.body_slot, body_mask.reshape(-1))
+        out = self._attend(qkv.view(E, B, -1), padding).reshape(E * B, -1)[packing.body_rows]
+        x = x + self.dropout1(self.self_attn.out_proj(out))
+        return x + self._ff_block(self.norm2(x))
 
 
 def _linear_to_scalar_fp32(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
@@ -327,9 +389,10 @@ class ActorCritic(nn.Module):
         self.log_std = nn.Parameter(torch.full((n_std,), math.log(init_std)))
 
     # -----------------------------------------------------------------------------------------
-    def forward(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, obs: Obs, packing: TokenPacking | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """obs (contract in :mod:`nlimb.learn.spaces`) -> action mean (E,D) float32, 0 at padded
-        dofs, and value (E,) float32."""
+        dofs, and value (E,) float32. ``packing`` (:func:`plan_packing` of obs's masks) runs
+        the per-token layers on the real tokens only: the same outputs."""
         body_mask = obs["body_mask"]
         geom_mask = obs["geom_mask"]
         dof_mask = obs["dof_mask"]
@@ -376,28 +439,56 @@ class ActorCritic(nn.Module):
         # Keep slot 0 as a key even in an all-padding env: a query with every key masked gives
         # NaN from the softmax. Real envs always have their root there, so this changes nothing.
         key_padding = ~body_mask & (slot != 0).unsqueeze(0)
-        x = self.encoder(tokens, src_key_padding_mask=key_padding)
-
-        # The heads' first layers act on [token, terrain] and, for actions, the dof's own
-        # embedding. Their weights are applied in column blocks (the same maths): the terrain
-        # block once per env, the token block once per body, and only the 256-wide result is
-        # gathered to the dofs. Concatenating first built (E,D,d+T+C) float32 tensors
-        # (docs/PERFORMANCE.md).
         terrain_e = self.terrain_mlp(obs["terrain"])
-        d = x.shape[-1]
-        v_hidden = self.value_head[1](_linear_blocks(self.value_head[0], d, x, terrain_e))
-        a_body = _linear_blocks(self.action_head[0], d, x, terrain_e)
-        a_pre = torch.gather(a_body, 1, dof_body.unsqueeze(-1).expand(-1, -1, a_body.shape[-1]))
-        a_pre = a_pre + F.linear(self.dof_norm(dof_e), self.action_head[0].weight[:, d + terrain_e.shape[-1]:])
-        a_hidden = self.action_head[1](a_pre)
-        mean = _linear_to_scalar_fp32(self.action_out, a_hidden)
-        v_tok = _linear_to_scalar_fp32(self.value_out, v_hidden)
+        if packing is None:
+            x = self.encoder(tokens, src_key_padding_mask=key_padding)
+            mean, v_tok = self._heads(x, terrain_e, dof_e, dof_body)
+        else:
+            mean, v_tok = self._forward_packed(tokens, key_padding, terrain_e, dof_e, dof_body, obs, packing)
         mean = torch.where(dof_mask, mean, 0.0)
 
         # Value: masked mean over real bodies.
         n_bodies = body_mask.sum(-1).clamp(min=1)
         value = torch.where(body_mask, v_tok, 0.0).sum(-1) / n_bodies
         return mean, value
+
+    # The heads' first layers act on [token, terrain] and, for actions, the dof's own embedding.
+    # Their weights are applied in column blocks (the same maths): the terrain block once per env,
+    # the token block once per body, and only the 256-wide result is gathered to the dofs.
+    # Concatenating first built (E,D,d+T+C) float32 tensors (docs/PERFORMANCE.md).
+    def _heads(self, x, terrain_e, dof_e, dof_body) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encoded tokens x (E,B,d) -> action means (E,D) and per-token values (E,B), float32."""
+        d = x.shape[-1]
+        v_hidden = self.value_head[1](_linear_blocks(self.value_head[0], d, x, terrain_e))
+        a_body = _linear_blocks(self.action_head[0], d, x, terrain_e)
+        a_pre = torch.gather(a_body, 1, dof_body.unsqueeze(-1).expand(-1, -1, a_body.shape[-1]))
+        a_pre = a_pre + F.linear(self.dof_norm(dof_e), self.action_head[0].weight[:, d + terrain_e.shape[-1]:])
+        mean = _linear_to_scalar_fp32(self.action_out, self.action_head[1](a_pre))
+        return mean, _linear_to_scalar_fp32(self.value_out, v_hidden)
+
+    def _forward_packed(self, tokens, key_padding, terrain_e, dof_e, dof_body, obs: Obs,
+                        packing: TokenPacking) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_heads` after the encoder, on the real tokens and dofs of ``packing`` only."""
+        E, B, d = tokens.shape
+        D = dof_e.shape[1]
+        body_mask, dof_mask = obs["body_mask"].reshape(-1), obs["dof_mask"].reshape(-1)
+        x = tokens.reshape(E * B, d)[packing.body_rows]  # (Cb,d)
+        for layer in self.encoder.layers:
+            x = layer.forward_packed(x, key_padding, obs["body_mask"], packing)
+        if self.encoder.norm is not None:
+            x = self.encoder.norm(x)
+        env_of_body = packing.body_rows // B
+        v_hidden = self.value_head[1](_linear_blocks(self.value_head[0], d, x, terrain_e, env_of_body))
+        a_body = _linear_blocks(self.action_head[0], d, x, terrain_e, env_of_body)  # (Cb,H)
+        # Each packed dof's body, as a row of a_body.
+        body_of_dof = (packing.dof_rows // D) * B + dof_body.reshape(-1)[packing.dof_rows]
+        a_pre = a_body[packing.body_slot[body_of_dof]]
+        dof_p = self.dof_norm(dof_e.reshape(E * D, -1)[packing.dof_rows])
+        a_pre = a_pre + F.linear(dof_p, self.action_head[0].weight[:, d + terrain_e.shape[-1]:])
+        mean = _linear_to_scalar_fp32(self.action_out, self.action_head[1](a_pre))
+        v_tok = _linear_to_scalar_fp32(self.value_out, v_hidden)
+        return (_unpack(mean, packing.dof_slot, dof_mask).view(E, D),
+                _unpack(v_tok, packing.body_slot, body_mask).view(E, B))
 
     def action_std(self, mean: torch.Tensor) -> torch.Tensor:
         """State-independent std broadcast to ``mean``'s shape (E,D), float32."""
@@ -432,10 +523,11 @@ class ActorCritic(nn.Module):
         return actions, log_prob, value, mean, std
 
     def evaluate_with_dist(
-        self, obs: Obs, actions: torch.Tensor
+        self, obs: Obs, actions: torch.Tensor, packing: TokenPacking | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """obs, actions (E,D) -> log_prob (E,), entropy (E,), value (E,), mean (E,D), std (E,D)."""
-        mean, value = self(obs)
+        """obs, actions (E,D) -> log_prob (E,), entropy (E,), value (E,), mean (E,D), std (E,D).
+        ``packing`` as in :meth:`forward`."""
+        mean, value = self(obs, packing)
         std = self.action_std(mean)
         mask = obs["dof_mask"]
         log_prob = masked_gaussian_log_prob(actions.float(), mean, std, mask)

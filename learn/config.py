@@ -47,9 +47,10 @@ class ConfigError(ValueError):
     """An invalid configuration: unknown key, wrong type or impossible value."""
 
 
-# RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on; the last
-# two never run elsewhere, learn/coopt.py cuda_opt_in).
-SWITCHES = ("compile", "bf16", "tf32", "small_matmuls", "act_graph", "pack_attention")
+# RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on;
+# act_graph and pack_attention never run elsewhere, learn/coopt.py cuda_opt_in; pack_tokens is
+# on everywhere unless off).
+SWITCHES = ("compile", "bf16", "tf32", "small_matmuls", "act_graph", "pack_attention", "pack_tokens")
 
 
 @dataclass
@@ -80,6 +81,10 @@ class RunConfig:
     # tiles hold whole envs (learn/actor_critic.py: packed_attention): auto and on (CUDA only;
     # the CPU's plain maths would only do more work), off
     pack_attention: str = "auto"
+    # PPO's update runs the controller's per-token layers on the real body tokens and dofs only,
+    # packed into rows (learn/actor_critic.py: TokenPacking): auto and on (faster on the CPU
+    # too: the same maths on fewer rows), off
+    pack_tokens: str = "auto"
 
 
 @dataclass

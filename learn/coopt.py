@@ -111,7 +111,9 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         model.compile(dynamic=False, options=options or None)
     if cuda_opt_in(cfg.run.act_graph, device):
         model.act = graphed(model.act)  # an instance attribute: state_dict and checkpoints unchanged
-    return dist_ctx.controller(model, num_envs, cfg.ppo)
+    ppo = dist_ctx.controller(model, num_envs, cfg.ppo)
+    ppo.pack_tokens = cfg.run.pack_tokens != "off"
+    return ppo
 
 
 def cuda_opt_in(setting: str, device: torch.device) -> bool:

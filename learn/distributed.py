@@ -362,8 +362,8 @@ class TrainForward(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, obs, actions):
-        return self.model.evaluate_with_dist(obs, actions)
+    def forward(self, obs, actions, packing=None):
+        return self.model.evaluate_with_dist(obs, actions, packing)
 
 
 class DistributedObsNormalizer(ObsNormalizer):

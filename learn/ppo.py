@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import torch
 import torch.nn as nn
 
-from .actor_critic import ActorCritic, masked_gaussian_kl
+from .actor_critic import ActorCritic, TokenPacking, masked_gaussian_kl, plan_packing
 from .normalizer import ObsNormalizer
 from .spaces import Obs
 from .storage import RolloutStorage
@@ -139,9 +139,12 @@ class PPO:
         )
         self.training = True
         self._pending: dict[str, torch.Tensor] | None = None
-        # The training forward: obs, actions -> log_prob, entropy, value, mean, std. Under
-        # torch.distributed, DistributedPPO routes it through a DDP module (learn/distributed.py).
+        # The training forward: obs, actions, packing -> log_prob, entropy, value, mean, std.
+        # Under torch.distributed, DistributedPPO routes it through a DDP module
+        # (learn/distributed.py).
         self.train_forward = self.model.evaluate_with_dist
+        # Run the update's per-token layers on the real bodies and dofs only (run.pack_tokens).
+        self.pack_tokens = False
 
     # -- modes ----------------------------------------------------------------------------------
     def train_mode(self) -> None:
@@ -263,11 +266,14 @@ class PPO:
         sums: dict[str, torch.Tensor] = {}
         n = 0
         last_epoch_kl = torch.zeros((), device=self.device)
+        indices = self.storage.minibatch_indices(num_mb, cfg.num_epochs)
+        capacity = self._token_capacity(indices) if self.pack_tokens else None
 
-        for i, batch in enumerate(self.storage.minibatches(num_mb, cfg.num_epochs)):
+        for i, batch in enumerate(self.storage.minibatches(num_mb, cfg.num_epochs, indices=indices)):
             obs = batch["obs"]
             mask = obs["dof_mask"]
-            log_prob, entropy, value, mean, std = self.train_forward(obs, batch["actions"])
+            packing = None if capacity is None else self._packing(obs, capacity)
+            log_prob, entropy, value, mean, std = self.train_forward(obs, batch["actions"], packing)
 
             with torch.no_grad():
                 kl = masked_gaussian_kl(batch["means"], batch["stds"], mean, std, mask).mean()
@@ -337,6 +343,27 @@ class PPO:
         stats = dict(zip(keys, values))
         stats["learning_rate"] = self.learning_rate
         return stats
+
+    # Packed rows come in multiples of this: the matmuls' tiles stay aligned.
+    PACK_ROW_MULTIPLE = 64
+
+    def _token_capacity(self, indices: torch.Tensor) -> tuple[int, int]:
+        """Rows for the packed bodies and dofs of every minibatch of this update: the most real
+        ones in any minibatch, rounded up, never above the padded count. One host sync."""
+        bodies, dofs = self.storage.max_real_entries(indices)
+        size = indices.shape[1]
+        padded = size * self.storage.obs["body_mask"].shape[-1], size * self.storage.obs["dof_mask"].shape[-1]
+        m = self.PACK_ROW_MULTIPLE
+        return tuple(min(-(-max(real, 1) // m) * m, full) for real, full in zip((bodies, dofs), padded))
+
+    @staticmethod
+    def _packing(obs: Obs, capacity: tuple[int, int]) -> TokenPacking:
+        packing = plan_packing(obs["body_mask"], obs["dof_mask"], *capacity)
+        # The capacities change from update to update; marked dynamic, a compiled forward is
+        # traced once for all of them instead of once per value.
+        torch._dynamo.mark_dynamic(packing.body_rows, 0)
+        torch._dynamo.mark_dynamic(packing.dof_rows, 0)
+        return packing
 
     # -- the divergence guard -------------------------------------------------------------------
     def check_finite(self, stats: Mapping[str, float] | None = None, normalizer: bool = False) -> None:

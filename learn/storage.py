@@ -188,22 +188,45 @@ class RolloutStorage:
                 out[k] = buf.flatten(0, 1)[index]
         return out
 
+    def minibatch_indices(self, num_minibatches: int, num_epochs: int = 1,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+        """Flat sample indices of ``num_epochs * num_minibatches`` minibatches of equal size
+        N // num_minibatches, a random permutation per epoch (its remainder dropped)
+        -> (num_epochs * num_minibatches, size)."""
+        N = self.num_steps * self.num_envs
+        size = N // num_minibatches
+        if size == 0:
+            raise ValueError(f"{num_minibatches} minibatches for {N} samples")
+        perms = [torch.randperm(N, device=self.device, generator=generator)[: num_minibatches * size]
+                 for _ in range(num_epochs)]
+        return torch.stack(perms).view(num_epochs * num_minibatches, size)
+
+    def max_real_entries(self, indices: torch.Tensor) -> tuple[int, int]:
+        """The most real bodies and the most real dofs in any one minibatch of ``indices``
+        (from :meth:`minibatch_indices`). One host sync."""
+        counts = torch.stack([self.obs["body_mask"].sum(-1), self.obs["dof_mask"].sum(-1)], -1)
+        if self.freeze_structure:
+            per_sample = counts[indices % self.num_envs]
+        else:
+            per_sample = counts.flatten(0, 1)[indices]
+        bodies, dofs = per_sample.sum(1).amax(0).tolist()
+        return bodies, dofs
+
     def minibatches(
         self,
         num_minibatches: int,
         num_epochs: int = 1,
         generator: torch.Generator | None = None,
+        indices: torch.Tensor | None = None,
     ) -> Iterator[dict]:
-        """Yield ``num_epochs * num_minibatches`` minibatches of equal size N // num_minibatches
-        (the remainder of a random permutation is dropped each epoch).
+        """Yield the minibatches of ``indices`` (default: :meth:`minibatch_indices` of the
+        other arguments), ``num_epochs * num_minibatches`` of equal size N // num_minibatches.
 
         Each is a dict: ``obs`` (dict of (M, ...)), ``actions`` (M,D), ``log_probs``,
         ``values``, ``returns``, ``advantages`` (M,), ``means``, ``stds`` (M,D).
         """
-        N = self.num_steps * self.num_envs
-        size = N // num_minibatches
-        if size == 0:
-            raise ValueError(f"{num_minibatches} minibatches for {N} samples")
+        if indices is None:
+            indices = self.minibatch_indices(num_minibatches, num_epochs, generator)
         flat = {
             "actions": self.actions.flatten(0, 1),
             "log_probs": self.log_probs.flatten(),
@@ -213,10 +236,7 @@ class RolloutStorage:
             "means": self.means.flatten(0, 1),
             "stds": self.stds.flatten(0, 1),
         }
-        for _ in range(num_epochs):
-            perm = torch.randperm(N, device=self.device, generator=generator)
-            for i in range(num_minibatches):
-                idx = perm[i * size : (i + 1) * size]
-                batch = {k: v[idx] for k, v in flat.items()}
-                batch["obs"] = self.flat_obs(idx)
-                yield batch
+        for idx in indices:
+            batch = {k: v[idx] for k, v in flat.items()}
+            batch["obs"] = self.flat_obs(idx)
+            yield batch

@@ -52,6 +52,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--bodies", type=int, default=15)
     p.add_argument("--geoms", type=int, default=18)
     p.add_argument("--dofs", type=int, default=30)
+    # Bodies uniform in [min, max]: with 5..15, 67% of the body slots and about 45% of the dof
+    # slots are real, near the hexapod grammar's initial distribution (67% and 49%).
+    p.add_argument("--min-bodies", type=int, default=5)
     defaults = RunConfig()
     for name in SWITCHES:
         p.add_argument("--" + name.replace("_", "-"), choices=("auto", "on", "off"), default=getattr(defaults, name),
@@ -70,11 +73,12 @@ def count_flops(cfg: TrainConfig, structure_args: argparse.Namespace, num_envs: 
     FlopCounterMode, which counts the matmuls and attention of forward and backward passes."""
     counted = TrainConfig(model=cfg.model, ppo=cfg.ppo)
     counted.run.compile = "off"
-    counted.run.pack_attention = "off"  # the model's FLOPs, not those of the packed attention's padding
+    # The padded model's FLOPs, whatever the packing: TFLOP/s then compare like with like.
+    counted.run.pack_attention = counted.run.pack_tokens = "off"
     counted.ppo = PPOConfig(**{**vars(cfg.ppo), "num_steps": steps, "num_minibatches": 1, "minibatch_size": 1})
     g = torch.Generator().manual_seed(1)
     a = structure_args
-    structure = random_structure(num_envs, a.bodies, a.geoms, a.dofs, generator=g)
+    structure = random_structure(num_envs, a.bodies, a.geoms, a.dofs, a.min_bodies, generator=g)
     obs = {k: v.to(dev) for k, v in random_obs(structure, generator=g).items()}
     ppo = build_controller(counted, SimpleNamespace(bodies=a.bodies, dofs=a.dofs), num_envs, dev)
     zeros = torch.zeros(num_envs, device=dev)
@@ -95,7 +99,7 @@ def main(argv=None) -> int:
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     E, T = args.envs, args.steps
     g = torch.Generator().manual_seed(0)
-    structure = random_structure(E, args.bodies, args.geoms, args.dofs, generator=g)
+    structure = random_structure(E, args.bodies, args.geoms, args.dofs, args.min_bodies, generator=g)
     # A few distinct observations, so the normaliser and the rollout see changing inputs.
     bank = [{k: v.to(dev) for k, v in random_obs(structure, generator=g).items()} for _ in range(4)]
 
@@ -141,8 +145,8 @@ def main(argv=None) -> int:
         "rollout_mflop_per_env_step": rollout_flops / 1e6, "update_mflop_per_env_step": update_flops / 1e6,
         "rollout_tflops": rollout_flops * T * E / rollout / 1e12, "update_tflops": update_flops * T * E / update / 1e12,
     }
-    print(f"{card}, torch {torch.__version__}, compile {args.compile}, bf16 {bf16}, tf32 {args.tf32}, "
-          f"small matmuls {args.small_matmuls}: "
+    switches = ", ".join(f"{name} {getattr(args, name)}" for name in SWITCHES)
+    print(f"{card}, torch {torch.__version__}, {switches} (bf16 {bf16}): "
           f"{T} x act at {E} envs {rollout * 1e3:.0f} ms, update {update * 1e3:.0f} ms "
           f"({minibatches} minibatches, {result['update_minibatch_ms']:.1f} ms each), first iteration {first:.1f} s, "
           f"learner alone {result['learner_env_steps_per_s']:,.0f} env-steps/s")

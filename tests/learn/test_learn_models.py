@@ -329,6 +329,19 @@ def test_gpu_only_switches_are_on_with_cuda_by_default_and_never_elsewhere():
     assert "act" not in vars(ppo.model)  # graphed() would set it on the instance
 
 
+def test_token_packing_is_on_unless_off():
+    """run.pack_tokens: auto and on pack the update's tokens on any device; off keeps them padded."""
+    from nlimb.engine.model import PaddedSizes
+    from nlimb.learn.config import TrainConfig
+    from nlimb.learn.coopt import build_controller
+
+    sizes = PaddedSizes(links=4, bodies=4, dofs=6, geoms=5, spheres=10)
+    for setting, packs in (("auto", True), ("on", True), ("off", False)):
+        cfg = TrainConfig()
+        cfg.run.compile, cfg.run.pack_tokens = "off", setting
+        assert build_controller(cfg, sizes, num_envs=8, device=torch.device("cpu")).pack_tokens is packs
+
+
 def test_controller_with_packed_attention_matches_one_env_per_sequence():
     """The whole controller with four envs to an attention sequence (as run.pack_attention does
     on a GPU; here on the CPU's plain maths): the same means, values and gradients."""
@@ -353,3 +366,46 @@ def test_controller_with_packed_attention_matches_one_env_per_sequence():
     assert len(g4) == len(g1) > 10
     for a, b in zip(g4, g1):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("spare", [0, 5])
+def test_packed_tokens_match_the_padded_forward(spare):
+    """With a TokenPacking (run.pack_tokens: PPO's update runs the per-token layers on the real
+    rows only) the means, values and every gradient are the padded forward's, with garbage in
+    the padding, two encoder layers, and filler rows when the capacity exceeds the real count."""
+    from nlimb.learn.actor_critic import plan_packing
+
+    E, B, G, D = 10, 7, 9, 12
+    g = torch.Generator().manual_seed(4)
+    obs = fill_padding_with_garbage(random_obs(random_structure(E, B, G, D, generator=g), generator=g))
+    obs = {k: v.double() if v.is_floating_point() else v for k, v in obs.items()}
+    model = small_model(spec=ObsSpec(max_bodies=B, max_dofs=D), num_layers=2).double()
+    n_bodies, n_dofs = int(obs["body_mask"].sum()), int(obs["dof_mask"].sum())
+    assert n_bodies < E * B and n_dofs < E * D  # there is padding to drop
+    packing = plan_packing(obs["body_mask"], obs["dof_mask"], n_bodies + spare, n_dofs + spare)
+    assert packing.body_rows.shape == (n_bodies + spare,) and packing.dof_rows.shape == (n_dofs + spare,)
+    results = []
+    for p in (None, packing):
+        model.zero_grad()
+        mean, value = model(obs, p)
+        (mean.square().sum() + value.square().sum()).backward()
+        results.append((mean, value, [q.grad for q in model.parameters() if q.grad is not None]))
+    (m0, v0, g0), (m1, v1, g1) = results
+    assert torch.isfinite(m1).all() and torch.isfinite(v1).all()
+    torch.testing.assert_close(m1, m0)
+    torch.testing.assert_close(v1, v0)
+    assert len(g1) == len(g0) > 10
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b)
+
+
+def test_packing_drops_tokens_when_the_capacity_is_short():
+    """The test above is not vacuous: one row short of the real count, the outputs change."""
+    from nlimb.learn.actor_critic import plan_packing
+
+    obs = make_obs(E=6, B=6, G=9, D=8, seed=5)
+    model = small_model(spec=ObsSpec(max_bodies=6, max_dofs=8))
+    n_bodies, n_dofs = int(obs["body_mask"].sum()), int(obs["dof_mask"].sum())
+    mean0, value0 = model(obs)
+    mean1, value1 = model(obs, plan_packing(obs["body_mask"], obs["dof_mask"], n_bodies - 1, n_dofs))
+    assert not torch.allclose(value1, value0)

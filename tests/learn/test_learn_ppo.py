@@ -239,3 +239,79 @@ def test_adaptive_schedule_runs_on_the_device_without_host_reads(monkeypatch):
     for _ in range(8):
         ppo._adapt_learning_rate(torch.tensor(0.001))
     assert ppo.learning_rate == pytest.approx(2e-4, rel=1e-6)  # capped at max_lr
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_max_real_entries_counts_every_minibatch(freeze):
+    """The packing's capacity: the most real bodies and dofs of any minibatch, counted from the
+    same indices that minibatches() then serves."""
+    T, E = 4, 6
+    st = RolloutStorage(T, E, freeze_structure=freeze)
+    fill(st, ScriptedEnv(E, seed=2), T)
+    indices = st.minibatch_indices(3, num_epochs=2)
+    assert indices.shape == (6, 8)
+    batches = list(st.minibatches(3, indices=indices))
+    bodies = max(int(b["obs"]["body_mask"].sum()) for b in batches)
+    dofs = max(int(b["obs"]["dof_mask"].sum()) for b in batches)
+    assert st.max_real_entries(indices) == (bodies, dofs)
+
+
+def test_update_with_packed_tokens_matches_the_padded_update():
+    """run.pack_tokens: the same rollout, updated with and without packing, leaves the same
+    parameters and losses (float32 rounding apart) -- and the packing really was used."""
+    E = 8
+    env = ScriptedEnv(E, seed=4)
+    runs = []
+    for pack in (False, True):
+        torch.manual_seed(0)
+        ppo = PPO(small_model(), E, PPOConfig(num_steps=4, num_minibatches=2, num_epochs=2))
+        ppo.pack_tokens = pack
+        env.g.manual_seed(4)
+        obs = env.obs()
+        for _ in range(4):
+            ppo.act(obs)
+            obs, r, d, to = env.step()
+            ppo.process_env_step(r, d, to)
+        ppo.compute_returns(obs)
+        calls = []
+        forward = ppo.train_forward
+        ppo.train_forward = lambda o, a, packing: calls.append(packing) or forward(o, a, packing)
+        stats = ppo.update()
+        runs.append((stats, [p.detach().clone() for p in ppo.model.parameters()], calls))
+    (stats0, params0, calls0), (stats1, params1, calls1) = runs
+    assert all(c is None for c in calls0) and len(calls1) == 4
+    real = [c.body_rows.shape[0] for c in calls1]
+    assert max(real) < 16 * 5  # fewer rows than the padded 16 samples x 5 body slots
+    for k in ("policy_loss", "value_loss", "kl"):
+        assert stats1[k] == pytest.approx(stats0[k], rel=1e-4, abs=1e-6), k
+    for a, b in zip(params1, params0):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=2e-5)
+
+
+def test_packed_update_compiles_once_for_every_capacity():
+    """The packing's row counts change from update to update; marked dynamic, they must not
+    make torch.compile trace the update's forward again (a recompile costs seconds on a GPU)."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    torch.manual_seed(0)
+    E = 16
+    model = small_model()
+    model.compile(dynamic=False, backend="eager")  # tracing only: the guards are the same
+    ppo = PPO(model, E, PPOConfig(num_steps=4, num_minibatches=2, num_epochs=2))
+    ppo.pack_tokens = True
+    capacities = set()
+    for update in range(4):
+        g = torch.Generator().manual_seed(update)
+        structure = random_structure(E, 8, 12, 12, min_bodies=2 + update, generator=g)
+        for _ in range(4):
+            obs = random_obs(structure, generator=g)
+            ppo.act(obs)
+            ppo.process_env_step(torch.randn(E), torch.zeros(E, dtype=torch.bool))
+        ppo.compute_returns(obs)
+        capacities.add(ppo._token_capacity(ppo.storage.minibatch_indices(2, 2)))
+        ppo.update()
+    assert len(capacities) > 1  # the designs changed the row counts
+    assert counters["stats"]["unique_graphs"] == 2  # the rollout's no-grad forward, the update's
+    torch._dynamo.reset()
