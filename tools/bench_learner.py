@@ -66,19 +66,27 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def flop_count_config(cfg: TrainConfig, steps: int) -> TrainConfig:
+    """``cfg``'s network and PPO in eager mode, padded, for :func:`count_flops`."""
+    counted = TrainConfig(model=cfg.model, ppo=cfg.ppo)
+    # Nothing compiled: a frame that torch.compile meets under FlopCounterMode (a dispatch mode)
+    # is marked to be skipped for good, so the timed controller would then run eager.
+    counted.run.compile = counted.run.act_graph = "off"
+    # The padded model's FLOPs, whatever the packing: TFLOP/s then compare like with like.
+    counted.run.pack_attention = counted.run.pack_tokens = "off"
+    counted.ppo = PPOConfig(**{**vars(cfg.ppo), "num_steps": steps, "num_minibatches": 1, "minibatch_size": 1})
+    return counted
+
+
 def count_flops(cfg: TrainConfig, structure_args: argparse.Namespace, num_envs: int, steps: int,
                 dev: torch.device) -> tuple[float, float]:
     """(rollout, update) FLOPs per env step of the controller of ``cfg``: one eager iteration
     (``steps`` act calls on ``num_envs`` envs, then the returns and the PPO update) under
     FlopCounterMode, which counts the matmuls and attention of forward and backward passes."""
-    counted = TrainConfig(model=cfg.model, ppo=cfg.ppo)
-    counted.run.compile = "off"
-    # The padded model's FLOPs, whatever the packing: TFLOP/s then compare like with like.
-    counted.run.pack_attention = counted.run.pack_tokens = "off"
-    counted.ppo = PPOConfig(**{**vars(cfg.ppo), "num_steps": steps, "num_minibatches": 1, "minibatch_size": 1})
+    counted = flop_count_config(cfg, steps)
     g = torch.Generator().manual_seed(1)
     a = structure_args
-    structure = random_structure(num_envs, a.bodies, a.geoms, a.dofs, a.min_bodies, generator=g)
+    structure = random_structure(num_envs, a.bodies, a.geoms, a.dofs, min(a.min_bodies, a.bodies), generator=g)
     obs = {k: v.to(dev) for k, v in random_obs(structure, generator=g).items()}
     ppo = build_controller(counted, SimpleNamespace(bodies=a.bodies, dofs=a.dofs), num_envs, dev)
     zeros = torch.zeros(num_envs, device=dev)
@@ -99,7 +107,7 @@ def main(argv=None) -> int:
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     E, T = args.envs, args.steps
     g = torch.Generator().manual_seed(0)
-    structure = random_structure(E, args.bodies, args.geoms, args.dofs, args.min_bodies, generator=g)
+    structure = random_structure(E, args.bodies, args.geoms, args.dofs, min(args.min_bodies, args.bodies), generator=g)
     # A few distinct observations, so the normaliser and the rollout see changing inputs.
     bank = [{k: v.to(dev) for k, v in random_obs(structure, generator=g).items()} for _ in range(4)]
 

@@ -43,6 +43,19 @@ def test_bench_learner_writes_its_numbers(tmp_path, capsys):
     assert "update" in capsys.readouterr().out
 
 
+def test_bench_learner_counts_flops_with_nothing_compiled():
+    """A frame torch.compile meets under FlopCounterMode is skipped for good, so a compiled
+    count would leave the timed controller eager: the count's config compiles nothing."""
+    from nlimb.learn.config import TrainConfig
+
+    cfg = TrainConfig()
+    cfg.run.compile = cfg.run.act_graph = cfg.run.pack_tokens = cfg.run.pack_attention = "on"
+    counted = load_tool("bench_learner").flop_count_config(cfg, steps=4)
+    run = counted.run
+    assert (run.compile, run.act_graph, run.pack_attention, run.pack_tokens) == ("off",) * 4
+    assert counted.ppo.num_steps == 4 and counted.model == cfg.model
+
+
 @pytest.mark.slow
 def test_bench_resample_times_each_part_and_checks_the_fused_rows(tmp_path, capsys):
     tool = load_tool("bench_resample")
