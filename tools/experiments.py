@@ -29,9 +29,9 @@ Between GPU slots, each a fresh machine, the folder travels in part (tools/devic
     python tools/experiments.py pack --dir .exp/experiments --archive $OUT/experiments.tgz  # there
     python tools/experiments.py unpack --archive /work/.device/N/experiments.tgz           # here
 
-Each chunk records ``git rev-parse HEAD`` (``+dirty`` with uncommitted changes; where the tree
-travels without its .git, as to the GPU machine, give it as ``NLIMB_COMMIT=<hash>``) and the
-card (``torch.cuda.get_device_name()``, or CPU). The run folders must survive between slots:
+Each chunk records ``git rev-parse HEAD`` (``+dirty`` with uncommitted changes; in an exported
+copy, the commit it was exported at, since the GPU machine's tree has another .git; or
+``NLIMB_COMMIT=<hash>``) and the card (``torch.cuda.get_device_name()``, or CPU). The run folders must survive between slots:
 the state file names them relative to ``--dir``, so the folder can move as a whole.
 
 The protocol (``--profile``, ``--budget``, ``--seeds``, ``--terrains``, ``--methods``,
@@ -339,8 +339,22 @@ def last_metrics(path: Path) -> dict:
     return {}
 
 
+def running_commit(exp: Experiment) -> str:
+    """The commit of the code a chunk runs: NLIMB_COMMIT if set; in an exported copy, the
+    commit it was exported at (the GPU machine's copy of the tree travels with its own code but
+    not this checkout's .git); else :func:`git_commit`."""
+    if os.environ.get("NLIMB_COMMIT"):
+        return os.environ["NLIMB_COMMIT"]
+    carried = exp.root / CARRIED
+    if carried.exists():
+        exported_at = json.loads(carried.read_text()).get("commit")
+        if exported_at:
+            return exported_at
+    return git_commit()
+
+
 def git_commit() -> str:
-    """The commit that runs (NLIMB_COMMIT where the tree travels without .git), + if dirty."""
+    """The checkout's commit (NLIMB_COMMIT where the tree travels without .git), + if dirty."""
     root = Path(__file__).resolve().parent.parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
@@ -469,7 +483,7 @@ def close_abandoned_chunks(exp: Experiment) -> None:
 
 def command_run(exp: Experiment, args) -> int:
     close_abandoned_chunks(exp)
-    commit, card = git_commit(), card_name(exp)
+    commit, card = running_commit(exp), card_name(exp)
     started = time.monotonic()
     deadline = started + args.max_minutes * 60 if args.max_minutes is not None else math.inf
     stop = Stop()
@@ -649,7 +663,8 @@ def command_export(exp: Experiment, args) -> int:
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(exp.root / rel, tmp / rel)
         carried[str(rel)] = digest(tmp / rel)
-    (tmp / CARRIED).write_text(json.dumps({"from": str(exp.root.resolve()), "files": carried}, indent=1))
+    manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
+    (tmp / CARRIED).write_text(json.dumps(manifest, indent=1))
     replace_folder(tmp, dest)
     print(f"experiments: exported {len(files)} files, {size / 2**20:.1f} MiB, to {dest}")
     return 0

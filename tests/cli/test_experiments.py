@@ -109,7 +109,14 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
                                                       ("flat", "ablation-s0", "checkpoints")}
     assert all("milestones" in p.parts for p in in_checkpoints if p.parts[2] == "checkpoints" and p.parts[1] == "nlimb-s0")
     assert not any(p.suffix in (".gif", ".png", ".html", ".usda") or "tb" in p.parts for p in carried)
+    # The slot's chunks record the commit the copy was exported at, not the slot's own .git.
+    manifest = read_json(slot / ".carried.json")
+    assert manifest["commit"] == tool.git_commit()
+    (slot / ".carried.json").write_text(json.dumps({**manifest, "commit": "feedface"}))
+    chunks_here = {k: len(r["chunks"]) for k, r in read_json(exp / "state.json")["runs"].items()}
     assert tool.main(["run", "--dir", str(slot)]) == 0
+    in_slot = [c for k, r in read_json(slot / "state.json")["runs"].items() for c in r["chunks"][chunks_here[k]:]]
+    assert in_slot and {c["commit"] for c in in_slot} == {"feedface"}
     assert tool.main(["pack", "--dir", str(slot), "--archive", str(archive)]) == 0
     assert tool.main(["unpack", *base, "--archive", str(archive) + ".part00"]) == 0
     assert read_json(exp / "state.json") == read_json(slot / "state.json")
