@@ -48,8 +48,8 @@ class ConfigError(ValueError):
 
 
 # RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on;
-# act_graph and pack_attention never run elsewhere, learn/coopt.py cuda_opt_in; pack_tokens is
-# on everywhere unless off).
+# act_graph and pack_attention never run elsewhere, learn/coopt.py cuda_opt_in; pack_tokens's
+# auto is the CPU only, learn/coopt.py pack_tokens_on).
 SWITCHES = ("compile", "bf16", "tf32", "small_matmuls", "act_graph", "pack_attention", "pack_tokens")
 
 
@@ -82,8 +82,7 @@ class RunConfig:
     # the CPU's plain maths would only do more work), off
     pack_attention: str = "auto"
     # PPO's update runs the controller's per-token layers on the real body tokens and dofs only,
-    # packed into rows (learn/actor_critic.py: TokenPacking): auto and on (faster on the CPU
-    # too: the same maths on fewer rows), off
+    # packed into rows (learn/actor_critic.py: TokenPacking): auto (the CPU only), on, off
     pack_tokens: str = "auto"
 
 

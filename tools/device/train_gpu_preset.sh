@@ -3,8 +3,8 @@
 # by SIGTERM before the call's limit if it runs long (it then writes interim outputs), and its
 # run folder without checkpoints as $OUT/run_gpu_preset.tgz. `plain` as the second argument
 # turns the GPU-only switches off (the graphed act, the packed attention) for a baseline run; so
-# does a CUDA test lane that failed in an earlier call on this machine (/tmp/c1). `padded` keeps
-# the update's tokens padded (run.pack_tokens=off).
+# does a CUDA test lane that failed in an earlier call on this machine (/tmp/c1). `packed` packs
+# the update's tokens (run.pack_tokens=on).
 # Usage: train_gpu_preset.sh [SECONDS] [plain]
 set -uo pipefail
 limit=${1:-540}
@@ -13,8 +13,8 @@ start=$(date +%s)
 extra=()
 if [ "${2:-}" = plain ] || { [ -d /tmp/c1 ] && [ ! -e /tmp/c1/cuda_ok ]; }; then
   extra=(--set run.act_graph=off --set run.pack_attention=off)
-elif [ "${2:-}" = padded ]; then
-  extra=(--set run.pack_tokens=off)
+elif [ "${2:-}" = packed ]; then
+  extra=(--set run.pack_tokens=on)
 fi
 echo "extra settings: ${extra[*]:-none}" | tee "$OUT/train_gpu_preset.log"
 # The loop's clock and the return curve live in metrics.jsonl: copied out as the run goes, so
