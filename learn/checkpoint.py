@@ -98,11 +98,16 @@ class CheckpointWriter:
 MILESTONE_KEYS = ("algorithm", "counters", "ppo")
 
 
+def policy_only(ppo_state: dict) -> dict:
+    """A PPO state dict without its optimiser: what acting and evaluating need."""
+    return {key: value for key, value in ppo_state.items() if key != "optimizer"}
+
+
 def save_milestone(run_dir: str | Path, iteration: int, state: dict) -> Path:
     """A checkpoint kept for good (the generalisation study's), in checkpoints/milestones/: the
     controller (without its optimiser) and the counters; not resumable."""
     kept = {key: state[key] for key in MILESTONE_KEYS if key in state}
-    kept["ppo"] = {key: value for key, value in kept["ppo"].items() if key != "optimizer"}
+    kept["ppo"] = policy_only(kept["ppo"])
     return _write(Path(run_dir) / "checkpoints" / "milestones" / f"ckpt_{iteration:07d}.pt", iteration, kept)
 
 

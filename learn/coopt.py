@@ -357,6 +357,9 @@ class CoOptimizer:
         self.obs = self.env.obs
         self._zero_accumulators()
         self.steps_since_resample = 0
+        # How much of the padded layout the new designs fill: what padding costs the controller.
+        fill = torch.stack([self.obs["body_mask"].float().mean(), self.obs["dof_mask"].float().mean()])
+        out["design/body_slot_fill"], out["design/dof_slot_fill"] = (self.ctx.all_reduce(fill) / self.world_size).tolist()
         return out
 
     def _build(self, records) -> tuple[list, list, float]:

@@ -257,6 +257,12 @@ class Experiment:
     def path(self, relative: str) -> Path:
         return self.root / relative
 
+    def urgency(self, run: dict) -> tuple[bool, bool]:
+        """Sort key of the runs to do: a partial run first, then a study that can start, then
+        the plan's order (the sort is stable). Both hold data that every export must carry
+        until they finish: a partial run's checkpoint, the milestones the study reads."""
+        return self.record(run)["status"] != "partial", run["method"] != STUDY
+
     def blocked(self, run: dict) -> bool:
         """The study waits for its N-LIMB run."""
         return run["method"] == STUDY and \
@@ -490,8 +496,8 @@ def command_run(exp: Experiment, args) -> int:
     failed_now, chunks = set(), 0
     try:
         while stop.signal is None and (args.max_chunks is None or chunks < args.max_chunks):
-            todo = [r for r in exp.runs if matches(r["key"], args.only) and exp.record(r)["status"] != "done"
-                    and r["key"] not in failed_now and not exp.blocked(r)]
+            todo = sorted((r for r in exp.runs if matches(r["key"], args.only) and exp.record(r)["status"] != "done"
+                           and r["key"] not in failed_now and not exp.blocked(r)), key=exp.urgency)
             if not todo:
                 break
             now = time.monotonic()

@@ -3,6 +3,7 @@ with SIGTERM and resume, its state file, and the report it writes."""
 
 from __future__ import annotations
 
+import copy
 import json
 
 import pytest
@@ -58,6 +59,16 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
     assert "walls/ablation/s3" in capsys.readouterr().out
     assert tool.main(["run", "--dir", str(exp), "--only", "walls/nlimb/s0"]) == 2  # no seed 0 here
     assert "matches no run" in one_error_line(capsys)
+
+    # What runs next: a partial run, then a study that can start (both weigh on every export until
+    # they finish), then the plan's order.
+    planned = tool.Experiment(exp, state["protocol"], copy.deepcopy(state))
+    planned.state["runs"]["gaps/nlimb/s3"]["status"] = "done"
+    planned.state["runs"]["walls/nlimb/s3"]["status"] = "partial"
+    todo = [r["key"] for r in sorted(planned.runs, key=planned.urgency)
+            if planned.record(r)["status"] != "done" and not planned.blocked(r)]
+    assert todo == ["walls/nlimb/s3", "gaps/generalization/s3", "gaps/random-search/s3", "gaps/ablation/s3",
+                    "walls/random-search/s3", "walls/ablation/s3"]
 
     # A chunk its driver never closed (the driver was killed) is recorded as lost, and the run resumes.
     state["runs"]["gaps/nlimb/s3"]["active"] = {"index": 1, "env_steps_before": 0, "commit": "c", "card": "CPU"}

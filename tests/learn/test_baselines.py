@@ -87,6 +87,10 @@ def test_random_search_spends_the_budget_and_joins_the_nlimb_plot(nlimb_run, tmp
     assert "random-search" in (nlimb_run / "summary.md").read_text()
     assert (nlimb_run / "design_rewards.png").exists()
 
+    # The best pair's controller is kept without its optimiser (it is only ever evaluated).
+    best = load_checkpoint(out)["ppo"]
+    assert "optimizer" not in best and {"model", "normalizer"} <= set(best)
+
     # nlimb evaluate reads a baseline run folder too: its controller is the best candidate's.
     capsys.readouterr()
     assert cli.main(["evaluate", str(out), "--sample", "1"]) == 0

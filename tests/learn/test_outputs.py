@@ -251,3 +251,16 @@ def test_thread_setup(monkeypatch):
         assert configure_threads(1) == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_resample_logs_how_much_of_the_padding_the_designs_fill(small_grammar):
+    """design/body_slot_fill and dof_slot_fill: the new designs' share of the padded slots."""
+    from nlimb.learn.coopt import CoOptimizer
+
+    coopt = CoOptimizer(tiny_config(small_grammar))
+    out = coopt.resample()
+    bodies = sum(d.morphology.num_bodies for d in coopt.env.designs) / coopt.obs["body_mask"].numel()
+    assert 0.0 < out["design/body_slot_fill"] <= 1.0 and 0.0 < out["design/dof_slot_fill"] <= 1.0
+    assert out["design/body_slot_fill"] == pytest.approx(float(coopt.obs["body_mask"].float().mean()))
+    assert out["design/body_slot_fill"] == pytest.approx(bodies)
+    assert out["design/dof_slot_fill"] == pytest.approx(float(coopt.obs["dof_mask"].float().mean()))
