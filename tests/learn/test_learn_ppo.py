@@ -145,20 +145,26 @@ def test_minibatches_cover_the_rollout():
         assert set(b["obs"]) >= set(STRUCTURE_KEYS)
 
 
+def roll_out(ppo, env, steps):
+    """``steps`` of act, env step and process_env_step from env's observations, then the returns."""
+    obs = env.obs()
+    for _ in range(steps):
+        ppo.act(obs)
+        obs, r, d, to = env.step()
+        ppo.process_env_step(r, d, to)
+    ppo.compute_returns(obs)
+
+
 def test_state_dict_roundtrip():
     torch.manual_seed(0)
     env = ScriptedEnv(4)
     ppo = PPO(small_model(), 4, PPOConfig(num_steps=2, num_minibatches=1))
-    obs = env.obs()
-    for _ in range(2):
-        ppo.act(obs)
-        _, r, d, to = env.step()
-        ppo.process_env_step(r, d, to)
-    ppo.compute_returns(obs)
+    roll_out(ppo, env, 2)
     ppo.update()
     other = PPO(small_model(), 4, PPOConfig(num_steps=2, num_minibatches=1))
     other.load_state_dict(ppo.state_dict())
     assert other.learning_rate == ppo.learning_rate
+    obs = env.obs()
     torch.testing.assert_close(other.act_inference(obs), ppo.act_inference(obs))
 
 
@@ -208,12 +214,7 @@ def test_learning_rate_schedules(schedule):
     cfg = PPOConfig(num_steps=4, num_minibatches=2, num_epochs=2, schedule=schedule,
                     desired_kl=1e3, learning_rate=1e-4, max_lr=1e-3)
     ppo = PPO(small_model(), 8, cfg)
-    obs = env.obs()
-    for _ in range(cfg.num_steps):
-        ppo.act(obs)
-        obs, r, d, to = env.step()
-        ppo.process_env_step(r, d, to)
-    ppo.compute_returns(obs)
+    roll_out(ppo, env, cfg.num_steps)
     lr = ppo.update()["learning_rate"]
     assert ppo.optimizer.param_groups[0]["lr"] == lr
     if schedule == "fixed":
@@ -267,12 +268,7 @@ def test_update_with_packed_tokens_matches_the_padded_update():
         ppo = PPO(small_model(), E, PPOConfig(num_steps=4, num_minibatches=2, num_epochs=2))
         ppo.pack_tokens = pack
         env.g.manual_seed(4)
-        obs = env.obs()
-        for _ in range(4):
-            ppo.act(obs)
-            obs, r, d, to = env.step()
-            ppo.process_env_step(r, d, to)
-        ppo.compute_returns(obs)
+        roll_out(ppo, env, 4)
         calls = []
         forward = ppo.train_forward
         ppo.train_forward = lambda o, a, packing: calls.append(packing) or forward(o, a, packing)
