@@ -9,9 +9,10 @@ if [ ! -f "$dir/state.json" ]; then
   echo "no experiment in $dir: plan and export it here first (tools/experiments.py plan, then export)" | tee -a "$log"
   exit 2
 fi
-# The driver stops starting chunks after --max-minutes and gives a stopping run --grace (60 s);
-# the rest of the margin is the pack and the transfer.
-minutes=$(python3 -c "print(max(0.1, ($(left) - 150) / 60))")
+# The driver stops starting chunks after --max-minutes, and its last chunk is signalled --grace
+# (60 s) before that to exit in time; the 75 s left after it are the pack (about 20 s for 50 MB)
+# and the transfer. (With 150 s, a third of the call went unused.)
+minutes=$(python3 -c "print(max(0.1, ($(left) - 75) / 60))")
 timeout -s TERM -k 30 $(limit 40) python3 tools/experiments.py run --dir "$dir" --max-minutes "$minutes" 2>&1 | tee -a "$log"
 python3 tools/experiments.py pack --dir "$dir" --archive "$OUT/experiments.tgz" 2>&1 | tee -a "$log"
 python3 tools/experiments.py status --dir "$dir" 2>&1 | tee -a "$log"
