@@ -14,8 +14,8 @@ Data flow for E envs with B body slots, G geom slots, D dof slots (C = ``embed_d
     (h and the joins are never built: the heads' first layers apply their weights in blocks)
     (the heads' output layers are float32 reductions, also under autocast)
 
-With a :class:`TokenPacking` (PPO's update passes one) the per-token layers -- the encoder's
-projections, feed-forward and norms, and the heads -- run on the real bodies and dofs only,
+With a :class:`TokenPacking` (PPO's update passes one) the encoder's projections, feed-forward
+and norms and the heads run on the real bodies and dofs only (the embedding MLPs stay padded),
 gathered into (capacity, ...) rows; only the attention itself sees the padded (E,B) layout.
 
 Padding never changes an output: padded inputs are replaced by zeros before any layer (so
@@ -174,7 +174,8 @@ class TokenPacking(NamedTuple):
 def _pack_index(mask: torch.Tensor, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
     """mask (N,) bool, at most ``capacity`` True -> (rows (capacity,), slot (N,)) as in
     :class:`TokenPacking`. A stable sort keeps the real rows in order; the filler rows are
-    padding, whose inputs are zeros, so everything computed from them is finite."""
+    padded slots, whose tokens are finite (padded inputs are zeroed first), and their outputs
+    are never unpacked."""
     rows = torch.argsort((~mask).to(torch.uint8), stable=True)[:capacity]
     slot = (torch.cumsum(mask, 0) - 1).clamp(0, capacity - 1)
     return rows, slot

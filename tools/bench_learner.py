@@ -152,13 +152,15 @@ def main(argv=None) -> int:
         "learner_env_steps_per_s": T * E / (rollout + update),
         "rollout_mflop_per_env_step": rollout_flops / 1e6, "update_mflop_per_env_step": update_flops / 1e6,
         "rollout_tflops": rollout_flops * T * E / rollout / 1e12, "update_tflops": update_flops * T * E / update / 1e12,
+        # With --pack-tokens on the device does fewer: these rates are the padded model's work per second.
+        "flops_counted_for": "the padded model",
     }
     switches = ", ".join(f"{name} {getattr(args, name)}" for name in SWITCHES)
     print(f"{card}, torch {torch.__version__}, {switches} (bf16 {bf16}): "
           f"{T} x act at {E} envs {rollout * 1e3:.0f} ms, update {update * 1e3:.0f} ms "
           f"({minibatches} minibatches, {result['update_minibatch_ms']:.1f} ms each), first iteration {first:.1f} s, "
           f"learner alone {result['learner_env_steps_per_s']:,.0f} env-steps/s")
-    print(f"FLOPs per env step: rollout {rollout_flops / 1e6:.1f} M, update {update_flops / 1e6:.1f} M "
+    print(f"FLOPs per env step (the padded model's): rollout {rollout_flops / 1e6:.1f} M, update {update_flops / 1e6:.1f} M "
           f"({args.epochs} epochs); achieved: rollout {result['rollout_tflops']:.1f} TFLOP/s, "
           f"update {result['update_tflops']:.1f} TFLOP/s")
     if args.profile:

@@ -258,10 +258,13 @@ class Experiment:
         return self.root / relative
 
     def urgency(self, run: dict) -> tuple[bool, bool]:
-        """Sort key of the runs to do: a partial run first, then a study that can start, then
-        the plan's order (the sort is stable). Both hold data that every export must carry
-        until they finish: a partial run's checkpoint, the milestones the study reads."""
-        return self.record(run)["status"] != "partial", run["method"] != STUDY
+        """Sort key of the runs to do: a started run first (partial, or failed with steps
+        done), then a study that can start, then the plan's order (the sort is stable). Both
+        hold data that every export must carry until they finish: a started run's checkpoint,
+        the milestones the study reads."""
+        record = self.record(run)
+        started = record["status"] == "partial" or (record["status"] == "failed" and record["env_steps"] > 0)
+        return not started, run["method"] != STUDY
 
     def blocked(self, run: dict) -> bool:
         """The study waits for its N-LIMB run."""

@@ -65,10 +65,12 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
     planned = tool.Experiment(exp, state["protocol"], copy.deepcopy(state))
     planned.state["runs"]["gaps/nlimb/s3"]["status"] = "done"
     planned.state["runs"]["walls/nlimb/s3"]["status"] = "partial"
+    planned.state["runs"]["walls/ablation/s3"].update(status="failed", env_steps=64)  # it has a checkpoint
+    planned.state["runs"]["gaps/ablation/s3"]["status"] = "failed"  # failed at once: nothing to carry
     todo = [r["key"] for r in sorted(planned.runs, key=planned.urgency)
             if planned.record(r)["status"] != "done" and not planned.blocked(r)]
-    assert todo == ["walls/nlimb/s3", "gaps/generalization/s3", "gaps/random-search/s3", "gaps/ablation/s3",
-                    "walls/random-search/s3", "walls/ablation/s3"]
+    assert todo == ["walls/nlimb/s3", "walls/ablation/s3", "gaps/generalization/s3", "gaps/random-search/s3",
+                    "gaps/ablation/s3", "walls/random-search/s3"]
 
     # A chunk its driver never closed (the driver was killed) is recorded as lost, and the run resumes.
     state["runs"]["gaps/nlimb/s3"]["active"] = {"index": 1, "env_steps_before": 0, "commit": "c", "card": "CPU"}

@@ -53,7 +53,7 @@ def test_bench_learner_counts_flops_with_nothing_compiled():
     counted = load_tool("bench_learner").flop_count_config(cfg, steps=4)
     run = counted.run
     assert (run.compile, run.act_graph, run.pack_attention, run.pack_tokens) == ("off",) * 4
-    assert counted.ppo.num_steps == 4 and counted.model == cfg.model
+    assert counted.ppo.num_steps == 4 and counted.ppo.num_minibatches == 1
 
 
 @pytest.mark.slow

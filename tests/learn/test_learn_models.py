@@ -375,12 +375,16 @@ def test_controller_with_packed_attention_matches_one_env_per_sequence():
 def test_packed_tokens_match_the_padded_forward(spare):
     """With a TokenPacking (run.pack_tokens: PPO's update runs the per-token layers on the real
     rows only) the means, values and every gradient are the padded forward's, with garbage in
-    the padding, two encoder layers, and filler rows when the capacity exceeds the real count."""
+    the padding, an env of padding only, two encoder layers, and filler rows when the capacity
+    exceeds the real count."""
     from nlimb.learn.actor_critic import plan_packing
 
     E, B, G, D = 10, 7, 9, 12
     g = torch.Generator().manual_seed(4)
-    obs = fill_padding_with_garbage(random_obs(random_structure(E, B, G, D, generator=g), generator=g))
+    structure = random_structure(E, B, G, D, generator=g)
+    for key in ("body_mask", "geom_mask", "dof_mask"):  # env 3 is all padding
+        structure[key][3] = False
+    obs = fill_padding_with_garbage(random_obs(structure, generator=g))
     obs = {k: v.double() if v.is_floating_point() else v for k, v in obs.items()}
     model = small_model(spec=ObsSpec(max_bodies=B, max_dofs=D), num_layers=2).double()
     n_bodies, n_dofs = int(obs["body_mask"].sum()), int(obs["dof_mask"].sum())

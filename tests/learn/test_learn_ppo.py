@@ -276,8 +276,8 @@ def test_update_with_packed_tokens_matches_the_padded_update():
         runs.append((stats, [p.detach().clone() for p in ppo.model.parameters()], calls))
     (stats0, params0, calls0), (stats1, params1, calls1) = runs
     assert all(c is None for c in calls0) and len(calls1) == 4
-    real = [c.body_rows.shape[0] for c in calls1]
-    assert max(real) < 16 * 5  # fewer rows than the padded 16 samples x 5 body slots
+    rows = [c.body_rows.shape[0] for c in calls1]
+    assert max(rows) < 16 * 5  # fewer rows than the padded 16 samples x 5 body slots
     for k in ("policy_loss", "value_loss", "kl"):
         assert stats1[k] == pytest.approx(stats0[k], rel=1e-4, abs=1e-6), k
     for a, b in zip(params1, params0):
@@ -298,6 +298,8 @@ def test_packed_update_compiles_once_for_every_capacity():
     ppo = PPO(model, E, PPOConfig(num_steps=4, num_minibatches=2, num_epochs=2))
     ppo.pack_tokens = True
     capacities = set()
+    token_capacity = ppo._token_capacity
+    ppo._token_capacity = lambda indices: capacities.add(token_capacity(indices)) or token_capacity(indices)
     for update in range(4):
         g = torch.Generator().manual_seed(update)
         structure = random_structure(E, 8, 12, 12, min_bodies=2 + update, generator=g)
@@ -306,7 +308,6 @@ def test_packed_update_compiles_once_for_every_capacity():
             ppo.act(obs)
             ppo.process_env_step(torch.randn(E), torch.zeros(E, dtype=torch.bool))
         ppo.compute_returns(obs)
-        capacities.add(ppo._token_capacity(ppo.storage.minibatch_indices(2, 2)))
         ppo.update()
     assert len(capacities) > 1  # the designs changed the row counts
     assert counters["stats"]["unique_graphs"] == 2  # the rollout's no-grad forward, the update's

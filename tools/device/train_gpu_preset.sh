@@ -5,7 +5,7 @@
 # turns the GPU-only switches off (the graphed act, the packed attention) for a baseline run; so
 # does a CUDA test lane that failed in an earlier call on this machine (/tmp/c1). `packed` packs
 # the update's tokens (run.pack_tokens=on).
-# Usage: train_gpu_preset.sh [SECONDS] [plain]
+# Usage: train_gpu_preset.sh [SECONDS] [plain|packed]
 set -uo pipefail
 limit=${1:-540}
 rm -rf /tmp/runs && mkdir -p /tmp/runs
