@@ -1015,21 +1015,33 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
             mode = data["mode_design"]
             top = ", ".join(f"`{d['id']}` p {'n/a' if d.get('probability') is None else format(d['probability'], '.3g')}"
                             for d in data.get("top_designs", [])[:3])
-            speed = "" if best.get("forward_speed_mps") is None else f"; {best['forward_speed_mps']:.3f} m/s"
             distribution = (f"mode `{mode['id']}` p {mode['probability']:.3g}; top sampled: {top or '-'}; "
-                            f"converged: {'yes' if data['converged'] else 'no'}{speed}")
+                            f"converged: {'yes' if data['converged'] else 'no'}")
         else:
             design, description, distribution = data["best_design"], data["best_description"], "-"
         files = copied.get(run["key"], [])
         pictures = " ".join(f"![{run['key']}](results/{f})" for f in files
                             if f.endswith(".png") and Path(f).name not in PLOTS)
         gait = " ".join(f"[{Path(f).name}](results/{f})" for f in files if "/gait" in f) or "-"
-        rows.append(f"| {run['key']} | `{design}` | {description} | {distribution} | {gait} | {pictures or '-'} |")
+        rows.append(f"| {run['key']} | `{design}` | {description} | {gait_travel(exp.path(run['dir']))} | "
+                    f"{distribution} | {gait} | {pictures or '-'} |")
     if not rows:
         return []
-    return ["Best designs (the gait animation is kept for each method's winner on the terrain):", "",
-            "| run | best design | description | design distribution | gait | pictures |",
-            "|---|---|---|---|---|---|", *rows, ""]
+    return ["Best designs (the gait animation is kept for each method's winner on the terrain; travel is that "
+            "recorded deterministic episode's, along the course):", "",
+            "| run | best design | description | travel | design distribution | gait | pictures |",
+            "|---|---|---|---|---|---|---|", *rows, ""]
+
+
+def gait_travel(run_dir: Path) -> str:
+    """The forward distance, speed and length of the best design's recorded gait episode
+    (best_design.json's ``gait_episode``), or "-" where the run wrote none."""
+    try:
+        episode = json.loads((run_dir / "best_design.json").read_text())["gait_episode"]
+        return (f"{episode['forward_distance_m']:.1f} m at {episode['forward_speed_mps']:.2f} m/s "
+                f"in {episode['episode_s']:.1f} s{'' if episode['walking'] else ' (not walking)'}")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "-"
 
 
 def claims_section(exp: Experiment) -> list[str]:

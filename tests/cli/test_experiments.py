@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 
 import pytest
 from test_tools import load_tool
@@ -181,6 +182,9 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert read_json(docs / "results" / "state.json") == state
     assert (docs / "results" / "flat" / "ablation-s1" / "metrics.jsonl").exists()
     assert sum(1 for _ in (docs / "results").rglob("gait.html")) == 3  # each method's winner only
+    # Every finished run's best design with its gait episode's travel (distance, speed, time).
+    best_rows = [line for line in text.splitlines() if line.startswith("| flat/") and "` |" in line]
+    assert len(best_rows) == 6 and all(re.search(r"\| -?\d+\.\d m at -?\d+\.\d\d m/s in \d+\.\d s", r) for r in best_rows)
 
 
 def test_export_pack_unpack_move_only_what_changed_and_refuse_what_would_lose_work(tmp_path, capsys):
