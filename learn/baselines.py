@@ -145,8 +145,6 @@ class Search:
         else:
             self.ledger = state["ledger"]
             self.best, self.universal, self.stage = state["ppo"], state["universal"], state["stage"]
-            if self.best is not None:
-                self.best = policy_only(self.best)  # as train_design keeps it, also from older checkpoints
             drop_metrics_after(self.run_dir / "metrics.jsonl", state["iteration"])
         stage_steps = self.stage["state"]["counters"]["env_steps"] if self.stage else 0
         progress = copy.deepcopy(cfg)
@@ -168,7 +166,8 @@ class Search:
         the stage in progress. "ppo" is the best pair's controller: what `nlimb evaluate` loads
         from any run folder; it is only ever evaluated, so it is kept without its optimiser (at
         the gpu preset, a fifth of a checkpoint that travels between GPU slots)."""
-        return {"algorithm": self.algorithm, "ledger": self.ledger, "ppo": self.best, "universal": self.universal,
+        best = policy_only(self.best) if self.best is not None else None
+        return {"algorithm": self.algorithm, "ledger": self.ledger, "ppo": best, "universal": self.universal,
                 "stage": stage}
 
     def checkpoint(self) -> None:
@@ -218,7 +217,7 @@ class Search:
                   "returns": returns[0].tolist(), "return": float(returns[0].mean())}
         best = self.results.get(self.ledger["best"]) if self.ledger["best"] else None
         if best is None or result["return"] > best["return"]:
-            self.best, self.ledger["best"] = policy_only(trainer.ppo.state_dict()), name
+            self.best, self.ledger["best"] = trainer.ppo.state_dict(), name
         self.finish(name, result, iterations, trainer.env_steps + eval_steps)
         print(f"nlimb-train: {name}: design {design.id}, return {result['return']:.3f} after "
               f"{trainer.env_steps:,} training steps ({self.ledger['spent']:,} of {self.total:,} env steps spent)")

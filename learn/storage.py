@@ -179,14 +179,12 @@ class RolloutStorage:
     # -- sampling -------------------------------------------------------------------------------
     def flat_obs(self, index: torch.Tensor) -> Obs:
         """Observations of flat sample indices ``t * E + e`` (N,) -> dict of (N, ...)."""
-        out: Obs = {}
-        E = self.num_envs
-        for k, buf in self.obs.items():
-            if self.freeze_structure and k in STRUCTURE_KEYS:
-                out[k] = buf[index % E]
-            else:
-                out[k] = buf.flatten(0, 1)[index]
-        return out
+        return {k: self._at(buf, self.freeze_structure and k in STRUCTURE_KEYS, index) for k, buf in self.obs.items()}
+
+    def _at(self, buf: torch.Tensor, frozen: bool, index: torch.Tensor) -> torch.Tensor:
+        """Rows of flat sample indices ``t * E + e`` of a (T, E, ...) buffer, or of an (E, ...)
+        one stored once per rollout (``frozen``)."""
+        return buf[index % self.num_envs] if frozen else buf.flatten(0, 1)[index]
 
     def minibatch_indices(self, num_minibatches: int, num_epochs: int = 1,
                           generator: torch.Generator | None = None) -> torch.Tensor:
@@ -205,11 +203,7 @@ class RolloutStorage:
         """The most real bodies and the most real dofs in any one minibatch of ``indices``
         (from :meth:`minibatch_indices`). One host sync."""
         counts = torch.stack([self.obs["body_mask"].sum(-1), self.obs["dof_mask"].sum(-1)], -1)
-        if self.freeze_structure:
-            per_sample = counts[indices % self.num_envs]
-        else:
-            per_sample = counts.flatten(0, 1)[indices]
-        bodies, dofs = per_sample.sum(1).amax(0).tolist()
+        bodies, dofs = self._at(counts, self.freeze_structure, indices).sum(1).amax(0).tolist()
         return bodies, dofs
 
     def minibatches(

@@ -3,8 +3,8 @@
 # at this commit against .base/ on Gaps with Newton, the CUDA test lane, the learner bench with the
 # update's tokens packed and as nlimb-train runs it (each with a profile), and with EDGES=1 the
 # engine of both trees on the edge terrains, most needed first, each bounded so the call returns
-# its logs. Every step's files
-# (JSON, profile tables) go into $OUT/results.tgz as it ends; the log is $OUT/device.log.
+# its logs. Every step's files (JSON, profile tables) go into $OUT/results.tgz as it ends; the
+# log is $OUT/device.log.
 # Usage: check_and_bench.sh [SECONDS]
 source tools/device/begin.sh "${1:-540}"
 timeout $(limit 20) bash tools/device/engine_old_new.sh 16384 gaps 2>&1 | tee -a "$log"
