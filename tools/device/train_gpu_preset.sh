@@ -1,30 +1,39 @@
 #!/usr/bin/env bash
 # On the GPU machine (after setup.sh): `nlimb-train --preset gpu` (50M steps on Flat), stopped
 # by SIGTERM before the call's limit if it runs long (it then writes interim outputs), and its
-# run folder without checkpoints as $OUT/run_gpu_preset.tgz. `plain` as the second argument
-# turns the GPU-only switches off (the graphed act, the packed attention) for a baseline run; so
-# does a CUDA test lane that failed in an earlier call on this machine (/tmp/c1). `packed` packs
-# the update's tokens (run.pack_tokens=on).
-# Usage: train_gpu_preset.sh [SECONDS] [plain|packed]
+# run folder without checkpoints as $OUT/run_VARIANT.tgz, its log train_VARIANT.log and metrics
+# metrics_VARIANT.jsonl. Variants: `default`; `plain` turns the GPU-only switches off (the
+# graphed act, the packed attention) for a baseline run, as does a CUDA test lane that failed in
+# an earlier call on this machine (/tmp/c1); `packed` packs the update's tokens
+# (run.pack_tokens=on); `envs16k` runs 16,384 envs with the same minibatch size (twice the
+# minibatches an epoch, so the same gradient steps per sample).
+# Usage: train_gpu_preset.sh [SECONDS] [default|plain|packed|envs16k]
 set -uo pipefail
 limit=${1:-540}
-rm -rf /tmp/runs && mkdir -p /tmp/runs
+variant=${2:-default}
+dir=/tmp/runs/$variant
+rm -rf "$dir" && mkdir -p /tmp/runs
 start=$(date +%s)
 extra=()
-if [ "${2:-}" = plain ] || { [ -d /tmp/c1 ] && [ ! -e /tmp/c1/cuda_ok ]; }; then
+if [ "$variant" = plain ] || { [ -d /tmp/c1 ] && [ ! -e /tmp/c1/cuda_ok ]; }; then
   extra=(--set run.act_graph=off --set run.pack_attention=off)
-elif [ "${2:-}" = packed ]; then
-  extra=(--set run.pack_tokens=on)
 fi
-echo "extra settings: ${extra[*]:-none}" | tee "$OUT/train_gpu_preset.log"
+case "$variant" in
+  default|plain) ;;
+  packed) extra+=(--set run.pack_tokens=on) ;;
+  envs16k) extra+=(--set env.num_envs=16384) ;;
+  *) echo "train_gpu_preset.sh: unknown variant '$variant' (default, plain, packed, envs16k)" >&2; exit 2 ;;
+esac
+log="$OUT/train_$variant.log"
+echo "variant $variant, extra settings: ${extra[*]:-none}" | tee "$log"
 # The loop's clock and the return curve live in metrics.jsonl: copied out as the run goes, so
 # they come back even if the call ends while the interim outputs are written.
-( while sleep 15; do cp /tmp/runs/flat/metrics.jsonl "$OUT/metrics_gpu_preset.jsonl" 2>/dev/null; done ) &
+( while sleep 15; do cp "$dir/metrics.jsonl" "$OUT/metrics_$variant.jsonl" 2>/dev/null; done ) &
 copier=$!
-timeout -s TERM -k 30 "$limit" python3 -m nlimb.learn.train --preset gpu --out /tmp/runs/flat --no-progress "${extra[@]}" \
-    2>&1 | tee -a "$OUT/train_gpu_preset.log"
-echo "exit ${PIPESTATUS[0]} after $(( $(date +%s) - start )) s" | tee -a "$OUT/train_gpu_preset.log"
+timeout -s TERM -k 30 "$limit" python3 -m nlimb.learn.train --preset gpu --out "$dir" --no-progress "${extra[@]}" \
+    2>&1 | tee -a "$log"
+echo "exit ${PIPESTATUS[0]} after $(( $(date +%s) - start )) s" | tee -a "$log"
 kill $copier 2>/dev/null
-cp /tmp/runs/flat/metrics.jsonl "$OUT/metrics_gpu_preset.jsonl" 2>/dev/null
-tar czf "$OUT/run_gpu_preset.tgz" -C /tmp/runs --exclude=checkpoints flat
-ls -la /tmp/runs/flat | tee -a "$OUT/train_gpu_preset.log"
+cp "$dir/metrics.jsonl" "$OUT/metrics_$variant.jsonl" 2>/dev/null
+tar czf "$OUT/run_$variant.tgz" -C /tmp/runs --exclude=checkpoints "$variant"
+ls -la "$dir" | tee -a "$log"
