@@ -21,6 +21,7 @@ whichever run is unfinished.
     python tools/experiments.py run --only gaps/ablation  # only these runs (terrain/method/seed)
     python tools/experiments.py status
     python tools/experiments.py report                    # docs/results/ and docs/RESULTS.md
+    python tools/experiments.py restore --from docs/results   # a lost folder, rebuilt from a report
 
 Between GPU slots, each a fresh machine, the folder travels in part (tools/device/experiments_chunk.sh):
 
@@ -28,6 +29,13 @@ Between GPU slots, each a fresh machine, the folder travels in part (tools/devic
     python tools/experiments.py run --dir .exp/experiments --max-minutes 7   # there
     python tools/experiments.py pack --dir .exp/experiments --archive $OUT/experiments.tgz  # there
     python tools/experiments.py unpack --archive /work/.device/N/experiments.tgz           # here
+
+The experiment folder is the only home of unfinished runs' checkpoints and of the milestones a
+study starts from; ``report`` keeps the state file and every run's raw files (no checkpoints) in
+docs/results. If the folder is lost (a fresh workspace), ``restore --from docs/results`` rebuilds
+it: finished runs keep their results, an unfinished run starts again (its chunks kept as
+``lost_chunks``), and a study whose N-LIMB run lost its milestones waits for
+``redo --only TERRAIN/nlimb/SEED``.
 
 Each chunk records ``git rev-parse HEAD`` (``+dirty`` with uncommitted changes; in an exported
 copy, the commit it was exported at, since the GPU machine's tree has another .git; or
@@ -67,7 +75,7 @@ from matplotlib.figure import Figure  # no pyplot: figures for files only, no ba
 from nlimb.files import write_atomic
 from nlimb.learn import cli
 from nlimb.learn.baselines import plan_budget
-from nlimb.learn.checkpoint import list_checkpoints, load_checkpoint
+from nlimb.learn.checkpoint import list_checkpoints, list_milestones, load_checkpoint
 from nlimb.learn.config import ConfigError
 from nlimb.learn.logger import read_metrics
 from nlimb.learn.report import plot_generalization
@@ -267,9 +275,24 @@ class Experiment:
         return not started, run["method"] != STUDY
 
     def blocked(self, run: dict) -> bool:
-        """The study waits for its N-LIMB run."""
-        return run["method"] == STUDY and \
+        """The study waits for its N-LIMB run, and cannot start without that run's milestones."""
+        return run["method"] == STUDY and (
             self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]["status"] != "done"
+            or self.milestones_lost(run))
+
+    def milestones_lost(self, run: dict) -> bool:
+        """The study is unfinished, its N-LIMB run is done, and that run's milestone checkpoints
+        are gone (a folder rebuilt by ``restore``, which has no checkpoints)."""
+        nlimb = self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]
+        return run["method"] == STUDY and self.record(run)["status"] != "done" and nlimb["status"] == "done" \
+            and not list_milestones(self.path(nlimb_dir(run)))
+
+    def forget(self, run: dict, why: str) -> None:
+        """``run`` starts again: its chunks move to ``lost_chunks`` (with ``why``), and its steps
+        and wall time no longer count."""
+        record = self.record(run)
+        record.setdefault("lost_chunks", []).extend({**c, "lost": why} for c in record["chunks"])
+        record.update(status="pending", env_steps=0, wall_s=0.0, chunks=[])
 
     # ---- commands of a run -----------------------------------------------------------------
     def fresh_command(self, run: dict) -> list[str]:
@@ -362,6 +385,29 @@ def running_commit(exp: Experiment) -> str:
     return git_commit()
 
 
+# The folders whose files make the code a run executes (the package, its data, the presets).
+CODE_DIRS = ("nlimb", "engine", "kernels", "grammar", "learn", "assets")
+
+
+def code_digest(root: Path | None = None) -> str:
+    """SHA-256 (first 16 hex digits) of every file the runs execute or read, by path and
+    content: two chunks with the same digest ran the same code, whatever their commits (a commit
+    that changes only docs or tools leaves it). Computed from the files, so it holds on a GPU
+    machine whose tree travels without .git; links (the device's nlimb/engine -> ../engine) and
+    caches are skipped."""
+    root = root or Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for top in CODE_DIRS:
+        for folder, dirs, files in os.walk(root / top):
+            dirs[:] = sorted(d for d in dirs if d != "__pycache__" and not (Path(folder) / d).is_symlink())
+            for name in sorted(files):
+                path = Path(folder) / name
+                if path.is_symlink() or name.endswith((".pyc", ".tmp")):
+                    continue
+                h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
 def git_commit() -> str:
     """The checkout's commit (NLIMB_COMMIT where the tree travels without .git), + if dirty."""
     root = Path(__file__).resolve().parent.parent
@@ -400,7 +446,7 @@ class Stop:
             signal.signal(s, old)
 
 
-def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: str, card: str) -> str:
+def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: str, code: str, card: str) -> str:
     """One chunk of ``run`` until the monotonic time ``end`` (or ``--chunk-iterations``
     iterations); returns how it ended: finished, stopped, terminated, killed, interrupted
     (the driver was stopped) or failed."""
@@ -412,7 +458,7 @@ def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: 
     before = 0 if start_kind == "fresh" else exp.progress(run)
     first_iteration = last_metrics(metrics_path).get("iteration", 0) if start_kind != "fresh" else 0
     chunk = {"index": len(record["chunks"]) + 1, "started": now_utc(), "start": start_kind, "commit": commit,
-             "card": card, "host": platform.node(), "env_steps_before": before}
+             "code": code, "card": card, "host": platform.node(), "env_steps_before": before}
     record["status"], record["active"] = "running", chunk
     exp.save()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -490,9 +536,33 @@ def close_abandoned_chunks(exp: Experiment) -> None:
     exp.save()
 
 
+def forget_lost_progress(exp: Experiment) -> None:
+    """An unfinished run that recorded env steps but has no checkpoint left to resume from (its
+    folder was rebuilt by ``restore``) starts again, and says so."""
+    for run in exp.runs:
+        record = exp.record(run)
+        if record["status"] in ("done", "pending") or record["env_steps"] <= 0 or \
+                list_checkpoints(exp.path(run["dir"])):
+            continue
+        print(f"experiments: {run['key']}: its checkpoints are gone ({record['env_steps']:,} env steps "
+              "recorded); it starts again", flush=True)
+        exp.forget(run, "checkpoints gone")
+    exp.save()
+
+
+def report_lost_milestones(exp: Experiment) -> None:
+    for run in exp.runs:
+        if exp.milestones_lost(run):
+            nlimb = run_key(run["terrain"], "nlimb", run["seed"])
+            print(f"experiments: {run['key']} cannot start: the milestone checkpoints of {nlimb} are gone; "
+                  f"`experiments.py redo --only {nlimb}` runs it again, and the study after it", flush=True)
+
+
 def command_run(exp: Experiment, args) -> int:
     close_abandoned_chunks(exp)
-    commit, card = running_commit(exp), card_name(exp)
+    forget_lost_progress(exp)
+    report_lost_milestones(exp)
+    commit, code, card = running_commit(exp), code_digest(), card_name(exp)
     started = time.monotonic()
     deadline = started + args.max_minutes * 60 if args.max_minutes is not None else math.inf
     stop = Stop()
@@ -508,7 +578,7 @@ def command_run(exp: Experiment, args) -> int:
             if end - now < max(exp.profile.min_chunk_s, 1.0):
                 print(f"experiments: {(deadline - now) / 60:.1f} min left, too little for another chunk", flush=True)
                 break
-            ended = run_chunk(exp, todo[0], end, args, stop, commit, card)
+            ended = run_chunk(exp, todo[0], end, args, stop, commit, code, card)
             chunks += 1
             if ended == "failed":
                 failed_now.add(todo[0]["key"])
@@ -604,6 +674,52 @@ def print_status(exp: Experiment, only=None) -> None:
 
 def command_status(exp: Experiment, args) -> int:
     print_status(exp, args.only)
+    report_lost_milestones(exp)
+    return 0
+
+
+def command_redo(exp: Experiment, args) -> int:
+    """The runs of ``--only`` start again from nothing (an N-LIMB run's study with it, as it lives
+    in that run's folder); their folders here go, their chunks are kept as ``lost_chunks``."""
+    if not args.only:
+        raise DriverError("redo needs --only TERRAIN[/METHOD[/SEED]]: the runs to start again")
+    chosen = [r for r in exp.runs if matches(r["key"], args.only)]
+    chosen += [r for r in exp.runs if r["method"] == STUDY and r not in chosen
+               and any(c["method"] == "nlimb" and nlimb_dir(c) == nlimb_dir(r) for c in chosen)]
+    for run in chosen:
+        exp.forget(run, "redo")
+        shutil.rmtree(exp.path(run["dir"]), ignore_errors=True)
+        print(f"experiments: {run['key']} will start again")
+    exp.save()
+    return 0
+
+
+def command_restore(root: Path, args) -> int:
+    """Rebuilds the experiment folder from a report's copy (``--from docs/results``: the state file
+    and every run's raw files, no checkpoints), for when the folder itself was lost. Finished runs
+    keep their results; an unfinished one starts again when it next runs."""
+    if not args.source:
+        raise DriverError("restore needs --from FOLDER (a report's results/, e.g. docs/results)")
+    source = Path(args.source)
+    state = Experiment.load_state(source)
+    if state is None:
+        raise DriverError(f"{source} has no state.json: not a report's results folder")
+    if Experiment.load_state(root) is not None:
+        raise DriverError(f"{root} already holds an experiment; restore only rebuilds a lost one")
+    tmp = root.with_name(f"{root.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for path in source.rglob("*"):
+        rel = path.relative_to(source)
+        if path.is_file() and rel.parts[0] != "figures":
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, tmp / rel)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    replace_folder(tmp, root)
+    exp = Experiment(root, state["protocol"], state)
+    forget_lost_progress(exp)
+    print(f"experiments: restored {root} from {source}")
+    print_status(exp)
+    report_lost_milestones(exp)
     return 0
 
 
@@ -788,12 +904,15 @@ def mean_std(values: list[float]) -> str:
 
 def provenance(exp: Experiment, runs: list[dict]) -> str:
     """The commits and cards of the chunks behind ``runs``; flagged when they differ."""
-    commits = sorted({c["commit"] for r in runs for c in exp.record(r)["chunks"]})
-    cards = sorted({c["card"] for r in runs for c in exp.record(r)["chunks"]})
+    chunks = [c for r in runs for c in exp.record(r)["chunks"]]
+    commits = sorted({c["commit"][:12] for c in chunks})
+    cards = sorted({c["card"] for c in chunks})
     if not commits:
         return "no chunk has run yet"
-    text = f"commit {', '.join(c[:12] for c in commits)}; card {', '.join(cards)}"
-    return text + (" (**mixed**: these runs are not all from one commit and card)" if len(commits) > 1 or len(cards) > 1 else "")
+    # Chunks from before the digest was recorded count by their commit.
+    codes = {c.get("code") or f"commit {c['commit']}" for c in chunks}
+    text = f"commit {', '.join(commits)}; code {', '.join(sorted(codes))}; card {', '.join(cards)}"
+    return text + (" (**mixed**: these runs are not all from the same code and card)" if len(codes) > 1 or len(cards) > 1 else "")
 
 
 def png_bytes(fig) -> bytes:
@@ -942,13 +1061,17 @@ def command_report(exp: Experiment, args) -> int:
         out += terrain_section(exp, terrain, docs, results, copied)
     out += claims_section(exp)
     out += ["## Runs", "", "Which runs are done, and their chunks (`python tools/experiments.py status` shows the same):", "",
-            "| run | status | env steps | chunks | wall time | commit | card |", "|---|---|---|---|---|---|---|"]
+            "| run | status | env steps | chunks | wall time | commit | code | card |", "|---|---|---|---|---|---|---|---|"]
     for run in exp.runs:
         rec = exp.record(run)
         commits = sorted({c["commit"][:12] for c in rec["chunks"]})
+        codes = sorted({c.get("code", "-") for c in rec["chunks"]})
         cards = sorted({c["card"] for c in rec["chunks"]})
-        out.append(f"| {run['key']} | {rec['status']} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
-                   f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(cards) or '-'} |")
+        lost = sum(max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"]) for c in rec.get("lost_chunks", []))
+        status = rec["status"] + (f" ({lost:,} env steps lost, run again)" if lost else "")
+        out.append(f"| {run['key']} | {status} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
+                   f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
+                   f"{', '.join(cards) or '-'} |")
     out.append("")
     write_atomic(docs / "RESULTS.md", "\n".join(out))
     print(f"experiments: wrote {docs / 'RESULTS.md'} and {results}/")
@@ -1070,11 +1193,13 @@ def claims_section(exp: Experiment) -> list[str]:
 # ---- the command line -------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tools/experiments.py", description=__doc__.splitlines()[0])
-    p.add_argument("command", choices=["plan", "run", "status", "report", "export", "pack", "unpack"],
+    p.add_argument("command", choices=["plan", "run", "status", "report", "export", "pack", "unpack", "restore",
+                                        "redo"],
                    help="plan: fix the protocol in DIR/state.json and print its runs and estimated time; run: do "
                    "chunks; status: what is done; report: RESULTS.md and the raw data; export: copy what later "
                    "chunks read to --to, for a GPU slot; pack (there): what changed, as --archive's parts; "
-                   "unpack (here): lay those parts into DIR")
+                   "unpack (here): lay those parts into DIR; restore: rebuild a lost DIR from a report's "
+                   "--from results folder; redo: start the --only runs again")
     p.add_argument("--dir", default="runs/experiments", help="experiment folder: state.json, logs/, run folders")
     p.add_argument("--profile", choices=sorted(PROFILES), help="gpu: the real protocol (default); tiny: on the CPU, for the test")
     p.add_argument("--budget", type=float, help="env steps per run (gpu default 1e8)")
@@ -1094,6 +1219,7 @@ def parser() -> argparse.ArgumentParser:
                    help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
     p.add_argument("--to", help="export: the folder of the copy (replaced if it is an earlier export)")
+    p.add_argument("--from", dest="source", help="restore: a report's results folder (docs/results)")
     p.add_argument("--max-mib", type=float, default=56.0,
                    help="export: refuse a copy larger than this (a GPU call carries 64 MiB, the tree included)")
     p.add_argument("--archive", help="pack/unpack: PATH of the parts PATH.part00, PATH.part01, ...")
@@ -1115,10 +1241,12 @@ def main(argv=None) -> int:
         root = Path(args.dir)
         if args.command == "unpack":  # into a folder that may hold no experiment yet
             return command_unpack(root, args)
+        if args.command == "restore":
+            return command_restore(root, args)
         saved = Experiment.load_state(root)
         protocol = make_protocol(args, saved["protocol"] if saved else None)
         exp = Experiment(root, protocol, saved)
-        if saved is None and args.command in ("status", "report", "export", "pack"):
+        if saved is None and args.command in ("status", "report", "export", "pack", "redo"):
             raise DriverError(f"no state file in {root}: nothing has run there (start with: run --dir {root})")
         unmatched = [pattern for pattern in args.only or [] if not any(matches(r["key"], [pattern]) for r in exp.runs)]
         if unmatched:
@@ -1129,7 +1257,7 @@ def main(argv=None) -> int:
             root.mkdir(parents=True, exist_ok=True)
             exp.save()
         return {"plan": command_plan, "run": command_run, "status": command_status, "report": command_report,
-                "export": command_export, "pack": command_pack}[
+                "export": command_export, "pack": command_pack, "redo": command_redo}[
             args.command](exp, args)
     except DriverError as e:
         print(f"experiments: error: {e}", file=sys.stderr)

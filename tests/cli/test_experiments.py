@@ -65,6 +65,9 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
     # they finish), then the plan's order.
     planned = tool.Experiment(exp, state["protocol"], copy.deepcopy(state))
     planned.state["runs"]["gaps/nlimb/s3"]["status"] = "done"
+    milestones = exp / "gaps" / "nlimb-s3" / "checkpoints" / "milestones"
+    milestones.mkdir(parents=True)
+    (milestones / "ckpt_0000001.pt").write_bytes(b"milestone")  # what its study starts from
     planned.state["runs"]["walls/nlimb/s3"]["status"] = "partial"
     planned.state["runs"]["walls/ablation/s3"].update(status="failed", env_steps=64)  # it has a checkpoint
     planned.state["runs"]["gaps/ablation/s3"]["status"] = "failed"  # failed at once: nothing to carry
@@ -95,6 +98,7 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
         record = state["runs"][key]
         [chunk] = record["chunks"]
         assert record["status"] == "partial" and chunk["start"] == "fresh" and chunk["card"] == "CPU" and chunk["commit"]
+        assert chunk["code"] == tool.code_digest()
         # SIGTERM lands after the 3rd iteration is logged: the run stops at the end of the 3rd or 4th.
         assert chunk["env_steps_after"] in (3 * ITERATION, 4 * ITERATION) and chunk["wall_s"] > 0
     # N-LIMB stops at an iteration's end with a checkpoint; a process without a SIGTERM handler
@@ -243,3 +247,73 @@ def test_export_pack_unpack_move_only_what_changed_and_refuse_what_would_lose_wo
     (exp / "state.json").write_text(json.dumps(state))
     assert tool.main(["unpack", "--dir", str(exp), "--archive", str(archive)]) == 2
     assert "would lose progress" in one_error_line(capsys)
+
+
+def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path, capsys):
+    """The experiment folder is lost (only a report's results/ survived): `restore` rebuilds it;
+    a partial run without its checkpoints starts again, its chunks kept as lost; the study of a
+    finished N-LIMB run whose milestones are gone is blocked until `redo` runs that again."""
+    exp, results = tmp_path / "exp", tmp_path / "docs" / "results"
+    assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", "--terrains", "flat", "--seeds", "0"]) == 0
+    state = read_json(exp / "state.json")
+    chunk = {"index": 1, "start": "fresh", "commit": "c", "card": "CPU", "env_steps_before": 0, "wall_s": 5.0,
+             "exit": 143, "ended": "stopped", "env_steps_after": 96}
+    state["runs"]["flat/nlimb/s0"].update(status="done", env_steps=320, wall_s=9.0,
+                                          chunks=[{**chunk, "ended": "finished", "env_steps_after": 320}])
+    state["runs"]["flat/random-search/s0"].update(status="partial", env_steps=96, wall_s=5.0, chunks=[chunk])
+    (results / "flat" / "nlimb-s0").mkdir(parents=True)
+    (results / "flat" / "nlimb-s0" / "summary.json").write_text("{}")
+    (results / "flat" / "random-search-s0").mkdir(parents=True)
+    (results / "flat" / "random-search-s0" / "metrics.jsonl").write_text('{"iteration": 3, "env_steps": 96}\n')
+    (results / "figures").mkdir()
+    (results / "figures" / "returns_flat.png").write_bytes(b"PNG")
+    (results / "state.json").write_text(json.dumps(state))
+
+    assert tool.main(["restore", "--dir", str(exp), "--from", str(results)]) == 2  # exp holds one already
+    assert "already holds" in one_error_line(capsys)
+    assert tool.main(["restore", "--dir", str(tmp_path / "new"), "--from", str(tmp_path)]) == 2
+    assert "no state.json" in one_error_line(capsys)
+    assert not (tmp_path / "new").exists()
+
+    new = tmp_path / "restored"
+    assert tool.main(["restore", "--dir", str(new), "--from", str(results)]) == 0
+    out = capsys.readouterr().out
+    assert "flat/random-search/s0: its checkpoints are gone (96 env steps recorded)" in out
+    assert "flat/generalization/s0 cannot start" in out and "redo --only flat/nlimb/s0" in out
+    assert (new / "flat" / "nlimb-s0" / "summary.json").exists() and not (new / "figures").exists()
+    runs = read_json(new / "state.json")["runs"]
+    partial = runs["flat/random-search/s0"]
+    assert partial["status"] == "pending" and partial["env_steps"] == 0 and partial["wall_s"] == 0
+    assert partial["chunks"] == [] and partial["lost_chunks"] == [{**chunk, "lost": "checkpoints gone"}]
+    assert runs["flat/nlimb/s0"]["status"] == "done"
+    restored = tool.Experiment(new, state["protocol"], read_json(new / "state.json"))
+    study = next(r for r in restored.runs if r["method"] == "generalization")
+    assert restored.blocked(study)
+
+    assert tool.main(["redo", "--dir", str(new)]) == 2  # which runs?
+    assert "needs --only" in one_error_line(capsys)
+    assert tool.main(["redo", "--dir", str(new), "--only", "flat/nlimb"]) == 0
+    runs = read_json(new / "state.json")["runs"]
+    assert runs["flat/nlimb/s0"]["status"] == "pending" and runs["flat/nlimb/s0"]["lost_chunks"][0]["lost"] == "redo"
+    assert not (new / "flat" / "nlimb-s0").exists()
+    redone = tool.Experiment(new, state["protocol"], read_json(new / "state.json"))
+    assert redone.blocked(study) and not redone.milestones_lost(study)  # it waits for its run again
+
+
+def test_code_digest_changes_with_the_code_only(tmp_path):
+    """Chunks count as the same code when the files the runs execute are the same, whatever
+    else a commit changed; the device's package links and caches do not count."""
+    for top in tool.CODE_DIRS:
+        (tmp_path / top).mkdir()
+        (tmp_path / top / "__init__.py").write_text(f"# {top}\n")
+    first = tool.code_digest(tmp_path)
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "RESULTS.md").write_text("results")
+    (tmp_path / "learn" / "__pycache__").mkdir()
+    (tmp_path / "learn" / "__pycache__" / "x.pyc").write_bytes(b"cache")
+    (tmp_path / "nlimb" / "learn").symlink_to("../learn")
+    assert tool.code_digest(tmp_path) == first
+    (tmp_path / "learn" / "ppo.py").write_text("lr = 3e-4\n")
+    second = tool.code_digest(tmp_path)
+    (tmp_path / "learn" / "ppo.py").write_text("lr = 1e-3\n")
+    assert len({first, second, tool.code_digest(tmp_path)}) == 3
