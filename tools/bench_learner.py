@@ -41,6 +41,37 @@ from nlimb.learn.config import SWITCHES, RunConfig, TrainConfig
 from nlimb.learn.coopt import autocast, build_controller, setting_on
 from nlimb.learn.synthetic import random_obs, random_structure
 
+# Kernel names to the kind of work they do, first match wins: what bounds the update is read
+# from these totals (matmuls against memory-bound elementwise and normalisation kernels).
+KERNEL_KINDS = (
+    ("attention", ("fmha", "attention", "flash")),
+    ("matmul", ("triton_tem_",)),  # Inductor's matmul templates, before its other kernels
+    ("fused", ("triton_",)),  # Inductor's elementwise, reduction and norm kernels
+    ("matmul", ("gemm", "nvjet", "cutlass", "xmma", "cublas", "sm90_", "sm80_")),
+    ("optimizer", ("multi_tensor", "adam", "foreach")),
+    ("copy", ("memcpy", "memset", "copy_kernel", "catarraybatched")),
+)
+
+
+def kernel_kind(name: str) -> str:
+    """The kind of a GPU kernel, from its name (:data:`KERNEL_KINDS`; else "other")."""
+    lower = name.lower()
+    for kind, needles in KERNEL_KINDS:
+        if any(n in lower for n in needles):
+            return kind
+    return "other"
+
+
+def kernel_categories_ms(kernels) -> dict[str, float]:
+    """(name, self time [ms]) pairs of GPU kernels -> total ms per kind, largest first, and "total"."""
+    totals: dict[str, float] = {}
+    for name, ms in kernels:
+        kind = kernel_kind(name)
+        totals[kind] = totals.get(kind, 0.0) + ms
+    out = dict(sorted(((k, round(v, 3)) for k, v in totals.items()), key=lambda kv: -kv[1]))
+    out["total"] = round(sum(totals.values()), 3)
+    return out
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -170,7 +201,16 @@ def main(argv=None) -> int:
         with profile(activities=activities) as prof:
             iteration()
         key = "self_cuda_time_total" if dev.type == "cuda" else "self_cpu_time_total"
-        write_atomic(Path(args.profile), prof.key_averages().table(sort_by=key, row_limit=40, max_name_column_width=90))
+        averages = prof.key_averages()
+        table = averages.table(sort_by=key, row_limit=40, max_name_column_width=90)
+        if dev.type == "cuda":
+            categories = kernel_categories_ms(
+                (e.key, e.self_device_time_total / 1e3) for e in averages if e.device_type == torch.autograd.DeviceType.CUDA)
+            result["profile_kernel_ms"] = categories
+            table += "\n\nGPU kernel time of the profiled iteration by kind [ms]:\n" + "\n".join(
+                f"  {kind:<12} {ms:9.1f}" for kind, ms in categories.items()) + "\n"
+            print("profile, GPU kernel time by kind [ms]: " + ", ".join(f"{k} {v:.1f}" for k, v in categories.items()))
+        write_atomic(Path(args.profile), table)
     if args.out:
         write_atomic(Path(args.out), json.dumps(result, indent=2) + "\n")
     return 0

@@ -190,3 +190,21 @@ def test_compare_runs_names_bad_input_in_one_line(tmp_path, capsys, args, messag
     assert tool.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_bench_learner_sorts_kernels_by_kind():
+    """The profile's totals per kind of kernel, from names as a Hopper profile gives them."""
+    tool = load_tool("bench_learner")
+    kernels = [
+        ("nvjet_sm90_tst_128x192_64x5_2x1_v_bz_coopB_NNN", 20.0),
+        ("void cutlass::Kernel2<cutlass_80_tensorop_bf16_s16816gemm_relu_bf16_256x128_64x3_nt_align8>", 5.0),
+        ("fmha_cutlassB_bf16_aligned_64x64_k64_sm80(PyTorchMemEffAttention::AttentionBackwardKernel)", 8.0),
+        ("triton_per_fused__to_copy_add_native_layer_norm_backward_view_30", 2.0),
+        ("triton_per_fused__to_copy__unsafe_view_add_cat_expand_native_layer_norm_native_layer_no", 1.0),
+        ("triton_tem_fused_mm_3", 1.0),
+        ("void at::native::(anonymous namespace)::multi_tensor_apply_kernel<FusedAdam>", 1.0),
+        ("Memcpy DtoD (Device -> Device)", 0.5),
+        ("void at::native::vectorized_elementwise_kernel<4, at::native::FillFunctor<float>>", 0.25),
+    ]
+    assert tool.kernel_categories_ms(kernels) == {"matmul": 26.0, "attention": 8.0, "fused": 3.0, "optimizer": 1.0,
+                                                  "copy": 0.5, "other": 0.25, "total": 38.75}
