@@ -1067,8 +1067,10 @@ def command_report(exp: Experiment, args) -> int:
         commits = sorted({c["commit"][:12] for c in rec["chunks"]})
         codes = sorted({c.get("code", "-") for c in rec["chunks"]})
         cards = sorted({c["card"] for c in rec["chunks"]})
-        lost = sum(max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"]) for c in rec.get("lost_chunks", []))
-        status = rec["status"] + (f" ({lost:,} env steps lost, run again)" if lost else "")
+        lost = {}
+        for c in rec.get("lost_chunks", []):
+            lost[c["lost"]] = lost.get(c["lost"], 0) + max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"])
+        status = rec["status"] + "".join(f" ({n:,} env steps set aside: {why})" for why, n in lost.items() if n)
         out.append(f"| {run['key']} | {status} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
                    f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
                    f"{', '.join(cards) or '-'} |")
