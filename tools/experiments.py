@@ -30,12 +30,12 @@ Between GPU slots, each a fresh machine, the folder travels in part (tools/devic
     python tools/experiments.py pack --dir .exp/experiments --archive $OUT/experiments.tgz  # there
     python tools/experiments.py unpack --archive /work/.device/N/experiments.tgz           # here
 
-The experiment folder is the only home of unfinished runs' checkpoints and of the milestones a
-study starts from; ``report`` keeps the state file and every run's raw files (no checkpoints) in
-docs/results. If the folder is lost (a fresh workspace), ``restore --from docs/results`` rebuilds
-it: finished runs keep their results, an unfinished run starts again (its chunks kept as
-``lost_chunks``), and a study whose N-LIMB run lost its milestones waits for
-``redo --only TERRAIN/nlimb/SEED``.
+The experiment folder is the only home of unfinished runs' checkpoints; ``report`` keeps the
+state file and every run's raw files in docs/results, with the milestones (controllers only) of
+a finished N-LIMB run whose study has yet to finish. If the folder is lost (a fresh workspace),
+``restore --from docs/results`` rebuilds it: finished runs keep their results, an unfinished run
+starts again (its chunks kept as ``lost_chunks``), and a study whose N-LIMB run's milestones
+were not kept waits for ``redo --only TERRAIN/nlimb/SEED``.
 
 Each chunk records ``git rev-parse HEAD`` (``+dirty`` with uncommitted changes; in an exported
 copy, the commit it was exported at, since the GPU machine's tree has another .git; or
@@ -695,9 +695,9 @@ def command_redo(exp: Experiment, args) -> int:
 
 
 def command_restore(root: Path, args) -> int:
-    """Rebuilds the experiment folder from a report's copy (``--from docs/results``: the state file
-    and every run's raw files, no checkpoints), for when the folder itself was lost. Finished runs
-    keep their results; an unfinished one starts again when it next runs."""
+    """Rebuilds the experiment folder from a report's copy (``--from docs/results``: the state file,
+    every run's raw files and a waiting study's milestones), for when the folder itself was lost.
+    Finished runs keep their results; an unfinished one starts again when it next runs."""
     if not args.source:
         raise DriverError("restore needs --from FOLDER (a report's results/, e.g. docs/results)")
     source = Path(args.source)
@@ -1008,8 +1008,28 @@ def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, l
         for name in names:
             write_atomic(target / name, (source / name).read_bytes())
         copied[run["key"]] = [f"{run['dir']}/{n}" for n in names]
+        keep_milestones(exp, run, source, target)
     write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
     return copied
+
+
+def keep_milestones(exp: Experiment, run: dict, source: Path, target: Path) -> None:
+    """An N-LIMB run whose study has yet to finish: its milestone checkpoints (the controller
+    only) go with the raw data, so that ``restore`` can bring the study back after the folder is
+    lost; once the study is done (or has none) the copy goes."""
+    kept = target / "checkpoints" / "milestones"
+    study = next((r for r in exp.runs if r["method"] == STUDY and nlimb_dir(r) == run["dir"]), None)
+    waiting = run["method"] == "nlimb" and study is not None and exp.record(study)["status"] != "done"
+    milestones = list_milestones(source) if waiting else []
+    for stale in (kept.glob("ckpt_*.pt") if kept.exists() else []):
+        if stale.name not in {m.name for m in milestones}:
+            stale.unlink()
+    for path in milestones:
+        if not (kept / path.name).exists() or digest(kept / path.name) != digest(path):
+            write_atomic(kept / path.name, path.read_bytes())
+    for folder in (kept, kept.parent):
+        if folder.exists() and not any(folder.iterdir()):
+            folder.rmdir()
 
 
 def command_report(exp: Experiment, args) -> int:

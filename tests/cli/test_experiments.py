@@ -184,6 +184,7 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     if any(p["fraction"] is not None for p in study["checkpoints"]):
         assert "generalization_flat.png" in text and (docs / "results" / "figures" / "generalization_flat.png").exists()
     assert read_json(docs / "results" / "state.json") == state
+    assert not list((docs / "results").rglob("*.pt"))  # the study is done: no milestones kept
     assert (docs / "results" / "flat" / "ablation-s1" / "metrics.jsonl").exists()
     assert sum(1 for _ in (docs / "results").rglob("gait.html")) == 3  # each method's winner only
     # Every finished run's best design with its gait episode's travel (distance, speed, time).
@@ -298,6 +299,27 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     assert not (new / "flat" / "nlimb-s0").exists()
     redone = tool.Experiment(new, state["protocol"], read_json(new / "state.json"))
     assert redone.blocked(study) and not redone.milestones_lost(study)  # it waits for its run again
+
+    # The report keeps a finished N-LIMB run's milestones while its study waits, so a restore
+    # brings the study back; once the study is done the copy goes.
+    source, target = exp / "flat" / "nlimb-s0", results / "flat" / "nlimb-s0"
+    (source / "checkpoints" / "milestones").mkdir(parents=True)
+    (source / "checkpoints" / "milestones" / "ckpt_0000002.pt").write_bytes(b"milestone 2")
+    (target / "checkpoints" / "milestones").mkdir(parents=True)
+    (target / "checkpoints" / "milestones" / "ckpt_0000001.pt").write_bytes(b"stale")
+    planned = tool.Experiment(exp, state["protocol"], copy.deepcopy(state))
+    nlimb = next(r for r in planned.runs if r["key"] == "flat/nlimb/s0")
+    tool.keep_milestones(planned, nlimb, source, target)
+    assert [p.name for p in (target / "checkpoints" / "milestones").iterdir()] == ["ckpt_0000002.pt"]
+    (results / "state.json").write_text(json.dumps(planned.state))
+    again = tmp_path / "again"
+    assert tool.main(["restore", "--dir", str(again), "--from", str(results)]) == 0
+    assert "cannot start" not in capsys.readouterr().out
+    back = tool.Experiment(again, state["protocol"], read_json(again / "state.json"))
+    assert not back.blocked(study) and (again / "flat" / "nlimb-s0" / "checkpoints" / "milestones" / "ckpt_0000002.pt").exists()
+    planned.state["runs"]["flat/generalization/s0"]["status"] = "done"
+    tool.keep_milestones(planned, nlimb, source, target)
+    assert not (target / "checkpoints").exists()
 
 
 def test_code_digest_changes_with_the_code_only(tmp_path):
