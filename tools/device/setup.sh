@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
 # On the GPU machine, after .devpayload/a was copied to /opt/nlimb-stash by an earlier call:
-# installs warp+newton (payload half b), meshcat's wheels if carried (.whl/mc, from download_wheels.sh), usd-core if an
+# installs warp+newton (payload half b), meshcat's wheels if carried (.whl/mc, from download_wheels.sh,
+# or copied to /opt/nlimb-stash/mc with half a), usd-core if an
 # earlier call unpacked it to /opt/nlimb-usd, and symlinks that map nlimb.engine -> engine/ etc.
 # as the package does, without pip.
 # Source it: `source tools/device/setup.sh`.
 set -e
 [ -d /opt/nlimb-site/warp ] || bash .devpayload/b/install.sh
-if [ -d .whl/mc ]; then python3 -m pip install -q --no-index --no-deps --no-compile --target /opt/nlimb-site .whl/mc/*.whl; fi
+# The wheels come carried with this call, or were copied beside payload half a by the first call
+# (half b and .whl/mc together are more than one call carries).
+for wheels in .whl/mc /opt/nlimb-stash/mc; do
+  if [ -d "$wheels" ]; then python3 -m pip install -q --no-index --no-deps --no-compile --target /opt/nlimb-site "$wheels"/*.whl; break; fi
+done
 # In the working tree itself: `python3 -m` and `-c` put the cwd first on sys.path, where nlimb/
 # would otherwise shadow any import tree elsewhere.
 for d in grammar engine kernels learn assets; do ln -sfn "../$d" "nlimb/$d"; done
