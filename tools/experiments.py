@@ -680,7 +680,9 @@ def command_status(exp: Experiment, args) -> int:
 
 def command_redo(exp: Experiment, args) -> int:
     """The runs of ``--only`` start again from nothing (an N-LIMB run's study with it, as it lives
-    in that run's folder); their folders here go, their chunks are kept as ``lost_chunks``."""
+    in that run's folder); their folders here go, their chunks are kept as ``lost_chunks``. A
+    baseline that finished earlier keeps its result; only the redone N-LIMB run's own comparison
+    (its baselines.json and reward plot) lacks it unless that baseline is redone too."""
     if not args.only:
         raise DriverError("redo needs --only TERRAIN[/METHOD[/SEED]]: the runs to start again")
     chosen = [r for r in exp.runs if matches(r["key"], args.only)]
@@ -903,7 +905,8 @@ def mean_std(values: list[float]) -> str:
 
 
 def provenance(exp: Experiment, runs: list[dict]) -> str:
-    """The commits and cards of the chunks behind ``runs``; flagged when they differ."""
+    """The commits, code digests and cards of the chunks behind ``runs``; flagged when the code
+    or the card differ (commits that changed only docs or tools do not count)."""
     chunks = [c for r in runs for c in exp.record(r)["chunks"]]
     commits = sorted({c["commit"][:12] for c in chunks})
     cards = sorted({c["card"] for c in chunks})
