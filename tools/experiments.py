@@ -274,18 +274,19 @@ class Experiment:
         started = record["status"] == "partial" or (record["status"] == "failed" and record["env_steps"] > 0)
         return not started, run["method"] != STUDY
 
+    def nlimb_record(self, run: dict) -> dict:
+        """The state record of the N-LIMB run of ``run``'s terrain and seed (a study's source)."""
+        return self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]
+
     def blocked(self, run: dict) -> bool:
         """The study waits for its N-LIMB run, and cannot start without that run's milestones."""
-        return run["method"] == STUDY and (
-            self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]["status"] != "done"
-            or self.milestones_lost(run))
+        return run["method"] == STUDY and (self.nlimb_record(run)["status"] != "done" or self.milestones_lost(run))
 
     def milestones_lost(self, run: dict) -> bool:
         """The study is unfinished, its N-LIMB run is done, and that run's milestone checkpoints
         are gone (a folder rebuilt by ``restore``, which has no checkpoints)."""
-        nlimb = self.state["runs"][run_key(run["terrain"], "nlimb", run["seed"])]
-        return run["method"] == STUDY and self.record(run)["status"] != "done" and nlimb["status"] == "done" \
-            and not list_milestones(self.path(nlimb_dir(run)))
+        return run["method"] == STUDY and self.record(run)["status"] != "done" \
+            and self.nlimb_record(run)["status"] == "done" and not list_milestones(self.path(nlimb_dir(run)))
 
     def forget(self, run: dict, why: str) -> None:
         """``run`` starts again: its chunks move to ``lost_chunks`` (with ``why``), and its steps
@@ -523,6 +524,11 @@ def final_steps(exp: Experiment, run: dict) -> int:
     return int(data["env_steps"])
 
 
+def chunk_steps(chunk: dict) -> int:
+    """The env steps a chunk added (none if it ended before it logged any)."""
+    return max(0, (chunk.get("env_steps_after") or 0) - chunk["env_steps_before"])
+
+
 def close_abandoned_chunks(exp: Experiment) -> None:
     """A chunk left 'running' by a driver that was killed: recorded as lost, the run resumes."""
     for run in exp.runs:
@@ -539,15 +545,14 @@ def close_abandoned_chunks(exp: Experiment) -> None:
 def forget_lost_progress(exp: Experiment) -> None:
     """An unfinished run that recorded env steps but has no checkpoint left to resume from (its
     folder was rebuilt by ``restore``) starts again, and says so."""
-    for run in exp.runs:
-        record = exp.record(run)
-        if record["status"] in ("done", "pending") or record["env_steps"] <= 0 or \
-                list_checkpoints(exp.path(run["dir"])):
-            continue
-        print(f"experiments: {run['key']}: its checkpoints are gone ({record['env_steps']:,} env steps "
+    lost = [r for r in exp.runs if exp.record(r)["status"] not in ("done", "pending")
+            and exp.record(r)["env_steps"] > 0 and not list_checkpoints(exp.path(r["dir"]))]
+    for run in lost:
+        print(f"experiments: {run['key']}: its checkpoints are gone ({exp.record(run)['env_steps']:,} env steps "
               "recorded); it starts again", flush=True)
         exp.forget(run, "checkpoints gone")
-    exp.save()
+    if lost:
+        exp.save()
 
 
 def report_lost_milestones(exp: Experiment) -> None:
@@ -597,7 +602,7 @@ def estimate_s(exp: Experiment, run: dict, chunk_s: float) -> tuple[int, float]:
     steps = run_steps(exp, run)
     if exp.record(run)["status"] == "done":
         return 0, 0.0
-    done_steps = sum(max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"])
+    done_steps = sum(chunk_steps(c)
                      for key, rec in exp.state["runs"].items() if key.split("/")[1] == run["method"]
                      for c in rec["chunks"])
     done_wall = sum(c.get("wall_s") or 0 for key, rec in exp.state["runs"].items()
@@ -710,11 +715,8 @@ def command_restore(root: Path, args) -> int:
         raise DriverError(f"{root} already holds an experiment; restore only rebuilds a lost one")
     tmp = root.with_name(f"{root.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    for path in source.rglob("*"):
-        rel = path.relative_to(source)
-        if path.is_file() and rel.parts[0] != "figures":
-            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(path, tmp / rel)
+    # The report's figures are drawn again from the raw data; they are not the experiment's.
+    shutil.copytree(source, tmp, ignore=lambda folder, names: ["figures"] if Path(folder) == source else [])
     root.parent.mkdir(parents=True, exist_ok=True)
     replace_folder(tmp, root)
     exp = Experiment(root, state["protocol"], state)
@@ -1092,7 +1094,7 @@ def command_report(exp: Experiment, args) -> int:
         cards = sorted({c["card"] for c in rec["chunks"]})
         lost = {}
         for c in rec.get("lost_chunks", []):
-            lost[c["lost"]] = lost.get(c["lost"], 0) + max(0, (c.get("env_steps_after") or 0) - c["env_steps_before"])
+            lost[c["lost"]] = lost.get(c["lost"], 0) + chunk_steps(c)
         status = rec["status"] + "".join(f" ({n:,} env steps set aside: {why})" for why, n in lost.items() if n)
         out.append(f"| {run['key']} | {status} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
                    f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
