@@ -13,6 +13,8 @@ Data flow for E envs with B body slots, G geom slots, D dof slots (C = ``embed_d
     mean_d = action_head(h[body of d] || LayerNorm(joint MLP(dof_d)))        -> (E,D)
     (h and the joins are never built: the heads' first layers apply their weights in blocks)
     (the heads' output layers are float32 reductions, also under autocast)
+    (with run.bf16_norms the norms return bf16 under autocast: the tokens and the encoder's
+    residual stream are bf16, not float32; :class:`LayerNorm`)
 
 With a :class:`TokenPacking` (PPO's update passes one) the encoder's projections, feed-forward
 and norms and the heads run on the real bodies and dofs only (the embedding MLPs stay padded),
@@ -197,6 +199,29 @@ def _unpack(packed: torch.Tensor, slot: torch.Tensor, mask: torch.Tensor) -> tor
     return torch.where(mask, packed[slot], torch.zeros((), dtype=packed.dtype, device=packed.device))
 
 
+class LayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm`` that, with ``keep_autocast_dtype`` set and autocast on, returns the
+    autocast dtype instead of float32.
+
+    Autocast runs layer norms in float32 and returns float32, so every tensor between two norms
+    (the tokens, the encoder's residual stream) becomes float32 too, and the memory-bound
+    elementwise kernels around them move twice the bytes. The statistics and the affine map
+    stay float32 here (compiled, the up- and down-casts fuse into the norm's one kernel); only
+    the output is rounded. Without autocast it is ``nn.LayerNorm``.
+    """
+
+    keep_autocast_dtype = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        device = x.device.type
+        if not (self.keep_autocast_dtype and torch.is_autocast_enabled(device)):
+            return super().forward(x)
+        dtype = torch.get_autocast_dtype(device)
+        with torch.autocast(device, enabled=False):
+            out = F.layer_norm(x.float(), self.normalized_shape, self.weight, self.bias, self.eps)
+        return out.to(dtype)
+
+
 class EncoderLayer(nn.TransformerEncoderLayer):
     """``nn.TransformerEncoderLayer`` (pre-norm, batch first) whose self-attention block is
     written out with the layer's own parameters, so state dicts are those of the stock layer.
@@ -211,6 +236,13 @@ class EncoderLayer(nn.TransformerEncoderLayer):
     """
 
     envs_per_sequence: int | None = 1
+
+    def __init__(self, d_model: int, *args, **kwargs) -> None:
+        super().__init__(d_model, *args, **kwargs)
+        # Same parameters and initial values, so state dicts are unchanged.
+        eps = self.norm1.eps
+        self.norm1 = LayerNorm(d_model, eps=eps)
+        self.norm2 = LayerNorm(d_model, eps=eps)
 
     def _attend(self, qkv: torch.Tensor, padding: torch.Tensor) -> torch.Tensor:
         """qkv (E,L,3d) projected, padding (E,L) bool -> attention output (E,L,d), before
@@ -346,11 +378,11 @@ class ActorCritic(nn.Module):
         self.joint_mlp = mlp([spec.dof_dim, mlp_hidden, C])
         self.body_mlp = mlp([spec.body_dim, mlp_hidden, C])
         self.global_mlp = mlp([spec.global_dim, mlp_hidden, C])
-        self.geom_norm = nn.LayerNorm(C)
-        self.joint_norm = nn.LayerNorm(C)
-        self.body_norm = nn.LayerNorm(C)
-        self.global_norm = nn.LayerNorm(C)
-        self.dof_norm = nn.LayerNorm(C)  # per-dof embedding fed to the action head
+        self.geom_norm = LayerNorm(C)
+        self.joint_norm = LayerNorm(C)
+        self.body_norm = LayerNorm(C)
+        self.global_norm = LayerNorm(C)
+        self.dof_norm = LayerNorm(C)  # per-dof embedding fed to the action head
 
         # Learned tree positional encoding: own slot + parent slot (slot 0 = "no parent").
         self.index_embedding = nn.Embedding(spec.max_bodies, d)
@@ -388,6 +420,14 @@ class ActorCritic(nn.Module):
 
         n_std = 1 if log_std_mode == "scalar" else spec.max_dofs
         self.log_std = nn.Parameter(torch.full((n_std,), math.log(init_std)))
+
+    def keep_norms_in_autocast_dtype(self, on: bool) -> None:
+        """Under autocast, the layer norms return the autocast dtype (:class:`LayerNorm`), so
+        the tokens and the encoder's residual stream are bf16 rather than float32
+        (run.bf16_norms). No effect without autocast."""
+        for module in self.modules():
+            if isinstance(module, LayerNorm):
+                module.keep_autocast_dtype = on
 
     # -----------------------------------------------------------------------------------------
     def forward(self, obs: Obs, packing: TokenPacking | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -435,7 +475,9 @@ class ActorCritic(nn.Module):
         # bf16, like every other layer (exact for the one-hot).
         parent_table = self.parent_embedding.weight
         parent_e = F.one_hot(parent, parent_table.shape[0]).to(parent_table.dtype) @ parent_table
-        tokens = tokens + self.index_embedding.weight[:B].unsqueeze(0) + parent_e
+        # In the norms' dtype: float32, or the autocast dtype with low-precision norms.
+        index_e = self.index_embedding.weight[:B].unsqueeze(0)
+        tokens = tokens + index_e.to(tokens.dtype) + parent_e.to(tokens.dtype)
 
         # Keep slot 0 as a key even in an all-padding env: a query with every key masked gives
         # NaN from the softmax. Real envs always have their root there, so this changes nothing.

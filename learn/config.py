@@ -49,8 +49,9 @@ class ConfigError(ValueError):
 
 # RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on;
 # act_graph and pack_attention never run elsewhere, learn/coopt.py cuda_opt_in; pack_tokens's
-# auto is the CPU only, learn/coopt.py pack_tokens_on).
-SWITCHES = ("compile", "bf16", "tf32", "small_matmuls", "act_graph", "pack_attention", "pack_tokens")
+# auto is the CPU only, learn/coopt.py pack_tokens_on; bf16_norms acts only where bf16 does).
+SWITCHES = ("compile", "bf16", "tf32", "small_matmuls", "act_graph", "pack_attention", "pack_tokens",
+            "bf16_norms")
 
 
 @dataclass
@@ -84,6 +85,10 @@ class RunConfig:
     # PPO's update runs the controller's per-token layers on the real body tokens and dofs only,
     # packed into rows (learn/actor_critic.py: TokenPacking): auto (the CPU only), on, off
     pack_tokens: str = "auto"
+    # Wherever bf16 autocast runs, the controller's layer norms return bf16, so its tokens and
+    # the encoder's residual stream are bf16 rather than float32 (learn/actor_critic.py:
+    # LayerNorm): auto and on, off
+    bf16_norms: str = "auto"
 
 
 @dataclass

@@ -95,6 +95,7 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
         # Process-wide. It speeds the float32 matmuls: all of them without bf16, few with it
         # (docs/PERFORMANCE.md).
         torch.backends.cuda.matmul.allow_tf32 = True
+    model.keep_norms_in_autocast_dtype(cfg.run.bf16_norms != "off")
     for layer in model.encoder.layers:
         layer.envs_per_sequence = None if cuda_opt_in(cfg.run.pack_attention, device) else 1
     if setting_on(cfg.run.compile, device):

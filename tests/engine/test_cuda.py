@@ -128,3 +128,35 @@ def test_packed_attention_matches_one_env_per_sequence_on_cuda():
         torch.testing.assert_close(v0, v1, rtol=tol, atol=tol)
         for a, b in zip(g0, g1):
             torch.testing.assert_close(a, b, rtol=tol, atol=tol * max(1.0, b.abs().max().item()))
+
+
+def test_bf16_norms_on_cuda_compile_and_match_float32_norms():
+    """run.bf16_norms under CUDA autocast, where layer norms would return float32: the encoder's
+    residual stream is bf16, and the compiled model's outputs and gradients stay within bf16's
+    error of the float32-norm model's."""
+    E, bodies, dofs = 512, 15, 30
+    g = torch.Generator().manual_seed(0)
+    obs = {k: v.cuda() for k, v in random_obs(random_structure(E, bodies, 18, dofs, generator=g), generator=g).items()}
+    results = []
+    for setting in ("off", "on"):
+        cfg = TrainConfig()
+        cfg.run.tf32, cfg.run.bf16_norms = "off", setting
+        torch.manual_seed(0)
+        model = build_controller(cfg, SimpleNamespace(bodies=bodies, dofs=dofs), E, torch.device("cuda")).model
+        seen = []
+        hook = model.encoder.layers[0].register_forward_pre_hook(lambda mod, args: seen.append(args[0].dtype))
+        with torch.autocast("cuda", dtype=torch.bfloat16), torch.no_grad():
+            model.forward(obs)  # eager: model.compile() replaced __call__ only
+        hook.remove()
+        assert seen == [torch.bfloat16 if setting == "on" else torch.float32]
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            mean, value = model(obs)  # compiled (run.compile auto)
+        (mean.square().sum() + value.square().sum()).backward()
+        results.append((mean, value, [p.grad.clone() for p in model.parameters() if p.grad is not None]))
+    (m0, v0, g0), (m1, v1, g1) = results
+    assert len(g0) == len(g1) > 10
+    torch.testing.assert_close(m1, m0, rtol=5e-2, atol=5e-2 * m0.abs().max().item())
+    torch.testing.assert_close(v1, v0, rtol=5e-2, atol=5e-2 * v0.abs().max().item())
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=0.1, atol=0.1 * max(1e-3, b.abs().max().item()))
+    torch._dynamo.reset()

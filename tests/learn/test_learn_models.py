@@ -416,3 +416,68 @@ def test_packing_drops_tokens_when_the_capacity_is_short():
     mean0, value0 = model(obs)
     mean1, value1 = model(obs, plan_packing(obs["body_mask"], obs["dof_mask"], n_bodies - 1, n_dofs))
     assert not torch.allclose(value1, value0)
+
+
+def test_layer_norm_keeps_the_autocast_dtype_only_when_asked():
+    """LayerNorm with keep_autocast_dtype: float32 statistics and affine map, output rounded to
+    the autocast dtype; unset, or without autocast, it is nn.LayerNorm exactly. (CPU autocast
+    leaves a float32 input's layer norm in float32, as CUDA autocast does for every input.)"""
+    from nlimb.learn.actor_critic import LayerNorm
+
+    torch.manual_seed(0)
+    norm = LayerNorm(16)
+    with torch.no_grad():
+        norm.weight.normal_()
+        norm.bias.normal_()
+    x = (torch.randn(5, 7, 16) * 3 + 1).requires_grad_()
+    plain = torch.nn.functional.layer_norm(x, (16,), norm.weight, norm.bias, norm.eps)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        unset = norm(x)
+    assert unset.dtype == torch.float32
+    torch.testing.assert_close(unset, plain, rtol=0, atol=0)
+
+    norm.keep_autocast_dtype = True
+    torch.testing.assert_close(norm(x), plain, rtol=0, atol=0)  # no autocast: unchanged
+    for inp in (x, x.detach().bfloat16().requires_grad_()):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = norm(inp)
+        assert out.dtype == torch.bfloat16
+        ref = torch.nn.functional.layer_norm(inp.float(), (16,), norm.weight, norm.bias, norm.eps)
+        torch.testing.assert_close(out, ref.bfloat16(), rtol=0, atol=0)
+        norm.zero_grad()
+        out.float().square().sum().backward()
+        assert norm.weight.grad.dtype == torch.float32 and inp.grad.dtype == inp.dtype
+        assert torch.isfinite(norm.weight.grad).all() and norm.weight.grad.abs().sum() > 0
+
+
+def test_bf16_norms_give_a_bf16_residual_stream_and_the_same_outputs():
+    """keep_norms_in_autocast_dtype: under autocast the encoder sees bf16 tokens; means and
+    values stay float32 and close to the float32 model's, padded and packed alike; every
+    parameter still gets a gradient; the state dict is unchanged."""
+    from nlimb.learn.actor_critic import LayerNorm, plan_packing
+
+    model = ActorCritic(ObsSpec(max_bodies=15, max_dofs=30))
+    keys = set(model.state_dict())
+    norms = [m for m in model.modules() if isinstance(m, LayerNorm)]
+    assert len(norms) == 7 and not any(m.keep_autocast_dtype for m in norms)  # 5 embedding, 2 encoder
+    obs = fill_padding_with_garbage(make_obs(E=32, B=15, G=18, D=30))
+    with torch.no_grad():
+        mean0, v0 = model(obs)
+    model.keep_norms_in_autocast_dtype(True)
+    assert all(m.keep_autocast_dtype for m in norms) and set(model.state_dict()) == keys
+    seen = []
+    hook = model.encoder.layers[0].register_forward_pre_hook(lambda mod, args: seen.append(args[0].dtype))
+    packing = plan_packing(obs["body_mask"], obs["dof_mask"], int(obs["body_mask"].sum()), int(obs["dof_mask"].sum()))
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            mean, value = model(obs)
+            mean_p, value_p = model(obs, packing)
+    finally:
+        hook.remove()
+    assert seen == [torch.bfloat16]  # the packed path calls forward_packed, not the hook
+    for out, ref in ((mean, mean0), (value, v0), (mean_p, mean0), (value_p, v0)):
+        assert out.dtype == torch.float32
+        torch.testing.assert_close(out, ref, rtol=0.05, atol=0.05 * ref.abs().max().item())
+    (mean.square().sum() + value.square().sum()).backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None and n != "log_std"]
+    assert not missing, missing
