@@ -44,7 +44,6 @@ import json
 import platform
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -328,13 +327,6 @@ def card_name(device) -> str:
     return "cpu" + (f" ({platform.processor() or platform.machine()})")
 
 
-def git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-    except Exception:  # noqa: BLE001
-        return None
-
-
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -359,6 +351,8 @@ def main(argv=None):
     n_swap = min(args.swap_envs, max(args.envs))
     fresh_all = distinct_designs(grammar, n_swap * (args.repeats + 1), rng, exclude={d.id for d in pool})
     fresh = [fresh_all[k * n_swap : (k + 1) * n_swap] for k in range(args.repeats + 1)]
+    from nlimb.provenance import code_digest, git_commit
+
     try:
         import newton
 
@@ -370,7 +364,7 @@ def main(argv=None):
         "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
         "versions": {"python": platform.python_version(), "warp": wp.config.version, "newton": newton_version,
                      "torch": torch.__version__, "numpy": np.__version__},
-        "git_commit": git_commit(), "host": platform.node(),
+        "git_commit": git_commit(), "code": code_digest(), "host": platform.node(),
         "settings": {k: v for k, v in vars(args).items()}, "results": {},
     }
     log(f"bench on {report['card']}: envs {args.envs}, {len(pool)} designs, terrain {args.terrain}, "

@@ -40,6 +40,7 @@ from nlimb.learn import PPOConfig
 from nlimb.learn.config import SWITCHES, RunConfig, TrainConfig
 from nlimb.learn.coopt import autocast, build_controller, setting_on
 from nlimb.learn.synthetic import random_obs, random_structure
+from nlimb.provenance import code_digest, git_commit
 
 # Kernel names to the kind of work they do, first match wins: what bounds the update is read
 # from these totals (matmuls against memory-bound elementwise and normalisation kernels).
@@ -177,7 +178,8 @@ def main(argv=None) -> int:
     card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu"
     result = {
         "card": card, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join(sys.argv), "torch": torch.__version__, "settings": vars(args), "bf16": bf16,
+        "command": " ".join(sys.argv), "git_commit": git_commit(), "code": code_digest(),
+        "torch": torch.__version__, "settings": vars(args), "bf16": bf16,
         "first_iteration_s": first, "rollout_act_s": rollout, "update_s": update,
         "update_minibatch_ms": update / minibatches * 1e3,
         "learner_env_steps_per_s": T * E / (rollout + update),

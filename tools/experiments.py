@@ -79,6 +79,7 @@ from nlimb.learn.checkpoint import list_checkpoints, list_milestones, load_check
 from nlimb.learn.config import ConfigError
 from nlimb.learn.logger import read_metrics
 from nlimb.learn.report import plot_generalization
+from nlimb.provenance import code_digest, git_commit
 
 EXIT_BAD_INPUT = 2
 STATE_FORMAT, STATE_VERSION = "nlimb-experiments", 1
@@ -384,43 +385,6 @@ def running_commit(exp: Experiment) -> str:
         if exported_at:
             return exported_at
     return git_commit()
-
-
-# The folders whose files make the code a run executes (the package, its data, the presets).
-CODE_DIRS = ("nlimb", "engine", "kernels", "grammar", "learn", "assets")
-
-
-def code_digest(root: Path | None = None) -> str:
-    """SHA-256 (first 16 hex digits) of every file the runs execute or read, by path and
-    content: two chunks with the same digest ran the same code, whatever their commits (a commit
-    that changes only docs or tools leaves it). Computed from the files, so it holds on a GPU
-    machine whose tree travels without .git; links (the device's nlimb/engine -> ../engine) and
-    caches are skipped."""
-    root = root or Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for top in CODE_DIRS:
-        for folder, dirs, files in os.walk(root / top):
-            dirs[:] = sorted(d for d in dirs if d != "__pycache__" and not (Path(folder) / d).is_symlink())
-            for name in sorted(files):
-                path = Path(folder) / name
-                if path.is_symlink() or name.endswith((".pyc", ".tmp")):
-                    continue
-                h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
-
-
-def git_commit() -> str:
-    """The checkout's commit (NLIMB_COMMIT where the tree travels without .git), + if dirty."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.TimeoutExpired):
-        head = None
-    if head is None or head.returncode != 0:
-        return os.environ.get("NLIMB_COMMIT", "unknown")
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 def card_name(exp: Experiment) -> str:

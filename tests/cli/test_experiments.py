@@ -320,22 +320,3 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     planned.state["runs"]["flat/generalization/s0"]["status"] = "done"
     tool.keep_milestones(planned, nlimb, source, target)
     assert not (target / "checkpoints").exists()
-
-
-def test_code_digest_changes_with_the_code_only(tmp_path):
-    """Chunks count as the same code when the files the runs execute are the same, whatever
-    else a commit changed; the device's package links and caches do not count."""
-    for top in tool.CODE_DIRS:
-        (tmp_path / top).mkdir()
-        (tmp_path / top / "__init__.py").write_text(f"# {top}\n")
-    first = tool.code_digest(tmp_path)
-    (tmp_path / "docs").mkdir()
-    (tmp_path / "docs" / "RESULTS.md").write_text("results")
-    (tmp_path / "learn" / "__pycache__").mkdir()
-    (tmp_path / "learn" / "__pycache__" / "x.pyc").write_bytes(b"cache")
-    (tmp_path / "nlimb" / "learn").symlink_to("../learn")
-    assert tool.code_digest(tmp_path) == first
-    (tmp_path / "learn" / "ppo.py").write_text("lr = 3e-4\n")
-    second = tool.code_digest(tmp_path)
-    (tmp_path / "learn" / "ppo.py").write_text("lr = 1e-3\n")
-    assert len({first, second, tool.code_digest(tmp_path)}) == 3

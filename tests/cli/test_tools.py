@@ -33,6 +33,7 @@ def test_bench_learner_writes_its_numbers(tmp_path, capsys):
     assert tool.main(argv) == 0
     result = json.loads(out.read_text())
     assert result["settings"]["envs"] == 8 and result["bf16"] is False
+    assert result["git_commit"] and len(result["code"]) == 16  # the code it ran, as bench.py records
     assert result["update_s"] > 0 and result["rollout_act_s"] > 0 and result["learner_env_steps_per_s"] > 0
     # The update runs forward and backward (3x a forward: two products per matmul backward) over
     # every sample once per epoch, 2 epochs here.
