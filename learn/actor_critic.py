@@ -240,9 +240,10 @@ class EncoderLayer(nn.TransformerEncoderLayer):
     def __init__(self, d_model: int, *args, **kwargs) -> None:
         super().__init__(d_model, *args, **kwargs)
         # Same parameters and initial values, so state dicts are unchanged.
-        eps = self.norm1.eps
-        self.norm1 = LayerNorm(d_model, eps=eps)
-        self.norm2 = LayerNorm(d_model, eps=eps)
+        stock = self.norm1
+        like = dict(eps=stock.eps, bias=stock.bias is not None, device=stock.weight.device, dtype=stock.weight.dtype)
+        self.norm1 = LayerNorm(d_model, **like)
+        self.norm2 = LayerNorm(d_model, **like)
 
     def _attend(self, qkv: torch.Tensor, padding: torch.Tensor) -> torch.Tensor:
         """qkv (E,L,3d) projected, padding (E,L) bool -> attention output (E,L,d), before
@@ -420,11 +421,13 @@ class ActorCritic(nn.Module):
 
         n_std = 1 if log_std_mode == "scalar" else spec.max_dofs
         self.log_std = nn.Parameter(torch.full((n_std,), math.log(init_std)))
+        self.norms_keep_autocast_dtype = False  # keep_norms_in_autocast_dtype sets it
 
     def keep_norms_in_autocast_dtype(self, on: bool) -> None:
         """Under autocast, the layer norms return the autocast dtype (:class:`LayerNorm`), so
         the tokens and the encoder's residual stream are bf16 rather than float32
         (run.bf16_norms). No effect without autocast."""
+        self.norms_keep_autocast_dtype = on
         for module in self.modules():
             if isinstance(module, LayerNorm):
                 module.keep_autocast_dtype = on
@@ -475,9 +478,11 @@ class ActorCritic(nn.Module):
         # bf16, like every other layer (exact for the one-hot).
         parent_table = self.parent_embedding.weight
         parent_e = F.one_hot(parent, parent_table.shape[0]).to(parent_table.dtype) @ parent_table
-        # In the norms' dtype: float32, or the autocast dtype with low-precision norms.
         index_e = self.index_embedding.weight[:B].unsqueeze(0)
-        tokens = tokens + index_e.to(tokens.dtype) + parent_e.to(tokens.dtype)
+        if self.norms_keep_autocast_dtype:
+            # Else the float32 table would promote the bf16 norms' tokens back to float32.
+            index_e, parent_e = index_e.to(tokens.dtype), parent_e.to(tokens.dtype)
+        tokens = tokens + index_e + parent_e
 
         # Keep slot 0 as a key even in an all-padding env: a query with every key masked gives
         # NaN from the softmax. Real envs always have their root there, so this changes nothing.

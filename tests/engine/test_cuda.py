@@ -137,8 +137,23 @@ def test_bf16_norms_on_cuda_compile_and_match_float32_norms():
     E, bodies, dofs = 512, 15, 30
     g = torch.Generator().manual_seed(0)
     obs = {k: v.cuda() for k, v in random_obs(random_structure(E, bodies, 18, dofs, generator=g), generator=g).items()}
+    try:
+        results = _bf16_norm_runs(obs, E, bodies, dofs)
+    finally:
+        torch._dynamo.reset()
+    (m0, v0, g0), (m1, v1, g1) = results
+    assert len(g0) == len(g1) > 10
+    torch.testing.assert_close(m1, m0, rtol=5e-2, atol=5e-2 * m0.abs().max().item())
+    torch.testing.assert_close(v1, v0, rtol=5e-2, atol=5e-2 * v0.abs().max().item())
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=0.1, atol=0.1 * max(1e-3, b.abs().max().item()))
+
+
+def _bf16_norm_runs(obs, E, bodies, dofs):
+    """The compiled controller with run.bf16_norms off, then at its default (auto): (mean, value,
+    gradients) of each, after checking the encoder's input dtype in an eager forward."""
     results = []
-    for setting in ("off", "on"):
+    for setting in ("off", "auto"):
         cfg = TrainConfig()
         cfg.run.tf32, cfg.run.bf16_norms = "off", setting
         torch.manual_seed(0)
@@ -148,15 +163,9 @@ def test_bf16_norms_on_cuda_compile_and_match_float32_norms():
         with torch.autocast("cuda", dtype=torch.bfloat16), torch.no_grad():
             model.forward(obs)  # eager: model.compile() replaced __call__ only
         hook.remove()
-        assert seen == [torch.bfloat16 if setting == "on" else torch.float32]
+        assert seen == [torch.bfloat16 if setting == "auto" else torch.float32]
         with torch.autocast("cuda", dtype=torch.bfloat16):
             mean, value = model(obs)  # compiled (run.compile auto)
         (mean.square().sum() + value.square().sum()).backward()
         results.append((mean, value, [p.grad.clone() for p in model.parameters() if p.grad is not None]))
-    (m0, v0, g0), (m1, v1, g1) = results
-    assert len(g0) == len(g1) > 10
-    torch.testing.assert_close(m1, m0, rtol=5e-2, atol=5e-2 * m0.abs().max().item())
-    torch.testing.assert_close(v1, v0, rtol=5e-2, atol=5e-2 * v0.abs().max().item())
-    for a, b in zip(g1, g0):
-        torch.testing.assert_close(a, b, rtol=0.1, atol=0.1 * max(1e-3, b.abs().max().item()))
-    torch._dynamo.reset()
+    return results

@@ -463,9 +463,15 @@ def test_bf16_norms_give_a_bf16_residual_stream_and_the_same_outputs():
     obs = fill_padding_with_garbage(make_obs(E=32, B=15, G=18, D=30))
     with torch.no_grad():
         mean0, v0 = model(obs)
+    seen = []
+    hook = model.encoder.layers[0].register_forward_pre_hook(lambda mod, args: seen.append(args[0].dtype))
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        model(obs)
+    hook.remove()
+    assert seen == [torch.float32]  # unset: the float32 position tables promote the tokens, as before
     model.keep_norms_in_autocast_dtype(True)
     assert all(m.keep_autocast_dtype for m in norms) and set(model.state_dict()) == keys
-    seen = []
+    seen.clear()
     hook = model.encoder.layers[0].register_forward_pre_hook(lambda mod, args: seen.append(args[0].dtype))
     packing = plan_packing(obs["body_mask"], obs["dof_mask"], int(obs["body_mask"].sum()), int(obs["dof_mask"].sum()))
     try:
@@ -481,3 +487,20 @@ def test_bf16_norms_give_a_bf16_residual_stream_and_the_same_outputs():
     (mean.square().sum() + value.square().sum()).backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None and n != "log_std"]
     assert not missing, missing
+
+
+def test_build_controller_sets_bf16_norms_from_the_run_switch():
+    """run.bf16_norms: auto (the default) and on keep the norms in the autocast dtype, off does not."""
+    from types import SimpleNamespace
+
+    from nlimb.learn.actor_critic import LayerNorm
+    from nlimb.learn.config import TrainConfig
+    from nlimb.learn.coopt import build_controller
+
+    for setting, expected in (("auto", True), ("on", True), ("off", False)):
+        cfg = TrainConfig()
+        cfg.run.bf16_norms = setting
+        model = build_controller(cfg, SimpleNamespace(bodies=6, dofs=8), 4, torch.device("cpu")).model
+        norms = [m for m in model.modules() if isinstance(m, LayerNorm)]
+        assert len(norms) == 7 and {m.keep_autocast_dtype for m in norms} == {expected}, setting
+        assert model.norms_keep_autocast_dtype is expected

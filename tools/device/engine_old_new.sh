@@ -12,7 +12,8 @@ newton=(--newton-max-envs $envs --newton-steps 2 --newton-repeats 1 --newton-war
 [ "${3:-newton}" = no-newton ] && newton=(--skip-newton)
 src=/opt/nlimb-src-base
 rm -rf $src && mkdir -p $src/nlimb && cp .base/nlimb/*.py $src/nlimb/
-for d in grammar engine kernels learn assets; do ln -s "$PWD/.base/$d" $src/nlimb/$d; done
+# Links beside nlimb/ too, so a base whose bench records nlimb.provenance's code digest finds the code.
+for d in grammar engine kernels learn assets; do ln -s "$PWD/.base/$d" $src/nlimb/$d; ln -s "$PWD/.base/$d" $src/$d; done
 common="--device cuda --envs $envs --designs 256 --steps 10 --repeats 3 --warmup 10"
 if [ "$part" != edges ]; then
 PYTHONPATH=/opt/nlimb-site:$src python3 .base/tools/bench.py $common --terrain gaps --skip-newton \

@@ -5,10 +5,10 @@
 # Every step's files go into $OUT/results.tgz as it ends; the run's are $OUT/run_default.tgz,
 # train_default.log and metrics_default.jsonl; the log is $OUT/device.log.
 # Usage: learner_ab_and_train.sh [SECONDS] [FLAG] [TAG]   (FLAG: bench_learner's flag of a run.*
-# switch, default --bf16-norms; TAG names the files, default bf16_norms)
+# switch, default --bf16-norms; TAG names the files, default the flag's switch: bf16_norms)
 source tools/device/begin.sh "${1:-560}"
 flag=${2:---bf16-norms}
-switch=${3:-bf16_norms}
+switch=${3:-$(echo "${flag#--}" | tr - _)}
 mkdir -p /tmp/c1 && rm -f /tmp/c1/cuda_ok
 timeout $(limit 20) python3 -m pytest -q -m cuda tests/engine/test_cuda.py -p no:cacheprovider 2>&1 | tee -a "$log"
 [ "${PIPESTATUS[0]}" = 0 ] && touch /tmp/c1/cuda_ok
