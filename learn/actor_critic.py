@@ -421,13 +421,16 @@ class ActorCritic(nn.Module):
 
         n_std = 1 if log_std_mode == "scalar" else spec.max_dofs
         self.log_std = nn.Parameter(torch.full((n_std,), math.log(init_std)))
-        self.norms_keep_autocast_dtype = False  # keep_norms_in_autocast_dtype sets it
+
+    @property
+    def norms_keep_autocast_dtype(self) -> bool:
+        """Whether the layer norms return the autocast dtype (all of them, or none)."""
+        return self.geom_norm.keep_autocast_dtype
 
     def keep_norms_in_autocast_dtype(self, on: bool) -> None:
         """Under autocast, the layer norms return the autocast dtype (:class:`LayerNorm`), so
         the tokens and the encoder's residual stream are bf16 rather than float32
         (run.bf16_norms). No effect without autocast."""
-        self.norms_keep_autocast_dtype = on
         for module in self.modules():
             if isinstance(module, LayerNorm):
                 module.keep_autocast_dtype = on

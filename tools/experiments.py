@@ -509,8 +509,12 @@ def close_abandoned_chunks(exp: Experiment) -> None:
 def forget_lost_progress(exp: Experiment) -> None:
     """An unfinished run that recorded env steps but has no checkpoint left to resume from (its
     folder was rebuilt by ``restore``) starts again, and says so."""
-    lost = [r for r in exp.runs if exp.record(r)["status"] not in ("done", "pending")
-            and exp.record(r)["env_steps"] > 0 and not list_checkpoints(exp.path(r["dir"]))]
+    def progress_lost(run: dict) -> bool:
+        record = exp.record(run)
+        return record["status"] not in ("done", "pending") and record["env_steps"] > 0 \
+            and not list_checkpoints(exp.path(run["dir"]))
+
+    lost = [r for r in exp.runs if progress_lost(r)]
     for run in lost:
         print(f"experiments: {run['key']}: its checkpoints are gone ({exp.record(run)['env_steps']:,} env steps "
               "recorded); it starts again", flush=True)
@@ -990,8 +994,9 @@ def keep_milestones(exp: Experiment, run: dict, source: Path, target: Path) -> N
     study = next((r for r in exp.runs if r["method"] == STUDY and nlimb_dir(r) == run["dir"]), None)
     waiting = run["method"] == "nlimb" and study is not None and exp.record(study)["status"] != "done"
     milestones = list_milestones(source) if waiting else []
+    names = {m.name for m in milestones}
     for stale in (kept.glob("ckpt_*.pt") if kept.exists() else []):
-        if stale.name not in {m.name for m in milestones}:
+        if stale.name not in names:
             stale.unlink()
     for path in milestones:
         if not (kept / path.name).exists() or digest(kept / path.name) != digest(path):
