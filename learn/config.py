@@ -49,7 +49,7 @@ class ConfigError(ValueError):
 
 # RunConfig's auto/on/off settings ("auto": on for CUDA only, learn/coopt.py setting_on;
 # act_graph and pack_attention never run elsewhere, learn/coopt.py cuda_opt_in; pack_tokens's
-# auto is the CPU only, learn/coopt.py pack_tokens_on; bf16_norms acts only where bf16 does).
+# auto is on everywhere; bf16_norms acts only where bf16 does).
 SWITCHES = ("compile", "bf16", "tf32", "small_matmuls", "act_graph", "pack_attention", "pack_tokens",
             "bf16_norms")
 
@@ -83,7 +83,7 @@ class RunConfig:
     # the CPU's plain maths would only do more work), off
     pack_attention: str = "auto"
     # PPO's update runs the controller's per-token layers on the real body tokens and dofs only,
-    # packed into rows (learn/actor_critic.py: TokenPacking): auto (the CPU only), on, off
+    # packed into rows (learn/actor_critic.py: TokenPacking): auto and on (everywhere), off
     pack_tokens: str = "auto"
     # Wherever bf16 autocast runs, the controller's layer norms return bf16, so its tokens and
     # the encoder's residual stream are bf16 rather than float32 (learn/actor_critic.py:

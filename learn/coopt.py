@@ -113,7 +113,8 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     if cuda_opt_in(cfg.run.act_graph, device):
         model.act = graphed(model.act)  # an instance attribute: state_dict and checkpoints unchanged
     ppo = dist_ctx.controller(model, num_envs, cfg.ppo)
-    ppo.pack_tokens = pack_tokens_on(cfg.run.pack_tokens, device)
+    # The update is faster packed on both kinds of device (docs/PERFORMANCE.md).
+    ppo.pack_tokens = cfg.run.pack_tokens != "off"
     return ppo
 
 
@@ -124,13 +125,6 @@ def cuda_opt_in(setting: str, device: torch.device) -> bool:
     evaluate, runs plain, and the CPU never packs the attention (its plain maths would only do
     more work on the longer sequences)."""
     return setting != "off" and device.type == "cuda"
-
-
-def pack_tokens_on(setting: str, device: torch.device) -> bool:
-    """run.pack_tokens: "auto" packs on the CPU only, where the update is faster for it; with
-    CUDA the packed rows' dynamic shapes cost more compile time than the update saved in the
-    one run measured (docs/PERFORMANCE.md). "on" packs anywhere."""
-    return setting == "on" or (setting == "auto" and device.type == "cpu")
 
 
 def graphed(act):

@@ -329,20 +329,18 @@ def test_gpu_only_switches_are_on_with_cuda_by_default_and_never_elsewhere():
     assert "act" not in vars(ppo.model)  # graphed() would set it on the instance
 
 
-def test_token_packing_auto_is_the_cpu_only():
-    """run.pack_tokens: auto packs the update's tokens on the CPU and not with CUDA; on packs
-    anywhere; off never."""
+def test_token_packing_is_on_unless_switched_off():
+    """run.pack_tokens: auto and on pack the update's tokens (on every device: the rule reads
+    no device), off never."""
     from nlimb.engine.model import PaddedSizes
     from nlimb.learn.config import TrainConfig
-    from nlimb.learn.coopt import build_controller, pack_tokens_on
+    from nlimb.learn.coopt import build_controller
 
-    cuda, cpu = torch.device("cuda"), torch.device("cpu")
-    assert pack_tokens_on("on", cuda) and not pack_tokens_on("auto", cuda) and not pack_tokens_on("off", cuda)
     sizes = PaddedSizes(links=4, bodies=4, dofs=6, geoms=5, spheres=10)
     for setting, packs in (("auto", True), ("on", True), ("off", False)):
         cfg = TrainConfig()
         cfg.run.compile, cfg.run.pack_tokens = "off", setting
-        assert build_controller(cfg, sizes, num_envs=8, device=cpu).pack_tokens is packs
+        assert build_controller(cfg, sizes, num_envs=8, device=torch.device("cpu")).pack_tokens is packs
 
 
 def test_controller_with_packed_attention_matches_one_env_per_sequence():

@@ -3,24 +3,25 @@
 # (carried: `git archive BASE nlimb grammar engine kernels learn assets tools | tar -x -C .base`)
 # and this tree, on Gaps with Newton, then on the two edge heightfields of tools/edge_terrains.py
 # (no Newton), one run. Writes $OUT/bench_{base,new}.json (Gaps) and
-# $OUT/bench_{base,new}_{gaps,steps}_at_spawn.json; the log goes to stdout.
-# Usage: engine_old_new.sh [ENVS] [all|gaps|edges] [newton|no-newton]
+# $OUT/bench_{base,new}_{gaps,steps}_at_spawn.json; the log goes to stdout. Part gaps-new times
+# this tree alone on Gaps (with Newton), for figures that need one commit only.
+# Usage: engine_old_new.sh [ENVS] [all|gaps|gaps-new|edges] [newton|no-newton]
 set -uo pipefail
 envs=${1:-16384}
 part=${2:-all}
 newton=(--newton-max-envs $envs --newton-steps 2 --newton-repeats 1 --newton-warmup 1)
 [ "${3:-newton}" = no-newton ] && newton=(--skip-newton)
 src=/opt/nlimb-src-base
-rm -rf $src && mkdir -p $src/nlimb && cp .base/nlimb/*.py $src/nlimb/
-# Links beside nlimb/ too, so a base whose bench records nlimb.provenance's code digest finds the code.
-for d in grammar engine kernels learn assets; do ln -s "$PWD/.base/$d" $src/nlimb/$d; ln -s "$PWD/.base/$d" $src/$d; done
+[ "$part" = gaps-new ] || bash tools/device/base_src.sh
 common="--device cuda --envs $envs --designs 256 --steps 10 --repeats 3 --warmup 10"
-if [ "$part" != edges ]; then
+if [ "$part" = all ] || [ "$part" = gaps ]; then
 PYTHONPATH=/opt/nlimb-site:$src python3 .base/tools/bench.py $common --terrain gaps --skip-newton \
     --out "$OUT/bench_base.json" 2>&1
+fi
+if [ "$part" != edges ]; then
 python3 tools/bench.py $common --terrain gaps "${newton[@]}" --out "$OUT/bench_new.json" 2>&1
 fi
-[ "$part" = gaps ] && exit 0
+[ "$part" = gaps ] || [ "$part" = gaps-new ] && exit 0
 python3 tools/edge_terrains.py --out /tmp/edge
 for name in gaps_at_spawn steps_at_spawn; do
   PYTHONPATH=/opt/nlimb-site:$src python3 .base/tools/bench.py $common --terrain /tmp/edge/$name.npy --skip-newton \

@@ -5,12 +5,12 @@
 # metrics_VARIANT.jsonl. Variants: `default`; `plain` turns the GPU-only switches off (the
 # graphed act, the packed attention) for a baseline run, as does a CUDA test lane that failed in
 # an earlier call on this machine (/tmp/c1); `packed` packs the update's tokens
-# (run.pack_tokens=on); `envs16k` runs 16,384 envs with the same minibatch size (twice the
-# minibatches an epoch, so the same gradient steps per sample); `envs16k_steps16` runs 16,384
-# envs for 16 steps an iteration with designs resampled every 512 control steps, so iterations,
-# their samples and the resamples per env step are the default's, and each design is scored on
-# half as many control steps.
-# Usage: train_gpu_preset.sh [SECONDS] [default|plain|packed|envs16k|envs16k_steps16]
+# (run.pack_tokens=on) and `unpacked` keeps them padded (off); `envs16k` runs 16,384 envs with
+# the same minibatch size (twice the minibatches an epoch, so the same gradient steps per
+# sample); `envs16k_steps16` runs 16,384 envs for 16 steps an iteration with designs resampled
+# every 512 control steps, so iterations, their samples and the resamples per env step are the
+# default's, and each design is scored on half as many control steps.
+# Usage: train_gpu_preset.sh [SECONDS] [default|plain|packed|unpacked|envs16k|envs16k_steps16]
 set -uo pipefail
 limit=${1:-540}
 variant=${2:-default}
@@ -24,9 +24,10 @@ fi
 case "$variant" in
   default|plain) ;;
   packed) extra+=(--set run.pack_tokens=on) ;;
+  unpacked) extra+=(--set run.pack_tokens=off) ;;
   envs16k) extra+=(--set env.num_envs=16384) ;;
   envs16k_steps16) extra+=(--set env.num_envs=16384 --set ppo.num_steps=16 --set coopt.resample_every=512) ;;
-  *) echo "train_gpu_preset.sh: unknown variant '$variant' (default, plain, packed, envs16k, envs16k_steps16)" >&2; exit 2 ;;
+  *) echo "train_gpu_preset.sh: unknown variant '$variant' (default, plain, packed, unpacked, envs16k, envs16k_steps16)" >&2; exit 2 ;;
 esac
 log="$OUT/train_$variant.log"
 echo "variant $variant, extra settings: ${extra[*]:-none}" | tee "$log"
