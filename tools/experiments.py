@@ -987,12 +987,14 @@ def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, l
 
 
 def keep_milestones(exp: Experiment, run: dict, source: Path, target: Path) -> None:
-    """An N-LIMB run whose study has yet to finish: its milestone checkpoints (the controller
-    only) go with the raw data, so that ``restore`` can bring the study back after the folder is
-    lost; once the study is done (or has none) the copy goes."""
+    """A finished N-LIMB run whose study has yet to finish: its milestone checkpoints (the
+    controller only) go with the raw data, so that ``restore`` can bring the study back after the
+    folder is lost; once the study is done (or has none) the copy goes. An unfinished run's are
+    never kept: a restore starts that run again, and its milestones with it."""
     kept = target / "checkpoints" / "milestones"
     study = next((r for r in exp.runs if r["method"] == STUDY and nlimb_dir(r) == run["dir"]), None)
-    waiting = run["method"] == "nlimb" and study is not None and exp.record(study)["status"] != "done"
+    waiting = (run["method"] == "nlimb" and exp.record(run)["status"] == "done" and study is not None
+               and exp.record(study)["status"] != "done")
     milestones = list_milestones(source) if waiting else []
     names = {m.name for m in milestones}
     for stale in (kept.glob("ckpt_*.pt") if kept.exists() else []):

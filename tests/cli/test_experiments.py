@@ -309,6 +309,13 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     (target / "checkpoints" / "milestones" / "ckpt_0000001.pt").write_bytes(b"stale")
     planned = tool.Experiment(exp, state["protocol"], copy.deepcopy(state))
     nlimb = next(r for r in planned.runs if r["key"] == "flat/nlimb/s0")
+    # Unfinished, the run would start again on a restore: its milestones stay out (stale ones go).
+    planned.state["runs"]["flat/nlimb/s0"]["status"] = "partial"
+    tool.keep_milestones(planned, nlimb, source, target)
+    assert not (target / "checkpoints").exists()
+    planned.state["runs"]["flat/nlimb/s0"]["status"] = "done"
+    (target / "checkpoints" / "milestones").mkdir(parents=True)
+    (target / "checkpoints" / "milestones" / "ckpt_0000001.pt").write_bytes(b"stale")
     tool.keep_milestones(planned, nlimb, source, target)
     assert [p.name for p in (target / "checkpoints" / "milestones").iterdir()] == ["ckpt_0000002.pt"]
     (results / "state.json").write_text(json.dumps(planned.state))
