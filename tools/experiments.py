@@ -283,6 +283,12 @@ class Experiment:
         """The study waits for its N-LIMB run, and cannot start without that run's milestones."""
         return run["method"] == STUDY and (self.nlimb_record(run)["status"] != "done" or self.milestones_lost(run))
 
+    def shown_status(self, run: dict) -> str:
+        """The recorded status, with "blocked" for a pending study that cannot start yet (as
+        ``status`` and the report show it)."""
+        status = self.record(run)["status"]
+        return "blocked" if status == "pending" and self.blocked(run) else status
+
     def milestones_lost(self, run: dict) -> bool:
         """The study is unfinished, its N-LIMB run is done, and that run's milestone checkpoints
         are gone (a folder rebuilt by ``restore``, which has no checkpoints)."""
@@ -636,7 +642,7 @@ def print_status(exp: Experiment, only=None) -> None:
         if not matches(run["key"], only):
             continue
         rec = exp.record(run)
-        status = "blocked" if rec["status"] == "pending" and exp.blocked(run) else rec["status"]
+        status = exp.shown_status(run)
         counts[status] = counts.get(status, 0) + 1
         last = rec["chunks"][-1] if rec["chunks"] else None
         where = f"{last['ended']} ({last['commit'][:12]}, {last['card']})" if last else ""
@@ -1066,7 +1072,7 @@ def command_report(exp: Experiment, args) -> int:
         lost = {}
         for c in rec.get("lost_chunks", []):
             lost[c["lost"]] = lost.get(c["lost"], 0) + chunk_steps(c)
-        status = rec["status"] + "".join(f" ({n:,} env steps set aside: {why})" for why, n in lost.items() if n)
+        status = exp.shown_status(run) + "".join(f" ({n:,} env steps set aside: {why})" for why, n in lost.items() if n)
         out.append(f"| {run['key']} | {status} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
                    f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
                    f"{', '.join(cards) or '-'} |")

@@ -289,7 +289,7 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     assert runs["flat/nlimb/s0"]["status"] == "done"
     restored = tool.Experiment(new, state["protocol"], read_json(new / "state.json"))
     study = next(r for r in restored.runs if r["method"] == "generalization")
-    assert restored.blocked(study)
+    assert restored.blocked(study) and restored.shown_status(study) == "blocked"
 
     assert tool.main(["redo", "--dir", str(new)]) == 2  # which runs?
     assert "needs --only" in one_error_line(capsys)
@@ -299,6 +299,9 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     assert not (new / "flat" / "nlimb-s0").exists()
     redone = tool.Experiment(new, state["protocol"], read_json(new / "state.json"))
     assert redone.blocked(study) and not redone.milestones_lost(study)  # it waits for its run again
+    # The report's table of runs shows the study as `status` does.
+    assert tool.main(["report", "--dir", str(new), "--docs", str(tmp_path / "report")]) == 0
+    assert "| flat/generalization/s0 | blocked |" in (tmp_path / "report" / "RESULTS.md").read_text()
 
     # The report keeps a finished N-LIMB run's milestones while its study waits, so a restore
     # brings the study back; once the study is done the copy goes.
