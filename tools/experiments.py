@@ -923,12 +923,13 @@ def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
     """Returns of designs sampled from p_phi over training (mean over seeds, +-1 std of the
     sampled designs), with each method's best pair as a dashed line (paper Fig. 5)."""
     runs = [r for r in exp.runs if r["terrain"] == terrain]
-    curves = []
+    curves, unfinished = [], 0
     for run in runs:
         if run["method"] == "nlimb":
             rows = [m for m in read_metrics(exp.path(run["dir"]) / "metrics.jsonl") if "design/return_mean" in m]
             if rows:
                 curves.append({m["env_steps"]: (m["design/return_mean"], m["design/return_std"]) for m in rows})
+                unfinished += exp.record(run)["status"] != "done"
     lines = {m: [v for r in runs if r["method"] == m and (v := best_return(exp, r)) is not None]
              for m in exp.protocol["methods"]}
     if not curves and not any(lines.values()):
@@ -938,7 +939,8 @@ def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
         steps = sorted(set.intersection(*(set(c) for c in curves)))
         mean = [statistics.mean(c[s][0] for c in curves) * REFERENCE_SCALE for s in steps]
         std = [statistics.mean(c[s][1] for c in curves) * REFERENCE_SCALE for s in steps]
-        ax.plot(steps, mean, color=COLOURS["nlimb"], label=f"N-LIMB: designs from p_phi ({len(curves)} seeds)")
+        seeds = f"{len(curves)} seed{'s' if len(curves) != 1 else ''}" + (f", {unfinished} unfinished" if unfinished else "")
+        ax.plot(steps, mean, color=COLOURS["nlimb"], label=f"N-LIMB: designs from p_phi ({seeds})")
         ax.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                         color=COLOURS["nlimb"], alpha=0.2)
     for method, values in lines.items():
