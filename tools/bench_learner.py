@@ -185,7 +185,8 @@ def main(argv=None) -> int:
         "learner_env_steps_per_s": T * E / (rollout + update),
         "rollout_mflop_per_env_step": rollout_flops / 1e6, "update_mflop_per_env_step": update_flops / 1e6,
         "rollout_tflops": rollout_flops * T * E / rollout / 1e12, "update_tflops": update_flops * T * E / update / 1e12,
-        # With --pack-tokens on the device does fewer: these rates are the padded model's work per second.
+        # Packed (the default; not with --pack-tokens off) the device does fewer: these rates
+        # are the padded model's work per second.
         "flops_counted_for": "the padded model",
     }
     switches = ", ".join(f"{name} {getattr(args, name)}" for name in SWITCHES)

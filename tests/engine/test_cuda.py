@@ -169,3 +169,45 @@ def _bf16_norm_runs(obs, E, bodies, dofs):
         (mean.square().sum() + value.square().sum()).backward()
         results.append((mean, value, [p.grad.clone() for p in model.parameters() if p.grad is not None]))
     return results
+
+
+def test_token_packing_is_the_cuda_default_and_matches_the_padded_update():
+    """run.pack_tokens: auto packs the update's tokens on a GPU too, and there the packed update
+    (its row plan and gathers on CUDA) leaves the same losses and parameters as the padded one
+    (float32 rounding apart)."""
+    runs = [_update_with_pack_tokens(setting, torch.device("cuda")) for setting in ("auto", "off")]
+    (packs, stats1, params1), (unpacked, stats0, params0) = runs
+    assert packs and not unpacked
+    for k in ("policy_loss", "value_loss", "kl"):
+        assert stats1[k] == pytest.approx(stats0[k], rel=1e-3, abs=1e-5), k
+    for a, b in zip(params1, params0):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
+
+
+def _update_with_pack_tokens(setting: str, device: torch.device):
+    """One float32 PPO iteration (4 acts on 256 envs of random designs, the returns, 2 epochs of
+    2 minibatches) of a controller built with run.pack_tokens ``setting`` -> (whether it packs,
+    update stats, parameters after). The same seeds every call, so the rollouts are the same."""
+    E, T, bodies, dofs = 256, 4, 8, 12
+    g = torch.Generator().manual_seed(0)
+    structure = random_structure(E, bodies, 8, dofs, generator=g)
+    bank = [{k: v.to(device) for k, v in random_obs(structure, generator=g).items()} for _ in range(3)]
+    rewards = torch.randn(E, generator=g).to(device)
+    cfg = TrainConfig()
+    cfg.run.compile, cfg.run.bf16, cfg.run.tf32, cfg.run.act_graph = "off", "off", "off", "off"
+    cfg.run.pack_tokens = setting
+    cfg.ppo = PPOConfig(num_steps=T, num_minibatches=2, num_epochs=2)
+    tf32 = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = False  # process-wide; float32 on both sides
+    try:
+        torch.manual_seed(0)
+        ppo = build_controller(cfg, SimpleNamespace(bodies=bodies, dofs=dofs), E, device)
+        done = torch.zeros(E, dtype=torch.bool, device=device)
+        for t in range(T):
+            ppo.act(bank[t % len(bank)])
+            ppo.process_env_step(rewards, done, done)
+        ppo.compute_returns(bank[0])
+        stats = ppo.update()
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+    return ppo.pack_tokens, stats, [p.detach().clone() for p in ppo.model.parameters()]

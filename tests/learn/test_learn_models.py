@@ -330,8 +330,8 @@ def test_gpu_only_switches_are_on_with_cuda_by_default_and_never_elsewhere():
 
 
 def test_token_packing_is_on_unless_switched_off():
-    """run.pack_tokens: auto and on pack the update's tokens (on every device: the rule reads
-    no device), off never."""
+    """run.pack_tokens: auto and on pack the update's tokens, off never (here on the CPU; the
+    CUDA lane checks auto on a GPU, tests/engine/test_cuda.py)."""
     from nlimb.engine.model import PaddedSizes
     from nlimb.learn.config import TrainConfig
     from nlimb.learn.coopt import build_controller

@@ -22,7 +22,7 @@ timeout $(limit 20) python3 tools/bench_learner.py --device cuda \
     --out "$OUT/learner.json" --profile "$OUT/learner_profile.txt" 2>&1 | tee -a "$log"
 echo "== learner done at $(( $(date +%s) - start )) s" | tee -a "$log"
 bundle
-bash tools/device/base_src.sh
+bash tools/device/base_src.sh 2>&1 | tee -a "$log"
 PYTHONPATH=/opt/nlimb-site:/opt/nlimb-src-base timeout $(limit 20) python3 .base/tools/bench_learner.py --device cuda \
     --out "$OUT/learner_base.json" --profile "$OUT/learner_profile_base.txt" 2>&1 | tee -a "$log"
 echo "== learner of the base done at $(( $(date +%s) - start )) s" | tee -a "$log"

@@ -9,6 +9,10 @@
 set -uo pipefail
 envs=${1:-16384}
 part=${2:-all}
+case "$part" in
+  all|gaps|gaps-new|edges) ;;
+  *) echo "engine_old_new.sh: unknown part '$part' (all, gaps, gaps-new, edges)" >&2; exit 2 ;;
+esac
 newton=(--newton-max-envs $envs --newton-steps 2 --newton-repeats 1 --newton-warmup 1)
 [ "${3:-newton}" = no-newton ] && newton=(--skip-newton)
 src=/opt/nlimb-src-base
@@ -21,7 +25,7 @@ fi
 if [ "$part" != edges ]; then
 python3 tools/bench.py $common --terrain gaps "${newton[@]}" --out "$OUT/bench_new.json" 2>&1
 fi
-[ "$part" = gaps ] || [ "$part" = gaps-new ] && exit 0
+case "$part" in gaps|gaps-new) exit 0 ;; esac
 python3 tools/edge_terrains.py --out /tmp/edge
 for name in gaps_at_spawn steps_at_spawn; do
   PYTHONPATH=/opt/nlimb-site:$src python3 .base/tools/bench.py $common --terrain /tmp/edge/$name.npy --skip-newton \

@@ -12,5 +12,5 @@ for mb in 16384 65536; do
     python tools/bench_learner.py --device cuda --minibatch $mb --out "$OUT/learner_${tag}_mb$mb.json" "$@" \
         2>&1 | tee -a "$OUT/learner_$tag.log"
 done
-python tools/bench_learner.py --device cuda --act-graph off --pack-attention off --out "$OUT/learner_${tag}_plain.json" "$@" \
+python tools/bench_learner.py --device cuda --act-graph off --pack-attention off --pack-tokens off --out "$OUT/learner_${tag}_plain.json" "$@" \
     2>&1 | tee -a "$OUT/learner_$tag.log"

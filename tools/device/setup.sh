@@ -9,10 +9,15 @@ set -e
 [ -d /opt/nlimb-site/warp ] || bash .devpayload/b/install.sh
 # The wheels come carried with this call, or were copied beside payload half a by the first call
 # (half b and .whl/mc together are more than one call carries).
-# Once a machine: a second install into the same target only warns about every folder.
+# Once a machine (a marker after a whole install): a second install into the same target only
+# warns about every folder.
 for wheels in .whl/mc /opt/nlimb-stash/mc; do
-  [ -d /opt/nlimb-site/meshcat ] && break
-  if [ -d "$wheels" ]; then python3 -m pip install -q --no-index --no-deps --no-compile --target /opt/nlimb-site "$wheels"/*.whl; break; fi
+  [ -e /opt/nlimb-site/.meshcat-wheels ] && break
+  if [ -d "$wheels" ]; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --target /opt/nlimb-site "$wheels"/*.whl
+    touch /opt/nlimb-site/.meshcat-wheels
+    break
+  fi
 done
 # In the working tree itself: `python3 -m` and `-c` put the cwd first on sys.path, where nlimb/
 # would otherwise shadow any import tree elsewhere.

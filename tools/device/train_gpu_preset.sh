@@ -2,10 +2,10 @@
 # On the GPU machine (after setup.sh): `nlimb-train --preset gpu` (50M steps on Flat), stopped
 # by SIGTERM before the call's limit if it runs long (it then writes interim outputs), and its
 # run folder without checkpoints as $OUT/run_VARIANT.tgz, its log train_VARIANT.log and metrics
-# metrics_VARIANT.jsonl. Variants: `default`; `plain` turns the GPU-only switches off (the
-# graphed act, the packed attention) for a baseline run, as does a CUDA test lane that failed in
-# an earlier call on this machine (/tmp/c1); `packed` packs the update's tokens
-# (run.pack_tokens=on) and `unpacked` keeps them padded (off); `envs16k` runs 16,384 envs with
+# metrics_VARIANT.jsonl. Variants: `default`; `plain` turns the GPU speed-ups off (the graphed
+# act, the packed attention, the packed tokens) for a baseline run, as does a CUDA test lane that
+# failed in an earlier call on this machine (/tmp/c1); `packed` packs the update's tokens
+# (run.pack_tokens=on, the default's since 81f3414) and `unpacked` keeps them padded (off); `envs16k` runs 16,384 envs with
 # the same minibatch size (twice the minibatches an epoch, so the same gradient steps per
 # sample); `envs16k_steps16` runs 16,384 envs for 16 steps an iteration with designs resampled
 # every 512 control steps, so iterations, their samples and the resamples per env step are the
@@ -19,7 +19,7 @@ rm -rf "$dir" && mkdir -p /tmp/runs
 start=$(date +%s)
 extra=()
 if [ "$variant" = plain ] || { [ -d /tmp/c1 ] && [ ! -e /tmp/c1/cuda_ok ]; }; then
-  extra=(--set run.act_graph=off --set run.pack_attention=off)
+  extra=(--set run.act_graph=off --set run.pack_attention=off --set run.pack_tokens=off)
 fi
 case "$variant" in
   default|plain) ;;
