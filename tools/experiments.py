@@ -919,6 +919,12 @@ def finish_figure(fig, ax, exp: Experiment, ylabel: str, path: Path) -> None:
     write_atomic(path, png_bytes(fig))
 
 
+def seeds_label(seeds: int, unfinished: int) -> str:
+    """"2 seeds", "1 seed, 1 unfinished": how many runs a curve averages, and how many of them
+    have not spent their budget yet."""
+    return f"{seeds} seed{'s' if seeds != 1 else ''}" + (f", {unfinished} unfinished" if unfinished else "")
+
+
 def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool:
     """Returns of designs sampled from p_phi over training (mean over seeds, +-1 std of the
     sampled designs), with each method's best pair as a dashed line (paper Fig. 5)."""
@@ -939,8 +945,7 @@ def plot_returns(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
         steps = sorted(set.intersection(*(set(c) for c in curves)))
         mean = [statistics.mean(c[s][0] for c in curves) * REFERENCE_SCALE for s in steps]
         std = [statistics.mean(c[s][1] for c in curves) * REFERENCE_SCALE for s in steps]
-        seeds = f"{len(curves)} seed{'s' if len(curves) != 1 else ''}" + (f", {unfinished} unfinished" if unfinished else "")
-        ax.plot(steps, mean, color=COLOURS["nlimb"], label=f"N-LIMB: designs from p_phi ({seeds})")
+        ax.plot(steps, mean, color=COLOURS["nlimb"], label=f"N-LIMB: designs from p_phi ({seeds_label(len(curves), unfinished)})")
         ax.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                         color=COLOURS["nlimb"], alpha=0.2)
     for method, values in lines.items():

@@ -330,3 +330,11 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     planned.state["runs"]["flat/generalization/s0"]["status"] = "done"
     tool.keep_milestones(planned, nlimb, source, target)
     assert not (target / "checkpoints").exists()
+
+
+def test_seeds_label_counts_unfinished_runs():
+    """The returns figure's legend says how many seeds its curve averages, and how many of them
+    are unfinished (a partial run's curve must not pass for a finished one)."""
+    assert tool.seeds_label(2, 0) == "2 seeds"
+    assert tool.seeds_label(1, 1) == "1 seed, 1 unfinished"
+    assert tool.seeds_label(3, 2) == "3 seeds, 2 unfinished"
