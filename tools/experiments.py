@@ -709,6 +709,28 @@ CARRIED = ".carried.json"  # in an exported copy: each file it was given and its
 CHANGES = ".changes.json"  # first in a packed archive: the files it holds, and those deleted
 RESULT_SUFFIXES = (".gif", ".png", ".usda", ".html")  # outputs that no later chunk reads
 PART_BYTES = 15 * 2**20
+CALL_CARRY_MIB = 64.0  # what one GPU call carries: the working tree and the exported copy together
+CHECKOUT = Path(__file__).resolve().parent.parent
+
+
+def travelling_tree_bytes(root: Path = CHECKOUT) -> int | None:
+    """Bytes of the checkout that every GPU call carries (tracked files and untracked ones git
+    does not ignore); None without git."""
+    try:
+        listed = subprocess.run(["git", "ls-files", "-z", "-co", "--exclude-standard"], cwd=root,
+                                capture_output=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if listed.returncode != 0:
+        return None
+    paths = (root / name for name in listed.stdout.decode(errors="replace").split("\0") if name)
+    return sum(path.stat().st_size for path in paths if path.is_file())
+
+
+def export_limit_mib(tree_bytes: int | None) -> float:
+    """The largest copy a call can carry beside a working tree of ``tree_bytes`` (1 MiB kept
+    spare); 56 MiB where the tree's size is unknown."""
+    return 56.0 if tree_bytes is None else CALL_CARRY_MIB - tree_bytes / 2**20 - 1.0
 
 
 def file_roles(exp: Experiment) -> dict[Path, str]:
@@ -755,9 +777,14 @@ def command_export(exp: Experiment, args) -> int:
         raise DriverError(f"--to {dest} holds something other than an exported experiment; not replaced")
     files = [rel for rel, role in file_roles(exp).items() if role == "carry"]
     size = sum((exp.root / rel).stat().st_size for rel in files)
-    if size > args.max_mib * 2**20:
+    limit, why = args.max_mib, "--max-mib"
+    if limit is None:
+        tree = travelling_tree_bytes()
+        limit = export_limit_mib(tree)
+        why = f"what a call carries beside the {tree / 2**20:.1f} MiB working tree" if tree is not None else "the default"
+    if size > limit * 2**20:
         biggest = sorted(files, key=lambda rel: -(exp.root / rel).stat().st_size)[:3]
-        raise DriverError(f"the copy would be {size / 2**20:.1f} MiB, over --max-mib {args.max_mib:g} "
+        raise DriverError(f"the copy would be {size / 2**20:.1f} MiB, over {why} ({limit:.1f} MiB) "
                           f"(largest: {', '.join(str(r) for r in biggest)})")
     tmp = dest.with_name(f"{dest.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -980,17 +1007,24 @@ def plot_entropy(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
 
 def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, list[str]]:
     """Copies each run's raw files (and its pictures; the gait animation of each terrain's
-    winners) into ``results``; returns the copied files per run key, relative to ``results``."""
+    winners) into ``results``; returns the copied files per run key, relative to ``results``.
+    A file an earlier report left there that this run no longer has (a set-aside run's, a gait
+    whose run no longer wins) goes, and a run yet to start keeps no folder."""
     copied: dict[str, list[str]] = {}
     for run in exp.runs:
         source = exp.path(run["dir"])
         if run["method"] == STUDY or not source.exists():
             continue
         target = results / run["dir"]
+        if exp.record(run)["status"] == "pending":
+            shutil.rmtree(target, ignore_errors=True)
+            continue
         names = [n for n in RAW_FILES if (source / n).exists()]
         names += sorted(p.name for p in source.glob("*.png"))
         if run["key"] in winners:
             names += sorted(p.name for p in source.glob("gait*"))
+        for stale in (p for p in (target.iterdir() if target.exists() else []) if p.is_file() and p.name not in names):
+            stale.unlink()
         for name in names:
             write_atomic(target / name, (source / name).read_bytes())
         copied[run["key"]] = [f"{run['dir']}/{n}" for n in names]
@@ -1231,8 +1265,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
     p.add_argument("--to", help="export: the folder of the copy (replaced if it is an earlier export)")
     p.add_argument("--from", dest="source", help="restore: a report's results folder (docs/results)")
-    p.add_argument("--max-mib", type=float, default=56.0,
-                   help="export: refuse a copy larger than this (a GPU call carries 64 MiB, the tree included)")
+    p.add_argument("--max-mib", type=float, default=None,
+                   help="export: refuse a copy larger than this; default: 64 MiB (what a GPU call carries) "
+                        "less the working tree that travels with it and 1 MiB spare")
     p.add_argument("--archive", help="pack/unpack: PATH of the parts PATH.part00, PATH.part01, ...")
     p.add_argument("--max-parts", type=int, default=7, help="pack: fail if it takes more parts (a call returns 8 files)")
     return p

@@ -172,7 +172,11 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     capsys.readouterr()
     assert tool.main(["status", *base]) == 0
     assert "runs: 7 done" in capsys.readouterr().out
+    left_over = docs / "results" / "flat" / "nlimb-s0" / "gait_of_an_earlier_winner.html"
+    left_over.parent.mkdir(parents=True, exist_ok=True)
+    left_over.write_text("an earlier report's")
     assert tool.main(["report", *base, "--docs", str(docs)]) == 0
+    assert not left_over.exists()  # the run no longer has it
     text = (docs / "RESULTS.md").read_text()
     assert "## Flat" in text and "170.1" in text and "card CPU" in text and "design-distribution updates" in text
     for method in ("nlimb", "random-search", "ablation"):
@@ -202,7 +206,7 @@ def test_export_pack_unpack_move_only_what_changed_and_refuse_what_would_lose_wo
     (run / "metrics.jsonl").write_text('{"iteration": 1}\n')
     (run / "gait.gif").write_bytes(b"GIF")
     assert tool.main(["export", "--dir", str(exp), "--to", str(slot), "--max-mib", "1e-6"]) == 2
-    assert "over --max-mib" in one_error_line(capsys) and not slot.exists()
+    assert "over --max-mib (0.0 MiB)" in one_error_line(capsys) and not slot.exists()
     assert tool.main(["export", "--dir", str(exp), "--to", str(exp / "copy")]) == 2
     assert "inside the experiment folder" in one_error_line(capsys)
     assert tool.main(["export", "--dir", str(exp), "--to", str(slot)]) == 0
@@ -299,9 +303,17 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     assert not (new / "flat" / "nlimb-s0").exists()
     redone = tool.Experiment(new, state["protocol"], read_json(new / "state.json"))
     assert redone.blocked(study) and not redone.milestones_lost(study)  # it waits for its run again
-    # The report's table of runs shows the study as `status` does.
+    # The report's table of runs shows the study as `status` does, and a run yet to start keeps
+    # no files in the results, not even an earlier report's.
+    pending_source = new / "flat" / "random-search-s0"
+    pending_source.mkdir(parents=True, exist_ok=True)
+    (pending_source / "metrics.jsonl").write_text('{"iteration": 1, "env_steps": 32}\n')
+    stale = tmp_path / "report" / "results" / "flat" / "random-search-s0" / "metrics.jsonl"
+    stale.parent.mkdir(parents=True)
+    stale.write_text("from an earlier report")
     assert tool.main(["report", "--dir", str(new), "--docs", str(tmp_path / "report")]) == 0
     assert "| flat/generalization/s0 | blocked |" in (tmp_path / "report" / "RESULTS.md").read_text()
+    assert not stale.parent.exists()
 
     # The report keeps a finished N-LIMB run's milestones while its study waits, so a restore
     # brings the study back; once the study is done the copy goes.
@@ -338,3 +350,12 @@ def test_seeds_label_counts_unfinished_runs():
     assert tool.seeds_label(2, 0) == "2 seeds"
     assert tool.seeds_label(1, 1) == "1 seed, 1 unfinished"
     assert tool.seeds_label(3, 2) == "3 seeds, 2 unfinished"
+
+
+def test_export_limit_leaves_room_for_the_working_tree():
+    """A GPU call carries 64 MiB, the working tree and the exported copy together: the copy's
+    default limit is what the tree leaves, less 1 MiB spare (56 MiB without git)."""
+    assert tool.export_limit_mib(10 * 2**20) == pytest.approx(53.0)
+    assert tool.export_limit_mib(None) == 56.0
+    tree = tool.travelling_tree_bytes()
+    assert tree is None or 0 < tree < 64 * 2**20  # this checkout travels, so it fits
