@@ -1260,7 +1260,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-minutes", type=float, default=9.0, help="longest chunk of one run (default 9)")
     p.add_argument("--chunk-iterations", type=int, help="also end a chunk after this many iterations")
     p.add_argument("--max-chunks", type=int, help="run: at most this many chunks")
-    p.add_argument("--grace", type=float, default=60.0,
+    # An N-LIMB run checkpoints before it writes its interim outputs (about 15 s on a GPU), so a
+    # kill inside the grace loses only those; a longer grace is GPU time spent waiting.
+    p.add_argument("--grace", type=float, default=30.0,
                    help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
     p.add_argument("--to", help="export: the folder of the copy (replaced if it is an earlier export)")
