@@ -337,6 +337,7 @@ def main(argv=None):
     if args.repeats is None:
         args.repeats = 5 if device.is_cuda else 3
     from nlimb.grammar import load_grammar
+    from nlimb.provenance import code_digest, git_commit
 
     def log(msg):
         print(msg, flush=True)
@@ -351,8 +352,6 @@ def main(argv=None):
     n_swap = min(args.swap_envs, max(args.envs))
     fresh_all = distinct_designs(grammar, n_swap * (args.repeats + 1), rng, exclude={d.id for d in pool})
     fresh = [fresh_all[k * n_swap : (k + 1) * n_swap] for k in range(args.repeats + 1)]
-    from nlimb.provenance import code_digest, git_commit
-
     try:
         import newton
 

@@ -79,7 +79,7 @@ from nlimb.learn.checkpoint import list_checkpoints, list_milestones, load_check
 from nlimb.learn.config import ConfigError
 from nlimb.learn.logger import read_metrics
 from nlimb.learn.report import plot_generalization
-from nlimb.provenance import code_digest, git_commit
+from nlimb.provenance import ROOT, code_digest, git_commit
 
 EXIT_BAD_INPUT = 2
 STATE_FORMAT, STATE_VERSION = "nlimb-experiments", 1
@@ -710,10 +710,9 @@ CHANGES = ".changes.json"  # first in a packed archive: the files it holds, and 
 RESULT_SUFFIXES = (".gif", ".png", ".usda", ".html")  # outputs that no later chunk reads
 PART_BYTES = 15 * 2**20
 CALL_CARRY_MIB = 64.0  # what one GPU call carries: the working tree and the exported copy together
-CHECKOUT = Path(__file__).resolve().parent.parent
 
 
-def travelling_tree_bytes(root: Path = CHECKOUT) -> int | None:
+def travelling_tree_bytes(root: Path = ROOT) -> int | None:
     """Bytes of the checkout that every GPU call carries (tracked files and untracked ones git
     does not ignore); None without git."""
     try:
@@ -1012,12 +1011,13 @@ def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, l
     whose run no longer wins) goes, and a run yet to start keeps no folder."""
     copied: dict[str, list[str]] = {}
     for run in exp.runs:
-        source = exp.path(run["dir"])
-        if run["method"] == STUDY or not source.exists():
+        if run["method"] == STUDY:
             continue
-        target = results / run["dir"]
-        if exp.record(run)["status"] == "pending":
+        source, target = exp.path(run["dir"]), results / run["dir"]
+        if exp.record(run)["status"] == "pending":  # whether or not a folder is left here
             shutil.rmtree(target, ignore_errors=True)
+            continue
+        if not source.exists():
             continue
         names = [n for n in RAW_FILES if (source / n).exists()]
         names += sorted(p.name for p in source.glob("*.png"))

@@ -11,14 +11,14 @@ set -e
 # (half b and .whl/mc together are more than one call carries).
 # Once a machine (a marker after a whole install): a second install into the same target only
 # warns about every folder.
-for wheels in .whl/mc /opt/nlimb-stash/mc; do
-  [ -e /opt/nlimb-site/.meshcat-wheels ] && break
-  if [ -d "$wheels" ]; then
+if [ ! -e /opt/nlimb-site/.meshcat-wheels ]; then
+  for wheels in .whl/mc /opt/nlimb-stash/mc; do
+    [ -d "$wheels" ] || continue
     python3 -m pip install -q --no-index --no-deps --no-compile --target /opt/nlimb-site "$wheels"/*.whl
     touch /opt/nlimb-site/.meshcat-wheels
     break
-  fi
-done
+  done
+fi
 # In the working tree itself: `python3 -m` and `-c` put the cwd first on sys.path, where nlimb/
 # would otherwise shadow any import tree elsewhere.
 for d in grammar engine kernels learn assets; do ln -sfn "../$d" "nlimb/$d"; done
