@@ -111,8 +111,10 @@ PROFILES = {
     # The gpu preset (8192 envs x 32 steps) on one card, at about 255,000 env-steps/s with
     # learning, resamples and checkpoints (the loop's mean, docs/PERFORMANCE.md); 100M steps is
     # the least budget. One rolling checkpoint per run: run folders travel between GPU
-    # slots, and every copy counts.
-    "gpu": Profile("gpu", 100_000_000, ("--set", "run.keep_checkpoints=1"), 255_000.0, 90.0, None, 120.0),
+    # slots, and every copy counts. A chunk as short as a minute still trains for most of it on a
+    # warm machine (a resume's start-up is its first iteration), where a longer floor left the
+    # end of every call idle.
+    "gpu": Profile("gpu", 100_000_000, ("--set", "run.keep_checkpoints=1"), 255_000.0, 90.0, None, 60.0),
     # The bookkeeping, not the gait: a network of a few thousand weights, 4 envs x 8 steps per
     # iteration, 20-step episodes, and the baselines shrunk so that 320 steps fit their plans.
     "tiny": Profile("cpu", 320, (
