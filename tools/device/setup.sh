@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # On the GPU machine, after .devpayload/a was copied to /opt/nlimb-stash by an earlier call:
 # installs warp+newton (payload half b), meshcat's wheels if carried (.whl/mc, from download_wheels.sh,
-# or copied to /opt/nlimb-stash/mc with half a), usd-core if an
-# earlier call unpacked it to /opt/nlimb-usd, and symlinks that map nlimb.engine -> engine/ etc.
+# or copied to /opt/nlimb-stash/mc with half a), usd-core if
+# install_usd.sh put it in /opt/nlimb-usd, and symlinks that map nlimb.engine -> engine/ etc.
 # as the package does, without pip.
 # Source it: `source tools/device/setup.sh`.
 set -e
@@ -20,10 +20,11 @@ if [ ! -e /opt/nlimb-site/.meshcat-wheels ]; then
   done
 fi
 # Warp's kernel cache as an earlier machine left it (experiments_chunk.sh returns it once as
-# warp-cache.tgz): the same Warp and kernel sources load their compiled modules instead of
-# compiling them again. Stale modules only take room. Optional, so a bad archive only warns.
+# warp-cache.tgz; install_usd.sh stashes it): the same Warp and kernel sources then load their
+# compiled modules instead of compiling them again. Stale modules only take room. Optional, so a
+# bad archive only warns.
 if [ ! -e ~/.cache/warp/.restored ]; then
-  for cache in .devpayload/warp-cache/warp-cache.tgz /opt/nlimb-stash/warp-cache.tgz; do
+  for cache in /opt/nlimb-stash/warp-cache.tgz .devpayload/warp-cache/warp-cache.tgz; do
     [ -f "$cache" ] || continue
     { mkdir -p ~/.cache/warp && tar xzf "$cache" -C ~/.cache/warp && touch ~/.cache/warp/.restored \
       && echo "warp kernel cache restored from $cache"; } || echo "warning: could not restore $cache"
