@@ -4,6 +4,7 @@ benchmark tools only arguments they accept."""
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 import shutil
@@ -80,3 +81,52 @@ def test_device_scripts_pass_the_tools_only_arguments_they_accept():
             load_tool(tool).parse_args(argv)
         except SystemExit as exc:
             pytest.fail(f"{name}: tools/{tool}.py rejects {' '.join(argv)} (exit {exc.code})")
+
+
+def test_kernel_cache_is_returned_once_and_restored_on_the_next_machine(tmp_path):
+    """kernel_cache.sh: a machine that compiled kernels returns its cache once; the next machine
+    restores it and returns nothing more unless it compiled modules of its own."""
+    bash = shutil.which("bash")
+    script = str(DEVICE / "kernel_cache.sh")
+
+    def on(machine: str, *args: str) -> str:
+        home = tmp_path / machine
+        home.mkdir(exist_ok=True)
+        done = subprocess.run([bash, script, *args], env={"HOME": str(home), "PATH": "/usr/bin:/bin"},
+                              capture_output=True, text=True, check=True)
+        return done.stdout
+
+    first, out = tmp_path / "first" / ".cache" / "warp" / "1.19.0" / "dynamics_abc", tmp_path / "out"
+    first.mkdir(parents=True)
+    out.mkdir()
+    (first / "dynamics_abc.cubin").write_bytes(b"compiled")
+    assert "returned" in on("first", "save", str(out))
+    archive = out / "warp-cache.tgz"
+    assert archive.is_file()
+    assert on("first", "save", str(out)) == ""  # once per machine
+    archive.rename(tmp_path / "warp-cache.tgz")
+    # The next machine: a missing archive is passed over, the first that exists is restored.
+    assert "restored" in on("second", "restore", str(tmp_path / "absent.tgz"), str(tmp_path / "warp-cache.tgz"))
+    restored = tmp_path / "second" / ".cache" / "warp"
+    assert (restored / "1.19.0" / "dynamics_abc" / "dynamics_abc.cubin").read_bytes() == b"compiled"
+    assert not (restored / ".returned").exists()
+    assert on("second", "save", str(out)) == "" and not archive.exists()  # nothing new compiled there
+    new = restored / "1.19.0" / "reward_def"
+    new.mkdir()
+    compiled = new / "reward_def.cubin"
+    compiled.write_bytes(b"compiled there")
+    later = (restored / ".restored").stat().st_mtime + 5  # whatever the file system's resolution
+    os.utime(compiled, (later, later))
+    assert "returned" in on("second", "save", str(out)) and archive.is_file()
+    # No room among the files a call returns: nothing is added.
+    third = tmp_path / "third" / ".cache" / "warp"
+    third.mkdir(parents=True)
+    (third / "m.cubin").write_bytes(b"x")
+    full = tmp_path / "full"
+    full.mkdir()
+    for i in range(8):
+        (full / f"part{i}").write_bytes(b"")
+    assert on("third", "save", str(full)) == "" and not (full / "warp-cache.tgz").exists()
+    # A corrupt archive warns and does not stop setup.
+    (tmp_path / "bad.tgz").write_bytes(b"not gzip")
+    assert "warning" in on("fourth", "restore", str(tmp_path / "bad.tgz"))

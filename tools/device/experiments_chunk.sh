@@ -16,17 +16,5 @@ minutes=$(python3 -c "print(max(0.1, ($(left) - 75) / 60))")
 timeout -s TERM -k 30 $(limit 40) python3 tools/experiments.py run --dir "$dir" --max-minutes "$minutes" 2>&1 | tee -a "$log"
 python3 tools/experiments.py pack --dir "$dir" --archive "$OUT/experiments.tgz" 2>&1 | tee -a "$log"
 python3 tools/experiments.py status --dir "$dir" 2>&1 | tee -a "$log"
-# Once per machine that compiled kernels of its own (none restored, or some newer than the
-# restored ones): the kernel cache, for setup.sh on the next machine (here: copy it to
-# .devpayload/warp-cache/, which install_usd.sh's call carries). Only if it fits the 8 files and
-# 16 MiB a file that a call returns.
-compiled_here() {
-  [ ! -e ~/.cache/warp/.restored ] || [ -n "$(find ~/.cache/warp -newer ~/.cache/warp/.restored -type f | head -1)" ]
-}
-if [ ! -e ~/.cache/warp/.returned ] && compiled_here \
-   && [ "$(find "$OUT" -maxdepth 1 -type f | wc -l)" -le 7 ]; then
-  tar czf /tmp/warp-cache.tgz -C ~/.cache/warp --exclude=./.returned --exclude=./.restored . 2>> "$log" \
-    && [ "$(stat -c %s /tmp/warp-cache.tgz)" -le $((16 * 1024 * 1024)) ] \
-    && mv /tmp/warp-cache.tgz "$OUT/warp-cache.tgz" && touch ~/.cache/warp/.returned \
-    && echo "warp kernel cache returned as warp-cache.tgz ($(du -h "$OUT/warp-cache.tgz" | cut -f1))" | tee -a "$log"
-fi
+# The kernel cache, once per machine that compiled modules of its own, for the next machine.
+bash tools/device/kernel_cache.sh save "$OUT" 2>&1 | tee -a "$log"

@@ -19,18 +19,7 @@ if [ ! -e /opt/nlimb-site/.meshcat-wheels ]; then
     break
   done
 fi
-# Warp's kernel cache as an earlier machine left it (experiments_chunk.sh returns it once as
-# warp-cache.tgz; install_usd.sh stashes it): the same Warp and kernel sources then load their
-# compiled modules instead of compiling them again. Stale modules only take room. Optional, so a
-# bad archive only warns.
-if [ ! -e ~/.cache/warp/.restored ]; then
-  for cache in /opt/nlimb-stash/warp-cache.tgz .devpayload/warp-cache/warp-cache.tgz; do
-    [ -f "$cache" ] || continue
-    { mkdir -p ~/.cache/warp && tar xzf "$cache" -C ~/.cache/warp && touch ~/.cache/warp/.restored \
-      && echo "warp kernel cache restored from $cache"; } || echo "warning: could not restore $cache"
-    break
-  done
-fi
+bash tools/device/kernel_cache.sh restore /opt/nlimb-stash/warp-cache.tgz .devpayload/warp-cache/warp-cache.tgz
 # In the working tree itself: `python3 -m` and `-c` put the cwd first on sys.path, where nlimb/
 # would otherwise shadow any import tree elsewhere.
 for d in grammar engine kernels learn assets; do ln -sfn "../$d" "nlimb/$d"; done
