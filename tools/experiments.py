@@ -78,7 +78,6 @@ from nlimb.learn.baselines import plan_budget
 from nlimb.learn.checkpoint import list_checkpoints, list_milestones, load_checkpoint
 from nlimb.learn.config import ConfigError
 from nlimb.learn.logger import read_metrics
-from nlimb.learn.report import plot_generalization
 from nlimb.provenance import ROOT, code_digest, git_commit
 
 EXIT_BAD_INPUT = 2
@@ -887,7 +886,12 @@ ENTROPY_KEYS = ("design/dist_entropy", "design/entropy_derivation", "design/entr
 PLOTS = ("design_rewards.png", "generalization.png")
 # Files of a run folder kept as raw data (checkpoints and TensorBoard logs are not).
 RAW_FILES = ("config.toml", "metrics.jsonl", "summary.json", "summary.md", "baseline.json", "baselines.json",
-             "generalization.json", "best_design.json")
+             "generalization.json", "best_design.json", "best_design.usda")
+# What the report draws or writes itself from a finished run's best_design.json: a picture, and
+# the USD file where the run could not write one (a GPU machine without usd-core).
+DESIGN_PICTURE, DESIGN_USD = "best_design.png", "best_design.usda"
+# The paper's generalisation study peaked at about this fraction before T0 (paper VI-C).
+PAPER_GENERALIZATION_PEAK = 0.8
 
 
 def best_return(exp: Experiment, run: dict) -> float | None:
@@ -1006,6 +1010,21 @@ def plot_entropy(exp: Experiment, terrain: str, path: Path, footer: str) -> bool
     return True
 
 
+def plot_generalization(exp: Experiment, study: dict, path: Path, footer: str) -> bool:
+    """The universal controller's return as a fraction of separately trained controllers' at its
+    milestones, with T0 and the paper's peak (paper Fig. 6)."""
+    points = [(p["env_steps"], p["fraction"]) for p in study.get("checkpoints") or [] if p["fraction"] is not None]
+    if not points:
+        return False
+    fig, ax = figure_axes("universal controller / separately trained controllers, on designs of the initial "
+                          "distribution", footer)
+    ax.plot(*zip(*points), marker="o", color=COLOURS["nlimb"], label="N-LIMB's universal controller (mean ratio)")
+    ax.axhline(PAPER_GENERALIZATION_PEAK, color="grey", linestyle="--", label="paper: peak before T0 (about 0.8)")
+    ax.set_ylim(0, max(1.0, max(f for _, f in points) * 1.1))
+    finish_figure(fig, ax, exp, "fraction of separately trained return", path)
+    return True
+
+
 def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, list[str]]:
     """Copies each run's raw files (and its pictures; the gait animation of each terrain's
     winners) into ``results``; returns the copied files per run key, relative to ``results``.
@@ -1024,15 +1043,94 @@ def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, l
         names = [n for n in RAW_FILES if (source / n).exists()]
         names += sorted(p.name for p in source.glob("*.png"))
         if run["key"] in winners:
-            names += sorted(p.name for p in source.glob("gait*"))
-        for stale in (p for p in (target.iterdir() if target.exists() else []) if p.is_file() and p.name not in names):
+            names += sorted(p.name for p in (*source.glob("gait*"), *source.glob("best_gait.usda")))
+        done = exp.record(run)["status"] == "done" and (source / "best_design.json").exists()
+        derived = [DESIGN_PICTURE] + ([] if DESIGN_USD in names else [DESIGN_USD]) if done else []
+        for stale in (p for p in (target.iterdir() if target.exists() else [])
+                      if p.is_file() and p.name not in names + derived):
             stale.unlink()
         for name in names:
             write_atomic(target / name, (source / name).read_bytes())
-        copied[run["key"]] = [f"{run['dir']}/{n}" for n in names]
+        derived = write_design_files(source / "best_design.json", target, derived)
+        copied[run["key"]] = [f"{run['dir']}/{n}" for n in names + derived]
         keep_milestones(exp, run, source, target)
     write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
     return copied
+
+
+def write_design_files(design_json: Path, target: Path, names: list[str]) -> list[str]:
+    """Writes ``names`` (of DESIGN_PICTURE, DESIGN_USD) of the design in ``design_json`` into
+    ``target``; returns those written. Without usd-core here, the USD file is left out with a
+    line that says so."""
+    if not names:
+        return []
+    from nlimb.engine.media import render_frame
+    from nlimb.grammar.design import Design
+
+    design = Design.load(design_json)
+    written = []
+    if DESIGN_PICTURE in names:
+        m = design.morphology
+        picture = render_frame(design, size=(480, 320), caption=[f"design {design.id}", f"{m.num_bodies} bodies, {m.num_dofs} dofs"])
+        buffer = io.BytesIO()
+        picture.save(buffer, format="PNG")
+        write_atomic(target / DESIGN_PICTURE, buffer.getvalue())
+        written.append(DESIGN_PICTURE)
+    if DESIGN_USD in names:
+        try:
+            from nlimb.engine.usd import export_usd
+
+            export_usd(design, target / DESIGN_USD)
+            written.append(DESIGN_USD)
+        except ImportError as exc:
+            print(f"experiments: {target / DESIGN_USD} not written: {exc}", flush=True)
+    return written
+
+
+def design_anatomy(m) -> str:
+    """A design's body plan in words: the torso (bodies with two or more children, and the root),
+    the limbs (chains from the torso to a free end), and the joints with their dofs. ``m``: a
+    Morphology or best_design.json's ``morphology``."""
+    get = (lambda k: m[k]) if isinstance(m, dict) else (lambda k: getattr(m, k))
+    parent, part, joint, dof_body = get("body_parent"), get("body_part"), get("body_joint"), get("dof_body")
+    n = len(parent)
+    children = [[c for c in range(n) if parent[c] == b] for b in range(n)]
+
+    def chain(b):  # the bodies from b down to a free end, or None where the subtree branches
+        bodies = [b]
+        while len(children[bodies[-1]]) == 1:
+            bodies.append(children[bodies[-1]][0])
+        return bodies if not children[bodies[-1]] else None
+
+    limbs, torso = [], [0]
+    for b in range(1, n):
+        if b in torso or any(b in limb for limb in limbs):
+            continue
+        bodies = chain(b) if parent[b] in torso else None
+        if bodies is not None:
+            limbs.append(bodies)
+        else:
+            torso.append(b)
+    links = {}
+    for length in sorted(len(limb) for limb in limbs):
+        links[length] = links.get(length, 0) + 1
+    joints = {}
+    for b in range(1, n):
+        kind = joints.setdefault(joint[b], [0, 0])
+        kind[0] += 1
+        kind[1] += sum(1 for d in dof_body if d == b)
+    torso_joints = sorted({joint[b] for b in torso[1:]})
+    parts = {}
+    for b in range(n):
+        parts[part[b]] = parts.get(part[b], 0) + 1
+    return (f"torso of {len(torso)} link{'s' if len(torso) != 1 else ''}"
+            + (f" joined by {', '.join(torso_joints)}" if torso_joints else "")
+            + f"; {len(limbs)} limb{'s' if len(limbs) != 1 else ''}"
+            + (" (" + ", ".join(f"{count} of {length} link{'s' if length != 1 else ''}" for length, count in links.items()) + ")"
+               if limbs else "")
+            + f"; {len(dof_body)} dofs" + (" in " if joints else "")
+            + ", ".join(f"{c}x {k} ({d // c} dof{'s' if d // c != 1 else ''} each)" for k, (c, d) in sorted(joints.items()))
+            + "; parts " + ", ".join(f"{c}x {k}" for k, c in sorted(parts.items())))
 
 
 def keep_milestones(exp: Experiment, run: dict, source: Path, target: Path) -> None:
@@ -1105,6 +1203,7 @@ def command_report(exp: Experiment, args) -> int:
     for terrain in p["terrains"]:
         out += terrain_section(exp, terrain, docs, results, copied)
     out += claims_section(exp)
+    out += discussion_section(results)
     out += ["## Runs", "", "Which runs are done, and their chunks (`python tools/experiments.py status` shows the same):", "",
             "| run | status | env steps | chunks | wall time | commit | code | card |", "|---|---|---|---|---|---|---|---|"]
     for run in exp.runs:
@@ -1112,10 +1211,7 @@ def command_report(exp: Experiment, args) -> int:
         commits = sorted({c["commit"][:12] for c in rec["chunks"]})
         codes = sorted({c.get("code", "-") for c in rec["chunks"]})
         cards = sorted({c["card"] for c in rec["chunks"]})
-        lost = {}
-        for c in rec.get("lost_chunks", []):
-            lost[c["lost"]] = lost.get(c["lost"], 0) + chunk_steps(c)
-        status = exp.shown_status(run) + "".join(f" ({n:,} env steps set aside: {why})" for why, n in lost.items() if n)
+        status = exp.shown_status(run) + set_aside_note(rec)
         out.append(f"| {run['key']} | {status} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
                    f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
                    f"{', '.join(cards) or '-'} |")
@@ -1123,6 +1219,22 @@ def command_report(exp: Experiment, args) -> int:
     write_atomic(docs / "RESULTS.md", "\n".join(out))
     print(f"experiments: wrote {docs / 'RESULTS.md'} and {results}/")
     return 0
+
+
+def set_aside_note(record: dict) -> str:
+    """What a run's record set aside (chunks whose work does not count), by reason, with their
+    commits and cards: "" where nothing was."""
+    lost: dict[str, list[dict]] = {}
+    for chunk in record.get("lost_chunks", []):
+        lost.setdefault(chunk["lost"], []).append(chunk)
+    notes = []
+    for why, chunks in lost.items():
+        steps = sum(chunk_steps(c) for c in chunks)
+        if steps:
+            where = ", ".join(sorted({f"{c['commit'][:12]} on {c['card']}" for c in chunks}))
+            notes.append(f"{steps:,} env steps of earlier chunks ({where}) set aside, not counted: {why}")
+
+    return "".join(f"; {n}" for n in notes)
 
 
 def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, copied: dict) -> list[str]:
@@ -1166,7 +1278,7 @@ def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, co
             fraction = "n/a" if point["fraction"] is None else f"{point['fraction']:.3f}"
             out.append(f"| {point['env_steps']:,} | {point['budget_fraction']:.2f} | {fraction} | {point['designs_compared']} |")
         out.append("")
-        if plot_generalization(study, figures / f"generalization_{terrain}.png"):
+        if plot_generalization(exp, study, figures / f"generalization_{terrain}.png", f"nlimb {terrain}: {study_where}"):
             out += [f"![generalisation on {terrain}](results/figures/generalization_{terrain}.png)", "",
                     f"The universal controller's return as a fraction of the separately trained ones' ({study_where}).", ""]
     return out
@@ -1189,17 +1301,23 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
                             f"converged: {'yes' if data['converged'] else 'no'}")
         else:
             design, description, distribution = data["best_design"], data["best_description"], "-"
+        try:
+            anatomy = design_anatomy(json.loads((exp.path(run["dir"]) / "best_design.json").read_text())["morphology"])
+        except (OSError, ValueError, KeyError, TypeError):
+            anatomy = description
         files = copied.get(run["key"], [])
-        pictures = " ".join(f"![{run['key']}](results/{f})" for f in files
+        pictures = " ".join(f"![{run['key']}](results/{f})" for f in sorted(files, key=lambda f: DESIGN_PICTURE not in f)
                             if f.endswith(".png") and Path(f).name not in PLOTS)
-        gait = " ".join(f"[{Path(f).name}](results/{f})" for f in files if "/gait" in f) or "-"
-        rows.append(f"| {run['key']} | `{design}` | {description} | {gait_travel(exp.path(run['dir']))} | "
-                    f"{distribution} | {gait} | {pictures or '-'} |")
+        linked = " ".join(f"[{Path(f).name}](results/{f})" for f in files
+                          if "/gait" in f or f.endswith(".usda")) or "-"
+        rows.append(f"| {run['key']} | `{design}` | {anatomy} | {gait_travel(exp.path(run['dir']))} | "
+                    f"{distribution} | {linked} | {pictures or '-'} |")
     if not rows:
         return []
-    return ["Best designs (the gait animation is kept for each method's winner on the terrain; travel is that "
-            "recorded deterministic episode's, along the course):", "",
-            "| run | best design | description | travel | design distribution | gait | pictures |",
+    return ["Best designs (the gait animation and the animated USD are kept for each method's winner on the "
+            "terrain; travel is that recorded deterministic episode's, along the course; the torso is the root "
+            "and every body with two or more children, a limb a chain from the torso to a free end):", "",
+            "| run | best design | body plan | travel | design distribution | files | pictures |",
             "|---|---|---|---|---|---|---|", *rows, ""]
 
 
@@ -1215,26 +1333,127 @@ def gait_travel(run_dir: Path) -> str:
 
 
 def claims_section(exp: Experiment) -> list[str]:
-    """The paper's claims against the numbers: which orderings hold, with the evidence."""
-    out = ["## The paper's claims, checked", ""]
-    for terrain in exp.protocol["terrains"]:
-        means = {}
-        for method in exp.protocol["methods"]:
-            values = [v for r in exp.runs if r["terrain"] == terrain and r["method"] == method
-                      and (v := best_return(exp, r)) is not None]
-            if values:
-                means[method] = statistics.mean(values) * REFERENCE_SCALE
-        def order(a, b):
-            if a not in means or b not in means:
-                return f"{a} vs {b}: not all runs done"
-            verdict = "holds" if means[a] > means[b] else "**fails**"
-            return f"{a} {means[a]:.2f} > {b} {means[b]:.2f}: {verdict}"
-        checks = [order("nlimb", "random-search"), order("ablation", "random-search")]
-        if terrain != "flat":
-            checks.append(order("nlimb", "ablation"))
-        out.append(f"- {terrain}: " + "; ".join(checks) + ".")
+    """The paper's five claims (issue 20) against the numbers, terrain by terrain, each with its
+    evidence; a claim whose runs are unfinished says so."""
+    out = ["## The paper's claims, checked", "",
+           "Each line is computed from the files in `results/`; returns x 0.01, means over the finished seeds.", ""]
+    terrains = exp.protocol["terrains"]
+    means = {t: method_means(exp, t) for t in terrains}
+
+    def order(terrain, a, b):
+        m = means[terrain]
+        if a not in m or b not in m:
+            return f"{a} vs {b}: not all runs done"
+        ratio = f", {m[a] / m[b]:.2f}x" if m[b] > 0 else ""
+        return f"{a} {m[a]:.2f} > {b} {m[b]:.2f}{ratio}: {'holds' if m[a] > m[b] else '**fails**'}"
+
+    out.append("1. N-LIMB's best design-control pair beats Random Search by a large margin.")
+    out += [f"   - {t}: {order(t, 'nlimb', 'random-search')}." for t in terrains]
+    out.append("2. The ablation falls below N-LIMB on Gaps and Walls, and beats Random Search.")
+    out += [f"   - {t}: " + "; ".join([order(t, "ablation", "random-search")]
+                                       + ([order(t, "nlimb", "ablation")] if t != "flat" else [])) + "." for t in terrains]
+    out.append("3. The returns of designs sampled from the design distribution rise above the best baseline and "
+               "ablation pairs (the returns figure's dashed lines).")
+    out += [f"   - {t}: {sampled_above_baselines(exp, t, means[t])}." for t in terrains]
+    out.append("4. The design distribution converges (in the paper, to hexapods whose body links are joined by "
+               "ball joints).")
+    out += [f"   - {r['key']}: {convergence(exp, r)}." for r in exp.runs if r["method"] == "nlimb"]
+    out.append(f"5. The universal controller's return as a fraction of separately trained controllers' rises while "
+               f"the distribution is fixed (to about {PAPER_GENERALIZATION_PEAK:.0%} in the paper), then falls as it "
+               f"specialises.")
+    studies = [r for r in exp.runs if r["method"] == STUDY]
+    out += [f"   - {r['key']}: {generalization_verdict(exp, r)}." for r in studies] or ["   - no study planned."]
     out.append("")
     return out
+
+
+DISCUSSION = "discussion.md"
+
+
+def discussion_section(results: Path) -> list[str]:
+    """The account of what reproduced and what did not, and why: written by hand in
+    ``results/discussion.md`` (the numbers above are the report's, the reading is a person's)."""
+    out = ["## What reproduced, what did not, and why", ""]
+    path = results / DISCUSSION
+    if not path.exists():
+        return out + [f"No account yet: it is written by hand in `results/{DISCUSSION}` once runs are done.", ""]
+    return out + [f"(By hand, from `results/{DISCUSSION}`; check its date against the runs above.)", "",
+                  path.read_text().strip(), ""]
+
+
+def method_means(exp: Experiment, terrain: str) -> dict[str, float]:
+    """Each method's best return x 0.01 on ``terrain``, mean over its finished seeds."""
+    means = {}
+    for method in exp.protocol["methods"]:
+        values = [v for r in exp.runs if r["terrain"] == terrain and r["method"] == method
+                  and (v := best_return(exp, r)) is not None]
+        if values:
+            means[method] = statistics.mean(values) * REFERENCE_SCALE
+    return means
+
+
+def last_sampled_return(exp: Experiment, run: dict) -> tuple[int, float, float] | None:
+    """(env steps, mean, std) x 0.01 of the designs sampled at a finished N-LIMB run's last design update."""
+    if exp.record(run)["status"] != "done":
+        return None
+    rows = [m for m in read_metrics(exp.path(run["dir"]) / "metrics.jsonl") if "design/return_mean" in m]
+    if not rows:
+        return None
+    last = rows[-1]
+    return last["env_steps"], last["design/return_mean"] * REFERENCE_SCALE, last["design/return_std"] * REFERENCE_SCALE
+
+
+def sampled_above_baselines(exp: Experiment, terrain: str, means: dict[str, float]) -> str:
+    runs = [r for r in exp.runs if r["terrain"] == terrain and r["method"] == "nlimb"]
+    last = [v for r in runs if (v := last_sampled_return(exp, r)) is not None]
+    others = [m for m in exp.protocol["methods"] if m != "nlimb"]
+    if not last:
+        return "no N-LIMB run done"
+    mean = statistics.mean(v[1] for v in last)
+    std = statistics.mean(v[2] for v in last)
+    verdicts = [f"{m} {means[m]:.2f}: {'above' if mean > means[m] else '**below**'}"
+                + (" (within one std)" if abs(mean - means[m]) < std else "") if m in means else f"{m}: not done"
+                for m in others]
+    held = all(mean > means[m] for m in others if m in means)
+    verdict = ("holds" if held else "**fails**") if all(m in means for m in others) else \
+        ("holds so far" if held else "**fails** so far")
+    return (f"sampled designs' mean {mean:.2f} ± {std:.2f} at the last update ({len(last)} seed"
+            f"{'s' if len(last) != 1 else ''}) against " + "; ".join(verdicts) + f"; so the claim {verdict}")
+
+
+def convergence(exp: Experiment, run: dict) -> str:
+    if exp.record(run)["status"] != "done":
+        return "not done"
+    summary = json.loads(exp.done_marker(run).read_text())
+    rows = read_metrics(exp.path(run["dir"]) / "metrics.jsonl")
+    entropy = [m["design/dist_entropy"] for m in rows
+               if isinstance(m.get("design/dist_entropy"), (int, float)) and math.isfinite(m["design/dist_entropy"])]
+    mode = summary["mode_design"]
+    text = (f"entropy {entropy[0]:.1f} -> {entropy[-1]:.1f} nats; " if entropy else "") + \
+        f"most probable design `{mode['id']}` at p {mode['probability']:.3g} of {mode['samples']:,} samples"
+    try:
+        text += f"; best design's body plan: {design_anatomy(json.loads((exp.path(run['dir']) / 'best_design.json').read_text())['morphology'])}"
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    threshold = cli.resolve_config(cli.parser().parse_args(exp.fresh_command(run)))[0].coopt.convergence_prob
+    return text + (f"; {'converged' if summary['converged'] else '**not converged**'} (the run's test: the most "
+                   f"probable design at p >= {threshold:g})")
+
+
+def generalization_verdict(exp: Experiment, run: dict) -> str:
+    if exp.record(run)["status"] != "done":
+        return "not done"
+    study = json.loads((exp.path(nlimb_dir(run)) / "generalization.json").read_text())
+    points = [(p["env_steps"], p["fraction"]) for p in study["checkpoints"] if p["fraction"] is not None]
+    fixed = [f for steps, f in points if steps <= study["t0"] * 1.05]  # the milestone at T0 counts as fixed
+    after = [f for steps, f in points if steps > study["t0"] * 1.05]
+    if len(fixed) < 2 or not after:
+        return "too few milestones to tell"
+    rises = fixed[-1] > fixed[0]
+    falls = after[-1] < max(fixed)
+    return (f"{fixed[0]:.2f} -> {fixed[-1]:.2f} while fixed (rises: {'holds' if rises else '**fails**'}; "
+            f"peak {max(fixed):.2f} against the paper's about {PAPER_GENERALIZATION_PEAK:.1f}), then "
+            f"{', '.join(f'{f:.2f}' for f in after)} after T0 (falls: {'holds' if falls else '**fails**'})")
 
 
 # ---- the command line -------------------------------------------------------------------------

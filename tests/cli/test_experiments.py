@@ -194,6 +194,22 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     # Every finished run's best design with its gait episode's travel (distance, speed, time).
     best_rows = [line for line in text.splitlines() if line.startswith("| flat/") and "` |" in line]
     assert len(best_rows) == 6 and all(re.search(r"\| -?\d+\.\d m at -?\d+\.\d\d m/s in \d+\.\d s", r) for r in best_rows)
+    # ... its body plan, a still picture and a USD file (the report writes the USD where the run
+    # could not), both linked.
+    assert all("torso of" in r and "best_design.png" in r and "best_design.usda" in r for r in best_rows)
+    for folder in (f"{m}-s{seed}" for m in ("nlimb", "random-search", "ablation") for seed in (0, 1)):
+        assert (docs / "results" / "flat" / folder / "best_design.png").stat().st_size > 1000
+        assert "PhysicsRigidBodyAPI" in (docs / "results" / "flat" / folder / "best_design.usda").read_text()
+    # The five claims, each with a verdict per terrain or run; the study's says whether it rose and fell.
+    for claim in range(1, 6):
+        assert re.search(rf"^{claim}\. ", text, re.M)
+    assert re.search(r"- flat/generalization/s0: (too few milestones|[\d.]+ -> [\d.]+ while fixed)", text)
+    assert re.search(r"- flat: sampled designs' mean -?[\d.]+ ± [\d.]+ at the last update \(2 seeds\)", text)
+    assert "- flat/nlimb/s1: entropy " in text and "No account yet" in text
+    # A hand-written account goes in as written, and survives the next report.
+    (docs / "results" / "discussion.md").write_text("Walks on Flat; nothing on Gaps yet.")
+    assert tool.main(["report", *base, "--docs", str(docs)]) == 0
+    assert "Walks on Flat; nothing on Gaps yet." in (docs / "RESULTS.md").read_text()
 
 
 def test_export_pack_unpack_move_only_what_changed_and_refuse_what_would_lose_work(tmp_path, capsys):
@@ -359,3 +375,26 @@ def test_export_limit_leaves_room_for_the_working_tree():
     assert tool.export_limit_mib(None) == 56.0
     tree = tool.travelling_tree_bytes()
     assert tree is None or 0 < tree < 64 * 2**20  # this checkout travels, so it fits
+
+
+def test_design_anatomy_names_torso_limbs_and_joints():
+    """The report's body plan: the torso is the root and every branching body, a limb a chain
+    from the torso to a free end; joints are counted with their dofs."""
+    # A root with two legs of two links, and a second torso link with two one-link legs.
+    morphology = {"body_parent": [-1, 0, 1, 0, 3, 0, 5, 5],
+                  "body_part": ["body", "limb", "limb", "limb", "limb", "body", "limb", "limb"],
+                  "body_joint": ["", "hip", "knee", "hip", "knee", "spine", "hip", "hip"],
+                  "dof_body": [1, 1, 2, 3, 3, 4, 5, 5, 5, 6, 6, 7, 7]}
+    assert tool.design_anatomy(morphology) == (
+        "torso of 2 links joined by spine; 4 limbs (2 of 1 link, 2 of 2 links); 13 dofs in "
+        "4x hip (2 dofs each), 2x knee (1 dof each), 1x spine (3 dofs each); parts 2x body, 6x limb")
+    assert tool.design_anatomy({"body_parent": [-1], "body_part": ["body"], "body_joint": [""], "dof_body": []}) == (
+        "torso of 1 link; 0 limbs; 0 dofs; parts 1x body")
+
+
+def test_set_aside_note_names_what_was_not_counted():
+    chunk = {"commit": "1b339cdf4570fe49", "card": "NVIDIA H200", "env_steps_before": 0}
+    record = {"lost_chunks": [{**chunk, "env_steps_after": 88, "lost": "redo"},
+                              {**chunk, "env_steps_before": 88, "env_steps_after": 100, "lost": "redo"}]}
+    assert tool.set_aside_note(record) == "; 100 env steps of earlier chunks (1b339cdf4570 on NVIDIA H200) set aside, not counted: redo"
+    assert tool.set_aside_note({"lost_chunks": []}) == tool.set_aside_note({}) == ""
