@@ -130,3 +130,30 @@ def test_kernel_cache_is_returned_once_and_restored_on_the_next_machine(tmp_path
     # A corrupt archive warns and does not stop setup.
     (tmp_path / "bad.tgz").write_bytes(b"not gzip")
     assert "warning" in on("fourth", "restore", str(tmp_path / "bad.tgz"))
+
+
+def test_stash_copies_parts_flat_and_wheel_folders_whole(tmp_path):
+    """stash.sh: a payload part's files go straight into the stash, where half b's install.sh
+    joins them; a folder of wheels keeps its own name; a folder not carried is named, not fatal."""
+    part, wheels, stash = tmp_path / "a2", tmp_path / "mc", tmp_path / "stash"
+    part.mkdir()
+    wheels.mkdir()
+    (part / "warp-slim.part01").write_bytes(b"middle")
+    (wheels / "meshcat-0.3.2-py3-none-any.whl").write_bytes(b"wheel")
+    done = subprocess.run([shutil.which("bash"), str(DEVICE / "stash.sh"), str(part), str(wheels), str(tmp_path / "absent")],
+                          env={"NLIMB_STASH": str(stash), "PATH": "/usr/bin:/bin"}, capture_output=True, text=True, check=True)
+    assert (stash / "warp-slim.part01").read_bytes() == b"middle"
+    assert (stash / "mc" / "meshcat-0.3.2-py3-none-any.whl").read_bytes() == b"wheel"
+    assert "absent was not carried; skipped" in done.stdout
+
+
+def test_check_carry_adds_the_travelling_tree_to_what_a_call_carries(tmp_path):
+    bash, script = shutil.which("bash"), str(DEVICE / "check_carry.sh")
+    small = subprocess.run([bash, script], capture_output=True, text=True)
+    assert small.returncode == 0 and re.match(r"tree [\d.]+ MiB \+  = [\d.]+ MiB of 64", small.stdout)
+    big = tmp_path / "big"
+    big.mkdir()
+    with open(big / "blob", "wb") as f:
+        f.truncate(65 * 2**20)  # sparse, but du -b counts its length
+    over = subprocess.run([bash, script, str(big)], capture_output=True, text=True)
+    assert over.returncode == 1 and "of 64" in over.stdout

@@ -1,14 +1,9 @@
 #!/usr/bin/env bash
-# On the GPU machine, in a call of its own with carry [".whl/usd"] (from download_wheels.sh), and
-# optionally ".devpayload/warp-cache" (a kernel cache that experiments_chunk.sh returned): installs
-# usd-core to /opt/nlimb-usd, which setup.sh puts on PYTHONPATH, so that runs there write their
-# USD files too; and stashes the kernel cache where setup.sh restores it from.
+# On the GPU machine, in a call of its own with carry [".whl/usd"] (from download_wheels.sh):
+# installs usd-core to /opt/nlimb-usd, which setup.sh puts on PYTHONPATH, so that runs there
+# write their USD files too.
 set -e
 if [ ! -e /opt/nlimb-usd/pxr ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --target /opt/nlimb-usd .whl/usd/*.whl
 fi
 PYTHONPATH=/opt/nlimb-usd python3 -c "from pxr import Usd; print('usd-core', Usd.GetVersion())"
-if [ -f .devpayload/warp-cache/warp-cache.tgz ]; then
-  mkdir -p /opt/nlimb-stash && cp .devpayload/warp-cache/warp-cache.tgz /opt/nlimb-stash/
-  echo "kernel cache stashed for setup.sh"
-fi

@@ -8,7 +8,7 @@
 #                                       per machine that compiled modules of its own (none restored,
 #                                       or some newer than the restored ones), and only if OUT still
 #                                       has room for a file among the 8 of 16 MiB that a call returns
-# Here, the returned archive goes to .devpayload/warp-cache/, which install_usd.sh's call carries.
+# Here, the returned archive goes to .devpayload/warp-cache/, which stash.sh's second call carries.
 cache=~/.cache/warp
 case "$1" in
   restore)

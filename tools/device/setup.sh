@@ -6,7 +6,20 @@
 # as the package does, without pip.
 # Source it: `source tools/device/setup.sh`.
 set -e
-[ -d /opt/nlimb-site/warp ] || bash .devpayload/b/install.sh
+if [ ! -d /opt/nlimb-site/warp ]; then
+  # A re-split payload (resplit_payload.sh) names its parts; each earlier call stashed some.
+  missing=""
+  if [ -f .devpayload/b/parts.txt ]; then
+    for part in $(cat .devpayload/b/parts.txt); do
+      [ -f "/opt/nlimb-stash/$part" ] || [ -f ".devpayload/b/$part" ] || missing="$missing $part"
+    done
+  fi
+  if [ -n "$missing" ]; then
+    echo "payload parts missing on this machine:$missing (a new machine: stash .devpayload/a and a2 again)"
+    return 3 2>/dev/null || exit 3
+  fi
+  bash .devpayload/b/install.sh
+fi
 # The wheels come carried with this call, or were copied beside payload half a by the first call
 # (half b and .whl/mc together are more than one call carries).
 # Once a machine (a marker after a whole install): a second install into the same target only
