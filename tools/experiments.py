@@ -52,6 +52,7 @@ env steps, for the test.
 from __future__ import annotations
 
 import argparse
+import gzip
 import hashlib
 import io
 import json
@@ -692,6 +693,9 @@ def command_restore(root: Path, args) -> int:
     shutil.rmtree(tmp, ignore_errors=True)
     # The report's figures are drawn again from the raw data; they are not the experiment's.
     shutil.copytree(source, tmp, ignore=lambda folder, names: ["figures"] if Path(folder) == source else [])
+    for kept in tmp.rglob(METRICS_KEPT):
+        write_atomic(kept.with_name("metrics.jsonl"), gzip.decompress(kept.read_bytes()))
+        kept.unlink()
     root.parent.mkdir(parents=True, exist_ok=True)
     replace_folder(tmp, root)
     exp = Experiment(root, state["protocol"], state)
@@ -737,7 +741,7 @@ def file_roles(exp: Experiment) -> dict[Path, str]:
     """Every file of the experiment folder (relative paths) that a slot deals with, and its role:
     "carry" (a later chunk reads it) or "result" (written there, needed here only); the rest is
     left behind. Checkpoints are carried while their run is unfinished, milestones while their
-    run's study is."""
+    run's study is, metrics while their run is unfinished."""
     done = {r["dir"] for r in exp.runs if exp.record(r)["status"] == "done"}
     waiting = {nlimb_dir(r) for r in exp.runs if r["method"] == STUDY and exp.record(r)["status"] != "done"}
     roles = {}
@@ -749,8 +753,10 @@ def file_roles(exp: Experiment) -> dict[Path, str]:
             run_dir = "/".join(parts[:parts.index("checkpoints")])
             if (run_dir in waiting) if "milestones" in parts else (run_dir not in done):
                 roles[rel] = "carry"
+        elif rel.suffix in RESULT_SUFFIXES or (rel.name == "metrics.jsonl" and str(rel.parent) in done):
+            roles[rel] = "result"  # a finished run's metrics: no later chunk reads them
         else:
-            roles[rel] = "result" if rel.suffix in RESULT_SUFFIXES else "carry"
+            roles[rel] = "carry"
     return roles
 
 
@@ -890,6 +896,7 @@ RAW_FILES = ("config.toml", "metrics.jsonl", "summary.json", "summary.md", "base
 # What the report draws or writes itself from a finished run's best_design.json: a picture, and
 # the USD file where the run could not write one (a GPU machine without usd-core).
 DESIGN_PICTURE, DESIGN_USD = "best_design.png", "best_design.usda"
+METRICS_KEPT = "metrics.jsonl.gz"  # a run's metrics.jsonl, as the report keeps it
 # The paper's generalisation study peaked at about this fraction before T0 (paper VI-C).
 PAPER_GENERALIZATION_PEAK = 0.8
 
@@ -1025,9 +1032,9 @@ def plot_generalization(exp: Experiment, study: dict, path: Path, footer: str) -
     return True
 
 
-def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, list[str]]:
-    """Copies each run's raw files (and its pictures; the gait animation of each terrain's
-    winners) into ``results``; returns the copied files per run key, relative to ``results``.
+def gather_raw(exp: Experiment, results: Path, animated: set[str]) -> dict[str, list[str]]:
+    """Copies each run's raw files (metrics gzipped) and its pictures into ``results``, and the gait
+    animations of the ``animated`` runs; returns the copied files per run key, relative to ``results``.
     A file an earlier report left there that this run no longer has (a set-aside run's, a gait
     whose run no longer wins) goes, and a run yet to start keeps no folder."""
     copied: dict[str, list[str]] = {}
@@ -1042,17 +1049,20 @@ def gather_raw(exp: Experiment, results: Path, winners: set[str]) -> dict[str, l
             continue
         names = [n for n in RAW_FILES if (source / n).exists()]
         names += sorted(p.name for p in source.glob("*.png"))
-        if run["key"] in winners:
+        if run["key"] in animated:
             names += sorted(p.name for p in (*source.glob("gait*"), *source.glob("best_gait.usda")))
         done = exp.record(run)["status"] == "done" and (source / "best_design.json").exists()
         derived = [DESIGN_PICTURE] + ([] if DESIGN_USD in names else [DESIGN_USD]) if done else []
-        for stale in (p for p in (target.iterdir() if target.exists() else [])
-                      if p.is_file() and p.name not in names + derived):
+        kept = [METRICS_KEPT if n == "metrics.jsonl" else n for n in names]
+        for stale in (p for p in (target.iterdir() if target.exists() else []) if p.is_file() and p.name not in kept + derived):
             stale.unlink()
         for name in names:
-            write_atomic(target / name, (source / name).read_bytes())
+            data = (source / name).read_bytes()
+            if name == "metrics.jsonl":  # a quarter of the size; mtime 0 keeps the bytes the same
+                name, data = METRICS_KEPT, gzip.compress(data, mtime=0)
+            write_atomic(target / name, data)
         derived = write_design_files(source / "best_design.json", target, derived)
-        copied[run["key"]] = [f"{run['dir']}/{n}" for n in names + derived]
+        copied[run["key"]] = [f"{run['dir']}/{n}" for n in kept + derived]
         keep_milestones(exp, run, source, target)
     write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
     return copied
@@ -1159,17 +1169,15 @@ def command_report(exp: Experiment, args) -> int:
     docs = Path(args.docs)
     results = docs / "results"
     p = exp.protocol
-    winners = set()
+    # The gait animations (a few MB each) of each terrain's best pair only: every GPU call carries
+    # the repository, results included, within its 64 MiB. Every winner keeps a still picture.
+    best = set()
     for terrain in p["terrains"]:
         scored = [(v, r["key"]) for r in exp.runs if r["terrain"] == terrain and r["method"] != STUDY
                   and (v := best_return(exp, r)) is not None]
-        by_method = {}
-        for value, key in scored:
-            method = key.split("/")[1]
-            if method not in by_method or value > by_method[method][0]:
-                by_method[method] = (value, key)
-        winners |= {key for _, key in by_method.values()}
-    copied = gather_raw(exp, results, winners)
+        if scored:
+            best.add(max(scored)[1])
+    copied = gather_raw(exp, results, best)
     out = [
         "# Results: the paper's experiments on Flat, Gaps and Walls",
         "",
@@ -1314,8 +1322,9 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
                     f"{distribution} | {linked} | {pictures or '-'} |")
     if not rows:
         return []
-    return ["Best designs (the gait animation and the animated USD are kept for each method's winner on the "
-            "terrain; travel is that recorded deterministic episode's, along the course; the torso is the root "
+    return ["Best designs (the gait animations, GIF, HTML and animated USD, are kept for the terrain's best pair, "
+            "every run keeps a still picture and its USD; travel is the recorded deterministic episode's, along the "
+            "course; the torso is the root "
             "and every body with two or more children, a limb a chain from the torso to a free end):", "",
             "| run | best design | body plan | travel | design distribution | files | pictures |",
             "|---|---|---|---|---|---|---|", *rows, ""]

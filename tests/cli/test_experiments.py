@@ -4,8 +4,10 @@ with SIGTERM and resume, its state file, and the report it writes."""
 from __future__ import annotations
 
 import copy
+import gzip
 import json
 import re
+from pathlib import Path
 
 import pytest
 from test_tools import load_tool
@@ -127,6 +129,8 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
                                                       ("flat", "ablation-s0", "checkpoints")}
     assert all("milestones" in p.parts for p in in_checkpoints if p.parts[2] == "checkpoints" and p.parts[1] == "nlimb-s0")
     assert not any(p.suffix in (".gif", ".png", ".html", ".usda") or "tb" in p.parts for p in carried)
+    # Metrics go with their unfinished runs only (the study's, inside nlimb-s0/generalization/).
+    assert Path("flat/nlimb-s0/metrics.jsonl") not in carried and Path("flat/ablation-s0/metrics.jsonl") in carried
     # The slot's chunks record the commit the copy was exported at, not the slot's own .git.
     manifest = read_json(slot / ".carried.json")
     assert manifest["commit"] == tool.git_commit()
@@ -189,8 +193,10 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
         assert "generalization_flat.png" in text and (docs / "results" / "figures" / "generalization_flat.png").exists()
     assert read_json(docs / "results" / "state.json") == state
     assert not list((docs / "results").rglob("*.pt"))  # the study is done: no milestones kept
-    assert (docs / "results" / "flat" / "ablation-s1" / "metrics.jsonl").exists()
-    assert sum(1 for _ in (docs / "results").rglob("gait.html")) == 3  # each method's winner only
+    kept = docs / "results" / "flat" / "ablation-s1" / "metrics.jsonl.gz"
+    assert gzip.decompress(kept.read_bytes()) == (run / "ablation-s1" / "metrics.jsonl").read_bytes()
+    assert not (kept.parent / "metrics.jsonl").exists()
+    assert sum(1 for _ in (docs / "results").rglob("gait.html")) == 1  # the terrain's best pair only
     # Every finished run's best design with its gait episode's travel (distance, speed, time).
     best_rows = [line for line in text.splitlines() if line.startswith("| flat/") and "` |" in line]
     assert len(best_rows) == 6 and all(re.search(r"\| -?\d+\.\d m at -?\d+\.\d\d m/s in \d+\.\d s", r) for r in best_rows)
@@ -285,7 +291,7 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     (results / "flat" / "nlimb-s0").mkdir(parents=True)
     (results / "flat" / "nlimb-s0" / "summary.json").write_text("{}")
     (results / "flat" / "random-search-s0").mkdir(parents=True)
-    (results / "flat" / "random-search-s0" / "metrics.jsonl").write_text('{"iteration": 3, "env_steps": 96}\n')
+    (results / "flat" / "random-search-s0" / "metrics.jsonl.gz").write_bytes(gzip.compress(b'{"iteration": 3, "env_steps": 96}\n'))
     (results / "figures").mkdir()
     (results / "figures" / "returns_flat.png").write_bytes(b"PNG")
     (results / "state.json").write_text(json.dumps(state))
@@ -302,6 +308,9 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     assert "flat/random-search/s0: its checkpoints are gone (96 env steps recorded)" in out
     assert "flat/generalization/s0 cannot start" in out and "redo --only flat/nlimb/s0" in out
     assert (new / "flat" / "nlimb-s0" / "summary.json").exists() and not (new / "figures").exists()
+    # The report's gzipped metrics are the run's metrics.jsonl again.
+    restored_metrics = new / "flat" / "random-search-s0" / "metrics.jsonl"
+    assert restored_metrics.read_text() == '{"iteration": 3, "env_steps": 96}\n' and not restored_metrics.with_suffix(".jsonl.gz").exists()
     runs = read_json(new / "state.json")["runs"]
     partial = runs["flat/random-search/s0"]
     assert partial["status"] == "pending" and partial["env_steps"] == 0 and partial["wall_s"] == 0
