@@ -104,17 +104,15 @@ class Profile:
     steps_per_s: float  # throughput assumed before a chunk has measured one [env steps/s]
     start_s: float  # start-up and outputs of one chunk, assumed likewise [s]
     torch_threads: int | None  # OMP/MKL threads of each run (None: torch's default)
-    min_chunk_s: float  # a chunk shorter than this is not started [s]
+    min_chunk_s: float  # a chunk shorter than this is not started: it would train little past its start-up [s]
 
 
 PROFILES = {
     # The gpu preset (8192 envs x 32 steps) on one card, at about 255,000 env-steps/s with
     # learning, resamples and checkpoints (the loop's mean, docs/PERFORMANCE.md); 100M steps is
     # the issue's least budget. One rolling checkpoint per run: run folders travel between GPU
-    # slots, and every copy counts. A chunk as short as a minute still trains for most of it on a
-    # warm machine (a resume's start-up is its first iteration), where a longer floor left the
-    # end of every call idle.
-    "gpu": Profile("gpu", 100_000_000, ("--set", "run.keep_checkpoints=1"), 255_000.0, 90.0, None, 60.0),
+    # slots, and every copy counts.
+    "gpu": Profile("gpu", 100_000_000, ("--set", "run.keep_checkpoints=1"), 255_000.0, 90.0, None, 120.0),
     # The bookkeeping, not the gait: a network of a few thousand weights, 4 envs x 8 steps per
     # iteration, 20-step episodes, and the baselines shrunk so that 320 steps fit their plans.
     "tiny": Profile("cpu", 320, (
@@ -691,8 +689,9 @@ def command_restore(root: Path, args) -> int:
         raise DriverError(f"{root} already holds an experiment; restore only rebuilds a lost one")
     tmp = root.with_name(f"{root.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    # The report's figures are drawn again from the raw data; they are not the experiment's.
-    shutil.copytree(source, tmp, ignore=lambda folder, names: ["figures"] if Path(folder) == source else [])
+    # The report's figures are drawn again from the raw data, and its account is the report's:
+    # neither is the experiment's.
+    shutil.copytree(source, tmp, ignore=lambda folder, names: ["figures", DISCUSSION] if Path(folder) == source else [])
     for kept in tmp.rglob(METRICS_KEPT):
         write_atomic(kept.with_name("metrics.jsonl"), gzip.decompress(kept.read_bytes()))
         kept.unlink()
@@ -1027,7 +1026,7 @@ def plot_generalization(exp: Experiment, study: dict, path: Path, footer: str) -
                           "distribution", footer)
     ax.plot(*zip(*points), marker="o", color=COLOURS["nlimb"], label="N-LIMB's universal controller (mean ratio)")
     ax.axhline(PAPER_GENERALIZATION_PEAK, color="grey", linestyle="--", label="paper: peak before T0 (about 0.8)")
-    ax.set_ylim(0, max(1.0, max(f for _, f in points) * 1.1))
+    ax.set_ylim(min(0.0, min(f for _, f in points) * 1.1), max(1.0, max(f for _, f in points) * 1.1))
     finish_figure(fig, ax, exp, "fraction of separately trained return", path)
     return True
 
@@ -1048,7 +1047,7 @@ def gather_raw(exp: Experiment, results: Path, animated: set[str]) -> dict[str, 
         if not source.exists():
             continue
         names = [n for n in RAW_FILES if (source / n).exists()]
-        names += sorted(p.name for p in source.glob("*.png"))
+        names += sorted(p.name for p in source.glob("*.png") if p.name != DESIGN_PICTURE)  # (a restore's copy)
         if run["key"] in animated:
             names += sorted(p.name for p in (*source.glob("gait*"), *source.glob("best_gait.usda")))
         done = exp.record(run)["status"] == "done" and (source / "best_design.json").exists()
@@ -1097,11 +1096,12 @@ def write_design_files(design_json: Path, target: Path, names: list[str]) -> lis
     return written
 
 
-def design_anatomy(m) -> str:
-    """A design's body plan in words: the torso (bodies with two or more children, and the root),
-    the limbs (chains from the torso to a free end), and the joints with their dofs. ``m``: a
-    Morphology or best_design.json's ``morphology``."""
-    get = (lambda k: m[k]) if isinstance(m, dict) else (lambda k: getattr(m, k))
+def design_anatomy(morphology) -> str:
+    """A design's body plan in words: the limbs (chains of bodies from the torso to a free end),
+    the torso (every other body: the root and the bodies below which the tree branches), and the
+    joints with their dofs (a joint kind has the same dofs wherever it is used: the part library
+    defines them). ``morphology``: a Morphology or best_design.json's ``morphology``."""
+    get = (lambda k: morphology[k]) if isinstance(morphology, dict) else (lambda k: getattr(morphology, k))
     parent, part, joint, dof_body = get("body_parent"), get("body_part"), get("body_joint"), get("dof_body")
     n = len(parent)
     children = [[c for c in range(n) if parent[c] == b] for b in range(n)]
@@ -1143,6 +1143,14 @@ def design_anatomy(m) -> str:
             + "; parts " + ", ".join(f"{c}x {k}" for k, c in sorted(parts.items())))
 
 
+def best_design_anatomy(run_dir: Path) -> str | None:
+    """The body plan of the run's best_design.json, or None where it has none to read."""
+    try:
+        return design_anatomy(json.loads((run_dir / "best_design.json").read_text())["morphology"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def keep_milestones(exp: Experiment, run: dict, source: Path, target: Path) -> None:
     """A finished N-LIMB run whose study has yet to finish: its milestone checkpoints (the
     controller only) go with the raw data, so that ``restore`` can bring the study back after the
@@ -1170,7 +1178,7 @@ def command_report(exp: Experiment, args) -> int:
     results = docs / "results"
     p = exp.protocol
     # The gait animations (a few MB each) of each terrain's best pair only: every GPU call carries
-    # the repository, results included, within its 64 MiB. Every winner keeps a still picture.
+    # the repository, results included, within its 64 MiB. Every finished run keeps a still picture.
     best = set()
     for terrain in p["terrains"]:
         scored = [(v, r["key"]) for r in exp.runs if r["terrain"] == terrain and r["method"] != STUDY
@@ -1241,7 +1249,6 @@ def set_aside_note(record: dict) -> str:
         if steps:
             where = ", ".join(sorted({f"{c['commit'][:12]} on {c['card']}" for c in chunks}))
             notes.append(f"{steps:,} env steps of earlier chunks ({where}) set aside, not counted: {why}")
-
     return "".join(f"; {n}" for n in notes)
 
 
@@ -1309,10 +1316,7 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
                             f"converged: {'yes' if data['converged'] else 'no'}")
         else:
             design, description, distribution = data["best_design"], data["best_description"], "-"
-        try:
-            anatomy = design_anatomy(json.loads((exp.path(run["dir"]) / "best_design.json").read_text())["morphology"])
-        except (OSError, ValueError, KeyError, TypeError):
-            anatomy = description
+        anatomy = best_design_anatomy(exp.path(run["dir"])) or description
         files = copied.get(run["key"], [])
         pictures = " ".join(f"![{run['key']}](results/{f})" for f in sorted(files, key=lambda f: DESIGN_PICTURE not in f)
                             if f.endswith(".png") and Path(f).name not in PLOTS)
@@ -1324,8 +1328,7 @@ def designs_section(exp: Experiment, runs: list[dict], copied: dict) -> list[str
         return []
     return ["Best designs (the gait animations, GIF, HTML and animated USD, are kept for the terrain's best pair, "
             "every run keeps a still picture and its USD; travel is the recorded deterministic episode's, along the "
-            "course; the torso is the root "
-            "and every body with two or more children, a limb a chain from the torso to a free end):", "",
+            "course; a limb is a chain of bodies from the torso to a free end, the torso every other body):", "",
             "| run | best design | body plan | travel | design distribution | files | pictures |",
             "|---|---|---|---|---|---|---|", *rows, ""]
 
@@ -1354,7 +1357,11 @@ def claims_section(exp: Experiment) -> list[str]:
         if a not in m or b not in m:
             return f"{a} vs {b}: not all runs done"
         ratio = f", {m[a] / m[b]:.2f}x" if m[b] > 0 else ""
-        return f"{a} {m[a]:.2f} > {b} {m[b]:.2f}{ratio}: {'holds' if m[a] > m[b] else '**fails**'}"
+        seeds = {x: [exp.record(r)["status"] == "done" for r in exp.runs if r["terrain"] == terrain and r["method"] == x]
+                 for x in (a, b)}
+        unfinished = "" if all(all(v) for v in seeds.values()) else \
+            " so far (" + ", ".join(f"{x} {sum(v)} of {len(v)} seeds" for x, v in seeds.items()) + ")"
+        return f"{a} {m[a]:.2f} > {b} {m[b]:.2f}{ratio}: {'holds' if m[a] > m[b] else '**fails**'}{unfinished}"
 
     out.append("1. N-LIMB's best design-control pair beats Random Search by a large margin.")
     out += [f"   - {t}: {order(t, 'nlimb', 'random-search')}." for t in terrains]
@@ -1440,10 +1447,8 @@ def convergence(exp: Experiment, run: dict) -> str:
     mode = summary["mode_design"]
     text = (f"entropy {entropy[0]:.1f} -> {entropy[-1]:.1f} nats; " if entropy else "") + \
         f"most probable design `{mode['id']}` at p {mode['probability']:.3g} of {mode['samples']:,} samples"
-    try:
-        text += f"; best design's body plan: {design_anatomy(json.loads((exp.path(run['dir']) / 'best_design.json').read_text())['morphology'])}"
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
+    if anatomy := best_design_anatomy(exp.path(run["dir"])):
+        text += f"; best design's body plan: {anatomy}"
     threshold = cli.resolve_config(cli.parser().parse_args(exp.fresh_command(run)))[0].coopt.convergence_prob
     return text + (f"; {'converged' if summary['converged'] else '**not converged**'} (the run's test: the most "
                    f"probable design at p >= {threshold:g})")

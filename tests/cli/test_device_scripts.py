@@ -9,6 +9,7 @@ import re
 import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -126,7 +127,7 @@ def test_kernel_cache_is_returned_once_and_restored_on_the_next_machine(tmp_path
     full.mkdir()
     for i in range(8):
         (full / f"part{i}").write_bytes(b"")
-    assert on("third", "save", str(full)) == "" and not (full / "warp-cache.tgz").exists()
+    assert "8 files are taken" in on("third", "save", str(full)) and not (full / "warp-cache.tgz").exists()
     # A corrupt archive warns and does not stop setup.
     (tmp_path / "bad.tgz").write_bytes(b"not gzip")
     assert "warning" in on("fourth", "restore", str(tmp_path / "bad.tgz"))
@@ -148,12 +149,21 @@ def test_stash_copies_parts_flat_and_wheel_folders_whole(tmp_path):
 
 
 def test_check_carry_adds_the_travelling_tree_to_what_a_call_carries(tmp_path):
-    bash, script = shutil.which("bash"), str(DEVICE / "check_carry.sh")
-    small = subprocess.run([bash, script], capture_output=True, text=True)
-    assert small.returncode == 0 and re.match(r"tree [\d.]+ MiB \+  = [\d.]+ MiB of 64", small.stdout)
+    def check(*dirs: str, cwd=DEVICE.parents[1]):
+        return subprocess.run([shutil.which("bash"), str(DEVICE / "check_carry.sh"), *dirs], cwd=cwd,
+                              env={"PYTHON": sys.executable, "PATH": os.environ["PATH"]}, capture_output=True, text=True)
+
+    small = check()
+    assert small.returncode == 0 and re.match(r"tree [\d.]+ MiB \+  = [\d.]+ MiB of 64", small.stdout), small.stderr
     big = tmp_path / "big"
     big.mkdir()
     with open(big / "blob", "wb") as f:
         f.truncate(65 * 2**20)  # sparse, but du -b counts its length
-    over = subprocess.run([bash, script, str(big)], capture_output=True, text=True)
+    over = check(str(big))
     assert over.returncode == 1 and "of 64" in over.stdout
+    missing = check(str(tmp_path / "absent"))
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    elsewhere = check(cwd=outside)
+    assert elsewhere.returncode == 2 and "not inside a git checkout" in elsewhere.stderr

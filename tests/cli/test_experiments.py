@@ -216,6 +216,11 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     (docs / "results" / "discussion.md").write_text("Walks on Flat; nothing on Gaps yet.")
     assert tool.main(["report", *base, "--docs", str(docs)]) == 0
     assert "Walks on Flat; nothing on Gaps yet." in (docs / "RESULTS.md").read_text()
+    # A run folder that holds the report's own picture (as after a restore) shows it once.
+    (run / "nlimb-s0" / "best_design.png").write_bytes((docs / "results" / "flat" / "nlimb-s0" / "best_design.png").read_bytes())
+    assert tool.main(["report", *base, "--docs", str(docs)]) == 0
+    row = next(line for line in (docs / "RESULTS.md").read_text().splitlines() if line.startswith("| flat/nlimb/s0 | `"))
+    assert row.count("best_design.png") == 1
 
 
 def test_export_pack_unpack_move_only_what_changed_and_refuse_what_would_lose_work(tmp_path, capsys):

@@ -7,7 +7,7 @@
 #   kernel_cache.sh save OUT            after a run (experiments_chunk.sh): OUT/warp-cache.tgz, once
 #                                       per machine that compiled modules of its own (none restored,
 #                                       or some newer than the restored ones), and only if OUT still
-#                                       has room for a file among the 8 of 16 MiB that a call returns
+#                                       has room for it (a call returns 8 files, 16 MiB each, 64 MiB in all)
 # Here, the returned archive goes to .devpayload/warp-cache/, which stash.sh's second call carries.
 cache=~/.cache/warp
 case "$1" in
@@ -29,10 +29,17 @@ case "$1" in
     if [ -e "$cache/.restored" ] && [ -z "$(find "$cache" -newer "$cache/.restored" -type f | head -1)" ]; then
       exit 0
     fi
-    [ "$(find "$out" -maxdepth 1 -type f | wc -l)" -le 7 ] || exit 0
-    tar czf /tmp/warp-cache.tgz -C "$cache" --exclude=./.returned --exclude=./.restored . || exit 0
-    [ "$(stat -c %s /tmp/warp-cache.tgz)" -le $((16 * 1024 * 1024)) ] || exit 0
-    mv /tmp/warp-cache.tgz "$out/warp-cache.tgz" && touch "$cache/.returned"
+    [ "$(find "$out" -maxdepth 1 -type f | wc -l)" -le 7 ] || { echo "warp kernel cache not returned: the call's 8 files are taken"; exit 0; }
+    archive=$(mktemp)
+    trap 'rm -f "$archive"' EXIT
+    tar czf "$archive" -C "$cache" --exclude=./.returned --exclude=./.restored . || exit 0
+    size=$(stat -c %s "$archive")
+    taken=$(du -sb "$out" | cut -f1)
+    if [ "$size" -gt $((16 * 1024 * 1024)) ] || [ $((taken + size)) -gt $((64 * 1024 * 1024)) ]; then
+      echo "warp kernel cache not returned: $((size / 1024 / 1024)) MiB is over what the call returns"
+      exit 0
+    fi
+    mv "$archive" "$out/warp-cache.tgz" && touch "$cache/.returned"
     echo "warp kernel cache returned as warp-cache.tgz ($(du -h "$out/warp-cache.tgz" | cut -f1))" ;;
   *)
     echo "usage: kernel_cache.sh restore ARCHIVE... | save OUT" >&2
