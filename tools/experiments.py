@@ -266,14 +266,15 @@ class Experiment:
     def path(self, relative: str) -> Path:
         return self.root / relative
 
-    def urgency(self, run: dict) -> tuple[bool, bool]:
+    def urgency(self, run: dict) -> tuple[bool, bool, int]:
         """Sort key of the runs to do: a started run first (partial, or failed with steps
-        done), then a study that can start, then the plan's order (the sort is stable). Both
-        hold data that every export must carry until they finish: a started run's checkpoint,
-        the milestones the study reads."""
+        done), then a study that can start, then seed by seed in the plan's order (the sort is
+        stable). The first two hold data that every export must carry until they finish: a
+        started run's checkpoint, the milestones the study reads. Seed by seed, so that GPU time
+        cut short leaves every terrain and method with a seed rather than one terrain with all."""
         record = self.record(run)
         started = record["status"] == "partial" or (record["status"] == "failed" and record["env_steps"] > 0)
-        return not started, run["method"] != STUDY
+        return not started, run["method"] != STUDY, run["seed"]
 
     def nlimb_record(self, run: dict) -> dict:
         """The state record of the N-LIMB run of ``run``'s terrain and seed (a study's source)."""

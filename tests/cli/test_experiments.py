@@ -64,7 +64,7 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
     assert "matches no run" in one_error_line(capsys)
 
     # What runs next: a partial run, then a study that can start (both weigh on every export until
-    # they finish), then the plan's order.
+    # they finish), then the plan's order, seed by seed.
     planned = tool.Experiment(exp, state["protocol"], copy.deepcopy(state))
     planned.state["runs"]["gaps/nlimb/s3"]["status"] = "done"
     milestones = exp / "gaps" / "nlimb-s3" / "checkpoints" / "milestones"
@@ -77,6 +77,14 @@ def test_plan_fixes_the_protocol_and_refuses_bad_input(tmp_path, capsys):
             if planned.record(r)["status"] != "done" and not planned.blocked(r)]
     assert todo == ["walls/nlimb/s3", "walls/ablation/s3", "gaps/generalization/s3", "gaps/random-search/s3",
                     "gaps/ablation/s3", "walls/random-search/s3"]
+
+    # Pending runs go seed by seed: every terrain and method gets seed 0 before any gets seed 1.
+    two = tmp_path / "two-seeds"
+    assert tool.main(["plan", "--dir", str(two), "--profile", "tiny", "--terrains", "flat", "gaps",
+                      "--seeds", "0", "1", "--generalization", "none"]) == 0
+    fresh = tool.Experiment(two, read_json(two / "state.json")["protocol"], read_json(two / "state.json"))
+    assert [r["key"] for r in sorted(fresh.runs, key=fresh.urgency)] == [
+        f"{t}/{m}/s{seed}" for seed in (0, 1) for t in ("flat", "gaps") for m in ("nlimb", "random-search", "ablation")]
 
     # A chunk its driver never closed (the driver was killed) is recorded as lost, and the run resumes.
     state["runs"]["gaps/nlimb/s3"]["active"] = {"index": 1, "env_steps_before": 0, "commit": "c", "card": "CPU"}
