@@ -1062,7 +1062,7 @@ def gather_raw(exp: Experiment, results: Path, animated: set[str]) -> dict[str, 
                 name, data = METRICS_KEPT, gzip.compress(data, mtime=0)
             write_atomic(target / name, data)
         derived = write_design_files(source / "best_design.json", target, derived,
-                                     [run["key"], provenance(exp, [run]).split(" (")[0]])
+                                     [run["key"], *provenance(exp, [run]).split(" (")[0].split("; ")])
         copied[run["key"]] = [f"{run['dir']}/{n}" for n in kept + derived]
         keep_milestones(exp, run, source, target)
     write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
@@ -1071,8 +1071,8 @@ def gather_raw(exp: Experiment, results: Path, animated: set[str]) -> dict[str, 
 
 def write_design_files(design_json: Path, target: Path, names: list[str], caption: list[str]) -> list[str]:
     """Writes ``names`` (of DESIGN_PICTURE, DESIGN_USD) of the design in ``design_json`` into
-    ``target``, the picture captioned with ``caption`` (the run and where it ran) below the
-    design's id; returns those written. Without usd-core here, the USD file is left out with a
+    ``target``, the picture captioned with the lines of ``caption`` (the run and where it ran)
+    below the design's id; returns those written. Without usd-core here, the USD file is left out with a
     line that says so."""
     if not names:
         return []
@@ -1083,9 +1083,8 @@ def write_design_files(design_json: Path, target: Path, names: list[str], captio
     written = []
     if DESIGN_PICTURE in names:
         m = design.morphology
-        lines = [f"design {design.id}: {m.num_bodies} bodies, {m.num_dofs} dofs", *caption[:1],
-                 *(part.strip() for part in " ".join(caption[1:]).split(";"))]
-        picture = render_frame(design, size=(560, 360), caption=lines)
+        picture = render_frame(design, size=(560, 360),
+                               caption=[f"design {design.id}: {m.num_bodies} bodies, {m.num_dofs} dofs", *caption])
         buffer = io.BytesIO()
         picture.save(buffer, format="PNG")
         write_atomic(target / DESIGN_PICTURE, buffer.getvalue())
