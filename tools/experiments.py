@@ -66,6 +66,7 @@ import subprocess
 import sys
 import tarfile
 import time
+from collections import Counter
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -1052,18 +1053,18 @@ def gather_raw(exp: Experiment, results: Path, animated: set[str]) -> dict[str, 
         if run["key"] in animated:
             names += sorted(p.name for p in (*source.glob("gait*"), *source.glob("best_gait.usda")))
         done = exp.record(run)["status"] == "done" and (source / "best_design.json").exists()
-        derived = [DESIGN_PICTURE] + ([] if DESIGN_USD in names else [DESIGN_USD]) if done else []
+        to_draw = [DESIGN_PICTURE] + ([] if DESIGN_USD in names else [DESIGN_USD]) if done else []
         kept = [METRICS_KEPT if n == "metrics.jsonl" else n for n in names]
-        for stale in (p for p in (target.iterdir() if target.exists() else []) if p.is_file() and p.name not in kept + derived):
+        for stale in (p for p in (target.iterdir() if target.exists() else []) if p.is_file() and p.name not in kept + to_draw):
             stale.unlink()
         for name in names:
             data = (source / name).read_bytes()
             if name == "metrics.jsonl":  # a quarter of the size; mtime 0 keeps the bytes the same
                 name, data = METRICS_KEPT, gzip.compress(data, mtime=0)
             write_atomic(target / name, data)
-        derived = write_design_files(source / "best_design.json", target, derived,
-                                     [run["key"], *provenance(exp, [run]).split(" (")[0].split("; ")])
-        copied[run["key"]] = [f"{run['dir']}/{n}" for n in kept + derived]
+        drawn = write_design_files(source / "best_design.json", target, to_draw,
+                                   [run["key"], *provenance(exp, [run]).split(" (")[0].split("; ")])
+        copied[run["key"]] = [f"{run['dir']}/{n}" for n in kept + drawn]
         keep_milestones(exp, run, source, target)
     write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
     return copied
@@ -1125,26 +1126,17 @@ def design_anatomy(morphology) -> str:
             limbs.append(bodies)
         else:
             torso.append(b)
-    links = {}
-    for length in sorted(len(limb) for limb in limbs):
-        links[length] = links.get(length, 0) + 1
-    joints = {}
-    for b in range(1, n):
-        kind = joints.setdefault(joint[b], [0, 0])
-        kind[0] += 1
-        kind[1] += sum(1 for d in dof_body if d == b)
+    links = Counter(len(limb) for limb in limbs)
+    joints = Counter(joint[1:])
+    dofs = Counter(joint[b] for b in dof_body)  # dofs per joint kind
     torso_joints = sorted({joint[b] for b in torso[1:]})
-    parts = {}
-    for b in range(n):
-        parts[part[b]] = parts.get(part[b], 0) + 1
     return (f"torso of {len(torso)} link{'s' if len(torso) != 1 else ''}"
             + (f" joined by {', '.join(torso_joints)}" if torso_joints else "")
             + f"; {len(limbs)} limb{'s' if len(limbs) != 1 else ''}"
-            + (" (" + ", ".join(f"{count} of {length} link{'s' if length != 1 else ''}" for length, count in links.items()) + ")"
-               if limbs else "")
+            + (" (" + ", ".join(f"{links[k]} of {k} link{'s' if k != 1 else ''}" for k in sorted(links)) + ")" if limbs else "")
             + f"; {len(dof_body)} dofs" + (" in " if joints else "")
-            + ", ".join(f"{c}x {k} ({d // c} dof{'s' if d // c != 1 else ''} each)" for k, (c, d) in sorted(joints.items()))
-            + "; parts " + ", ".join(f"{c}x {k}" for k, c in sorted(parts.items())))
+            + ", ".join(f"{c}x {k} ({dofs[k] // c} dof{'s' if dofs[k] // c != 1 else ''} each)" for k, c in sorted(joints.items()))
+            + "; parts " + ", ".join(f"{c}x {k}" for k, c in sorted(Counter(part).items())))
 
 
 def best_design_anatomy(run_dir: Path) -> str | None:
@@ -1499,8 +1491,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-minutes", type=float, default=9.0, help="longest chunk of one run (default 9)")
     p.add_argument("--chunk-iterations", type=int, help="also end a chunk after this many iterations")
     p.add_argument("--max-chunks", type=int, help="run: at most this many chunks")
-    # An N-LIMB run checkpoints before it writes its interim outputs (about 15 s on a GPU), so a
-    # kill inside the grace loses only those; a longer grace is GPU time spent waiting.
+    # An N-LIMB run checkpoints before it writes its interim outputs, so a kill inside the grace
+    # loses only those; a longer grace is GPU time spent waiting.
     p.add_argument("--grace", type=float, default=30.0,
                    help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")

@@ -10,8 +10,8 @@ if [ ! -f "$dir/state.json" ]; then
   exit 2
 fi
 # The driver stops starting chunks after --max-minutes, and its last chunk is signalled --grace
-# (30 s) before that to exit in time; the 75 s left after it are the pack (about 20 s for 50 MB)
-# and the transfer. (With 150 s, a third of the call went unused.)
+# (30 s) before that to exit in time; the 75 s left after it are the pack, the kernel cache and
+# the transfer (docs/PERFORMANCE.md has what each took).
 minutes=$(python3 -c "print(max(0.1, ($(left) - 75) / 60))")
 timeout -s TERM -k 30 $(limit 40) python3 tools/experiments.py run --dir "$dir" --max-minutes "$minutes" 2>&1 | tee -a "$log"
 python3 tools/experiments.py pack --dir "$dir" --archive "$OUT/experiments.tgz" 2>&1 | tee -a "$log"
