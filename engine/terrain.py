@@ -10,10 +10,12 @@ Conventions (SI units: metres):
 - Between samples the surface is interpolated (bilinear for sensing, two triangles per cell
   for contact, see :mod:`nlimb.kernels.heightfield`); outside the grid the edge value
   extends, so a robot that walks off the end sees flat ground at the edge height.
-- Generated terrains vary along x only. The default field is 50 m x 8 m (x in [-2, 48] m,
-  y in [-4, 4] m): robots travel under ~40 m in a 1000-step episode at 60 Hz, so they never
-  reach the far end. The robot spawns at :attr:`Heightfield.spawn_xy` = (0, 0), the middle of
-  a 4 m flat start region; features begin at x = 2 m.
+- Generated terrains vary along x only. Flat's field is 50 m x 8 m (x in [-2, 48] m, y in
+  [-4, 4] m); Gaps' and Walls' are 54 m long, the reference's 4 m start and 50 m of features.
+  The robot spawns at :attr:`Heightfield.spawn_xy` = (0, 0), the middle of the 4 m flat start
+  region. Every feature, the first included, follows a flat stretch drawn from its
+  ``spacing_*`` range, and the features' sizes ramp up from zero, as the reference
+  implementation lays them out: so robots learn to walk before the first real obstacle.
 """
 
 from __future__ import annotations
@@ -208,11 +210,13 @@ class FlatParams(TerrainParams):
 class GapsParams(TerrainParams):
     """Gaps: trenches across the full width.
 
-    Gap k's width [m] is uniform in [width_min, width_min + (width_max - width_min) * ramp_k],
-    ramp_k = min(1, (k + 1) / ramp), so the first ``ramp`` gaps widen gradually. ``spacing_*`` is
-    the flat ground [m] between one gap's far edge and the next one's near edge.
+    Gap k's width [m] (k = 0, 1, ...) is uniform in [width_min * r_k, width_max * r_k],
+    r_k = min(1, k / ramp): gap 0 has no width, and the widths reach their full range at gap
+    ``ramp``. Before every gap lies flat ground [m] uniform in [spacing_min, spacing_max],
+    measured from the start region's end or the last gap's far edge.
     """
 
+    length: float = 54.0
     width_min: float = 0.25
     width_max: float = 1.0
     spacing_min: float = 1.0
@@ -230,12 +234,14 @@ class GapsParams(TerrainParams):
 
 @dataclass
 class WallsParams(TerrainParams):
-    """Walls: blocks across the full width.
+    """Walls: blocks ``thickness`` [m] thick across the full width.
 
-    Wall k's height [m] is uniform in [height_min, height_min + (height_max - height_min) * ramp_k],
-    ramp_k = min(1, (k + 1) / ramp). ``spacing_*`` is the flat ground [m] between walls.
+    Wall k's height [m] (k = 0, 1, ...) is uniform in [height_min * r_k, height_max * r_k],
+    r_k = min(1, k / ramp): wall 0 has no height, and the heights reach their full range at
+    wall ``ramp``. Before every wall lies flat ground [m] uniform in [spacing_min, spacing_max].
     """
 
+    length: float = 54.0
     height_min: float = 0.5
     height_max: float = 1.0
     thickness: float = 0.5
@@ -261,24 +267,28 @@ def _grid(p: TerrainParams):
 
 
 def _features(rng, p, lo, hi, size_fn):
-    """Lay features along x from the end of the start region: [(x_start, x_end, k)]."""
+    """Lay features along x past the start region: [(x_start, x_end, size)]. Each follows flat
+    ground uniform in [lo, hi] m, drawn before its size, as the reference draws them; a feature
+    of no extent (the first gap) still counts for the ramp."""
     _, _, _, xs = _grid(p)
     x_end = xs[-1]
     x = p.start_length / 2
     out = []
     k = 0
     while True:
+        x += rng.uniform(lo, hi)
         size, extent = size_fn(rng, k)
         if x + extent > x_end:
             break
         out.append((x, x + extent, size))
-        x += extent + rng.uniform(lo, hi)
+        x += extent
         k += 1
     return out
 
 
-def _ramp_hi(lo, hi, k, ramp):
-    return lo + (hi - lo) * min(1.0, (k + 1) / ramp)
+def _ramp_scale(k, ramp):
+    """The reference's ramp: feature k's size range is its full range times min(1, k / ramp)."""
+    return min(1.0, k / ramp)
 
 
 def flat_terrain(params: FlatParams | None = None, seed=0) -> Heightfield:
@@ -301,7 +311,8 @@ def gaps_terrain(params: GapsParams | None = None, seed=0) -> Heightfield:
     nx, ny, origin, xs = _grid(p)
 
     def size(rng, k):
-        w = rng.uniform(p.width_min, _ramp_hi(p.width_min, p.width_max, k, p.ramp))
+        r = _ramp_scale(k, p.ramp)
+        w = rng.uniform(p.width_min * r, p.width_max * r)
         return w, w
 
     profile = np.zeros(nx, np.float64)
@@ -321,7 +332,8 @@ def walls_terrain(params: WallsParams | None = None, seed=0) -> Heightfield:
     nx, ny, origin, xs = _grid(p)
 
     def size(rng, k):
-        return rng.uniform(p.height_min, _ramp_hi(p.height_min, p.height_max, k, p.ramp)), p.thickness
+        r = _ramp_scale(k, p.ramp)
+        return rng.uniform(p.height_min * r, p.height_max * r), p.thickness
 
     profile = np.zeros(nx, np.float64)
     for a, b, h in _features(rng, p, p.spacing_min, p.spacing_max, size):

@@ -118,7 +118,7 @@ def test_env_terrain_index_and_bank():
     bank = make_bank("walls", 3, seed=5)
     e = 6
     k = np.array([0, 1, 2, 2, 1, 0])
-    pos = np.array([[4.0 + 3 * i, 0.3 * i - 1, 0.45] for i in range(e)])
+    pos = np.array([[4.0 + 3 * i, 0.3 * i - 1, 0.15] for i in range(e)])  # the first walls are low
     yaw = np.linspace(-0.4, 0.4, e)
     out = run(bank.heights, bank.cell, bank.origin, k, pos, quat_xyzw(yaw, 0 * yaw, 0 * yaw))
     np.testing.assert_allclose(out, expected_obs(bank.heights, bank.cell, bank.origin, k, pos, yaw), atol=2e-5)

@@ -44,54 +44,96 @@ def test_seeded_full_width_and_flat_start(kind):
     c = T.make_terrain(kind, seed=4)
     np.testing.assert_array_equal(a.heights, b.heights)
     assert not np.array_equal(a.heights, c.heights)
+    # the reference's 4 m start and 50 m of features
+    assert a.shape == (541, 81)
+    assert a.extent[0] == pytest.approx((-2.0, 52.0))
     # features span the full width: every column identical
     assert np.all(a.heights == a.heights[:, :1])
-    # flat start: 4 m centred on the spawn point, features begin at x = 2 m
+    # flat start: 4 m centred on the spawn point, then at least one spacing before any feature,
+    # and the ramp's first feature has no size, so two spacings before the first real one
+    min_spacing = {"gaps": 1.0, "walls": 2.0}[kind]
     xs = _xs(a)
-    assert np.all(a.heights[xs < 2.0 - 1e-6] == 0.0)
-    assert np.any(a.heights[(xs >= 2.0 - 1e-6) & (xs < 2.2)] != 0.0)
+    assert np.all(a.heights[xs < 2.0 + 2 * min_spacing - 1e-6] == 0.0)
     assert a.height_at(*a.spawn_xy) == 0.0
+    for seed in range(20):  # the first real feature is somewhere, and not beyond three spacings
+        hf = T.make_terrain(kind, seed=seed)
+        first = _xs(hf)[np.flatnonzero(hf.heights[:, 0])[0]]
+        assert 2.0 + 2 * min_spacing - 0.1 < first < 2.0 + 3 * {"gaps": 3.0, "walls": 3.5}[kind] + 1.0
+
+
+def _gaps_and_flats(profile, cell):
+    runs = _runs(profile)
+    gaps = [n * cell for v, _, n in runs if v != 0.0]
+    flats = [n * cell for v, _, n in runs[1:-1] if v == 0.0]  # between features
+    return runs, gaps, flats
 
 
 def test_gaps_geometry():
     cell = 0.1
-    first_widths, late_widths = [], []
+    early, late = [], []
     for seed in range(40):
         hf = T.make_terrain("gaps", seed=seed)
         profile = hf.heights[:, 0]
         assert set(np.unique(profile)) <= {0.0, -3.0}
-        runs = _runs(profile)
-        gaps = [n * cell for v, _, n in runs if v == -3.0]
-        flats = [n * cell for v, s, n in runs[1:-1] if v == 0.0]  # between gaps
+        _, gaps, flats = _gaps_and_flats(profile, cell)
         assert len(gaps) >= 10
-        for k, w in enumerate(gaps):
-            hi = 0.25 + 0.75 * min(1.0, (k + 1) / 5)
-            assert 0.25 - cell - 1e-6 <= w <= hi + cell + 1e-6
-        for s in flats:
-            assert 1.0 - cell - 1e-6 <= s <= 3.0 + cell + 1e-6
-        first_widths.append(gaps[0])
-        late_widths.extend(gaps[5:])
-    # the ramp: early gaps are narrow, later ones span the whole range
-    assert np.mean(first_widths) < 0.4
-    assert np.mean(late_widths) > 0.5
-    assert max(late_widths) > 0.9
+        for w in gaps:
+            assert w <= 1.0 + cell + 1e-6
+        for s in flats:  # a zero-width gap leaves two spacings back to back
+            assert 1.0 - cell - 1e-6 <= s <= 2 * 3.0 + cell + 1e-6
+        early.append(gaps[0])
+        late.extend(gaps[6:])
+    # the ramp from zero: the first gaps are narrow (gap 1's widths are at most 0.2 m), later
+    # ones span the whole range
+    assert np.mean(early) < 0.25
+    assert np.mean(late) > 0.5
+    assert min(late) >= 0.25 - cell - 1e-6
+    assert max(late) > 0.9
+
+
+def test_gaps_ramp_matches_reference_layout():
+    """Gap k's width range is [0.25, 1.0] m times min(1, k / 5), and every gap, the first
+    included, follows 1-3 m of flat ground: the generator's own draws, replayed."""
+    p = T.GapsParams()
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        x, k, laid = 2.0, 0, []
+        while True:
+            x += rng.uniform(1.0, 3.0)
+            r = min(1.0, k / 5)
+            w = rng.uniform(0.25 * r, 1.0 * r)
+            if x + w > 52.0:
+                break
+            laid.append((x, w))
+            x += w
+            k += 1
+        hf = T.gaps_terrain(p, seed=seed)
+        xs = _xs(hf)
+        expected = np.zeros(len(xs))
+        for a, w in laid:
+            expected[(xs >= a) & (xs < a + w)] = -3.0
+        np.testing.assert_array_equal(hf.heights[:, 0], expected.astype(np.float32))
+        assert laid[0][1] == 0.0
 
 
 def test_walls_geometry():
     cell = 0.1
+    early = []
     for seed in range(20):
         hf = T.make_terrain("walls", seed=seed)
         profile = hf.heights[:, 0]
         runs = _runs(profile)
         walls = [(v, n * cell) for v, _, n in runs if v != 0.0]
-        flats = [n * cell for v, _, n in runs[1:-1] if v == 0.0]
         assert len(walls) >= 12
         for k, (h, t) in enumerate(walls):
-            hi = 0.5 + 0.5 * min(1.0, (k + 1) / 10)
-            assert 0.5 - 1e-6 <= h <= hi + 1e-6
+            # wall 0 has no height, so the k-th wall seen is wall k + 1 of the ramp
+            hi = 1.0 * min(1.0, (k + 1) / 10)
+            assert 0.0 < h <= hi + 1e-6
             assert abs(t - 0.5) <= cell + 1e-6
-        for s in flats:
-            assert 2.0 - cell - 1e-6 <= s <= 3.0 + cell + 1e-6
+        early.append(walls[0][0])
+        assert max(h for h, _ in walls[10:]) > 0.6
+    assert max(early) <= 0.1 + 1e-6
+    assert np.mean(early) > 0.0
 
 
 def test_generator_params():
@@ -101,7 +143,7 @@ def test_generator_params():
     assert hf.heights.max() <= 0.3 + 1e-6
     hf = T.make_terrain("gaps", seed=0, depth=1.5, start_length=6.0)
     assert hf.heights.min() == pytest.approx(-1.5)
-    assert np.all(hf.heights[_xs(hf) < 3.0 - 1e-6] == 0.0)
+    assert np.all(hf.heights[_xs(hf) < 3.0 + 1.0 - 1e-6] == 0.0)
 
 
 @pytest.mark.parametrize(
@@ -146,7 +188,7 @@ def test_kind_case_insensitive():
 def test_bank():
     bank = T.make_bank("gaps", 4, seed=7)
     assert bank.count == len(bank) == 4
-    assert bank.heights.shape == (4, 501, 81) and bank.heights.dtype == np.float32
+    assert bank.heights.shape == (4, 541, 81) and bank.heights.dtype == np.float32
     assert bank.heights.flags.c_contiguous
     assert bank.origin == pytest.approx((-2.0, -4.0)) and bank.cell == pytest.approx(0.1)
     assert bank.kind == "gaps"

@@ -134,7 +134,7 @@ def test_terrain_mesh(design, tmp_path):
     # A Heightfield object works the same way: its gaps are in the mesh, at the grid's spacing.
     from nlimb.engine.terrain import make_terrain
 
-    gaps = make_terrain("gaps")
+    gaps = make_terrain("gaps", start_length=0.0, spacing_min=0.5, spacing_max=0.6, ramp=1)  # gaps within the crop
     verts, _ = ground_mesh(viewer.write_html(design, tmp_path / "gaps.html", terrain=gaps).read_text())
     assert verts[:, 2].min() == pytest.approx(gaps.heights.min()) and verts[:, 2].max() == pytest.approx(0.0)
     assert np.diff(np.unique(verts[:, 0])).min() == pytest.approx(gaps.cell)
