@@ -38,7 +38,15 @@ from ..kernels.scatter import scatter_env_values
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
 from .model import PackedModel, PaddedSizes
 from .simulator import SimConfig, Simulator, State, TerrainGrid, physics_step
-from .terrain import TerrainBank, make_bank
+from .terrain import TERRAIN_KINDS, TerrainBank, make_bank
+
+
+TERMINATION_GROUNDS = ("auto", "start", "terrain")
+
+
+def termination_from_start(setting: str, terrain_kind: str) -> bool:
+    """Whether the fall test measures the root's height from the start's ground (RewardConfig.termination_ground)."""
+    return setting == "start" or (setting == "auto" and terrain_kind in TERRAIN_KINDS)
 
 
 @dataclass
@@ -54,8 +62,14 @@ class RewardConfig:
     joint_limits: float = 0.2
     death: float = -2.0
     limit_fraction: float = 0.99  # |q scaled to [-1, 1] by its limits| above this counts as at the limit
-    termination_height: float = 0.08  # m above the terrain under the root
+    termination_height: float = 0.08  # m above termination_ground
     fall_depth: float = 1.0  # m below the start's ground (a fall into a gap) also ends the episode
+    # What termination_height is measured from: "start", the ground at the spawn point (the
+    # reference's rule, world z on its terrains, so a body lying on a wall's top or sagging into a
+    # gap is judged as on the start's ground); "terrain", the ground under the root (hills and
+    # slopes of a user heightfield); "auto": start on the generated Flat, Gaps and Walls, terrain
+    # on any other heightfield.
+    termination_ground: str = "auto"
 
 
 @dataclass
@@ -77,6 +91,9 @@ class EnvConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def validate(self):
+        if self.reward.termination_ground not in TERMINATION_GROUNDS:
+            raise ValueError(f"reward.termination_ground must be one of {', '.join(TERMINATION_GROUNDS)}, "
+                             f"got {self.reward.termination_ground!r}")
         if int(self.num_envs) != self.num_envs or self.num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {self.num_envs}")
         if self.max_episode_steps < 1:
@@ -256,6 +273,7 @@ class VecEnv:
         for name in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death",
                      "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
+        w.termination_from_start = int(termination_from_start(cfg.reward.termination_ground, self.terrain.kind))
         self.task = Task(
             weights=w, spawn_xy=wp.vec2(*spawn),
             spawn_ground=wp.array(self.terrain.height_at(np.arange(self.terrain.count), *spawn).astype(np.float32),

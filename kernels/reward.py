@@ -10,8 +10,10 @@ Terms (the reference's, per control step; weights are arguments):
 - joint limits ``-w * (number of joints past limit_fraction of their own range)``. The reference
   compared raw |q| > 0.99 rad, which ignores each joint's limits; here q is scaled by its limits.
 
-An env is done when its root is less than ``termination_height`` [m] above the terrain under
-it or ``fall_depth`` [m] below the ground at the spawn point (a fall, e.g. into a gap), when it
+An env is done when its root is less than ``termination_height`` [m] above the ground (the
+terrain under it, or with ``termination_from_start`` the ground at the spawn point, as the
+reference judged falls) or ``fall_depth`` [m] below the ground at the spawn point (a fall, e.g.
+into a gap), when it
 reaches ``max_episode_steps`` (a timeout), or when its dynamics exploded (counted, and reported
 as a timeout so the learner bootstraps rather than learning from it). ``spawn_ground[k]`` [m] is
 terrain k's height at the spawn point.
@@ -59,6 +61,7 @@ class RewardWeights:
     limit_fraction: float
     termination_height: float
     fall_depth: float
+    termination_from_start: int  # 1: termination_height is measured from spawn_ground, 0: from the terrain under the root
 
 
 @wp.struct
@@ -139,10 +142,12 @@ def reward_and_termination(
         terms[4] = -weights.action * action_sq
         terms[5] = -weights.energy * energy
         terms[6] = -weights.joint_limits * at_limit
-    ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], x[0], x[1])
+    start_ground = spawn_ground[env_terrain[e]]
+    ground = start_ground
+    if weights.termination_from_start == 0:
+        ground = height_at(terrain_heights, env_terrain[e], terrain_cell, terrain_origin[0], terrain_origin[1], x[0], x[1])
     # Falling into a gap leaves the root high above the gap's floor: count a drop of fall_depth
     # below the start's ground as a fall too.
-    start_ground = spawn_ground[env_terrain[e]]
     fell = (not exploded) and (x[2] - ground < weights.termination_height or x[2] < start_ground - weights.fall_depth)
     if fell:
         terms[1] = 0.0

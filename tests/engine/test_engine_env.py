@@ -304,11 +304,12 @@ def test_timeout_at_max_episode_steps(grammar, designs):
 
 
 def test_fall_termination_above_the_terrain_under_the_root(grammar, designs):
-    """termination_height = 0.5 m on the gaps terrain: a robot at its rest height (< 0.5 m) falls;
-    one 3 m up does not; one 0.3 m above the rim of a 3 m deep gap does not (the height counts
-    from the terrain under the root). A fall is done, not a timeout, and scores the death term."""
+    """termination_height = 0.5 m on the gaps terrain, measured from the terrain under the root
+    (termination_ground "terrain"): a robot at its rest height (< 0.5 m) falls; one 3 m up does
+    not; one 0.3 m above the rim of a 3 m deep gap does not. A fall is done, not a timeout, and
+    scores the death term."""
     env = make_env(grammar, designs[:3], terrain="gaps", terrain_count=1,
-                   reward=RewardConfig(termination_height=0.5), **NO_NOISE)
+                   reward=RewardConfig(termination_height=0.5, termination_ground="terrain"), **NO_NOISE)
     bank = env.terrain
     gap_x = bank.origin[0] + bank.cell * np.flatnonzero(bank.heights[0, :, 0] < -1.0)
     gap_x = gap_x[np.flatnonzero(np.diff(gap_x) < 1.5 * bank.cell)[2]]  # a sample inside a gap

@@ -11,7 +11,7 @@ import pytest
 import torch
 from engine_helpers import DEVICE, largest_hexapod, quat_xyzw_to_matrix, smallest_quadruped
 
-from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv, resets, rewards
+from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv, resets, rewards, termination_from_start
 from nlimb.engine.terrain import height_at_np
 from nlimb.grammar import load_grammar
 
@@ -44,8 +44,9 @@ def recompute(rec, designs, w: RewardConfig, target, dt, bank, env_terrain):
         terms[e, 5] = -w.energy * np.sum(np.abs(a * qd))
         scaled = (q - (m.dof_upper + m.dof_lower) / 2) / ((m.dof_upper - m.dof_lower) / 2)
         terms[e, 6] = -w.joint_limits * np.count_nonzero(np.abs(scaled) > w.limit_fraction)
-        ground = height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, x[0], x[1])
         start_ground = height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, *bank.spawn_xy)
+        ground = start_ground if termination_from_start(w.termination_ground, bank.kind) else \
+            height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, x[0], x[1])
         fell[e] = x[2] - ground < w.termination_height or x[2] < start_ground - w.fall_depth
         if fell[e]:
             terms[e, 1:4] = 0.0
@@ -149,3 +150,36 @@ def test_episode_returns_add_up(run):
             running[e], length[e] = 0.0, 0
             checked += 1
     assert checked >= 3
+
+
+@pytest.mark.parametrize("kind", ["walls", "gaps"])
+def test_fall_rule_ground(kind):
+    """On the generated terrains a fall is judged from the start's ground, as the reference
+    judged it (world z): a root 5 cm above a wall's top lies on it, not fallen, and a root sunk
+    to the start's ground level over a gap has fallen; measured from the terrain under the root
+    ("terrain", for user heightfields) the two swap. Far from any feature both rules agree."""
+    g = load_grammar("hexapod")
+    found = {}
+    for ground in ("auto", "start", "terrain"):
+        env = VecEnv(g, EnvConfig(num_envs=3, terrain=kind, terrain_count=1,
+                                  reward=RewardConfig(termination_ground=ground)),
+                     device=DEVICE, designs=[largest_hexapod(g)] * 3)
+        env.reset()
+        bank = env.terrain
+        profile = bank.heights[0, :, 0]
+        xs = bank.origin[0] + np.arange(len(profile)) * bank.cell
+        i = int(np.flatnonzero(profile > 0.3)[0]) if kind == "walls" else int(np.flatnonzero(profile < 0)[0])
+        feature_x = xs[i] + 0.02
+        # env 0 over the feature, at the start's ground + 0.05 m (gap) or the wall's top + 0.05 m;
+        # env 1 on the flat start, 0.05 m up (fallen by both rules); env 2 on the flat start, 0.3 m up
+        pos = env.sim.state.root_pos.numpy()
+        pos[0] = (feature_x, 0.0, max(profile[i], 0.0) + 0.05)
+        pos[1] = (0.0, 0.0, 0.05)
+        pos[2] = (0.0, 0.0, 0.3)
+        env.sim.state.root_pos.assign(pos)
+        env.episode.prev_root_pos.assign(pos)
+        rewards(env.sim.model, env.sim.state, env.episode, env.sim.grid, env.task)
+        found[ground] = env.episode.done.numpy().tolist()
+    over_feature_falls = kind == "gaps"
+    assert found["auto"] == found["start"] == [over_feature_falls, True, False]
+    assert found["terrain"] == [not over_feature_falls, True, False]

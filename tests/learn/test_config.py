@@ -63,6 +63,11 @@ def test_a_seed_out_of_the_generators_range_is_one_line(capsys, tmp_path):
     assert_one_line(status, err, "run.seed must be in [0, 2**31 - 1]")
 
 
+def test_an_unknown_termination_ground_is_one_line(capsys, tmp_path):
+    status, _, err = dry_run(capsys, tmp_path, "--set", "env.reward.termination_ground=floor")
+    assert_one_line(status, err, "reward.termination_ground must be one of auto, start, terrain", "'floor'")
+
+
 def just_outside(limit, end: float, integer: bool) -> float:
     """The nearest value beyond ``end`` of ``limit`` (``end`` itself where that end is open)."""
     if (limit.lo_open if end == limit.lo else limit.hi_open):
