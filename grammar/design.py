@@ -64,7 +64,8 @@ class Design:
             joints[j] = joints.get(j, 0) + 1
         def fmt(d):
             return ", ".join(f"{v}x {k}" for k, v in d.items())
-        return f"{m.num_bodies} bodies ({fmt(parts)}); {m.num_dofs} dofs ({fmt(joints)})"
+        return (f"{m.num_bodies} bodies ({fmt(parts)}); {m.num_dofs} dofs in {sum(joints.values())} joints "
+                f"({fmt(joints)})")
 
     # ---- JSON -----------------------------------------------------------------------------
     def to_json(self) -> str:

@@ -113,7 +113,8 @@ def build_controller(cfg: TrainConfig, sizes, num_envs: int, device: torch.devic
     if cuda_opt_in(cfg.run.act_graph, device):
         model.act = graphed(model.act)  # an instance attribute: state_dict and checkpoints unchanged
     ppo = dist_ctx.controller(model, num_envs, cfg.ppo)
-    # The update is faster packed on both kinds of device (docs/PERFORMANCE.md).
+    # Packed, the update measured at least as fast as padded on the CPU and on the GPU
+    # (docs/PERFORMANCE.md).
     ppo.pack_tokens = cfg.run.pack_tokens != "off"
     return ppo
 
