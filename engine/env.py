@@ -40,7 +40,6 @@ from .model import PackedModel, PaddedSizes
 from .simulator import SimConfig, Simulator, State, TerrainGrid, physics_step
 from .terrain import TERRAIN_KINDS, TerrainBank, make_bank
 
-
 TERMINATION_GROUNDS = ("auto", "start", "terrain")
 
 
