@@ -209,3 +209,20 @@ def test_bench_learner_sorts_kernels_by_kind():
     ]
     assert tool.kernel_categories_ms(kernels) == {"matmul": 26.0, "attention": 8.0, "fused": 3.0, "optimizer": 1.0,
                                                   "copy": 0.5, "other": 0.25, "total": 38.75}
+
+
+def test_same_training_compares_metrics_timings_aside(tmp_path):
+    """tools/same_training.py: rows agree when every value but the timings is equal (NaN equal
+    to NaN); a changed value, a missing key or a missing row is named."""
+    same = load_tool("same_training")
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    rows = [{"iteration": 1, "episode_return": float("nan"), "time/update_s": 0.5, "fps/loop": 9.0},
+            {"iteration": 2, "episode_return": 3.25, "ppo/kl": 0.01}]
+    a.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    b.write_text("\n".join(json.dumps({**r, "time/update_s": 0.7, "fps/loop": 8.0}) for r in rows) + "\n")
+    assert same.compare_metrics(a, b) == []
+    b.write_text("\n".join(json.dumps(r) for r in [rows[0], {**rows[1], "ppo/kl": 0.011}]) + "\n")
+    assert same.compare_metrics(a, b) == ["row 2 ppo/kl: 0.01 against 0.011"]
+    b.write_text(json.dumps({k: v for k, v in rows[0].items() if k != "episode_return"}) + "\n")
+    assert same.compare_metrics(a, b) == ["2 rows against 1", "row 1 episode_return: nan against None"]
+    assert same.main([str(tmp_path)]) == 2  # not a checkout
