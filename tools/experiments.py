@@ -22,6 +22,8 @@ whichever run is unfinished.
     python tools/experiments.py status
     python tools/experiments.py report                    # docs/results/ and docs/RESULTS.md
     python tools/experiments.py restore --from docs/results   # a lost folder, rebuilt from a report
+    python tools/experiments.py redo --only gaps --why "..."  # these runs start again, the reason kept
+    python tools/experiments.py equate --from same.json     # two codes train alike (tools/same_training.py)
 
 Between GPU slots, each a fresh machine, the folder travels in part (tools/device/experiments_chunk.sh):
 
@@ -670,10 +672,37 @@ def command_redo(exp: Experiment, args) -> int:
     chosen += [r for r in exp.runs if r["method"] == STUDY and r not in chosen
                and any(c["method"] == "nlimb" and nlimb_dir(c) == nlimb_dir(r) for c in chosen)]
     for run in chosen:
-        exp.forget(run, "redo")
+        exp.forget(run, f"redo: {args.why}" if args.why else "redo")
         shutil.rmtree(exp.path(run["dir"]), ignore_errors=True)
         print(f"experiments: {run['key']} will start again")
     exp.save()
+    return 0
+
+
+def command_equate(exp: Experiment, args) -> int:
+    """Records ``tools/same_training.py``'s finding (``--from`` its JSON) that two code digests
+    train alike on a terrain, so that a table of that terrain joining runs of both is not
+    flagged as mixed code. Only a finding of identical metrics is recorded."""
+    if not args.source:
+        raise DriverError("equate needs --from FILE.json (the output of tools/same_training.py --out)")
+    path = Path(args.source)
+    try:
+        check = json.loads(path.read_text())
+        codes, terrain, cases, same = sorted(set(check["trees"].values())), check["terrain"], sorted(check["cases"]), check["same"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise DriverError(f"{path} is not a tools/same_training.py result ({type(e).__name__}: {e})") from None
+    if same is not True:
+        raise DriverError(f"{path}: the two trees did not train alike; nothing recorded")
+    if len(codes) != 2 or "unknown" in codes:
+        raise DriverError(f"{path} compares codes {', '.join(codes)}: two known digests are needed")
+    if terrain not in exp.protocol["terrains"]:
+        raise DriverError(f"{path} checked terrain {terrain!r}, which this experiment does not run")
+    entry = {"codes": codes, "terrain": terrain, "cases": cases, "evidence": str(path)}
+    records = exp.state.setdefault("equivalent_codes", [])
+    if entry not in records:
+        records.append(entry)
+        exp.save()
+    print(f"experiments: codes {' and '.join(codes)} train alike on {terrain} ({', '.join(cases)}; {path})")
     return 0
 
 
@@ -922,7 +951,8 @@ def mean_std(values: list[float]) -> str:
 
 def provenance(exp: Experiment, runs: list[dict]) -> str:
     """The commits, code digests and cards of the chunks behind ``runs``; flagged when the code
-    or the card differ (commits that changed only docs or tools do not count)."""
+    or the card differ (commits that changed only docs or tools do not count), unless ``equate``
+    recorded that the codes train alike on these runs' terrain."""
     chunks = [c for r in runs for c in exp.record(r)["chunks"]]
     commits = sorted({c["commit"][:12] for c in chunks})
     cards = sorted({c["card"] for c in chunks})
@@ -931,7 +961,31 @@ def provenance(exp: Experiment, runs: list[dict]) -> str:
     # Chunks from before the digest was recorded count by their commit.
     codes = {c.get("code") or f"commit {c['commit']}" for c in chunks}
     text = f"commit {', '.join(commits)}; code {', '.join(sorted(codes))}; card {', '.join(cards)}"
-    return text + (" (**mixed**: these runs are not all from the same code and card)" if len(codes) > 1 or len(cards) > 1 else "")
+    terrains = {r["terrain"] for r in runs}
+    alike = equated(exp, codes, terrains.pop()) if len(codes) > 1 and len(terrains) == 1 else []
+    if alike:
+        text += f" (the codes train alike here: {'; '.join(alike)})"
+    return text + (" (**mixed**: these runs are not all from the same code and card)"
+                   if (len(codes) > 1 and not alike) or len(cards) > 1 else "")
+
+
+def equated(exp: Experiment, codes: set[str], terrain: str) -> list[str]:
+    """The evidence, one line per ``equate`` record, that joins all of ``codes`` into one on
+    ``terrain`` (records chain: A ~ B and B ~ C join A and C); [] if they stay apart."""
+    records = [e for e in exp.state.get("equivalent_codes", []) if e["terrain"] == terrain]
+    joined, used = {min(codes)}, []
+    grew = True
+    while grew:
+        grew = False
+        for entry in records:
+            if entry not in used and joined & set(entry["codes"]):
+                joined |= set(entry["codes"])
+                used.append(entry)
+                grew = True
+    if not codes <= joined:
+        return []
+    return [f"{' and '.join(e['codes'])} gave identical metrics in `tools/same_training.py` "
+            f"({', '.join(e['cases'])}; {e['evidence']})" for e in used]
 
 
 def png_bytes(fig) -> bytes:
@@ -1210,6 +1264,13 @@ def command_report(exp: Experiment, args) -> int:
         "reward scale; ours scales the same way, inside PPO only). The reward terms and weights are the "
         "reference's, but the physics differs (our Warp engine, not IsaacGym), and joint limits are checked "
         "against each joint's own range, so only the ordering of methods is comparable, not the numbers.",
+        "- Terrains and falls as the reference implementation has them: Gaps and Walls lay every feature after "
+        "a flat stretch of its spacing, and their sizes ramp up from zero (the first gap has no width, the first "
+        "wall no height), so the first real obstacle is 4-8 m from the spawn point; a fall is the root below "
+        "0.08 m over the start's ground (world z), so a body lying on a wall's top has not fallen and one sunk "
+        "into a gap has (engine/terrain.py, `env.reward.termination_ground`). One difference stays: the "
+        "reference also reset, after each rollout, every env that had made no progress in 100 steps; ours "
+        "runs each episode to its end or its fall.",
         "",
     ]
     for terrain in p["terrains"]:
@@ -1470,12 +1531,13 @@ def generalization_verdict(exp: Experiment, run: dict) -> str:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tools/experiments.py", description=__doc__.splitlines()[0])
     p.add_argument("command", choices=["plan", "run", "status", "report", "export", "pack", "unpack", "restore",
-                                        "redo"],
+                                        "redo", "equate"],
                    help="plan: fix the protocol in DIR/state.json and print its runs and estimated time; run: do "
                    "chunks; status: what is done; report: RESULTS.md and the raw data; export: copy what later "
                    "chunks read to --to, for a GPU slot; pack (there): what changed, as --archive's parts; "
                    "unpack (here): lay those parts into DIR; restore: rebuild a lost DIR from a report's "
-                   "--from results folder; redo: start the --only runs again")
+                   "--from results folder; redo: start the --only runs again; equate: record --from's "
+                   "tools/same_training.py finding that two codes train alike on a terrain")
     p.add_argument("--dir", default="runs/experiments", help="experiment folder: state.json, logs/, run folders")
     p.add_argument("--profile", choices=sorted(PROFILES), help="gpu: the real protocol (default); tiny: on the CPU, for the test")
     p.add_argument("--budget", type=float, help="env steps per run (gpu default 1e8)")
@@ -1497,7 +1559,9 @@ def parser() -> argparse.ArgumentParser:
                    help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
     p.add_argument("--to", help="export: the folder of the copy (replaced if it is an earlier export)")
-    p.add_argument("--from", dest="source", help="restore: a report's results folder (docs/results)")
+    p.add_argument("--from", dest="source", help="restore: a report's results folder (docs/results); "
+                   "equate: tools/same_training.py's JSON")
+    p.add_argument("--why", help="redo: why the runs start again (kept with their set-aside chunks)")
     p.add_argument("--max-mib", type=float, default=None,
                    help="export: refuse a copy larger than this; default: 64 MiB (what a GPU call carries) "
                         "less the working tree that travels with it and 1 MiB spare")
@@ -1525,7 +1589,7 @@ def main(argv=None) -> int:
         saved = Experiment.load_state(root)
         protocol = make_protocol(args, saved["protocol"] if saved else None)
         exp = Experiment(root, protocol, saved)
-        if saved is None and args.command in ("status", "report", "export", "pack", "redo"):
+        if saved is None and args.command in ("status", "report", "export", "pack", "redo", "equate"):
             raise DriverError(f"no state file in {root}: nothing has run there (start with: run --dir {root})")
         unmatched = [pattern for pattern in args.only or [] if not any(matches(r["key"], [pattern]) for r in exp.runs)]
         if unmatched:
@@ -1536,7 +1600,7 @@ def main(argv=None) -> int:
             root.mkdir(parents=True, exist_ok=True)
             exp.save()
         return {"plan": command_plan, "run": command_run, "status": command_status, "report": command_report,
-                "export": command_export, "pack": command_pack, "redo": command_redo}[
+                "export": command_export, "pack": command_pack, "redo": command_redo, "equate": command_equate}[
             args.command](exp, args)
     except DriverError as e:
         print(f"experiments: error: {e}", file=sys.stderr)

@@ -420,3 +420,69 @@ def test_set_aside_note_names_what_was_not_counted():
                               {**chunk, "env_steps_before": 88, "env_steps_after": 100, "lost": "redo"}]}
     assert tool.set_aside_note(record) == "; 100 env steps of earlier chunks (1b339cdf4570 on NVIDIA H200) set aside, not counted: redo"
     assert tool.set_aside_note({"lost_chunks": []}) == tool.set_aside_note({}) == ""
+
+
+def test_equate_joins_two_codes_on_one_terrain_only(tmp_path, capsys):
+    """A table whose runs come from two code digests is flagged as mixed, unless `equate`
+    recorded tools/same_training.py's finding that the two train alike on its terrain; the
+    finding holds for that terrain only, chains across records, and a failed or malformed
+    check is refused with one line and records nothing."""
+    exp_dir = tmp_path / "exp"
+    assert tool.main(["plan", "--dir", str(exp_dir), "--profile", "tiny", "--terrains", "flat", "gaps",
+                      "--seeds", "0", "1", "--generalization", "none"]) == 0
+    state = read_json(exp_dir / "state.json")
+    chunk = {"index": 1, "start": "fresh", "commit": "c0ffee", "card": "CPU", "env_steps_before": 0, "wall_s": 5.0,
+             "exit": 0, "ended": "finished", "env_steps_after": 320}
+    for terrain in ("flat", "gaps"):
+        state["runs"][f"{terrain}/nlimb/s0"]["chunks"] = [{**chunk, "code": "aaaa"}]
+        state["runs"][f"{terrain}/nlimb/s1"]["chunks"] = [{**chunk, "code": "bbbb"}]
+    (exp_dir / "state.json").write_text(json.dumps(state))
+
+    def where(terrain):
+        exp = tool.Experiment(exp_dir, tool.Experiment.load_state(exp_dir)["protocol"], tool.Experiment.load_state(exp_dir))
+        return tool.provenance(exp, [r for r in exp.runs if r["terrain"] == terrain and r["method"] == "nlimb"])
+
+    assert "**mixed**" in where("flat") and "**mixed**" in where("gaps")
+    check = tmp_path / "same.json"
+    for bad, why in (({"terrain": "flat", "trees": {"this": "aaaa", "other": "bbbb"}, "cases": {}, "same": False},
+                      "did not train alike"),
+                     ({"terrain": "flat"}, "not a tools/same_training.py result"),
+                     ({"terrain": "walls", "trees": {"this": "aaaa", "other": "bbbb"}, "cases": {}, "same": True},
+                      "does not run")):
+        check.write_text(json.dumps(bad))
+        assert tool.main(["equate", "--dir", str(exp_dir), "--from", str(check)]) == 2
+        assert why in one_error_line(capsys)
+    assert "equivalent_codes" not in read_json(exp_dir / "state.json")
+
+    check.write_text(json.dumps({"terrain": "flat", "trees": {"this": "bbbb", "other": "aaaa"},
+                                 "cases": {"nlimb": {}, "ablation": {}}, "same": True}))
+    assert tool.main(["equate", "--dir", str(exp_dir), "--from", str(check)]) == 0
+    assert tool.main(["equate", "--dir", str(exp_dir), "--from", str(check)]) == 0  # recorded once
+    assert len(read_json(exp_dir / "state.json")["equivalent_codes"]) == 1
+    flat = where("flat")
+    assert "**mixed**" not in flat and "aaaa and bbbb gave identical metrics" in flat and "ablation, nlimb" in flat
+    assert "**mixed**" in where("gaps")  # found on Flat only
+
+    # A third code joins through a second record that shares one of the two.
+    state = read_json(exp_dir / "state.json")
+    state["runs"]["flat/random-search/s0"]["chunks"] = [{**chunk, "code": "cccc"}]
+    (exp_dir / "state.json").write_text(json.dumps(state))
+    exp = tool.Experiment(exp_dir, state["protocol"], state)
+    assert tool.equated(exp, {"aaaa", "bbbb", "cccc"}, "flat") == []
+    state["equivalent_codes"].append({"codes": ["bbbb", "cccc"], "terrain": "flat", "cases": ["nlimb"], "evidence": "x"})
+    assert len(tool.equated(tool.Experiment(exp_dir, state["protocol"], state), {"aaaa", "bbbb", "cccc"}, "flat")) == 2
+
+
+def test_redo_keeps_its_reason_with_the_set_aside_chunks(tmp_path, capsys):
+    exp_dir = tmp_path / "exp"
+    assert tool.main(["plan", "--dir", str(exp_dir), "--profile", "tiny", "--terrains", "gaps", "--seeds", "0",
+                      "--generalization", "none"]) == 0
+    state = read_json(exp_dir / "state.json")
+    chunk = {"index": 1, "start": "fresh", "commit": "c0ffee", "card": "CPU", "env_steps_before": 0, "wall_s": 5.0,
+             "exit": 0, "ended": "finished", "env_steps_after": 320}
+    state["runs"]["gaps/nlimb/s0"].update(status="done", env_steps=320, wall_s=5.0, chunks=[chunk])
+    (exp_dir / "state.json").write_text(json.dumps(state))
+    assert tool.main(["redo", "--dir", str(exp_dir), "--only", "gaps", "--why", "the first gap was 2 m out"]) == 0
+    record = read_json(exp_dir / "state.json")["runs"]["gaps/nlimb/s0"]
+    assert record["status"] == "pending" and record["lost_chunks"][0]["lost"] == "redo: the first gap was 2 m out"
+    assert tool.set_aside_note(record).endswith("set aside, not counted: redo: the first gap was 2 m out")
