@@ -38,14 +38,14 @@ from ..kernels.scatter import scatter_env_values
 from ..kernels.sensing import SENSE_COUNT, terrain_sensing
 from .model import PackedModel, PaddedSizes
 from .simulator import SimConfig, Simulator, State, TerrainGrid, physics_step
-from .terrain import TERRAIN_KINDS, TerrainBank, make_bank
+from .terrain import TerrainBank, make_bank
 
 TERMINATION_GROUNDS = ("auto", "start", "terrain")
 
 
-def termination_from_start(setting: str, terrain_kind: str) -> bool:
+def termination_from_start(setting: str, bank: TerrainBank) -> bool:
     """Whether the fall test measures the root's height from the start's ground (RewardConfig.termination_ground)."""
-    return setting == "start" or (setting == "auto" and terrain_kind in TERRAIN_KINDS)
+    return setting == "start" or (setting == "auto" and bank.generated)
 
 
 @dataclass
@@ -66,8 +66,8 @@ class RewardConfig:
     # What termination_height is measured from: "start", the ground at the spawn point (the
     # reference's rule, world z on its terrains, so a body lying on a wall's top or sagging into a
     # gap is judged as on the start's ground); "terrain", the ground under the root (hills and
-    # slopes of a user heightfield); "auto": start on the generated Flat, Gaps and Walls, terrain
-    # on any other heightfield.
+    # slopes of a user heightfield); "auto": start on a bank the generators built (Flat, Gaps,
+    # Walls: TerrainBank.generated), terrain on any other.
     termination_ground: str = "auto"
 
 
@@ -272,7 +272,7 @@ class VecEnv:
         for name in ("progress", "alive", "upright", "heading", "action", "energy", "joint_limits", "death",
                      "limit_fraction", "termination_height", "fall_depth"):
             setattr(w, name, float(getattr(cfg.reward, name)))
-        w.termination_from_start = int(termination_from_start(cfg.reward.termination_ground, self.terrain.kind))
+        w.termination_from_start = int(termination_from_start(cfg.reward.termination_ground, self.terrain))
         self.task = Task(
             weights=w, spawn_xy=wp.vec2(*spawn),
             spawn_ground=wp.array(self.terrain.height_at(np.arange(self.terrain.count), *spawn).astype(np.float32),

@@ -112,6 +112,10 @@ class TerrainBank:
         origin: world (x, y) [m] of sample (0, 0), shared.
         spawn_xy: world (x, y) [m] of the robot's start, shared.
         kind: what made it ("flat", "gaps", "walls" or a file path).
+        generated: True only where :func:`make_bank` built it with a generator: its ground is
+            z = 0 with features above or below, the layout the reference's fall rule assumes
+            (``RewardConfig.termination_ground`` "auto"). A bank built any other way, even of
+            kind "walls", is not.
     """
 
     heights: np.ndarray
@@ -119,6 +123,7 @@ class TerrainBank:
     origin: tuple[float, float] = (0.0, 0.0)
     spawn_xy: tuple[float, float] = (0.0, 0.0)
     kind: str = "flat"
+    generated: bool = False
 
     def __post_init__(self):
         h = np.ascontiguousarray(self.heights, dtype=np.float32)
@@ -150,7 +155,7 @@ class TerrainBank:
         return height_at_np(self.heights, k, self.cell, self.origin, x, y)
 
     @classmethod
-    def from_heightfields(cls, fields: list[Heightfield], kind: str | None = None) -> TerrainBank:
+    def from_heightfields(cls, fields: list[Heightfield], kind: str | None = None, generated: bool = False) -> TerrainBank:
         """Stack terrains that share shape, cell, origin and spawn point."""
         if not fields:
             raise TerrainError("terrain bank: no terrains given")
@@ -164,7 +169,7 @@ class TerrainBank:
             if f.spawn_xy != first.spawn_xy:
                 raise TerrainError(f"terrain bank: '{f.name}' spawns at {f.spawn_xy}, expected {first.spawn_xy}")
         heights = np.stack([f.heights for f in fields]).astype(np.float32)
-        return cls(heights, first.cell, first.origin, first.spawn_xy, kind or first.name)
+        return cls(heights, first.cell, first.origin, first.spawn_xy, kind or first.name, generated)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -496,7 +501,8 @@ def make_bank(kind, count: int, seed=0, **params) -> TerrainBank:
         fields = [make_terrain(key, [*base, m], **params) for m in range(int(count))]
     else:
         fields = [make_terrain(kind, seed, **params)] * int(count)
-    return TerrainBank.from_heightfields(fields, kind=key if key in _GENERATORS else str(kind))
+    generated = key in _GENERATORS
+    return TerrainBank.from_heightfields(fields, kind=key if generated else str(kind), generated=generated)
 
 
 def _kind_key(kind) -> str:

@@ -13,10 +13,9 @@ Terms (the reference's, per control step; weights are arguments):
 An env is done when its root is less than ``termination_height`` [m] above the ground (the
 terrain under it, or with ``termination_from_start`` the ground at the spawn point, as the
 reference judged falls) or ``fall_depth`` [m] below the ground at the spawn point (a fall, e.g.
-into a gap), when it
-reaches ``max_episode_steps`` (a timeout), or when its dynamics exploded (counted, and reported
-as a timeout so the learner bootstraps rather than learning from it). ``spawn_ground[k]`` [m] is
-terrain k's height at the spawn point.
+into a gap); when it reaches ``max_episode_steps`` (a timeout); or when its dynamics exploded
+(counted, and reported as a timeout so the learner bootstraps rather than learning from it).
+``spawn_ground[k]`` [m] is terrain k's height at the spawn point.
 """
 
 import enum

@@ -12,7 +12,7 @@ import torch
 from engine_helpers import DEVICE, largest_hexapod, quat_xyzw_to_matrix, smallest_quadruped
 
 from nlimb.engine.env import EnvConfig, RewardConfig, VecEnv, resets, rewards, termination_from_start
-from nlimb.engine.terrain import height_at_np
+from nlimb.engine.terrain import TerrainBank, height_at_np
 from nlimb.grammar import load_grammar
 
 E = 4
@@ -45,7 +45,7 @@ def recompute(rec, designs, w: RewardConfig, target, dt, bank, env_terrain):
         scaled = (q - (m.dof_upper + m.dof_lower) / 2) / ((m.dof_upper - m.dof_lower) / 2)
         terms[e, 6] = -w.joint_limits * np.count_nonzero(np.abs(scaled) > w.limit_fraction)
         start_ground = height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, *bank.spawn_xy)
-        ground = start_ground if termination_from_start(w.termination_ground, bank.kind) else \
+        ground = start_ground if termination_from_start(w.termination_ground, bank) else \
             height_at_np(bank.heights, env_terrain[e], bank.cell, bank.origin, x[0], x[1])
         fell[e] = x[2] - ground < w.termination_height or x[2] < start_ground - w.fall_depth
         if fell[e]:
@@ -183,3 +183,9 @@ def test_fall_rule_ground(kind):
     over_feature_falls = kind == "gaps"
     assert found["auto"] == found["start"] == [over_feature_falls, True, False]
     assert found["terrain"] == [not over_feature_falls, True, False]
+    # The same heights stacked by hand (as tools/stability.py rolls them) are not the
+    # generators' layout, whatever their kind says: "auto" measures from the terrain there.
+    made = TerrainBank(bank.heights, bank.cell, bank.origin, bank.spawn_xy, kind)
+    assert bank.generated and not made.generated
+    assert termination_from_start("auto", bank) and not termination_from_start("auto", made)
+    assert termination_from_start("start", made) and not termination_from_start("terrain", bank)

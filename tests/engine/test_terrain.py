@@ -91,9 +91,10 @@ def test_gaps_geometry():
     assert max(late) > 0.9
 
 
-def test_gaps_ramp_matches_reference_layout():
+def test_gaps_layout_replays_its_draws():
     """Gap k's width range is [0.25, 1.0] m times min(1, k / 5), and every gap, the first
-    included, follows 1-3 m of flat ground: the generator's own draws, replayed."""
+    included, follows 1-3 m of flat ground, drawn before its width (the reference's order; it
+    draws whole rows, this generator metres): the generator's own draws, replayed."""
     p = T.GapsParams()
     for seed in range(10):
         rng = np.random.default_rng(seed)
@@ -124,7 +125,10 @@ def test_walls_geometry():
         profile = hf.heights[:, 0]
         runs = _runs(profile)
         walls = [(v, n * cell) for v, _, n in runs if v != 0.0]
+        flats = [n * cell for v, _, n in runs[1:-1] if v == 0.0]
         assert len(walls) >= 12
+        for s in flats:  # wall 0 has no height: its 0.5 m joins two spacings
+            assert 2.0 - cell - 1e-6 <= s <= 2 * 3.0 + 0.5 + cell + 1e-6
         for k, (h, t) in enumerate(walls):
             # wall 0 has no height, so the k-th wall seen is wall k + 1 of the ramp
             hi = 1.0 * min(1.0, (k + 1) / 10)
