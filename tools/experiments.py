@@ -693,6 +693,8 @@ def command_equate(exp: Experiment, args) -> int:
         raise DriverError(f"{path} is not a tools/same_training.py result ({type(e).__name__}: {e})") from None
     if same is not True:
         raise DriverError(f"{path}: the two trees did not train alike; nothing recorded")
+    if not cases:
+        raise DriverError(f"{path} checked no case: nothing to record")
     if len(codes) != 2 or "unknown" in codes:
         raise DriverError(f"{path} compares codes {', '.join(codes)}: two known digests are needed")
     if terrain not in exp.protocol["terrains"]:
@@ -962,17 +964,21 @@ def provenance(exp: Experiment, runs: list[dict]) -> str:
     codes = {c.get("code") or f"commit {c['commit']}" for c in chunks}
     text = f"commit {', '.join(commits)}; code {', '.join(sorted(codes))}; card {', '.join(cards)}"
     terrains = {r["terrain"] for r in runs}
-    alike = equated(exp, codes, terrains.pop()) if len(codes) > 1 and len(terrains) == 1 else []
+    # The study trains N-LIMB's controller and separate ones the same way N-LIMB does.
+    methods = {"nlimb" if r["method"] == STUDY else r["method"] for r in runs}
+    alike = equated(exp, codes, terrains.pop(), methods) if len(codes) > 1 and len(terrains) == 1 else []
     if alike:
         text += f" (the codes train alike here: {'; '.join(alike)})"
     return text + (" (**mixed**: these runs are not all from the same code and card)"
                    if (len(codes) > 1 and not alike) or len(cards) > 1 else "")
 
 
-def equated(exp: Experiment, codes: set[str], terrain: str) -> list[str]:
+def equated(exp: Experiment, codes: set[str], terrain: str, methods: set[str]) -> list[str]:
     """The evidence, one line per ``equate`` record, that joins all of ``codes`` into one on
-    ``terrain`` (records chain: A ~ B and B ~ C join A and C); [] if they stay apart."""
-    records = [e for e in exp.state.get("equivalent_codes", []) if e["terrain"] == terrain]
+    ``terrain`` for ``methods`` (a record counts only if it checked every one of them; records
+    chain: A ~ B and B ~ C join A and C); [] if they stay apart."""
+    records = [e for e in exp.state.get("equivalent_codes", [])
+               if e["terrain"] == terrain and methods <= set(e["cases"])]
     joined, used = {min(codes)}, []
     grew = True
     while grew:
@@ -1266,7 +1272,8 @@ def command_report(exp: Experiment, args) -> int:
         "against each joint's own range, so only the ordering of methods is comparable, not the numbers.",
         "- Terrains and falls as the reference implementation has them: Gaps and Walls lay every feature after "
         "a flat stretch of its spacing, and their sizes ramp up from zero (the first gap has no width, the first "
-        "wall no height), so the first real obstacle is 4-8 m from the spawn point; a fall is the root below "
+        "wall no height), so the first real gap is 4-8 m from the spawn point and at most 0.2 m wide, the first "
+        "real wall 6.5-8.5 m out and at most 0.1 m high; a fall is the root below "
         "0.08 m over the start's ground (world z), so a body lying on a wall's top has not fallen and one sunk "
         "into a gap has (engine/terrain.py, `env.reward.termination_ground`). One difference stays: the "
         "reference also reset, after each rollout, every env that had made no progress in 100 steps; ours "

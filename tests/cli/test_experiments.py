@@ -447,8 +447,8 @@ def test_equate_joins_two_codes_on_one_terrain_only(tmp_path, capsys):
     for bad, why in (({"terrain": "flat", "trees": {"this": "aaaa", "other": "bbbb"}, "cases": {}, "same": False},
                       "did not train alike"),
                      ({"terrain": "flat"}, "not a tools/same_training.py result"),
-                     ({"terrain": "walls", "trees": {"this": "aaaa", "other": "bbbb"}, "cases": {}, "same": True},
-                      "does not run")):
+                     ({"terrain": "walls", "trees": {"this": "aaaa", "other": "bbbb"}, "cases": {"nlimb": {}},
+                       "same": True}, "does not run")):
         check.write_text(json.dumps(bad))
         assert tool.main(["equate", "--dir", str(exp_dir), "--from", str(check)]) == 2
         assert why in one_error_line(capsys)
@@ -462,15 +462,24 @@ def test_equate_joins_two_codes_on_one_terrain_only(tmp_path, capsys):
     flat = where("flat")
     assert "**mixed**" not in flat and "aaaa and bbbb gave identical metrics" in flat and "ablation, nlimb" in flat
     assert "**mixed**" in where("gaps")  # found on Flat only
+    exp = tool.Experiment(exp_dir, tool.Experiment.load_state(exp_dir)["protocol"], tool.Experiment.load_state(exp_dir))
+    assert tool.equated(exp, {"aaaa", "bbbb"}, "flat", {"nlimb", "random-search"}) == []  # random-search unchecked
+    for bad, why in (({"terrain": "flat", "trees": {"this": "aaaa", "other": "aaaa"}, "cases": {"nlimb": {}}, "same": True},
+                      "two known digests"),
+                     ({"terrain": "flat", "trees": {"this": "aaaa", "other": "bbbb"}, "cases": {}, "same": True},
+                      "checked no case")):
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        assert tool.main(["equate", "--dir", str(exp_dir), "--from", str(tmp_path / "bad.json")]) == 2
+        assert why in one_error_line(capsys)
 
     # A third code joins through a second record that shares one of the two.
     state = read_json(exp_dir / "state.json")
     state["runs"]["flat/random-search/s0"]["chunks"] = [{**chunk, "code": "cccc"}]
     (exp_dir / "state.json").write_text(json.dumps(state))
     exp = tool.Experiment(exp_dir, state["protocol"], state)
-    assert tool.equated(exp, {"aaaa", "bbbb", "cccc"}, "flat") == []
+    assert tool.equated(exp, {"aaaa", "bbbb", "cccc"}, "flat", {"nlimb"}) == []
     state["equivalent_codes"].append({"codes": ["bbbb", "cccc"], "terrain": "flat", "cases": ["nlimb"], "evidence": "x"})
-    assert len(tool.equated(tool.Experiment(exp_dir, state["protocol"], state), {"aaaa", "bbbb", "cccc"}, "flat")) == 2
+    assert len(tool.equated(tool.Experiment(exp_dir, state["protocol"], state), {"aaaa", "bbbb", "cccc"}, "flat", {"nlimb"})) == 2
 
 
 def test_redo_keeps_its_reason_with_the_set_aside_chunks(tmp_path, capsys):
