@@ -306,3 +306,17 @@ def test_derivation_that_does_not_replay(hexapod, design_data, edit, message):
 def test_design_from_another_grammar_does_not_replay(hexapod, small):
     with pytest.raises(GrammarError, match="does not replay in grammar 'small'"):
         Design.from_json(hexapod.sample(seed=0).to_json(), grammar=small)
+
+
+def test_describe_counts_parts_dofs_and_joints(hexapod):
+    """The one-line description: bodies by part, then dofs and the joints that carry them (a
+    ball joint is one joint of three dofs)."""
+    for seed in range(5):
+        d = hexapod.sample(seed=seed)
+        m = d.morphology
+        joints = len(m.body_joint) - 1  # every body but the root hangs on one joint
+        text = d.describe()
+        assert text.startswith(f"{m.num_bodies} bodies (")
+        assert f"; {m.num_dofs} dofs in {joints} joints (" in text
+        counted = sum(int(part.split("x ")[0]) for part in text.split(" joints (")[1].rstrip(")").split(", "))
+        assert counted == joints
