@@ -1495,8 +1495,10 @@ def sampled_above_baselines(exp: Experiment, terrain: str, means: dict[str, floa
                 + (" (within one std)" if abs(mean - means[m]) < std else "") if m in means else f"{m}: not done"
                 for m in others]
     held = all(mean > means[m] for m in others if m in means)
-    verdict = ("holds" if held else "**fails**") if all(m in means for m in others) else \
-        ("holds so far" if held else "**fails** so far")
+    # Final only once every seed of every method here is done, as claims 1 and 2 say.
+    complete = all(exp.record(r)["status"] == "done" for r in exp.runs
+                   if r["terrain"] == terrain and r["method"] in ("nlimb", *others))
+    verdict = ("holds" if held else "**fails**") if complete else ("holds so far" if held else "**fails** so far")
     return (f"sampled designs' mean {mean:.2f} ± {std:.2f} at the last update ({len(last)} seed"
             f"{'s' if len(last) != 1 else ''}) against " + "; ".join(verdicts) + f"; so the claim {verdict}")
 
