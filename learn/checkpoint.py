@@ -8,6 +8,7 @@ the same run rather than a similar one.
 from __future__ import annotations
 
 import copy
+import functools
 import io
 import threading
 import time
@@ -17,6 +18,7 @@ from pathlib import Path
 import torch
 
 from ..files import write_atomic
+from ..provenance import code_digest
 
 FORMAT = "nlimb-checkpoint"
 VERSION = 1
@@ -116,9 +118,16 @@ def _write(path: Path, iteration: int, state: dict) -> Path:
     return path
 
 
+@functools.cache
+def running_code() -> str:
+    """The code digest of this process's code (nlimb/provenance.py), once: every checkpoint
+    names the code that wrote it, so a resume under other code can say so."""
+    return code_digest()
+
+
 def _serialize(iteration: int, state: dict) -> bytes:
     buffer = io.BytesIO()
-    torch.save({"format": FORMAT, "version": VERSION, "iteration": iteration, **state}, buffer)
+    torch.save({"format": FORMAT, "version": VERSION, "iteration": iteration, "code": running_code(), **state}, buffer)
     return buffer.getvalue()
 
 

@@ -43,7 +43,7 @@ from ..grammar import GrammarError, load_grammar
 from ..threads import configure_threads
 from ..workers import close_shared_pools, enable_auto_workers
 from .baselines import generalization_study, plan_budget, run_baseline
-from .checkpoint import CheckpointError, list_checkpoints, load_resumable, remove_orphans
+from .checkpoint import CheckpointError, list_checkpoints, load_resumable, remove_orphans, running_code
 from .cli import nlimb_run_config, overrides_from_args, parser, resolve_config, restarted_config, settings_source
 from .config import ConfigError, TrainConfig, build_config, to_toml, validate_runtime
 from .coopt import CoOptimizer
@@ -244,6 +244,8 @@ def start_and_train(cfg: TrainConfig, run_dir: Path, resuming: bool, compare_wit
                     ctx: DistContext | SingleProcess, force: bool, source: str) -> int:
     """train()'s work, on a run folder it may have created."""
     state = agree(ctx, lambda: open_run_folder(cfg, run_dir, resuming, force), share=False)  # on rank 0; split below
+    if resuming and ctx.is_main and (warning := code_change_warning(state, run_dir)):
+        print(warning, file=sys.stderr, flush=True)
     if cfg.run.algorithm != "nlimb":
         return run_baseline(cfg, run_dir, state, compare_with)
 
@@ -298,6 +300,16 @@ def open_run_folder(cfg: TrainConfig, run_dir: Path, resuming: bool, force: bool
         raise ConfigError(f"run folder {run_dir} is not empty ({shown}); choose another --out, "
                           "or give --force to write into it")
     return None
+
+
+def code_change_warning(state: dict, run_dir: Path) -> str | None:
+    """A warning line when the checkpoint to resume was written by other code than this
+    process runs (a checkpoint from before checkpoints named their code: None)."""
+    old, new = state.get("code"), running_code()
+    if old is None or old == new:
+        return None
+    return (f"nlimb-train: warning: {run_dir}'s last checkpoint was written by code {old}, and this is code {new}: "
+            "from here on the run's physics or learning may differ from its start (nlimb/provenance.py)")
 
 
 def check_writable(run_dir: Path) -> None:

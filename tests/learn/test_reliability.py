@@ -153,6 +153,21 @@ def test_incompatible_resume_is_refused_before_anything_is_written(run_copy, cap
     assert main(["--resume", str(run_copy), "--set", f"run.steps={3 * ITERATION}"]) == 0  # still resumable
 
 
+def test_a_resume_under_other_code_says_so(run_copy, capsys, monkeypatch):
+    """Every checkpoint names the code that wrote it; a resume under other code warns, in one
+    line naming both, and goes on; under the same code (or from a checkpoint that names none)
+    it says nothing."""
+    (last,) = list_checkpoints(run_copy)[-1:]
+    assert load_checkpoint(last)["code"] == ckpt.running_code()
+    assert train_module.code_change_warning({"code": ckpt.running_code()}, run_copy) is None
+    assert train_module.code_change_warning({}, run_copy) is None
+    monkeypatch.setattr(train_module, "running_code", lambda: "0123456789abcdef")
+    assert main(["--resume", str(run_copy), "--set", f"run.steps={3 * ITERATION}"]) == 0
+    err = capsys.readouterr().err
+    warnings = [line for line in err.splitlines() if "written by code" in line]
+    assert len(warnings) == 1 and ckpt.running_code() in warnings[0] and "this is code 0123456789abcdef" in warnings[0]
+
+
 def test_out_refuses_a_folder_that_is_not_empty_unless_forced(small_grammar, tmp_path, capsys):
     run = tmp_path / "mine"
     run.mkdir()
