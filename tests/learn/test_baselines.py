@@ -223,7 +223,7 @@ def test_generalization_study_writes_json_and_plot(nlimb_run, monkeypatch, capsy
     assert milestones == [ITERATION, 2 * ITERATION, 3 * ITERATION]  # 0.05 and 0.25 of the budget; 0.5 and T0; the end
     # A milestone is the controller without its optimiser, and no env state: it travels with its run.
     last = load_checkpoint(list_milestones(nlimb_run)[-1])
-    assert set(last) - {"format", "version", "iteration", "path"} <= {"algorithm", "counters", "ppo"}
+    assert set(last) - {"format", "version", "iteration", "code", "path"} <= {"algorithm", "counters", "ppo"}
     assert "optimizer" not in last["ppo"] and {"model", "normalizer"} <= set(last["ppo"])
     assert same_tensors(last["ppo"]["model"], load_checkpoint(nlimb_run)["ppo"]["model"])
     argv = ["--algorithm", "generalization", "--from", str(nlimb_run), "--set", "generalization.designs=2",
