@@ -1421,8 +1421,7 @@ def claims_section(exp: Experiment) -> list[str]:
         if a not in m or b not in m:
             return f"{a} vs {b}: not all runs done"
         ratio = f", {m[a] / m[b]:.2f}x" if m[b] > 0 else ""
-        seeds = {x: [exp.record(r)["status"] == "done" for r in exp.runs if r["terrain"] == terrain and r["method"] == x]
-                 for x in (a, b)}
+        seeds = {x: seeds_done(exp, terrain, x) for x in (a, b)}
         unfinished = "" if all(all(v) for v in seeds.values()) else \
             " so far (" + ", ".join(f"{x} {sum(v)} of {len(v)} seeds" for x, v in seeds.items()) + ")"
         return f"{a} {m[a]:.2f} > {b} {m[b]:.2f}{ratio}: {'holds' if m[a] > m[b] else '**fails**'}{unfinished}"
@@ -1461,6 +1460,11 @@ def discussion_section(results: Path) -> list[str]:
                   path.read_text().strip(), ""]
 
 
+def seeds_done(exp: Experiment, terrain: str, method: str) -> list[bool]:
+    """Whether each seed's run of ``method`` on ``terrain`` is done, in the plan's order."""
+    return [exp.record(r)["status"] == "done" for r in exp.runs if r["terrain"] == terrain and r["method"] == method]
+
+
 def method_means(exp: Experiment, terrain: str) -> dict[str, float]:
     """Each method's best return x 0.01 on ``terrain``, mean over its finished seeds."""
     means = {}
@@ -1496,8 +1500,7 @@ def sampled_above_baselines(exp: Experiment, terrain: str, means: dict[str, floa
                 for m in others]
     held = all(mean > means[m] for m in others if m in means)
     # Final only once every seed of every method here is done, as claims 1 and 2 say.
-    complete = all(exp.record(r)["status"] == "done" for r in exp.runs
-                   if r["terrain"] == terrain and r["method"] in ("nlimb", *others))
+    complete = all(all(seeds_done(exp, terrain, m)) for m in ("nlimb", *others))
     verdict = ("holds" if held else "**fails**") if complete else ("holds so far" if held else "**fails** so far")
     return (f"sampled designs' mean {mean:.2f} ± {std:.2f} at the last update ({len(last)} seed"
             f"{'s' if len(last) != 1 else ''}) against " + "; ".join(verdicts) + f"; so the claim {verdict}")

@@ -27,15 +27,18 @@ import os
 import subprocess
 import sys
 import tempfile
-import tomllib
 from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from experiments import PROFILES  # noqa: E402
 
+from nlimb.learn.config import load_toml  # noqa: E402
+from nlimb.provenance import CODE_DIRS  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("grammar", "engine", "kernels", "learn", "assets")
+# The top-level folders the nlimb package maps in (nlimb/ itself aside).
+PACKAGES = tuple(d for d in CODE_DIRS if d != "nlimb")
 # Wall-clock measurements, which differ between any two runs.
 TIMING_PREFIXES = ("time/", "fps/")
 
@@ -92,7 +95,7 @@ def settings(config: Path) -> dict[str, object]:
                 walk(f"{prefix}{k}.", v)
         else:
             flat[prefix[:-1]] = value
-    walk("", tomllib.loads(config.read_text()))
+    walk("", load_toml(config))
     flat.pop("run.out", None)
     return flat
 
