@@ -84,9 +84,9 @@ def test_device_scripts_pass_the_tools_only_arguments_they_accept():
             pytest.fail(f"{name}: tools/{tool}.py rejects {' '.join(argv)} (exit {exc.code})")
 
 
-def test_kernel_cache_is_returned_once_and_restored_on_the_next_machine(tmp_path):
-    """kernel_cache.sh: a machine that compiled kernels returns its cache once; the next machine
-    restores it and returns nothing more unless it compiled modules of its own."""
+def test_compile_caches_are_returned_once_and_restored_on_the_next_machine(tmp_path):
+    """kernel_cache.sh: a machine that compiled Warp kernels and torch graphs returns both caches
+    once; the next machine restores them and returns only a cache it added to."""
     bash = shutil.which("bash")
     script = str(DEVICE / "kernel_cache.sh")
 
@@ -97,40 +97,56 @@ def test_kernel_cache_is_returned_once_and_restored_on_the_next_machine(tmp_path
                               capture_output=True, text=True, check=True)
         return done.stdout
 
-    first, out = tmp_path / "first" / ".cache" / "warp" / "1.19.0" / "dynamics_abc", tmp_path / "out"
-    first.mkdir(parents=True)
+    def caches(machine: str) -> tuple[Path, Path]:
+        home = tmp_path / machine / ".cache"
+        return home / "warp", home / "torchinductor"
+
+    warp, torch_cache = caches("first")
+    (warp / "1.19.0" / "dynamics_abc").mkdir(parents=True)
+    (warp / "1.19.0" / "dynamics_abc" / "dynamics_abc.cubin").write_bytes(b"compiled")
+    (torch_cache / "fxgraph").mkdir(parents=True)
+    (torch_cache / "fxgraph" / "graph").write_bytes(b"traced")
+    out = tmp_path / "out"
     out.mkdir()
-    (first / "dynamics_abc.cubin").write_bytes(b"compiled")
-    assert "returned" in on("first", "save", str(out))
-    archive = out / "warp-cache.tgz"
-    assert archive.is_file()
+    said = on("first", "save", str(out))
+    assert "warp kernel cache returned" in said and "torch compile cache returned" in said
     assert on("first", "save", str(out)) == ""  # once per machine
-    archive.rename(tmp_path / "warp-cache.tgz")
-    # The next machine: a missing archive is passed over, the first that exists is restored.
-    assert "restored" in on("second", "restore", str(tmp_path / "absent.tgz"), str(tmp_path / "warp-cache.tgz"))
-    restored = tmp_path / "second" / ".cache" / "warp"
-    assert (restored / "1.19.0" / "dynamics_abc" / "dynamics_abc.cubin").read_bytes() == b"compiled"
-    assert not (restored / ".returned").exists()
-    assert on("second", "save", str(out)) == "" and not archive.exists()  # nothing new compiled there
-    new = restored / "1.19.0" / "reward_def"
-    new.mkdir()
-    compiled = new / "reward_def.cubin"
+    carried = tmp_path / "carried"
+    carried.mkdir()
+    for name in ("warp-cache.tgz", "torch-cache.tgz"):
+        (out / name).rename(carried / name)
+    # The next machine: a folder without the archives is passed over, the first that holds them restored.
+    said = on("second", "restore", str(tmp_path / "stash"), str(carried))
+    assert said.count("restored") == 2
+    warp, torch_cache = caches("second")
+    assert (warp / "1.19.0" / "dynamics_abc" / "dynamics_abc.cubin").read_bytes() == b"compiled"
+    assert (torch_cache / "fxgraph" / "graph").read_bytes() == b"traced"
+    assert not (warp / ".returned").exists() and not (torch_cache / ".returned").exists()
+    assert on("second", "restore", str(carried)) == ""  # once per machine
+    assert on("second", "save", str(out)) == "" and not list(out.iterdir())  # nothing new compiled there
+    compiled = torch_cache / "fxgraph" / "new_shape"
     compiled.write_bytes(b"compiled there")
-    later = (restored / ".restored").stat().st_mtime + 5  # whatever the file system's resolution
+    later = (torch_cache / ".restored").stat().st_mtime + 5  # whatever the file system's resolution
     os.utime(compiled, (later, later))
-    assert "returned" in on("second", "save", str(out)) and archive.is_file()
+    said = on("second", "save", str(out))
+    assert "torch compile cache returned" in said and "warp" not in said
+    assert [p.name for p in out.iterdir()] == ["torch-cache.tgz"]
     # No room among the files a call returns: nothing is added.
-    third = tmp_path / "third" / ".cache" / "warp"
-    third.mkdir(parents=True)
-    (third / "m.cubin").write_bytes(b"x")
+    warp, _ = caches("third")
+    warp.mkdir(parents=True)
+    (warp / "m.cubin").write_bytes(b"x")
     full = tmp_path / "full"
     full.mkdir()
     for i in range(8):
         (full / f"part{i}").write_bytes(b"")
     assert "8 files are taken" in on("third", "save", str(full)) and not (full / "warp-cache.tgz").exists()
-    # A corrupt archive warns and does not stop setup.
-    (tmp_path / "bad.tgz").write_bytes(b"not gzip")
-    assert "warning" in on("fourth", "restore", str(tmp_path / "bad.tgz"))
+    # A corrupt archive warns and does not stop setup; the other cache is still restored.
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "warp-cache.tgz").write_bytes(b"not gzip")
+    (carried / "torch-cache.tgz").rename(bad / "torch-cache.tgz")
+    said = on("fourth", "restore", str(bad))
+    assert "warning: could not restore the warp kernel cache" in said and "torch compile cache restored" in said
 
 
 def test_stash_copies_parts_flat_and_wheel_folders_whole(tmp_path):

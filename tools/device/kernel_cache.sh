@@ -1,47 +1,68 @@
 #!/usr/bin/env bash
-# Warp's kernel cache (~/.cache/warp) carried between GPU machines: the same Warp and kernel
-# sources then load their compiled modules instead of compiling them again; stale modules only
-# take room.
-#   kernel_cache.sh restore ARCHIVE...  on a new machine (setup.sh): the first ARCHIVE that
-#                                       exists, once; a bad archive only warns
-#   kernel_cache.sh save OUT            after a run (experiments_chunk.sh): OUT/warp-cache.tgz, once
-#                                       per machine that compiled modules of its own (none restored,
-#                                       or some newer than the restored ones), and only if OUT still
-#                                       has room for it (a call returns 8 files, 16 MiB each, 64 MiB in all)
-# Here, the returned archive goes to .devpayload/warp-cache/, which stash.sh's second call carries.
-cache=~/.cache/warp
+# The compile caches carried between GPU machines, so that a new machine loads what an earlier
+# one compiled instead of compiling it again (same versions and sources; stale entries only take
+# room):
+#   warp   Warp's kernel modules, ~/.cache/warp, as warp-cache.tgz;
+#   torch  torch.compile's caches (Inductor's graphs and AOTAutograd's, with their Triton
+#          kernels), $TORCHINDUCTOR_CACHE_DIR (setup.sh sets it), as torch-cache.tgz.
+#   kernel_cache.sh restore DIR...  on a new machine (setup.sh): each cache from the first DIR that
+#                                   holds its archive, once; a bad archive only warns
+#   kernel_cache.sh save OUT        after a run (experiments_chunk.sh): each cache as OUT/ARCHIVE,
+#                                   once per machine that compiled anything of its own (nothing
+#                                   restored, or files newer than the restore), and only if OUT
+#                                   still has room for it (a call returns 8 files, 16 MiB each,
+#                                   64 MiB in all)
+# Here, the returned archives go to .devpayload/caches/, which stash.sh's second call carries.
+caches() {
+  echo "warp kernel cache|$HOME/.cache/warp|warp-cache.tgz"
+  echo "torch compile cache|${TORCHINDUCTOR_CACHE_DIR:-$HOME/.cache/torchinductor}|torch-cache.tgz"
+}
+
+restore() {  # LABEL CACHE ARCHIVE DIR...
+  local label=$1 cache=$2 name=$3 dir
+  shift 3
+  [ -e "$cache/.restored" ] && return 0
+  for dir in "$@"; do
+    [ -f "$dir/$name" ] || continue
+    if mkdir -p "$cache" && tar xzf "$dir/$name" -C "$cache" && touch "$cache/.restored"; then
+      echo "$label restored from $dir/$name"
+    else
+      echo "warning: could not restore the $label from $dir/$name"
+    fi
+    return 0
+  done
+}
+
+save() {  # LABEL CACHE ARCHIVE OUT
+  local label=$1 cache=$2 name=$3 out=$4
+  [ -d "$cache" ] && [ ! -e "$cache/.returned" ] || return 0
+  if [ -e "$cache/.restored" ] && [ -z "$(find "$cache" -newer "$cache/.restored" -type f | head -1)" ]; then
+    return 0
+  fi
+  [ "$(find "$out" -maxdepth 1 -type f | wc -l)" -le 7 ] || { echo "$label not returned: the call's 8 files are taken"; return 0; }
+  local archive
+  archive=$(mktemp)
+  tar czf "$archive" -C "$cache" --exclude=./.returned --exclude=./.restored . || { rm -f "$archive"; return 0; }
+  local size taken
+  size=$(stat -c %s "$archive")
+  taken=$(du -sb "$out" | cut -f1)
+  if [ "$size" -gt $((16 * 1024 * 1024)) ] || [ $((taken + size)) -gt $((64 * 1024 * 1024)) ]; then
+    echo "$label not returned: $((size / 1024 / 1024)) MiB is over what the call returns"
+    rm -f "$archive"
+    return 0
+  fi
+  mv "$archive" "$out/$name" && touch "$cache/.returned"
+  echo "$label returned as $name ($(du -h "$out/$name" | cut -f1))"
+}
+
 case "$1" in
-  restore)
+  restore|save)
+    verb=$1
     shift
-    [ -e "$cache/.restored" ] && exit 0
-    for archive in "$@"; do
-      [ -f "$archive" ] || continue
-      if mkdir -p "$cache" && tar xzf "$archive" -C "$cache" && touch "$cache/.restored"; then
-        echo "warp kernel cache restored from $archive"
-      else
-        echo "warning: could not restore the warp kernel cache from $archive"
-      fi
-      exit 0
-    done ;;
-  save)
-    out=$2
-    [ -d "$cache" ] && [ ! -e "$cache/.returned" ] || exit 0
-    if [ -e "$cache/.restored" ] && [ -z "$(find "$cache" -newer "$cache/.restored" -type f | head -1)" ]; then
-      exit 0
-    fi
-    [ "$(find "$out" -maxdepth 1 -type f | wc -l)" -le 7 ] || { echo "warp kernel cache not returned: the call's 8 files are taken"; exit 0; }
-    archive=$(mktemp)
-    trap 'rm -f "$archive"' EXIT
-    tar czf "$archive" -C "$cache" --exclude=./.returned --exclude=./.restored . || exit 0
-    size=$(stat -c %s "$archive")
-    taken=$(du -sb "$out" | cut -f1)
-    if [ "$size" -gt $((16 * 1024 * 1024)) ] || [ $((taken + size)) -gt $((64 * 1024 * 1024)) ]; then
-      echo "warp kernel cache not returned: $((size / 1024 / 1024)) MiB is over what the call returns"
-      exit 0
-    fi
-    mv "$archive" "$out/warp-cache.tgz" && touch "$cache/.returned"
-    echo "warp kernel cache returned as warp-cache.tgz ($(du -h "$out/warp-cache.tgz" | cut -f1))" ;;
+    while IFS='|' read -r label cache name; do
+      "$verb" "$label" "$cache" "$name" "$@"
+    done < <(caches) ;;
   *)
-    echo "usage: kernel_cache.sh restore ARCHIVE... | save OUT" >&2
+    echo "usage: kernel_cache.sh restore DIR... | save OUT" >&2
     exit 2 ;;
 esac

@@ -32,7 +32,9 @@ if [ ! -e /opt/nlimb-site/.meshcat-wheels ]; then
     break
   done
 fi
-bash tools/device/kernel_cache.sh restore /opt/nlimb-stash/warp-cache.tgz .devpayload/warp-cache/warp-cache.tgz
+# torch.compile's caches in a fixed folder, so that kernel_cache.sh finds and carries them.
+export TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-$HOME/.cache/torchinductor}
+bash tools/device/kernel_cache.sh restore /opt/nlimb-stash .devpayload/caches
 # In the working tree itself: `python3 -m` and `-c` put the cwd first on sys.path, where nlimb/
 # would otherwise shadow any import tree elsewhere.
 for d in grammar engine kernels learn assets; do ln -sfn "../$d" "nlimb/$d"; done
