@@ -28,6 +28,8 @@ whichever run is unfinished.
 Between GPU slots, each a fresh machine, the folder travels in part (tools/device/experiments_chunk.sh):
 
     python tools/experiments.py export --to .exp/experiments   # here: what later chunks read
+    python tools/experiments.py export --to .exp/packed --packed   # or that, compressed
+    python tools/experiments.py unpack --dir .exp/experiments --archive .exp/packed/experiments.tgz  # there
     python tools/experiments.py run --dir .exp/experiments --max-minutes 7   # there
     python tools/experiments.py pack --dir .exp/experiments --archive $OUT/experiments.tgz  # there
     python tools/experiments.py unpack --archive /work/.device/N/experiments.tgz           # here
@@ -744,6 +746,7 @@ def command_restore(root: Path, args) -> int:
 # that copy and `pack`s what changed, results included, in parts; `unpack` lays them in here.
 CARRIED = ".carried.json"  # in an exported copy: each file it was given and its SHA-256
 CHANGES = ".changes.json"  # first in a packed archive: the files it holds, and those deleted
+PACKED = "experiments.tgz"  # `export --packed`: the copy as this archive's parts in --to
 RESULT_SUFFIXES = (".gif", ".png", ".usda", ".html")  # outputs that no later chunk reads
 PART_BYTES = 15 * 2**20
 CALL_CARRY_MIB = 64.0  # what one GPU call carries: the working tree and the exported copy together
@@ -811,10 +814,18 @@ def command_export(exp: Experiment, args) -> int:
     dest = Path(args.to)
     if dest.resolve() == exp.root.resolve() or exp.root.resolve() in dest.resolve().parents:
         raise DriverError(f"--to {dest} is inside the experiment folder {exp.root}")
-    if dest.exists() and any(dest.iterdir()) and not (dest / CARRIED).exists():
+    if dest.exists() and any(dest.iterdir()) and not ((dest / CARRIED).exists() or (dest / f"{PACKED}.part00").exists()):
         raise DriverError(f"--to {dest} holds something other than an exported experiment; not replaced")
     files = [rel for rel, role in file_roles(exp).items() if role == "carry"]
-    size = sum((exp.root / rel).stat().st_size for rel in files)
+    carried = {str(rel): digest(exp.root / rel) for rel in files}
+    manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
+    blob = None
+    if args.packed:  # checkpoints of padded sims and optimiser moments shrink to about 0.6
+        blob = archive_bytes({"experiment_created": exp.state["created"], "state_updated": exp.state.get("updated"),
+                              "packed": now_utc(), "changed": [*carried, CARRIED], "deleted": []},
+                             [(str(rel), exp.root / rel) for rel in files],
+                             {CARRIED: json.dumps(manifest, indent=1).encode()})
+    size = len(blob) if blob is not None else sum((exp.root / rel).stat().st_size for rel in files)
     limit, why = args.max_mib, "--max-mib"
     if limit is None:
         tree = travelling_tree_bytes()
@@ -822,20 +833,50 @@ def command_export(exp: Experiment, args) -> int:
         why = f"what a call carries beside the {tree / 2**20:.1f} MiB working tree" if tree is not None else "the default"
     if size > limit * 2**20:
         biggest = sorted(files, key=lambda rel: -(exp.root / rel).stat().st_size)[:3]
-        raise DriverError(f"the copy would be {size / 2**20:.1f} MiB, over {why} ({limit:.1f} MiB) "
-                          f"(largest: {', '.join(str(r) for r in biggest)})")
+        raise DriverError(f"the copy would be {size / 2**20:.1f} MiB{' packed' if blob is not None else ''}, over "
+                          f"{why} ({limit:.1f} MiB) (largest: {', '.join(str(r) for r in biggest)})"
+                          + ("" if blob is not None else "; --packed compresses it"))
     tmp = dest.with_name(f"{dest.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    carried = {}
-    for rel in files:
-        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(exp.root / rel, tmp / rel)
-        carried[str(rel)] = digest(tmp / rel)
-    manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
-    (tmp / CARRIED).write_text(json.dumps(manifest, indent=1))
+    tmp.mkdir(parents=True)
+    if blob is not None:
+        write_parts(tmp / PACKED, blob)
+    else:
+        for rel in files:
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(exp.root / rel, tmp / rel)
+            if digest(tmp / rel) != carried[str(rel)]:
+                raise DriverError(f"{exp.root / rel} changed while it was copied; export again")
+        (tmp / CARRIED).write_text(json.dumps(manifest, indent=1))
     replace_folder(tmp, dest)
-    print(f"experiments: exported {len(files)} files, {size / 2**20:.1f} MiB, to {dest}")
+    how = f"packed as {dest / PACKED}.part* (unpack there)" if blob is not None else f"to {dest}"
+    print(f"experiments: exported {len(files)} files, {size / 2**20:.1f} MiB, {how}")
     return 0
+
+
+def archive_bytes(manifest: dict, files: list[tuple[str, Path]], extra: dict[str, bytes] | None = None) -> bytes:
+    """A gzipped tar of ``manifest`` (as CHANGES, first), the ``(name, path)`` files and the
+    ``extra`` named bytes: what `unpack` reads."""
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
+        for name, data in [(CHANGES, json.dumps(manifest, indent=1).encode()), *(extra or {}).items()]:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+        for name, path in files:
+            tar.add(path, arcname=name, recursive=False)
+    return buffer.getvalue()
+
+
+def write_parts(archive: Path, blob: bytes) -> int:
+    """``blob`` as ``archive``.part00, .part01, ... of PART_BYTES each (earlier parts removed);
+    returns how many."""
+    for stale in archive.parent.glob(f"{archive.name}.part*"):
+        stale.unlink()
+    parts = [blob[i:i + PART_BYTES] for i in range(0, len(blob), PART_BYTES)] or [b""]
+    for n, part in enumerate(parts):
+        write_atomic(archive.with_name(f"{archive.name}.part{n:02d}"), part)
+    return len(parts)
 
 
 def command_pack(exp: Experiment, args) -> int:
@@ -847,25 +888,13 @@ def command_pack(exp: Experiment, args) -> int:
     deleted = [rel for rel in carried if not (exp.root / rel).exists()]
     manifest = {"experiment_created": exp.state["created"], "state_updated": exp.state.get("updated"),
                 "packed": now_utc(), "changed": [str(r) for r in changed], "deleted": deleted}
-    buffer = io.BytesIO()
-    with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
-        data = json.dumps(manifest, indent=1).encode()
-        info = tarfile.TarInfo(CHANGES)
-        info.size = len(data)
-        tar.addfile(info, io.BytesIO(data))
-        for rel in changed:
-            tar.add(exp.root / rel, arcname=str(rel), recursive=False)
-    blob = buffer.getvalue()
+    blob = archive_bytes(manifest, [(str(rel), exp.root / rel) for rel in changed])
     archive = Path(args.archive)
-    for stale in archive.parent.glob(f"{archive.name}.part*"):
-        stale.unlink()
-    parts = [blob[i:i + PART_BYTES] for i in range(0, len(blob), PART_BYTES)] or [b""]
-    for n, part in enumerate(parts):
-        write_atomic(archive.with_name(f"{archive.name}.part{n:02d}"), part)
-    print(f"experiments: packed {len(changed)} changed files ({len(deleted)} deleted) in {len(parts)} part(s), "
+    parts = write_parts(archive, blob)
+    print(f"experiments: packed {len(changed)} changed files ({len(deleted)} deleted) in {parts} part(s), "
           f"{len(blob) / 2**20:.1f} MiB, as {archive}.part*")
-    if len(parts) > args.max_parts:
-        raise DriverError(f"{len(parts)} parts are more than --max-parts {args.max_parts}: the rest will not come back")
+    if parts > args.max_parts:
+        raise DriverError(f"{parts} parts are more than --max-parts {args.max_parts}: the rest will not come back")
     return 0
 
 
@@ -1571,6 +1600,9 @@ def parser() -> argparse.ArgumentParser:
                    help="seconds a run gets after SIGTERM to stop at its iteration's end before it is killed")
     p.add_argument("--docs", default="docs", help="report: where RESULTS.md and results/ go")
     p.add_argument("--to", help="export: the folder of the copy (replaced if it is an earlier export)")
+    p.add_argument("--packed", action="store_true",
+                   help=f"export: the copy as one compressed archive's parts, --to/{PACKED}.part00 ..., which "
+                        "`unpack --archive` lays out there (a partial run's checkpoint carries in about 0.6 of its size)")
     p.add_argument("--from", dest="source", help="restore: a report's results folder (docs/results); "
                    "equate: tools/same_training.py's JSON")
     p.add_argument("--why", help="redo: why the runs start again (kept with their set-aside chunks)")

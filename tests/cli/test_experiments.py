@@ -289,6 +289,41 @@ def test_export_pack_unpack_move_only_what_changed_and_refuse_what_would_lose_wo
     assert "would lose progress" in one_error_line(capsys)
 
 
+def test_a_packed_export_unpacks_there_into_the_same_copy(tmp_path, capsys):
+    """`export --packed` carries the copy as one compressed archive; `unpack` lays it out on the
+    slot as the folder export would have, its manifest included, so `pack` there returns only
+    what changed."""
+    exp, packed, slot, folder = tmp_path / "exp", tmp_path / "packed", tmp_path / "slot", tmp_path / "folder"
+    assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", "--terrains", "flat"]) == 0
+    run = exp / "flat" / "nlimb-s0"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "ckpt_0000002.pt").write_bytes(bytes(200_000))  # padding compresses
+    (run / "metrics.jsonl").write_text('{"iteration": 1}\n')
+    assert tool.main(["export", "--dir", str(exp), "--to", str(packed), "--packed", "--max-mib", "0.1"]) == 0
+    assert [p.name for p in packed.iterdir()] == ["experiments.tgz.part00"]
+    assert tool.main(["export", "--dir", str(exp), "--to", str(folder), "--max-mib", "0.1"]) == 2
+    assert "--packed compresses it" in one_error_line(capsys)
+    assert tool.main(["export", "--dir", str(exp), "--to", str(folder)]) == 0
+    assert tool.main(["unpack", "--dir", str(slot), "--archive", str(packed / "experiments.tgz")]) == 0
+
+    def files(root):
+        return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+    unpacked, exported = files(slot), files(folder)
+    assert unpacked.keys() == exported.keys()
+    assert all(unpacked[name] == exported[name] for name in exported if name != ".carried.json")
+    assert read_json(slot / ".carried.json")["files"] == read_json(folder / ".carried.json")["files"]
+    capsys.readouterr()
+    assert tool.main(["pack", "--dir", str(slot), "--archive", str(tmp_path / "out" / "exp.tgz")]) == 0
+    assert "packed 0 changed files (0 deleted)" in capsys.readouterr().out
+    # Exporting again replaces the packed copy; a folder that holds something else is refused.
+    assert tool.main(["export", "--dir", str(exp), "--to", str(packed), "--packed"]) == 0
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    assert tool.main(["export", "--dir", str(exp), "--to", str(tmp_path / "mine"), "--packed"]) == 2
+    assert "holds something other than an exported experiment" in one_error_line(capsys)
+
+
 def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path, capsys):
     """The experiment folder is lost (only a report's results/ survived): `restore` rebuilds it;
     a partial run without its checkpoints starts again, its chunks kept as lost; the study of a

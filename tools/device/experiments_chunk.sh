@@ -1,20 +1,26 @@
 #!/usr/bin/env bash
 # On the GPU machine, after setup (payload half b installed by an earlier call on this machine):
 # chunks of issue 20's protocol in the copy that `tools/experiments.py export --to .exp/experiments`
-# made here (carry [".exp"]), until the call's time is nearly spent, then what changed packed as
-# $OUT/experiments.tgz.part00... for `tools/experiments.py unpack` here. Usage: experiments_chunk.sh [SECONDS]
+# (or `--to .exp/packed --packed`) made here (carry [".exp"]), until the call's time is nearly
+# spent, then what changed packed as $OUT/experiments.tgz.part00... for `tools/experiments.py
+# unpack` here. Usage: experiments_chunk.sh [SECONDS]
 source tools/device/begin.sh "${1:-560}"
 dir=.exp/experiments
+# A packed export (`export --to .exp/packed --packed`) is laid out once per carry: carrying .exp
+# again replaces the whole folder here, the unpacked copy with it.
+if [ ! -f "$dir/state.json" ] && [ -f .exp/packed/experiments.tgz.part00 ]; then
+  python3 tools/experiments.py unpack --dir "$dir" --archive .exp/packed/experiments.tgz 2>&1 | tee -a "$log"
+fi
 if [ ! -f "$dir/state.json" ]; then
   echo "no experiment in $dir: plan and export it here first (tools/experiments.py plan, then export)" | tee -a "$log"
   exit 2
 fi
 # The driver stops starting chunks after --max-minutes, and its last chunk is signalled --grace
-# (30 s) before that to exit in time; the 75 s left after it are the pack, the kernel cache and
+# (30 s) before that to exit in time; the 75 s left after it are the pack, the compile caches and
 # the transfer (docs/PERFORMANCE.md has what each took).
 minutes=$(python3 -c "print(max(0.1, ($(left) - 75) / 60))")
 timeout -s TERM -k 30 $(limit 40) python3 tools/experiments.py run --dir "$dir" --max-minutes "$minutes" 2>&1 | tee -a "$log"
 python3 tools/experiments.py pack --dir "$dir" --archive "$OUT/experiments.tgz" 2>&1 | tee -a "$log"
 python3 tools/experiments.py status --dir "$dir" 2>&1 | tee -a "$log"
-# The kernel cache, once per machine that compiled modules of its own, for the next machine.
+# The compile caches, once per machine that compiled anything of its own, for the next machine.
 bash tools/device/kernel_cache.sh save "$OUT" 2>&1 | tee -a "$log"
