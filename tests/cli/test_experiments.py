@@ -126,10 +126,11 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
 
     # The rest on another machine, as a GPU slot runs it: an exported copy (what later chunks
     # read: the study's checkpoints and its run's milestones, no finished run's checkpoints, no
-    # pictures), the partial runs resume there and the others run whole, and what changed
-    # comes back in parts.
+    # pictures), packed as the device scripts carry it and laid out there, the partial runs
+    # resume there and the others run whole, and what changed comes back in parts.
     slot, archive = tmp_path / "slot" / "experiments", tmp_path / "out" / "experiments.tgz"
-    assert tool.main(["export", *base, "--to", str(slot)]) == 0
+    assert tool.main(["export", *base, "--to", str(tmp_path / "packed"), "--packed"]) == 0
+    assert tool.main(["unpack", "--dir", str(slot), "--archive", str(tmp_path / "packed" / "experiments.tgz")]) == 0
     carried = {p.relative_to(slot) for p in slot.rglob("*") if p.is_file()}
     in_checkpoints = [p for p in carried if "checkpoints" in p.parts]
     assert {p.parts[:3] for p in in_checkpoints} == {("flat", "nlimb-s0", "checkpoints"),

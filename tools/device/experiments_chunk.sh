@@ -6,10 +6,11 @@
 # unpack` here. Usage: experiments_chunk.sh [SECONDS]
 source tools/device/begin.sh "${1:-560}"
 dir=.exp/experiments
-# A packed export (`export --to .exp/packed --packed`) is laid out once per carry: carrying .exp
-# again replaces the whole folder here, the unpacked copy with it.
-if [ ! -f "$dir/state.json" ] && [ -f .exp/packed/experiments.tgz.part00 ]; then
-  python3 tools/experiments.py unpack --dir "$dir" --archive .exp/packed/experiments.tgz 2>&1 | tee -a "$log"
+# A packed export (`export --to .exp/packed --packed`) wins over a folder carried beside it, and
+# is laid out beside its parts once per carry: carrying .exp again replaces the whole folder here.
+if [ -f .exp/packed/experiments.tgz.part00 ]; then
+  dir=.exp/packed/experiments
+  [ -f "$dir/state.json" ] || python3 tools/experiments.py unpack --dir "$dir" --archive .exp/packed/experiments.tgz 2>&1 | tee -a "$log"
 fi
 if [ ! -f "$dir/state.json" ]; then
   echo "no experiment in $dir: plan and export it here first (tools/experiments.py plan, then export)" | tee -a "$log"
