@@ -28,8 +28,8 @@ whichever run is unfinished.
 Between GPU slots, each a fresh machine, the folder travels in part (tools/device/experiments_chunk.sh):
 
     python tools/experiments.py export --to .exp/experiments   # here: what later chunks read
-    python tools/experiments.py export --to .exp/packed --packed   # or that, compressed
-    python tools/experiments.py unpack --dir .exp/experiments --archive .exp/packed/experiments.tgz  # there
+    python tools/experiments.py export --to .exp/packed --packed   # or that, compressed, and there:
+    python tools/experiments.py unpack --dir .exp/packed/experiments --archive .exp/packed/experiments.tgz
     python tools/experiments.py run --dir .exp/experiments --max-minutes 7   # there
     python tools/experiments.py pack --dir .exp/experiments --archive $OUT/experiments.tgz  # there
     python tools/experiments.py unpack --archive /work/.device/N/experiments.tgz           # here
@@ -63,6 +63,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import signal
 import statistics
@@ -727,8 +728,9 @@ def command_restore(root: Path, args) -> int:
     # The report's figures are drawn again from the raw data, and its account is the report's:
     # neither is the experiment's.
     shutil.copytree(source, tmp, ignore=lambda folder, names: ["figures", DISCUSSION] if Path(folder) == source else [])
-    for kept in tmp.rglob(METRICS_KEPT):
-        write_atomic(kept.with_name("metrics.jsonl"), gzip.decompress(kept.read_bytes()))
+    for kept in [*tmp.rglob(METRICS_KEPT), *(tmp / "logs").glob("*.log.gz")]:
+        write_atomic(kept.with_suffix("") if kept.name.endswith(".log.gz") else kept.with_name("metrics.jsonl"),
+                     gzip.decompress(kept.read_bytes()))
         kept.unlink()
     root.parent.mkdir(parents=True, exist_ok=True)
     replace_folder(tmp, root)
@@ -814,17 +816,22 @@ def command_export(exp: Experiment, args) -> int:
     dest = Path(args.to)
     if dest.resolve() == exp.root.resolve() or exp.root.resolve() in dest.resolve().parents:
         raise DriverError(f"--to {dest} is inside the experiment folder {exp.root}")
-    if dest.exists() and any(dest.iterdir()) and not ((dest / CARRIED).exists() or (dest / f"{PACKED}.part00").exists()):
+    if dest.exists() and not dest.is_dir():
+        raise DriverError(f"--to {dest} is a file, not a folder")
+    if dest.exists() and any(dest.iterdir()) and not is_export(dest):
         raise DriverError(f"--to {dest} holds something other than an exported experiment; not replaced")
     files = [rel for rel, role in file_roles(exp).items() if role == "carry"]
-    carried = {str(rel): digest(exp.root / rel) for rel in files}
-    manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
     blob = None
     if args.packed:  # checkpoints of padded sims and optimiser moments shrink to about 0.6
+        contents = {str(rel): (exp.root / rel).read_bytes() for rel in files}
+        carried = {name: hashlib.sha256(data).hexdigest() for name, data in contents.items()}
+        manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
         blob = archive_bytes({"experiment_created": exp.state["created"], "state_updated": exp.state.get("updated"),
                               "packed": now_utc(), "changed": [*carried, CARRIED], "deleted": []},
-                             [(str(rel), exp.root / rel) for rel in files],
-                             {CARRIED: json.dumps(manifest, indent=1).encode()})
+                             {**contents, CARRIED: json.dumps(manifest, indent=1).encode()})
+    else:
+        carried = {str(rel): digest(exp.root / rel) for rel in files}
+        manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
     size = len(blob) if blob is not None else sum((exp.root / rel).stat().st_size for rel in files)
     limit, why = args.max_mib, "--max-mib"
     if limit is None:
@@ -854,17 +861,21 @@ def command_export(exp: Experiment, args) -> int:
     return 0
 
 
-def archive_bytes(manifest: dict, files: list[tuple[str, Path]], extra: dict[str, bytes] | None = None) -> bytes:
-    """A gzipped tar of ``manifest`` (as CHANGES, first), the ``(name, path)`` files and the
-    ``extra`` named bytes: what `unpack` reads."""
+def is_export(folder: Path) -> bool:
+    """Whether ``folder`` holds an earlier export: a copy with its manifest, or packed parts and
+    nothing else (a call's returned files beside them are not an export)."""
+    names = [p.name for p in folder.iterdir()]
+    return CARRIED in names or (bool(names) and all(re.fullmatch(rf"{re.escape(PACKED)}\.part\d\d", n) for n in names))
+
+
+def archive_bytes(manifest: dict, files: dict[str, bytes]) -> bytes:
+    """A gzipped tar of ``manifest`` (as CHANGES, first) and the named ``files``: what `unpack` reads."""
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
-        for name, data in [(CHANGES, json.dumps(manifest, indent=1).encode()), *(extra or {}).items()]:
+        for name, data in {CHANGES: json.dumps(manifest, indent=1).encode(), **files}.items():
             info = tarfile.TarInfo(name)
-            info.size = len(data)
+            info.size, info.mode, info.mtime = len(data), 0o644, int(time.time())
             tar.addfile(info, io.BytesIO(data))
-        for name, path in files:
-            tar.add(path, arcname=name, recursive=False)
     return buffer.getvalue()
 
 
@@ -888,7 +899,7 @@ def command_pack(exp: Experiment, args) -> int:
     deleted = [rel for rel in carried if not (exp.root / rel).exists()]
     manifest = {"experiment_created": exp.state["created"], "state_updated": exp.state.get("updated"),
                 "packed": now_utc(), "changed": [str(r) for r in changed], "deleted": deleted}
-    blob = archive_bytes(manifest, [(str(rel), exp.root / rel) for rel in changed])
+    blob = archive_bytes(manifest, {str(rel): (exp.root / rel).read_bytes() for rel in changed})
     archive = Path(args.archive)
     parts = write_parts(archive, blob)
     print(f"experiments: packed {len(changed)} changed files ({len(deleted)} deleted) in {parts} part(s), "
@@ -930,6 +941,9 @@ def command_unpack(root: Path, args) -> int:
     manifest, files = read_archive(archive)
     incoming = json.loads(files["state.json"])
     local = Experiment.load_state(root)
+    if local is not None and CARRIED in files:
+        raise DriverError(f"{archive} is an export for a GPU machine; unpack it into a new folder there, "
+                          f"not into the experiment {root}")
     if local is not None:
         if local["created"] != incoming.get("created"):
             raise DriverError(f"{archive} is of another experiment (created {incoming.get('created')}) than "
@@ -1155,6 +1169,15 @@ def gather_raw(exp: Experiment, results: Path, animated: set[str]) -> dict[str, 
                                    [run["key"], *provenance(exp, [run]).split(" (")[0].split("; ")])
         copied[run["key"]] = [f"{run['dir']}/{n}" for n in kept + drawn]
         keep_milestones(exp, run, source, target)
+    # The chunks' console output (compiles, stops, resumes), gzipped as the metrics are.
+    logs, kept_logs = exp.root / "logs", results / "logs"
+    names = set()
+    for log in sorted(logs.glob("*.log")) if logs.is_dir() else []:
+        names.add(log.name + ".gz")
+        write_atomic(kept_logs / (log.name + ".gz"), gzip.compress(log.read_bytes(), mtime=0))
+    for stale in kept_logs.glob("*.log.gz") if kept_logs.is_dir() else []:
+        if stale.name not in names:
+            stale.unlink()
     write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
     return copied
 
@@ -1275,8 +1298,8 @@ def command_report(exp: Experiment, args) -> int:
         "# Results: the paper's experiments on Flat, Gaps and Walls",
         "",
         f"Generated by `python tools/experiments.py report` from `{exp.root}` ({now_utc()}); the raw data "
-        "(each run's config, metrics, summary or baseline result, best design and pictures, and the driver's "
-        "state file with every chunk's commit and card) is in `results/`. Paper section VI; issue 20.",
+        "(each run's config, metrics, summary or baseline result, best design and pictures, its chunks' console "
+        "logs, and the driver's state file with every chunk's commit and card) is in `results/`. Paper section VI; issue 20.",
         "",
         f"Status: {sum(exp.record(r)['status'] == 'done' for r in exp.runs)} of {len(exp.runs)} runs done "
         "(the table at the end lists them).",

@@ -190,6 +190,10 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     left_over.write_text("an earlier report's")
     assert tool.main(["report", *base, "--docs", str(docs)]) == 0
     assert not left_over.exists()  # the run no longer has it
+    # Every run's console log is kept, gzipped, as the driver wrote it.
+    logs = sorted((exp / "logs").glob("*.log"))
+    assert logs and all(gzip.decompress((docs / "results" / "logs" / f"{log.name}.gz").read_bytes()) == log.read_bytes()
+                        for log in logs)
     text = (docs / "RESULTS.md").read_text()
     assert "## Flat" in text and "170.1" in text and "card CPU" in text and "design-distribution updates" in text
     for method in ("nlimb", "random-search", "ablation"):
@@ -317,12 +321,27 @@ def test_a_packed_export_unpacks_there_into_the_same_copy(tmp_path, capsys):
     capsys.readouterr()
     assert tool.main(["pack", "--dir", str(slot), "--archive", str(tmp_path / "out" / "exp.tgz")]) == 0
     assert "packed 0 changed files (0 deleted)" in capsys.readouterr().out
-    # Exporting again replaces the packed copy; a folder that holds something else is refused.
+    # Exporting again replaces the packed copy, an earlier export's extra part included.
+    (packed / "experiments.tgz.part01").write_bytes(b"an earlier, longer export")
     assert tool.main(["export", "--dir", str(exp), "--to", str(packed), "--packed"]) == 0
+    assert [p.name for p in packed.iterdir()] == ["experiments.tgz.part00"]
+    # Refused, nothing touched: a folder of other files, a call's returned files (parts of the
+    # same name beside a log), a file.
+    returned = tmp_path / "returned"
+    returned.mkdir()
+    for name in ("experiments.tgz.part00", "device.log"):
+        (returned / name).write_bytes(b"returned")
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("mine")
-    assert tool.main(["export", "--dir", str(exp), "--to", str(tmp_path / "mine"), "--packed"]) == 2
-    assert "holds something other than an exported experiment" in one_error_line(capsys)
+    for dest in (tmp_path / "mine", returned):
+        assert tool.main(["export", "--dir", str(exp), "--to", str(dest), "--packed"]) == 2
+        assert "holds something other than an exported experiment" in one_error_line(capsys)
+    assert sorted(p.name for p in returned.iterdir()) == ["device.log", "experiments.tgz.part00"]
+    assert tool.main(["export", "--dir", str(exp), "--to", str(tmp_path / "mine" / "notes.txt")]) == 2
+    assert "is a file, not a folder" in one_error_line(capsys)
+    # An export unpacked into the experiment itself would make its chunks name the export's commit.
+    assert tool.main(["unpack", "--dir", str(exp), "--archive", str(packed / "experiments.tgz")]) == 2
+    assert "an export for a GPU machine" in one_error_line(capsys) and not (exp / ".carried.json").exists()
 
 
 def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path, capsys):
@@ -343,6 +362,8 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     (results / "flat" / "random-search-s0" / "metrics.jsonl.gz").write_bytes(gzip.compress(b'{"iteration": 3, "env_steps": 96}\n'))
     (results / "figures").mkdir()
     (results / "figures" / "returns_flat.png").write_bytes(b"PNG")
+    (results / "logs").mkdir()
+    (results / "logs" / "flat_nlimb_s0.log.gz").write_bytes(gzip.compress(b"==== chunk 1\n"))
     (results / "state.json").write_text(json.dumps(state))
 
     assert tool.main(["restore", "--dir", str(exp), "--from", str(results)]) == 2  # exp holds one already
@@ -360,6 +381,9 @@ def test_restore_rebuilds_a_lost_folder_and_unfinished_runs_start_again(tmp_path
     # The report's gzipped metrics are the run's metrics.jsonl again.
     restored_metrics = new / "flat" / "random-search-s0" / "metrics.jsonl"
     assert restored_metrics.read_text() == '{"iteration": 3, "env_steps": 96}\n' and not restored_metrics.with_suffix(".jsonl.gz").exists()
+    # So are its console logs, which the driver's next chunks append to.
+    assert [p.name for p in (new / "logs").iterdir()] == ["flat_nlimb_s0.log"]
+    assert (new / "logs" / "flat_nlimb_s0.log").read_text() == "==== chunk 1\n"
     runs = read_json(new / "state.json")["runs"]
     partial = runs["flat/random-search/s0"]
     assert partial["status"] == "pending" and partial["env_steps"] == 0 and partial["wall_s"] == 0
