@@ -10,6 +10,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import tarfile
 from pathlib import Path
 
 import pytest
@@ -90,16 +91,20 @@ def test_compile_caches_are_returned_once_and_restored_on_the_next_machine(tmp_p
     bash = shutil.which("bash")
     script = str(DEVICE / "kernel_cache.sh")
 
-    def on(machine: str, *args: str) -> str:
+    def on(machine: str, *args: str, env: dict | None = None) -> str:
         home = tmp_path / machine
         home.mkdir(exist_ok=True)
-        done = subprocess.run([bash, script, *args], env={"HOME": str(home), "PATH": "/usr/bin:/bin"},
+        done = subprocess.run([bash, script, *args], env={"HOME": str(home), "PATH": "/usr/bin:/bin", **(env or {})},
                               capture_output=True, text=True, check=True)
         return done.stdout
 
     def caches(machine: str) -> tuple[Path, Path]:
         home = tmp_path / machine / ".cache"
         return home / "warp", home / "torchinductor"
+
+    def touch_later(path: Path, than: Path) -> None:
+        later = than.stat().st_mtime + 5  # whatever the file system's resolution
+        os.utime(path, (later, later))
 
     warp, torch_cache = caches("first")
     (warp / "1.19.0" / "dynamics_abc").mkdir(parents=True)
@@ -126,11 +131,29 @@ def test_compile_caches_are_returned_once_and_restored_on_the_next_machine(tmp_p
     assert on("second", "save", str(out)) == "" and not list(out.iterdir())  # nothing new compiled there
     compiled = torch_cache / "fxgraph" / "new_shape"
     compiled.write_bytes(b"compiled there")
-    later = (torch_cache / ".restored").stat().st_mtime + 5  # whatever the file system's resolution
-    os.utime(compiled, (later, later))
+    touch_later(compiled, torch_cache / ".restored")
     said = on("second", "save", str(out))
     assert "torch compile cache returned" in said and "warp" not in said
     assert [p.name for p in out.iterdir()] == ["torch-cache.tgz"]
+    # A later run on the same machine that compiles more returns the cache again, with it.
+    (out / "torch-cache.tgz").unlink()
+    touch_later(torch_cache / ".returned", compiled)  # that file's time was moved ahead
+    assert on("second", "save", str(out)) == ""
+    again = torch_cache / "fxgraph" / "another_shape"
+    again.write_bytes(b"compiled later")
+    touch_later(again, torch_cache / ".returned")
+    assert "torch compile cache returned" in on("second", "save", str(out))
+    with tarfile.open(out / "torch-cache.tgz") as tar:
+        assert {"./fxgraph/new_shape", "./fxgraph/another_shape"} <= set(tar.getnames())
+    # Where setup.sh points torch (TORCHINDUCTOR_CACHE_DIR), that folder is the one carried.
+    elsewhere = tmp_path / "fifth" / "inductor"
+    elsewhere.mkdir(parents=True)
+    (elsewhere / "graph").write_bytes(b"traced")
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    assert "torch compile cache returned" in on("fifth", "save", str(moved), env={"TORCHINDUCTOR_CACHE_DIR": str(elsewhere)})
+    assert "torch compile cache restored" in on("sixth", "restore", str(moved), env={"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "t6")})
+    assert (tmp_path / "t6" / "graph").read_bytes() == b"traced"
     # No room among the files a call returns: nothing is added.
     warp, _ = caches("third")
     warp.mkdir(parents=True)
@@ -147,6 +170,20 @@ def test_compile_caches_are_returned_once_and_restored_on_the_next_machine(tmp_p
     (carried / "torch-cache.tgz").rename(bad / "torch-cache.tgz")
     said = on("fourth", "restore", str(bad))
     assert "warning: could not restore the warp kernel cache" in said and "torch compile cache restored" in said
+    # No folder named: one line, exit 2, nothing written.
+    for verb in ("save", "restore"):
+        done = subprocess.run([bash, script, verb], env={"HOME": str(tmp_path / "seventh"), "PATH": "/usr/bin:/bin"},
+                              capture_output=True, text=True)
+        assert done.returncode == 2 and done.stderr.count("\n") == 1 and "name the folder" in done.stderr
+
+
+def test_setup_points_torch_at_the_carried_cache_before_restoring_it():
+    """setup.sh sets TORCHINDUCTOR_CACHE_DIR (which the runs it is sourced for inherit) before
+    kernel_cache.sh restores into it; without it torch's caches would go to a folder nothing carries."""
+    lines = logical_lines(DEVICE / "setup.sh")
+    exported = next(i for i, line in enumerate(lines) if line.startswith("export TORCHINDUCTOR_CACHE_DIR="))
+    restored = next(i for i, line in enumerate(lines) if "kernel_cache.sh restore" in line)
+    assert exported < restored
 
 
 def test_stash_copies_parts_flat_and_wheel_folders_whole(tmp_path):
@@ -183,3 +220,41 @@ def test_check_carry_adds_the_travelling_tree_to_what_a_call_carries(tmp_path):
     outside.mkdir()
     elsewhere = check(cwd=outside)
     assert elsewhere.returncode == 2 and "not inside a git checkout" in elsewhere.stderr
+
+
+def test_experiment_folder_lays_out_a_packed_export_once_and_refuses_two(tmp_path):
+    """experiment_folder.sh, which experiments_chunk.sh runs first: a packed export is unpacked
+    beside its parts once, a plain one is used as it is, and two exports carried together (or
+    none, or a broken archive) give one line and exit 2."""
+    bash = shutil.which("bash")
+    tool = load_tool("experiments")
+    exp, root = tmp_path / "exp", tmp_path / ".exp"
+    assert tool.main(["plan", "--dir", str(exp), "--profile", "tiny", "--terrains", "flat"]) == 0
+
+    def folder() -> subprocess.CompletedProcess:
+        env = {**os.environ, "PYTHON": sys.executable}
+        return subprocess.run([bash, str(DEVICE / "experiment_folder.sh"), str(root)], env=env,
+                              capture_output=True, text=True)
+
+    def refused(why: str) -> None:
+        done = folder()
+        assert done.returncode == 2 and done.stdout == "" and why in done.stderr.strip().splitlines()[-1]
+
+    refused("no experiment in")
+    assert tool.main(["export", "--dir", str(exp), "--to", str(root / "packed"), "--packed"]) == 0
+    done = folder()
+    assert done.returncode == 0 and done.stdout == f"{root}/packed/experiments\n" and "unpacked" in done.stderr
+    assert (root / "packed" / "experiments" / "state.json").is_file()
+    (root / "packed" / "experiments" / "marker").write_text("progress made here")
+    done = folder()  # the next call on the same machine: laid out already, kept as it is
+    assert done.returncode == 0 and "unpacked" not in done.stderr
+    assert (root / "packed" / "experiments" / "marker").exists()
+    assert tool.main(["export", "--dir", str(exp), "--to", str(root / "experiments")]) == 0
+    refused("both")
+    shutil.rmtree(root / "packed")
+    done = folder()
+    assert done.returncode == 0 and done.stdout == f"{root}/experiments\n"
+    shutil.rmtree(root)
+    (root / "packed").mkdir(parents=True)
+    (root / "packed" / "experiments.tgz.part00").write_bytes(b"cut short")
+    refused("could not lay out")

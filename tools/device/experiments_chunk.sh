@@ -5,17 +5,7 @@
 # spent, then what changed packed as $OUT/experiments.tgz.part00... for `tools/experiments.py
 # unpack` here. Usage: experiments_chunk.sh [SECONDS]
 source tools/device/begin.sh "${1:-560}"
-dir=.exp/experiments
-# A packed export (`export --to .exp/packed --packed`) wins over a folder carried beside it, and
-# is laid out beside its parts once per carry: carrying .exp again replaces the whole folder here.
-if [ -f .exp/packed/experiments.tgz.part00 ]; then
-  dir=.exp/packed/experiments
-  [ -f "$dir/state.json" ] || python3 tools/experiments.py unpack --dir "$dir" --archive .exp/packed/experiments.tgz 2>&1 | tee -a "$log"
-fi
-if [ ! -f "$dir/state.json" ]; then
-  echo "no experiment in $dir: plan and export it here first (tools/experiments.py plan, then export)" | tee -a "$log"
-  exit 2
-fi
+dir=$(bash tools/device/experiment_folder.sh .exp 2>>"$log") || { tail -1 "$log"; exit 2; }
 # The driver stops starting chunks after --max-minutes, and its last chunk is signalled --grace
 # (30 s) before that to exit in time; the 75 s left after it are the pack, the compile caches and
 # the transfer (docs/PERFORMANCE.md has what each took).

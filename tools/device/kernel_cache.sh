@@ -7,11 +7,10 @@
 #          kernels), $TORCHINDUCTOR_CACHE_DIR (setup.sh sets it), as torch-cache.tgz.
 #   kernel_cache.sh restore DIR...  on a new machine (setup.sh): each cache from the first DIR that
 #                                   holds its archive, once; a bad archive only warns
-#   kernel_cache.sh save OUT        after a run (experiments_chunk.sh): each cache as OUT/ARCHIVE,
-#                                   once per machine that compiled anything of its own (nothing
-#                                   restored, or files newer than the restore), and only if OUT
-#                                   still has room for it (a call returns 8 files, 16 MiB each,
-#                                   64 MiB in all)
+#   kernel_cache.sh save OUT        after a run (experiments_chunk.sh): each cache as OUT/ARCHIVE
+#                                   where it holds files newer than its restore or its last return
+#                                   (a later run compiled graphs of its own), and only if OUT still
+#                                   has room for it (a call returns 8 files, 16 MiB each, 64 MiB in all)
 # Here, the returned archives go to .devpayload/caches/, which stash.sh's second call carries.
 caches() {
   echo "warp kernel cache|$HOME/.cache/warp|warp-cache.tgz"
@@ -34,11 +33,13 @@ restore() {  # LABEL CACHE ARCHIVE DIR...
 }
 
 save() {  # LABEL CACHE ARCHIVE OUT
-  local label=$1 cache=$2 name=$3 out=$4
-  [ -d "$cache" ] && [ ! -e "$cache/.returned" ] || return 0
-  if [ -e "$cache/.restored" ] && [ -z "$(find "$cache" -newer "$cache/.restored" -type f | head -1)" ]; then
-    return 0
-  fi
+  local label=$1 cache=$2 name=$3 out=$4 mark
+  [ -d "$cache" ] || return 0
+  for mark in "$cache/.returned" "$cache/.restored"; do  # the newer marker counts
+    [ -e "$mark" ] || continue
+    [ -n "$(find "$cache" -newer "$mark" -type f ! -name .returned ! -name .restored | head -1)" ] || return 0
+    break
+  done
   [ "$(find "$out" -maxdepth 1 -type f | wc -l)" -le 7 ] || { echo "$label not returned: the call's 8 files are taken"; return 0; }
   local archive
   archive=$(mktemp)
@@ -46,8 +47,14 @@ save() {  # LABEL CACHE ARCHIVE OUT
   local size taken
   size=$(stat -c %s "$archive")
   taken=$(du -sb "$out" | cut -f1)
-  if [ "$size" -gt $((16 * 1024 * 1024)) ] || [ $((taken + size)) -gt $((64 * 1024 * 1024)) ]; then
-    echo "$label not returned: $((size / 1024 / 1024)) MiB is over what the call returns"
+  local mib="$((size * 10 / 1048576 / 10)).$((size * 10 / 1048576 % 10)) MiB"
+  if [ "$size" -gt $((16 * 1024 * 1024)) ]; then
+    echo "$label not returned: its $mib is over the 16 MiB a returned file may have"
+    rm -f "$archive"
+    return 0
+  fi
+  if [ $((taken + size)) -gt $((64 * 1024 * 1024)) ]; then
+    echo "$label not returned: its $mib would take the call's returned files past 64 MiB"
     rm -f "$archive"
     return 0
   fi
@@ -59,6 +66,7 @@ case "$1" in
   restore|save)
     verb=$1
     shift
+    [ $# -ge 1 ] || { echo "kernel_cache.sh $verb: name the folder(s) (usage: restore DIR... | save OUT)" >&2; exit 2; }
     while IFS='|' read -r label cache name; do
       "$verb" "$label" "$cache" "$name" "$@"
     done < <(caches) ;;
