@@ -109,8 +109,10 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
         [chunk] = record["chunks"]
         assert record["status"] == "partial" and chunk["start"] == "fresh" and chunk["card"] == "CPU" and chunk["commit"]
         assert chunk["code"] == tool.code_digest()
-        # SIGTERM lands after the 3rd iteration is logged: the run stops at the end of the 3rd or 4th.
-        assert chunk["env_steps_after"] in (3 * ITERATION, 4 * ITERATION) and chunk["wall_s"] > 0
+        # SIGTERM follows the 3rd iteration's log line within the driver's 0.1 s poll, about one
+        # tiny iteration: the run stops at the end of the 3rd or a later one, well short of its 10.
+        after = chunk["env_steps_after"]
+        assert after % ITERATION == 0 and 3 * ITERATION <= after <= 6 * ITERATION and chunk["wall_s"] > 0
     # N-LIMB stops at an iteration's end with a checkpoint; a process without a SIGTERM handler
     # dies, and resumes from its last checkpoint.
     assert state["runs"]["flat/nlimb/s0"]["chunks"][0]["exit"] == 143
