@@ -728,9 +728,10 @@ def command_restore(root: Path, args) -> int:
     # The report's figures are drawn again from the raw data, and its account is the report's:
     # neither is the experiment's.
     shutil.copytree(source, tmp, ignore=lambda folder, names: ["figures", DISCUSSION] if Path(folder) == source else [])
-    for kept in [*tmp.rglob(METRICS_KEPT), *(tmp / "logs").glob("*.log.gz")]:
-        write_atomic(kept.with_suffix("") if kept.name.endswith(".log.gz") else kept.with_name("metrics.jsonl"),
-                     gzip.decompress(kept.read_bytes()))
+    gzipped = {**{kept: kept.with_name("metrics.jsonl") for kept in tmp.rglob(METRICS_KEPT)},
+               **{kept: kept.with_suffix("") for kept in (tmp / "logs").glob("*.log.gz")}}
+    for kept, plain in gzipped.items():
+        write_atomic(plain, gzip.decompress(kept.read_bytes()))
         kept.unlink()
     root.parent.mkdir(parents=True, exist_ok=True)
     replace_folder(tmp, root)
@@ -820,28 +821,25 @@ def command_export(exp: Experiment, args) -> int:
         raise DriverError(f"--to {dest} is a file, not a folder")
     if dest.exists() and any(dest.iterdir()) and not is_export(dest):
         raise DriverError(f"--to {dest} holds something other than an exported experiment; not replaced")
-    files = [rel for rel, role in file_roles(exp).items() if role == "carry"]
+    # Read once: the manifest's digests are of the very bytes that travel.
+    contents = {str(rel): (exp.root / rel).read_bytes() for rel, role in file_roles(exp).items() if role == "carry"}
+    carried = {name: hashlib.sha256(data).hexdigest() for name, data in contents.items()}
+    manifest = json.dumps({"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}, indent=1)
     blob = None
     if args.packed:  # checkpoints of padded sims and optimiser moments shrink to about 0.6
-        contents = {str(rel): (exp.root / rel).read_bytes() for rel in files}
-        carried = {name: hashlib.sha256(data).hexdigest() for name, data in contents.items()}
-        manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
         blob = archive_bytes({"experiment_created": exp.state["created"], "state_updated": exp.state.get("updated"),
                               "packed": now_utc(), "changed": [*carried, CARRIED], "deleted": []},
-                             {**contents, CARRIED: json.dumps(manifest, indent=1).encode()})
-    else:
-        carried = {str(rel): digest(exp.root / rel) for rel in files}
-        manifest = {"from": str(exp.root.resolve()), "commit": git_commit(), "files": carried}
-    size = len(blob) if blob is not None else sum((exp.root / rel).stat().st_size for rel in files)
+                             {**contents, CARRIED: manifest.encode()})
+    size = len(blob) if blob is not None else sum(map(len, contents.values()))
     limit, why = args.max_mib, "--max-mib"
     if limit is None:
         tree = travelling_tree_bytes()
         limit = export_limit_mib(tree)
         why = f"what a call carries beside the {tree / 2**20:.1f} MiB working tree" if tree is not None else "the default"
     if size > limit * 2**20:
-        biggest = sorted(files, key=lambda rel: -(exp.root / rel).stat().st_size)[:3]
+        biggest = sorted(contents, key=lambda name: -len(contents[name]))[:3]
         raise DriverError(f"the copy would be {size / 2**20:.1f} MiB{' packed' if blob is not None else ''}, over "
-                          f"{why} ({limit:.1f} MiB) (largest: {', '.join(str(r) for r in biggest)})"
+                          f"{why} ({limit:.1f} MiB) (largest: {', '.join(biggest)})"
                           + ("" if blob is not None else "; --packed compresses it"))
     tmp = dest.with_name(f"{dest.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -849,15 +847,12 @@ def command_export(exp: Experiment, args) -> int:
     if blob is not None:
         write_parts(tmp / PACKED, blob)
     else:
-        for rel in files:
-            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(exp.root / rel, tmp / rel)
-            if digest(tmp / rel) != carried[str(rel)]:
-                raise DriverError(f"{exp.root / rel} changed while it was copied; export again")
-        (tmp / CARRIED).write_text(json.dumps(manifest, indent=1))
+        for name, data in {**contents, CARRIED: manifest.encode()}.items():
+            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / name).write_bytes(data)
     replace_folder(tmp, dest)
     how = f"packed as {dest / PACKED}.part* (unpack there)" if blob is not None else f"to {dest}"
-    print(f"experiments: exported {len(files)} files, {size / 2**20:.1f} MiB, {how}")
+    print(f"experiments: exported {len(contents)} files, {size / 2**20:.1f} MiB, {how}")
     return 0
 
 

@@ -33,7 +33,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from experiments import PROFILES  # noqa: E402
 
+from nlimb.files import write_atomic  # noqa: E402
 from nlimb.learn.config import load_toml  # noqa: E402
+from nlimb.learn.logger import read_metrics  # noqa: E402
 from nlimb.provenance import CODE_DIRS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -126,8 +128,7 @@ def same_value(a, b) -> bool:
 
 def compare_metrics(a: Path, b: Path) -> list[str]:
     """The differences between two metrics.jsonl files, timings aside: [] when they agree."""
-    rows_a = [untimed(json.loads(line)) for line in a.read_text().splitlines() if line.strip()]
-    rows_b = [untimed(json.loads(line)) for line in b.read_text().splitlines() if line.strip()]
+    rows_a, rows_b = [untimed(row) for row in read_metrics(a)], [untimed(row) for row in read_metrics(b)]
     problems = [] if len(rows_a) == len(rows_b) else [f"{len(rows_a)} rows against {len(rows_b)}"]
     for i, (ra, rb) in enumerate(zip(rows_a, rows_b)):
         for key in sorted(set(ra) | set(rb)):
@@ -177,16 +178,14 @@ def main(argv=None) -> int:
             except RuntimeError as e:
                 print(f"same_training: {name}: training failed: {e}", file=sys.stderr)
                 return 2
-            rows = sum(1 for line in (a / "metrics.jsonl").read_text().splitlines() if line.strip())
+            rows = len(read_metrics(a / "metrics.jsonl"))
             result["cases"][name] = {"args": CASES[name], "rows": rows, **seen, "differences": problems[:20]}
             print(f"same_training: {name}: {rows} metric rows and the terrain bank "
                   + ("identical, timings aside" if not problems else f"differ in {len(problems)} places: {problems[0]}"),
                   flush=True)
     result["same"] = all(not c["differences"] for c in result["cases"].values())
     if args.out:
-        tmp_out = args.out.with_suffix(args.out.suffix + ".tmp")
-        tmp_out.write_text(json.dumps(result, indent=1) + "\n")
-        tmp_out.replace(args.out)
+        write_atomic(args.out, json.dumps(result, indent=1) + "\n")
     return 0 if result["same"] else 1
 
 

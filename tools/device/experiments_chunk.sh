@@ -13,5 +13,5 @@ minutes=$(python3 -c "print(max(0.1, ($(left) - 75) / 60))")
 timeout -s TERM -k 30 $(limit 40) python3 tools/experiments.py run --dir "$dir" --max-minutes "$minutes" 2>&1 | tee -a "$log"
 python3 tools/experiments.py pack --dir "$dir" --archive "$OUT/experiments.tgz" 2>&1 | tee -a "$log"
 python3 tools/experiments.py status --dir "$dir" 2>&1 | tee -a "$log"
-# The compile caches, once per machine that compiled anything of its own, for the next machine.
+# The compile caches, where this machine added to them, for the next machine.
 bash tools/device/kernel_cache.sh save "$OUT" 2>&1 | tee -a "$log"

@@ -33,13 +33,13 @@ restore() {  # LABEL CACHE ARCHIVE DIR...
 }
 
 save() {  # LABEL CACHE ARCHIVE OUT
-  local label=$1 cache=$2 name=$3 out=$4 mark
+  local label=$1 cache=$2 name=$3 out=$4
   [ -d "$cache" ] || return 0
-  for mark in "$cache/.returned" "$cache/.restored"; do  # the newer marker counts
-    [ -e "$mark" ] || continue
-    [ -n "$(find "$cache" -newer "$mark" -type f ! -name .returned ! -name .restored | head -1)" ] || return 0
-    break
-  done
+  local mark=$cache/.returned  # a return comes after the restore, so it is the newer mark
+  [ -e "$mark" ] || mark=$cache/.restored
+  if [ -e "$mark" ] && [ -z "$(find "$cache" -newer "$mark" -type f ! -name .returned ! -name .restored | head -1)" ]; then
+    return 0
+  fi
   [ "$(find "$out" -maxdepth 1 -type f | wc -l)" -le 7 ] || { echo "$label not returned: the call's 8 files are taken"; return 0; }
   local archive
   archive=$(mktemp)
@@ -47,14 +47,11 @@ save() {  # LABEL CACHE ARCHIVE OUT
   local size taken
   size=$(stat -c %s "$archive")
   taken=$(du -sb "$out" | cut -f1)
-  local mib="$((size * 10 / 1048576 / 10)).$((size * 10 / 1048576 % 10)) MiB"
-  if [ "$size" -gt $((16 * 1024 * 1024)) ]; then
-    echo "$label not returned: its $mib is over the 16 MiB a returned file may have"
-    rm -f "$archive"
-    return 0
-  fi
-  if [ $((taken + size)) -gt $((64 * 1024 * 1024)) ]; then
-    echo "$label not returned: its $mib would take the call's returned files past 64 MiB"
+  local mib="$((size * 10 / 1048576 / 10)).$((size * 10 / 1048576 % 10)) MiB" over=""
+  [ $((taken + size)) -gt $((64 * 1024 * 1024)) ] && over="would take the call's returned files past 64 MiB"
+  [ "$size" -gt $((16 * 1024 * 1024)) ] && over="is over the 16 MiB a returned file may have"
+  if [ -n "$over" ]; then
+    echo "$label not returned: its $mib $over"
     rm -f "$archive"
     return 0
   fi
