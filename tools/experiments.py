@@ -14,7 +14,9 @@ from its last checkpoint (``run.checkpoint_every`` iterations, 1 by default); th
 continues from its own checkpoints in RUN/generalization/. After every chunk the state file
 (``DIR/state.json``, written atomically) records each run's status, its chunks, env steps,
 wall time, and the commit and card of every chunk, so running the command again continues
-whichever run is unfinished.
+whichever run is unfinished. ``--parallel N`` runs chunks of N runs at once, each its own process
+on the same card (never two runs of one terrain and seed); a chunk records the seconds it shared
+the card (``shared_s``), and the report says how much of a method's wall time was shared.
 
     python tools/experiments.py plan                      # the runs, budget and estimated time
     python tools/experiments.py run --max-minutes 9       # chunks until the time is spent
@@ -424,72 +426,90 @@ class Stop:
             signal.signal(s, old)
 
 
-def run_chunk(exp: Experiment, run: dict, end: float, args, stop: Stop, commit: str, code: str, card: str) -> str:
-    """One chunk of ``run`` until the monotonic time ``end`` (or ``--chunk-iterations``
-    iterations); returns how it ended: finished, stopped, terminated, killed, interrupted
-    (the driver was stopped) or failed."""
-    record = exp.record(run)
-    argv, start_kind = exp.command(run)
-    log_path = exp.root / "logs" / (run["key"].replace("/", "_") + ".log")
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    metrics_path = exp.path(run["dir"]) / "metrics.jsonl"
-    before = 0 if start_kind == "fresh" else exp.progress(run)
-    first_iteration = last_metrics(metrics_path).get("iteration", 0) if start_kind != "fresh" else 0
-    chunk = {"index": len(record["chunks"]) + 1, "started": now_utc(), "start": start_kind, "commit": commit,
-             "code": code, "card": card, "host": platform.node(), "env_steps_before": before}
-    record["status"], record["active"] = "running", chunk
-    exp.save()
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    if exp.profile.torch_threads:  # tiny networks: more threads only contend
-        env.update(OMP_NUM_THREADS=str(exp.profile.torch_threads), MKL_NUM_THREADS=str(exp.profile.torch_threads))
-    print(f"experiments: {run['key']} chunk {chunk['index']} ({start_kind}, {before:,} env steps)", flush=True)
-    started = time.monotonic()
-    with open(log_path, "a") as log:
-        log.write(f"\n==== chunk {chunk['index']} {chunk['started']}: nlimb-train {' '.join(argv)}\n")
-        log.flush()
-        proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", *argv], stdout=log,
-                                stderr=subprocess.STDOUT, env=env)
-        signalled = killed = None
-        while proc.poll() is None:
-            at = time.monotonic()
-            if signalled is None:
-                iterations = args.chunk_iterations and \
-                    last_metrics(metrics_path).get("iteration", 0) - first_iteration >= args.chunk_iterations
-                if at >= end or stop.signal is not None or iterations:
-                    proc.send_signal(signal.SIGTERM)  # N-LIMB: stop at the iteration's end, checkpointed
-                    signalled = at
-            elif killed is None and at - signalled > args.grace:
-                proc.kill()
-                killed = at
-            time.sleep(0.1)
-    wall = time.monotonic() - started
-    code = proc.returncode
-    if code == 0 and exp.done_marker(run).exists():
-        ended = "finished"
-    elif (signalled is not None or stop.signal is not None) and \
-            code in (143, 130, -signal.SIGTERM, -signal.SIGINT, -signal.SIGKILL):
-        # 143/130: stopped at an iteration's end with a checkpoint; -SIGTERM: a process without
-        # a handler died, and resumes from its last checkpoint; -SIGKILL: the grace ran out.
-        # (A Ctrl-C reaches the run as well as the driver, and may end it before the SIGTERM.)
-        ended = {143: "stopped", 130: "stopped", -signal.SIGTERM: "terminated"}.get(code, "killed")
-        if stop.signal is not None:
-            ended = "interrupted"
-    else:
-        ended = "failed"
-    after = exp.progress(run)
-    chunk.update(wall_s=round(wall, 3), exit=code, ended=ended, env_steps_after=after)
-    if ended == "failed":
-        chunk["log_tail"] = log_path.read_text(errors="replace").splitlines()[-15:]
-    del record["active"]
-    record["chunks"].append(chunk)
-    record["wall_s"] = round(record["wall_s"] + wall, 3)
-    record["env_steps"] = final_steps(exp, run) if ended == "finished" else after
-    record["status"] = {"finished": "done", "failed": "failed"}.get(ended, "partial")
-    exp.save()
-    print(f"experiments: {run['key']} chunk {chunk['index']} {ended} after {wall:.0f} s at "
-          f"{record['env_steps']:,} env steps (exit {code})" + (f"; log: {log_path}" if ended == "failed" else ""),
-          flush=True)
-    return ended
+class Chunk:
+    """One chunk of ``run`` in flight: its ``nlimb-train`` process, until the monotonic time
+    ``end`` (or ``--chunk-iterations`` iterations). ``poll`` signals and reaps it, ``finish``
+    records how it ended: finished, stopped, terminated, killed, interrupted (the driver was
+    stopped) or failed."""
+
+    def __init__(self, exp: Experiment, run: dict, end: float, args, commit: str, code: str, card: str):
+        self.exp, self.run, self.end, self.args = exp, run, end, args
+        self.record = exp.record(run)
+        argv, start_kind = exp.command(run)
+        self.log_path = exp.root / "logs" / (run["key"].replace("/", "_") + ".log")
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self.metrics_path = exp.path(run["dir"]) / "metrics.jsonl"
+        before = 0 if start_kind == "fresh" else exp.progress(run)
+        self.first_iteration = last_metrics(self.metrics_path).get("iteration", 0) if start_kind != "fresh" else 0
+        self.chunk = {"index": len(self.record["chunks"]) + 1, "started": now_utc(), "start": start_kind,
+                      "commit": commit, "code": code, "card": card, "host": platform.node(), "env_steps_before": before}
+        self.record["status"], self.record["active"] = "running", self.chunk
+        exp.save()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if exp.profile.torch_threads:  # tiny networks: more threads only contend
+            env.update(OMP_NUM_THREADS=str(exp.profile.torch_threads), MKL_NUM_THREADS=str(exp.profile.torch_threads))
+        print(f"experiments: {run['key']} chunk {self.chunk['index']} ({start_kind}, {before:,} env steps)", flush=True)
+        self.started = self.polled = time.monotonic()
+        self.shared_s = 0.0  # wall time with another chunk on the same machine
+        self.signalled = self.killed = None
+        with open(self.log_path, "a") as log:
+            log.write(f"\n==== chunk {self.chunk['index']} {self.chunk['started']}: nlimb-train {' '.join(argv)}\n")
+            log.flush()
+            self.proc = subprocess.Popen([sys.executable, "-m", "nlimb.learn.train", *argv], stdout=log,
+                                         stderr=subprocess.STDOUT, env=env)
+
+    def poll(self, stop: Stop, others: int) -> bool:
+        """Signal the process when its time is up (or the driver is stopped), kill it once the
+        grace has run out; True once it has exited. ``others``: chunks running beside it."""
+        at = time.monotonic()
+        if others:
+            self.shared_s += at - self.polled
+        self.polled = at
+        if self.proc.poll() is not None:
+            return True
+        if self.signalled is None:
+            iterations = self.args.chunk_iterations and \
+                last_metrics(self.metrics_path).get("iteration", 0) - self.first_iteration >= self.args.chunk_iterations
+            if at >= self.end or stop.signal is not None or iterations:
+                self.proc.send_signal(signal.SIGTERM)  # N-LIMB: stop at the iteration's end, checkpointed
+                self.signalled = at
+        elif self.killed is None and at - self.signalled > self.args.grace:
+            self.proc.kill()
+            self.killed = at
+        return False
+
+    def finish(self, stop: Stop) -> str:
+        exp, run, record, chunk = self.exp, self.run, self.record, self.chunk
+        wall = time.monotonic() - self.started
+        code = self.proc.returncode
+        if code == 0 and exp.done_marker(run).exists():
+            ended = "finished"
+        elif (self.signalled is not None or stop.signal is not None) and \
+                code in (143, 130, -signal.SIGTERM, -signal.SIGINT, -signal.SIGKILL):
+            # 143/130: stopped at an iteration's end with a checkpoint; -SIGTERM: a process without
+            # a handler died, and resumes from its last checkpoint; -SIGKILL: the grace ran out.
+            # (A Ctrl-C reaches the run as well as the driver, and may end it before the SIGTERM.)
+            ended = {143: "stopped", 130: "stopped", -signal.SIGTERM: "terminated"}.get(code, "killed")
+            if stop.signal is not None:
+                ended = "interrupted"
+        else:
+            ended = "failed"
+        after = exp.progress(run)
+        chunk.update(wall_s=round(wall, 3), exit=code, ended=ended, env_steps_after=after)
+        if self.shared_s > 0:
+            chunk["shared_s"] = round(min(self.shared_s, wall), 3)
+        if ended == "failed":
+            chunk["log_tail"] = self.log_path.read_text(errors="replace").splitlines()[-15:]
+        del record["active"]
+        record["chunks"].append(chunk)
+        record["wall_s"] = round(record["wall_s"] + wall, 3)
+        record["env_steps"] = final_steps(exp, run) if ended == "finished" else after
+        record["status"] = {"finished": "done", "failed": "failed"}.get(ended, "partial")
+        exp.save()
+        print(f"experiments: {run['key']} chunk {chunk['index']} {ended} after {wall:.0f} s at "
+              f"{record['env_steps']:,} env steps (exit {code})" + (f"; log: {self.log_path}" if ended == "failed" else ""),
+              flush=True)
+        return ended
 
 
 def final_steps(exp: Experiment, run: dict) -> int:
@@ -544,6 +564,21 @@ def report_lost_milestones(exp: Experiment) -> None:
                   f"`experiments.py redo --only {nlimb}` runs it again, and the study after it", flush=True)
 
 
+def shares_folder(a: dict, b: dict) -> bool:
+    """Runs of one terrain and seed write into the N-LIMB run's folder (a baseline's
+    ``--compare-with`` redraws its plot and summary; the study trains from its milestones), so
+    they never run at the same time."""
+    return a["terrain"] == b["terrain"] and a["seed"] == b["seed"]
+
+
+def next_run(exp: Experiment, args, skip: set[str], busy: list[dict]) -> dict | None:
+    """The most urgent run that may start beside the ``busy`` ones, or None."""
+    todo = sorted((r for r in exp.runs if matches(r["key"], args.only) and exp.record(r)["status"] != "done"
+                   and r["key"] not in skip and not exp.blocked(r) and not any(shares_folder(r, b) for b in busy)),
+                  key=exp.urgency)
+    return todo[0] if todo else None
+
+
 def command_run(exp: Experiment, args) -> int:
     close_abandoned_chunks(exp)
     forget_lost_progress(exp)
@@ -552,22 +587,31 @@ def command_run(exp: Experiment, args) -> int:
     started = time.monotonic()
     deadline = started + args.max_minutes * 60 if args.max_minutes is not None else math.inf
     stop = Stop()
-    failed_now, chunks = set(), 0
+    failed_now, chunks, active = set(), 0, []
     try:
-        while stop.signal is None and (args.max_chunks is None or chunks < args.max_chunks):
-            todo = sorted((r for r in exp.runs if matches(r["key"], args.only) and exp.record(r)["status"] != "done"
-                           and r["key"] not in failed_now and not exp.blocked(r)), key=exp.urgency)
-            if not todo:
+        while True:
+            # Chunks start until --parallel run at once. Once too little time is left for one,
+            # the driver only waits for those running.
+            while stop.signal is None and len(active) < args.parallel and (args.max_chunks is None or chunks < args.max_chunks):
+                run = next_run(exp, args, failed_now, [c.run for c in active])
+                if run is None:
+                    break
+                now = time.monotonic()
+                end = min(now + args.chunk_minutes * 60, deadline - args.grace)
+                if end - now < max(exp.profile.min_chunk_s, 1.0):
+                    if not active:
+                        print(f"experiments: {(deadline - now) / 60:.1f} min left, too little for another chunk", flush=True)
+                    break
+                active.append(Chunk(exp, run, end, args, commit, code, card))
+                chunks += 1
+            if not active:
                 break
-            now = time.monotonic()
-            end = min(now + args.chunk_minutes * 60, deadline - args.grace)
-            if end - now < max(exp.profile.min_chunk_s, 1.0):
-                print(f"experiments: {(deadline - now) / 60:.1f} min left, too little for another chunk", flush=True)
-                break
-            ended = run_chunk(exp, todo[0], end, args, stop, commit, code, card)
-            chunks += 1
-            if ended == "failed":
-                failed_now.add(todo[0]["key"])
+            time.sleep(0.1)
+            for chunk in list(active):
+                if chunk.poll(stop, len(active) - 1):
+                    active.remove(chunk)
+                    if chunk.finish(stop) == "failed":
+                        failed_now.add(chunk.run["key"])
     finally:
         stop.restore()
     print_status(exp, args.only)
@@ -1381,6 +1425,9 @@ def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, co
                              if (v := best_return(exp, r)) is not None) or "-"
         steps = ", ".join(sorted({f"{exp.record(r)['env_steps']:,}" for r in done})) or "-"
         wall = (f"{statistics.mean(exp.record(r)['wall_s'] for r in done) / 60:.1f} min" if done else "-")
+        chunks = [c for r in done for c in exp.record(r)["chunks"]]
+        if shared := sum(c.get("shared_s", 0.0) for c in chunks):  # --parallel: the card was shared
+            wall += f" ({shared / sum(c['wall_s'] or 0.0 for c in chunks):.0%} of it beside another run's chunk)"
         out.append(f"| {method} | {len(done)}/{len(mine)} | {mean_std(values)} | {per_seed} | {steps} | {wall} |")
     out.append("")
     figures = docs / "results" / "figures"
@@ -1612,6 +1659,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-minutes", type=float, default=9.0, help="longest chunk of one run (default 9)")
     p.add_argument("--chunk-iterations", type=int, help="also end a chunk after this many iterations")
     p.add_argument("--max-chunks", type=int, help="run: at most this many chunks")
+    p.add_argument("--parallel", type=int, default=1,
+                   help="run: chunks of different runs at once on this machine, each its own process "
+                        "(default 1; runs of one terrain and seed never run together)")
     # An N-LIMB run checkpoints before it writes its interim outputs, so a kill inside the grace
     # loses only those; a longer grace is GPU time spent waiting.
     p.add_argument("--grace", type=float, default=30.0,
@@ -1639,7 +1689,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        for name in ("max_minutes", "chunk_minutes", "chunk_iterations", "max_chunks", "grace", "max_mib", "max_parts"):
+        for name in ("max_minutes", "chunk_minutes", "chunk_iterations", "max_chunks", "parallel", "grace", "max_mib",
+                     "max_parts"):
             value = getattr(args, name)
             if value is not None and not value > 0:
                 raise DriverError(f"--{name.replace('_', '-')} must be positive, got {value}")

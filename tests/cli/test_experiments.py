@@ -147,9 +147,26 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert manifest["commit"] == tool.git_commit()
     (slot / ".carried.json").write_text(json.dumps({**manifest, "commit": "feedface"}))
     chunks_here = {k: len(r["chunks"]) for k, r in read_json(exp / "state.json")["runs"].items()}
-    assert tool.main(["run", "--dir", str(slot)]) == 0
+    capsys.readouterr()
+    assert tool.main(["run", "--dir", str(slot), "--parallel", "2"]) == 0
     in_slot = [c for k, r in read_json(slot / "state.json")["runs"].items() for c in r["chunks"][chunks_here[k]:]]
     assert in_slot and {c["commit"] for c in in_slot} == {"feedface"}
+    # Two chunks at once, never two runs of one terrain and seed (they write into one N-LIMB
+    # folder): the driver's start and end lines, in order.
+    running, most = set(), 0
+    for line in capsys.readouterr().out.splitlines():
+        if m := re.match(r"experiments: (\S+) chunk \d+ (\(|\w+ after)", line):
+            key = m.group(1)
+            if m.group(2) == "(":
+                group = (key.split("/")[0], key.split("/")[2])
+                assert all((k.split("/")[0], k.split("/")[2]) != group for k in running), (key, running)
+                running.add(key)
+                most = max(most, len(running))
+            else:
+                running.discard(key)
+    assert most == 2 and not running
+    assert any(c.get("shared_s", 0) > 0 for c in in_slot)
+    assert all(0 <= c.get("shared_s", 0) <= c["wall_s"] for c in in_slot)
     assert tool.main(["pack", "--dir", str(slot), "--archive", str(archive)]) == 0
     assert tool.main(["unpack", *base, "--archive", str(archive) + ".part00"]) == 0
     assert read_json(exp / "state.json") == read_json(slot / "state.json")
@@ -200,6 +217,8 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert "## Flat" in text and "170.1" in text and "card CPU" in text and "design-distribution updates" in text
     for method in ("nlimb", "random-search", "ablation"):
         assert f"| {method} | 2/2 | " in text
+    # The slot's chunks shared the card (--parallel 2), and the wall times say how much.
+    assert re.search(r"min \(\d+% of it beside another run's chunk\) \|", text)
     assert "### Generalisation (flat/generalization/s0)" in text and "## The paper's claims, checked" in text
     for figure in ("returns_flat.png", "entropy_flat.png"):
         assert (docs / "results" / "figures" / figure).stat().st_size > 1000 and figure in text
