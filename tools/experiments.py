@@ -412,7 +412,7 @@ def card_name(exp: Experiment) -> str:
 
 # ---- running chunks ---------------------------------------------------------------------------
 class Stop:
-    """SIGTERM / Ctrl-C to the driver: the chunk in flight stops cleanly, then the driver."""
+    """SIGTERM / Ctrl-C to the driver: every chunk in flight stops cleanly, then the driver."""
 
     def __init__(self):
         self.signal = None
@@ -446,12 +446,15 @@ class Chunk:
         self.record["status"], self.record["active"] = "running", self.chunk
         exp.save()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        if exp.profile.torch_threads:  # tiny networks: more threads only contend
-            env.update(OMP_NUM_THREADS=str(exp.profile.torch_threads), MKL_NUM_THREADS=str(exp.profile.torch_threads))
+        threads = exp.profile.torch_threads  # tiny networks: more threads only contend
+        if threads is None and args.parallel > 1 and "OMP_NUM_THREADS" not in os.environ:
+            threads = max(1, (os.cpu_count() or 1) // args.parallel)  # the runs share the host's cores
+        if threads:
+            env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
         print(f"experiments: {run['key']} chunk {self.chunk['index']} ({start_kind}, {before:,} env steps)", flush=True)
         self.started = self.polled = time.monotonic()
         self.shared_s = 0.0  # wall time with another chunk on the same machine
-        self.signalled = self.killed = None
+        self.signalled = self.killed = self.ended_at = None
         with open(self.log_path, "a") as log:
             log.write(f"\n==== chunk {self.chunk['index']} {self.chunk['started']}: nlimb-train {' '.join(argv)}\n")
             log.flush()
@@ -480,7 +483,8 @@ class Chunk:
 
     def finish(self, stop: Stop) -> str:
         exp, run, record, chunk = self.exp, self.run, self.record, self.chunk
-        wall = time.monotonic() - self.started
+        self.ended_at = time.monotonic()
+        wall = self.ended_at - self.started
         code = self.proc.returncode
         if code == 0 and exp.done_marker(run).exists():
             ended = "finished"
@@ -587,12 +591,12 @@ def command_run(exp: Experiment, args) -> int:
     started = time.monotonic()
     deadline = started + args.max_minutes * 60 if args.max_minutes is not None else math.inf
     stop = Stop()
-    failed_now, chunks, active = set(), 0, []
+    failed_now, chunks, active, ran, parallel = set(), 0, [], [], args.parallel
     try:
         while True:
             # Chunks start until --parallel run at once. Once too little time is left for one,
             # the driver only waits for those running.
-            while stop.signal is None and len(active) < args.parallel and (args.max_chunks is None or chunks < args.max_chunks):
+            while stop.signal is None and len(active) < parallel and (args.max_chunks is None or chunks < args.max_chunks):
                 run = next_run(exp, args, failed_now, [c.run for c in active])
                 if run is None:
                     break
@@ -603,6 +607,7 @@ def command_run(exp: Experiment, args) -> int:
                         print(f"experiments: {(deadline - now) / 60:.1f} min left, too little for another chunk", flush=True)
                     break
                 active.append(Chunk(exp, run, end, args, commit, code, card))
+                ran.append(active[-1])
                 chunks += 1
             if not active:
                 break
@@ -612,8 +617,23 @@ def command_run(exp: Experiment, args) -> int:
                     active.remove(chunk)
                     if chunk.finish(stop) == "failed":
                         failed_now.add(chunk.run["key"])
+                        # Beside another run it may have run out of the card's memory: one at a time
+                        # from here, so that every freed slot does not start another that fails too.
+                        parallel = 1
     finally:
+        for chunk in active:  # the driver itself failed: no run goes on unwatched
+            chunk.proc.terminate()
+        for chunk in active:
+            try:
+                chunk.proc.wait(timeout=args.grace)
+            except subprocess.TimeoutExpired:
+                chunk.proc.kill()
         stop.restore()
+    if ran:  # the same rate for one chunk at a time and several: steps over the chunks' span
+        added = sum(chunk_steps(c.chunk) for c in ran)
+        span = max(c.ended_at for c in ran) - ran[0].started
+        print(f"experiments: {len(ran)} chunk(s) added {added:,} env steps in {span:.0f} s from the first's start to the "
+              f"last's end ({added / max(span, 1e-9):,.0f} env-steps/s)", flush=True)
     print_status(exp, args.only)
     if stop.signal is not None:
         return 130 if stop.signal == signal.SIGINT else 143
@@ -627,11 +647,11 @@ def estimate_s(exp: Experiment, run: dict, chunk_s: float) -> tuple[int, float]:
     steps = run_steps(exp, run)
     if exp.record(run)["status"] == "done":
         return 0, 0.0
-    done_steps = sum(chunk_steps(c)
-                     for key, rec in exp.state["runs"].items() if key.split("/")[1] == run["method"]
-                     for c in rec["chunks"])
-    done_wall = sum(c.get("wall_s") or 0 for key, rec in exp.state["runs"].items()
-                    if key.split("/")[1] == run["method"] for c in rec["chunks"])
+    # A chunk that shared the card (--parallel) ran slower than one run alone would.
+    alone = [c for key, rec in exp.state["runs"].items() if key.split("/")[1] == run["method"]
+             for c in rec["chunks"] if not c.get("shared_s")]
+    done_steps = sum(chunk_steps(c) for c in alone)
+    done_wall = sum(c.get("wall_s") or 0 for c in alone)
     rate = done_steps / done_wall if done_steps > 0 and done_wall > 0 else exp.profile.steps_per_s
     left = max(0, steps - exp.record(run)["env_steps"])
     training_s = left / rate
@@ -1384,7 +1404,7 @@ def command_report(exp: Experiment, args) -> int:
         cards = sorted({c["card"] for c in rec["chunks"]})
         status = exp.shown_status(run) + set_aside_note(rec)
         out.append(f"| {run['key']} | {status} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
-                   f"{rec['wall_s'] / 60:.1f} min | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
+                   f"{rec['wall_s'] / 60:.1f} min{shared_note(rec['chunks'])} | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
                    f"{', '.join(cards) or '-'} |")
     out.append("")
     write_atomic(docs / "RESULTS.md", "\n".join(out))
@@ -1407,6 +1427,14 @@ def set_aside_note(record: dict) -> str:
     return "".join(f"; {n}" for n in notes)
 
 
+def shared_note(chunks: list[dict]) -> str:
+    """How much of these chunks' wall time shared the card with another run's (--parallel)."""
+    shared = sum(c.get("shared_s", 0.0) for c in chunks)
+    if not shared:
+        return ""
+    return f" ({shared / sum(c['wall_s'] or 0.0 for c in chunks):.0%} of it beside another run's chunk)"
+
+
 def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, copied: dict) -> list[str]:
     runs = [r for r in exp.runs if r["terrain"] == terrain]
     method_runs = [r for r in runs if r["method"] != STUDY]
@@ -1425,9 +1453,7 @@ def terrain_section(exp: Experiment, terrain: str, docs: Path, results: Path, co
                              if (v := best_return(exp, r)) is not None) or "-"
         steps = ", ".join(sorted({f"{exp.record(r)['env_steps']:,}" for r in done})) or "-"
         wall = (f"{statistics.mean(exp.record(r)['wall_s'] for r in done) / 60:.1f} min" if done else "-")
-        chunks = [c for r in done for c in exp.record(r)["chunks"]]
-        if shared := sum(c.get("shared_s", 0.0) for c in chunks):  # --parallel: the card was shared
-            wall += f" ({shared / sum(c['wall_s'] or 0.0 for c in chunks):.0%} of it beside another run's chunk)"
+        wall += shared_note([c for r in done for c in exp.record(r)["chunks"]])
         out.append(f"| {method} | {len(done)}/{len(mine)} | {mean_std(values)} | {per_seed} | {steps} | {wall} |")
     out.append("")
     figures = docs / "results" / "figures"

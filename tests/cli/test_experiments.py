@@ -153,8 +153,8 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert in_slot and {c["commit"] for c in in_slot} == {"feedface"}
     # Two chunks at once, never two runs of one terrain and seed (they write into one N-LIMB
     # folder): the driver's start and end lines, in order.
-    running, most = set(), 0
-    for line in capsys.readouterr().out.splitlines():
+    running, most, out = set(), 0, capsys.readouterr().out
+    for line in out.splitlines():
         if m := re.match(r"experiments: (\S+) chunk \d+ (\(|\w+ after)", line):
             key = m.group(1)
             if m.group(2) == "(":
@@ -165,6 +165,9 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
             else:
                 running.discard(key)
     assert most == 2 and not running
+    # The call's rate: steps over the span of its chunks, not over the sum of their wall times.
+    added = sum(c["env_steps_after"] - c["env_steps_before"] for c in in_slot)
+    assert re.search(rf"experiments: {len(in_slot)} chunk\(s\) added {added:,} env steps in \d+ s from the first", out)
     assert any(c.get("shared_s", 0) > 0 for c in in_slot)
     assert all(0 <= c.get("shared_s", 0) <= c["wall_s"] for c in in_slot)
     assert tool.main(["pack", "--dir", str(slot), "--archive", str(archive)]) == 0

@@ -8,9 +8,9 @@
 parallel=${2:-1}
 source tools/device/begin.sh "${1:-560}"
 dir=$(bash tools/device/experiment_folder.sh .exp 2>>"$log") || { tail -1 "$log"; exit 2; }
-# The driver stops starting chunks after --max-minutes, and its last chunk is signalled --grace
-# (30 s) before that to exit in time; the 75 s left after it are the pack, the compile caches and
-# the transfer (docs/PERFORMANCE.md has what each took).
+# The driver stops starting chunks after --max-minutes, and its last chunks are signalled --grace
+# (30 s) before that to exit in time; the 75 s left after them are the pack, the compile caches
+# and the transfer (docs/PERFORMANCE.md has what each took).
 minutes=$(python3 -c "print(max(0.1, ($(left) - 75) / 60))")
 timeout -s TERM -k 30 $(limit 40) python3 tools/experiments.py run --dir "$dir" --max-minutes "$minutes" --parallel "$parallel" 2>&1 | tee -a "$log"
 python3 tools/experiments.py pack --dir "$dir" --archive "$OUT/experiments.tgz" 2>&1 | tee -a "$log"
