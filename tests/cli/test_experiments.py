@@ -147,12 +147,22 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     assert manifest["commit"] == tool.git_commit()
     (slot / ".carried.json").write_text(json.dumps({**manifest, "commit": "feedface"}))
     chunks_here = {k: len(r["chunks"]) for k, r in read_json(exp / "state.json")["runs"].items()}
+    # Two chunks at once, each signalled after its 2nd iteration (as at a call's end; the study
+    # may finish first), then the rest, where a stopped run resumes.
+    def chunks_since(counts):
+        return [c for k, r in read_json(slot / "state.json")["runs"].items() for c in r["chunks"][counts[k]:]]
+
+    assert tool.main(["run", "--dir", str(slot), "--parallel", "2", "--chunk-iterations", "2", "--max-chunks", "2"]) == 0
+    stopped = chunks_since(chunks_here)
+    assert len(stopped) == 2 and all(c["shared_s"] > 0 for c in stopped)
+    assert {c["ended"] for c in stopped} <= {"stopped", "terminated", "finished"} and "stopped" in {c["ended"] for c in stopped}
+    after_stop = {k: len(r["chunks"]) for k, r in read_json(slot / "state.json")["runs"].items()}
     capsys.readouterr()
     assert tool.main(["run", "--dir", str(slot), "--parallel", "2"]) == 0
-    in_slot = [c for k, r in read_json(slot / "state.json")["runs"].items() for c in r["chunks"][chunks_here[k]:]]
-    assert in_slot and {c["commit"] for c in in_slot} == {"feedface"}
-    # Two chunks at once, never two runs of one terrain and seed (they write into one N-LIMB
-    # folder): the driver's start and end lines, in order.
+    in_slot, rest = chunks_since(chunks_here), chunks_since(after_stop)
+    assert {c["commit"] for c in in_slot} == {"feedface"}
+    # Never two runs of one terrain and seed at once (they write into one N-LIMB folder), and two
+    # at once where they may: the driver's start and end lines, in order.
     running, most, out = set(), 0, capsys.readouterr().out
     for line in out.splitlines():
         if m := re.match(r"experiments: (\S+) chunk \d+ (\(|\w+ after)", line):
@@ -165,11 +175,10 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
             else:
                 running.discard(key)
     assert most == 2 and not running
-    # The call's rate: steps over the span of its chunks, not over the sum of their wall times.
-    added = sum(c["env_steps_after"] - c["env_steps_before"] for c in in_slot)
-    assert re.search(rf"experiments: {len(in_slot)} chunk\(s\) added {added:,} env steps in \d+ s from the first", out)
-    assert any(c.get("shared_s", 0) > 0 for c in in_slot)
     assert all(0 <= c.get("shared_s", 0) <= c["wall_s"] for c in in_slot)
+    # The call's rate: steps over the span of its chunks, not over the sum of their wall times.
+    added = sum(c["env_steps_after"] - c["env_steps_before"] for c in rest)
+    assert re.search(rf"experiments: {len(rest)} chunk\(s\) added {added:,} env steps in \d+ s from the first", out)
     assert tool.main(["pack", "--dir", str(slot), "--archive", str(archive)]) == 0
     assert tool.main(["unpack", *base, "--archive", str(archive) + ".part00"]) == 0
     assert read_json(exp / "state.json") == read_json(slot / "state.json")
