@@ -195,7 +195,8 @@ def test_tiny_protocol_in_chunks_resumes_and_reports(tmp_path, small_grammar, ca
     for key in ("flat/nlimb/s0", "flat/ablation/s0"):
         chunks = state["runs"][key]["chunks"]
         assert [c["start"] for c in chunks] == ["fresh", "resume"] and chunks[1]["ended"] == "finished"
-    assert [c["ended"] for c in state["runs"]["flat/generalization/s0"]["chunks"]][1:] == ["finished"]
+    study_ends = [c["ended"] for c in state["runs"]["flat/generalization/s0"]["chunks"]][1:]
+    assert study_ends[-1] == "finished" and set(study_ends[:-1]) <= {"stopped", "terminated"}  # the slot's stop
     run = exp / "flat"
     # Nothing lost or logged twice: N-LIMB's 320 steps are 10 iterations, the ablation's and the
     # study's iterations follow on from their checkpoints.
