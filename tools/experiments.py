@@ -591,12 +591,12 @@ def command_run(exp: Experiment, args) -> int:
     started = time.monotonic()
     deadline = started + args.max_minutes * 60 if args.max_minutes is not None else math.inf
     stop = Stop()
-    failed_now, chunks, active, ran, parallel = set(), 0, [], [], args.parallel
+    failed_now, active, ran, parallel = set(), [], [], args.parallel
     try:
         while True:
             # Chunks start until --parallel run at once. Once too little time is left for one,
             # the driver only waits for those running.
-            while stop.signal is None and len(active) < parallel and (args.max_chunks is None or chunks < args.max_chunks):
+            while stop.signal is None and len(active) < parallel and (args.max_chunks is None or len(ran) < args.max_chunks):
                 run = next_run(exp, args, failed_now, [c.run for c in active])
                 if run is None:
                     break
@@ -606,9 +606,8 @@ def command_run(exp: Experiment, args) -> int:
                     if not active:
                         print(f"experiments: {(deadline - now) / 60:.1f} min left, too little for another chunk", flush=True)
                     break
-                active.append(Chunk(exp, run, end, args, commit, code, card))
-                ran.append(active[-1])
-                chunks += 1
+                ran.append(Chunk(exp, run, end, args, commit, code, card))
+                active.append(ran[-1])
             if not active:
                 break
             time.sleep(0.1)
@@ -1229,14 +1228,12 @@ def gather_raw(exp: Experiment, results: Path, animated: set[str]) -> dict[str, 
         copied[run["key"]] = [f"{run['dir']}/{n}" for n in kept + drawn]
         keep_milestones(exp, run, source, target)
     # The chunks' console output (compiles, stops, resumes), gzipped as the metrics are.
-    logs, kept_logs = exp.root / "logs", results / "logs"
-    names = set()
-    for log in sorted(logs.glob("*.log")) if logs.is_dir() else []:
-        names.add(log.name + ".gz")
-        write_atomic(kept_logs / (log.name + ".gz"), gzip.compress(log.read_bytes(), mtime=0))
-    for stale in kept_logs.glob("*.log.gz") if kept_logs.is_dir() else []:
-        if stale.name not in names:
+    logs = {log.name + ".gz": log for log in (exp.root / "logs").glob("*.log")}
+    for stale in (results / "logs").glob("*.log.gz"):
+        if stale.name not in logs:
             stale.unlink()
+    for name, log in logs.items():
+        write_atomic(results / "logs" / name, gzip.compress(log.read_bytes(), mtime=0))
     write_atomic(results / "state.json", json.dumps(exp.state, indent=1))
     return copied
 
@@ -1404,8 +1401,8 @@ def command_report(exp: Experiment, args) -> int:
         cards = sorted({c["card"] for c in rec["chunks"]})
         status = exp.shown_status(run) + set_aside_note(rec)
         out.append(f"| {run['key']} | {status} | {rec['env_steps']:,} | {len(rec['chunks'])} | "
-                   f"{rec['wall_s'] / 60:.1f} min{shared_note(rec['chunks'])} | {', '.join(commits) or '-'} | {', '.join(codes) or '-'} | "
-                   f"{', '.join(cards) or '-'} |")
+                   f"{rec['wall_s'] / 60:.1f} min{shared_note(rec['chunks'])} | {', '.join(commits) or '-'} | "
+                   f"{', '.join(codes) or '-'} | {', '.join(cards) or '-'} |")
     out.append("")
     write_atomic(docs / "RESULTS.md", "\n".join(out))
     print(f"experiments: wrote {docs / 'RESULTS.md'} and {results}/")
