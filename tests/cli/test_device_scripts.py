@@ -154,6 +154,26 @@ def test_compile_caches_are_returned_once_and_restored_on_the_next_machine(tmp_p
     assert "torch compile cache returned" in on("fifth", "save", str(moved), env={"TORCHINDUCTOR_CACHE_DIR": str(elsewhere)})
     assert "torch compile cache restored" in on("sixth", "restore", str(moved), env={"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "t6")})
     assert (tmp_path / "t6" / "graph").read_bytes() == b"traced"
+    # A cache over the 16 MiB a returned file may have goes in 15-MiB parts, which restore joins;
+    # one over the cap that leaves room to carry it back is not returned, in one line.
+    big = tmp_path / "seventh" / "inductor"
+    (big / "triton").mkdir(parents=True)
+    (big / "triton" / "kernels.cubin").write_bytes(os.urandom(17 * 2**20))  # gzip cannot shrink it
+    parted = tmp_path / "parted"
+    parted.mkdir()
+    said = on("seventh", "save", str(parted), env={"TORCHINDUCTOR_CACHE_DIR": str(big)})
+    assert "torch compile cache returned as torch-cache.tgz.part00-01" in said and "in 2 parts" in said, said
+    assert sorted(p.name for p in parted.iterdir() if "torch" in p.name) == ["torch-cache.tgz.part00", "torch-cache.tgz.part01"]
+    assert (parted / "torch-cache.tgz.part00").stat().st_size == 15 * 2**20
+    said = on("eighth", "restore", str(parted), env={"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "t8")})
+    assert "torch compile cache restored from" in said and "(2 parts)" in said, said
+    assert (tmp_path / "t8" / "triton" / "kernels.cubin").read_bytes() == (big / "triton" / "kernels.cubin").read_bytes()
+    capped = tmp_path / "capped"
+    capped.mkdir()
+    (big / ".returned").unlink()  # as on a machine that had not returned it yet
+    said = on("ninth", "save", str(capped), env={"TORCHINDUCTOR_CACHE_DIR": str(big), "NLIMB_CACHE_CAP_MIB": "16"})
+    assert "torch compile cache not returned" in said and "over the 16 MiB cap" in said, said
+    assert not [p for p in capped.iterdir() if "torch" in p.name]
     # No room among the files a call returns: nothing is added.
     warp, _ = caches("third")
     warp.mkdir(parents=True)

@@ -34,7 +34,7 @@ if [ ! -e /opt/nlimb-site/.meshcat-wheels ]; then
 fi
 # torch.compile's caches in a fixed folder, so that kernel_cache.sh finds and carries them.
 export TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-$HOME/.cache/torchinductor}
-bash tools/device/kernel_cache.sh restore /opt/nlimb-stash .devpayload/caches
+bash tools/device/kernel_cache.sh restore /opt/nlimb-stash .devpayload/caches .devpayload/torch-cache
 # In the working tree itself: `python3 -m` and `-c` put the cwd first on sys.path, where nlimb/
 # would otherwise shadow any import tree elsewhere.
 for d in grammar engine kernels learn assets; do ln -sfn "../$d" "nlimb/$d"; done
