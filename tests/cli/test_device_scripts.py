@@ -154,26 +154,36 @@ def test_compile_caches_are_returned_once_and_restored_on_the_next_machine(tmp_p
     assert "torch compile cache returned" in on("fifth", "save", str(moved), env={"TORCHINDUCTOR_CACHE_DIR": str(elsewhere)})
     assert "torch compile cache restored" in on("sixth", "restore", str(moved), env={"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "t6")})
     assert (tmp_path / "t6" / "graph").read_bytes() == b"traced"
-    # A cache over the 16 MiB a returned file may have goes in 15-MiB parts, which restore joins;
-    # one over the cap that leaves room to carry it back is not returned, in one line.
+    # A cache over the 16 MiB a returned file may have goes in 15-MiB parts that name their count;
+    # restore joins a whole set, and warns of a set short of a part; one over the cap that leaves
+    # room to carry it back is not returned, in one line.
     big = tmp_path / "seventh" / "inductor"
     (big / "triton").mkdir(parents=True)
     (big / "triton" / "kernels.cubin").write_bytes(os.urandom(17 * 2**20))  # gzip cannot shrink it
     parted = tmp_path / "parted"
     parted.mkdir()
+    (parted / "experiments.tgz.part00").write_bytes(b"the call's own")
     said = on("seventh", "save", str(parted), env={"TORCHINDUCTOR_CACHE_DIR": str(big)})
-    assert "torch compile cache returned as torch-cache.tgz.part00-01" in said and "in 2 parts" in said, said
-    assert sorted(p.name for p in parted.iterdir() if "torch" in p.name) == ["torch-cache.tgz.part00", "torch-cache.tgz.part01"]
-    assert (parted / "torch-cache.tgz.part00").stat().st_size == 15 * 2**20
+    assert "torch compile cache returned as torch-cache.tgz in 2 parts" in said, said
+    parts = ["torch-cache.tgz.part00of02", "torch-cache.tgz.part01of02"]
+    assert sorted(p.name for p in parted.iterdir() if "torch" in p.name) == parts
+    assert (parted / parts[0]).stat().st_size == 15 * 2**20
+    assert not list(tmp_path.glob("parted.cache.*"))  # the staging folder is gone
     said = on("eighth", "restore", str(parted), env={"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "t8")})
     assert "torch compile cache restored from" in said and "(2 parts)" in said, said
     assert (tmp_path / "t8" / "triton" / "kernels.cubin").read_bytes() == (big / "triton" / "kernels.cubin").read_bytes()
+    short = tmp_path / "short"
+    short.mkdir()
+    shutil.copy(parted / parts[0], short / parts[0])
+    said = on("tenth", "restore", str(short), env={"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "t10")})
+    assert "warning: could not restore the torch compile cache" in said and "part01of02 is missing" in said, said
+    assert not (tmp_path / "t10" / ".restored").exists()
     capped = tmp_path / "capped"
     capped.mkdir()
     (big / ".returned").unlink()  # as on a machine that had not returned it yet
     said = on("ninth", "save", str(capped), env={"TORCHINDUCTOR_CACHE_DIR": str(big), "NLIMB_CACHE_CAP_MIB": "16"})
     assert "torch compile cache not returned" in said and "over the 16 MiB cap" in said, said
-    assert not [p for p in capped.iterdir() if "torch" in p.name]
+    assert not list(capped.iterdir()) and not (big / ".returned").exists()
     # No room among the files a call returns: nothing is added.
     warp, _ = caches("third")
     warp.mkdir(parents=True)
@@ -195,6 +205,38 @@ def test_compile_caches_are_returned_once_and_restored_on_the_next_machine(tmp_p
         done = subprocess.run([bash, script, verb], env={"HOME": str(tmp_path / "seventh"), "PATH": "/usr/bin:/bin"},
                               capture_output=True, text=True)
         assert done.returncode == 2 and done.stderr.count("\n") == 1 and "name the folder" in done.stderr
+
+
+def test_kept_caches_replace_the_last_whole_and_never_take_a_short_set(tmp_path):
+    """kernel_cache.sh keep (here, after a call): a returned cache replaces the one kept for the
+    next machine, whole or as parts, beside the folder's other files; a set short of a part is
+    refused in one line and the last whole one stays."""
+    root, call = tmp_path / "repo", tmp_path / "call"
+    (root / ".devpayload" / "caches").mkdir(parents=True)
+    (root / ".devpayload" / "torch-cache").mkdir()
+    (root / ".devpayload" / "caches" / "other.txt").write_bytes(b"stays")
+    (root / ".devpayload" / "torch-cache" / "torch-cache.tgz").write_bytes(b"old whole")
+    call.mkdir()
+
+    def keep() -> str:
+        return subprocess.run([shutil.which("bash"), str(DEVICE / "kernel_cache.sh"), "keep", str(call)], cwd=root,
+                              env={"HOME": str(tmp_path), "PATH": "/usr/bin:/bin"}, capture_output=True, text=True,
+                              check=True).stdout
+
+    (call / "warp-cache.tgz").write_bytes(b"warp")
+    (call / "torch-cache.tgz.part00of02").write_bytes(b"a")
+    (call / "torch-cache.tgz.part01of02").write_bytes(b"b")
+    said = keep()
+    assert "warp kernel cache kept in .devpayload/caches/" in said and "torch compile cache kept" in said, said
+    assert sorted(p.name for p in (root / ".devpayload" / "caches").iterdir()) == ["other.txt", "warp-cache.tgz"]
+    torch_kept = root / ".devpayload" / "torch-cache"
+    assert sorted(p.name for p in torch_kept.iterdir()) == ["torch-cache.tgz.part00of02", "torch-cache.tgz.part01of02"]
+    (call / "torch-cache.tgz.part01of02").unlink()
+    (call / "warp-cache.tgz").unlink()
+    said = keep()
+    assert said.count("\n") == 1 and "torch compile cache not kept" in said and "part01of02 is missing" in said, said
+    assert (torch_kept / "torch-cache.tgz.part01of02").read_bytes() == b"b"
+    assert not (torch_kept.parent / "torch-cache.new").exists()
 
 
 def test_setup_points_torch_at_the_carried_cache_before_restoring_it():
