@@ -72,6 +72,7 @@ import statistics
 import subprocess
 import sys
 import tarfile
+import textwrap
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -1101,11 +1102,18 @@ def png_bytes(fig) -> bytes:
     return buffer.getvalue()
 
 
+# Characters of the provenance footer a line holds at its size, across the figure's width.
+FOOTER_LINE_CHARS = 140
+
+
 def figure_axes(title: str, footer: str):
     fig = Figure(figsize=(6.4, 3.8), dpi=120)
     ax = fig.subplots()
     ax.set_title(title, fontsize=9)
-    fig.text(0.01, 0.01, footer, fontsize=6, color="grey")
+    # Wrapped, as many commits and codes would run past the figure's edge on one line.
+    lines = textwrap.wrap(footer, FOOTER_LINE_CHARS) or [""]
+    fig.text(0.01, 0.01, "\n".join(lines), fontsize=6, color="grey", va="bottom")
+    fig.footer_lines = len(lines)
     ax.grid(alpha=0.3)
     return fig, ax
 
@@ -1116,8 +1124,12 @@ def finish_figure(fig, ax, exp: Experiment, ylabel: str, path: Path) -> None:
     ax.set_xlabel("environment steps")
     ax.set_ylabel(ylabel)
     ax.legend(fontsize=7)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))  # room for the footer
+    layout_above_footer(fig)
     write_atomic(path, png_bytes(fig))
+
+
+def layout_above_footer(fig) -> None:
+    fig.tight_layout(rect=(0, 0.01 + 0.025 * fig.footer_lines, 1, 1))
 
 
 def seeds_label(seeds: int, unfinished: int) -> str:

@@ -589,3 +589,21 @@ def test_redo_keeps_its_reason_with_the_set_aside_chunks(tmp_path, capsys):
     record = read_json(exp_dir / "state.json")["runs"]["gaps/nlimb/s0"]
     assert record["status"] == "pending" and record["lost_chunks"][0]["lost"] == "redo: the first gap was 2 m out"
     assert tool.set_aside_note(record).endswith("set aside, not counted: redo: the first gap was 2 m out")
+
+
+def test_a_long_provenance_footer_stays_inside_its_figure():
+    """A terrain whose runs span many commits and codes has a footer longer than the figure is
+    wide: it wraps, and the plot makes room for every line."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    footer = "nlimb flat: commit " + ", ".join(f"{i:012x}" for i in range(8)) + "; code c7a0e18b81b01cb5, " \
+             "f0f374436c758280; card NVIDIA H100 80GB HBM3, NVIDIA H200"
+    fig, ax = tool.figure_axes("title", footer)
+    ax.plot([0, 1], [0, 1])
+    ax.set_xlabel("environment steps")
+    tool.layout_above_footer(fig)
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    text = fig.texts[0].get_window_extent(renderer)
+    width = fig.get_size_inches()[0] * fig.dpi
+    assert fig.footer_lines > 1 and 0 <= text.x0 and text.x1 <= width
+    assert ax.get_tightbbox(renderer).y0 > text.y1  # the axis label sits above it, not on it
