@@ -38,7 +38,10 @@ archive_in() {  # DIR NAME: prints the archive's files in order (the whole one, 
     return 0
   fi
   local first=("$dir/$name".part00of??)
-  [ -f "${first[0]}" ] || { [ -n "$(compgen -G "$dir/$name.part*")" ] && { echo "no part00 among $dir/$name.part*"; return 1; }; return 2; }
+  if [ ! -f "${first[0]}" ]; then
+    compgen -G "$dir/$name.part*" > /dev/null && { echo "no part00 among $dir/$name.part*"; return 1; }
+    return 2
+  fi
   local count=$((10#${first[0]##*of})) i files=()
   for ((i = 0; i < count; i++)); do
     local part
